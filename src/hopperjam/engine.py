@@ -1,0 +1,244 @@
+"""The CPU engine: steps a :class:`~hopperjam.state.State` with the contact law.
+
+Units: d, m, tau = sqrt(d/g) (so g = 1).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numba
+import numpy as np
+
+from .kernels import neighbors as nb
+from .kernels import step as ks
+from .kernels.contact import contact_time
+from .state import GRAIN, Contacts, State
+
+
+class SimulationError(RuntimeError):
+    """A run stopped on a numerical failure (NaN, a grain outside the box, an overlap)."""
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """Contact-law and integration parameters (defaults: the paper / Rycroft et al. 2009).
+
+    kn [mg/d], kt [mg/d] (None: 2/7 kn), gamma_n [1/tau], gamma_t [1/tau]
+    (None: gamma_n / 2), mu [-], dt [tau], skin [d] (Verlet-list skin), g [d/tau^2],
+    overlap_max [d] (largest overlap tolerated before the run stops).
+    """
+
+    kn: float = 2.0e6
+    kt: float | None = None
+    gamma_n: float = 50.0
+    gamma_t: float | None = None
+    mu: float = 0.5
+    dt: float = 2.5e-5
+    skin: float = 0.2
+    g: float = 1.0
+    overlap_max: float = 0.05
+
+    @property
+    def kt_(self):
+        return 2.0 / 7.0 * self.kn if self.kt is None else self.kt
+
+    @property
+    def gamma_t_(self):
+        return 0.5 * self.gamma_n if self.gamma_t is None else self.gamma_t
+
+    def as_dict(self):
+        return asdict(self)
+
+
+#: the dt stability bound is this fraction of the shortest binary contact time
+DT_FRACTION_OF_CONTACT_TIME = 0.1
+
+
+def dt_bound(params: ContactParams, state: State):
+    """Largest allowed dt [tau]: 1/10 of the shortest binary contact time t_c =
+    pi / sqrt(kn/m_eff - gamma_n^2/4), m_eff taken for the two lightest grains
+    (or the lightest grain against a frozen particle, whichever is smaller)."""
+    g = state.mobile
+    if not np.any(g):
+        return math.inf
+    mmin = float(state.mass[g].min())
+    meff = 0.5 * mmin
+    tc = contact_time(params.kn, params.gamma_n, meff)
+    if tc == 0.0:
+        return 0.0
+    return DT_FRACTION_OF_CONTACT_TIME * tc
+
+
+class Engine:
+    """Velocity-Verlet DEM of a 2D state with Hookean contacts and shear history.
+
+    ``threads``: numba threads for the parallel kernels (None: all cores).
+    The neighbour buffers have a fixed capacity; on overflow they are grown
+    (doubled) and rebuilt here.
+    """
+
+    def __init__(self, state: State, params: ContactParams = ContactParams(), threads=None,
+                 contacts: Contacts | None = None):
+        self.state = state
+        self.params = params
+        bound = dt_bound(params, state)
+        if params.dt > bound:
+            raise ValueError(
+                f"dt = {params.dt:g} tau is above the stability bound {bound:.3g} tau "
+                f"(1/10 of the shortest binary contact time for kn = {params.kn:g})")
+        if params.kn <= 0 or params.kt_ <= 0:
+            raise ValueError("kn and kt must be > 0")
+        self.threads = int(threads) if threads else numba.config.NUMBA_NUM_THREADS
+        self._info = np.zeros(2, np.int64)
+        self.rebuilds = 0
+        self._alloc_thread_buffers()
+        self.contacts = contacts
+        if contacts is None:
+            self._needs_setup = True
+            self.rebuild()
+        else:
+            # restart: the state's forces are those of its last step
+            self._needs_setup = False
+            self._alloc_pair_buffers(contacts.capacity)
+
+    # ------------------------------------------------------------- buffers
+    def _alloc_thread_buffers(self):
+        n = self.state.n
+        t = self.threads
+        self._F = (np.zeros((t, n)), np.zeros((t, n)), np.zeros((t, n)))
+        self._maxov = np.zeros(t)
+
+    def _alloc_pair_buffers(self, cap):
+        self._pf = (np.zeros(cap), np.zeros(cap), np.zeros(cap), np.zeros(cap))
+
+    def _prm(self):
+        p = self.params
+        xlo, xhi, zlo, zhi = self.state.box
+        prm = np.zeros(ks.N_PRM)
+        prm[ks.P_KN] = p.kn
+        prm[ks.P_KT] = p.kt_
+        prm[ks.P_GN] = p.gamma_n
+        prm[ks.P_GT] = p.gamma_t_
+        prm[ks.P_MU] = p.mu
+        prm[ks.P_DT] = p.dt
+        prm[ks.P_HALFSKIN] = 0.5 * p.skin
+        prm[ks.P_XLO], prm[ks.P_XHI], prm[ks.P_ZLO], prm[ks.P_ZHI] = xlo, xhi, zlo, zhi
+        prm[ks.P_OVMAX] = p.overlap_max
+        return prm
+
+    @property
+    def gforce(self):
+        st = self.state
+        return np.where(st.kind == GRAIN, -self.params.g * st.mass, 0.0)
+
+    def state_changed(self):
+        """Call after adding, removing or moving particles from outside the engine."""
+        if self._F[0].shape[1] != self.state.n:
+            self._alloc_thread_buffers()
+        self.rebuild()
+        self._needs_setup = True
+
+    # -------------------------------------------------------------- lists
+    def rebuild(self):
+        """Sort particles by cell, rebuild the Verlet list, carry the shear history."""
+        st = self.state
+        p = self.params
+        n = st.n
+        xlo, xhi, zlo, zhi = st.box
+        rmax = float(st.radius.max()) if n else 0.5
+        cell = 2.0 * rmax + p.skin
+        ncx, ncz = nb.cell_grid(xlo, xhi, zlo, zhi, cell)
+        csx = (xhi - xlo) / ncx
+        csz = (zhi - zlo) / ncz
+        old = self.contacts
+        perm, start = nb.cell_sort(st.x, st.z, xlo, zlo, csx, csz, ncx, ncz)
+        st.permute(perm)
+        inv = np.empty(n, np.int64)
+        inv[perm] = np.arange(n)
+        frozen = st.kind != GRAIN
+        cap = old.capacity if old is not None else max(64, 8 * n)
+        while True:
+            new = Contacts.empty(n, cap)
+            m = nb.build_pairs(st.x, st.z, st.radius, frozen, xlo, zlo, csx, csz, ncx, ncz,
+                               start, p.skin, new.pi, new.pj)
+            if m <= cap:
+                break
+            cap = int(1.5 * m) + 64  # overflow: grow the buffers and build again
+        new.npairs = m
+        if old is not None and old.npairs:
+            nb.transfer_history(old.pi, old.pj, old.sx, old.sz, old.npairs, inv,
+                                new.pi, new.pj, new.sx, new.sz, m, n)
+        new.x0[:] = st.x
+        new.z0[:] = st.z
+        new.builds = (old.builds if old is not None else 0) + 1
+        self.contacts = new
+        if not hasattr(self, "_pf") or self._pf[0].shape[0] != new.capacity:
+            self._alloc_pair_buffers(new.capacity)
+        self.rebuilds += 1
+
+    # ------------------------------------------------------------- forces
+    def compute_forces(self, update=False):
+        """Evaluate forces into state.fx, fz, torque (no integration). With
+        ``update=False`` the shear history is not advanced (LAMMPS' setup call)."""
+        st = self.state
+        c = self.contacts
+        Fx, Fz, Tq = self._F
+        pfx, pfz, ptq, pov = self._pf
+        ks.compute_forces(1.0 if update else 0.0, st.x, st.z, st.vx, st.vz, st.omega, st.radius,
+                          st.inv_mass, c.pi, c.pj, c.npairs, c.sx, c.sz, pfx, pfz, ptq, pov,
+                          Fx, Fz, Tq, self._prm(), self._maxov)
+        ks.reduce_forces(st.fx, st.fz, st.torque, Fx, Fz, Tq, self.gforce)
+        self._needs_setup = False
+
+    def pair_forces(self):
+        """Per-pair results of the last force evaluation: (i, j, fx, fz, overlap),
+        the force on i by j, for the listed pairs that touch."""
+        c = self.contacts
+        m = c.npairs
+        pfx, pfz, _, pov = self._pf
+        sel = pov[:m] > 0
+        return c.pi[:m][sel], c.pj[:m][sel], pfx[:m][sel], pfz[:m][sel], pov[:m][sel]
+
+    # --------------------------------------------------------------- run
+    def run(self, nsteps):
+        """Advance ``nsteps`` steps. Raises :class:`SimulationError` on failure,
+        leaving the state as it was at the failing step."""
+        if self._needs_setup:
+            self.compute_forces(update=False)
+        st = self.state
+        prm = self._prm()
+        gforce = self.gforce
+        done = 0
+        resume = False
+        while done < nsteps:
+            c = self.contacts
+            Fx, Fz, Tq = self._F
+            pfx, pfz, ptq, pov = self._pf
+            k = ks.advance(nsteps - done, resume, st.x, st.z, st.vx, st.vz, st.omega,
+                           st.fx, st.fz, st.torque, st.radius, st.inv_mass, st.inv_inertia,
+                           gforce, c.pi, c.pj, c.npairs, c.sx, c.sz, pfx, pfz, ptq, pov,
+                           Fx, Fz, Tq, c.x0, c.z0, prm, self._info)
+            done += k
+            st.step += k
+            st.time += k * self.params.dt
+            status = int(self._info[0])
+            if status == ks.NEED_REBUILD:
+                self.rebuild()
+                gforce = self.gforce
+                resume = True
+                continue
+            resume = False
+            if status == ks.BAD_POSITION:
+                i = int(self._info[1])
+                raise SimulationError(
+                    f"step {st.step + 1}: grain {int(st.pid[i])} is "
+                    f"{'not finite' if not np.isfinite(st.x[i] + st.z[i]) else 'outside the box'} "
+                    f"at x = {st.x[i]:.6g} d, z = {st.z[i]:.6g} d (box {st.box})")
+            if status == ks.BAD_OVERLAP:
+                q = int(self._info[1])
+                i, j = int(c.pi[q]), int(c.pj[q])
+                raise SimulationError(
+                    f"step {st.step}: overlap {pov[q]:.4g} d between particles {int(st.pid[i])} "
+                    f"and {int(st.pid[j])} exceeds overlap_max = {self.params.overlap_max:g} d")
+        return self

@@ -1,0 +1,104 @@
+"""The contact law, written once: Hookean spring-dashpot with tangential history.
+
+This is LAMMPS ``pair_style gran/hooke/history`` with ``dampflag = 1``
+(Silbert et al., Phys. Rev. E 64, 051302 (2001); LAMMPS src/GRANULAR/
+pair_gran_hooke_history.cpp), specialised to 2D: every z component of LAMMPS
+is zero, LAMMPS' y is our vertical z and the only angular velocity is about the
+out-of-plane axis.
+
+For a pair (i, j) with separation vector r_ij = x_i - x_j (length r) and
+overlap delta = r_i + r_j - r > 0:
+
+  normal:     F_n = kn delta n - m_eff gamma_n v_n
+  tangential: F_t = -kt xi - m_eff gamma_t v_t, |F_t| <= mu |F_n|
+
+with m_eff = 1 / (1/m_i + 1/m_j) (1/m = 0 for a frozen particle, so m_eff is
+the grain's own mass against a frozen particle, as LAMMPS does with
+``fix freeze``), v_t the tangential relative velocity at the contact point
+including rotation, and xi the stored shear displacement: incremented by
+v_t dt every step, projected back onto the tangent plane, and, when sliding,
+rescaled so that the tangential force equals mu |F_n| (LAMMPS' rescaling,
+which keeps the damping part).
+"""
+from numba import njit
+
+
+@njit(inline="always", cache=True)
+def hooke_history(dx, dz, rsq, radsum, ri, rj, vrx, vrz, wi, wj, meff, sx, sz,
+                  kn, kt, gamma_n, gamma_t, mu, dt, update):
+    """Contact force of j on i for one pair; branch-free, so a loop of it vectorizes.
+
+    Parameters (all float64 scalars): ``dx, dz`` = x_i - x_j [d]; ``rsq`` = dx^2+dz^2;
+    ``radsum`` = r_i + r_j [d]; ``ri, rj`` radii; ``vrx, vrz`` = v_i - v_j [d/tau];
+    ``wi, wj`` angular velocities [1/tau]; ``meff`` [m]; ``sx, sz`` stored shear
+    displacement [d]; ``kn, kt`` [mg/d]; ``gamma_n, gamma_t`` [1/tau]; ``mu``;
+    ``dt`` [tau]; ``update`` 1.0 to advance the history this call, 0.0 not to
+    (LAMMPS' setup force call).
+
+    Returns ``(fx, fz, tor, sx_new, sz_new, overlap)``: the force on i [mg] (the
+    force on j is its negative); ``tor``, such that torque_i -= r_i * tor and
+    torque_j -= r_j * tor [mg]; the new shear displacement (0 when not touching);
+    the overlap (negative when apart).
+    """
+    r = rsq ** 0.5
+    rinv = 1.0 / r
+    rsqinv = rinv * rinv
+    overlap = radsum - r
+    touch = 1.0 if overlap > 0.0 else 0.0
+
+    vnnr = vrx * dx + vrz * dz
+    vtx = vrx - dx * vnnr * rsqinv
+    vtz = vrz - dz * vnnr * rsqinv
+    wr = (ri * wi + rj * wj) * rinv
+
+    ccel = kn * overlap * rinv - meff * gamma_n * vnnr * rsqinv
+
+    vtrx = vtx + dz * wr
+    vtrz = vtz - dx * wr
+
+    sx1 = sx + update * vtrx * dt
+    sz1 = sz + update * vtrz * dt
+    shrmag2 = sx1 * sx1 + sz1 * sz1
+    rsht = (sx1 * dx + sz1 * dz) * rsqinv
+    sx2 = sx1 - update * rsht * dx
+    sz2 = sz1 - update * rsht * dz
+
+    dampx = meff * gamma_t * vtrx
+    dampz = meff * gamma_t * vtrz
+    fsx = -(kt * sx2 + dampx)
+    fsz = -(kt * sz2 + dampz)
+    fs = (fsx * fsx + fsz * fsz) ** 0.5
+    fn = mu * abs(ccel * r)
+    slide = fs > fn
+    scale = fn / fs if slide else 1.0
+    if shrmag2 == 0.0 and slide:
+        scale = 0.0
+    # LAMMPS: when sliding with a nonzero history, shear = scale*(shear + damp/kt) - damp/kt
+    keep = shrmag2 != 0.0 and slide
+    sx3 = scale * (sx2 + dampx / kt) - dampx / kt if keep else sx2
+    sz3 = scale * (sz2 + dampz / kt) - dampz / kt if keep else sz2
+    fsx = fsx * scale
+    fsz = fsz * scale
+
+    fx = touch * (dx * ccel + fsx)
+    fz = touch * (dz * ccel + fsz)
+    tor = touch * rinv * (dx * fsz - dz * fsx)
+    return fx, fz, tor, touch * sx3, touch * sz3, overlap
+
+
+@njit(cache=True)
+def contact_time(kn, gamma_n, meff):
+    """Duration of a binary contact of the damped linear spring [tau]:
+    t_c = pi / sqrt(kn/m_eff - gamma_n^2/4)."""
+    w2 = kn / meff - 0.25 * gamma_n * gamma_n
+    if w2 <= 0.0:
+        return 0.0
+    return 3.141592653589793 / w2 ** 0.5
+
+
+@njit(cache=True)
+def restitution(kn, gamma_n, meff):
+    """Normal restitution coefficient of the damped linear spring:
+    e = exp(-pi gamma_n / sqrt(4 kn/m_eff - gamma_n^2))."""
+    import math
+    return math.exp(-3.141592653589793 * gamma_n / (4.0 * kn / meff - gamma_n * gamma_n) ** 0.5)
