@@ -101,16 +101,28 @@ class Engine:
             # restart: the state's forces are those of its last step
             self._needs_setup = False
             self._alloc_pair_buffers(contacts.capacity)
+            self._pair_constants()
 
     # ------------------------------------------------------------- buffers
     def _alloc_thread_buffers(self):
-        n = self.state.n
-        t = self.threads
-        self._F = (np.zeros((t, n)), np.zeros((t, n)), np.zeros((t, n)))
-        self._maxov = np.zeros(t)
+        self._F = np.zeros((self.threads, 3, self.state.n))
+        self._maxov = np.zeros(self.threads)
 
     def _alloc_pair_buffers(self, cap):
         self._pf = (np.zeros(cap), np.zeros(cap), np.zeros(cap), np.zeros(cap))
+        self._G = np.zeros((5, cap))
+
+    def _pair_constants(self):
+        """Per-pair radius sum and effective mass (1/m = 0 for frozen particles, so a
+        grain-frozen pair gets the grain's mass, as LAMMPS with fix freeze)."""
+        st = self.state
+        c = self.contacts
+        m = c.npairs
+        self._prs = np.zeros(c.capacity)
+        self._pme = np.ones(c.capacity)
+        i, j = c.pi[:m], c.pj[:m]
+        self._prs[:m] = st.radius[i] + st.radius[j]
+        self._pme[:m] = 1.0 / (st.inv_mass[i] + st.inv_mass[j])
 
     def _prm(self):
         p = self.params
@@ -134,7 +146,7 @@ class Engine:
 
     def state_changed(self):
         """Call after adding, removing or moving particles from outside the engine."""
-        if self._F[0].shape[1] != self.state.n:
+        if self._F.shape[2] != self.state.n:
             self._alloc_thread_buffers()
         self.rebuild()
         self._needs_setup = True
@@ -175,6 +187,7 @@ class Engine:
         self.contacts = new
         if not hasattr(self, "_pf") or self._pf[0].shape[0] != new.capacity:
             self._alloc_pair_buffers(new.capacity)
+        self._pair_constants()
         self.rebuilds += 1
 
     # ------------------------------------------------------------- forces
@@ -183,12 +196,11 @@ class Engine:
         ``update=False`` the shear history is not advanced (LAMMPS' setup call)."""
         st = self.state
         c = self.contacts
-        Fx, Fz, Tq = self._F
         pfx, pfz, ptq, pov = self._pf
         ks.compute_forces(1.0 if update else 0.0, st.x, st.z, st.vx, st.vz, st.omega, st.radius,
-                          st.inv_mass, c.pi, c.pj, c.npairs, c.sx, c.sz, pfx, pfz, ptq, pov,
-                          Fx, Fz, Tq, self._prm(), self._maxov)
-        ks.reduce_forces(st.fx, st.fz, st.torque, Fx, Fz, Tq, self.gforce)
+                          c.pi, c.pj, self._prs, self._pme, c.npairs, c.sx, c.sz, self._G,
+                          pfx, pfz, ptq, pov, self._F, self._prm(), self._maxov)
+        ks.reduce_forces(st.fx, st.fz, st.torque, self._F, self.gforce)
         self._needs_setup = False
 
     def pair_forces(self):
@@ -213,12 +225,11 @@ class Engine:
         resume = False
         while done < nsteps:
             c = self.contacts
-            Fx, Fz, Tq = self._F
             pfx, pfz, ptq, pov = self._pf
             k = ks.advance(nsteps - done, resume, st.x, st.z, st.vx, st.vz, st.omega,
                            st.fx, st.fz, st.torque, st.radius, st.inv_mass, st.inv_inertia,
-                           gforce, c.pi, c.pj, c.npairs, c.sx, c.sz, pfx, pfz, ptq, pov,
-                           Fx, Fz, Tq, c.x0, c.z0, prm, self._info)
+                           gforce, c.pi, c.pj, self._prs, self._pme, c.npairs, c.sx, c.sz,
+                           self._G, pfx, pfz, ptq, pov, self._F, c.x0, c.z0, prm, self._info)
             done += k
             st.step += k
             st.time += k * self.params.dt

@@ -20,36 +20,43 @@ v_t dt every step, projected back onto the tangent plane, and, when sliding,
 rescaled so that the tangential force equals mu |F_n| (LAMMPS' rescaling,
 which keeps the damping part).
 """
+import math
+
 from numba import njit
 
 
 @njit(inline="always", cache=True)
-def hooke_history(dx, dz, rsq, radsum, ri, rj, vrx, vrz, wi, wj, meff, sx, sz,
-                  kn, kt, gamma_n, gamma_t, mu, dt, update):
+def hooke_history(dx, dz, radsum, vrx, vrz, wsum, meff, sx, sz,
+                  kn, kt, inv_kt, gamma_n, gamma_t, mu, dt, update):
     """Contact force of j on i for one pair; branch-free, so a loop of it vectorizes.
 
-    Parameters (all float64 scalars): ``dx, dz`` = x_i - x_j [d]; ``rsq`` = dx^2+dz^2;
-    ``radsum`` = r_i + r_j [d]; ``ri, rj`` radii; ``vrx, vrz`` = v_i - v_j [d/tau];
-    ``wi, wj`` angular velocities [1/tau]; ``meff`` [m]; ``sx, sz`` stored shear
-    displacement [d]; ``kn, kt`` [mg/d]; ``gamma_n, gamma_t`` [1/tau]; ``mu``;
-    ``dt`` [tau]; ``update`` 1.0 to advance the history this call, 0.0 not to
-    (LAMMPS' setup force call).
+    Parameters (float64 scalars): ``dx, dz`` = x_i - x_j [d]; ``radsum`` = r_i + r_j
+    [d]; ``vrx, vrz`` = v_i - v_j [d/tau]; ``wsum`` = r_i omega_i + r_j omega_j
+    [d/tau]; ``meff`` [m]; ``sx, sz`` stored shear displacement [d]; ``kn, kt``
+    [mg/d] and ``inv_kt`` = 1/kt; ``gamma_n, gamma_t`` [1/tau]; ``mu``; ``dt``
+    [tau]; ``update`` 1.0 to advance the history this call, 0.0 not to (LAMMPS'
+    setup force call).
 
     Returns ``(fx, fz, tor, sx_new, sz_new, overlap)``: the force on i [mg] (the
     force on j is its negative); ``tor``, such that torque_i -= r_i * tor and
     torque_j -= r_j * tor [mg]; the new shear displacement (0 when not touching);
-    the overlap (negative when apart).
+    the overlap [d] (negative when apart).
+
+    Every branch of LAMMPS' code is evaluated and selected arithmetically with
+    0/1 masks, so that the result equals LAMMPS' to round-off (the sliding
+    rescale multiplies by 1/kt where LAMMPS divides by kt).
     """
-    r = rsq ** 0.5
+    rsq = dx * dx + dz * dz
+    r = math.sqrt(rsq)
     rinv = 1.0 / r
     rsqinv = rinv * rinv
     overlap = radsum - r
-    touch = 1.0 if overlap > 0.0 else 0.0
+    touch = 1.0 * (overlap > 0.0)
 
     vnnr = vrx * dx + vrz * dz
     vtx = vrx - dx * vnnr * rsqinv
     vtz = vrz - dz * vnnr * rsqinv
-    wr = (ri * wi + rj * wj) * rinv
+    wr = wsum * rinv
 
     ccel = kn * overlap * rinv - meff * gamma_n * vnnr * rsqinv
 
@@ -58,7 +65,7 @@ def hooke_history(dx, dz, rsq, radsum, ri, rj, vrx, vrz, wi, wj, meff, sx, sz,
 
     sx1 = sx + update * vtrx * dt
     sz1 = sz + update * vtrz * dt
-    shrmag2 = sx1 * sx1 + sz1 * sz1
+    nonzero = 1.0 * (sx1 * sx1 + sz1 * sz1 != 0.0)
     rsht = (sx1 * dx + sz1 * dz) * rsqinv
     sx2 = sx1 - update * rsht * dx
     sz2 = sz1 - update * rsht * dz
@@ -67,16 +74,15 @@ def hooke_history(dx, dz, rsq, radsum, ri, rj, vrx, vrz, wi, wj, meff, sx, sz,
     dampz = meff * gamma_t * vtrz
     fsx = -(kt * sx2 + dampx)
     fsz = -(kt * sz2 + dampz)
-    fs = (fsx * fsx + fsz * fsz) ** 0.5
+    fs = math.sqrt(fsx * fsx + fsz * fsz)
     fn = mu * abs(ccel * r)
-    slide = fs > fn
-    scale = fn / fs if slide else 1.0
-    if shrmag2 == 0.0 and slide:
-        scale = 0.0
-    # LAMMPS: when sliding with a nonzero history, shear = scale*(shear + damp/kt) - damp/kt
-    keep = shrmag2 != 0.0 and slide
-    sx3 = scale * (sx2 + dampx / kt) - dampx / kt if keep else sx2
-    sz3 = scale * (sz2 + dampz / kt) - dampz / kt if keep else sz2
+    slide = 1.0 * (fs > fn)
+    ratio = fn / max(fs, 1e-300)
+    keep = slide * nonzero
+    # not sliding: scale 1; sliding with history: fn/fs; sliding without: 0
+    scale = (1.0 - slide) + keep * ratio
+    sx3 = keep * (ratio * (sx2 + dampx * inv_kt) - dampx * inv_kt) + (1.0 - keep) * sx2
+    sz3 = keep * (ratio * (sz2 + dampz * inv_kt) - dampz * inv_kt) + (1.0 - keep) * sz2
     fsx = fsx * scale
     fsz = fsz * scale
 
