@@ -1,0 +1,256 @@
+"""Sedimentation fill of a hopper (Landry et al. 2003, as the paper does it).
+
+A dilute packing of non-overlapping grains (diameters uniform in
+[(1-p), (1+p)] d) is placed on a jittered square lattice above the bottom of a
+hopper whose orifices are closed by their plugs, and left to settle under
+gravity until the kinetic energy per grain drops below ``ke_threshold``
+[m g d] (the paper: 1e-8) or ``t_max`` [tau] has passed.
+
+The dilute packing is roughly twice as tall as the settled pile, so it usually
+reaches above the side walls: the box is made tall enough, and the side walls
+are extended upwards by temporary frozen columns while the grains settle (so
+no grain can bounce over a wall). These columns are removed afterwards, the
+box is set back to ``hopper.box``, and the returned state holds exactly the
+hopper of :func:`~hopperjam.geometry.build_walls` plus the grains.
+
+Random numbers, all from ``np.random.default_rng(seed)``, in this order: the
+diameters, the jitter (x then z), the choice of occupied sites in the last,
+partly filled lattice row.
+
+Fill height (:func:`measure_fill_height`): the height above z = 0 (the centre
+line of the bottom row) where the horizontal-slab area fraction of the grains
+(exact disc-slab intersections, slabs 0.25 d thick, averaged over the hopper's
+width) falls below half its bulk value; the bulk value is the median over the
+slabs between z = 2 d and half the height of the highest grain top.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .engine import ContactParams, Engine
+from .geometry import GeometryError, Hopper, build_walls
+from .state import GRAIN, WALL, Contacts, State, mass_and_inertia
+
+#: the target fill height must stay this far [d] below the wall top
+FILL_TOP_CLEARANCE = 2.0
+#: free space [d] above the extended walls in the fill box
+FILL_BOX_MARGIN = 3.0
+
+
+@dataclass
+class FillResult:
+    """``state`` (the same object as ``engine.state``), ``engine``, ``settled``
+    (KE per grain below the threshold), ``time`` [tau] of settling,
+    ``ke_per_grain`` [m g d] at the end, measured ``fill_height`` [d],
+    ``n_grains``."""
+
+    state: State
+    engine: Engine
+    settled: bool
+    time: float
+    ke_per_grain: float
+    fill_height: float
+    n_grains: int
+
+
+def mean_grain_area(p):
+    """<pi d^2 / 4> for d uniform in [1-p, 1+p] [d^2]."""
+    return 0.25 * math.pi * (1.0 + p * p / 3.0)
+
+
+def n_grains_for_height(hopper: Hopper, fill_height, packing_fraction=0.82):
+    """N = packing_fraction * width * H / mean grain area (rounded)."""
+    return int(round(packing_fraction * hopper.width * fill_height / mean_grain_area(hopper.p)))
+
+
+def measure_fill_height(state: State, width, slab=0.25):
+    """Height [d] above z = 0 where the grains' slab area fraction drops below half
+    its bulk value (see the module docstring). Returns 0 for no grains."""
+    g = state.kind == GRAIN
+    if not np.any(g):
+        return 0.0
+    zc = state.z[g]
+    r = state.radius[g]
+    ztop = float(np.max(zc + r))
+    if ztop <= 0:
+        return 0.0
+    edges = np.arange(0.0, ztop + slab, slab)
+    u = np.clip((edges[None, :] - zc[:, None]) / r[:, None], -1.0, 1.0)
+    below = r[:, None] ** 2 * (np.arcsin(u) + u * np.sqrt(1.0 - u * u) + 0.5 * math.pi)
+    area = np.diff(below, axis=1).sum(axis=0)
+    phi = area / (width * slab)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    sel = (mid >= 2.0) & (mid <= 0.5 * ztop)
+    bulk = float(np.median(phi[sel])) if np.count_nonzero(sel) >= 2 else float(phi.max())
+    half = 0.5 * bulk
+    above = np.nonzero(phi >= half)[0]
+    if above.size == 0:
+        return 0.0
+    k = int(above[-1])
+    if k + 1 >= phi.size:
+        return float(edges[-1])
+    # linear interpolation of the crossing between slab centres k and k+1
+    f = (phi[k] - half) / (phi[k] - phi[k + 1]) if phi[k] != phi[k + 1] else 0.0
+    return float(mid[k] + f * (mid[k + 1] - mid[k]))
+
+
+def dilute_lattice(hopper: Hopper, n, rng, dilute_spacing=1.25):
+    """Non-overlapping grains on a jittered square lattice above the bottom.
+
+    Returns (x, z, diameter). Lattice spacing s = dilute_spacing * (1+p); the
+    jitter is uniform in +-(s - (1+p))/2 per axis, so no two grains overlap and
+    every grain lies inside the walls and above the bottom row."""
+    p = hopper.p
+    dmax = 1.0 + p
+    if not dilute_spacing >= 1.0:
+        raise ValueError(f"fill.dilute_spacing = {dilute_spacing:g}: must be >= 1")
+    s = dilute_spacing * dmax
+    jit = 0.5 * (s - dmax) * (1.0 - 1e-9)
+    avail = hopper.width - dmax - 2.0 * jit
+    if avail < 0:
+        raise GeometryError(f"hopper.width = {hopper.width:g}: too narrow for one grain "
+                            f"column of the dilute lattice")
+    ncols = int(math.floor(avail / s + 1e-9)) + 1
+    x_sites = 0.5 * hopper.width + (np.arange(ncols) - 0.5 * (ncols - 1)) * s
+    nrows = max(1, -(-n // ncols))
+    z0 = 0.5 * (1.0 - p) + 0.5 * dmax + jit + 0.05
+    diam = rng.uniform(1.0 - p, 1.0 + p, n)
+    jx = rng.uniform(-jit, jit, n)
+    jz = rng.uniform(-jit, jit, n)
+    full = (nrows - 1) * ncols
+    last = n - full
+    cols = np.concatenate([np.tile(np.arange(ncols), nrows - 1),
+                           np.sort(rng.choice(ncols, size=last, replace=False))])
+    rows = np.concatenate([np.repeat(np.arange(nrows - 1), ncols), np.full(last, nrows - 1)])
+    x = x_sites[cols] + jx
+    z = z0 + rows * s + jz
+    return x, z, diam
+
+
+def _remove_particles(engine: Engine, mask):
+    """Remove particles from a running engine, keeping the shear history of the
+    remaining contacts (remaps the contact indices before the engine rebuilds)."""
+    st = engine.state
+    c = engine.contacts
+    mask = np.asarray(mask, dtype=bool)
+    keep = ~mask
+    newidx = np.cumsum(keep) - 1
+    m = c.npairs
+    pi, pj = c.pi[:m], c.pj[:m]
+    ok = keep[pi] & keep[pj]
+    k = int(np.count_nonzero(ok))
+    nc = Contacts.empty(int(np.count_nonzero(keep)), c.capacity)
+    nc.pi[:k] = newidx[pi[ok]]
+    nc.pj[:k] = newidx[pj[ok]]
+    nc.sx[:k] = c.sx[:m][ok]
+    nc.sz[:k] = c.sz[:m][ok]
+    nc.npairs = k
+    nc.x0[:] = c.x0[keep]
+    nc.z0[:] = c.z0[keep]
+    nc.builds = c.builds
+    st.remove(mask)
+    engine.contacts = nc
+    engine.state_changed()
+
+
+def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
+         seed: int = 0, convention="disc", density=None, ke_threshold=1e-8, t_max=200.0,
+         packing_fraction=0.82, dilute_spacing=1.25, threads=None, check_every=2000,
+         progress=None) -> FillResult:
+    """Fill ``hopper`` (plugs closed) to about ``fill_height`` [d] by sedimentation.
+
+    N = packing_fraction * width * H / mean grain area grains start at rest on a
+    dilute jittered lattice (:func:`dilute_lattice`); the engine runs in chunks
+    of ``check_every`` steps, after each of which the kinetic energy per grain is
+    computed and ``progress(time, ke_per_grain)`` called (if given). It stops
+    when the KE per grain is below ``ke_threshold`` [m g d] (settled) or the
+    time reaches ``t_max`` [tau]. Raises :class:`GeometryError` if the fill
+    height does not fit the hopper, and the engine's SimulationError if the run
+    fails.
+    """
+    hopper.validate()
+    H = float(fill_height)
+    if not (math.isfinite(H) and H > 0):
+        raise GeometryError(f"fill.height = {H:g}: must be > 0")
+    if H > hopper.wall_height - FILL_TOP_CLEARANCE:
+        raise GeometryError(
+            f"fill.height = {H:g}: must be <= hopper.wall_height - {FILL_TOP_CLEARANCE:g} = "
+            f"{hopper.wall_height - FILL_TOP_CLEARANCE:g}")
+    if not (0 < packing_fraction < 0.91):
+        raise ValueError(f"fill.packing_fraction = {packing_fraction:g}: must be in (0, 0.91)")
+    if not (ke_threshold > 0):
+        raise ValueError(f"fill.ke_threshold = {ke_threshold:g}: must be > 0")
+    if int(check_every) < 1:
+        raise ValueError(f"fill.check_every = {check_every}: must be >= 1")
+    n = n_grains_for_height(hopper, H, packing_fraction)
+    if n < 1:
+        raise GeometryError(f"fill.height = {H:g}: gives no grains")
+
+    walls = build_walls(hopper, convention=convention, density=density)
+    dens = walls.meta["density"]
+    rng = np.random.default_rng(seed)
+    gx, gz, gd = dilute_lattice(hopper, n, rng, dilute_spacing)
+    gm, gi = mass_and_inertia(gd, dens, convention)
+
+    # temporary wall extensions above the wall top, up to the lattice top
+    dw = hopper.wall_diameter
+    lattice_top = float(np.max(gz + 0.5 * gd))
+    ext_x, ext_z = [], []
+    top_wall = dw * math.floor(hopper.wall_height / dw + 1e-9)
+    if lattice_top + dw > top_wall:
+        zext = top_wall + dw * np.arange(1, int(math.ceil((lattice_top + dw - top_wall) / dw)) + 1)
+        for xc in (-0.5 * dw, hopper.width + 0.5 * dw):
+            ext_x.append(np.full(zext.size, xc))
+            ext_z.append(zext)
+    ext_x = np.concatenate(ext_x) if ext_x else np.zeros(0)
+    ext_z = np.concatenate(ext_z) if ext_z else np.zeros(0)
+    ext_d = np.full(ext_x.size, dw)
+    em, ei = mass_and_inertia(ext_d, dens, convention)
+
+    xlo, xhi, zlo, zhi = hopper.box
+    top = max(lattice_top, float(ext_z.max() + 0.5 * dw) if ext_z.size else 0.0)
+    box = (xlo, xhi, zlo, max(zhi, top + FILL_BOX_MARGIN))
+    nw, ne = walls.n, ext_x.size
+    st = State.from_arrays(
+        np.concatenate([walls.x, ext_x, gx]), np.concatenate([walls.z, ext_z, gz]),
+        np.concatenate([walls.diameter, ext_d, gd]),
+        np.concatenate([walls.kind, np.full(ne, WALL, np.int8), np.full(n, GRAIN, np.int8)]),
+        mass=np.concatenate([walls.mass, em, gm]), inertia=np.concatenate([walls.inertia, ei, gi]),
+        pid=np.arange(nw + ne + n, dtype=np.int64), box=box)
+    st.meta.update(walls.meta)
+    ext_pids = np.arange(nw, nw + ne, dtype=np.int64)
+    st.meta["fill"] = {"seed": int(seed), "target_height": H, "packing_fraction": packing_fraction,
+                       "ke_threshold": ke_threshold}
+
+    eng = Engine(st, params, threads=threads)
+    ke = 0.0
+    settled = False
+    while True:
+        eng.run(int(check_every))
+        ke = st.kinetic_energy() / n
+        if progress is not None:
+            progress(st.time, ke)
+        if ke < ke_threshold:
+            settled = True
+            break
+        if st.time >= t_max:
+            break
+
+    if ne:
+        _remove_particles(eng, np.isin(st.pid, ext_pids))
+        st = eng.state
+        # renumber the grains' pids to follow the hopper's particles contiguously
+        gsel = st.pid >= nw + ne
+        st.pid[gsel] -= ne
+    g = st.kind == GRAIN
+    if float(np.max(st.z[g] + st.radius[g])) < zhi - 1.0:
+        st.box = hopper.box
+        eng.state_changed()
+    h = measure_fill_height(st, hopper.width)
+    st.meta["fill"].update(settled=settled, time=float(st.time), ke_per_grain=float(ke),
+                           fill_height=h)
+    return FillResult(state=st, engine=eng, settled=settled, time=float(st.time),
+                      ke_per_grain=float(ke), fill_height=h, n_grains=n)
