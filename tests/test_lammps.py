@@ -1,0 +1,147 @@
+"""Cross-checks of our engine against LAMMPS run in-process (hopperjam.lammps_ref).
+
+Needs the optional ``lammps`` package: pip install hopperjam[lammps].
+"""
+import sys
+
+import numpy as np
+import pytest
+
+from hopperjam import lammps_ref as L
+from hopperjam.engine import ContactParams, Engine
+from hopperjam.state import GRAIN, PLUG, State
+
+SKIP_REASON = f"LAMMPS Python module not importable; install it with: {L.INSTALL_HINT}"
+needs_lammps = [pytest.mark.lammps, pytest.mark.skipif(not L.lammps_available(), reason=SKIP_REASON)]
+
+
+#: force agreement required, relative to the largest force (see test_forces_settled_packing)
+REL_TOL = 2e-11
+
+
+def lammps_test(f):
+    for m in needs_lammps:
+        f = m(f)
+    return f
+
+
+@pytest.fixture(scope="module")
+def settled():
+    path = L.default_bench_data()
+    if not path.exists():
+        pytest.skip(f"shared benchmark data {path} not found")
+    from hopperjam.io.lammps_data import read_data
+    return read_data(path)
+
+
+def sorted_by_pid(st, name):
+    return getattr(st, name)[st.index_of(np.sort(st.pid))]
+
+
+def test_unavailable_message(monkeypatch):
+    monkeypatch.setattr(L, "_lammps_module", None)
+    monkeypatch.setitem(sys.modules, "lammps", None)  # makes `import lammps` fail
+    with pytest.raises(L.LammpsUnavailable, match=r"pip install hopperjam\[lammps\]"):
+        L.load_lammps()
+    assert not L.lammps_available()
+    assert issubclass(L.LammpsUnavailable, RuntimeError)
+
+
+@lammps_test
+def test_forces_settled_packing(settled):
+    """Static settled hopper, plug in place: per-particle forces, torques and
+    per-atom stresses equal LAMMPS' run 0 to round-off."""
+    st = settled.copy()
+    ref = L.lammps_forces(st)
+    eng = Engine(st, threads=1)
+    eng.compute_forces(update=False)
+    idx = st.index_of(ref["pid"])
+    assert np.array_equal(st.pid[idx], ref["pid"])
+    fscale = np.abs(np.r_[ref["fx"], ref["fz"]]).max()
+    assert fscale > 10.0  # the bottom of a ~60 d deep packing carries a lot
+    g = ~ref["frozen"]
+    assert g.sum() == settled.n_grains
+    assert np.all(ref["frozen_raw_fx"] == 0.0)  # fix freeze zeroes them in LAMMPS
+    # Round-off floor: the overlap radsum - r of a contact carries ~1 ulp of r (d),
+    # times kn = 2e6 that is ~4e-10 mg per contact, ~2e-12 of the largest force
+    # here; an evaluation with other rounding (FMA, fast-math) differs by that.
+    # Allow 10x.
+    tol = REL_TOL * fscale
+    for k in ("fx", "fz"):
+        err = np.abs(getattr(st, k)[idx] - ref[k])
+        assert err[g].max() < tol, (k, err[g].max() / fscale)
+        assert err[~g].max() < tol, (k, err[~g].max() / fscale)  # rebuilt from pair/local
+    tq_err = np.abs(st.torque[idx] - ref["torque"]).max()
+    assert tq_err < tol * float(st.radius.max())
+    # per-contact forces: same touching pairs
+    pi, pj, pfx, pfz, _ = eng.pair_forces()
+    assert len(pi) == len(ref["pair_i"])
+    # per-atom stress (virial) from our per-pair forces
+    dx = st.x[pi] - st.x[pj]
+    dz = st.z[pi] - st.z[pj]
+    for key, prod in (("sxx", dx * pfx), ("szz", dz * pfz), ("sxz", dx * pfz)):
+        s = np.zeros(st.n)
+        np.add.at(s, pi, -0.5 * prod)
+        np.add.at(s, pj, -0.5 * prod)
+        sscale = np.abs(ref["szz"]).max()
+        assert np.abs(s[idx] - ref[key]).max() < REL_TOL * sscale, key
+
+
+def _two_grains(dz, omega2, vz1=0.0):
+    rad = 0.5 * 0.9 + 0.5 * 1.0
+    gap = 0.02
+    x2 = np.sqrt(rad ** 2 - dz ** 2) + gap
+    return State.from_arrays([0.0, x2], [0.0, dz], [1.0, 0.9], [GRAIN, GRAIN],
+                             density=6.0 / np.pi, convention="lammps-sphere",
+                             vx=[1.0, -1.0], vz=[vz1, 0.0], omega=[0.0, omega2],
+                             box=(-5.0, 5.0, -5.0, 5.0))
+
+
+def _our_trajectory(st, params, nsteps, every):
+    eng = Engine(st, params, threads=1)
+    xs = [sorted_by_pid(st, "x").copy()]
+    zs = [sorted_by_pid(st, "z").copy()]
+    for _ in range(nsteps // every):
+        eng.run(every)
+        xs.append(sorted_by_pid(st, "x").copy())
+        zs.append(sorted_by_pid(st, "z").copy())
+    return np.array(xs), np.array(zs)
+
+
+@lammps_test
+@pytest.mark.parametrize("g", [0.0, 1.0])
+@pytest.mark.parametrize("case", ["head-on", "oblique", "oblique-sliding"])
+def test_two_grain_collision(case, g):
+    """Binary collisions (pids 0, 1; no walls): whole trajectories agree."""
+    dz, om = {"head-on": (0.0, 3.0), "oblique": (0.5, 0.0), "oblique-sliding": (0.8, -20.0)}[case]
+    params = ContactParams(g=g)
+    st = _two_grains(dz, om)
+    nsteps, every = 1600, 4
+    ref = L.lammps_run(st, params, nsteps, sample_every=every)
+    xs, zs = _our_trajectory(st, params, nsteps, every)
+    assert np.array_equal(ref["traj_steps"], np.arange(0, nsteps + 1, every))
+    i = st.index_of(ref["pid"])
+    # the grains did collide (velocities changed) and separated
+    assert np.all(np.abs(st.vx[i] - np.array([1.0, -1.0])) > 0.1)
+    assert np.abs(xs - ref["traj_x"]).max() < 1e-10
+    assert np.abs(zs - ref["traj_z"]).max() < 1e-10
+    for k in ("vx", "vz", "omega"):
+        assert np.abs(getattr(st, k)[i] - ref[k]).max() < 1e-8, k
+    if case != "head-on" or om:
+        assert np.abs(ref["omega"]).max() > 0.1  # friction acted
+
+
+@lammps_test
+def test_short_discharge_trajectory(settled):
+    """Settled hopper with the plug removed: 400 steps of both codes agree."""
+    st = settled.copy()
+    st.remove(st.kind == PLUG)
+    nsteps = 400
+    ref = L.lammps_run(st, None, nsteps)
+    Engine(st, threads=1).run(nsteps)
+    i = st.index_of(ref["pid"])
+    assert np.abs(st.x[i] - ref["x"]).max() < 1e-9
+    assert np.abs(st.z[i] - ref["z"]).max() < 1e-9
+    assert np.abs(st.vz[i] - ref["vz"]).max() < 1e-7
+    # something moved: grains above the orifice accelerate
+    assert np.abs(ref["vz"]).max() > 1e-3
