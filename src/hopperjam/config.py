@@ -1,0 +1,506 @@
+"""Run configuration: validated TOML files.
+
+Units: lengths in d (mean grain diameter), masses in m (mean grain mass), time in
+tau = sqrt(d/g); every field's description names its unit.
+
+A config file has the sections ``[grains]``, ``[contact]``, ``[hopper]``, ``[fill]``,
+``[engine]`` and ``[output]`` (see ``docs/config.md``, generated from this schema by
+:func:`config_markdown` / ``hopperjam config-docs``). Every problem is reported as a
+:class:`ConfigError` whose message is one line naming the field and its value, e.g.
+``config error: contact.mu = 1.5: must be <= 1``.
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import sys
+from typing import Any, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from .state import MASS_CONVENTIONS, mass_and_inertia, unit_mean_mass_density
+
+try:
+    from .fill import FILL_TOP_CLEARANCE
+except ImportError:  # the fill module not available: its documented value
+    FILL_TOP_CLEARANCE = 2.0
+
+
+class ConfigError(ValueError):
+    """A configuration problem; ``str()`` is one line naming the field path and value.
+
+    ``field``: the dotted field path (e.g. ``"contact.mu"``) or None;
+    ``path``: the config file, when loaded from one.
+    """
+
+    def __init__(self, message, field=None, path=None):
+        super().__init__(message)
+        self.field = field
+        self.path = path
+
+
+_MODEL = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+class _Section(BaseModel):
+    model_config = _MODEL
+
+
+def _opt(default_text):
+    """json_schema_extra for an optional field whose unset value means something."""
+    return {"default_text": default_text}
+
+
+class Grains(_Section):
+    """Grain sizes and masses."""
+
+    p: float = Field(0.15, ge=0.0, lt=0.5, description=(
+        "Polydispersity [-]: diameters are uniform in [(1-p), (1+p)] d."))
+    mass_convention: Literal["disc", "lammps-sphere"] = Field("disc", description=(
+        "Mass convention [-]: `disc` (mass = density pi d^2/4, I = m r^2/2) or `lammps-sphere` "
+        "(mass = density pi d^3/6, I = 2/5 m r^2, what LAMMPS `atom_style sphere` gives in 2D)."))
+    density: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt(
+        "mean grain mass 1 m"), description=(
+        "Grain density [m/d^2 for `disc`, m/d^3 for `lammps-sphere`]; unset: the density "
+        "that gives a mean grain mass of 1 m."))
+
+    def density_(self) -> float:
+        """The density in use [m/d^2 or m/d^3, by the mass convention]."""
+        if self.density is not None:
+            return self.density
+        return float(unit_mean_mass_density(self.p, self.mass_convention))
+
+    def lightest_mass(self) -> float:
+        """Mass of the smallest possible grain, of diameter (1-p) d [m]."""
+        m, _ = mass_and_inertia(1.0 - self.p, self.density_(), self.mass_convention)
+        return float(m)
+
+
+class Contact(_Section):
+    """Contact law (Hookean spring-dashpot with Coulomb-limited shear history) and integration."""
+
+    kn: float = Field(2.0e6, gt=0.0, description="Normal spring constant k_n [mg/d].")
+    kt: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("2/7 kn"), description=(
+        "Tangential spring constant k_t [mg/d]; unset: 2/7 k_n."))
+    gamma_n: float = Field(50.0, ge=0.0, description=(
+        "Normal damping gamma_n [1/tau] (the damping force is m_eff gamma_n v_n)."))
+    gamma_t: Optional[float] = Field(None, ge=0.0, json_schema_extra=_opt("gamma_n / 2"),
+                                     description="Tangential damping gamma_t [1/tau]; unset: gamma_n / 2.")
+    mu: float = Field(0.5, ge=0.0, le=1.0, description="Friction coefficient mu [-].")
+    dt: float = Field(2.5e-5, gt=0.0, description=(
+        "Time step [tau]; must be <= 1/10 of the shortest binary contact time "
+        "pi / sqrt(kn/m_eff - gamma_n^2/4), m_eff = half the lightest grain mass."))
+    skin: float = Field(0.2, gt=0.0, description="Verlet-list skin distance [d].")
+    overlap_max: float = Field(0.05, gt=0.0, description=(
+        "Largest overlap tolerated before a run stops with an error [d]."))
+
+
+class HopperSection(_Section):
+    """The flat-bottomed hopper (see `hopperjam.geometry.Hopper`)."""
+
+    width: float = Field(gt=0.0, description="Inner width L of the hopper, between the side walls [d].")
+    wall_height: float = Field(gt=0.0, description="Height of the side walls above the bottom [d].")
+    D: float = Field(gt=0.0, description="Width of each orifice [d].")
+    n_orifices: int = Field(1, ge=1, description="Number of orifices [-].")
+    w: float = Field(0.0, ge=0.0, description=(
+        "Inter-orifice distance w [d]: the edge-to-edge gap between neighbouring orifices "
+        "(centre-to-centre pitch w + D); unused with one orifice."))
+    centers: Optional[list[float]] = Field(None, json_schema_extra=_opt("placed by n_orifices and w"),
+                                           description=(
+        "Explicit orifice centres [d], x measured from the left wall's inner surface (x = 0; "
+        "the right wall is at x = width); overrides w, and n_orifices must match (or stay 1)."))
+    exit_depth: float = Field(10.0, gt=0.0, description=(
+        "Room below the bottom for grains leaving through the orifices [d]."))
+
+
+class FillSection(_Section):
+    """Filling by sedimentation (Landry et al. 2003): a dilute packing settles under gravity."""
+
+    height: float = Field(gt=0.0, description="Target fill height H of the settled packing [d].")
+    seed: int = Field(0, ge=0, description="Random seed for diameters and positions [-].")
+    ke_threshold: float = Field(1e-8, gt=0.0, description=(
+        "Settled when the kinetic energy per grain falls below this [mgd]."))
+    t_max: float = Field(200.0, gt=0.0, description="Longest simulated settling time [tau].")
+    packing_fraction: float = Field(0.82, gt=0.0, lt=0.9069, description=(
+        "Packing fraction assumed to size the number of grains for the fill height [-]."))
+    dilute_spacing: float = Field(1.25, ge=1.0, description=(
+        "Lattice spacing of the dilute initial packing, in units of the largest diameter [-]."))
+    check_every: int = Field(2000, ge=1, description="Steps between kinetic-energy checks [steps].")
+
+
+class EngineSection(_Section):
+    """Which engine runs the simulation."""
+
+    threads: Optional[int] = Field(None, ge=1, json_schema_extra=_opt("all cores"), description=(
+        "Number of threads [-]; unset: all cores. `--threads` on the command line overrides it."))
+    kind: Literal["cpu", "lammps", "cuda"] = Field("cpu", description=(
+        "Engine [-]: `cpu` (numba); `lammps` and `cuda` are reserved names, not available yet."))
+
+
+class OutputSection(_Section):
+    """Trajectory output."""
+
+    gsd_every: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("no trajectory"),
+                                       description=(
+        "Simulated time between GSD trajectory frames [tau]; unset: no trajectory frames. "
+        "(`hopperjam fill` writes only the final frame.)"))
+
+
+def _g(v) -> str:
+    """A float the way one would type it in TOML: 2e6, 2.5e-5, 0.5."""
+    return f"{v:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
+def _fmt(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return repr(v)
+    if isinstance(v, float):
+        return _g(v) if math.isfinite(v) else str(v)
+    if isinstance(v, dict):
+        return "{...}"
+    return repr(v)
+
+
+class Config(BaseModel):
+    """A whole run configuration (one TOML file)."""
+
+    model_config = _MODEL
+
+    grains: Grains = Field(default_factory=Grains, description="Grain sizes and masses.")
+    contact: Contact = Field(default_factory=Contact, description="Contact law and time step.")
+    hopper_section: HopperSection = Field(alias="hopper", description="Hopper geometry.")
+    fill: FillSection = Field(description="Filling by sedimentation.")
+    engine: EngineSection = Field(default_factory=EngineSection, description="Engine choice.")
+    output: OutputSection = Field(default_factory=OutputSection, description="Output.")
+
+    # --------------------------------------------------------------- checks
+    @model_validator(mode="after")
+    def _cross_checks(self):
+        c = self.contact
+        bound = dt_bound_for(c, self.grains)
+        if bound == 0.0:
+            raise PydanticCustomError(
+                "config_check", "overdamped: kn/m_eff - gamma_n^2/4 <= 0 for the lightest grain "
+                "(m_eff = {meff}); no contact time", {"path": "contact.gamma_n", "value": c.gamma_n,
+                                                      "meff": f"{0.5 * self.grains.lightest_mass():.4g} m"})
+        if c.dt > bound:
+            raise PydanticCustomError(
+                "config_check", "must be <= {bound} tau (1/10 of the shortest binary contact time, "
+                "kn = {kn}, lightest grain {mmin} m)",
+                {"path": "contact.dt", "value": c.dt, "bound": f"{bound:.4g}", "kn": _g(c.kn),
+                 "mmin": f"{self.grains.lightest_mass():.4g}"})
+        h = self.hopper_section
+        top = h.wall_height - FILL_TOP_CLEARANCE
+        if self.fill.height > top:
+            raise PydanticCustomError(
+                "config_check", "must be <= hopper.wall_height - {cl} = {top} d",
+                {"path": "fill.height", "value": self.fill.height, "cl": f"{FILL_TOP_CLEARANCE:g}",
+                 "top": f"{top:g}"})
+        err = _geometry_problem(self)
+        if err is not None:
+            field, msg = err
+            raise PydanticCustomError("config_check", "{msg}", {"path": field, "msg": msg,
+                                                               "whole": True})
+        return self
+
+    # ------------------------------------------------------------ builders
+    def contact_params(self):
+        """The engine's :class:`~hopperjam.engine.ContactParams`."""
+        from .engine import ContactParams
+
+        c = self.contact
+        return ContactParams(kn=c.kn, kt=c.kt, gamma_n=c.gamma_n, gamma_t=c.gamma_t, mu=c.mu,
+                             dt=c.dt, skin=c.skin, overlap_max=c.overlap_max)
+
+    def hopper_obj(self):
+        """The :class:`hopperjam.geometry.Hopper` (not validated)."""
+        from .geometry import Hopper
+
+        h = self.hopper_section
+        return Hopper(width=h.width, wall_height=h.wall_height, D=h.D, n_orifices=h.n_orifices,
+                      w=h.w, centers=None if h.centers is None else tuple(h.centers),
+                      p=self.grains.p, exit_depth=h.exit_depth)
+
+    def hopper(self):
+        """The validated :class:`hopperjam.geometry.Hopper`; a geometry problem is a
+        :class:`ConfigError` naming the ``hopper`` field. (The ``[hopper]`` table
+        itself is :attr:`hopper_section`.)"""
+        from .geometry import GeometryError
+
+        hop = self.hopper_obj()
+        try:
+            hop.validate()
+        except GeometryError as e:
+            field, msg = _geometry_field(str(e))
+            raise ConfigError(f"config error: {msg}", field=field) from None
+        return hop
+
+    @property
+    def density(self) -> float:
+        """The grain density in use (see :meth:`Grains.density_`)."""
+        return self.grains.density_()
+
+
+def _geometry_field(msg):
+    """(field, message) for a GeometryError message. The geometry names the field
+    itself (``hopper.width = 5: ...``); its ``hopper.p`` is our ``grains.p``."""
+    head = " ".join(str(msg).split())
+    m = re.match(r"(hopper|fill)\.(\w+)", head)
+    if not m:
+        return "hopper", f"hopper: {head}"
+    field = m.group(0)
+    if field == "hopper.p":
+        field = "grains.p"
+        head = "grains.p" + head[len("hopper.p"):]
+    return field, head
+
+
+def _geometry_problem(cfg: Config):
+    """(field, message) of the geometry's complaint, or None (also None when the
+    geometry module is not available)."""
+    try:
+        from .geometry import GeometryError
+    except ImportError:
+        return None
+    try:
+        cfg.hopper_obj().validate()
+    except GeometryError as e:
+        return _geometry_field(str(e))
+    return None
+
+
+def dt_bound_for(contact: Contact, grains: Grains) -> float:
+    """Largest allowed dt [tau] for these grains: the engine's rule
+    (:func:`hopperjam.engine.dt_bound`) applied to the lightest possible grain,
+    of diameter (1-p) d: 1/10 of t_c = pi / sqrt(kn/m_eff - gamma_n^2/4),
+    m_eff = half its mass. 0 when overdamped."""
+    from .engine import DT_FRACTION_OF_CONTACT_TIME
+
+    meff = 0.5 * grains.lightest_mass()
+    w2 = contact.kn / meff - 0.25 * contact.gamma_n ** 2
+    if w2 <= 0.0:
+        return 0.0
+    return DT_FRACTION_OF_CONTACT_TIME * math.pi / math.sqrt(w2)
+
+
+# ------------------------------------------------------------------ errors
+_TYPE_WORDS = {
+    "float_type": "must be a number",
+    "float_parsing": "must be a number",
+    "int_type": "must be an integer",
+    "int_parsing": "must be an integer",
+    "int_from_float": "must be an integer",
+    "string_type": "must be a string",
+    "bool_type": "must be true or false",
+    "list_type": "must be a list",
+    "model_type": "must be a table",
+    "dict_type": "must be a table",
+    "model_attributes_type": "must be a table",
+    "finite_number": "must be a finite number",
+    "frozen_instance": "is read-only",
+}
+
+
+def _loc(loc):
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def _num(v):
+    return _g(v) if isinstance(v, float) else str(v)
+
+
+def _one(err) -> tuple[str, str]:
+    """(field, 'field = value: message') for one pydantic error dict."""
+    t = err["type"]
+    ctx = err.get("ctx") or {}
+    if t == "config_check":
+        field = ctx["path"]
+        msg = err["msg"]
+        if ctx.get("whole"):
+            return field, msg
+        if "value" in ctx:
+            return field, f"{field} = {_fmt(ctx['value'])}: {msg}"
+        return field, f"{field}: {msg}"
+    field = _loc(err["loc"]) or "(top level)"
+    if t == "extra_forbidden":
+        return field, f"{field}: unknown key"
+    if t == "missing":
+        return field, f"{field}: required key missing"
+    bounds = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
+              "less_than_equal": "<="}
+    if t in bounds:
+        key = {"greater_than": "gt", "greater_than_equal": "ge", "less_than": "lt",
+               "less_than_equal": "le"}[t]
+        msg = f"must be {bounds[t]} {_num(ctx[key])}"
+    elif t == "literal_error":
+        msg = f"must be one of {ctx.get('expected', '')}"
+    elif t in _TYPE_WORDS:
+        msg = _TYPE_WORDS[t]
+    else:
+        msg = err["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+    return field, f"{field} = {_fmt(err.get('input'))}: {msg}"
+
+
+def _from_validation_error(e: ValidationError, path=None) -> ConfigError:
+    parts = [_one(err) for err in e.errors()]
+    field = parts[0][0]
+    text = "; ".join(p[1] for p in parts)
+    where = f" (in {path})" if path else ""
+    return ConfigError(f"config error: {text}{where}", field=field, path=path)
+
+
+# ------------------------------------------------------------------ loading
+def parse_config(data: dict[str, Any], path=None) -> Config:
+    """Validate a config mapping (e.g. parsed TOML); raises :class:`ConfigError`."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as e:
+        raise _from_validation_error(e, path) from None
+
+
+def loads_config(text: str, path=None) -> Config:
+    """Parse and validate TOML text; raises :class:`ConfigError`."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        where = path if path is not None else "<string>"
+        line = getattr(e, "lineno", None)
+        msg = getattr(e, "msg", None) or str(e)
+        m = re.search(r"\s*\(at line (\d+), column (\d+)\)\s*$", msg)
+        if m:  # Python < 3.14: the position is only in the message
+            line = int(m.group(1))
+            msg = f"{msg[:m.start()]} (column {m.group(2)})"
+        elif line is not None and getattr(e, "colno", None) is not None:
+            msg = f"{msg} (column {e.colno})"
+        msg = " ".join(msg.split())
+        if line is not None:
+            raise ConfigError(f"config error: {where}, line {line}: TOML syntax: {msg}",
+                              path=path) from None
+        raise ConfigError(f"config error: {where}: TOML syntax: {msg}", path=path) from None
+    return parse_config(data, path)
+
+
+def load_config(path) -> Config:
+    """Read and validate a TOML config file; raises :class:`ConfigError`
+    (also for a missing or unreadable file)."""
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as e:
+        raise ConfigError(f"config error: cannot read {path}: {e.strerror or e}", path=path) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config error: {path}: not UTF-8 text ({e.reason} at byte {e.start})",
+                          path=path) from None
+    return loads_config(text, path)
+
+
+# ------------------------------------------------------------------ docs
+SECTIONS = ("grains", "contact", "hopper", "fill", "engine", "output")
+
+
+def _type_name(ann) -> str:
+    s = getattr(ann, "__name__", None) or str(ann)
+    r = repr(ann)
+    if "Literal" in r:
+        import typing
+
+        args = typing.get_args(ann)
+        return " \\| ".join(f"`\"{a}\"`" for a in args)
+    if "list[float]" in r:
+        return "list of numbers"
+    if "Optional" in r or "None" in r:
+        import typing
+
+        args = [a for a in typing.get_args(ann) if a is not type(None)]
+        return _type_name(args[0]) if args else "?"
+    return {"float": "number", "int": "integer", "str": "string", "bool": "boolean"}.get(s, s)
+
+
+def _range(field) -> str:
+    lo = hi = ""
+    for m in field.metadata:
+        for attr, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+            v = getattr(m, attr, None)
+            if v is not None:
+                txt = f"{sym} {_num(v)}"
+                if sym.startswith(">"):
+                    lo = txt
+                else:
+                    hi = txt
+    return ", ".join(x for x in (lo, hi) if x) or "—"
+
+
+def _default(field) -> str:
+    from pydantic_core import PydanticUndefined
+
+    extra = field.json_schema_extra or {}
+    if field.default is PydanticUndefined and field.default_factory is None:
+        return "**required**"
+    if field.default is None:
+        return f"unset: {extra.get('default_text', 'none')}"
+    v = field.default
+    if isinstance(v, str):
+        return f"`\"{v}\"`"
+    return f"`{_fmt(v)}`"
+
+
+def config_markdown() -> str:
+    """The configuration reference, as Markdown, generated from the schema."""
+    lines = [
+        "# Configuration reference",
+        "",
+        "<!-- generated by `hopperjam config-docs` from src/hopperjam/config.py; do not edit -->",
+        "",
+        "A run is described by one TOML file with the sections below. Units: lengths in d "
+        "(mean grain diameter), masses in m (mean grain mass), time in tau = sqrt(d/g); "
+        "energies in mgd. Unknown keys, wrong types and out-of-range values are errors, "
+        "reported on one line naming the field, e.g. `config error: contact.mu = 1.5: must be <= 1`.",
+        "",
+        "Cross-checks: `contact.dt` must be at most 1/10 of the shortest binary contact time "
+        "pi / sqrt(kn/m_eff - gamma_n^2/4), with m_eff half the mass of the lightest grain "
+        "(diameter (1-p) d); `fill.height` must be at most `hopper.wall_height` - 2 d; the hopper must "
+        "pass `hopperjam.geometry.Hopper.validate()` (orifices inside the bottom, not overlapping).",
+        "",
+        "Examples: `configs/paper.toml` (the paper's parameters), `configs/quick.toml` (a small, "
+        "fast case).",
+        "",
+    ]
+    fields = {(f.alias or k): f for k, f in Config.model_fields.items()}
+    for name in SECTIONS:
+        f = fields[name]
+        model = f.annotation
+        req = " (required)" if f.is_required() else ""
+        lines += [f"## `[{name}]`{req}", "", (model.__doc__ or "").strip(), "",
+                  "| key | type | default | allowed | description |",
+                  "| --- | --- | --- | --- | --- |"]
+        for key, fld in model.model_fields.items():
+            desc = (fld.description or "").replace("|", "\\|")
+            lines.append(f"| `{key}` | {_type_name(fld.annotation)} | {_default(fld)} | "
+                         f"{_range(fld)} | {desc} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+__all__ = ["Config", "ConfigError", "Grains", "Contact", "HopperSection", "FillSection",
+           "EngineSection", "OutputSection", "MASS_CONVENTIONS", "load_config", "loads_config",
+           "parse_config", "dt_bound_for", "config_markdown"]

@@ -1,0 +1,149 @@
+"""Config validation: one-line errors naming the field; the shipped configs load."""
+from pathlib import Path
+
+import pytest
+
+from hopperjam.config import (Config, ConfigError, config_markdown, dt_bound_for, load_config,
+                              loads_config)
+from hopperjam.engine import ContactParams, dt_bound
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BASE = """
+[hopper]
+width = 30
+wall_height = 36
+D = 4
+n_orifices = 2
+w = 6
+
+[fill]
+height = 20
+"""
+
+
+def _with(section, line, base=BASE):
+    if f"[{section}]" in base:
+        return base.replace(f"[{section}]", f"[{section}]\n{line}", 1)
+    return base + f"\n[{section}]\n{line}\n"
+
+
+def _error(text):
+    with pytest.raises(ConfigError) as ei:
+        loads_config(text, "t.toml")
+    msg = str(ei.value)
+    assert "\n" not in msg
+    assert msg.startswith("config error: ")
+    return ei.value, msg
+
+
+def test_defaults_are_the_paper():
+    c = loads_config(BASE)
+    p = c.contact_params()
+    assert p == ContactParams()
+    assert c.grains.p == 0.15 and c.grains.mass_convention == "disc"
+    assert c.fill.ke_threshold == 1e-8
+    assert c.density == pytest.approx(4.0 / (3.141592653589793 * (1 + 0.15 ** 2 / 3)))
+
+
+@pytest.mark.parametrize("section,line,field,needle", [
+    ("contact", "mu = 1.5", "contact.mu", "contact.mu = 1.5: must be <= 1"),
+    ("contact", "kn = 'abc'", "contact.kn", "contact.kn = 'abc': must be a number"),
+    ("contact", "kn = -1.0", "contact.kn", "contact.kn = -1: must be > 0"),
+    ("contact", "dt = true", "contact.dt", "contact.dt = true: must be a number"),
+    ("hopper", "foo = 1", "hopper.foo", "hopper.foo: unknown key"),
+    ("grains", "p = 0.5", "grains.p", "grains.p = 0.5: must be < 0.5"),
+    ("grains", "mass_convention = 'sphere'", "grains.mass_convention",
+     "grains.mass_convention = 'sphere': must be one of"),
+    ("fill", "seed = 1.5", "fill.seed", "fill.seed = 1.5: must be an integer"),
+    ("fill", "ke_threshold = nan", "fill.ke_threshold", "fill.ke_threshold = nan: must be a finite"),
+    ("engine", "threads = 0", "engine.threads", "engine.threads = 0: must be >= 1"),
+    ("engine", "kind = 'gpu'", "engine.kind", "engine.kind = 'gpu': must be one of"),
+    ("output", "gsd_every = -1", "output.gsd_every", "output.gsd_every = -1: must be > 0"),
+    ("wrong", "x = 1", "wrong", "wrong: unknown key"),
+])
+def test_bad_values_name_the_field(section, line, field, needle):
+    err, msg = _error(_with(section, line))
+    assert err.field == field
+    assert needle in msg
+    assert "t.toml" in msg
+
+
+def test_list_item_and_missing_key():
+    err, msg = _error(_with("hopper", "centers = [10.0, 'a']"))
+    assert err.field == "hopper.centers[1]" and "must be a number" in msg
+    err, msg = _error(BASE.replace("D = 4\n", ""))
+    assert err.field == "hopper.D" and "required key missing" in msg
+
+
+def test_toml_syntax_error_is_one_line_with_line_number():
+    err, msg = _error(BASE + "\n[contact]\nmu = 0.5 0.6\n")
+    assert "t.toml, line 13" in msg and "TOML syntax" in msg
+
+
+def test_dt_above_bound_is_rejected():
+    err, msg = _error(_with("contact", "dt = 5e-4"))
+    assert err.field == "contact.dt"
+    assert "contact.dt = 0.0005: must be <=" in msg
+
+
+def test_dt_bound_matches_engine():
+    """The config's bound (lightest possible grain) is the engine's for that grain."""
+    import numpy as np
+    from hopperjam.state import GRAIN, State
+
+    c = loads_config(BASE)
+    st = State.from_arrays(np.array([0.0, 5.0]), np.array([0.0, 0.0]), np.array([0.85, 1.15]),
+                           np.array([GRAIN, GRAIN]), density=c.density)
+    assert dt_bound_for(c.contact, c.grains) == pytest.approx(dt_bound(c.contact_params(), st))
+
+
+def test_overdamped_rejected():
+    err, msg = _error(_with("contact", "gamma_n = 1e5"))
+    assert err.field == "contact.gamma_n" and "overdamped" in msg
+
+
+def test_geometry_errors_are_config_errors():
+    err, msg = _error(BASE.replace("w = 6", "w = 40"))
+    assert err.field.startswith("hopper.") and "hopper.width = 30" in msg or "hopper.w" in msg
+    err, msg = _error(BASE.replace("height = 20", "height = 35"))
+    assert err.field == "fill.height" and "must be <=" in msg
+
+
+def test_missing_file():
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config("/nonexistent/x.toml")
+
+
+@pytest.mark.parametrize("name", ["paper.toml", "quick.toml"])
+def test_shipped_configs_load(name):
+    c = load_config(ROOT / "configs" / name)
+    h = c.hopper()
+    assert h.n_orifices == 2
+    assert c.contact_params().kn == 2e6 and c.contact.dt == 2.5e-5 and c.contact.mu == 0.5
+    assert c.fill.height <= c.hopper_section.wall_height
+
+
+def test_paper_config_is_the_paper():
+    c = load_config(ROOT / "configs" / "paper.toml")
+    h = c.hopper_section
+    assert c.fill.ke_threshold == 1e-8 and c.grains.p == 0.15 and c.contact.gamma_n == 50
+    assert h.wall_height == pytest.approx(1.2 * h.width)
+    assert h.width > 2 * h.w
+
+
+def test_config_is_frozen():
+    c = loads_config(BASE)
+    with pytest.raises(Exception):
+        c.contact.mu = 0.3
+
+
+def test_docs_are_generated_and_current():
+    md = config_markdown()
+    for sec in ("grains", "contact", "hopper", "fill", "engine", "output"):
+        assert f"## `[{sec}]`" in md
+    for key in Config.model_fields["contact"].annotation.model_fields:
+        assert f"| `{key}` |" in md
+    assert "[mg/d]" in md and "[tau]" in md
+    committed = (ROOT / "docs" / "config.md").read_text()
+    assert committed == md + "\n", "docs/config.md is stale: run `hopperjam config-docs --out docs/config.md`"
