@@ -1,0 +1,149 @@
+"""The hopperjam command line, run as a subprocess (as a user runs it)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(*args, cwd=None, timeout=240):
+    env = dict(os.environ)
+    env.setdefault("NUMBA_NUM_THREADS", "2")
+    return subprocess.run([sys.executable, "-m", "hopperjam.cli", *map(str, args)], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def _assert_user_error(r, *needles):
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("hopperjam: error: ")
+    assert "Traceback" not in r.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """A small LAMMPS data file: a hopper of frozen particles, its plug, a few grains."""
+    from hopperjam.geometry import Hopper, build_walls
+    from hopperjam.io.lammps_data import write_data
+    from hopperjam.state import GRAIN, State, unit_mean_mass_density
+
+    walls = build_walls(Hopper(width=10.0, wall_height=12.0, D=3.0), convention="lammps-sphere",
+                        density=unit_mean_mass_density(0.15, "lammps-sphere"))
+    gx, gz = np.meshgrid(np.arange(1.0, 9.5, 1.2), np.arange(1.2, 7.0, 1.2))
+    n = gx.size
+    d = np.random.default_rng(0).uniform(0.85, 1.15, n)
+    st = State.from_arrays(np.r_[walls.x, gx.ravel()], np.r_[walls.z, gz.ravel()],
+                           np.r_[walls.diameter, d], np.r_[walls.kind, np.full(n, GRAIN)],
+                           density=unit_mean_mass_density(0.15, "lammps-sphere"),
+                           convention="lammps-sphere", box=walls.box)
+    path = tmp_path_factory.mktemp("data") / "tiny.data"
+    with np.printoptions(legacy="1.25"):  # write_data formats numpy scalars with !r
+        write_data(path, st)
+    return path, n
+
+
+def test_bench_json(tiny_data):
+    path, n = tiny_data
+    r = run("bench", "--data", path, "--steps", 200, "--warmup", 50, "--threads", 1, "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert set(res) >= {"grain_steps_per_s", "grains", "steps", "threads", "seconds"}
+    assert res["grains"] == n and res["steps"] == 200 and res["threads"] == 1
+    assert res["grain_steps_per_s"] == pytest.approx(n * 200 / res["seconds"])
+
+
+def test_bench_plain_text(tiny_data):
+    path, _ = tiny_data
+    r = run("bench", "--data", path, "--steps", 100, "--warmup", 10, "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    assert "grain-steps/s" in r.stdout
+
+
+def test_bench_missing_and_bad_data(tmp_path):
+    _assert_user_error(run("bench", "--data", tmp_path / "none.data", "--steps", 10), "none.data")
+    bad = tmp_path / "bad.data"
+    bad.write_text("not a data file\n")
+    _assert_user_error(run("bench", "--data", bad, "--steps", 10), "bad.data")
+
+
+def test_usage_error_is_one_line():
+    _assert_user_error(run("bench", "--steps", 10), "--data")
+    _assert_user_error(run("frobnicate"))
+
+
+def test_bad_config_exits_2_one_line(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text((ROOT / "configs" / "quick.toml").read_text().replace("mu = 0.5", "mu = 1.5"))
+    out = tmp_path / "out"
+    out.mkdir()
+    keep = out / "fill.data"
+    keep.write_text("old\n")
+    r = run("fill", cfg, "--out", out)
+    _assert_user_error(r, "contact.mu = 1.5", "must be <= 1")
+    assert keep.read_text() == "old\n"
+    assert sorted(p.name for p in out.iterdir()) == ["fill.data"]
+
+
+def test_bad_toml_and_missing_config(tmp_path):
+    cfg = tmp_path / "syntax.toml"
+    cfg.write_text("[contact]\nmu = = 1\n")
+    _assert_user_error(run("fill", cfg, "--out", tmp_path / "o"), "line 2")
+    _assert_user_error(run("fill", tmp_path / "nope.toml", "--out", tmp_path / "o"), "nope.toml")
+
+
+TINY = """
+[grains]
+p = 0.15
+
+[hopper]
+width = 10.0
+wall_height = 14.0
+D = 3.0
+
+[fill]
+height = 5.0
+seed = 3
+ke_threshold = 10.0   # [mgd]: settled at the first check (a test, not physics)
+t_max = 1.0
+check_every = 400
+"""
+
+
+def test_fill_writes_the_files(tmp_path):
+    from hopperjam.io.gsd_writer import read_frames
+    from hopperjam.io.lammps_data import read_data
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    out = tmp_path / "run"
+    r = run("fill", cfg, "--out", out, "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["config.toml", "fill.ckpt.npz", "fill.data", "fill.gsd"]
+    assert (out / "config.toml").read_text() == TINY
+    assert "grains" in r.stdout and "fill height" in r.stdout
+    st = read_data(out / "fill.data", convention="disc")
+    frames = read_frames(out / "fill.gsd")
+    assert len(frames) == 1 and frames[0]["x"].size == st.n
+    np.testing.assert_allclose(np.sort(frames[0]["x"]), np.sort(st.x), atol=1e-4)
+    ngr = int(np.count_nonzero(st.kind == 0))
+    assert f"grains        {ngr}" in r.stdout
+
+    from hopperjam.checkpoint import load_checkpoint
+
+    eng, _, extra = load_checkpoint(out / "fill.ckpt.npz", threads=1)
+    assert eng.state.n == st.n
+
+
+def test_config_docs_stdout():
+    r = run("config-docs")
+    assert r.returncode == 0
+    assert r.stdout.startswith("# Configuration reference")
