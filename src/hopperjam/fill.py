@@ -17,8 +17,8 @@ Random numbers, all from ``np.random.default_rng(seed)``, in this order: the
 diameters, the jitter (x then z), the choice of occupied sites in the last,
 partly filled lattice row.
 
-Fill height (:func:`measure_fill_height`): the height above z = 0 (the centre
-line of the bottom row) where the horizontal-slab area fraction of the grains
+Fill height (:func:`measure_fill_height`): the height above the bottom's
+surface (z = (1-p)/2, the top of the bottom row) where the horizontal-slab area fraction of the grains
 (exact disc-slab intersections, slabs 0.25 d thick, averaged over the hopper's
 width) falls below half its bulk value; the bulk value is the median over the
 slabs between z = 2 d and half the height of the highest grain top.
@@ -66,13 +66,13 @@ def n_grains_for_height(hopper: Hopper, fill_height, packing_fraction=0.82):
     return int(round(packing_fraction * hopper.width * fill_height / mean_grain_area(hopper.p)))
 
 
-def measure_fill_height(state: State, width, slab=0.25):
-    """Height [d] above z = 0 where the grains' slab area fraction drops below half
-    its bulk value (see the module docstring). Returns 0 for no grains."""
+def measure_fill_height(state: State, width, base=0.0, slab=0.25):
+    """Height [d] above z = ``base`` where the grains' slab area fraction drops below
+    half its bulk value (see the module docstring). Returns 0 for no grains."""
     g = state.kind == GRAIN
     if not np.any(g):
         return 0.0
-    zc = state.z[g]
+    zc = state.z[g] - base
     r = state.radius[g]
     ztop = float(np.max(zc + r))
     if ztop <= 0:
@@ -80,8 +80,7 @@ def measure_fill_height(state: State, width, slab=0.25):
     edges = np.arange(0.0, ztop + slab, slab)
     u = np.clip((edges[None, :] - zc[:, None]) / r[:, None], -1.0, 1.0)
     below = r[:, None] ** 2 * (np.arcsin(u) + u * np.sqrt(1.0 - u * u) + 0.5 * math.pi)
-    area = np.diff(below, axis=1).sum(axis=0)
-    phi = area / (width * slab)
+    phi = np.diff(below, axis=1).sum(axis=0) / (width * slab)
     mid = 0.5 * (edges[:-1] + edges[1:])
     sel = (mid >= 2.0) & (mid <= 0.5 * ztop)
     bulk = float(np.median(phi[sel])) if np.count_nonzero(sel) >= 2 else float(phi.max())
@@ -156,39 +155,15 @@ def _remove_particles(engine: Engine, mask):
     engine.state_changed()
 
 
-def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
-         seed: int = 0, convention="disc", density=None, ke_threshold=1e-8, t_max=200.0,
-         packing_fraction=0.82, dilute_spacing=1.25, threads=None, check_every=2000,
-         progress=None) -> FillResult:
-    """Fill ``hopper`` (plugs closed) to about ``fill_height`` [d] by sedimentation.
-
-    N = packing_fraction * width * H / mean grain area grains start at rest on a
-    dilute jittered lattice (:func:`dilute_lattice`); the engine runs in chunks
-    of ``check_every`` steps, after each of which the kinetic energy per grain is
-    computed and ``progress(time, ke_per_grain)`` called (if given). It stops
-    when the KE per grain is below ``ke_threshold`` [m g d] (settled) or the
-    time reaches ``t_max`` [tau]. Raises :class:`GeometryError` if the fill
-    height does not fit the hopper, and the engine's SimulationError if the run
-    fails.
+def initial_state(hopper: Hopper, n_grains: int, *, seed=0, convention="disc", density=None,
+                  dilute_spacing=1.25):
+    """The hopper (plugs closed) with ``n_grains`` grains at rest on the dilute
+    lattice, the side walls extended by temporary frozen columns up to the
+    lattice top and the box made tall enough. Returns ``(state, ext_pids)``,
+    the pids of the temporary columns. Pids: hopper particles first (as
+    :func:`build_walls`), then the extension columns, then the grains.
     """
-    hopper.validate()
-    H = float(fill_height)
-    if not (math.isfinite(H) and H > 0):
-        raise GeometryError(f"fill.height = {H:g}: must be > 0")
-    if H > hopper.wall_height - FILL_TOP_CLEARANCE:
-        raise GeometryError(
-            f"fill.height = {H:g}: must be <= hopper.wall_height - {FILL_TOP_CLEARANCE:g} = "
-            f"{hopper.wall_height - FILL_TOP_CLEARANCE:g}")
-    if not (0 < packing_fraction < 0.91):
-        raise ValueError(f"fill.packing_fraction = {packing_fraction:g}: must be in (0, 0.91)")
-    if not (ke_threshold > 0):
-        raise ValueError(f"fill.ke_threshold = {ke_threshold:g}: must be > 0")
-    if int(check_every) < 1:
-        raise ValueError(f"fill.check_every = {check_every}: must be >= 1")
-    n = n_grains_for_height(hopper, H, packing_fraction)
-    if n < 1:
-        raise GeometryError(f"fill.height = {H:g}: gives no grains")
-
+    n = int(n_grains)
     walls = build_walls(hopper, convention=convention, density=density)
     dens = walls.meta["density"]
     rng = np.random.default_rng(seed)
@@ -222,6 +197,48 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
         pid=np.arange(nw + ne + n, dtype=np.int64), box=box)
     st.meta.update(walls.meta)
     ext_pids = np.arange(nw, nw + ne, dtype=np.int64)
+    st.meta["n_hopper_particles"] = nw
+    return st, ext_pids
+
+
+def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
+         seed: int = 0, convention="disc", density=None, ke_threshold=1e-8, t_max=200.0,
+         packing_fraction=0.82, dilute_spacing=1.25, threads=None, check_every=2000,
+         progress=None) -> FillResult:
+    """Fill ``hopper`` (plugs closed) to about ``fill_height`` [d] by sedimentation.
+
+    N = packing_fraction * width * H / mean grain area grains start at rest on a
+    dilute jittered lattice (:func:`dilute_lattice`); the engine runs in chunks
+    of ``check_every`` steps, after each of which the kinetic energy per grain is
+    computed and ``progress(time, ke_per_grain)`` called (if given). It stops
+    when the KE per grain is below ``ke_threshold`` [m g d] (settled) or the
+    time reaches ``t_max`` [tau]. Raises :class:`GeometryError` if the fill
+    height does not fit the hopper, and the engine's SimulationError if the run
+    fails.
+    """
+    hopper.validate()
+    H = float(fill_height)
+    if not (math.isfinite(H) and H > 0):
+        raise GeometryError(f"fill.height = {H:g}: must be > 0")
+    if H > hopper.wall_height - FILL_TOP_CLEARANCE:
+        raise GeometryError(
+            f"fill.height = {H:g}: must be <= hopper.wall_height - {FILL_TOP_CLEARANCE:g} = "
+            f"{hopper.wall_height - FILL_TOP_CLEARANCE:g}")
+    if not (0 < packing_fraction < 0.91):
+        raise ValueError(f"fill.packing_fraction = {packing_fraction:g}: must be in (0, 0.91)")
+    if not (ke_threshold > 0):
+        raise ValueError(f"fill.ke_threshold = {ke_threshold:g}: must be > 0")
+    if int(check_every) < 1:
+        raise ValueError(f"fill.check_every = {check_every}: must be >= 1")
+    n = n_grains_for_height(hopper, H, packing_fraction)
+    if n < 1:
+        raise GeometryError(f"fill.height = {H:g}: gives no grains")
+
+    st, ext_pids = initial_state(hopper, n, seed=seed, convention=convention, density=density,
+                                 dilute_spacing=dilute_spacing)
+    nw = st.meta["n_hopper_particles"]
+    ne = ext_pids.size
+    zhi = hopper.box[3]
     st.meta["fill"] = {"seed": int(seed), "target_height": H, "packing_fraction": packing_fraction,
                        "ke_threshold": ke_threshold}
 
@@ -249,7 +266,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     if float(np.max(st.z[g] + st.radius[g])) < zhi - 1.0:
         st.box = hopper.box
         eng.state_changed()
-    h = measure_fill_height(st, hopper.width)
+    h = measure_fill_height(st, hopper.width, base=0.5 * hopper.bottom_diameter)
     st.meta["fill"].update(settled=settled, time=float(st.time), ke_per_grain=float(ke),
                            fill_height=h)
     return FillResult(state=st, engine=eng, settled=settled, time=float(st.time),
