@@ -1,0 +1,99 @@
+import numba
+import numpy as np
+import pytest
+
+from hopperjam.engine import ContactParams
+from hopperjam.fill import (dilute_lattice, fill, initial_state, measure_fill_height,
+                            n_grains_for_height)
+from hopperjam.geometry import GeometryError, Hopper
+from hopperjam.state import GRAIN, PLUG, WALL
+
+# soft, fast contacts for tests (dt within the engine's bound for kn = 1e5)
+FAST = ContactParams(kn=1.0e5, dt=2.5e-4)
+
+
+@pytest.fixture
+def one_thread():
+    """A single numba thread: far faster on a small or shared machine, and the
+    trajectory depends only on the engine's ``threads`` (the pair partition)."""
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(old)
+
+
+def overlaps(st):
+    """Largest overlap between any two particles (not both frozen), brute force."""
+    dx = st.x[:, None] - st.x[None, :]
+    dz = st.z[:, None] - st.z[None, :]
+    ov = st.radius[:, None] + st.radius[None, :] - np.hypot(dx, dz)
+    frozen = st.kind != GRAIN
+    ov[frozen[:, None] & frozen[None, :]] = -np.inf
+    np.fill_diagonal(ov, -np.inf)
+    return float(ov.max())
+
+
+def test_dilute_lattice_no_overlap_inside_walls():
+    h = Hopper(width=20, wall_height=20, D=3)
+    st, ext = initial_state(h, 311, seed=3)
+    g = st.kind == GRAIN
+    assert np.count_nonzero(g) == 311
+    assert overlaps(st) < 0
+    assert np.all(st.x[g] - st.radius[g] >= 0) and np.all(st.x[g] + st.radius[g] <= 20)
+    assert np.all(st.z[g] - st.radius[g] > 0.425)
+    assert np.all((st.diameter[g] >= 0.85) & (st.diameter[g] <= 1.15))
+    # the lattice reaches above the wall top: the box and the temporary walls follow
+    top = np.max(st.z[g] + st.radius[g])
+    assert top > 20 and st.box[3] > top
+    ext_idx = st.index_of(ext)
+    assert np.all(st.kind[ext_idx] == WALL) and st.z[ext_idx].max() >= top
+    # same seed, same packing
+    st2, _ = initial_state(h, 311, seed=3)
+    assert np.array_equal(st.x, st2.x) and np.array_equal(st.radius, st2.radius)
+
+
+def test_fill_settles_small_hopper(one_thread):
+    h = Hopper(width=20, wall_height=20, D=3, n_orifices=1)
+    seen = []
+    r = fill(h, 15, params=FAST, seed=1, ke_threshold=1e-5, t_max=40, check_every=1000,
+             threads=1, progress=lambda t, k: seen.append((t, k)))
+    st = r.state
+    assert r.settled and r.ke_per_grain < 1e-5
+    assert st.kinetic_energy() / r.n_grains == pytest.approx(r.ke_per_grain)
+    assert seen and seen[-1][1] == r.ke_per_grain and seen[-1][0] == pytest.approx(r.time)
+    assert r.n_grains == n_grains_for_height(h, 15) == st.n_grains
+    assert 280 < r.n_grains < 340
+    assert overlaps(st) < 1e-3
+    assert abs(r.fill_height - 15) < 2.0
+    assert r.fill_height == pytest.approx(measure_fill_height(st, 20, base=0.425))
+    # the temporary wall extensions are gone: the hopper is that of build_walls
+    assert st.box == h.box
+    nh = st.meta["n_hopper_particles"]
+    assert np.array_equal(np.sort(st.pid), np.arange(nh + r.n_grains))
+    assert np.all(st.kind[st.pid < nh] != GRAIN) and np.all(st.kind[st.pid >= nh] == GRAIN)
+    plugs = st.index_of(np.asarray(st.meta["plugs"][0]))
+    assert np.all(st.kind[plugs] == PLUG)
+    # the returned engine continues the run
+    r.engine.run(200)
+    assert st.kinetic_energy() / r.n_grains < 1e-3
+
+
+def test_fill_height_must_fit():
+    h = Hopper(width=20, wall_height=20, D=3)
+    with pytest.raises(GeometryError, match=r"^fill\.height = 19"):
+        fill(h, 19)
+    with pytest.raises(GeometryError, match=r"^fill\.height = -1"):
+        fill(h, -1)
+    with pytest.raises(GeometryError, match=r"^hopper\.D"):
+        fill(Hopper(width=20, wall_height=20, D=-2), 5)
+
+
+def test_measure_fill_height_lattice():
+    # a square lattice of full rows (17 per row): the half-bulk crossing is near its top
+    h = Hopper(width=20, wall_height=30, D=3)
+    rng = np.random.default_rng(0)
+    x, z, d = dilute_lattice(h, 17 * 12, rng, dilute_spacing=1.0)
+    from hopperjam.state import State
+    st = State.from_arrays(x, z, d, np.zeros(x.size, np.int8), density=1.0)
+    top = z.max() + 0.575
+    assert abs(measure_fill_height(st, 20.0) - top) < 1.0
