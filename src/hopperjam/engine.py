@@ -91,6 +91,8 @@ class Engine:
             raise ValueError("kn and kt must be > 0")
         self.threads = int(threads) if threads else numba.config.NUMBA_NUM_THREADS
         self._info = np.zeros(2, np.int64)
+        self._gforce = None
+        self.prm = self._prm()
         self.rebuilds = 0
         self._alloc_thread_buffers()
         self.contacts = contacts
@@ -141,13 +143,18 @@ class Engine:
 
     @property
     def gforce(self):
-        st = self.state
-        return np.where(st.kind == GRAIN, -self.params.g * st.mass, 0.0)
+        """Gravity force on each particle (N,) [mg]: -m g for grains, 0 for frozen."""
+        if self._gforce is None or self._gforce.shape[0] != self.state.n:
+            st = self.state
+            self._gforce = np.where(st.kind == GRAIN, -self.params.g * st.mass, 0.0)
+        return self._gforce
 
     def state_changed(self):
         """Call after adding, removing or moving particles from outside the engine."""
         if self._F.shape[2] != self.state.n:
             self._alloc_thread_buffers()
+        self.prm = self._prm()
+        self._gforce = None
         self.rebuild()
         self._needs_setup = True
 
@@ -166,6 +173,7 @@ class Engine:
         old = self.contacts
         perm, start = nb.cell_sort(st.x, st.z, xlo, zlo, csx, csz, ncx, ncz)
         st.permute(perm)
+        self._gforce = None
         inv = np.empty(n, np.int64)
         inv[perm] = np.arange(n)
         frozen = st.kind != GRAIN
@@ -199,7 +207,7 @@ class Engine:
         pfx, pfz, ptq, pov = self._pf
         ks.compute_forces(1.0 if update else 0.0, st.x, st.z, st.vx, st.vz, st.omega, st.radius,
                           c.pi, c.pj, self._prs, self._pme, c.npairs, c.sx, c.sz, self._G,
-                          pfx, pfz, ptq, pov, self._F, self._prm(), self._maxov)
+                          pfx, pfz, ptq, pov, self._F, self.prm, self._maxov)
         ks.reduce_forces(st.fx, st.fz, st.torque, self._F, self.gforce)
         self._needs_setup = False
 
@@ -219,7 +227,7 @@ class Engine:
         if self._needs_setup:
             self.compute_forces(update=False)
         st = self.state
-        prm = self._prm()
+        prm = self.prm
         gforce = self.gforce
         done = 0
         resume = False

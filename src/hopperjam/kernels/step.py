@@ -135,7 +135,8 @@ def kick_drift(drift, x, z, vx, vz, w, fx, fz, tq, F, gforce, inv_m, inv_I, x0, 
     With ``drift`` it then starts the next step: second half kick and drift
     x += dt v, recording per thread the largest squared displacement since the
     last list build (``maxd2``) and a particle outside the box or not finite
-    (``bad``, -1 if none). Frozen particles (1/m = 0) do not move.
+    (``bad``, -1 if none). Frozen particles (1/m = 0) do not move and are not
+    checked (a frozen particle may lie outside the box, e.g. a huge flat-wall disc).
     """
     nthreads = F.shape[0]
     n = x.shape[0]
@@ -177,7 +178,7 @@ def kick_drift(drift, x, z, vx, vz, w, fx, fz, tq, F, gforce, inv_m, inv_I, x0, 
                 ddx = xi - x0[i]
                 ddz = zi - z0[i]
                 m = max(m, ddx * ddx + ddz * ddz)
-                if not (xi >= xlo and xi <= xhi and zi >= zlo and zi <= zhi):
+                if im > 0.0 and not (xi >= xlo and xi <= xhi and zi >= zlo and zi <= zhi):
                     b = i
             vx[i] = vxi
             vz[i] = vzi
@@ -215,7 +216,7 @@ def start_step(x, z, vx, vz, w, fx, fz, tq, inv_m, inv_I, x0, z0, prm, maxd2, ba
             ddx = xi - x0[i]
             ddz = zi - z0[i]
             m = max(m, ddx * ddx + ddz * ddz)
-            if not (xi >= xlo and xi <= xhi and zi >= zlo and zi <= zhi):
+            if inv_m[i] > 0.0 and not (xi >= xlo and xi <= xhi and zi >= zlo and zi <= zhi):
                 b = i
         maxd2[t] = m
         bad[t] = b
