@@ -400,10 +400,6 @@ def default_bench_data():
     return default_bench_dir() / "hopper_D8_settled.data"
 
 
-#: what common.lmp and forces.lmp of the shared deck say, for when they are not at hand
-_COMMON_FALLBACK = SETTINGS_COMMANDS
-
-
 def lammps_bench(data_path=None, nsteps=20000, threads=1, deck_dir=None, warmup=200):
     """Time LAMMPS on the shared benchmark deck, as ``bench.in`` runs it.
 
@@ -435,7 +431,7 @@ def lammps_bench(data_path=None, nsteps=20000, threads=1, deck_dir=None, warmup=
             lmp.command(f"include {forces}")
         else:
             from .engine import ContactParams
-            lmp.commands_list(_COMMON_FALLBACK)
+            lmp.commands_list(SETTINGS_COMMANDS)  # = common.lmp
             lmp.command(f"read_data {data_path}")
             lmp.commands_list(model_commands(ContactParams()))
             lmp.commands_list(["compute ke grains ke", "variable kep equal c_ke/count(grains)"])
