@@ -56,11 +56,11 @@ def test_fill_settles_small_hopper(one_thread):
     h = Hopper(width=20, wall_height=20, D=3, n_orifices=1)
     seen = []
     r = fill(h, 15, params=FAST, seed=1, ke_threshold=1e-5, t_max=40, check_every=1000,
-             threads=1, progress=lambda t, k: seen.append((t, k)))
+             threads=1, hold=2, progress=lambda t, k: seen.append((t, k)))
     st = r.state
     assert r.settled and r.ke_per_grain < 1e-5
     assert st.kinetic_energy() / r.n_grains == pytest.approx(r.ke_per_grain)
-    assert seen and seen[-1][1] == r.ke_per_grain and seen[-1][0] == pytest.approx(r.time)
+    assert seen[-2][1] < 1e-5 and seen[-1][1] == r.ke_per_grain and seen[-1][0] == pytest.approx(r.time)
     assert r.n_grains == n_grains_for_height(h, 15) == st.n_grains
     assert 280 < r.n_grains < 340
     assert overlaps(st) < 1e-3
@@ -84,6 +84,8 @@ def test_fill_height_must_fit():
         fill(h, 19)
     with pytest.raises(GeometryError, match=r"^fill\.height = -1"):
         fill(h, -1)
+    with pytest.raises(ValueError, match=r"^fill\.hold = 0"):
+        fill(h, 5, hold=0)
     with pytest.raises(GeometryError, match=r"^hopper\.D"):
         fill(Hopper(width=20, wall_height=20, D=-2), 5)
 

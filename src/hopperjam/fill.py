@@ -204,15 +204,17 @@ def initial_state(hopper: Hopper, n_grains: int, *, seed=0, convention="disc", d
 def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
          seed: int = 0, convention="disc", density=None, ke_threshold=1e-8, t_max=200.0,
          packing_fraction=0.82, dilute_spacing=1.25, threads=None, check_every=2000,
-         progress=None) -> FillResult:
+         hold=1, progress=None) -> FillResult:
     """Fill ``hopper`` (plugs closed) to about ``fill_height`` [d] by sedimentation.
 
     N = packing_fraction * width * H / mean grain area grains start at rest on a
     dilute jittered lattice (:func:`dilute_lattice`); the engine runs in chunks
     of ``check_every`` steps, after each of which the kinetic energy per grain is
     computed and ``progress(time, ke_per_grain)`` called (if given). It stops
-    when the KE per grain is below ``ke_threshold`` [m g d] (settled) or the
-    time reaches ``t_max`` [tau]. Raises :class:`GeometryError` if the fill
+    when the KE per grain has been below ``ke_threshold`` [m g d] at ``hold``
+    consecutive checks (settled) or the time reaches ``t_max`` [tau]. (The KE
+    of a settling pile comes in bursts -- local rearrangements -- long after
+    the first impact, so ``hold`` > 1 asks for a quieter pile.) Raises :class:`GeometryError` if the fill
     height does not fit the hopper, and the engine's SimulationError if the run
     fails.
     """
@@ -228,6 +230,8 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
         raise ValueError(f"fill.packing_fraction = {packing_fraction:g}: must be in (0, 0.91)")
     if not (ke_threshold > 0):
         raise ValueError(f"fill.ke_threshold = {ke_threshold:g}: must be > 0")
+    if int(hold) < 1:
+        raise ValueError(f"fill.hold = {hold}: must be >= 1")
     if int(check_every) < 1:
         raise ValueError(f"fill.check_every = {check_every}: must be >= 1")
     n = n_grains_for_height(hopper, H, packing_fraction)
@@ -245,12 +249,14 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     eng = Engine(st, params, threads=threads)
     ke = 0.0
     settled = False
+    quiet = 0
     while True:
         eng.run(int(check_every))
         ke = st.kinetic_energy() / n
         if progress is not None:
             progress(st.time, ke)
-        if ke < ke_threshold:
+        quiet = quiet + 1 if ke < ke_threshold else 0
+        if quiet >= int(hold):
             settled = True
             break
         if st.time >= t_max:
