@@ -93,6 +93,12 @@ class Engine:
         self._info = np.zeros(2, np.int64)
         self._gforce = None
         self.prm = self._prm()
+        clock = state.meta.get("clock")
+        if not clock or clock.get("dt") != params.dt:
+            # simulated time is clock.time + (step - clock.step) dt, so that it does not
+            # depend on how a run is cut into pieces
+            state.meta["clock"] = {"step": int(state.step), "time": float(state.time),
+                                   "dt": float(params.dt)}
         self.rebuilds = 0
         self._alloc_thread_buffers()
         self.contacts = contacts
@@ -149,8 +155,34 @@ class Engine:
             self._gforce = np.where(st.kind == GRAIN, -self.params.g * st.mass, 0.0)
         return self._gforce
 
+    def remove(self, mask):
+        """Delete the particles where ``mask`` (N,) is true, keeping the shear history
+        of the contacts between the particles that stay."""
+        st = self.state
+        mask = np.asarray(mask, bool)
+        keep = ~mask
+        new_index = np.cumsum(keep) - 1
+        c = self.contacts
+        m = c.npairs
+        ok = keep[c.pi[:m]] & keep[c.pj[:m]]
+        pi = new_index[c.pi[:m][ok]].astype(np.int32)
+        pj = new_index[c.pj[:m][ok]].astype(np.int32)
+        new = Contacts.empty(int(keep.sum()), c.capacity)
+        k = pi.shape[0]
+        new.pi[:k], new.pj[:k] = pi, pj
+        new.sx[:k], new.sz[:k] = c.sx[:m][ok], c.sz[:m][ok]
+        new.npairs = k
+        new.x0[:], new.z0[:] = c.x0[keep], c.z0[keep]
+        new.builds = c.builds
+        st.remove(mask)
+        self.contacts = new
+        self.state_changed()
+
     def state_changed(self):
-        """Call after adding, removing or moving particles from outside the engine."""
+        """Call after moving particles (or changing their properties) from outside
+        the engine; use :meth:`remove` to delete particles."""
+        if self.contacts is not None and self.contacts.x0.shape[0] != self.state.n:
+            raise ValueError("the number of particles changed: use Engine.remove()")
         if self._F.shape[2] != self.state.n:
             self._alloc_thread_buffers()
         self.prm = self._prm()
@@ -240,7 +272,8 @@ class Engine:
                            self._G, pfx, pfz, ptq, pov, self._F, c.x0, c.z0, prm, self._info)
             done += k
             st.step += k
-            st.time += k * self.params.dt
+            clock = st.meta["clock"]
+            st.time = clock["time"] + (st.step - clock["step"]) * clock["dt"]
             status = int(self._info[0])
             if status == ks.NEED_REBUILD:
                 self.rebuild()

@@ -32,7 +32,7 @@ import numpy as np
 
 from .engine import ContactParams, Engine
 from .geometry import GeometryError, Hopper, build_walls
-from .state import GRAIN, WALL, Contacts, State, mass_and_inertia
+from .state import GRAIN, WALL, State, mass_and_inertia
 
 #: the target fill height must stay this far [d] below the wall top
 FILL_TOP_CLEARANCE = 2.0
@@ -127,32 +127,6 @@ def dilute_lattice(hopper: Hopper, n, rng, dilute_spacing=1.25):
     x = x_sites[cols] + jx
     z = z0 + rows * s + jz
     return x, z, diam
-
-
-def _remove_particles(engine: Engine, mask):
-    """Remove particles from a running engine, keeping the shear history of the
-    remaining contacts (remaps the contact indices before the engine rebuilds)."""
-    st = engine.state
-    c = engine.contacts
-    mask = np.asarray(mask, dtype=bool)
-    keep = ~mask
-    newidx = np.cumsum(keep) - 1
-    m = c.npairs
-    pi, pj = c.pi[:m], c.pj[:m]
-    ok = keep[pi] & keep[pj]
-    k = int(np.count_nonzero(ok))
-    nc = Contacts.empty(int(np.count_nonzero(keep)), c.capacity)
-    nc.pi[:k] = newidx[pi[ok]]
-    nc.pj[:k] = newidx[pj[ok]]
-    nc.sx[:k] = c.sx[:m][ok]
-    nc.sz[:k] = c.sz[:m][ok]
-    nc.npairs = k
-    nc.x0[:] = c.x0[keep]
-    nc.z0[:] = c.z0[keep]
-    nc.builds = c.builds
-    st.remove(mask)
-    engine.contacts = nc
-    engine.state_changed()
 
 
 def initial_state(hopper: Hopper, n_grains: int, *, seed=0, convention="disc", density=None,
@@ -263,7 +237,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
             break
 
     if ne:
-        _remove_particles(eng, np.isin(st.pid, ext_pids))
+        eng.remove(np.isin(st.pid, ext_pids))
         st = eng.state
         # renumber the grains' pids to follow the hopper's particles contiguously
         gsel = st.pid >= nw + ne

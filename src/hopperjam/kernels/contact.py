@@ -106,5 +106,4 @@ def contact_time(kn, gamma_n, meff):
 def restitution(kn, gamma_n, meff):
     """Normal restitution coefficient of the damped linear spring:
     e = exp(-pi gamma_n / sqrt(4 kn/m_eff - gamma_n^2))."""
-    import math
     return math.exp(-3.141592653589793 * gamma_n / (4.0 * kn / meff - gamma_n * gamma_n) ** 0.5)
