@@ -105,7 +105,9 @@ def write_data(path, state: State, type_of_kind=None, density=None, title="hoppe
 
     ``type_of_kind``: {"grain": 1, "wall": 2, "plug": 3} by default. The density
     column is recovered from the mass as a LAMMPS sphere (so that LAMMPS gets
-    the same masses) unless ``density`` (N,) is given. Written atomically.
+    the same masses) unless ``density`` (N,) is given. Atom ids are the pids, shifted
+    by a constant so that the smallest is 1 if some pid is below 1 (LAMMPS ids
+    start at 1). Written atomically.
     """
     tk = {"grain": 1, "wall": 2, "plug": 3} if type_of_kind is None else type_of_kind
     d = state.diameter
@@ -117,11 +119,16 @@ def write_data(path, state: State, type_of_kind=None, density=None, title="hoppe
              f"{state.n} atoms", f"{max(tk.values())} atom types", "",
              f"{xlo!r} {xhi!r} xlo xhi", f"{zlo!r} {zhi!r} ylo yhi", "-0.5 0.5 zlo zhi", "",
              "Atoms # sphere", ""]
+    # LAMMPS atom ids start at 1: shift the pids if some are below 1
+    offset = max(0, 1 - int(state.pid.min())) if state.n else 0
+    ids = state.pid + offset
     for i in order:
-        lines.append(f"{state.pid[i]} {types[i]} {d[i]!r} {rho[i]!r} {state.x[i]!r} {state.z[i]!r} 0 0 0 0")
+        lines.append(f"{int(ids[i])} {int(types[i])} {float(d[i])!r} {float(rho[i])!r} "
+                     f"{float(state.x[i])!r} {float(state.z[i])!r} 0 0 0 0")
     lines += ["", "Velocities", ""]
     for i in order:
-        lines.append(f"{state.pid[i]} {state.vx[i]!r} {state.vz[i]!r} 0 0 0 {state.omega[i]!r}")
+        lines.append(f"{int(ids[i])} {float(state.vx[i])!r} {float(state.vz[i])!r} 0 0 0 "
+                     f"{float(state.omega[i])!r}")
     tmp = f"{path}.tmp"
     with open(tmp, "w") as fh:
         fh.write("\n".join(lines) + "\n")
