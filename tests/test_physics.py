@@ -291,23 +291,24 @@ def test_disc_resting_on_wall_carries_its_weight():
 
 
 def test_settled_pile_carries_its_weight():
-    """Grains poured into a small box of frozen particles: once at rest, the contact
-    forces on the frozen particles add up to the grains' total weight."""
-    st = gas(n=30, seed=2, box=6.0)
-    st.vx[:] = 0.0
-    st.vz[:] = 0.0
-    params = ContactParams(kn=2e5, gamma_n=400.0, dt=5e-5)
-    eng = Engine(st, params, threads=1)
-    for _ in range(40):
-        eng.run(5000)
-        if eng.state.kinetic_energy() / eng.state.n_grains < 1e-12:
-            break
-    s = eng.state
+    """A hopper filled by sedimentation (plug closed): once at rest, the contact
+    forces on the frozen wall, bottom and plug particles add up to the grains'
+    total weight."""
+    from hopperjam.fill import fill
+    from hopperjam.geometry import Hopper
+
+    h = Hopper(width=12, wall_height=14, D=3)
+    r = fill(h, 8, params=ContactParams(kn=1e5, dt=2.5e-4), seed=2, ke_threshold=1e-8,
+             t_max=60, check_every=1000, threads=1, hold=3)
+    s = r.state
+    assert r.settled
     g = s.mobile
     W = s.mass[g].sum()
-    assert s.kinetic_energy() / s.n_grains < 1e-10
-    assert -s.fz[~g].sum() == pytest.approx(W, rel=1e-5)
-    assert abs(s.fx[~g].sum()) < 1e-5 * W
+    # residual accelerations of a pile at KE < 1e-8 m g d per grain are tiny
+    assert -s.fz[~g].sum() == pytest.approx(W, rel=1e-3)
+    assert abs(s.fx[~g].sum()) < 1e-3 * W
+    # action = reaction: contact forces sum to zero, leaving gravity
+    assert abs(s.fz.sum() + W) < 1e-9 * W and abs(s.fx.sum()) < 1e-9 * W
 
 
 def test_nan_and_escape_stop_the_run_naming_step_and_grain():

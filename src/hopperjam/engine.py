@@ -35,7 +35,7 @@ class ContactParams:
     gamma_t: float | None = None
     mu: float = 0.5
     dt: float = 2.5e-5
-    skin: float = 0.2
+    skin: float = 0.1
     g: float = 1.0
     overlap_max: float = 0.05
 

@@ -27,13 +27,21 @@ N_PRM = 12
 
 OK, NEED_REBUILD, BAD_POSITION, BAD_OVERLAP = 0, 1, 2, 3
 
-#: fast-math flags for the pair law: no nnan/ninf, so NaN still propagates
-LAW_FASTMATH = {"contract", "arcp", "nsz", "reassoc", "afn"}
+#: no fast-math in the pair law: it would buy ~5 % of the law's time and cost the
+#: agreement with LAMMPS (1e-16 relative without it, 4e-12 with it)
+LAW_FASTMATH = False
+
+
+# The per-pair loops take array slices and loop from 0, and the pair indices as
+# unsigned views: with an offset loop start or signed indices numba keeps
+# negative-index wraparound code that stops LLVM from vectorizing the law and
+# slows the indexed loops by ~1.6x.
 
 
 @njit(cache=True, error_model="numpy")
-def gather(lo, hi, x, z, vx, vz, w, radius, pi, pj, gdx, gdz, gvx, gvz, gws):
-    for k in range(lo, hi):
+def gather(x, z, vx, vz, w, radius, pi, pj, gdx, gdz, gvx, gvz, gws):
+    """Relative position, velocity and rotation term of each pair into contiguous arrays."""
+    for k in range(pi.shape[0]):
         i = pi[k]
         j = pj[k]
         gdx[k] = x[i] - x[j]
@@ -44,9 +52,10 @@ def gather(lo, hi, x, z, vx, vz, w, radius, pi, pj, gdx, gdz, gvx, gvz, gws):
 
 
 @njit(cache=True, error_model="numpy", fastmath=LAW_FASTMATH)
-def pair_law(lo, hi, gdx, gdz, gvx, gvz, gws, prs, pme, sx, sz, pfx, pfz, ptq, pov,
+def pair_law(gdx, gdz, gvx, gvz, gws, prs, pme, sx, sz, pfx, pfz, ptq, pov,
              kn, kt, inv_kt, gn, gt, mu, dt, update):
-    for k in range(lo, hi):
+    """The contact law over contiguous per-pair arrays (vectorized)."""
+    for k in range(gdx.shape[0]):
         fx, fz, tor, s1, s2, ov = hooke_history(
             gdx[k], gdz[k], prs[k], gvx[k], gvz[k], gws[k], pme[k], sx[k], sz[k],
             kn, kt, inv_kt, gn, gt, mu, dt, update)
@@ -59,15 +68,16 @@ def pair_law(lo, hi, gdx, gdz, gvx, gvz, gws, prs, pme, sx, sz, pfx, pfz, ptq, p
 
 
 @njit(cache=True, error_model="numpy")
-def scatter(lo, hi, pi, pj, radius, pfx, pfz, ptq, pov, F):
-    """Add pair forces [lo, hi) onto F (3, N) = (fx, fz, torque); returns max overlap."""
+def scatter(pi, pj, radius, pfx, pfz, ptq, pov, F):
+    """Zero F (3, N) = (fx, fz, torque) and add the pair forces onto it; returns the
+    largest overlap."""
     n = F.shape[1]
     for i in range(n):
         F[0, i] = 0.0
         F[1, i] = 0.0
         F[2, i] = 0.0
     mo = -1.0e300
-    for k in range(lo, hi):
+    for k in range(pi.shape[0]):
         i = pi[k]
         j = pj[k]
         F[0, i] += pfx[k]
@@ -97,13 +107,72 @@ def compute_forces(update, x, z, vx, vz, w, radius, pi, pj, prs, pme, npairs, sx
     mu = prm[P_MU]
     dt = prm[P_DT]
     nthreads = F.shape[0]
+    ui = pi.view(np.uint32)
+    uj = pj.view(np.uint32)
     for t in prange(nthreads):
         lo = t * npairs // nthreads
         hi = (t + 1) * npairs // nthreads
-        gather(lo, hi, x, z, vx, vz, w, radius, pi, pj, G[0], G[1], G[2], G[3], G[4])
-        pair_law(lo, hi, G[0], G[1], G[2], G[3], G[4], prs, pme, sx, sz, pfx, pfz, ptq, pov,
-                 kn, kt, inv_kt, gn, gt, mu, dt, update)
-        maxov[t] = scatter(lo, hi, pi, pj, radius, pfx, pfz, ptq, pov, F[t])
+        a, b = ui[lo:hi], uj[lo:hi]
+        g0, g1, g2, g3, g4 = G[0][lo:hi], G[1][lo:hi], G[2][lo:hi], G[3][lo:hi], G[4][lo:hi]
+        fx, fz, tq, ov = pfx[lo:hi], pfz[lo:hi], ptq[lo:hi], pov[lo:hi]
+        gather(x, z, vx, vz, w, radius, a, b, g0, g1, g2, g3, g4)
+        pair_law(g0, g1, g2, g3, g4, prs[lo:hi], pme[lo:hi], sx[lo:hi], sz[lo:hi], fx, fz, tq,
+                 ov, kn, kt, inv_kt, gn, gt, mu, dt, update)
+        maxov[t] = scatter(a, b, radius, fx, fz, tq, ov, F[t])
+
+
+@njit(cache=True, error_model="numpy")
+def _sum_threads(fx, fz, tq, F, gforce, lo, hi):
+    """fx, fz, tq[lo:hi] = sum over threads of F[:, :, lo:hi], plus gravity on fz."""
+    a, b, c = fx[lo:hi], fz[lo:hi], tq[lo:hi]
+    g = gforce[lo:hi]
+    f0, f1, f2 = F[0, 0, lo:hi], F[0, 1, lo:hi], F[0, 2, lo:hi]
+    for k in range(a.shape[0]):
+        a[k] = f0[k]
+        b[k] = g[k] + f1[k]
+        c[k] = f2[k]
+    for s in range(1, F.shape[0]):
+        f0, f1, f2 = F[s, 0, lo:hi], F[s, 1, lo:hi], F[s, 2, lo:hi]
+        for k in range(a.shape[0]):
+            a[k] += f0[k]
+            b[k] += f1[k]
+            c[k] += f2[k]
+
+
+@njit(cache=True, error_model="numpy")
+def _kick(vx, vz, w, fx, fz, tq, inv_m, inv_I, hdt):
+    """Half kick v += hdt F/m, omega += hdt T/I over (slices of) the arrays."""
+    for k in range(vx.shape[0]):
+        vx[k] = vx[k] + hdt * fx[k] * inv_m[k]
+        vz[k] = vz[k] + hdt * fz[k] * inv_m[k]
+        w[k] = w[k] + hdt * tq[k] * inv_I[k]
+
+
+@njit(cache=True, error_model="numpy")
+def _drift(x, z, vx, vz, x0, z0, inv_m, dt, xlo, xhi, zlo, zhi):
+    """x += dt v over (slices of) the arrays. Returns (largest squared displacement
+    since the last list build, index of a mobile particle outside the box or not
+    finite, or -1)."""
+    m = 0.0
+    nbad = 0
+    for k in range(x.shape[0]):
+        xi = x[k] + dt * vx[k]
+        zi = z[k] + dt * vz[k]
+        x[k] = xi
+        z[k] = zi
+        ddx = xi - x0[k]
+        ddz = zi - z0[k]
+        m = max(m, ddx * ddx + ddz * ddz)
+        inside = (xi >= xlo) & (xi <= xhi) & (zi >= zlo) & (zi <= zhi)
+        nbad += (inv_m[k] > 0.0) & (not inside)
+    bad = -1
+    if nbad > 0:
+        for k in range(x.shape[0]):
+            inside = (x[k] >= xlo) & (x[k] <= xhi) & (z[k] >= zlo) & (z[k] <= zhi)
+            if inv_m[k] > 0.0 and not inside:
+                bad = k
+                break
+    return m, bad
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -112,19 +181,7 @@ def reduce_forces(fx, fz, tq, F, gforce):
     nthreads = F.shape[0]
     n = fx.shape[0]
     for t in prange(nthreads):
-        lo = t * n // nthreads
-        hi = (t + 1) * n // nthreads
-        for i in range(lo, hi):
-            a0 = 0.0
-            a1 = gforce[i]
-            a2 = 0.0
-            for s in range(nthreads):
-                a0 += F[s, 0, i]
-                a1 += F[s, 1, i]
-                a2 += F[s, 2, i]
-            fx[i] = a0
-            fz[i] = a1
-            tq[i] = a2
+        _sum_threads(fx, fz, tq, F, gforce, t * n // nthreads, (t + 1) * n // nthreads)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -140,51 +197,22 @@ def kick_drift(drift, x, z, vx, vz, w, fx, fz, tq, F, gforce, inv_m, inv_I, x0, 
     """
     nthreads = F.shape[0]
     n = x.shape[0]
-    dt = prm[P_DT]
-    hdt = 0.5 * dt
-    xlo = prm[P_XLO]
-    xhi = prm[P_XHI]
-    zlo = prm[P_ZLO]
-    zhi = prm[P_ZHI]
+    hdt = 0.5 * prm[P_DT]
     for t in prange(nthreads):
         lo = t * n // nthreads
         hi = (t + 1) * n // nthreads
-        m = 0.0
-        b = -1
-        for i in range(lo, hi):
-            a0 = 0.0
-            a1 = gforce[i]
-            a2 = 0.0
-            for s in range(nthreads):
-                a0 += F[s, 0, i]
-                a1 += F[s, 1, i]
-                a2 += F[s, 2, i]
-            fx[i] = a0
-            fz[i] = a1
-            tq[i] = a2
-            im = inv_m[i]
-            iI = inv_I[i]
-            vxi = vx[i] + hdt * a0 * im
-            vzi = vz[i] + hdt * a1 * im
-            wi = w[i] + hdt * a2 * iI
-            if drift:
-                vxi = vxi + hdt * a0 * im
-                vzi = vzi + hdt * a1 * im
-                wi = wi + hdt * a2 * iI
-                xi = x[i] + dt * vxi
-                zi = z[i] + dt * vzi
-                x[i] = xi
-                z[i] = zi
-                ddx = xi - x0[i]
-                ddz = zi - z0[i]
-                m = max(m, ddx * ddx + ddz * ddz)
-                if im > 0.0 and not (xi >= xlo and xi <= xhi and zi >= zlo and zi <= zhi):
-                    b = i
-            vx[i] = vxi
-            vz[i] = vzi
-            w[i] = wi
-        maxd2[t] = m
-        bad[t] = b
+        _sum_threads(fx, fz, tq, F, gforce, lo, hi)
+        args = (vx[lo:hi], vz[lo:hi], w[lo:hi], fx[lo:hi], fz[lo:hi], tq[lo:hi], inv_m[lo:hi],
+                inv_I[lo:hi], hdt)
+        _kick(*args)
+        maxd2[t] = 0.0
+        bad[t] = -1
+        if drift:
+            _kick(*args)
+            m, b = _drift(x[lo:hi], z[lo:hi], vx[lo:hi], vz[lo:hi], x0[lo:hi], z0[lo:hi],
+                          inv_m[lo:hi], prm[P_DT], prm[P_XLO], prm[P_XHI], prm[P_ZLO], prm[P_ZHI])
+            maxd2[t] = m
+            bad[t] = b + lo if b >= 0 else -1
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -192,34 +220,15 @@ def start_step(x, z, vx, vz, w, fx, fz, tq, inv_m, inv_I, x0, z0, prm, maxd2, ba
     """First half of a step from stored forces: half kick and drift (see kick_drift)."""
     nthreads = maxd2.shape[0]
     n = x.shape[0]
-    dt = prm[P_DT]
-    hdt = 0.5 * dt
-    xlo = prm[P_XLO]
-    xhi = prm[P_XHI]
-    zlo = prm[P_ZLO]
-    zhi = prm[P_ZHI]
     for t in prange(nthreads):
         lo = t * n // nthreads
         hi = (t + 1) * n // nthreads
-        m = 0.0
-        b = -1
-        for i in range(lo, hi):
-            vxi = vx[i] + hdt * fx[i] * inv_m[i]
-            vzi = vz[i] + hdt * fz[i] * inv_m[i]
-            w[i] = w[i] + hdt * tq[i] * inv_I[i]
-            xi = x[i] + dt * vxi
-            zi = z[i] + dt * vzi
-            vx[i] = vxi
-            vz[i] = vzi
-            x[i] = xi
-            z[i] = zi
-            ddx = xi - x0[i]
-            ddz = zi - z0[i]
-            m = max(m, ddx * ddx + ddz * ddz)
-            if inv_m[i] > 0.0 and not (xi >= xlo and xi <= xhi and zi >= zlo and zi <= zhi):
-                b = i
+        _kick(vx[lo:hi], vz[lo:hi], w[lo:hi], fx[lo:hi], fz[lo:hi], tq[lo:hi], inv_m[lo:hi],
+              inv_I[lo:hi], 0.5 * prm[P_DT])
+        m, b = _drift(x[lo:hi], z[lo:hi], vx[lo:hi], vz[lo:hi], x0[lo:hi], z0[lo:hi],
+                      inv_m[lo:hi], prm[P_DT], prm[P_XLO], prm[P_XHI], prm[P_ZLO], prm[P_ZHI])
         maxd2[t] = m
-        bad[t] = b
+        bad[t] = b + lo if b >= 0 else -1
 
 
 @njit(cache=True, error_model="numpy")
