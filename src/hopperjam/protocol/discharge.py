@@ -1,0 +1,361 @@
+"""The discharge protocol: open, keep the fill height, detect jams, break arches.
+
+Kunte, Doshi & Orpe: the orifices are opened together; grains that leave are
+put back just above the free surface (constant fill height); an orifice jams
+and may unjam again while the other flows; when all orifices are jammed the
+avalanche ends, and the flow is restarted by removing 2-3 grains of each arch.
+The avalanche size s is the number of grains that left through all orifices
+from the (re)start until all are jammed.
+
+Definitions used here (times in tau, lengths in d, speeds in d/tau):
+
+* **exit**: a grain whose centre goes below ``exit_below`` (default z = 0, the
+  centre line of the bottom row); its orifice is the one whose opening
+  (widened by half a grain on each side) contains its x at that moment (else
+  the nearest). It is put back once below ``-remove_depth``.
+* **jammed**: no exit through the orifice for ``t_quiet`` and every grain whose
+  centre lies above the opening (x between its edges, 0 < z < ``rest_height``,
+  default D) moves slower than ``v_rest``. The jam is logged at the time of
+  the orifice's last exit (when its flow actually stopped; the avalanche start
+  if it never flowed), and confirmed ``t_quiet`` or more later.
+* **unjam**: an exit through an orifice that is jammed; logged at that exit.
+* **avalanche end**: every orifice jammed. Its end time is the latest jam time.
+  An "avalanche" of size 0 (a restart that did not flow) is not recorded: the
+  arches are broken again with ``k_arch`` more grains each.
+
+Defaults and why: exits are checked every ``check_every`` = 100 steps
+(0.0025 tau, the paper's sampling interval). ``t_quiet`` = 0.5 tau: in the
+jamming regime (D = 3-5 d) a flowing orifice passes ~5-10 grains per tau, so a
+0.5 tau gap with the grains above it at rest does not happen inside a flow,
+while a jam is confirmed after 20000 steps (a second or less of wall time for
+~2000 grains). ``v_rest`` = 0.02 d/tau: grains arriving at a flowing orifice
+move at ~sqrt(g D) ~ 2 d/tau, the vibrations left in a jammed arch decay well
+below 0.01 d/tau within t_quiet.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..state import GRAIN, PLUG
+from .schedule import Operation, Periodic
+
+
+@dataclass
+class DischargeSettings:
+    """Protocol parameters (units: d, tau, d/tau)."""
+
+    check_every: int = 100
+    exit_below: float = 0.0
+    remove_depth: float = 5.0
+    t_quiet: float = 0.5
+    v_rest: float = 0.02
+    rest_height: float | None = None
+    k_arch: int = 3
+    max_breaks: int = 10
+    insert_gap: float = 0.5
+    open_orifices: list | None = None
+
+
+@dataclass
+class DischargeState:
+    """Everything the protocol knows between steps; JSON-serialisable (checkpoints)."""
+
+    edges: list
+    avalanche: int = 0
+    av_start_time: float = 0.0
+    av_start_step: int = 0
+    av_exits: list = field(default_factory=list)
+    av_unjams: list = field(default_factory=list)
+    jammed: list = field(default_factory=list)
+    jam_time: list = field(default_factory=list)
+    last_exit: list = field(default_factory=list)
+    crossed: dict = field(default_factory=dict)  # pid -> orifice, grains below the exit line
+    breaks: int = 0  # consecutive restarts without flow
+    last_arch: list = field(default_factory=list)
+    total_exits: int = 0
+    opened: bool = False
+    # rows not yet in the database
+    rows_exits: list = field(default_factory=list)
+    rows_events: list = field(default_factory=list)
+    rows_avalanches: list = field(default_factory=list)
+
+    @classmethod
+    def new(cls, edges):
+        n = len(edges)
+        return cls(edges=[list(map(float, e)) for e in edges], av_exits=[0] * n,
+                   av_unjams=[0] * n, jammed=[False] * n, jam_time=[0.0] * n,
+                   last_exit=[0.0] * n)
+
+    def to_json(self):
+        d = asdict(self)
+        d["crossed"] = [[int(k), int(v)] for k, v in self.crossed.items()]
+        return d
+
+    @classmethod
+    def from_json(cls, d):
+        d = dict(d)
+        d["crossed"] = {int(k): int(v) for k, v in d["crossed"]}
+        return cls(**d)
+
+    def take_rows(self):
+        rows = (self.rows_avalanches, self.rows_exits, self.rows_events)
+        self.rows_avalanches, self.rows_exits, self.rows_events = [], [], []
+        return rows
+
+
+# ----------------------------------------------------------------- helpers
+def contact_counts(engine):
+    """Number of touching contacts of each particle (N,), from the last force evaluation."""
+    i, j, *_ = engine.pair_forces()
+    n = engine.state.n
+    return np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+
+
+def surface_profile(state, counts, width, half_width=1.0):
+    """The pile's free surface: a function x -> height [d] of the top (z + r) of the
+    highest grain with at least 2 contacts within ``half_width`` of x (bins of
+    1/2 d). Falling grains (no contacts) do not count, so grains just put back do
+    not raise the surface."""
+    g = (state.kind == GRAIN) & (counts >= 2)
+    nb = max(1, int(math.ceil(width / 0.5)))
+    top = np.zeros(nb)
+    spread = int(math.ceil(half_width / 0.5))
+    b = np.clip((state.x[g] / 0.5).astype(np.int64), 0, nb - 1)
+    h = state.z[g] + state.radius[g]
+    for s in range(-spread, spread + 1):
+        np.maximum.at(top, np.clip(b + s, 0, nb - 1), h)
+
+    def surface(xs):
+        return top[np.clip((np.asarray(xs) / 0.5).astype(np.int64), 0, nb - 1)]
+    return surface
+
+
+def place_at_top(state, idx, rng, width, surface_fn, gap, tries=200):
+    """Put grains ``idx`` back at rest just above the free surface, at random x,
+    overlapping nothing. ``surface_fn(x_array) -> heights``."""
+    for i in idx:
+        r = state.radius[i]
+        z_extra = 0.0
+        placed = False
+        while not placed:
+            xs = rng.uniform(r, width - r, size=tries)
+            zs = surface_fn(xs) + gap + r + z_extra
+            for x, z in zip(xs, zs):
+                d2 = (state.x - x) ** 2 + (state.z - z) ** 2
+                d2[i] = np.inf
+                if np.all(d2 > (state.radius + r + 0.01) ** 2):
+                    state.x[i], state.z[i] = x, z
+                    placed = True
+                    break
+            z_extra += 1.0
+        state.vx[i] = state.vz[i] = state.omega[i] = 0.0
+        state.fx[i] = 0.0
+        state.torque[i] = 0.0
+        state.fz[i] = 0.0  # gravity is re-added at the next force evaluation
+
+
+def find_arch(engine, edges, k):
+    """Grains of the arch over the opening ``edges`` = (left, right) [d].
+
+    The arch is the shortest chain of touching grains (fewest grains) from a
+    grain resting on the bottom or wall left of the opening to one right of it,
+    among grains within 1.5 D of the opening; returns (pids of the arch,
+    pids of its k lowest grains, span [d], height [d], method), with method
+    'contacts' or 'lowest' (fallback: the k lowest grains above the opening).
+    """
+    st = engine.state
+    left, right = edges
+    D = right - left
+    i, j, *_ = engine.pair_forces()
+    grain = st.kind == GRAIN
+    near = grain & (st.x > left - 1.5 * D) & (st.x < right + 1.5 * D) & (st.z > 0) & (st.z < 2.5 * D)
+    frozen = ~grain
+    left_bank = frozen & (st.x < left + 1e-9)
+    right_bank = frozen & (st.x > right - 1e-9)
+    adj = {}
+    starts, goals = set(), set()
+    for a, b in zip(i.tolist(), j.tolist()):
+        for u, v in ((a, b), (b, a)):
+            if near[u] and near[v]:
+                adj.setdefault(u, []).append(v)
+            elif near[u] and left_bank[v]:
+                starts.add(u)
+            elif near[u] and right_bank[v]:
+                goals.add(u)
+    chain = None
+    if starts and goals:
+        prev = {s: -1 for s in sorted(starts)}
+        q = deque(sorted(starts))
+        while q:
+            u = q.popleft()
+            if u in goals:
+                chain = [u]
+                while prev[chain[-1]] != -1:
+                    chain.append(prev[chain[-1]])
+                break
+            for v in sorted(adj.get(u, ())):
+                if v not in prev:
+                    prev[v] = u
+                    q.append(v)
+    if chain is not None:
+        method = "contacts"
+        arch = np.array(chain)
+    else:
+        method = "lowest"
+        above = np.flatnonzero(grain & (st.x > left) & (st.x < right) & (st.z > 0))
+        arch = above[np.argsort(st.z[above])][:max(k, 1)]
+    if arch.size == 0:
+        return [], [], 0.0, 0.0, method
+    lowest = arch[np.argsort(st.z[arch], kind="stable")][:k]
+    span = float(st.x[arch].max() + st.radius[arch][np.argmax(st.x[arch])]
+                 - st.x[arch].min() + st.radius[arch][np.argmin(st.x[arch])])
+    height = float((st.z[arch] + st.radius[arch]).max())
+    return st.pid[arch].tolist(), st.pid[lowest].tolist(), span, height, method
+
+
+# -------------------------------------------------------------- operations
+class Open(Operation):
+    """Remove the plugs of the chosen orifices (all by default), once."""
+
+    def __init__(self, ds: DischargeState, settings: DischargeSettings, step: int):
+        self.ds, self.settings = ds, settings
+        self.trigger = Periodic(1 << 62, phase=step)  # fires once, at ``step``
+
+    def act(self, sim):
+        if self.ds.opened:
+            return
+        eng = sim.engine
+        st = eng.state
+        plugs = st.meta.get("plugs", {})
+        chosen = self.settings.open_orifices
+        pids = []
+        for o, p in plugs.items():
+            if chosen is None or int(o) in chosen:
+                pids += list(p)
+        if not plugs:  # a state read from a data file: every PLUG particle
+            mask = st.kind == PLUG
+        else:
+            mask = np.isin(st.pid, np.array(pids, np.int64))
+        eng.remove(mask)
+        st = eng.state
+        self.ds.opened = True
+        self.ds.av_start_time = st.time
+        self.ds.av_start_step = st.step
+        self.ds.last_exit = [st.time] * len(self.ds.edges)
+
+
+class Discharge(Operation):
+    """Exit counting, reinsertion, per-orifice jam detection and arch breaking."""
+
+    def __init__(self, ds: DischargeState, settings: DischargeSettings, width: float, rng,
+                 on_avalanche=None):
+        self.ds, self.s, self.width, self.rng = ds, settings, float(width), rng
+        self.trigger = Periodic(settings.check_every)
+        self.on_avalanche = on_avalanche
+        e = np.asarray(ds.edges, float)
+        self._lo = e[:, 0] - 0.5
+        self._hi = e[:, 1] + 0.5
+        self._mid = 0.5 * (e[:, 0] + e[:, 1])
+
+    # which orifice a grain at x left through
+    def orifice_of(self, x):
+        inside = np.flatnonzero((x >= self._lo) & (x <= self._hi))
+        return int(inside[0]) if inside.size else int(np.argmin(np.abs(self._mid - x)))
+
+    def act(self, sim):
+        ds, s = self.ds, self.s
+        if not ds.opened:
+            return
+        st = sim.engine.state
+        t = st.time
+        grain = st.kind == GRAIN
+        # 1. exits
+        below = np.flatnonzero(grain & (st.z < s.exit_below))
+        for i in below[np.argsort(st.pid[below])]:
+            pid = int(st.pid[i])
+            if pid in ds.crossed:
+                continue
+            o = self.orifice_of(st.x[i])
+            ds.crossed[pid] = o
+            ds.av_exits[o] += 1
+            ds.total_exits += 1
+            ds.last_exit[o] = t
+            ds.rows_exits.append((ds.avalanche, o, t))
+            if ds.jammed[o]:
+                ds.jammed[o] = False
+                ds.av_unjams[o] += 1
+                ds.rows_events.append((ds.avalanche, o, "unjam", t))
+        # 2. put back the grains that fell far enough
+        gone = np.flatnonzero(grain & (st.z < -s.remove_depth))
+        if gone.size:
+            gone = gone[np.argsort(st.pid[gone])]
+            self._reinsert(sim.engine, gone)
+            for i in gone:
+                ds.crossed.pop(int(st.pid[i]), None)
+        # 3. jams
+        rest_h = s.rest_height
+        speed = np.hypot(st.vx, st.vz)
+        for o, (left, right) in enumerate(ds.edges):
+            if ds.jammed[o] or t - ds.last_exit[o] < s.t_quiet:
+                continue
+            h = (right - left) if rest_h is None else rest_h
+            sel = grain & (st.x > left) & (st.x < right) & (st.z > 0) & (st.z < h)
+            if not np.any(sel) or speed[sel].max() >= s.v_rest:
+                continue
+            ds.jammed[o] = True
+            ds.jam_time[o] = max(ds.last_exit[o], ds.av_start_time)
+            ds.rows_events.append((ds.avalanche, o, "jam", ds.jam_time[o]))
+        # 4. avalanche end
+        if all(ds.jammed):
+            self._end_avalanche(sim)
+
+    def _reinsert(self, engine, idx):
+        st = engine.state
+        surface = surface_profile(st, contact_counts(engine), self.width)
+        place_at_top(st, idx, self.rng, self.width, surface, self.s.insert_gap)
+
+    def _end_avalanche(self, sim):
+        ds, s = self.ds, self.s
+        st = sim.engine.state
+        size = int(sum(ds.av_exits))
+        k = s.k_arch * (ds.breaks + 1) if size == 0 else s.k_arch
+        if size == 0:
+            ds.breaks += 1
+            if ds.breaks > s.max_breaks:
+                raise RuntimeError(f"protocol: the flow did not restart after {s.max_breaks} "
+                                   f"arch breaks (step {st.step})")
+        else:
+            ds.breaks = 0
+        arches = []
+        remove = []
+        for o, e in enumerate(ds.edges):
+            arch, lowest, span, height, method = find_arch(sim.engine, e, k)
+            arches.append(dict(orifice=o, pids=arch, removed=lowest, span=span, height=height,
+                               method=method))
+            remove += lowest
+        if size > 0:
+            end = max(ds.jam_time)
+            row = dict(idx=ds.avalanche, size=size, size_per_orifice=list(ds.av_exits),
+                       unjams_per_orifice=list(ds.av_unjams), start_time=ds.av_start_time,
+                       end_time=end, duration=end - ds.av_start_time,
+                       steps=st.step - ds.av_start_step, arch=arches)
+            ds.rows_avalanches.append(row)
+            ds.avalanche += 1
+            if self.on_avalanche is not None:
+                self.on_avalanche(row)
+        # restart: remove arch grains to the top
+        idx = st.index_of(np.array(sorted(set(remove)), np.int64)) if remove else np.array([], int)
+        if idx.size:
+            self._reinsert(sim.engine, idx)
+        n = len(ds.edges)
+        ds.av_exits = [0] * n
+        ds.av_unjams = [0] * n
+        ds.jammed = [False] * n
+        ds.last_exit = [st.time] * n
+        ds.av_start_time = st.time
+        ds.av_start_step = st.step
+        ds.last_arch = arches

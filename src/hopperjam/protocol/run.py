@@ -1,0 +1,136 @@
+"""A discharge run: the protocol's operations on a schedule, results in SQLite,
+checkpoints inside the same database so that a killed run resumes exactly.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import time as _time
+
+import numpy as np
+
+from ..checkpoint import load_checkpoint, save_checkpoint
+from ..store import Store
+from .discharge import Discharge, DischargeSettings, DischargeState, Open
+from .schedule import Operation, Periodic, Simulation
+
+
+def engine_to_bytes(engine, rng, extra):
+    fd, tmp = tempfile.mkstemp(suffix=".npz")
+    os.close(fd)
+    try:
+        save_checkpoint(tmp, engine, rng, extra)
+        with open(tmp, "rb") as fh:
+            return fh.read()
+    finally:
+        os.unlink(tmp)
+
+
+def engine_from_bytes(blob, threads=None):
+    fd, tmp = tempfile.mkstemp(suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(blob)
+        return load_checkpoint(tmp, threads=threads)
+    finally:
+        os.unlink(tmp)
+
+
+class Checkpoint(Operation):
+    """Commit the buffered result rows together with a full checkpoint, every
+    ``every_s`` seconds of wall time (checked every ``period`` steps) and when
+    the run stops."""
+
+    def __init__(self, run, period, every_s):
+        self.run = run
+        self.trigger = Periodic(period)
+        self.every_s = float(every_s)
+        self.last = _time.monotonic()
+
+    def act(self, sim):
+        if sim._stop or _time.monotonic() - self.last >= self.every_s:
+            self.run.commit()
+            self.last = _time.monotonic()
+
+
+class Stopper(Operation):
+    def __init__(self, run, period):
+        self.run = run
+        self.trigger = Periodic(period)
+
+    def act(self, sim):
+        r = self.run
+        if r.ds.avalanche >= r.n_avalanches:
+            sim.stop()
+        elif r.wall_budget is not None and _time.monotonic() - r.t_start >= r.wall_budget:
+            sim.stop()
+        elif r.max_time is not None and sim.time >= r.max_time:
+            sim.stop()
+
+
+class DischargeRun:
+    """Run the discharge protocol on ``engine`` (a filled hopper, plugs closed)
+    until ``n_avalanches`` avalanches are recorded, ``wall_budget`` seconds have
+    passed or the simulated time reaches ``max_time`` [tau].
+
+    ``edges`` (n, 2): orifice edges [d]; ``width``: hopper inner width [d];
+    ``store``/``run_id``: where results go; ``rng``: numpy Generator (reinsertion).
+    """
+
+    def __init__(self, engine, edges, width, settings: DischargeSettings, store: Store, run_id,
+                 rng, n_avalanches=100, wall_budget=None, max_time=None, checkpoint_every_s=60.0,
+                 ds: DischargeState | None = None, on_avalanche=None, on_check=None):
+        self.engine = engine
+        self.settings = settings
+        self.store = store
+        self.run_id = run_id
+        self.rng = rng
+        self.n_avalanches = int(n_avalanches)
+        self.wall_budget = wall_budget
+        self.max_time = max_time
+        self.ds = ds if ds is not None else DischargeState.new(edges)
+        self.t_start = _time.monotonic()
+        ops = []
+        if not self.ds.opened:
+            ops.append(Open(self.ds, settings, engine.state.step + 1))
+        ops.append(Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche))
+        if on_check is not None:
+            ops.append(_Callback(on_check, settings.check_every))
+        ops.append(Stopper(self, settings.check_every))
+        ops.append(Checkpoint(self, settings.check_every, checkpoint_every_s))
+        self.sim = Simulation(engine, ops)
+
+    def commit(self):
+        """Write pending rows and a checkpoint in one transaction."""
+        av, ex, ev = self.ds.take_rows()
+        blob = engine_to_bytes(self.engine, self.rng, {"discharge": self.ds.to_json()})
+        st = self.engine.state
+        self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev,
+                          checkpoint=(st.step, st.time, blob))
+
+    def run(self):
+        self.sim.run()
+        return self
+
+    @classmethod
+    def resume(cls, store: Store, run_id, settings, width, threads=None, **kw):
+        """Continue run ``run_id`` from its last checkpoint in ``store``."""
+        ck = store.checkpoint(run_id)
+        if ck is None:
+            raise ValueError(f"run {run_id} has no checkpoint to resume from")
+        engine, rng, extra = engine_from_bytes(ck[2], threads=threads)
+        ds = DischargeState.from_json(extra["discharge"])
+        return cls(engine, ds.edges, width, settings, store, run_id, rng, ds=ds, **kw)
+
+
+class _Callback(Operation):
+    def __init__(self, fn, period):
+        self.fn = fn
+        self.trigger = Periodic(period)
+
+    def act(self, sim):
+        self.fn(sim)
+
+
+def avalanche_sizes(store: Store, run_id):
+    return np.array([a["size"] for a in store.avalanches(run_id)], dtype=np.int64)

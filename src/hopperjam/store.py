@@ -1,0 +1,132 @@
+"""Results database: SQLite, one file per output folder (``DIR/results.sqlite``).
+
+Tables (times in tau, sizes in grains):
+
+* ``runs``: run_id, name, config (TOML text), seed, code_version, created, status
+* ``avalanches``: run_id, idx, size, size_per_orifice (JSON list),
+  unjams_per_orifice (JSON list), start_time, end_time, duration, steps, arch (JSON)
+* ``exits``: run_id, avalanche, orifice, time -- one row per grain that left
+* ``events``: run_id, avalanche, orifice, kind ('jam' | 'unjam'), time
+* ``checkpoints``: run_id, step, time, blob -- the latest full-state checkpoint
+
+Rows produced between two checkpoints are written in the same transaction as
+the checkpoint, so the database always holds exactly the results up to its
+checkpoint: a run killed at any moment resumes from there with nothing lost and
+nothing counted twice.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    run_id INTEGER PRIMARY KEY, name TEXT, config TEXT, seed INTEGER,
+    code_version TEXT, created REAL, status TEXT);
+CREATE TABLE IF NOT EXISTS avalanches (
+    run_id INTEGER, idx INTEGER, size INTEGER, size_per_orifice TEXT, unjams_per_orifice TEXT,
+    start_time REAL, end_time REAL, duration REAL, steps INTEGER, arch TEXT,
+    PRIMARY KEY (run_id, idx));
+CREATE TABLE IF NOT EXISTS exits (run_id INTEGER, avalanche INTEGER, orifice INTEGER, time REAL);
+CREATE TABLE IF NOT EXISTS events (
+    run_id INTEGER, avalanche INTEGER, orifice INTEGER, kind TEXT, time REAL);
+CREATE TABLE IF NOT EXISTS checkpoints (
+    run_id INTEGER PRIMARY KEY, step INTEGER, time REAL, blob BLOB);
+CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
+"""
+
+
+class Store:
+    """A results database. ``path``: the SQLite file (created if missing)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.db = sqlite3.connect(self.path, timeout=60.0)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=FULL")
+        self.db.executescript(SCHEMA)
+        self.db.commit()
+
+    def close(self):
+        self.db.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---------------------------------------------------------------- runs
+    def new_run(self, name, config_text, seed, code_version):
+        with self.db:
+            cur = self.db.execute(
+                "INSERT INTO runs (name, config, seed, code_version, created, status) "
+                "VALUES (?, ?, ?, ?, ?, 'running')",
+                (name, config_text, int(seed), code_version, time.time()))
+        return int(cur.lastrowid)
+
+    def find_run(self, name):
+        row = self.db.execute("SELECT run_id FROM runs WHERE name = ? ORDER BY run_id DESC LIMIT 1",
+                              (name,)).fetchone()
+        return None if row is None else int(row[0])
+
+    def run_info(self, run_id):
+        row = self.db.execute("SELECT name, config, seed, code_version, status FROM runs "
+                              "WHERE run_id = ?", (run_id,)).fetchone()
+        if row is None:
+            return None
+        return dict(zip(("name", "config", "seed", "code_version", "status"), row))
+
+    def set_status(self, run_id, status):
+        with self.db:
+            self.db.execute("UPDATE runs SET status = ? WHERE run_id = ?", (status, run_id))
+
+    # ---------------------------------------------------------- results
+    def commit(self, run_id, *, avalanches=(), exits=(), events=(), checkpoint=None):
+        """Write result rows and (optionally) the checkpoint in one transaction.
+
+        ``avalanches``: dicts with the avalanche columns; ``exits``: tuples
+        (avalanche, orifice, time); ``events``: tuples (avalanche, orifice, kind,
+        time); ``checkpoint``: (step, time, bytes).
+        """
+        with self.db:
+            self.db.executemany(
+                "INSERT INTO avalanches VALUES (?,?,?,?,?,?,?,?,?,?)",
+                [(run_id, a["idx"], a["size"], json.dumps(a["size_per_orifice"]),
+                  json.dumps(a["unjams_per_orifice"]), a["start_time"], a["end_time"],
+                  a["duration"], a["steps"], json.dumps(a.get("arch"))) for a in avalanches])
+            self.db.executemany("INSERT INTO exits VALUES (?,?,?,?)",
+                                [(run_id, *e) for e in exits])
+            self.db.executemany("INSERT INTO events VALUES (?,?,?,?,?)",
+                                [(run_id, *e) for e in events])
+            if checkpoint is not None:
+                step, t, blob = checkpoint
+                self.db.execute("INSERT OR REPLACE INTO checkpoints VALUES (?,?,?,?)",
+                                (run_id, int(step), float(t), sqlite3.Binary(blob)))
+
+    def checkpoint(self, run_id):
+        """(step, time, bytes) of the run's latest checkpoint, or None."""
+        row = self.db.execute("SELECT step, time, blob FROM checkpoints WHERE run_id = ?",
+                              (run_id,)).fetchone()
+        return None if row is None else (int(row[0]), float(row[1]), bytes(row[2]))
+
+    def avalanches(self, run_id):
+        rows = self.db.execute(
+            "SELECT idx, size, size_per_orifice, unjams_per_orifice, start_time, end_time, "
+            "duration, steps, arch FROM avalanches WHERE run_id = ? ORDER BY idx",
+            (run_id,)).fetchall()
+        out = []
+        for r in rows:
+            out.append(dict(idx=r[0], size=r[1], size_per_orifice=json.loads(r[2]),
+                            unjams_per_orifice=json.loads(r[3]), start_time=r[4], end_time=r[5],
+                            duration=r[6], steps=r[7], arch=json.loads(r[8]) if r[8] else None))
+        return out
+
+    def exits(self, run_id):
+        return self.db.execute("SELECT avalanche, orifice, time FROM exits WHERE run_id = ? "
+                               "ORDER BY rowid", (run_id,)).fetchall()
+
+    def events(self, run_id):
+        return self.db.execute("SELECT avalanche, orifice, kind, time FROM events "
+                               "WHERE run_id = ? ORDER BY rowid", (run_id,)).fetchall()
