@@ -45,8 +45,7 @@ def tiny_data(tmp_path_factory):
                            density=unit_mean_mass_density(0.15, "lammps-sphere"),
                            convention="lammps-sphere", box=walls.box)
     path = tmp_path_factory.mktemp("data") / "tiny.data"
-    with np.printoptions(legacy="1.25"):  # write_data formats numpy scalars with !r
-        write_data(path, st)
+    write_data(path, st)
     return path, n
 
 

@@ -68,7 +68,9 @@ class _FillProgress:
 
         self.t_max = t_max
         self.thr = ke_threshold
+        tty = sys.stderr.isatty()
         self.bar = tqdm(total=t_max, unit="tau", desc="fill", disable=disable, dynamic_ncols=True,
+                        mininterval=0.5 if tty else 15.0, file=sys.stderr,
                         bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.0f} tau "
                                    "[{elapsed}{postfix}]")
         self.t0 = time.perf_counter()
@@ -76,10 +78,10 @@ class _FillProgress:
 
     def __call__(self, t, ke):
         now = time.perf_counter() - self.t0
-        self.bar.update(max(0.0, min(t, self.t_max) - self.bar.n))
         self.hist.append((now, math.log(ke) if ke > 0 else -math.inf))
         self.bar.set_postfix_str(f"t={t:.2f} tau, KE/grain={ke:.3g} mgd, ETA {self._eta(t, now)}",
-                                 refresh=True)
+                                 refresh=False)
+        self.bar.update(max(0.0, min(t, self.t_max) - self.bar.n))
 
     def _eta(self, t, now):
         # upper bound: the wall time to reach t_max at the current pace
@@ -102,9 +104,11 @@ class _FillProgress:
 
 
 def cmd_fill(args) -> int:
+    # every module the outputs need, imported before the (long) fill runs
+    from . import checkpoint, io  # noqa: F401
     from .config import load_config
-    from .engine import SimulationError  # noqa: F401  (caught in main)
     from .fill import fill
+    from .io import gsd_writer, lammps_data  # noqa: F401
 
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
@@ -122,14 +126,14 @@ def cmd_fill(args) -> int:
 
     f = cfg.fill
     print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
-    bar = _FillProgress(f.t_max, f.ke_threshold, disable=args.quiet or None)
+    bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(args.quiet))
     wall0 = time.perf_counter()
     try:
         res = fill(hopper, f.height, params=cfg.contact_params(), seed=f.seed,
                    convention=cfg.grains.mass_convention, density=cfg.density,
                    ke_threshold=f.ke_threshold, t_max=f.t_max,
                    packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
-                   threads=threads, check_every=f.check_every, progress=bar)
+                   threads=threads, check_every=f.check_every, hold=f.hold, progress=bar)
     finally:
         bar.close()
     wall = time.perf_counter() - wall0
@@ -160,23 +164,12 @@ def cmd_fill(args) -> int:
     return 0
 
 
-def write_lammps_data(path, state, **kw):
-    """:func:`hopperjam.io.lammps_data.write_data`, with numpy's pre-2.0 scalar repr:
-    write_data formats numpy scalars with ``!r``, which numpy >= 2 renders as
-    ``np.float64(1.15)``, a file LAMMPS (and read_data) cannot read."""
-    import numpy as np
-
-    from .io.lammps_data import write_data
-
-    with np.printoptions(legacy="1.25"):
-        write_data(path, state, **kw)
-
-
 def _write_fill_outputs(out: Path, cfg_path: Path, res, cfg, wall):
     """Write every output under a temporary name first, then rename them all, so a
     failure leaves the files already in ``out`` as they were."""
     from .checkpoint import save_checkpoint
     from .io.gsd_writer import GSDWriter
+    from .io.lammps_data import write_data
 
     finals = {k: out / k for k in ("fill.ckpt.npz", "fill.data", "fill.gsd", "config.toml")}
     tmps = {k: _tmp_name(p) for k, p in finals.items()}
@@ -195,7 +188,7 @@ def _write_fill_outputs(out: Path, cfg_path: Path, res, cfg, wall):
         save_checkpoint(tmps["fill.ckpt.npz"], res.engine, rng=None, extra=extra)
         if not tmps["fill.ckpt.npz"].exists():
             raise UserError(f"checkpoint was not written to {tmps['fill.ckpt.npz']}")
-        write_lammps_data(tmps["fill.data"], res.state, title=f"hopperjam fill of {cfg_path.name}")
+        write_data(tmps["fill.data"], res.state, title=f"hopperjam fill of {cfg_path.name}")
         with GSDWriter(tmps["fill.gsd"], "w") as w:
             w.write(res.state)
         shutil.copyfile(cfg_path, tmps["config.toml"])

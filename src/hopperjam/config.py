@@ -27,6 +27,11 @@ else:  # pragma: no cover
 
 from .state import MASS_CONVENTIONS, mass_and_inertia, unit_mean_mass_density
 
+from .engine import ContactParams
+
+#: the engine's defaults (the paper's parameters) are the config's defaults
+_CP = ContactParams()
+
 try:
     from .fill import FILL_TOP_CLEARANCE
 except ImportError:  # the fill module not available: its documented value
@@ -86,19 +91,19 @@ class Grains(_Section):
 class Contact(_Section):
     """Contact law (Hookean spring-dashpot with Coulomb-limited shear history) and integration."""
 
-    kn: float = Field(2.0e6, gt=0.0, description="Normal spring constant k_n [mg/d].")
+    kn: float = Field(_CP.kn, gt=0.0, description="Normal spring constant k_n [mg/d].")
     kt: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("2/7 kn"), description=(
         "Tangential spring constant k_t [mg/d]; unset: 2/7 k_n."))
-    gamma_n: float = Field(50.0, ge=0.0, description=(
+    gamma_n: float = Field(_CP.gamma_n, ge=0.0, description=(
         "Normal damping gamma_n [1/tau] (the damping force is m_eff gamma_n v_n)."))
     gamma_t: Optional[float] = Field(None, ge=0.0, json_schema_extra=_opt("gamma_n / 2"),
                                      description="Tangential damping gamma_t [1/tau]; unset: gamma_n / 2.")
-    mu: float = Field(0.5, ge=0.0, le=1.0, description="Friction coefficient mu [-].")
-    dt: float = Field(2.5e-5, gt=0.0, description=(
+    mu: float = Field(_CP.mu, ge=0.0, le=1.0, description="Friction coefficient mu [-].")
+    dt: float = Field(_CP.dt, gt=0.0, description=(
         "Time step [tau]; must be <= 1/10 of the shortest binary contact time "
         "pi / sqrt(kn/m_eff - gamma_n^2/4), m_eff = half the lightest grain mass."))
-    skin: float = Field(0.2, gt=0.0, description="Verlet-list skin distance [d].")
-    overlap_max: float = Field(0.05, gt=0.0, description=(
+    skin: float = Field(_CP.skin, gt=0.0, description="Verlet-list skin distance [d].")
+    overlap_max: float = Field(_CP.overlap_max, gt=0.0, description=(
         "Largest overlap tolerated before a run stops with an error [d]."))
 
 
@@ -133,6 +138,8 @@ class FillSection(_Section):
     dilute_spacing: float = Field(1.25, ge=1.0, description=(
         "Lattice spacing of the dilute initial packing, in units of the largest diameter [-]."))
     check_every: int = Field(2000, ge=1, description="Steps between kinetic-energy checks [steps].")
+    hold: int = Field(1, ge=1, description=(
+        "Consecutive checks with KE per grain below ke_threshold needed to count as settled [-]."))
 
 
 class EngineSection(_Section):
