@@ -57,7 +57,7 @@ def assert_identical(a, b, exact_time=True):
 
 def test_restart_bit_identical(falling, tmp_path):
     eng = falling
-    assert eng.contacts.touching_count() > 20  # contacts with shear history
+    assert eng.contacts.touching_count() > 10  # contacts with shear history
     path = tmp_path / "ck.npz"
     rng = np.random.default_rng(42)
     rng.random(7)

@@ -134,23 +134,23 @@ def surface_profile(state, counts, width, half_width=1.0):
     return surface
 
 
-def place_at_top(state, idx, rng, width, surface_fn, gap, tries=200):
-    """Put grains ``idx`` back at rest just above the free surface, at random x,
-    overlapping nothing. ``surface_fn(x_array) -> heights``."""
+def place_at_top(state, idx, rng, width, surface_fn, gap, tries=64):
+    """Put grains ``idx`` back at rest just above the free surface, at random x in
+    the hopper, overlapping nothing (0.01 d clearance). ``surface_fn(x_array) ->
+    heights`` [d]. Tries ``tries`` random x at a time; if none fits, 1 d higher."""
     for i in idx:
         r = state.radius[i]
         z_extra = 0.0
-        placed = False
-        while not placed:
+        while True:
             xs = rng.uniform(r, width - r, size=tries)
             zs = surface_fn(xs) + gap + r + z_extra
-            for x, z in zip(xs, zs):
-                d2 = (state.x - x) ** 2 + (state.z - z) ** 2
-                d2[i] = np.inf
-                if np.all(d2 > (state.radius + r + 0.01) ** 2):
-                    state.x[i], state.z[i] = x, z
-                    placed = True
-                    break
+            d2 = (state.x[None, :] - xs[:, None]) ** 2 + (state.z[None, :] - zs[:, None]) ** 2
+            d2[:, i] = np.inf
+            ok = np.all(d2 > (state.radius[None, :] + r + 0.01) ** 2, axis=1)
+            if ok.any():
+                k = int(np.argmax(ok))
+                state.x[i], state.z[i] = xs[k], zs[k]
+                break
             z_extra += 1.0
         state.vx[i] = state.vz[i] = state.omega[i] = 0.0
         state.fx[i] = 0.0

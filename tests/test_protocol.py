@@ -1,0 +1,167 @@
+"""The discharge protocol on a small hopper (soft, fast contacts)."""
+import numba
+import numpy as np
+import pytest
+
+from hopperjam.engine import ContactParams
+from hopperjam.fill import fill, measure_fill_height
+from hopperjam.geometry import Hopper
+from hopperjam.protocol.discharge import (Discharge, DischargeSettings, DischargeState,
+                                          contact_counts, surface_profile)
+from hopperjam.protocol.run import DischargeRun
+from hopperjam.protocol.schedule import Operation, Periodic, Simulation
+from hopperjam.state import GRAIN, PLUG
+from hopperjam.store import Store
+
+FAST = ContactParams(kn=2e5, dt=5e-5)
+
+
+@pytest.fixture(scope="module")
+def filled():
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    h = Hopper(width=12, wall_height=14.4, D=2.5)
+    r = fill(h, 9.6, params=FAST, seed=1, ke_threshold=1e-5, t_max=40, threads=1)
+    yield h, r
+    numba.set_num_threads(old)
+
+
+def fresh(filled):
+    from hopperjam.checkpoint import load_checkpoint, save_checkpoint
+    import tempfile
+    import os
+    h, r = filled
+    fd, p = tempfile.mkstemp(suffix=".npz")
+    os.close(fd)
+    save_checkpoint(p, r.engine)
+    eng, _, _ = load_checkpoint(p)
+    os.unlink(p)
+    return h, eng
+
+
+def test_periodic_trigger():
+    t = Periodic(100, phase=7)
+    assert [s for s in range(0, 400) if t(s)] == [7, 107, 207, 307]
+    assert t.next_after(7) == 107 and t.next_after(6) == 7 and t.next_after(300) == 307
+
+
+def test_schedule_acts_at_trigger_steps_only(filled):
+    h, eng = fresh(filled)
+
+    class Record(Operation):
+        def __init__(self):
+            self.trigger = Periodic(37)
+            self.steps = []
+
+        def act(self, sim):
+            self.steps.append(sim.step)
+
+    rec = Record()
+    s0 = eng.state.step
+    Simulation(eng, [rec]).run(max_steps=400)
+    assert eng.state.step == s0 + 400
+    assert rec.steps == [s for s in range(s0 + 1, s0 + 401) if s % 37 == 0]
+
+
+def test_reinsertion_keeps_every_grain(filled):
+    """1e5 reinsertions: N constant, every id present, no overlap created, all put
+    back at rest just above the pile's surface."""
+    h, eng = fresh(filled)
+    st = eng.state
+    eng.compute_forces()
+    ds = DischargeState.new(h.orifice_edges())
+    op = Discharge(ds, DischargeSettings(), h.width, np.random.default_rng(0))
+    g = np.flatnonzero(st.kind == GRAIN)
+    pids = np.sort(st.pid.copy())
+    n = st.n
+    surface = surface_profile(st, contact_counts(eng), h.width)
+    top = surface(np.linspace(0.5, h.width - 0.5, 50)).max()
+    rng = np.random.default_rng(1)
+    batch = 25
+    for _ in range(100000 // batch):
+        idx = rng.choice(g, size=batch, replace=False)
+        st.z[idx] = -20.0
+        op._reinsert(eng, idx)
+        eng.compute_forces()  # fresh contacts, as after the steps between two checks
+    assert st.n == n
+    assert np.array_equal(np.sort(st.pid), pids)
+    moved = st.z[g] > top
+    assert np.all(st.vx[g][moved] == 0) and np.all(st.vz[g][moved] == 0)
+    dx = st.x[:, None] - st.x[None, :]
+    dz = st.z[:, None] - st.z[None, :]
+    ov = st.radius[:, None] + st.radius[None, :] - np.hypot(dx, dz)
+    np.fill_diagonal(ov, -1)
+    both_frozen = (st.kind != GRAIN)[:, None] & (st.kind != GRAIN)[None, :]
+    assert ov[~both_frozen].max() < 1e-3  # nothing put into anything
+    # inside the hopper, above the surface (not stacked to the box top)
+    assert np.all(st.x[g] > 0) and np.all(st.x[g] < h.width)
+    assert st.z[g].max() < h.wall_height + 5.0
+
+
+def run_protocol(filled, n_avalanches, path, seed=3, **kw):
+    h, eng = fresh(filled)
+    store = Store(path)
+    rid = store.new_run("t", "", seed, "test")
+    run = DischargeRun(eng, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+                       np.random.default_rng(seed), n_avalanches=n_avalanches, **kw)
+    run.commit()
+    run.run()
+    return run, store, rid
+
+
+def test_avalanches_recorded_consistently(filled, tmp_path):
+    h, r = filled
+    n0 = r.state.n_grains
+    H0 = measure_fill_height(r.state, h.width, base=0.5 * h.bottom_diameter)
+    run, store, rid = run_protocol(filled, 3, tmp_path / "r.sqlite", max_time=r.state.time + 120)
+    av = store.avalanches(rid)
+    assert len(av) == 3
+    exits = store.exits(rid)
+    events = store.events(rid)
+    for a in av:
+        assert a["size"] > 0
+        assert a["size"] == sum(a["size_per_orifice"])
+        assert sum(1 for e in exits if e[0] == a["idx"]) == a["size"]
+        assert a["end_time"] >= a["start_time"] and a["duration"] == pytest.approx(
+            a["end_time"] - a["start_time"])
+        assert any(e[0] == a["idx"] and e[2] == "jam" for e in events)
+        assert a["arch"][0]["removed"]  # grains taken out of the arch
+    st = run.engine.state
+    assert st.n_grains == n0  # the number of grains never changes
+    assert not np.any(st.kind == PLUG)
+    H = measure_fill_height(st, h.width, base=0.5 * h.bottom_diameter)
+    assert abs(H - H0) < 1.5  # constant fill height (within about 1 d)
+
+
+def test_same_seed_same_avalanches(filled, tmp_path):
+    a, sa, ra = run_protocol(filled, 2, tmp_path / "a.sqlite", max_time=filled[1].state.time + 100)
+    b, sb, rb = run_protocol(filled, 2, tmp_path / "b.sqlite", max_time=filled[1].state.time + 100)
+    assert [x["size"] for x in sa.avalanches(ra)] == [x["size"] for x in sb.avalanches(rb)]
+    assert sa.exits(ra) == sb.exits(rb)
+
+
+def test_resume_from_checkpoint_gives_the_same_sequence(filled, tmp_path):
+    """Stop a run after a few hundred steps at arbitrary points (results and
+    checkpoint committed together), resume from the database, and compare with
+    an uninterrupted run."""
+    t_end = filled[1].state.time + 60
+    ref, sref, rref = run_protocol(filled, 2, tmp_path / "ref.sqlite", max_time=t_end)
+    h, eng = fresh(filled)
+    path = tmp_path / "cut.sqlite"
+    store = Store(path)
+    rid = store.new_run("t", "", 3, "test")
+    run = DischargeRun(eng, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+                       np.random.default_rng(3), n_avalanches=2, max_time=t_end)
+    run.commit()
+    for cut in (3000, 17000, 45000):
+        run.sim.run(max_steps=cut)
+        run.commit()
+        # "kill": forget everything in memory, reopen the database, resume
+        store.close()
+        store = Store(path)
+        run = DischargeRun.resume(store, rid, DischargeSettings(), h.width, n_avalanches=2,
+                                  max_time=t_end)
+    run.run()
+    assert [a["size"] for a in store.avalanches(rid)] == [a["size"] for a in sref.avalanches(rref)]
+    assert store.exits(rid) == sref.exits(rref)
+    assert store.events(rid) == sref.events(rref)
