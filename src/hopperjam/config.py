@@ -4,7 +4,7 @@ Units: lengths in d (mean grain diameter), masses in m (mean grain mass), time i
 tau = sqrt(d/g); every field's description names its unit.
 
 A config file has the sections ``[grains]``, ``[contact]``, ``[hopper]``, ``[fill]``,
-``[engine]`` and ``[output]`` (see ``docs/config.md``, generated from this schema by
+``[engine]``, ``[output]``, ``[protocol]`` and ``[run]`` (see ``docs/config.md``, generated from this schema by
 :func:`config_markdown` / ``hopperjam config-docs``). Every problem is reported as a
 :class:`ConfigError` whose message is one line naming the field and its value, e.g.
 ``config error: contact.mu = 1.5: must be <= 1``.
@@ -160,6 +160,84 @@ class OutputSection(_Section):
         "(`hopperjam fill` writes only the final frame.)"))
 
 
+class ProtocolSection(_Section):
+    """The discharge protocol (`hopperjam.protocol.discharge`): exits, reinsertion at the top,
+    per-orifice jam detection, arch breaking."""
+
+    check_every: int = Field(100, ge=1, description=(
+        "Steps between protocol checks (exits, reinsertion, jams) [steps]; 100 steps = 0.0025 tau "
+        "at dt = 2.5e-5 tau, the paper's sampling interval."))
+    exit_below: float = Field(0.0, le=0.0, description=(
+        "A grain has left when its centre goes below this height [d] (z = 0: the centre line of "
+        "the bottom row); must be above -remove_depth."))
+    remove_depth: float = Field(5.0, gt=0.0, description=(
+        "A grain that left is put back at the top once its centre is below -remove_depth [d]; "
+        "must be < hopper.exit_depth."))
+    t_quiet: float = Field(0.5, gt=0.0, description=(
+        "An orifice is jammed after no exit for this long with the grains above it at rest [tau]."))
+    v_rest: float = Field(0.02, gt=0.0, description=(
+        "Grains above an orifice are at rest when all move slower than this [d/tau]."))
+    rest_height: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("D"), description=(
+        "Height above the bottom of the region over an orifice whose grains must be at rest "
+        "for a jam [d]; unset: the orifice width D."))
+    k_arch: int = Field(3, ge=1, le=20, description=(
+        "Grains removed from each arch to restart the flow after all orifices jammed [-] "
+        "(paper: 2-3); a restart that does not flow removes k_arch more each time."))
+    max_breaks: int = Field(10, ge=0, description=(
+        "Consecutive restarts without flow tolerated before the run stops with an error [-]."))
+    insert_gap: float = Field(0.5, ge=0.0, description=(
+        "Gap above the free surface at which grains are put back [d]."))
+    open_orifices: Optional[list[int]] = Field(None, json_schema_extra=_opt("all orifices"),
+                                               description=(
+        "Orifices opened, as indices 0 .. n_orifices-1 from the left [-]; unset: all. "
+        "Jam detection and arch breaking still run at every orifice: a closed one counts as "
+        "jammed once the grains over it are at rest."))
+
+    def discharge_settings(self):
+        """The protocol's :class:`~hopperjam.protocol.discharge.DischargeSettings`."""
+        from .protocol.discharge import DischargeSettings
+
+        return DischargeSettings(
+            check_every=self.check_every, exit_below=self.exit_below,
+            remove_depth=self.remove_depth, t_quiet=self.t_quiet, v_rest=self.v_rest,
+            rest_height=self.rest_height, k_arch=self.k_arch, max_breaks=self.max_breaks,
+            insert_gap=self.insert_gap,
+            open_orifices=None if self.open_orifices is None else list(self.open_orifices))
+
+
+class RunSection(_Section):
+    """A discharge run (`hopperjam run`): how long, the random seed, checkpoints."""
+
+    n_avalanches: int = Field(100, ge=1, description="Avalanches to record [-].")
+    wall_budget: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("no limit"),
+                                         description=(
+        "Stop after this much wall time [s] (per invocation: a resumed run gets it again); "
+        "unset: no limit."))
+    max_time: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("no limit"),
+                                      description=(
+        "Stop after this much simulated discharge time, counted from the end of the fill "
+        "[tau]; unset: no limit."))
+    seed: int = Field(0, ge=0, description=(
+        "Seed of the random numbers that place the reinserted grains [-]."))
+    checkpoint_every: float = Field(60.0, gt=0.0, description=(
+        "Wall time between checkpoints [s]; the results are written to the database with "
+        "each checkpoint (a killed run resumes from the last one)."))
+    fill_checkpoint: Optional[str] = Field(None, json_schema_extra=_opt("fill first"),
+                                           description=(
+        "A `fill.ckpt.npz` written by `hopperjam fill` to start from (a relative path is "
+        "taken from the config file's folder); unset: the run fills the hopper first."))
+
+    def fill_checkpoint_path(self, config_path=None):
+        """The fill checkpoint as a path (relative paths resolved against the folder of
+        ``config_path``), or None."""
+        if self.fill_checkpoint is None:
+            return None
+        p = os.path.expanduser(self.fill_checkpoint)
+        if not os.path.isabs(p) and config_path is not None:
+            p = os.path.join(os.path.dirname(os.path.abspath(os.fspath(config_path))), p)
+        return p
+
+
 def _g(v) -> str:
     """A float the way one would type it in TOML: 2e6, 2.5e-5, 0.5."""
     return f"{v:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
@@ -188,6 +266,9 @@ class Config(BaseModel):
     fill: FillSection = Field(description="Filling by sedimentation.")
     engine: EngineSection = Field(default_factory=EngineSection, description="Engine choice.")
     output: OutputSection = Field(default_factory=OutputSection, description="Output.")
+    protocol: ProtocolSection = Field(default_factory=ProtocolSection,
+                                      description="Discharge protocol.")
+    run: RunSection = Field(default_factory=RunSection, description="Discharge run.")
 
     # --------------------------------------------------------------- checks
     @model_validator(mode="after")
@@ -212,6 +293,32 @@ class Config(BaseModel):
                 "config_check", "must be <= hopper.wall_height - {cl} = {top} d",
                 {"path": "fill.height", "value": self.fill.height, "cl": f"{FILL_TOP_CLEARANCE:g}",
                  "top": f"{top:g}"})
+        pr = self.protocol
+        if pr.remove_depth >= h.exit_depth:
+            raise PydanticCustomError(
+                "config_check", "must be < hopper.exit_depth = {ed} d",
+                {"path": "protocol.remove_depth", "value": pr.remove_depth, "ed": _g(h.exit_depth)})
+        if pr.exit_below <= -pr.remove_depth:
+            raise PydanticCustomError(
+                "config_check", "must be > -protocol.remove_depth = {rd} d",
+                {"path": "protocol.exit_below", "value": pr.exit_below,
+                 "rd": _g(-pr.remove_depth)})
+        if pr.open_orifices is not None:
+            oo = pr.open_orifices
+            if not oo:
+                raise PydanticCustomError("config_check", "must name at least one orifice "
+                                          "(or be unset: all)",
+                                          {"path": "protocol.open_orifices", "value": oo})
+            bad = [o for o in oo if not 0 <= o < h.n_orifices]
+            if bad:
+                raise PydanticCustomError(
+                    "config_check", "orifice {bad} does not exist (indices 0 .. {last}, "
+                    "hopper.n_orifices = {n})",
+                    {"path": "protocol.open_orifices", "value": oo, "bad": bad[0],
+                     "last": h.n_orifices - 1, "n": h.n_orifices})
+            if len(set(oo)) != len(oo):
+                raise PydanticCustomError("config_check", "lists an orifice twice",
+                                          {"path": "protocol.open_orifices", "value": oo})
         err = _geometry_problem(self)
         if err is not None:
             field, msg = err
@@ -422,7 +529,7 @@ def load_config(path) -> Config:
 
 
 # ------------------------------------------------------------------ docs
-SECTIONS = ("grains", "contact", "hopper", "fill", "engine", "output")
+SECTIONS = ("grains", "contact", "hopper", "fill", "engine", "output", "protocol", "run")
 
 
 def _type_name(ann) -> str:
@@ -435,6 +542,8 @@ def _type_name(ann) -> str:
         return " \\| ".join(f"`\"{a}\"`" for a in args)
     if "list[float]" in r:
         return "list of numbers"
+    if "list[int]" in r:
+        return "list of integers"
     if "Optional" in r or "None" in r:
         import typing
 
@@ -509,5 +618,5 @@ def config_markdown() -> str:
 
 
 __all__ = ["Config", "ConfigError", "Grains", "Contact", "HopperSection", "FillSection",
-           "EngineSection", "OutputSection", "MASS_CONVENTIONS", "load_config", "loads_config",
+           "EngineSection", "OutputSection", "ProtocolSection", "RunSection", "MASS_CONVENTIONS", "load_config", "loads_config",
            "parse_config", "dt_bound_for", "config_markdown"]
