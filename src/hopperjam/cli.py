@@ -7,6 +7,11 @@ Subcommands:
   ``DIR/config.toml`` and prints a summary.
 * ``hopperjam bench --data PATH --steps N [--threads K] [--json] [--vs lammps]``:
   time the engine on a LAMMPS data file (plug particles deleted).
+* ``hopperjam run CONFIG.toml --out DIR [--threads K] [--resume]`` and
+  ``hopperjam run --resume DIR``: a discharge run (fill, or start from
+  ``run.fill_checkpoint``; open; avalanches until ``run.n_avalanches``), results and
+  checkpoints in ``DIR/results.sqlite``; ``--resume`` continues from the last checkpoint.
+* ``hopperjam show DIR``: the avalanche table of a run folder.
 * ``hopperjam config-docs [--out FILE]``: the configuration reference (Markdown).
 
 User errors (bad config, geometry, missing or bad files, a failed simulation) are
@@ -105,10 +110,7 @@ class _FillProgress:
 
 def cmd_fill(args) -> int:
     # every module the outputs need, imported before the (long) fill runs
-    from . import checkpoint, io  # noqa: F401
     from .config import load_config
-    from .fill import fill
-    from .io import gsd_writer, lammps_data  # noqa: F401
 
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
@@ -117,16 +119,32 @@ def cmd_fill(args) -> int:
     hopper = cfg.hopper()
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
-    out = Path(args.out)
+    out = _out_dir(args.out)
+    print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
+    res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
+    return 0 if res.settled else EXIT_NOT_SETTLED
+
+
+def _out_dir(path) -> Path:
+    out = Path(path)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     if not os.access(out, os.W_OK):
         raise UserError(f"--out {out}: not writable")
+    return out
+
+
+def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
+    """Fill the hopper by sedimentation, write DIR/fill.ckpt.npz, fill.data, fill.gsd,
+    config.toml and print the summary (a warning when it did not settle); returns the
+    :class:`~hopperjam.fill.FillResult`."""
+    from . import checkpoint, io  # noqa: F401
+    from .fill import fill
+    from .io import gsd_writer, lammps_data  # noqa: F401
 
     f = cfg.fill
-    print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
-    bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(args.quiet))
+    bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(quiet))
     wall0 = time.perf_counter()
     try:
         res = fill(hopper, f.height, params=cfg.contact_params(), seed=f.seed,
@@ -140,19 +158,8 @@ def cmd_fill(args) -> int:
     _write_fill_outputs(out, cfg_path, res, cfg, wall)
 
     st = res.state
-    summary = {
-        "grains": int(res.n_grains),
-        "particles": int(st.n),
-        "fill_height_d": float(res.fill_height),
-        "target_height_d": float(f.height),
-        "ke_per_grain_mgd": float(res.ke_per_grain),
-        "settled": bool(res.settled),
-        "time_tau": float(res.time),
-        "steps": int(st.step),
-        "wall_s": wall,
-    }
     status = "settled" if res.settled else f"NOT settled (KE/grain above {f.ke_threshold:g} mgd at t_max)"
-    print(f"grains        {summary['grains']}  (+ {st.n - res.n_grains} wall/plug particles)")
+    print(f"grains        {res.n_grains}  (+ {st.n - res.n_grains} wall/plug particles)")
     print(f"fill height   {res.fill_height:.2f} d  (target {f.height:g} d)")
     print(f"KE per grain  {res.ke_per_grain:.3g} mgd  ({status})")
     print(f"time          {res.time:.3f} tau  ({st.step} steps, {wall:.1f} s wall)")
@@ -160,8 +167,7 @@ def cmd_fill(args) -> int:
     if not res.settled:
         print(f"hopperjam: warning: the packing did not settle within fill.t_max = {f.t_max:g} tau; "
               f"raise fill.t_max or fill.ke_threshold", file=sys.stderr)
-        return EXIT_NOT_SETTLED
-    return 0
+    return res
 
 
 def _write_fill_outputs(out: Path, cfg_path: Path, res, cfg, wall):
@@ -198,6 +204,403 @@ def _write_fill_outputs(out: Path, cfg_path: Path, res, cfg, wall):
         for p in tmps.values():
             if p.exists():
                 p.unlink()
+
+
+# ----------------------------------------------------------------------- run
+RUN_NAME = "discharge"
+RESULTS = "results.sqlite"
+#: sections that must not change between a run and its resumption (nor between a
+#: fill checkpoint and the run that starts from it)
+_PHYSICS = ("grains", "contact", "hopper_section", "fill")
+
+
+def code_version() -> str:
+    """``hopperjam.__version__``, plus ``git describe`` of the source tree when it is a
+    git checkout."""
+    import subprocess
+
+    from . import __version__
+
+    try:
+        r = subprocess.run(["git", "describe", "--always", "--dirty", "--tags"],
+                           cwd=Path(__file__).resolve().parent, capture_output=True,
+                           text=True, timeout=5)
+        desc = r.stdout.strip() if r.returncode == 0 else ""
+    except (OSError, subprocess.SubprocessError):
+        desc = ""
+    return f"{__version__} (git {desc})" if desc else __version__
+
+
+def _first_difference(a, b, prefix=""):
+    """The first dotted key where two nested dicts differ: (key, a value, b value), or None."""
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        key = f"{prefix}{k}"
+        if isinstance(va, dict) and isinstance(vb, dict):
+            d = _first_difference(va, vb, key + ".")
+            if d is not None:
+                return d
+        elif va != vb:
+            return key, va, vb
+    return None
+
+
+def _compare_configs(old, new, sections, what):
+    """UserError naming the first key of ``sections`` where the configs differ."""
+    a = old.model_dump(include=set(sections))
+    b = new.model_dump(include=set(sections))
+    d = _first_difference(a, b)
+    if d is not None:
+        key, va, vb = d
+        key = key.replace("hopper_section.", "hopper.")
+        raise UserError(f"{what}: {key} = {va!r} there, {vb!r} in this config")
+
+
+def _load_engine(path, threads, *, quiet_threads):
+    """Engine from a checkpoint file; a thread-count mismatch is one warning line (or none)."""
+    import warnings
+
+    from .checkpoint import load_checkpoint
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            eng, rng, extra = load_checkpoint(path, threads=threads)
+        except (KeyError, ValueError, OSError, EOFError) as e:
+            if isinstance(e, FileNotFoundError):
+                raise
+            raise UserError(f"{path}: not a readable hopperjam checkpoint ({e})") from None
+    if not quiet_threads:
+        for w in caught:
+            print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
+    return eng, rng, extra
+
+
+def _fill_time(path) -> float:
+    """Simulated time [tau] of the state in a fill checkpoint."""
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as f:
+        return float(f["time"])
+
+
+class _RunProgress:
+    """tqdm bar over avalanches, with the current avalanche's size s, the exit rate
+    and the simulated discharge time."""
+
+    def __init__(self, disable=False):
+        from collections import deque
+
+        self.every = 0.5 if sys.stderr.isatty() else 15.0
+        self.last = -math.inf
+        self.hist = deque(maxlen=12)  # (simulated time, exits so far)
+        self.run = self.bar = None
+        self.disabled = disable
+
+    def start(self, run, total, t0):
+        """Show the bar for ``run`` (a DischargeRun made with this object's callbacks)."""
+        from tqdm import tqdm
+
+        self.run, self.t0 = run, t0
+        self.bar = tqdm(total=total, initial=run.ds.avalanche, unit="av", desc="run",
+                        disable=self.disabled, dynamic_ncols=True, mininterval=self.every,
+                        file=sys.stderr,
+                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} avalanches "
+                                   "[{elapsed}<{remaining}{postfix}]")
+
+    def on_avalanche(self, row):
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def on_check(self, sim):
+        if self.disabled or self.bar is None:
+            return
+        now = time.monotonic()
+        if now - self.last < self.every:
+            return
+        self.last = now
+        ds = self.run.ds
+        t = sim.time
+        self.hist.append((t, ds.total_exits))
+        (ta, ea), (tb, eb) = self.hist[0], self.hist[-1]
+        rate = (eb - ea) / (tb - ta) if tb > ta else 0.0
+        self.bar.set_postfix_str(f"s={sum(ds.av_exits)}, {rate:.2f} grains/tau, "
+                                 f"t={t - self.t0:.2f} tau", refresh=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _open_store(out: Path):
+    from .store import Store
+
+    return Store(out / RESULTS)
+
+
+def _existing_run(out: Path):
+    """run_id of the discharge run stored in DIR/results.sqlite, or None (no file, no run)."""
+    import sqlite3
+
+    db = out / RESULTS
+    if not db.exists():
+        return None
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
+        try:
+            has = con.execute("SELECT name FROM sqlite_master WHERE type='table' AND name='runs'"
+                              ).fetchone()
+            if not has:
+                return None
+            row = con.execute("SELECT run_id FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as e:
+        raise UserError(f"{db}: not a results database ({e})") from None
+    return None if row is None else int(row[0])
+
+
+def cmd_run(args) -> int:
+    import numpy as np
+
+    from .config import load_config, loads_config
+    from .protocol.run import DischargeRun
+    from .state import PLUG
+
+    # the two forms: run CONFIG --out DIR [--resume]; run --resume DIR [CONFIG]
+    if args.out is None:
+        if not args.resume:
+            raise UserError("run: --out DIR is required (or --resume DIR)")
+        if args.config is None:
+            raise UserError("run --resume: the run folder DIR is required")
+        out_arg, cfg_arg = args.config, args.config2
+    else:
+        if args.config2 is not None:
+            raise UserError(f"run: unexpected argument {args.config2!r}")
+        out_arg, cfg_arg = args.out, args.config
+        if cfg_arg is None and not args.resume:
+            raise UserError("run: CONFIG.toml is required (or --resume DIR)")
+
+    if args.resume:
+        out = Path(out_arg)
+        if not out.is_dir():
+            raise UserError(f"--resume {out}: no such directory")
+        run_id = _existing_run(out)
+        if run_id is None:
+            raise UserError(f"--resume {out}: no run in {out / RESULTS} to resume "
+                            f"(start one with hopperjam run CONFIG.toml --out {out})")
+        cfg_path = Path(cfg_arg) if cfg_arg is not None else out / "config.toml"
+        cfg = load_config(cfg_path)
+    else:
+        cfg_path = Path(cfg_arg)
+        cfg = load_config(cfg_path)  # before anything is created
+        if Path(out_arg).is_dir() and _existing_run(Path(out_arg)) is not None:
+            raise UserError(f"--out {out_arg}: {Path(out_arg) / RESULTS} already holds a run; "
+                            f"resume it with hopperjam run --resume {out_arg}, or choose "
+                            f"another --out")
+        out = _out_dir(out_arg)
+    if cfg.engine.kind != "cpu":
+        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu')")
+    hopper = cfg.hopper()
+    settings = cfg.protocol.discharge_settings()
+    rc = cfg.run
+    if args.resume:  # the run's own thread count (bit-identical) unless --threads says
+        threads_req = args.threads
+    else:
+        threads_req = args.threads if args.threads is not None else cfg.engine.threads
+    threads = _set_threads(threads_req)
+    fill_ck = out / "fill.ckpt.npz"
+    store = None
+    if args.resume:
+        store = _open_store(out)
+        info = store.run_info(run_id)
+        old = loads_config(info["config"] or "", path=f"{out / RESULTS} (runs.config)")
+        _compare_configs(old, cfg, _PHYSICS + ("protocol",), f"--resume {out}: the run was made "
+                         f"with different settings")
+        if old.run.seed != rc.seed:
+            raise UserError(f"--resume {out}: the run was made with run.seed = {old.run.seed}, "
+                            f"this config has {rc.seed}")
+        config_text = info["config"]
+    else:
+        config_text = cfg_path.read_text()
+
+    # ------------------------------------------------------- the starting state
+    started_fresh = not args.resume or store.checkpoint(run_id) is None
+    if started_fresh:
+        src = rc.fill_checkpoint_path(cfg_path) if not args.resume else None
+        if args.resume:
+            if not fill_ck.is_file():
+                raise UserError(f"--resume {out}: the run has no checkpoint yet and "
+                                f"{fill_ck} is missing")
+        elif src is not None:
+            src = Path(src)
+            if not src.is_file():
+                raise UserError(f"run.fill_checkpoint = {rc.fill_checkpoint!r}: no such file "
+                                f"({src})")
+            eng, _, extra = _load_engine(src, threads, quiet_threads=True)
+            if extra.get("config_text"):
+                made = loads_config(extra["config_text"], path=f"{src} (its config)")
+                _compare_configs(made, cfg, _PHYSICS, f"run.fill_checkpoint {src} was made with "
+                                 f"different settings")
+            if not np.any(eng.state.kind == PLUG):
+                raise UserError(f"run.fill_checkpoint {src}: no plug particles (not a fill, or "
+                                f"already opened)")
+            if not (fill_ck.exists() and os.path.samefile(src, fill_ck)):
+                tmp = _tmp_name(fill_ck)
+                try:
+                    shutil.copyfile(src, tmp)
+                    os.replace(tmp, fill_ck)
+                finally:
+                    if tmp.exists():
+                        tmp.unlink()
+            print(f"hopperjam run: starting from the fill {src}", file=sys.stderr)
+        else:
+            print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
+                  file=sys.stderr)
+            res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
+            if not res.settled:
+                raise UserError(f"the fill did not settle within fill.t_max = {cfg.fill.t_max:g} "
+                                f"tau (raise fill.t_max or fill.ke_threshold, or set "
+                                f"run.fill_checkpoint = \"{fill_ck}\" to start from it anyway)")
+        eng, _, _ = _load_engine(fill_ck, threads, quiet_threads=True)
+    t_fill = _fill_time(fill_ck) if fill_ck.is_file() else None
+    if rc.max_time is not None and t_fill is None:
+        raise UserError(f"run.max_time: {fill_ck} (the fill the run started from) is missing")
+    max_time = None if rc.max_time is None else t_fill + rc.max_time
+
+    if not args.resume:
+        tmp = _tmp_name(out / "config.toml")
+        try:
+            tmp.write_text(config_text)
+            os.replace(tmp, out / "config.toml")
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        store = _open_store(out)
+        run_id = store.new_run(RUN_NAME, config_text, rc.seed, code_version())
+
+    bar = _RunProgress(disable=bool(args.quiet))
+    kw = dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget, max_time=max_time,
+              checkpoint_every_s=rc.checkpoint_every, on_avalanche=bar.on_avalanche,
+              on_check=bar.on_check)
+    if started_fresh:
+        run = DischargeRun(eng, hopper.orifice_edges(), hopper.width, settings, store, run_id,
+                           np.random.default_rng(rc.seed), **kw)
+        t0 = eng.state.time
+    else:
+        # the saved thread count gives a bit-identical continuation; --threads overrides it
+        import warnings
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            run = DischargeRun.resume(store, run_id, settings, hopper.width,
+                                      threads=threads_req, **kw)
+        for w in caught:
+            print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
+        threads = _set_threads(run.engine.threads)
+        t0 = t_fill if t_fill is not None else run.engine.state.time
+    done_before = run.ds.avalanche
+    if done_before >= rc.n_avalanches or (max_time is not None and run.engine.state.time >= max_time):
+        print(f"hopperjam run: {out}: nothing left to do", file=sys.stderr)
+        if not started_fresh:
+            store.set_status(run_id, "done")
+        _run_summary(store, run_id, run, out, wall=0.0, steps=0, reason="already done", t0=t0)
+        return 0
+
+    word = "resuming" if args.resume else "running"
+    print(f"hopperjam run: {word} {out}/ at t = {run.engine.state.time - t0:.3f} tau, "
+          f"{done_before}/{rc.n_avalanches} avalanches (threads {threads}, run {run_id})",
+          file=sys.stderr)
+    bar.start(run, rc.n_avalanches, t0)
+    if started_fresh:
+        run.commit()  # the initial checkpoint: a kill from now on resumes
+    step0 = run.engine.state.step
+    wall0 = time.perf_counter()
+    try:
+        run.run()
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"hopperjam: interrupted; {out / RESULTS} holds the results up to the last "
+              f"checkpoint: continue with hopperjam run --resume {out}", file=sys.stderr)
+        return 130
+    except RuntimeError as e:
+        store.set_status(run_id, "failed")
+        raise UserError(str(e)) from None
+    except Exception:
+        store.set_status(run_id, "failed")
+        raise
+    finally:
+        bar.close()
+    wall = time.perf_counter() - wall0
+    steps = run.engine.state.step - step0
+    if run.ds.avalanche >= rc.n_avalanches:
+        reason, status = f"{rc.n_avalanches} avalanches recorded", "done"
+    elif max_time is not None and run.engine.state.time >= max_time:
+        reason, status = f"run.max_time = {rc.max_time:g} tau reached", "done"
+    else:
+        reason, status = (f"run.wall_budget = {rc.wall_budget:g} s used (continue with "
+                          f"hopperjam run --resume {out})"), "stopped"
+    store.set_status(run_id, status)
+    _run_summary(store, run_id, run, out, wall=wall, steps=steps, reason=reason, t0=t0)
+    store.close()
+    return 0
+
+
+def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
+    import numpy as np
+
+    av = store.avalanches(run_id)
+    sizes = np.array([a["size"] for a in av], float)
+    exits = store.exits(run_id)
+    n_or = len(run.ds.edges)
+    per = np.bincount(np.array([e[1] for e in exits], np.int64), minlength=n_or) if exits \
+        else np.zeros(n_or, np.int64)
+    st = run.engine.state
+    print(f"stopped       {reason}")
+    if sizes.size:
+        se = sizes.std(ddof=1) / math.sqrt(sizes.size) if sizes.size > 1 else float("nan")
+        print(f"avalanches    {sizes.size}  mean s = {sizes.mean():.2f} +- {se:.2f} grains "
+              f"(standard error; min {sizes.min():.0f}, max {sizes.max():.0f})")
+    else:
+        print("avalanches    0")
+    print(f"exits         {len(exits)}  per orifice: "
+          + ", ".join(f"#{o} {int(c)}" for o, c in enumerate(per)))
+    if t0 is not None:
+        print(f"time          {st.time - t0:.3f} tau of discharge (step {st.step})")
+    rate = st.n_grains * steps / wall if wall > 0 else 0.0
+    print(f"wall          {wall:.1f} s, {steps} steps, {rate:.3g} grain-steps/s")
+    print(f"results       {out / RESULTS} (run {run_id})")
+
+
+# ---------------------------------------------------------------------- show
+def cmd_show(args) -> int:
+    out = Path(args.dir)
+    run_id = _existing_run(out) if out.is_dir() else None
+    if run_id is None:
+        raise UserError(f"{out}: no run in {out / RESULTS}")
+    store = _open_store(out)
+    try:
+        info = store.run_info(run_id)
+        av = store.avalanches(run_id)
+        ck = store.checkpoint(run_id)
+        print(f"run {run_id} ({info['name']}): status {info['status']}, seed {info['seed']}, "
+              f"code {info['code_version']}"
+              + (f", checkpoint at step {ck[0]}, t = {ck[1]:.3f} tau" if ck else ""))
+        print(f"{'idx':>5} {'size':>6} {'per orifice':>14} {'unjams':>10} {'start':>10} "
+              f"{'end':>10} {'duration':>9}")
+        for a in av:
+            print(f"{a['idx']:>5} {a['size']:>6} {str(a['size_per_orifice']):>14} "
+                  f"{str(a['unjams_per_orifice']):>10} {a['start_time']:>10.3f} "
+                  f"{a['end_time']:>10.3f} {a['duration']:>9.3f}")
+        if av:
+            import numpy as np
+
+            s = np.array([a["size"] for a in av], float)
+            se = s.std(ddof=1) / math.sqrt(s.size) if s.size > 1 else float("nan")
+            print(f"{len(av)} avalanches, mean s = {s.mean():.2f} +- {se:.2f}")
+    finally:
+        store.close()
+    return 0
 
 
 # --------------------------------------------------------------------- bench
@@ -334,6 +737,34 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--vs", choices=["lammps"], default=None,
                    help="also time LAMMPS on the same case (needs hopperjam[lammps])")
     b.set_defaults(func=cmd_bench)
+
+    r = sub.add_parser("run", help="discharge run: avalanches until n_avalanches are recorded",
+                       description="Fill the hopper (or start from run.fill_checkpoint), open the "
+                                   "orifices and run the discharge protocol (exits put back on "
+                                   "top, per-orifice jam detection, arch breaking) until "
+                                   "run.n_avalanches avalanches are recorded, run.max_time or "
+                                   "run.wall_budget is reached. Results and checkpoints go to "
+                                   "DIR/results.sqlite; a killed run continues with "
+                                   "hopperjam run --resume DIR.",
+                       usage="hopperjam run CONFIG.toml --out DIR [--threads K] [--resume] "
+                             "[--quiet]\n       hopperjam run --resume DIR [CONFIG.toml] "
+                             "[--threads K] [--quiet]")
+    r.add_argument("config", nargs="?", default=None, metavar="CONFIG.toml",
+                   help="the config (with --resume and no --out: the run folder DIR)")
+    r.add_argument("config2", nargs="?", default=None, help=argparse.SUPPRESS)
+    r.add_argument("--out", default=None, metavar="DIR", help="output folder (created if needed)")
+    r.add_argument("--resume", action="store_true",
+                   help="continue the run in DIR from its last checkpoint (config: CONFIG if "
+                        "given, else DIR/config.toml)")
+    r.add_argument("--threads", type=int, default=None, metavar="K",
+                   help="threads (default: engine.threads, else all cores; a resumed run "
+                        "keeps its own count unless given, for a bit-identical continuation)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    sh = sub.add_parser("show", help="print the avalanche table of a run folder")
+    sh.add_argument("dir", metavar="DIR")
+    sh.set_defaults(func=cmd_show)
 
     c = sub.add_parser("config-docs", help="print the configuration reference (Markdown)")
     c.add_argument("--out", default=None, metavar="FILE", help="write it to FILE (e.g. docs/config.md)")

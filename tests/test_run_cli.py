@@ -1,0 +1,215 @@
+"""``hopperjam run`` as a user runs it (subprocesses, one numba thread): the results
+database, resumption after kill -9, config errors."""
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+TINY = """\
+# a tiny hopper with soft, fast contacts (about 120 grains)
+[contact]
+kn = 2e5
+dt = 5e-5
+
+[hopper]
+width = 12.0
+wall_height = 14.4
+D = 2.5
+
+[fill]
+height = 9.6
+seed = 1
+ke_threshold = 1e-5
+t_max = 40.0
+
+[engine]
+threads = 1
+
+[run]
+n_avalanches = {n}
+max_time = {max_time}
+seed = 3
+checkpoint_every = {ck}
+{extra}
+"""
+
+
+def tiny(n=2, max_time=60.0, ck=60.0, extra=""):
+    return TINY.format(n=n, max_time=max_time, ck=ck, extra=extra)
+
+
+def _env():
+    env = dict(os.environ)
+    env["NUMBA_NUM_THREADS"] = "1"
+    return env
+
+
+def hj(*args, timeout=240):
+    return subprocess.run([sys.executable, "-m", "hopperjam.cli", *map(str, args)],
+                          env=_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def hj_start(*args):
+    return subprocess.Popen([sys.executable, "-m", "hopperjam.cli", *map(str, args)],
+                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def query(db, sql):
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
+    try:
+        return con.execute(sql).fetchall()
+    finally:
+        con.close()
+
+
+def results(db):
+    """Every result row of run 1, in insertion order."""
+    return dict(
+        avalanches=query(db, "SELECT * FROM avalanches WHERE run_id = 1 ORDER BY idx"),
+        exits=query(db, "SELECT * FROM exits WHERE run_id = 1 ORDER BY rowid"),
+        events=query(db, "SELECT * FROM events WHERE run_id = 1 ORDER BY rowid"))
+
+
+@pytest.fixture(scope="module")
+def fill_dir(tmp_path_factory):
+    """One fill of the tiny hopper (``hopperjam fill``), shared by the tests."""
+    d = tmp_path_factory.mktemp("fill")
+    (d / "tiny.toml").write_text(tiny())
+    r = hj("fill", d / "tiny.toml", "--out", d / "out", "--threads", 1, "--quiet")
+    assert r.returncode == 0, r.stderr
+    return d / "out"
+
+
+def test_run_fills_then_records_consistent_results(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny(n=2, max_time=60.0))
+    out = tmp_path / "run"
+    r = hj("run", cfg, "--out", out, "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr
+    assert "2 avalanches recorded" in r.stdout and "mean s =" in r.stdout
+    assert "grain-steps/s" in r.stdout and "per orifice: #0" in r.stdout
+    for f in ("fill.ckpt.npz", "config.toml", "results.sqlite"):
+        assert (out / f).is_file()
+    db = out / "results.sqlite"
+    tables = {t for (t,) in query(db, "SELECT name FROM sqlite_master WHERE type='table'")}
+    assert {"runs", "avalanches", "exits", "events", "checkpoints"} <= tables
+    (run,) = query(db, "SELECT run_id, name, config, seed, code_version, status FROM runs")
+    from hopperjam import __version__
+    assert run[:4] == (1, "discharge", cfg.read_text(), 3)
+    assert run[4].startswith(__version__) and run[5] == "done"
+    res = results(db)
+    assert len(res["avalanches"]) == 2
+    for (_, idx, size, per, unjams, start, end, dur, steps, arch) in res["avalanches"]:
+        assert size > 0 and sum(json.loads(per)) == size
+        assert sum(1 for e in res["exits"] if e[1] == idx) == size
+        assert end >= start and dur == pytest.approx(end - start) and steps > 0
+        assert any(e[1] == idx and e[3] == "jam" for e in res["events"])
+        assert json.loads(arch)[0]["removed"]
+        assert all(start <= e[3] <= end + 1e-9 for e in res["exits"] if e[1] == idx)
+    assert all(e[1] <= 2 and e[2] == 0 for e in res["exits"])  # one orifice
+    assert {e[3] for e in res["events"]} <= {"jam", "unjam"}
+    assert query(db, "SELECT count(*) FROM checkpoints") == [(1,)]
+    # a second run into the same folder is refused; the results stay
+    r2 = hj("run", cfg, "--out", out, "--threads", 1)
+    assert r2.returncode == 2 and len(r2.stderr.strip().splitlines()) == 1
+    assert "already holds a run" in r2.stderr and "--resume" in r2.stderr
+    assert results(db) == res
+    # show prints the table
+    r3 = hj("show", out)
+    assert r3.returncode == 0, r3.stderr
+    assert "2 avalanches, mean s" in r3.stdout
+
+
+def _checkpoint_step(db):
+    try:
+        rows = query(db, "SELECT step FROM checkpoints WHERE run_id = 1")
+    except sqlite3.OperationalError:  # not created yet
+        return None
+    return rows[0][0] if rows else None
+
+
+def _kill_after_progress(proc, db, min_wall):
+    """SIGKILL ``proc`` once it has run ``min_wall`` s and committed a checkpoint later
+    than the one it started from; returns the step of the last checkpoint."""
+    t0 = time.monotonic()
+    first = None
+    while True:
+        assert proc.poll() is None, f"the run ended before it was killed: {proc.stderr.read()}"
+        step = _checkpoint_step(db)
+        if first is None:
+            first = step
+        elif step is not None and step != first and time.monotonic() - t0 >= min_wall:
+            break
+        assert time.monotonic() - t0 < 60, "no checkpoint progress"
+        time.sleep(0.05)
+    time.sleep(0.2)  # somewhere between two checkpoints
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    proc.stderr.close()
+    return _checkpoint_step(db)
+
+
+def test_kill9_and_resume_gives_the_uninterrupted_results(fill_dir, tmp_path):
+    extra = f'fill_checkpoint = "{fill_dir / "fill.ckpt.npz"}"'
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny(n=6, max_time=200.0, ck=0.5, extra=extra))
+    ref_dir, cut_dir = tmp_path / "ref", tmp_path / "cut"
+    r = hj("run", cfg, "--out", ref_dir, "--threads", 1, "--quiet")
+    assert r.returncode == 0, r.stderr
+    ref = results(ref_dir / "results.sqlite")
+    assert len(ref["avalanches"]) == 6
+
+    db = cut_dir / "results.sqlite"
+    steps = []
+    proc = hj_start("run", cfg, "--out", cut_dir, "--threads", 1, "--quiet")
+    steps.append(_kill_after_progress(proc, db, 3.0))
+    proc = hj_start("run", "--resume", cut_dir, "--quiet")
+    steps.append(_kill_after_progress(proc, db, 3.0))
+    assert steps[1] > steps[0]
+    assert query(db, "SELECT status FROM runs") == [("running",)]
+    got_partial = results(db)
+    assert len(got_partial["avalanches"]) < 6  # killed before the end
+    r = hj("run", "--resume", cut_dir, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "6 avalanches recorded" in r.stdout
+    got = results(db)
+    assert got["avalanches"] == ref["avalanches"]
+    assert got["exits"] == ref["exits"]  # nothing lost, nothing counted twice
+    assert got["events"] == ref["events"]
+    assert query(db, "PRAGMA integrity_check") == [("ok",)]
+    assert query(db, "SELECT status FROM runs") == [("done",)]
+    # resuming a finished run does nothing
+    r = hj("run", "--resume", cut_dir, "--quiet")
+    assert r.returncode == 0 and "already done" in r.stdout
+    assert results(db) == ref
+
+
+@pytest.mark.parametrize("extra, needle", [
+    ("[protocol]\nk_arch = 0", "protocol.k_arch = 0: must be >= 1"),
+    ("[protocol]\nremove_depth = 12.0", "protocol.remove_depth = 12: must be < hopper.exit_depth"),
+    ("[protocol]\nopen_orifices = [1]", "protocol.open_orifices = [1]: orifice 1 does not exist"),
+])
+def test_bad_run_config_is_one_line_exit_2(tmp_path, extra, needle):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(tiny() + "\n" + extra + "\n")
+    r = hj("run", cfg, "--out", tmp_path / "out", "--threads", 1)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hopperjam: error: config error: ")
+    assert needle in lines[0]
+    assert not (tmp_path / "out" / "results.sqlite").exists()
+
+
+def test_resume_without_a_run_is_one_line_exit_2(tmp_path):
+    r = hj("run", "--resume", tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "no run" in r.stderr
