@@ -8,80 +8,26 @@ import numpy as np
 import pytest
 
 from hopperjam.engine import ContactParams, Engine, SimulationError
-from hopperjam.kernels.contact import contact_time, restitution
 from hopperjam.kernels.neighbors import brute_force_pairs
 from hopperjam.kernels.reference import forces_all_pairs
 from hopperjam.state import GRAIN, WALL, State
-
-
-def two_discs(v, gap=1e-3, d=(1.0, 1.0), kinds=(GRAIN, GRAIN), convention="disc", b=0.0):
-    """Two discs on the x axis, the left one moving right at v [d/tau], impact
-    parameter b [d] (z offset of the right one)."""
-    x = np.array([0.0, math.sqrt((0.5 * (d[0] + d[1]) + gap) ** 2 - b * b)])
-    z = np.array([0.0, b])
-    st = State.from_arrays(x, z, np.array(d), np.array(kinds, np.int8), density=4 / math.pi,
-                           convention=convention, vx=np.array([v, 0.0]),
-                           box=(-50.0, 50.0, -50.0, 50.0))
-    return st
-
-
-def collide(st, params, nsteps):
-    """Run until the discs separate; return (engine, overlap series, relative normal velocity series)."""
-    e = Engine(st, params, threads=1)
-    ov = []
-    for _ in range(nsteps):
-        e.run(1)
-        s = e.state
-        order = np.argsort(s.pid)
-        x, z, r = s.x[order], s.z[order], s.radius[order]
-        ov.append(r[0] + r[1] - math.hypot(x[1] - x[0], z[1] - z[0]))
-    return e, np.array(ov)
-
-
-def crossing_times(ov, dt):
-    """Times [tau] where the overlap goes through zero, by linear interpolation."""
-    t = []
-    for k in range(1, len(ov)):
-        if (ov[k - 1] <= 0) != (ov[k] <= 0):
-            t.append(dt * (k - 1 + ov[k - 1] / (ov[k - 1] - ov[k])))
-    return t
+from hopperjam.validate import collide, energy_drift, gas, head_on, incline, two_discs
 
 
 @pytest.mark.parametrize("frozen_partner", [False, True])
 def test_head_on_restitution_and_duration(frozen_partner):
-    params = ContactParams(g=0.0, dt=1e-6)
-    kinds = (GRAIN, WALL) if frozen_partner else (GRAIN, GRAIN)
-    st = two_discs(v=1.0, gap=1e-4, kinds=kinds)
-    m0 = st.mass[0]
-    meff = m0 if frozen_partner else 0.5 * m0
-    tc = contact_time(params.kn, params.gamma_n, meff)
-    e_exp = restitution(params.kn, params.gamma_n, meff)
-    nsteps = int((1e-4 / 1.0 + 1.3 * tc) / params.dt)
-    eng, ov = collide(st, params, nsteps)
-    t = crossing_times(ov, params.dt)
-    assert len(t) == 2
-    duration = t[1] - t[0]
+    e_num, duration, e_exp, tc, eng = head_on(frozen_partner, dt=1e-6)
     assert duration == pytest.approx(tc, rel=5e-3)
-    s = eng.state
-    o = np.argsort(s.pid)
-    v_rel_after = s.vx[o][1] - s.vx[o][0]
-    e_num = v_rel_after / 1.0
     assert e_num == pytest.approx(e_exp, rel=5e-3)
-    # momentum is conserved between two grains
-    if not frozen_partner:
-        assert (s.mass * s.vx).sum() == pytest.approx(m0 * 1.0, rel=1e-12)
+    if not frozen_partner:  # momentum is conserved between two grains
+        s = eng.state
+        assert (s.mass * s.vx).sum() == pytest.approx(s.mass[0] * 1.0, rel=1e-12)
 
 
 def test_restitution_at_paper_dt():
     """At the paper's dt = 2.5e-5 tau (t_c / 63) the restitution is still within 0.5 %."""
-    params = ContactParams(g=0.0)
-    st = two_discs(v=0.5, gap=1e-4)
-    tc = contact_time(params.kn, params.gamma_n, 0.5 * st.mass[0])
-    eng, _ = collide(st, params, int((2e-4 + 1.5 * tc) / params.dt))
-    s = eng.state
-    o = np.argsort(s.pid)
-    e_num = (s.vx[o][1] - s.vx[o][0]) / 0.5
-    assert e_num == pytest.approx(restitution(params.kn, params.gamma_n, 0.5 * st.mass[0]), rel=5e-3)
+    e_num, _, e_exp, _, _ = head_on(False, dt=2.5e-5, v=0.5)
+    assert e_num == pytest.approx(e_exp, rel=5e-3)
 
 
 def test_oblique_collision_conserves_angular_momentum_and_spins_up():
@@ -99,35 +45,6 @@ def test_oblique_collision_conserves_angular_momentum_and_spins_up():
     assert abs(L) < 1e-3 * s.mass[0] * 1.0 * 0.5
     assert np.all(np.abs(s.omega) > 1e-3)  # friction made them spin
     assert s.omega[0] == pytest.approx(s.omega[1], rel=1e-12)  # equal discs, equal spin
-
-
-def incline(theta, mu, convention="disc", t_end=0.25):
-    """A disc on a (locally flat) frozen surface inclined by theta under gravity.
-
-    The surface is a frozen disc of radius 1e5 d. Returns the disc's mean
-    acceleration along the slope [g] and its spin-up rate [1/tau^2]."""
-    R = 1e5
-    r = 0.5
-    params = ContactParams(mu=mu)
-    st0 = State.from_arrays(np.zeros(1), np.zeros(1), np.array([1.0]), np.array([GRAIN], np.int8),
-                            density=4 / math.pi, convention=convention)
-    m = st0.mass[0]
-    delta = m * math.cos(theta) / params.kn  # equilibrium overlap
-    c = (R + r - delta)
-    xc, zc = c * math.sin(theta), -c * math.cos(theta)
-    st = State.from_arrays(np.array([0.0, xc]), np.array([0.0, zc]), np.array([1.0, 2 * R]),
-                           np.array([GRAIN, WALL], np.int8), density=4 / math.pi,
-                           convention=convention, box=(-20.0, 20.0, -20.0, 20.0))
-    eng = Engine(st, params, threads=1)
-    n = int(t_end / params.dt)
-    eng.run(n)
-    s = eng.state
-    g = s.kind == GRAIN
-    # downhill direction (-cos, -sin) for a surface whose normal is (-sin, cos)
-    along = -(s.x[g][0] * math.cos(theta) + s.z[g][0] * math.sin(theta))
-    a = 2 * along / t_end ** 2
-    alpha = s.omega[g][0] / t_end
-    return a, alpha, m, s.inertia[g][0]
 
 
 @pytest.mark.parametrize("convention,k", [("disc", 0.5), ("lammps-sphere", 0.4)])
@@ -149,62 +66,10 @@ def test_slides_above_threshold():
     assert alpha == pytest.approx(mu * m * math.cos(theta) * 0.5 / inertia, rel=2e-2)
 
 
-def gas(n=40, seed=1, box=8.0, frozen_walls=True):
-    """Grains with random velocities in a box of frozen discs."""
-    rng = np.random.default_rng(seed)
-    xs, zs, ds, ks = [], [], [], []
-    # walls: rings of frozen discs around a square
-    w = np.arange(-0.5, box + 0.51, 0.9)
-    for t in w:
-        for (a, b) in ((t, -0.5), (t, box + 0.5), (-0.5, t), (box + 0.5, t)):
-            xs.append(a)
-            zs.append(b)
-            ds.append(1.0)
-            ks.append(WALL)
-    side = int(math.ceil(math.sqrt(n)))
-    sp = box / side
-    k = 0
-    for i in range(side):
-        for j in range(side):
-            if k == n:
-                break
-            xs.append((i + 0.5) * sp)
-            zs.append((j + 0.5) * sp)
-            ds.append(rng.uniform(0.85, 1.15))
-            ks.append(GRAIN)
-            k += 1
-    ks = np.array(ks, np.int8)
-    v = np.where(ks == GRAIN, 1.0, 0.0)
-    st = State.from_arrays(np.array(xs), np.array(zs), np.array(ds), ks, density=4 / math.pi,
-                           vx=v * rng.normal(size=len(ks)), vz=v * rng.normal(size=len(ks)),
-                           box=(-3.0, box + 3.0, -3.0, box + 3.0))
-    return st
-
-
-def total_energy(eng):
-    """Kinetic + gravitational + elastic (1/2 kn delta^2 per contact) energy [m g d]."""
-    s = eng.state
-    g = s.mobile
-    e = s.kinetic_energy() + eng.params.g * np.sum(s.mass[g] * s.z[g])
-    pairs = brute_force_pairs(s.x, s.z, s.radius, ~g, 0.0)
-    for i, j in pairs:
-        dlt = s.radius[i] + s.radius[j] - math.hypot(s.x[i] - s.x[j], s.z[i] - s.z[j])
-        if dlt > 0:
-            e += 0.5 * eng.params.kn * dlt * dlt
-    return e
-
-
 def test_energy_conserved_without_dissipation():
-    params = ContactParams(gamma_n=0.0, mu=0.0, g=1.0)
-    eng = Engine(gas(), params, threads=1)
-    e0 = total_energy(eng)
-    cols0 = None
-    for _ in range(20):
-        eng.run(2000)
-        cols0 = cols0 or eng.rebuilds
-    e1 = total_energy(eng)
+    drift, eng = energy_drift(steps=40000)
     assert eng.rebuilds > 3  # grains moved and the list was rebuilt
-    assert abs(e1 - e0) / abs(e0) < 1e-4
+    assert drift < 1e-4
 
 
 def dense_random(n=400, seed=3):

@@ -1,0 +1,215 @@
+"""Validation of the engine against analytic results and against LAMMPS.
+
+``hopperjam validate [--against lammps]`` prints the table made by
+:func:`run_validation`; the fast test suite (tests/test_physics.py) asserts on
+the same scenarios, which live here so that tests and command share them.
+
+Units: d, m, tau = sqrt(d/g).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .engine import ContactParams, Engine
+from .kernels.contact import contact_time, restitution
+from .kernels.neighbors import brute_force_pairs
+from .state import GRAIN, WALL, State
+
+
+# ------------------------------------------------------------------ scenarios
+def two_discs(v, gap=1e-3, d=(1.0, 1.0), kinds=(GRAIN, GRAIN), convention="disc", b=0.0):
+    """Two discs, the left one moving along +x at v [d/tau], the right one offset by
+    an impact parameter b [d] in z, surfaces ``gap`` [d] apart along the line of centres."""
+    x = np.array([0.0, math.sqrt((0.5 * (d[0] + d[1]) + gap) ** 2 - b * b)])
+    z = np.array([0.0, b])
+    return State.from_arrays(x, z, np.array(d), np.array(kinds, np.int8), density=4 / math.pi,
+                             convention=convention, vx=np.array([v, 0.0]),
+                             box=(-50.0, 50.0, -50.0, 50.0))
+
+
+def collide(st, params, nsteps):
+    """Step two discs one step at a time; returns (engine, overlap per step [d])."""
+    e = Engine(st, params, threads=1)
+    ov = []
+    for _ in range(nsteps):
+        e.run(1)
+        s = e.state
+        o = np.argsort(s.pid)
+        x, z, r = s.x[o], s.z[o], s.radius[o]
+        ov.append(r[0] + r[1] - math.hypot(x[1] - x[0], z[1] - z[0]))
+    return e, np.array(ov)
+
+
+def crossing_times(ov, dt):
+    """Times [tau] where the overlap series crosses zero (linear interpolation)."""
+    t = []
+    for k in range(1, len(ov)):
+        if (ov[k - 1] <= 0) != (ov[k] <= 0):
+            t.append(dt * (k - 1 + ov[k - 1] / (ov[k - 1] - ov[k])))
+    return t
+
+
+def head_on(frozen_partner=False, dt=1e-6, v=1.0):
+    """Head-on collision: returns (restitution, contact time, their analytic values)."""
+    params = ContactParams(g=0.0, dt=dt)
+    kinds = (GRAIN, WALL) if frozen_partner else (GRAIN, GRAIN)
+    st = two_discs(v=v, gap=1e-4, kinds=kinds)
+    m0 = st.mass[0]
+    meff = m0 if frozen_partner else 0.5 * m0
+    tc = contact_time(params.kn, params.gamma_n, meff)
+    e_exp = restitution(params.kn, params.gamma_n, meff)
+    eng, ov = collide(st, params, int((1e-4 / v + 1.3 * tc) / dt))
+    t = crossing_times(ov, dt)
+    s = eng.state
+    o = np.argsort(s.pid)
+    e_num = (s.vx[o][1] - s.vx[o][0]) / v
+    duration = t[1] - t[0] if len(t) == 2 else float("nan")
+    return e_num, duration, e_exp, tc, eng
+
+
+def incline(theta, mu, convention="disc", t_end=0.25):
+    """A disc on a locally flat frozen surface (a frozen disc of radius 1e5 d)
+    inclined by theta, under gravity. Returns (acceleration along the slope [g],
+    spin-up rate [1/tau^2], mass, moment of inertia)."""
+    R = 1e5
+    r = 0.5
+    params = ContactParams(mu=mu)
+    m = State.from_arrays(np.zeros(1), np.zeros(1), np.array([1.0]), np.array([GRAIN], np.int8),
+                          density=4 / math.pi, convention=convention).mass[0]
+    delta = m * math.cos(theta) / params.kn  # equilibrium overlap
+    c = R + r - delta
+    st = State.from_arrays(np.array([0.0, c * math.sin(theta)]), np.array([0.0, -c * math.cos(theta)]),
+                           np.array([1.0, 2 * R]), np.array([GRAIN, WALL], np.int8),
+                           density=4 / math.pi, convention=convention,
+                           box=(-20.0, 20.0, -20.0, 20.0))
+    eng = Engine(st, params, threads=1)
+    eng.run(int(t_end / params.dt))
+    s = eng.state
+    g = s.kind == GRAIN
+    along = -(s.x[g][0] * math.cos(theta) + s.z[g][0] * math.sin(theta))
+    return 2 * along / t_end ** 2, s.omega[g][0] / t_end, m, s.inertia[g][0]
+
+
+def gas(n=40, seed=1, box=8.0):
+    """Grains with random velocities in a square box of frozen discs."""
+    rng = np.random.default_rng(seed)
+    xs, zs, ds, ks = [], [], [], []
+    for t in np.arange(-0.5, box + 0.51, 0.9):
+        for (a, b) in ((t, -0.5), (t, box + 0.5), (-0.5, t), (box + 0.5, t)):
+            xs.append(a)
+            zs.append(b)
+            ds.append(1.0)
+            ks.append(WALL)
+    side = int(math.ceil(math.sqrt(n)))
+    sp = box / side
+    for k in range(n):
+        xs.append((k // side + 0.5) * sp)
+        zs.append((k % side + 0.5) * sp)
+        ds.append(rng.uniform(0.85, 1.15))
+        ks.append(GRAIN)
+    ks = np.array(ks, np.int8)
+    v = np.where(ks == GRAIN, 1.0, 0.0)
+    return State.from_arrays(np.array(xs), np.array(zs), np.array(ds), ks, density=4 / math.pi,
+                             vx=v * rng.normal(size=len(ks)), vz=v * rng.normal(size=len(ks)),
+                             box=(-3.0, box + 3.0, -3.0, box + 3.0))
+
+
+def total_energy(eng):
+    """Kinetic + gravitational + elastic (1/2 kn delta^2 per contact) energy [m g d]."""
+    s = eng.state
+    g = s.mobile
+    e = s.kinetic_energy() + eng.params.g * np.sum(s.mass[g] * s.z[g])
+    for i, j in brute_force_pairs(s.x, s.z, s.radius, ~g, 0.0):
+        dlt = s.radius[i] + s.radius[j] - math.hypot(s.x[i] - s.x[j], s.z[i] - s.z[j])
+        if dlt > 0:
+            e += 0.5 * eng.params.kn * dlt * dlt
+    return e
+
+
+def energy_drift(steps=40000):
+    """Relative total-energy change of a dissipation-free (gamma = mu = 0) gas."""
+    eng = Engine(gas(), ContactParams(gamma_n=0.0, mu=0.0, g=1.0), threads=1)
+    e0 = total_energy(eng)
+    eng.run(steps)
+    return abs(total_energy(eng) - e0) / abs(e0), eng
+
+
+# ----------------------------------------------------------------- the table
+def _row(name, measured, reference, tol, unit=""):
+    rel = abs(measured - reference) / abs(reference) if reference else abs(measured)
+    return dict(check=name, measured=measured, reference=reference, rel_error=rel, tol=tol,
+                ok=bool(rel <= tol), unit=unit)
+
+
+def run_validation(against_lammps=False, progress=print):
+    """Run the analytic checks (and the LAMMPS ones) and return the table rows."""
+    rows = []
+    t0 = time.time()
+    for frozen in (False, True):
+        who = "grain-wall" if frozen else "grain-grain"
+        e, tc, e_exp, tc_exp, _ = head_on(frozen, dt=1e-6)
+        rows.append(_row(f"restitution e, head-on {who}, dt=1e-6", e, e_exp, 5e-3))
+        rows.append(_row(f"contact time, head-on {who}, dt=1e-6", tc, tc_exp, 5e-3, "tau"))
+    e, _, e_exp, _, _ = head_on(False, dt=2.5e-5, v=0.5)
+    rows.append(_row("restitution e, grain-grain, paper dt 2.5e-5", e, e_exp, 5e-3))
+    mu = 0.5
+    for conv, k in (("disc", 0.5), ("lammps-sphere", 0.4)):
+        th = math.atan(0.5 * mu * (1 + 1 / k))
+        a, *_ = incline(th, mu, conv)
+        rows.append(_row(f"rolling on incline below threshold ({conv}): a", a,
+                         math.sin(th) / (1 + k), 2e-2, "g"))
+    mu = 0.3
+    th = math.atan(2.0 * mu * 3.0)
+    a, alpha, m, inertia = incline(th, mu, "disc")
+    rows.append(_row("sliding above threshold: a = g(sin - mu cos)", a,
+                     math.sin(th) - mu * math.cos(th), 2e-2, "g"))
+    rows.append(_row("sliding above threshold: spin-up mu m g cos r / I", alpha,
+                     mu * m * math.cos(th) * 0.5 / inertia, 2e-2, "1/tau^2"))
+    drift, _ = energy_drift()
+    rows.append(dict(check="energy drift, gamma = mu = 0, 40000 steps", measured=drift,
+                     reference=0.0, rel_error=drift, tol=1e-4, ok=bool(drift < 1e-4), unit=""))
+    if progress:
+        progress(f"analytic checks done in {time.time() - t0:.1f} s")
+    if against_lammps:
+        rows += lammps_rows()
+    return rows
+
+
+def lammps_rows():
+    """Forces on the shared settled packing and a two-grain collision, against LAMMPS."""
+    from . import lammps_ref as L
+    from .io.lammps_data import read_data
+
+    rows = []
+    st = read_data(L.default_bench_data())
+    ref = L.lammps_forces(st)
+    eng = Engine(st, threads=1)
+    eng.compute_forces(update=False)
+    idx = st.index_of(ref["pid"])
+    scale = np.abs(np.r_[ref["fx"], ref["fz"]]).max()
+    err = max(np.abs(st.fx[idx] - ref["fx"]).max(), np.abs(st.fz[idx] - ref["fz"]).max()) / scale
+    rows.append(dict(check="settled packing: per-particle forces vs LAMMPS (max / max|F|)",
+                     measured=err, reference=0.0, rel_error=err, tol=1e-12, ok=bool(err < 1e-12),
+                     unit=""))
+    st2 = two_discs(v=1.0, gap=1e-4, b=0.4)
+    params = ContactParams(g=0.0)
+    lref = L.lammps_run(st2.copy(), params, nsteps=200)
+    e2 = Engine(st2, params, threads=1)
+    e2.run(200)
+    i2 = e2.state.index_of(lref["pid"]) if "pid" in lref else np.argsort(e2.state.pid)
+    dx = max(np.abs(e2.state.x[i2] - lref["x"]).max(), np.abs(e2.state.z[i2] - lref["z"]).max())
+    rows.append(dict(check="oblique two-grain collision: positions vs LAMMPS after 200 steps [d]",
+                     measured=dx, reference=0.0, rel_error=dx, tol=1e-12, ok=bool(dx < 1e-12),
+                     unit="d"))
+    return rows
+
+
+def format_table(rows):
+    lines = [f"{'check':<68} {'measured':>12} {'reference':>12} {'rel.err':>9} {'tol':>7}  ok"]
+    for r in rows:
+        lines.append(f"{r['check']:<68} {r['measured']:>12.6g} {r['reference']:>12.6g} "
+                     f"{r['rel_error']:>9.2e} {r['tol']:>7.0e}  {'yes' if r['ok'] else 'NO'}")
+    return "\n".join(lines)
