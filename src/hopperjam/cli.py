@@ -558,8 +558,8 @@ def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
     st = run.engine.state
     print(f"stopped       {reason}")
     if sizes.size:
-        se = sizes.std(ddof=1) / math.sqrt(sizes.size) if sizes.size > 1 else float("nan")
-        print(f"avalanches    {sizes.size}  mean s = {sizes.mean():.2f} +- {se:.2f} grains "
+        se = (f"{sizes.std(ddof=1) / math.sqrt(sizes.size):.2f}" if sizes.size > 1 else "n/a")
+        print(f"avalanches    {sizes.size}  mean s = {sizes.mean():.2f} +- {se} grains "
               f"(standard error; min {sizes.min():.0f}, max {sizes.max():.0f})")
     else:
         print("avalanches    0")
@@ -596,8 +596,8 @@ def cmd_show(args) -> int:
             import numpy as np
 
             s = np.array([a["size"] for a in av], float)
-            se = s.std(ddof=1) / math.sqrt(s.size) if s.size > 1 else float("nan")
-            print(f"{len(av)} avalanches, mean s = {s.mean():.2f} +- {se:.2f}")
+            se = f"{s.std(ddof=1) / math.sqrt(s.size):.2f}" if s.size > 1 else "n/a"
+            print(f"{len(av)} avalanches, mean s = {s.mean():.2f} +- {se} (standard error)")
     finally:
         store.close()
     return 0
