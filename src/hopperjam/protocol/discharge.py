@@ -19,7 +19,9 @@ Definitions used here (times in tau, lengths in d, speeds in d/tau):
   the orifice's last exit (when its flow actually stopped; the avalanche start
   if it never flowed), and confirmed ``t_quiet`` or more later.
 * **unjam**: an exit through an orifice that is jammed; logged at that exit.
-* **avalanche end**: every orifice jammed. Its end time is the latest jam time.
+  An empty region counts as at rest (an arch standing higher than D).
+* **avalanche end**: every open orifice jammed (orifices left plugged with
+  ``open_orifices`` take no part). Its end time is the latest jam time.
   An "avalanche" of size 0 (a restart that did not flow) is not recorded: the
   arches are broken again with ``k_arch`` more grains each.
 
@@ -78,6 +80,7 @@ class DischargeState:
     last_arch: list = field(default_factory=list)
     total_exits: int = 0
     opened: bool = False
+    closed: list = field(default_factory=list)  # orifices left plugged (open_orifices)
     # rows not yet in the database
     rows_exits: list = field(default_factory=list)
     rows_events: list = field(default_factory=list)
@@ -243,6 +246,8 @@ class Open(Operation):
         eng.remove(mask)
         st = eng.state
         self.ds.opened = True
+        if chosen is not None:
+            self.ds.closed = [o for o in range(len(self.ds.edges)) if o not in chosen]
         self.ds.av_start_time = st.time
         self.ds.av_start_step = st.step
         self.ds.last_exit = [st.time] * len(self.ds.edges)
@@ -300,17 +305,18 @@ class Discharge(Operation):
         rest_h = s.rest_height
         speed = np.hypot(st.vx, st.vz)
         for o, (left, right) in enumerate(ds.edges):
-            if ds.jammed[o] or t - ds.last_exit[o] < s.t_quiet:
+            if o in ds.closed or ds.jammed[o] or t - ds.last_exit[o] < s.t_quiet:
                 continue
             h = (right - left) if rest_h is None else rest_h
             sel = grain & (st.x > left) & (st.x < right) & (st.z > 0) & (st.z < h)
-            if not np.any(sel) or speed[sel].max() >= s.v_rest:
+            # an empty region counts as at rest: a high arch resting beside the opening
+            if np.any(sel) and speed[sel].max() >= s.v_rest:
                 continue
             ds.jammed[o] = True
             ds.jam_time[o] = max(ds.last_exit[o], ds.av_start_time)
             ds.rows_events.append((ds.avalanche, o, "jam", ds.jam_time[o]))
         # 4. avalanche end
-        if all(ds.jammed):
+        if all(ds.jammed[o] or o in ds.closed for o in range(len(ds.edges))):
             self._end_avalanche(sim)
 
     def _reinsert(self, engine, idx):
@@ -322,17 +328,20 @@ class Discharge(Operation):
         ds, s = self.ds, self.s
         st = sim.engine.state
         size = int(sum(ds.av_exits))
-        k = s.k_arch * (ds.breaks + 1) if size == 0 else s.k_arch
         if size == 0:
+            # the restart did not flow: break again, k_arch more grains each time
             ds.breaks += 1
             if ds.breaks > s.max_breaks:
                 raise RuntimeError(f"protocol: the flow did not restart after {s.max_breaks} "
                                    f"arch breaks (step {st.step})")
         else:
             ds.breaks = 0
+        k = s.k_arch * (ds.breaks + 1)
         arches = []
         remove = []
         for o, e in enumerate(ds.edges):
+            if o in ds.closed:
+                continue
             arch, lowest, span, height, method = find_arch(sim.engine, e, k)
             arches.append(dict(orifice=o, pids=arch, removed=lowest, span=span, height=height,
                                method=method))
