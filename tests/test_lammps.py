@@ -16,7 +16,7 @@ needs_lammps = [pytest.mark.lammps, pytest.mark.skipif(not L.lammps_available(),
 
 
 #: force agreement required, relative to the largest force (see test_forces_settled_packing)
-REL_TOL = 2e-11
+REL_TOL = 1e-14
 
 
 def lammps_test(f):

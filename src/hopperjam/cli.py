@@ -692,6 +692,27 @@ def cmd_config_docs(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ validate
+def cmd_validate(args) -> int:
+    import json
+
+    import numba
+
+    from .validate import format_table, run_validation
+
+    numba.set_num_threads(1)
+    if args.against == "lammps":
+        from .lammps_ref import load_lammps
+        load_lammps()  # a clear LammpsUnavailable message if it is not installed
+    rows = run_validation(against_lammps=args.against == "lammps",
+                          progress=lambda m: print(m, file=sys.stderr))
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        print(format_table(rows))
+    return 0 if all(r["ok"] for r in rows) else 1
+
+
 # ---------------------------------------------------------------------- main
 class _Parser(argparse.ArgumentParser):
     """argparse, with usage errors on one line too (exit status 2)."""
@@ -765,6 +786,16 @@ def build_parser() -> argparse.ArgumentParser:
     sh = sub.add_parser("show", help="print the avalanche table of a run folder")
     sh.add_argument("dir", metavar="DIR")
     sh.set_defaults(func=cmd_show)
+
+    v = sub.add_parser("validate", help="check the engine against analytic results (and LAMMPS)",
+                       description="Head-on restitution and contact time, rolling and sliding "
+                                   "thresholds on an incline, energy conservation; with --against "
+                                   "lammps also forces on the shared settled packing and a "
+                                   "two-grain trajectory against LAMMPS in-process. Prints a "
+                                   "table; exit status 1 if a check fails.")
+    v.add_argument("--against", choices=["lammps"], default=None)
+    v.add_argument("--json", action="store_true", help="print the rows as JSON")
+    v.set_defaults(func=cmd_validate)
 
     c = sub.add_parser("config-docs", help="print the configuration reference (Markdown)")
     c.add_argument("--out", default=None, metavar="FILE", help="write it to FILE (e.g. docs/config.md)")
