@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io.lammps_data import write_data
 from .state import GRAIN, PLUG, State
 
 INSTALL_HINT = "pip install hopperjam[lammps]  (i.e. pip install lammps mpich)"
@@ -133,43 +134,6 @@ SETTINGS_COMMANDS = ["units lj", "dimension 2", "atom_style sphere", "boundary f
                      "comm_modify vel yes"]
 
 
-def write_state_data(path, state: State):
-    """Write ``state`` for LAMMPS with :func:`hopperjam.io.lammps_data.write_data`.
-
-    Work-around: ``write_data`` formats numpy scalars with ``!r``, which under
-    numpy >= 2 writes ``np.float64(1.575)`` and LAMMPS rejects the file. If the
-    written file shows that, it is rewritten here with the same layout
-    (same columns, same back-computed sphere density, exact ``repr`` of floats).
-    """
-    from .io.lammps_data import write_data
-
-    write_data(path, state)
-    with open(path) as fh:
-        text = fh.read()
-    if "np.float" not in text and "np.int" not in text:
-        return
-    from .state import KIND_NAMES
-
-    tk = {"grain": 1, "wall": 2, "plug": 3}
-    d = state.diameter
-    rho = state.mass / (np.pi / 6.0 * d ** 3)
-    order = np.argsort(state.pid)
-    xlo, xhi, zlo, zhi = (float(b) for b in state.box)
-    lines = ["LAMMPS data file: hopperjam state (y is the vertical z)", "",
-             f"{state.n} atoms", "3 atom types", "",
-             f"{xlo!r} {xhi!r} xlo xhi", f"{zlo!r} {zhi!r} ylo yhi", "-0.5 0.5 zlo zhi", "",
-             "Atoms # sphere", ""]
-    for i in order:
-        lines.append(f"{int(state.pid[i])} {tk[KIND_NAMES[state.kind[i]]]} {float(d[i])!r} "
-                     f"{float(rho[i])!r} {float(state.x[i])!r} {float(state.z[i])!r} 0 0 0 0")
-    lines += ["", "Velocities", ""]
-    for i in order:
-        lines.append(f"{int(state.pid[i])} {float(state.vx[i])!r} {float(state.vz[i])!r} "
-                     f"0 0 0 {float(state.omega[i])!r}")
-    with open(path, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-
-
 def pid_offset(state: State):
     """LAMMPS atom id = pid + pid_offset(state): 0 when every pid is >= 1, else
     1 - min(pid) (LAMMPS ids must be positive)."""
@@ -203,7 +167,7 @@ def lammps_from_state(state: State, params=None, threads=1, extra_commands=()):
             if off:
                 state = state.copy()
                 state.pid = state.pid + off
-            write_state_data(path, state)
+            write_data(path, state)
             lmp.command(f"read_data {path}")
         lmp.commands_list(model_commands(params, inertia=kw))
         lmp.commands_list(list(extra_commands))
@@ -526,7 +490,7 @@ def compare_speed(data_path=None, nsteps=20000, threads=(1, 2), small=False, war
     if small and "lammps" in codes:
         tmp = tempfile.TemporaryDirectory(prefix="hopperjam-bench-")
         lmp_data = Path(tmp.name) / "small.data"
-        write_state_data(lmp_data, full)
+        write_data(lmp_data, full)
     rows = []
     try:
         for k in threads:
