@@ -700,6 +700,8 @@ def cmd_validate(args) -> int:
 
     from .validate import format_table, run_validation
 
+    if args.beverloo:
+        return _validate_beverloo(args)
     numba.set_num_threads(1)
     if args.against == "lammps":
         from .lammps_ref import load_lammps
@@ -711,6 +713,27 @@ def cmd_validate(args) -> int:
     else:
         print(format_table(rows))
     return 0 if all(r["ok"] for r in rows) else 1
+
+
+def _validate_beverloo(args) -> int:
+    """Steady discharge rate W(D) through one orifice and the 2D Beverloo fit."""
+    import numba
+
+    from .validate import beverloo_fit, discharge_rate
+
+    threads = args.threads or numba.config.NUMBA_NUM_THREADS
+    numba.set_num_threads(threads)
+    rows = []
+    print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}")
+    for D in args.D:
+        W, dW, n = discharge_rate(D, t_flow=args.t_flow, threads=threads)
+        rows.append((D, W, dW))
+        print(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", flush=True)
+    f = beverloo_fit(*zip(*rows))
+    print(f"W = C (D - k)^(3/2): C = {f['C']:.3f} +- {f['dC']:.3f}, k = {f['k']:.2f} +- {f['dk']:.2f}")
+    print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
+          f"k = {f['k_free']:.2f})")
+    return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
 
 
 # ---------------------------------------------------------------------- main
@@ -795,6 +818,15 @@ def build_parser() -> argparse.ArgumentParser:
                                    "table; exit status 1 if a check fails.")
     v.add_argument("--against", choices=["lammps"], default=None)
     v.add_argument("--json", action="store_true", help="print the rows as JSON")
+    v.add_argument("--beverloo", action="store_true",
+                   help="instead: steady exit rate W(D) through one non-jamming orifice "
+                        "(hopper 40 d wide, filled to 30 d, constant fill height) and the 2D "
+                        "Beverloo fit W = C (D - k)^(3/2); about 90 s per D on 2 cores")
+    v.add_argument("--D", type=float, nargs="+", default=[6, 7, 8, 9, 10, 11, 12],
+                   help="orifice widths for --beverloo [d]")
+    v.add_argument("--t-flow", type=float, default=20.0, dest="t_flow",
+                   help="discharge time per D for --beverloo [tau] (the first 3 tau are skipped)")
+    v.add_argument("--threads", type=int, default=None, metavar="K")
     v.set_defaults(func=cmd_validate)
 
     c = sub.add_parser("config-docs", help="print the configuration reference (Markdown)")

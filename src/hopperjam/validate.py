@@ -213,3 +213,57 @@ def format_table(rows):
         lines.append(f"{r['check']:<68} {r['measured']:>12.6g} {r['reference']:>12.6g} "
                      f"{r['rel_error']:>9.2e} {r['tol']:>7.0e}  {'yes' if r['ok'] else 'NO'}")
     return "\n".join(lines)
+
+
+# ------------------------------------------------- discharge rate (Beverloo)
+def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, threads=None,
+                   params=ContactParams(), ke_fill=1e-4, blocks=4):
+    """Steady exit rate W [grains/tau] through one orifice of width D [d].
+
+    A hopper ``width`` wide is filled to ``height`` (settled to ``ke_fill`` mgd per
+    grain: the flow erases what is left), opened, and run with the discharge
+    protocol (constant fill height) for ``t_flow`` tau. W is the number of exits
+    after the first ``t_skip`` tau divided by the time; its error is the standard
+    error over ``blocks`` equal time blocks. Returns (W, error, n_exits).
+    """
+    import tempfile
+
+    from .fill import fill
+    from .geometry import Hopper
+    from .protocol.discharge import DischargeSettings
+    from .protocol.run import DischargeRun
+    from .store import Store
+
+    h = Hopper(width=width, wall_height=1.2 * width, D=D)
+    r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=60.0,
+             threads=threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(f"{tmp}/r.sqlite")
+        rid = store.new_run("beverloo", "", seed, "validate")
+        t0 = r.engine.state.time
+        run = DischargeRun(r.engine, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+                           np.random.default_rng(seed), n_avalanches=10 ** 9,
+                           max_time=t0 + t_flow, checkpoint_every_s=1e9)
+        run.run()
+        run.commit()
+        times = np.array([e[2] for e in store.exits(rid)]) - t0
+        store.close()
+    edges = np.linspace(t_skip, t_flow, blocks + 1)
+    counts = np.histogram(times, bins=edges)[0]
+    rates = counts / np.diff(edges)
+    return float(rates.mean()), float(rates.std(ddof=1) / math.sqrt(blocks)), int(counts.sum())
+
+
+def beverloo_fit(D, W, dW):
+    """Fit W = C (D - k)^(3/2) and, with the exponent b free, W = C (D - k)^b.
+    Returns dict(C, dC, k, dk, b, db, C_free, k_free)."""
+    from scipy.optimize import curve_fit
+
+    D, W, dW = map(np.asarray, (D, W, dW))
+    f32 = lambda d, c, k: c * np.clip(d - k, 1e-9, None) ** 1.5  # noqa: E731
+    p, cov = curve_fit(f32, D, W, p0=(1.0, 1.0), sigma=dW, absolute_sigma=True)
+    fb = lambda d, c, k, b: c * np.clip(d - k, 1e-9, None) ** b  # noqa: E731
+    q, covq = curve_fit(fb, D, W, p0=(p[0], p[1], 1.5), sigma=dW, absolute_sigma=True,
+                        maxfev=20000)
+    e, eq = np.sqrt(np.diag(cov)), np.sqrt(np.diag(covq))
+    return dict(C=p[0], dC=e[0], k=p[1], dk=e[1], C_free=q[0], k_free=q[1], b=q[2], db=eq[2])
