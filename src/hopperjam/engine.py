@@ -75,7 +75,7 @@ class Engine:
 
     ``threads``: numba threads for the parallel kernels (None: all cores).
     The neighbour buffers have a fixed capacity; on overflow they are grown
-    (doubled) and rebuilt here.
+    (to 1.5x what was needed) and the list is built again, here in Python.
     """
 
     def __init__(self, state: State, params: ContactParams = ContactParams(), threads=None,
