@@ -119,6 +119,8 @@ class Engine:
     def _alloc_pair_buffers(self, cap):
         self._pf = (np.zeros(cap), np.zeros(cap), np.zeros(cap), np.zeros(cap))
         self._G = np.zeros((5, cap))
+        self._prs = np.zeros(cap)
+        self._pme = np.ones(cap)
 
     def _pair_constants(self):
         """Per-pair radius sum and effective mass (1/m = 0 for frozen particles, so a
@@ -126,8 +128,6 @@ class Engine:
         st = self.state
         c = self.contacts
         m = c.npairs
-        self._prs = np.zeros(c.capacity)
-        self._pme = np.ones(c.capacity)
         i, j = c.pi[:m], c.pj[:m]
         self._prs[:m] = st.radius[i] + st.radius[j]
         self._pme[:m] = 1.0 / (st.inv_mass[i] + st.inv_mass[j])

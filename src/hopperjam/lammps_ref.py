@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io.lammps_data import lammps_id_offset as pid_offset
 from .io.lammps_data import write_data
 from .state import GRAIN, PLUG, State
 
@@ -134,15 +135,6 @@ SETTINGS_COMMANDS = ["units lj", "dimension 2", "atom_style sphere", "boundary f
                      "comm_modify vel yes"]
 
 
-def pid_offset(state: State):
-    """LAMMPS atom id = pid + pid_offset(state): 0 when every pid is >= 1, else
-    1 - min(pid) (LAMMPS ids must be positive)."""
-    if state.n == 0:
-        return 0
-    m = int(state.pid.min())
-    return 0 if m >= 1 else 1 - m
-
-
 def lammps_from_state(state: State, params=None, threads=1, extra_commands=()):
     """A LAMMPS instance holding ``state`` with the model of ``params``
     (a :class:`hopperjam.engine.ContactParams`; default: its defaults).
@@ -163,11 +155,7 @@ def lammps_from_state(state: State, params=None, threads=1, extra_commands=()):
         lmp.commands_list(SETTINGS_COMMANDS)
         with tempfile.TemporaryDirectory(prefix="hopperjam-lmp-") as tmp:
             path = os.path.join(tmp, "state.data")
-            off = pid_offset(state)
-            if off:
-                state = state.copy()
-                state.pid = state.pid + off
-            write_data(path, state)
+            write_data(path, state)  # ids = pid + pid_offset(state)
             lmp.command(f"read_data {path}")
         lmp.commands_list(model_commands(params, inertia=kw))
         lmp.commands_list(list(extra_commands))

@@ -100,6 +100,12 @@ def read_data(path, type_map=None, convention="lammps-sphere"):
     return st
 
 
+def lammps_id_offset(state: State) -> int:
+    """LAMMPS atom id = pid + this offset: 0 when every pid is >= 1, else 1 - min(pid)
+    (LAMMPS ids start at 1)."""
+    return max(0, 1 - int(state.pid.min())) if state.n else 0
+
+
 def write_data(path, state: State, type_of_kind=None, density=None, title="hopperjam state"):
     """Write ``state`` as a LAMMPS data file (atom_style sphere, 2D, thin z slab).
 
@@ -119,9 +125,7 @@ def write_data(path, state: State, type_of_kind=None, density=None, title="hoppe
              f"{state.n} atoms", f"{max(tk.values())} atom types", "",
              f"{xlo!r} {xhi!r} xlo xhi", f"{zlo!r} {zhi!r} ylo yhi", "-0.5 0.5 zlo zhi", "",
              "Atoms # sphere", ""]
-    # LAMMPS atom ids start at 1: shift the pids if some are below 1
-    offset = max(0, 1 - int(state.pid.min())) if state.n else 0
-    ids = state.pid + offset
+    ids = state.pid + lammps_id_offset(state)
     for i in order:
         lines.append(f"{int(ids[i])} {int(types[i])} {float(d[i])!r} {float(rho[i])!r} "
                      f"{float(state.x[i])!r} {float(state.z[i])!r} 0 0 0 0")
