@@ -700,8 +700,12 @@ def cmd_validate(args) -> int:
 
     from .validate import format_table, run_validation
 
+    if args.beverloo and args.avalanches:
+        raise UserError("validate: choose one of --beverloo and --avalanches")
     if args.beverloo:
         return _validate_beverloo(args)
+    if args.avalanches:
+        return _validate_avalanches(args)
     numba.set_num_threads(1)
     if args.against == "lammps":
         from .lammps_ref import load_lammps
@@ -725,7 +729,7 @@ def _validate_beverloo(args) -> int:
     numba.set_num_threads(threads)
     rows = []
     print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}")
-    for D in args.D:
+    for D in args.D or [6, 7, 8, 9, 10, 11, 12]:
         W, dW, n = discharge_rate(D, t_flow=args.t_flow, threads=threads)
         rows.append((D, W, dW))
         print(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", flush=True)
@@ -734,6 +738,83 @@ def _validate_beverloo(args) -> int:
     print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
           f"k = {f['k_free']:.2f})")
     return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
+
+
+def _validate_avalanches(args) -> int:
+    """Clogging statistics: s0(D), its exponential tail and exp(C D^2) growth; unjamming
+    with two orifices."""
+    import json
+
+    import numba
+
+    import numpy as np
+
+    from .validate import avalanche_sizes_for, exponential_tail, mean_with_error, s0_fit
+
+    for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
+                    ("--height", args.height)):
+        if not v > 0:
+            raise UserError(f"validate {name} = {v:g}: must be > 0")
+    Ds = args.D or [3.0, 3.5, 4.0]
+    threads = args.threads or 1
+    numba.set_num_threads(threads)
+    out = {"single": [], "double": []}
+
+    def tick(tag):
+        def f(row):
+            print(f"  {tag}: avalanche {row['idx'] + 1}: s = {row['size']} "
+                  f"(per orifice {row['size_per_orifice']}, unjams {row['unjams_per_orifice']})",
+                  file=sys.stderr, flush=True)
+        return f
+
+    print("single orifice: hopper %g d wide, filled to %g d; sizes in grains" % (args.width, args.height))
+    print(f"{'D [d]':>6} {'n':>4} {'<s>':>9} {'+-':>7} {'tail lambda':>12} {'lambda/<s>':>10} "
+          f"{'KS p':>6} {'t [tau]':>8} {'wall [s]':>8}")
+    ok = True
+    for D in Ds:
+        r = avalanche_sizes_for(D, width=args.width, height=args.height, n_avalanches=args.n,
+                                wall_budget=args.budget, seed=args.seed, threads=threads,
+                                progress=tick(f"D={D:g}"))
+        m, e = mean_with_error(r["sizes"])
+        t = exponential_tail(r["sizes"]) if r["sizes"].size >= 6 else exponential_tail([0])
+        out["single"].append(dict(D=D, n=int(r["sizes"].size), mean=m, err=e, tail=t,
+                                  sizes=r["sizes"].tolist(), t=r["t_discharge"], wall=r["wall"]))
+        print(f"{D:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {t['lam']:>12.1f} "
+              f"{t['lam_over_mean']:>10.2f} {t['ks_p']:>6.2f} {r['t_discharge']:>8.0f} "
+              f"{r['wall']:>8.0f}", flush=True)
+        ok &= bool(t["ks_p"] > 0.01)
+    good = [p for p in out["single"] if p["n"] >= 2 and p["err"] > 0]
+    if len(good) >= 2:
+        f = s0_fit([p["D"] for p in good], [p["mean"] for p in good], [p["err"] for p in good])
+        out["fit"] = f
+        print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.3g} +- "
+              f"{f['dA']:.2g}, chi2/dof = {f['chi2']:.2f}/{f['dof']} (paper: C = 0.26)")
+        ok &= f["C"] > 2 * f["dC"]
+    s0 = {p["D"]: p for p in out["single"]}
+    if args.w:
+        print(f"two orifices of D = {args.D2:g} d; unjams = a jammed orifice resuming while the "
+              f"other flows")
+        print(f"{'w [d]':>6} {'n':>4} {'<s>/2':>9} {'+-':>7} {'/s0':>6} {'unjams':>7} "
+              f"{'av. with unjam':>14} {'t [tau]':>8} {'wall [s]':>8}")
+    ref = s0.get(args.D2)
+    for w in args.w:
+        width = max(args.width, 2 * args.D2 + w + 12.0)
+        r = avalanche_sizes_for(args.D2, n_orifices=2, w=w, width=width, height=args.height,
+                                n_avalanches=args.n, wall_budget=args.budget, seed=args.seed,
+                                threads=threads, progress=tick(f"w={w:g}"))
+        m, e = mean_with_error(r["sizes"] / 2.0)
+        nun = int(r["unjams"].sum())
+        with_un = int(np.sum(r["unjams"].sum(axis=1) > 0))
+        ratio = m / ref["mean"] if ref else float("nan")
+        out["double"].append(dict(w=w, width=width, n=int(r["sizes"].size), sm=m, err=e,
+                                  unjams=nun, avalanches_with_unjam=with_un,
+                                  sizes=r["sizes"].tolist(), t=r["t_discharge"], wall=r["wall"]))
+        print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {ratio:>6.2f} {nun:>7d} "
+              f"{with_un:>14d} {r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
+        ok &= nun > 0
+    if args.json:
+        print(json.dumps(out, indent=1))
+    return 0 if ok else 1
 
 
 # ---------------------------------------------------------------------- main
@@ -822,8 +903,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: steady exit rate W(D) through one non-jamming orifice "
                         "(hopper 40 d wide, filled to 30 d, constant fill height) and the 2D "
                         "Beverloo fit W = C (D - k)^(3/2); about 90 s per D on 2 cores")
-    v.add_argument("--D", type=float, nargs="+", default=[6, 7, 8, 9, 10, 11, 12],
-                   help="orifice widths for --beverloo [d]")
+    v.add_argument("--avalanches", action="store_true",
+                   help="instead: clogging statistics. Single orifice at each --D: avalanche "
+                        "sizes, <s> with its standard error, the exponential-tail test and the "
+                        "fit <s> = A exp(C D^2) (the paper: C = 0.26); two orifices of width "
+                        "--D2 at each gap --w: unjam events and <s>/2 against the single-orifice "
+                        "<s>. Small hopper (--width, --height); tens of minutes")
+    v.add_argument("--D", type=float, nargs="+", default=None,
+                   help="orifice widths [d] (--beverloo: 6 7 8 9 10 11 12; --avalanches: 3 3.5 4)")
+    v.add_argument("--D2", type=float, default=3.0,
+                   help="orifice width of the two-orifice runs of --avalanches [d]")
+    v.add_argument("--w", type=float, nargs="*", default=[5.0, 10.0, 20.0],
+                   help="edge-to-edge gaps of the two-orifice runs of --avalanches [d]")
+    v.add_argument("--n", type=int, default=60, help="avalanches per point for --avalanches")
+    v.add_argument("--budget", type=float, default=600.0,
+                   help="wall-time budget per point for --avalanches [s]")
+    v.add_argument("--width", type=float, default=24.0,
+                   help="hopper width for --avalanches [d] (two orifices: widened to fit)")
+    v.add_argument("--height", type=float, default=20.0, help="fill height for --avalanches [d]")
+    v.add_argument("--seed", type=int, default=0, help="seed for --avalanches")
     v.add_argument("--t-flow", type=float, default=20.0, dest="t_flow",
                    help="discharge time per D for --beverloo [tau] (the first 3 tau are skipped)")
     v.add_argument("--threads", type=int, default=None, metavar="K")

@@ -267,3 +267,101 @@ def beverloo_fit(D, W, dW):
                         maxfev=20000)
     e, eq = np.sqrt(np.diag(cov)), np.sqrt(np.diag(covq))
     return dict(C=p[0], dC=e[0], k=p[1], dk=e[1], C_free=q[0], k_free=q[1], b=q[2], db=eq[2])
+
+
+# ------------------------------------------- avalanche statistics (clogging)
+def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50,
+                        wall_budget=600.0, seed=0, threads=None, params=ContactParams(),
+                        ke_fill=1e-4, progress=None):
+    """Run the discharge protocol on a small hopper and return its avalanches.
+
+    A hopper ``width`` [d] wide with ``n_orifices`` orifices of width ``D`` [d] at
+    edge-to-edge gap ``w`` [d] is filled to ``height`` [d] (settled to ``ke_fill``
+    mgd per grain), opened, and run until ``n_avalanches`` avalanches are recorded
+    or ``wall_budget`` seconds have passed. ``progress(row)`` is called after each
+    avalanche. Returns dict(sizes (n,), per_orifice (n, n_orifices), unjams (n,
+    n_orifices), durations (n,) [tau], events (list of (avalanche, orifice, kind,
+    time)), t_discharge [tau], wall [s], n_grains).
+    """
+    import tempfile
+
+    from .fill import fill
+    from .geometry import Hopper
+    from .protocol.discharge import DischargeSettings
+    from .protocol.run import DischargeRun
+    from .store import Store
+
+    h = Hopper(width=width, wall_height=1.2 * width + 6.0, D=D, n_orifices=n_orifices, w=w)
+    r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
+             threads=threads)
+    wall0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(f"{tmp}/r.sqlite")
+        rid = store.new_run("avalanches", "", seed, "validate")
+        t0 = r.engine.state.time
+        run = DischargeRun(r.engine, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+                           np.random.default_rng(seed), n_avalanches=n_avalanches,
+                           wall_budget=wall_budget, checkpoint_every_s=1e9,
+                           on_avalanche=progress)
+        run.run()
+        run.commit()
+        av = store.avalanches(rid)
+        events = store.events(rid)
+        t_end = run.engine.state.time
+        store.close()
+    n_grains = int(np.sum(r.engine.state.kind == GRAIN))
+    return dict(sizes=np.array([a["size"] for a in av], np.int64),
+                per_orifice=np.array([a["size_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
+                unjams=np.array([a["unjams_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
+                durations=np.array([a["duration"] for a in av], float),
+                events=events, t_discharge=t_end - t0, wall=time.perf_counter() - wall0,
+                n_grains=n_grains)
+
+
+def mean_with_error(s):
+    """Mean of the sizes ``s`` and its standard error (sample std / sqrt(n))."""
+    s = np.asarray(s, float)
+    if s.size < 2:
+        return float(s.mean()) if s.size else float("nan"), float("nan")
+    return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
+
+
+def exponential_tail(s, quantile=0.5):
+    """Test the tail of the size distribution ``s`` for an exponential form.
+
+    The sizes above the ``quantile`` threshold s_c are shifted by s_c; for an
+    exponential tail P(s > x) ~ exp(-x / lambda) the excesses are exponential
+    with mean lambda (memoryless), estimated by their mean (maximum likelihood,
+    error lambda / sqrt(n)). Returns dict(threshold, lam, dlam, n_tail, ks_p:
+    the Kolmogorov-Smirnov p-value of the excesses against that exponential,
+    lam_over_mean: lambda / <s>, which is 1 for a purely exponential distribution).
+    """
+    from scipy import stats
+
+    s = np.asarray(s, float)
+    sc = float(np.quantile(s, quantile))
+    ex = s[s > sc] - sc
+    if ex.size < 3:
+        return dict(threshold=sc, lam=float("nan"), dlam=float("nan"), n_tail=int(ex.size),
+                    ks_p=float("nan"), lam_over_mean=float("nan"))
+    lam = float(ex.mean())
+    p = float(stats.kstest(ex, "expon", args=(0.0, lam)).pvalue)
+    return dict(threshold=sc, lam=lam, dlam=lam / math.sqrt(ex.size), n_tail=int(ex.size),
+                ks_p=p, lam_over_mean=lam / float(s.mean()))
+
+
+def s0_fit(D, s, ds):
+    """Fit <s> = A exp(C D^2) by weighted least squares of ln<s> against D^2
+    (weights from the relative errors ds/s). Returns dict(A, dA, C, dC, chi2, dof)."""
+    D, s, ds = (np.asarray(a, float) for a in (D, s, ds))
+    y = np.log(s)
+    sy = ds / s
+    X = np.column_stack([np.ones_like(D), D ** 2])
+    Wt = 1.0 / sy ** 2
+    cov = np.linalg.inv(X.T @ (X * Wt[:, None]))
+    beta = cov @ (X.T @ (Wt * y))
+    res = y - X @ beta
+    chi2 = float(np.sum(Wt * res ** 2))
+    A = math.exp(beta[0])
+    return dict(A=A, dA=A * math.sqrt(cov[0, 0]), C=float(beta[1]), dC=math.sqrt(cov[1, 1]),
+                chi2=chi2, dof=int(D.size - 2))

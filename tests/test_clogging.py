@@ -1,0 +1,73 @@
+"""Clogging statistics: the estimators on synthetic data with known answers (fast), and
+the protocol's avalanche statistics on a small hopper (slow)."""
+import math
+
+import numpy as np
+import pytest
+
+from hopperjam.validate import (avalanche_sizes_for, exponential_tail, mean_with_error,
+                                s0_fit)
+
+
+def test_exponential_tail_recovers_scale():
+    rng = np.random.default_rng(3)
+    s = np.floor(rng.exponential(40.0, size=4000)) + 1  # geometric-like integer sizes, mean ~40.5
+    t = exponential_tail(s)
+    # memoryless: excesses over the median have the same scale as the whole distribution
+    assert abs(t["lam"] - 40.5) < 3 * t["dlam"]
+    assert t["ks_p"] > 0.01
+    assert abs(t["lam_over_mean"] - 1.0) < 0.1
+
+
+def test_exponential_tail_rejects_a_narrow_distribution():
+    rng = np.random.default_rng(4)
+    s = rng.normal(100.0, 5.0, size=2000)
+    t = exponential_tail(s)
+    assert t["ks_p"] < 1e-6
+    assert t["lam_over_mean"] < 0.1
+
+
+def test_mean_with_error():
+    s = np.array([1.0, 2.0, 3.0, 6.0])
+    m, e = mean_with_error(s)
+    assert m == 3.0
+    assert math.isclose(e, np.std(s, ddof=1) / 2.0)
+
+
+def test_s0_fit_exact_and_noisy():
+    D = np.array([3.0, 3.5, 4.0, 4.5, 5.0])
+    s = 2.0 * np.exp(0.26 * D ** 2)
+    f = s0_fit(D, s, 0.05 * s)
+    assert math.isclose(f["C"], 0.26, rel_tol=1e-10)
+    assert math.isclose(f["A"], 2.0, rel_tol=1e-9)
+    # noisy means: the fit's stated error covers the truth (seeded draws)
+    rng = np.random.default_rng(5)
+    n = 200
+    means, errs = [], []
+    for mu in s:
+        x = rng.exponential(mu, size=n)
+        m, e = mean_with_error(x)
+        means.append(m)
+        errs.append(e)
+    f = s0_fit(D, means, errs)
+    assert abs(f["C"] - 0.26) < 3 * f["dC"]
+    assert f["dC"] < 0.02
+
+
+@pytest.mark.slow
+def test_single_orifice_avalanches_and_two_orifice_unjamming():
+    """D = 3 in a 16 d hopper clogs repeatedly with an exponential-looking size
+    distribution; with two such orifices 5 d apart, orifices unjam while the other flows
+    and the per-orifice avalanche size is larger than the single-orifice one."""
+    one = avalanche_sizes_for(3.0, width=16.0, height=12.0, n_avalanches=30, wall_budget=900,
+                              threads=1)
+    assert one["sizes"].size >= 10
+    m0, e0 = mean_with_error(one["sizes"])
+    t = exponential_tail(one["sizes"])
+    assert t["ks_p"] > 0.01
+    two = avalanche_sizes_for(3.0, n_orifices=2, w=5.0, width=24.0, height=12.0,
+                              n_avalanches=5, wall_budget=900, threads=1)
+    assert two["unjams"].sum() > 0
+    assert "unjam" in [e[2] for e in two["events"]]
+    if two["sizes"].size:
+        assert two["sizes"].mean() / 2 > m0 + 2 * e0
