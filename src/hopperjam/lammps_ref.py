@@ -273,6 +273,36 @@ def lammps_forces(state: State, params=None):
     }
 
 
+def lammps_stress(state: State, params=None):
+    """Per-atom stress from LAMMPS for ``state`` as is (``run 0``, no history update).
+
+    Runs ``compute stress/atom NULL virial`` and ``compute stress/atom NULL pair``
+    (the kinetic term left out: ``NULL`` temperature, no ``ke`` keyword) and returns a
+    dict of arrays ordered by ascending ``pid``: ``pid``, ``radius`` [d], and for each
+    keyword ``k`` in (``virial``, ``pair``) the components ``k_xx, k_zz, k_xz``
+    (LAMMPS xx, yy, xy) in LAMMPS' units of pressure x volume [mg d] -- i.e.
+    -sum_j 1/2 r_ij,a F_ij,b. Divide by pi r^2 for the 2D stress [mg/d]
+    (:mod:`hopperjam.measure.stress`).
+    """
+    lmp = lammps_from_state(state, params, extra_commands=[
+        "compute sv all stress/atom NULL virial",
+        "compute sp all stress/atom NULL pair",
+    ])
+    try:
+        lmp.command("run 0")
+        lm = load_lammps()
+        ids, order = _atom_ids(lmp)
+        rad = _by_id(lmp, "radius", order)
+        out = {"pid": ids - pid_offset(state), "radius": rad}
+        for key, cid in (("virial", "sv"), ("pair", "sp")):
+            a = np.array(lmp.numpy.extract_compute(cid, lm.LMP_STYLE_ATOM, lm.LMP_TYPE_ARRAY),
+                         copy=True)[order]
+            out[f"{key}_xx"], out[f"{key}_zz"], out[f"{key}_xz"] = a[:, 0], a[:, 1], a[:, 3]
+    finally:
+        lmp.close()
+    return out
+
+
 def lammps_run(state: State, params=None, nsteps=1000, threads=1, sample_every=None):
     """Run LAMMPS ``nsteps`` steps from ``state`` (velocity Verlet, ``fix nve/sphere``).
 
@@ -522,6 +552,6 @@ def format_table(rows, small=False):
 
 
 __all__ = ["LammpsUnavailable", "load_lammps", "lammps_available", "new_lammps",
-           "lammps_from_state", "model_commands", "lammps_forces", "lammps_run",
+           "lammps_from_state", "model_commands", "lammps_forces", "lammps_stress", "lammps_run",
            "lammps_bench", "hopperjam_bench", "bench_state", "compare_speed", "format_table",
            "default_bench_dir", "default_bench_data", "INSTALL_HINT"]

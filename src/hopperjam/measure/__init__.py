@@ -1,0 +1,1 @@
+"""Measurements on running simulations: per-grain stress, flow sampling, profiles."""
