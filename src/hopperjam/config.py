@@ -4,7 +4,7 @@ Units: lengths in d (mean grain diameter), masses in m (mean grain mass), time i
 tau = sqrt(d/g); every field's description names its unit.
 
 A config file has the sections ``[grains]``, ``[contact]``, ``[hopper]``, ``[fill]``,
-``[engine]``, ``[output]``, ``[protocol]`` and ``[run]`` (see ``docs/config.md``, generated from this schema by
+``[engine]``, ``[output]``, ``[protocol]``, ``[run]`` and ``[profile]`` (see ``docs/config.md``, generated from this schema by
 :func:`config_markdown` / ``hopperjam config-docs``). Every problem is reported as a
 :class:`ConfigError` whose message is one line naming the field and its value, e.g.
 ``config error: contact.mu = 1.5: must be <= 1``.
@@ -238,6 +238,40 @@ class RunSection(_Section):
         return p
 
 
+class ProfileSection(_Section):
+    """Flow profiles above a single orifice (`hopperjam profile`,
+    `hopperjam.measure.sampler` / `hopperjam.measure.profile`; Kunte, Doshi & Orpe Fig. 3c-e)."""
+
+    t_flow: float = Field(50.0, gt=0.0, description=(
+        "Flowing time to accumulate [tau]: samples count only while the orifice flows "
+        "(the flow is restarted by breaking the arch whenever it jams)."))
+    dt_s: float = Field(0.0025, gt=0.0, description=(
+        "Sampling interval [tau] (the paper: 0.0025 tau); must be a whole number of time "
+        "steps contact.dt."))
+    velocity: Literal["displacement", "instantaneous"] = Field("displacement", description=(
+        "Grain velocity [-]: `displacement` between successive samples divided by dt_s (the "
+        "paper's definition), or the `instantaneous` velocity."))
+    band_center: float = Field(4.0, gt=0.0, description=(
+        "Height of the centre of the sampled band above the bottom (z = 0, the centre line of "
+        "the bottom row) [d]."))
+    band_height: float = Field(3.0, gt=0.0, description="Height of the sampled band [d].")
+    bin_width: float = Field(1.0, gt=0.0, description=(
+        "Width of the bins along x [d]; bins are centred at 0, bin_width, 2 bin_width, ... "
+        "from the orifice centre, the two halves folded."))
+    x_max: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt(
+        "distance to the nearer side wall"), description=(
+        "Largest bin centre [d]; unset: the distance from the orifice centre to the nearer "
+        "side wall less 1/2 d, floored to whole bins."))
+    n_blocks: int = Field(10, ge=2, description=(
+        "Number of blocks of equal flowing time (t_flow / n_blocks each) for the error bars [-]."))
+    max_jump: float = Field(0.5, gt=0.0, description=(
+        "A grain that moved more than this between two samples was put back by the protocol "
+        "and is left out of that sample [d] (a flowing grain moves ~0.01 d per 0.0025 tau)."))
+    keep_samples: bool = Field(False, description=(
+        "Also write every sample's per-bin sums to DIR/samples.npz [-] (default: only the "
+        "accumulated sums)."))
+
+
 def _g(v) -> str:
     """A float the way one would type it in TOML: 2e6, 2.5e-5, 0.5."""
     return f"{v:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
@@ -269,6 +303,8 @@ class Config(BaseModel):
     protocol: ProtocolSection = Field(default_factory=ProtocolSection,
                                       description="Discharge protocol.")
     run: RunSection = Field(default_factory=RunSection, description="Discharge run.")
+    profile: ProfileSection = Field(default_factory=ProfileSection,
+                                    description="Flow profiles (hopperjam profile).")
 
     # --------------------------------------------------------------- checks
     @model_validator(mode="after")
@@ -319,6 +355,25 @@ class Config(BaseModel):
             if len(set(oo)) != len(oo):
                 raise PydanticCustomError("config_check", "lists an orifice twice",
                                           {"path": "protocol.open_orifices", "value": oo})
+        pf = self.profile
+        steps = pf.dt_s / c.dt
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
+            raise PydanticCustomError(
+                "config_check", "must be a whole number of time steps (contact.dt = {dt} tau)",
+                {"path": "profile.dt_s", "value": pf.dt_s, "dt": _g(c.dt)})
+        if pf.band_center - 0.5 * pf.band_height < 0.0:
+            raise PydanticCustomError(
+                "config_check", "must be >= band_height / 2 = {h} d (the band starts at the bottom)",
+                {"path": "profile.band_center", "value": pf.band_center,
+                 "h": _g(0.5 * pf.band_height)})
+        if pf.x_max is not None and pf.x_max > h.width:
+            raise PydanticCustomError(
+                "config_check", "must be <= hopper.width = {w} d",
+                {"path": "profile.x_max", "value": pf.x_max, "w": _g(h.width)})
+        if pf.x_max is not None and pf.x_max < pf.bin_width:
+            raise PydanticCustomError(
+                "config_check", "must be >= profile.bin_width = {b} d",
+                {"path": "profile.x_max", "value": pf.x_max, "b": _g(pf.bin_width)})
         err = _geometry_problem(self)
         if err is not None:
             field, msg = err
@@ -529,7 +584,8 @@ def load_config(path) -> Config:
 
 
 # ------------------------------------------------------------------ docs
-SECTIONS = ("grains", "contact", "hopper", "fill", "engine", "output", "protocol", "run")
+SECTIONS = ("grains", "contact", "hopper", "fill", "engine", "output", "protocol", "run",
+            "profile")
 
 
 def _type_name(ann) -> str:
@@ -618,5 +674,5 @@ def config_markdown() -> str:
 
 
 __all__ = ["Config", "ConfigError", "Grains", "Contact", "HopperSection", "FillSection",
-           "EngineSection", "OutputSection", "ProtocolSection", "RunSection", "MASS_CONVENTIONS", "load_config", "loads_config",
+           "EngineSection", "OutputSection", "ProtocolSection", "RunSection", "ProfileSection", "MASS_CONVENTIONS", "load_config", "loads_config",
            "parse_config", "dt_bound_for", "config_markdown"]
