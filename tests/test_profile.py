@@ -283,6 +283,6 @@ def test_report_ratios():
     text, ok = profile_report([p])
     ratio = p.at("u", 7.5) / p.at("v", 7.5)
     assert f"{ratio:8.2f}" in text
-    assert "x = 45 d not reached" in text
+    assert "x = 10, 20, 45 d not reached" in text
     nv, nu, nT = (p.normalised(q)[-1] for q in "vuT")
     assert ok == (nv < nu and nv < nT)

@@ -511,6 +511,7 @@ def cmd_run(args) -> int:
     print(f"hopperjam run: {word} {out}/ at t = {run.engine.state.time - t0:.3f} tau, "
           f"{done_before}/{rc.n_avalanches} avalanches (threads {threads}, run {run_id})",
           file=sys.stderr)
+    traj = _attach_trajectory(run, cfg, out, fresh=started_fresh)
     bar.start(run, rc.n_avalanches, t0)
     if started_fresh:
         run.commit()  # the initial checkpoint: a kill from now on resumes
@@ -531,6 +532,8 @@ def cmd_run(args) -> int:
         raise
     finally:
         bar.close()
+        if traj is not None:
+            traj.close()
     wall = time.perf_counter() - wall0
     steps = run.engine.state.step - step0
     if run.ds.avalanche >= rc.n_avalanches:
@@ -544,6 +547,28 @@ def cmd_run(args) -> int:
     _run_summary(store, run_id, run, out, wall=wall, steps=steps, reason=reason, t0=t0)
     store.close()
     return 0
+
+
+def _attach_trajectory(run, cfg, out: Path, fresh):
+    """With ``output.gsd_every``: a :class:`~hopperjam.io.trajectory.TrajectoryWriter`
+    appending frames (with the orifice states) to DIR/trajectory.gsd every gsd_every
+    tau, placed before the checkpoint operation; a fresh run starts the file with the
+    opening state, a resumed one drops the frames after its checkpoint. None without
+    ``output.gsd_every``."""
+    if cfg.output.gsd_every is None:
+        return None
+    from .io.trajectory import TrajectoryWriter, truncate_after
+
+    period = max(1, int(round(cfg.output.gsd_every / cfg.contact.dt)))
+    path = out / "trajectory.gsd"
+    if not fresh:
+        truncate_after(path, run.engine.state.step)
+    w = TrajectoryWriter(path, period, run.ds, mode="w" if fresh or not path.exists() else "a")
+    if fresh:
+        w.act(run.sim)
+    ops = run.sim.operations
+    ops.insert(len(ops) - 1, w)
+    return w
 
 
 def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
@@ -702,6 +727,8 @@ def cmd_validate(args) -> int:
 
     if args.beverloo:
         return _validate_beverloo(args)
+    if args.profiles is not None:
+        return _validate_profiles(args.profiles)
     numba.set_num_threads(1)
     if args.against == "lammps":
         from .lammps_ref import load_lammps
@@ -734,6 +761,82 @@ def _validate_beverloo(args) -> int:
     print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
           f"k = {f['k_free']:.2f})")
     return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
+
+
+def _validate_profiles(dirs) -> int:
+    """The flow-profile checks on DIR/profile.csv of each folder (or CSV files)."""
+    from .measure.profile import FlowProfile, profile_report
+
+    if not dirs:
+        raise UserError("validate --profiles: give at least one DIR (a hopperjam profile "
+                        "output folder) or profile CSV")
+    profs, names = [], []
+    for d in dirs:
+        p = Path(d)
+        csv = p / "profile.csv" if p.is_dir() else p
+        if not csv.is_file():
+            raise UserError(f"--profiles {d}: no {csv}")
+        profs.append(FlowProfile.from_csv(csv))
+        names.append(str(d))
+    text, ok = profile_report(profs, names)
+    print(text)
+    return 0 if ok else 1
+
+
+# ------------------------------------------------------------------- profile
+def cmd_profile(args) -> int:
+    from .config import load_config
+    from .measure.profile import FlowProfile, _check_single, profile_report, run_profile
+
+    cfg_path = Path(args.config)
+    cfg = load_config(cfg_path)
+    _check_single(cfg)
+    if cfg.engine.kind != "cpu":
+        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu')")
+    threads = args.threads if args.threads is not None else cfg.engine.threads
+    threads = _set_threads(threads)
+    out = _out_dir(args.out)
+    tmp = _tmp_name(out / "config.toml")
+    try:
+        shutil.copyfile(cfg_path, tmp)
+        os.replace(tmp, out / "config.toml")
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    print(f"hopperjam profile: {cfg_path} -> {out}/ (threads {threads}, "
+          f"t_flow {cfg.profile.t_flow:g} tau)", file=sys.stderr)
+    wall0 = time.perf_counter()
+    csv = run_profile(cfg, out, threads=threads, progress=not args.quiet, config_path=cfg_path)
+    prof = FlowProfile.from_csv(csv)
+    m = prof.meta
+    print(f"flowing time  {prof.flowing_time:.3f} tau of {cfg.profile.t_flow:g} "
+          f"({m.get('restarts', 0)} restarts after jams, {m.get('exits', 0)} exits, "
+          f"{time.perf_counter() - wall0:.0f} s wall)")
+    print(f"wrote         {csv} {out / 'profile.png'} {out / 'profile.pdf'}")
+    text, _ = profile_report([prof], [str(out)])
+    print(text)
+    return 0
+
+
+# -------------------------------------------------------------------- render
+def cmd_render(args) -> int:
+    from .render import render_movie, render_snapshots
+
+    d = Path(args.dir)
+    if not d.is_dir():
+        raise UserError(f"render: {d}: no such directory")
+    out = _out_dir(args.out) if args.out else d
+    if args.movie is None or args.times:
+        paths = render_snapshots(d, args.times, out, vmax=args.vmax)
+        for p in paths:
+            print(f"wrote {p}")
+    if args.movie is not None:
+        path, note = render_movie(d, Path(args.movie), fps=args.fps, vmax=args.vmax,
+                                  every=args.every)
+        if note:
+            print(f"hopperjam render: {note}", file=sys.stderr)
+        print(f"wrote {path}")
+    return 0
 
 
 # ---------------------------------------------------------------------- main
@@ -827,7 +930,47 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--t-flow", type=float, default=20.0, dest="t_flow",
                    help="discharge time per D for --beverloo [tau] (the first 3 tau are skipped)")
     v.add_argument("--threads", type=int, default=None, metavar="K")
+    v.add_argument("--profiles", nargs="*", default=None, metavar="DIR",
+                   help="instead: the flow-profile checks on DIR/profile.csv of hopperjam "
+                        "profile runs (u/v at x = 10, 20, 45 d; v decays faster than u and T; "
+                        "collapse of the normalised profiles across D)")
     v.set_defaults(func=cmd_validate)
+
+    pr = sub.add_parser("profile", help="flow profiles v, u, T above a single orifice",
+                        description="Fill (or start from run.fill_checkpoint), open the single "
+                                    "orifice and run the discharge protocol, restarting the flow "
+                                    "whenever it jams, sampling the grains in a band above the "
+                                    "orifice every profile.dt_s until profile.t_flow tau of flow "
+                                    "are accumulated. Writes DIR/profile.csv, profile.png, "
+                                    "profile.pdf; checkpoints in DIR/results.sqlite (run the "
+                                    "same command again to continue an interrupted run).")
+    pr.add_argument("config", metavar="CONFIG.toml")
+    pr.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
+    pr.add_argument("--threads", type=int, default=None, metavar="K",
+                    help="threads (default: engine.threads, else all cores)")
+    pr.add_argument("--quiet", action="store_true", help="no progress bar")
+    pr.set_defaults(func=cmd_profile)
+
+    rd = sub.add_parser("render", help="PNG snapshots and movies of a run folder",
+                        description="Draw the grains of DIR/trajectory.gsd (written by hopperjam "
+                                    "run with output.gsd_every; else DIR/fill.gsd) coloured by "
+                                    "speed, frozen particles grey, each orifice marked flowing / "
+                                    "jammed / closed. PNG snapshots at --times (default: the last "
+                                    "frame) and, with --movie, an MP4 (imageio-ffmpeg) or GIF.")
+    rd.add_argument("dir", metavar="DIR")
+    rd.add_argument("--times", type=float, nargs="+", default=None, metavar="T",
+                    help="simulated times [tau] of the snapshots (the nearest frames)")
+    rd.add_argument("--movie", default=None, metavar="OUT.mp4|OUT.gif",
+                    help="also write a movie of every --every-th frame")
+    rd.add_argument("--fps", type=float, default=10.0, help="movie frames per second (default 10)")
+    rd.add_argument("--every", type=int, default=1, metavar="K",
+                    help="movie: every K-th trajectory frame (default 1)")
+    rd.add_argument("--vmax", type=float, default=None, metavar="V",
+                    help="top of the speed colour scale [d/tau] (default: the 99th percentile "
+                         "of the grain speeds drawn)")
+    rd.add_argument("--out", default=None, metavar="ODIR",
+                    help="folder for the PNGs (default: DIR)")
+    rd.set_defaults(func=cmd_render)
 
     c = sub.add_parser("config-docs", help="print the configuration reference (Markdown)")
     c.add_argument("--out", default=None, metavar="FILE", help="write it to FILE (e.g. docs/config.md)")

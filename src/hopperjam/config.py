@@ -157,7 +157,8 @@ class OutputSection(_Section):
     gsd_every: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("no trajectory"),
                                        description=(
         "Simulated time between GSD trajectory frames [tau]; unset: no trajectory frames. "
-        "(`hopperjam fill` writes only the final frame.)"))
+        "`hopperjam run` writes them to DIR/trajectory.gsd with the orifice states "
+        "(`hopperjam render` draws them); `hopperjam fill` writes only the final frame."))
 
 
 class ProtocolSection(_Section):

@@ -15,7 +15,8 @@ Mapping of a :class:`~hopperjam.state.State` onto a GSD frame:
 * Per-particle log entries: ``particles/pid`` (persistent id, int64) and
   ``particles/omega`` (angular velocity [1/tau]). Particles are written in pid order.
 * Frame log entries: ``hopperjam/step``, ``hopperjam/time`` [tau]; ``configuration.step``
-  is the step too.
+  is the step too. Writers may add their own (``log=`` of :meth:`GSDWriter.write`), e.g.
+  the orifice states of :class:`hopperjam.io.trajectory.TrajectoryWriter`.
 """
 from __future__ import annotations
 
@@ -29,8 +30,9 @@ from ..state import KIND_NAMES, State
 TYPES = list(KIND_NAMES)  # ["grain", "wall", "plug"], typeid == state.kind
 
 
-def state_to_frame(state: State) -> gsd.hoomd.Frame:
-    """One GSD frame of ``state`` (see the module docstring for the mapping)."""
+def state_to_frame(state: State, log=None) -> gsd.hoomd.Frame:
+    """One GSD frame of ``state`` (see the module docstring for the mapping); ``log``:
+    extra frame log entries {name: array}."""
     xlo, xhi, zlo, zhi = state.box
     ox, oz = 0.5 * (xlo + xhi), 0.5 * (zlo + zhi)
     order = np.argsort(state.pid, kind="stable")
@@ -62,6 +64,8 @@ def state_to_frame(state: State) -> gsd.hoomd.Frame:
         "particles/pid": state.pid[order].astype(np.int64),
         "particles/omega": state.omega[order].astype(np.float32),
     }
+    for k, v in (log or {}).items():
+        f.log[k] = np.asarray(v)
     return f
 
 
@@ -79,11 +83,11 @@ class GSDWriter:
         self._f = gsd.hoomd.open(name=self.path, mode=mode)
         self.frames_written = 0
 
-    def write(self, state: State):
-        """Append one frame with ``state``."""
+    def write(self, state: State, log=None):
+        """Append one frame with ``state`` (``log``: extra frame log entries)."""
         if self._f is None:
             raise ValueError("GSDWriter is closed")
-        self._f.append(state_to_frame(state))
+        self._f.append(state_to_frame(state, log))
         self.frames_written += 1
 
     def flush(self):
@@ -117,36 +121,43 @@ def write_frame(path, state: State):
             os.remove(tmp)
 
 
-def read_frames(path):
-    """Read a GSD file written by :class:`GSDWriter` back into our coordinates.
+_STANDARD_LOG = ("hopperjam/step", "hopperjam/time", "hopperjam/origin", "particles/pid",
+                 "particles/omega")
 
-    Returns a list of dicts with ``step``, ``time`` [tau], ``box`` (xlo, xhi, zlo, zhi)
-    [d], ``x``, ``z`` [d], ``vx``, ``vz`` [d/tau], ``diameter`` [d], ``mass`` [m],
-    ``inertia`` [m d^2], ``kind`` (typeid), ``types``, ``pid`` and ``omega`` [1/tau].
-    """
-    out = []
+
+def frame_to_dict(f):
+    """One GSD frame written by :class:`GSDWriter`, in our coordinates: a dict with
+    ``step``, ``time`` [tau], ``box`` (xlo, xhi, zlo, zhi) [d], ``x``, ``z`` [d],
+    ``vx``, ``vz`` [d/tau], ``diameter`` [d], ``mass`` [m], ``inertia`` [m d^2],
+    ``kind`` (typeid), ``types``, ``pid``, ``omega`` [1/tau] and ``log`` (the other
+    frame log entries, e.g. orifice states)."""
+    log = f.log or {}
+    ox, oz = (log["hopperjam/origin"] if "hopperjam/origin" in log else (0.0, 0.0))
+    lx, ly = float(f.configuration.box[0]), float(f.configuration.box[1])
+    pos = np.asarray(f.particles.position, np.float64)
+    vel = np.asarray(f.particles.velocity, np.float64)
+    n = int(f.particles.N)
+    return {
+        "step": int(f.configuration.step),
+        "time": float(log["hopperjam/time"][0]) if "hopperjam/time" in log else None,
+        "box": (float(ox - lx / 2), float(ox + lx / 2), float(oz - ly / 2), float(oz + ly / 2)),
+        "x": pos[:, 0] + ox,
+        "z": pos[:, 1] + oz,
+        "vx": vel[:, 0],
+        "vz": vel[:, 1],
+        "diameter": np.asarray(f.particles.diameter, np.float64),
+        "mass": np.asarray(f.particles.mass, np.float64),
+        "inertia": np.asarray(f.particles.moment_inertia, np.float64)[:, 2],
+        "kind": np.asarray(f.particles.typeid, np.int64),
+        "types": list(f.particles.types),
+        "pid": np.asarray(log.get("particles/pid", np.arange(n)), np.int64),
+        "omega": np.asarray(log.get("particles/omega", np.zeros(n)), np.float64),
+        "log": {k: np.asarray(v) for k, v in log.items() if k not in _STANDARD_LOG},
+    }
+
+
+def read_frames(path):
+    """Read a GSD file written by :class:`GSDWriter` back into our coordinates: a list
+    of :func:`frame_to_dict` dicts."""
     with gsd.hoomd.open(name=os.fspath(path), mode="r") as traj:
-        for f in traj:
-            log = f.log or {}
-            ox, oz = (log["hopperjam/origin"] if "hopperjam/origin" in log else (0.0, 0.0))
-            lx, ly = float(f.configuration.box[0]), float(f.configuration.box[1])
-            pos = np.asarray(f.particles.position, np.float64)
-            vel = np.asarray(f.particles.velocity, np.float64)
-            n = int(f.particles.N)
-            out.append({
-                "step": int(f.configuration.step),
-                "time": float(log["hopperjam/time"][0]) if "hopperjam/time" in log else None,
-                "box": (float(ox - lx / 2), float(ox + lx / 2), float(oz - ly / 2), float(oz + ly / 2)),
-                "x": pos[:, 0] + ox,
-                "z": pos[:, 1] + oz,
-                "vx": vel[:, 0],
-                "vz": vel[:, 1],
-                "diameter": np.asarray(f.particles.diameter, np.float64),
-                "mass": np.asarray(f.particles.mass, np.float64),
-                "inertia": np.asarray(f.particles.moment_inertia, np.float64)[:, 2],
-                "kind": np.asarray(f.particles.typeid, np.int64),
-                "types": list(f.particles.types),
-                "pid": np.asarray(log.get("particles/pid", np.arange(n)), np.int64),
-                "omega": np.asarray(log.get("particles/omega", np.zeros(n)), np.float64),
-            })
-    return out
+        return [frame_to_dict(f) for f in traj]

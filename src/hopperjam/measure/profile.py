@@ -297,10 +297,15 @@ def profile_report(profiles, names=None):
         xm = float(p.x[np.isfinite(p.v) & (p.n > 0)].max())
         lines.append(f"{name}: D = {p.meta['D']:g} d, flowing time {p.flowing_time:.2f} tau, "
                      f"{p.n_blocks} blocks, bins to x = {xm:g} d")
+        shown = set()
         for x in REPORT_X:
             xx = min(x, xm)
+            if xx in shown:
+                continue
+            shown.add(xx)
             ratio = p.at("u", xx) / p.at("v", xx)
-            note = "" if xx == x else f"  (x = {x:g} d not reached: largest x = {xm:g} d)"
+            note = "" if xx == x else (f"  (x = {', '.join(f'{r:g}' for r in REPORT_X if r > xm)}"
+                                      f" d not reached: largest x = {xm:g} d)")
             lines.append(f"  u/v at x = {xx:>4g} d: {ratio:8.2f}{note}")
         kx = int(np.argmin(np.abs(p.x - xm)))
         nv, nu, nT = (p.normalised(q)[kx] for q in "vuT")
@@ -568,7 +573,9 @@ class _ProfileRun(DischargeRun):
 
     def attach(self, sampler, target):
         """Insert the sampler right after the protocol's Discharge operation (it reads
-        that step's decisions) and the flowing-time stop before the checkpoint."""
+        that step's decisions) and the flowing-time stop before the checkpoint; the
+        sampler accumulates at most ``target`` tau."""
+        sampler.limit = float(target)
         ops = self.sim.operations
         k = next(i for i, op in enumerate(ops) if isinstance(op, Discharge))
         ops.insert(k + 1, sampler)

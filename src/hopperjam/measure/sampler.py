@@ -36,7 +36,11 @@ What counts (``act``):
   held samples, all later than the jam time, are dropped). A restart after an
   avalanche (all orifices jammed, arches broken) drops them too, and the sample at
   the restart step (its interval lies inside the jam);
-* the flowing time is the number of accumulated samples times ``dt_s``.
+* the flowing time is the number of accumulated samples times ``dt_s``; with
+  ``limit`` set, samples beyond that flowing time are not accumulated but stay held
+  (held samples are confirmed in batches, so a run would otherwise overshoot its
+  target; a continued run with a higher limit takes them up where an uninterrupted
+  one would have).
 """
 from __future__ import annotations
 
@@ -177,6 +181,8 @@ class FlowSampler(Operation):
         self.prev_z = np.zeros(0)
         self.av_start_step = None
         self.dropped_jumps = 0
+        #: stop accumulating at this much flowing time [tau] (None: no limit)
+        self.limit = None
 
     # ------------------------------------------------------------ settings
     def settings(self):
@@ -252,6 +258,9 @@ class FlowSampler(Operation):
         keep = []
         for t, s in self.pending:
             if t <= last_exit + 1e-12:
+                if self.limit is not None and self.acc.flowing_time >= self.limit - 0.5 * self.dt_s:
+                    keep.append((t, s))  # the target is reached: held for a longer run
+                    continue
                 self.acc.add(s, self.dt_s)
                 if self.keep_samples:
                     self.samples.append((t, s))

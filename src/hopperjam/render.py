@@ -1,0 +1,333 @@
+"""Pictures of a run: PNG snapshots and movies of the hopper (Kunte, Doshi & Orpe, Fig. 1 style).
+
+Grains are drawn as discs of their true diameters in data units (matplotlib
+``EllipseCollection``, units ``xy``: lengths in d), coloured by speed |v| [d/tau]
+with a colour bar; frozen wall and plug particles grey; under each orifice a bar
+and a label mark it as flowing (green), jammed (red) or closed (grey).
+
+Input: a run folder. Frames come from ``DIR/trajectory.gsd`` (``hopperjam run`` with
+``output.gsd_every``) or, without it, ``DIR/fill.gsd``. Orifice states come from the
+frames' log (``hopperjam/orifice_state``, :mod:`hopperjam.io.trajectory`), else from
+the ``events`` table of ``DIR/results.sqlite`` (jam / unjam times; an orifice is
+flowing from the opening until its first jam), else they are unknown (drawn closed
+for a fill). The orifice edges come from the frame log, else ``DIR/config.toml``.
+
+Movies are written with imageio: MP4 through imageio-ffmpeg, or GIF; if MP4 cannot be
+written (no ffmpeg), a GIF is written beside it and the returned note says so.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .io.trajectory import CLOSED, FLOWING, JAMMED, STATE_NAMES
+
+STATE_COLORS = {CLOSED: "0.45", FLOWING: "tab:green", JAMMED: "tab:red"}
+FROZEN_COLOR = "0.6"
+CMAP = "viridis"
+
+
+class RunFrames:
+    """Lazy access to the frames of a run folder (see the module docstring).
+
+    ``times`` (F,) [tau] and ``steps`` (F,) of the frames; ``frame(k)`` the k-th frame
+    as a dict (:func:`hopperjam.io.gsd_writer.frame_to_dict`) with ``edges`` (n, 2)
+    [d] and ``states`` (n,) int8 (CLOSED / FLOWING / JAMMED, or None if unknown)
+    added.
+    """
+
+    def __init__(self, run_dir):
+        import gsd.hoomd
+
+        self.dir = Path(run_dir)
+        traj = self.dir / "trajectory.gsd"
+        self.path = traj if traj.is_file() else self.dir / "fill.gsd"
+        if not self.path.is_file():
+            raise FileNotFoundError(2, "no trajectory.gsd or fill.gsd", str(traj))
+        self._f = gsd.hoomd.open(name=os.fspath(self.path), mode="r")
+        self.steps = np.array([int(f.configuration.step) for f in self._f], np.int64)
+        self.times = np.array([float(f.log["hopperjam/time"][0]) if "hopperjam/time" in f.log
+                               else np.nan for f in self._f])
+        self._edges = None
+        self._events = None
+
+    def __len__(self):
+        return len(self.steps)
+
+    def close(self):
+        self._f.close()
+
+    @property
+    def t0(self):
+        """Time of the first frame [tau] (for ``hopperjam run``: the opening)."""
+        return float(self.times[0]) if len(self.times) and np.isfinite(self.times[0]) else 0.0
+
+    def nearest(self, t):
+        """Index of the frame nearest to ``t`` tau after the first frame."""
+        return int(np.nanargmin(np.abs(self.times - self.t0 - t)))
+
+    def _config_edges(self):
+        if self._edges is None:
+            self._edges = np.zeros((0, 2))
+            cfg = self.dir / "config.toml"
+            if cfg.is_file():
+                from .config import load_config
+
+                self._edges = np.asarray(load_config(cfg).hopper().orifice_edges(), float)
+        return self._edges
+
+    def _event_table(self):
+        """(orifice, kind, time) rows of DIR/results.sqlite's events, or None."""
+        if self._events is None:
+            import sqlite3
+
+            db = self.dir / "results.sqlite"
+            self._events = []
+            if db.is_file():
+                con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
+                try:
+                    self._events = con.execute(
+                        "SELECT orifice, kind, time FROM events ORDER BY time, rowid").fetchall()
+                except sqlite3.DatabaseError:
+                    self._events = []
+                finally:
+                    con.close()
+        return self._events
+
+    def states_from_events(self, t, n, opened):
+        """Orifice states at time ``t`` from the events table (None without one)."""
+        if not opened:
+            return np.full(n, CLOSED, np.int8)
+        ev = self._event_table()
+        if not ev and not (self.dir / "results.sqlite").is_file():
+            return None
+        st = np.full(n, FLOWING, np.int8)
+        for o, kind, te in ev:
+            if te <= t and 0 <= o < n:
+                st[o] = JAMMED if kind == "jam" else FLOWING
+        return st
+
+    def frame(self, k):
+        from .io.gsd_writer import frame_to_dict
+        from .state import PLUG
+
+        d = frame_to_dict(self._f[int(k)])
+        log = d["log"]
+        if "hopperjam/orifice_edges" in log:
+            d["edges"] = np.asarray(log["hopperjam/orifice_edges"], float).reshape(-1, 2)
+        else:
+            d["edges"] = self._config_edges()
+        if "hopperjam/orifice_state" in log:
+            d["states"] = np.asarray(log["hopperjam/orifice_state"], np.int8)
+        else:
+            opened = not np.any(d["kind"] == PLUG)
+            d["states"] = self.states_from_events(d["time"], len(d["edges"]), opened)
+        return d
+
+
+def draw_frame(frame, ax=None, vmax=None, colorbar=True, title=True, t0=None):
+    """Draw one frame (a :meth:`RunFrames.frame` dict) on ``ax``; returns the Axes.
+
+    Grains coloured by speed [d/tau] on [0, ``vmax``] (default: the 99th percentile
+    of this frame's grain speeds), frozen particles grey, orifice states marked. The
+    title gives the time since ``t0`` [tau] (and the simulated time)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import EllipseCollection
+    from matplotlib.colors import Normalize
+    from matplotlib.patches import Rectangle
+
+    from .state import GRAIN
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(7, 7))
+    x, z, d, kind = frame["x"], frame["z"], frame["diameter"], frame["kind"]
+    g = kind == GRAIN
+    speed = np.hypot(frame["vx"], frame["vz"])
+    if vmax is None:
+        vmax = float(np.percentile(speed[g], 99)) if np.any(g) else 1.0
+    vmax = max(vmax, 1e-6)
+    norm = Normalize(0.0, vmax)
+    fro = EllipseCollection(d[~g], d[~g], np.zeros(int((~g).sum())), units="xy",
+                            offsets=np.column_stack([x[~g], z[~g]]),
+                            offset_transform=ax.transData, facecolors=FROZEN_COLOR,
+                            edgecolors="none")
+    ax.add_collection(fro)
+    gra = EllipseCollection(d[g], d[g], np.zeros(int(g.sum())), units="xy",
+                            offsets=np.column_stack([x[g], z[g]]),
+                            offset_transform=ax.transData, cmap=CMAP, norm=norm,
+                            edgecolors="none")
+    gra.set_array(speed[g])
+    ax.add_collection(gra)
+    frozen_top = float(z[~g].max()) if np.any(~g) else float(z.max())
+    xlo, xhi = float(x[~g].min()) - 1 if np.any(~g) else float(x.min()) - 1, \
+        float(x[~g].max()) + 1 if np.any(~g) else float(x.max()) + 1
+    edges = frame.get("edges")
+    states = frame.get("states")
+    zbar = -1.6
+    if edges is not None:
+        for o, (a, b) in enumerate(np.asarray(edges).reshape(-1, 2)):
+            s = None if states is None else int(states[o])
+            color = STATE_COLORS.get(s, "0.3")
+            name = "?" if s is None else STATE_NAMES[s]
+            ax.add_patch(Rectangle((a, zbar - 0.4), b - a, 0.8, color=color, alpha=0.8, zorder=0.5))
+            ax.text(0.5 * (a + b), zbar - 1.0, f"#{o} {name}", ha="center", va="top",
+                    color=color, fontsize=9, fontweight="bold")
+    ax.set_xlim(xlo, xhi)
+    ax.set_ylim(zbar - 3.5, max(frozen_top, float(z[g].max()) if np.any(g) else 0) + 1.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [d]")
+    ax.set_ylabel("z [d]")
+    if title:
+        t = frame.get("time")
+        if t is None:
+            ax.set_title(f"step {frame['step']}")
+        elif t0 is None:
+            ax.set_title(f"t = {t:.2f} tau")
+        else:
+            ax.set_title(f"t = {t - t0:.2f} tau after the opening (simulated time {t:.2f} tau)",
+                         fontsize=10)
+    if colorbar:
+        ax.figure.colorbar(gra, ax=ax, shrink=0.8, label="speed |v| [d/tau]")
+    return ax
+
+
+def _figure_for(frame):
+    import matplotlib.pyplot as plt
+
+    xw = float(np.ptp(frame["x"])) + 2
+    zh = float(np.ptp(frame["z"][frame["z"] > -2])) + 6 if np.any(frame["z"] > -2) else xw
+    h = 7.0
+    w = min(max(h * xw / max(zh, 1.0) + 1.5, 4.0), 16.0)
+    return plt.figure(figsize=(w, h), dpi=110)
+
+
+def _vmax_for(frames, idx):
+    """99th percentile of the grain speeds over (up to 20 of) the frames ``idx``."""
+    from .state import GRAIN
+
+    pick = idx if len(idx) <= 20 else [idx[int(k)] for k in np.linspace(0, len(idx) - 1, 20)]
+    sp = []
+    for k in pick:
+        f = frames.frame(k)
+        g = f["kind"] == GRAIN
+        sp.append(np.hypot(f["vx"][g], f["vz"][g]))
+    sp = np.concatenate(sp) if sp else np.zeros(1)
+    return max(float(np.percentile(sp, 99)) if sp.size else 1.0, 1e-3)
+
+
+def render_snapshots(run_dir, times=None, out_dir=None, vmax=None):
+    """PNG snapshots of a run folder at ``times`` [tau] after its first frame (for
+    ``hopperjam run``: the opening; the nearest frames; default: the last frame),
+    written as OUT/snapshot_t{time}.png with that time (each to a temporary name,
+    then renamed). Returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    frames = RunFrames(run_dir)
+    out_dir = Path(out_dir) if out_dir is not None else Path(run_dir)
+    try:
+        idx = [len(frames) - 1] if not times else [frames.nearest(t) for t in times]
+        vm = vmax if vmax is not None else _vmax_for(frames, idx)
+        paths = []
+        for k in idx:
+            f = frames.frame(k)
+            fig = _figure_for(f)
+            draw_frame(f, fig.add_subplot(), vmax=vm, t0=frames.t0)
+            tag = f"{f['time'] - frames.t0:.2f}" if f["time"] is not None else f"step{f['step']}"
+            final = out_dir / f"snapshot_t{tag}.png"
+            tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}.png")
+            try:
+                fig.savefig(tmp)
+                os.replace(tmp, final)
+            finally:
+                plt.close(fig)
+                if tmp.exists():
+                    tmp.unlink()
+            paths.append(final)
+    finally:
+        frames.close()
+    return paths
+
+
+def _rgb(fig, size=None):
+    fig.canvas.draw()
+    a = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    if size is not None and a.shape[:2] != size:  # keep every frame the same size
+        b = np.full(size + (3,), 255, np.uint8)
+        h, w = min(size[0], a.shape[0]), min(size[1], a.shape[1])
+        b[:h, :w] = a[:h, :w]
+        a = b
+    # pad to multiples of 16 pixels (H.264 macro blocks), white
+    h, w = -(-a.shape[0] // 16) * 16, -(-a.shape[1] // 16) * 16
+    if (h, w) != a.shape[:2]:
+        b = np.full((h, w, 3), 255, np.uint8)
+        b[:a.shape[0], :a.shape[1]] = a
+        a = b
+    return np.ascontiguousarray(a)
+
+
+def render_movie(run_dir, path, fps=10.0, vmax=None, every=1):
+    """A movie of every ``every``-th frame of a run folder: MP4 (imageio-ffmpeg) or
+    GIF, by the suffix of ``path``. Returns (the path written, a note or None); when
+    MP4 cannot be written a GIF with the same stem is written instead and the note
+    says why."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import imageio.v3 as iio
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".mp4", ".gif"):
+        raise ValueError(f"--movie {path}: the name must end in .mp4 or .gif")
+    if fps <= 0:
+        raise ValueError(f"--fps {fps:g}: must be > 0")
+    if every < 1:
+        raise ValueError(f"--every {every}: must be >= 1")
+    frames = RunFrames(run_dir)
+    try:
+        idx = list(range(0, len(frames), int(every)))
+        vm = vmax if vmax is not None else _vmax_for(frames, idx)
+        imgs, size = [], None
+        f0 = frames.frame(idx[0])
+        fig = _figure_for(f0)
+        for k in idx:
+            fig.clear()
+            draw_frame(frames.frame(k), fig.add_subplot(), vmax=vm, t0=frames.t0)
+            img = _rgb(fig, size)
+            size = size or img.shape[:2]
+            imgs.append(img)
+        plt.close(fig)
+    finally:
+        frames.close()
+    note = None
+    if suffix == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+            return _write_atomic(path, lambda p: iio.imwrite(p, np.stack(imgs), fps=fps,
+                                                             codec="libx264",
+                                                             extension=".mp4",
+                                                             plugin="FFMPEG")), None
+        except Exception as e:  # no ffmpeg: fall back to GIF
+            note = (f"could not write MP4 ({type(e).__name__}: {' '.join(str(e).split())[:120]}; "
+                    f"pip install imageio-ffmpeg); wrote a GIF instead")
+            path = path.with_suffix(".gif")
+    return _write_atomic(path, lambda p: iio.imwrite(p, np.stack(imgs), duration=1000.0 / fps,
+                                                     loop=0, extension=".gif")), note
+
+
+def _write_atomic(final, write):
+    final = Path(final)
+    tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}{final.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return final

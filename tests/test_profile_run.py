@@ -1,0 +1,121 @@
+"""run_profile / hopperjam profile on a tiny hopper (soft, fast contacts): the outputs,
+the flowing-time target, resumption equal to an uninterrupted run, the CLI checks."""
+import subprocess
+import sys
+
+import numba
+import numpy as np
+import pytest
+
+from hopperjam.config import loads_config
+from hopperjam.measure.profile import FlowProfile, run_profile
+
+TINY = """\
+[contact]
+kn = 2e5
+dt = 5e-5
+
+[hopper]
+width = 16.0
+wall_height = 12.0
+D = {D}
+{extra_hopper}
+
+[fill]
+height = 8.0
+seed = 1
+ke_threshold = 1e-4
+t_max = 40.0
+
+[engine]
+threads = 1
+
+[run]
+seed = 3
+checkpoint_every = 60
+{extra_run}
+
+[profile]
+t_flow = {t_flow}
+n_blocks = 4
+"""
+
+
+def tiny(t_flow=1.0, D=3.0, extra_hopper="", extra_run=""):
+    return TINY.format(t_flow=t_flow, D=D, extra_hopper=extra_hopper, extra_run=extra_run)
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory):
+    """A profile run to 1 tau of flow (it fills first)."""
+    old = numba.get_num_threads()
+    d = tmp_path_factory.mktemp("prof") / "a"
+    csv = run_profile(loads_config(tiny(1.0)), d, threads=1, progress=False)
+    yield d, csv
+    numba.set_num_threads(old)
+
+
+def test_outputs_and_target(first):
+    d, csv = first
+    assert csv == d / "profile.csv"
+    for f in ("profile.csv", "profile.png", "profile.pdf", "fill.ckpt.npz", "results.sqlite"):
+        assert (d / f).is_file() and (d / f).stat().st_size > 0
+    p = FlowProfile.from_csv(csv)
+    assert p.flowing_time == pytest.approx(1.0, abs=1e-9)  # exactly the target
+    assert p.n_blocks == 4 and p.meta["D"] == 3.0 and p.meta["complete"] == 1
+    # x_max unset: the orifice centre is 8 d from each wall -> bins to 7 d
+    np.testing.assert_array_equal(p.x, np.arange(8.0))
+    assert np.all(p.n > 0) and np.all(np.isfinite(p.v)) and np.all(np.isfinite(p.T))
+    # the flow converges on the orifice: the mean velocity above it beats the edges'
+    assert p.v[0] > 2 * p.v[-1]
+    assert np.all(p.T > 0) and np.all(p.u > 0)
+
+
+def test_resume_equals_uninterrupted(first, tmp_path):
+    d, _ = first
+    # continue the 1-tau run to 2 tau, in the same folder
+    run_profile(loads_config(tiny(2.0)), d, threads=1, progress=False)
+    a = FlowProfile.from_csv(d / "profile.csv")
+    # the same to 2 tau at once, from the same fill
+    fill = d / "fill.ckpt.npz"
+    b_csv = run_profile(loads_config(tiny(2.0, extra_run=f'fill_checkpoint = "{fill}"')),
+                        tmp_path / "b", threads=1, progress=False)
+    b = FlowProfile.from_csv(b_csv)
+    assert a.flowing_time == pytest.approx(2.0) and b.flowing_time == pytest.approx(2.0)
+    assert a.meta["exits"] == b.meta["exits"] and a.meta["restarts"] == b.meta["restarts"]
+    np.testing.assert_array_equal(a.n, b.n)
+    for q in ("v", "u", "T"):  # same samples; sums grouped in other blocks: round-off
+        np.testing.assert_allclose(getattr(a, q), getattr(b, q), rtol=1e-12)
+    # a changed setting is refused
+    with pytest.raises(Exception, match="profile.bin_width"):
+        cfg = loads_config(tiny(3.0).replace("n_blocks = 4", "n_blocks = 4\nbin_width = 2.0"))
+        run_profile(cfg, d, threads=1, progress=False)
+
+
+def _hj(*args):
+    import os
+
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "hopperjam.cli", *map(str, args)], env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_validate_profiles_cli(first):
+    d, _ = first
+    r = _hj("validate", "--profiles", d)
+    assert r.returncode in (0, 1), r.stderr
+    assert "u/v at x =    7 d" in r.stdout and "v decays faster than u and T" in r.stdout
+    p = FlowProfile.from_csv(d / "profile.csv")
+    assert f"{p.at('u', 7) / p.at('v', 7):8.2f}" in r.stdout
+    r = _hj("validate", "--profiles", d / "nothing")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_profile_needs_one_orifice(tmp_path):
+    cfg = tmp_path / "two.toml"
+    cfg.write_text(tiny(1.0, D=2.5, extra_hopper="n_orifices = 2\nw = 4.0"))
+    r = _hj("profile", cfg, "--out", tmp_path / "out")
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "hopper.n_orifices = 2" in lines[0]
+    assert not (tmp_path / "out" / "results.sqlite").exists()
