@@ -12,6 +12,10 @@ Subcommands:
   ``run.fill_checkpoint``; open; avalanches until ``run.n_avalanches``), results and
   checkpoints in ``DIR/results.sqlite``; ``--resume`` continues from the last checkpoint.
 * ``hopperjam show DIR``: the avalanche table of a run folder.
+* ``hopperjam profile CONFIG.toml --out DIR``: flow profiles v, u, T above a single
+  orifice (:func:`hopperjam.measure.profile.run_profile`); DIR/profile.csv, .png, .pdf.
+* ``hopperjam render DIR [--times ...] [--movie OUT.mp4|OUT.gif]``: pictures of a run.
+* ``hopperjam validate [--against lammps] | --beverloo | --profiles DIR ...``: checks.
 * ``hopperjam config-docs [--out FILE]``: the configuration reference (Markdown).
 
 User errors (bad config, geometry, missing or bad files, a failed simulation) are

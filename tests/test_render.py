@@ -1,0 +1,156 @@
+"""Trajectory output of hopperjam run (DIR/trajectory.gsd with orifice states) and
+hopperjam render (PNG snapshots, GIF / MP4 movies)."""
+import os
+import sqlite3
+import subprocess
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np
+import pytest
+
+from hopperjam.io.gsd_writer import GSDWriter, read_frames
+from hopperjam.io.trajectory import CLOSED, FLOWING, JAMMED, truncate_after
+from hopperjam.render import FROZEN_COLOR, RunFrames, draw_frame, render_movie
+from hopperjam.state import GRAIN, PLUG, WALL, State
+
+TINY = """\
+[contact]
+kn = 2e5
+dt = 5e-5
+
+[hopper]
+width = 12.0
+wall_height = 14.4
+D = 2.5
+
+[fill]
+height = 9.6
+seed = 1
+ke_threshold = 1e-4
+t_max = 40.0
+
+[engine]
+threads = 1
+
+[output]
+gsd_every = 0.5
+
+[run]
+n_avalanches = 50
+max_time = 3.0
+seed = 3
+"""
+
+
+def hj(*args):
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "hopperjam.cli", *map(str, args)], env=env,
+                          capture_output=True, text=True, timeout=240)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("render")
+    (d / "tiny.toml").write_text(TINY)
+    r = hj("run", d / "tiny.toml", "--out", d / "run", "--threads", 1, "--quiet")
+    assert r.returncode == 0, r.stderr
+    return d / "run"
+
+
+def test_run_writes_trajectory_with_orifice_states(run_dir):
+    frames = read_frames(run_dir / "trajectory.gsd")
+    period = int(round(0.5 / 5e-5))
+    # the opening state, then one frame every 0.5 tau to max_time = 3 tau
+    assert len(frames) == 1 + 6
+    first = frames[0]
+    assert np.any(first["kind"] == PLUG)  # written just before the plug is removed
+    assert first["log"]["hopperjam/orifice_state"].tolist() == [CLOSED]
+    for f in frames[1:]:
+        assert f["step"] % period == 0
+        assert not np.any(f["kind"] == PLUG)
+        assert f["log"]["hopperjam/orifice_state"][0] in (FLOWING, JAMMED)
+        np.testing.assert_allclose(f["log"]["hopperjam/orifice_edges"], [[4.75, 7.25]])
+    assert np.diff([f["step"] for f in frames[1:]]).tolist() == [period] * 5
+
+
+def test_truncate_after(tmp_path):
+    st = State.from_arrays([1.0, 2.0], [1.0, 1.0], [1, 1], [GRAIN, GRAIN], density=1.0)
+    p = tmp_path / "t.gsd"
+    with GSDWriter(p, "w") as w:
+        for step in (0, 10, 20, 30):
+            st.step = step
+            w.write(st, {"hopperjam/orifice_state": np.array([FLOWING], np.int8)})
+    assert truncate_after(p, 20) == 3
+    fr = read_frames(p)
+    assert [f["step"] for f in fr] == [0, 10, 20]
+    assert fr[-1]["log"]["hopperjam/orifice_state"].tolist() == [FLOWING]
+
+
+def test_draw_frame_colours_and_marks():
+    import matplotlib.pyplot as plt
+
+    frame = dict(x=np.array([1.0, 2.0, 0.0, 3.0]), z=np.array([1.0, 2.0, 0.0, 0.0]),
+                 vx=np.array([0.3, 0.0, 0.0, 0.0]), vz=np.array([-0.4, -1.0, 0.0, 0.0]),
+                 diameter=np.array([1.0, 0.9, 0.85, 0.85]),
+                 kind=np.array([GRAIN, GRAIN, WALL, WALL]), time=5.0, step=1,
+                 edges=np.array([[0.5, 1.5], [2.0, 2.5]]),
+                 states=np.array([FLOWING, JAMMED], np.int8))
+    ax = draw_frame(frame, vmax=2.0, t0=1.0)
+    frozen, grains = ax.collections[0], ax.collections[1]
+    np.testing.assert_allclose(grains.get_array(), [0.5, 1.0])  # speeds [d/tau]
+    assert grains.norm.vmax == 2.0
+    np.testing.assert_allclose(frozen.get_facecolor()[0][:3],
+                               matplotlib.colors.to_rgb(FROZEN_COLOR))
+    texts = [t.get_text() for t in ax.texts]
+    assert "#0 flowing" in texts and "#1 jammed" in texts
+    assert "t = 4.00 tau after the opening" in ax.get_title()
+    plt.close("all")
+
+
+def test_render_snapshots_and_movies(run_dir, tmp_path):
+    r = hj("render", run_dir, "--times", 0, 1.5, "--out", tmp_path)
+    assert r.returncode == 0, r.stderr
+    pngs = sorted(tmp_path.glob("snapshot_t*.png"))
+    # the frames nearest to 0 and 1.5 tau after the first frame (the opening)
+    t = np.array([f["time"] for f in read_frames(run_dir / "trajectory.gsd")])
+    t1 = t[np.argmin(np.abs(t - t[0] - 1.5))] - t[0]
+    assert abs(t1 - 1.5) <= 0.25
+    assert [p.name for p in pngs] == ["snapshot_t0.00.png", f"snapshot_t{t1:.2f}.png"]
+    import imageio.v3 as iio
+
+    img = iio.imread(pngs[1])
+    assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 300
+    n = len(RunFrames(run_dir))
+    gif, note = render_movie(run_dir, tmp_path / "m.gif", fps=4)
+    assert note is None and gif.is_file()
+    assert iio.improps(gif, index=None).shape[0] == n
+    mp4, note = render_movie(run_dir, tmp_path / "m.mp4", fps=4, every=2)
+    assert mp4.suffix in (".mp4", ".gif")
+    assert (note is None) == (mp4.suffix == ".mp4") and mp4.stat().st_size > 0
+    with pytest.raises(ValueError, match="mp4 or .gif"):
+        render_movie(run_dir, tmp_path / "m.avi")
+
+
+def test_states_from_events_table(tmp_path):
+    """Without orifice states in the frames, render takes them from results.sqlite."""
+    db = tmp_path / "results.sqlite"
+    con = sqlite3.connect(db)
+    con.execute("CREATE TABLE events (run_id, avalanche, orifice, kind, time)")
+    con.executemany("INSERT INTO events VALUES (1, 0, ?, ?, ?)",
+                    [(1, "jam", 2.0), (1, "unjam", 5.0), (0, "jam", 6.0)])
+    con.commit()
+    con.close()
+    st = State.from_arrays([1.0], [1.0], [1.0], [GRAIN], density=1.0)
+    with GSDWriter(tmp_path / "fill.gsd", "w") as w:
+        w.write(st)
+    fr = RunFrames(tmp_path)
+    assert fr.states_from_events(1.0, 2, True).tolist() == [FLOWING, FLOWING]
+    assert fr.states_from_events(3.0, 2, True).tolist() == [FLOWING, JAMMED]
+    assert fr.states_from_events(5.5, 2, True).tolist() == [FLOWING, FLOWING]
+    assert fr.states_from_events(7.0, 2, True).tolist() == [JAMMED, FLOWING]
+    assert fr.states_from_events(7.0, 2, False).tolist() == [CLOSED, CLOSED]
+    fr.close()
