@@ -108,16 +108,16 @@ class FlowProfile:
         v, u, T = profile_values(tot)
         errs = []
         blocks = [b[:, keep] for b in acc.blocks]
+        per_block = [profile_values(b) for b in blocks]
         for k in range(3):
+            err = np.full(int(keep.sum()), np.nan)
             if len(blocks) >= 2:
-                vals = np.array([profile_values(b)[k] for b in blocks])
-                cnt = np.sum(np.isfinite(vals), axis=0)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    sd = np.nanstd(np.where(np.isfinite(vals), vals, np.nan), axis=0, ddof=1) \
-                        if np.any(cnt >= 2) else np.full(vals.shape[1], np.nan)
-                    errs.append(np.where(cnt >= 2, sd / np.sqrt(np.maximum(cnt, 1)), np.nan))
-            else:
-                errs.append(np.full(int(keep.sum()), np.nan))
+                vals = np.array([pb[k] for pb in per_block])  # (blocks, bins)
+                for j in range(vals.shape[1]):
+                    col = vals[:, j][np.isfinite(vals[:, j])]
+                    if col.size >= 2:
+                        err[j] = col.std(ddof=1) / math.sqrt(col.size)
+            errs.append(err)
         meta = dict(settings)
         meta.update(flowing_time=acc.flowing_time, n_blocks=len(acc.blocks),
                     n_samples=acc.n_samples)
