@@ -76,3 +76,16 @@ def test_stress_matches_lammps_settled_packing():
     # the packing is compressed: the grains' mean sigma_zz is negative (about -rho g depth)
     g = eng.state.kind[idx] == GRAIN
     assert np.mean(szz[idx][g]) < 0
+
+
+def test_moved_particle_pairs_left_out():
+    """A grain moved after the force evaluation (as the protocol's reinsertion does) does
+    not corrupt its former partner's stress with a wrong r_ij: the pair is left out."""
+    st = State.from_arrays([5.0, 5.999], [5.0, 5.0], [1.0, 1.0], [GRAIN, GRAIN], density=1.0,
+                           box=(0, 12, 0, 12))
+    eng = Engine(st, ContactParams(g=0.0), threads=1)
+    eng.compute_forces(update=False)
+    assert grain_stress(eng)[0][0] < 0
+    eng.state.z[1] += 4.0  # put elsewhere between steps
+    sxx, szz, sxz = grain_stress(eng)
+    np.testing.assert_array_equal(sxx, [0.0, 0.0])

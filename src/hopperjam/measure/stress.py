@@ -25,6 +25,10 @@ import numpy as np
 
 from ..kernels.stress import pair_virial
 
+#: a pair whose current separation differs from r_i + r_j - overlap by more than this [d]
+#: was moved since the force evaluation
+STALE_TOL = 1e-9
+
 
 def contact_virial(state, pi, pj, fx, fz):
     """Per-particle virial W_ab = sum_j 1/2 r_ij,a F_ij,b [mg d], arrays (N,) each.
@@ -50,11 +54,19 @@ def grain_stress(engine):
 
     If the engine's state changed since its last force evaluation (particles removed,
     ``state_changed()``), the forces are evaluated first without advancing the shear
-    history (as :meth:`Engine.run` would at its start)."""
+    history (as :meth:`Engine.run` would at its start). Pairs whose separation no
+    longer matches their overlap (a particle moved from outside the engine since the
+    forces were computed) are left out."""
     if getattr(engine, "_needs_setup", False):
         engine.compute_forces(update=False)
     st = engine.state
-    i, j, fx, fz, _ = engine.pair_forces()
+    i, j, fx, fz, ov = engine.pair_forces()
+    # a particle moved since the force evaluation (the protocol puts grains back at the
+    # top between steps) would give its pairs a wrong r_ij: those pairs are left out
+    dist = np.hypot(st.x[i] - st.x[j], st.z[i] - st.z[j])
+    ok = np.abs(dist - (st.radius[i] + st.radius[j] - ov)) <= STALE_TOL
+    if not np.all(ok):
+        i, j, fx, fz = i[ok], j[ok], fx[ok], fz[ok]
     wxx, wzz, wxz = contact_virial(st, i, j, fx, fz)
     inv_area = 1.0 / (np.pi * st.radius * st.radius)
     return -wxx * inv_area, -wzz * inv_area, -wxz * inv_area
