@@ -1,0 +1,245 @@
+"""Cases for tests/test_cuda_sim.py, run in a subprocess with NUMBA_ENABLE_CUDASIM=1
+(numba reads that variable once, when numba.cuda is first imported, so the simulator
+cannot be switched on inside a pytest process that may already have imported it).
+
+``python tests/cuda_sim_cases.py`` prints one JSON object: for each case the measured
+differences between the replica engine (:mod:`hopperjam.cuda_engine`, kernels in the
+CUDA simulator) and the CPU engine on the same state, or ``{"skip": reason}`` when
+numba.cuda cannot be imported. Tiny systems only: the simulator runs each GPU thread
+as a Python thread.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+os.environ.setdefault("NUMBA_ENABLE_CUDASIM", "1")
+
+import numpy as np  # noqa: E402
+
+from hopperjam.engine import ContactParams, Engine  # noqa: E402
+from hopperjam.state import GRAIN, WALL, State, unit_mean_mass_density  # noqa: E402
+
+BLOCK = 16  # few simulated threads per block: the simulator starts one thread each
+
+
+def two_grains(oblique):
+    """Head-on: equal grains 1e-4 d apart approaching at 1 d/tau (the contact lasts
+    ~63 steps). Oblique: centres 0.4 d apart vertically, different sizes, spins, so
+    that the contact slides and rolls (tangential history)."""
+    dens = unit_mean_mass_density(0.15, "disc")
+    if oblique:
+        dx = float(np.sqrt(1.0001 ** 2 - 0.4 ** 2))  # 1e-4 d apart
+        return State.from_arrays([0.0, dx], [5.0, 5.4], [1.1, 0.9], [GRAIN, GRAIN],
+                                 density=dens, vx=[0.7, -0.6], vz=[0.1, -0.2],
+                                 omega=[3.0, -1.0], box=(-6, 7, 0, 10))
+    return State.from_arrays([0.0, 1.0001], [5.0, 5.0], [1.0, 1.0], [GRAIN, GRAIN], density=dens,
+                             vx=[0.5, -0.5], box=(-6, 7, 0, 10))
+
+
+def packing(n_grains=36, seed=0, vscale=0.3):
+    """A dense random packing: a row of frozen wall discs (d = 0.85) at z = 0 and grains
+    (d uniform in [1, 1.03]) on a jittered triangular lattice of spacing 1 d above it,
+    so that nearly every neighbour pair overlaps (by up to ~0.04 d); random velocities
+    and spins of size ``vscale``."""
+    rng = np.random.default_rng(seed)
+    nx = 6
+    xs, zs, ds, ks = [], [], [], []
+    for k in range(9):
+        xs.append(-0.5 + 0.85 * k)
+        zs.append(0.0)
+        ds.append(0.85)
+        ks.append(WALL)
+    for m in range(n_grains):
+        row, col = divmod(m, nx)
+        xs.append(col + 0.5 * (row % 2) + rng.uniform(-0.005, 0.005))
+        zs.append(0.93 + 0.866 * row + rng.uniform(-0.005, 0.005))
+        ds.append(rng.uniform(1.0, 1.03))
+        ks.append(GRAIN)
+    n = len(xs)
+    dens = unit_mean_mass_density(0.15, "disc")
+    return State.from_arrays(xs, zs, ds, ks, density=dens,
+                             vx=rng.normal(0, vscale, n), vz=rng.normal(0, vscale, n),
+                             omega=rng.normal(0, vscale, n), box=(-3, 9, -2, 12))
+
+
+def by_pid(st):
+    o = np.argsort(st.pid)
+    return {k: getattr(st, k)[o] for k in ("x", "z", "vx", "vz", "omega", "fx", "fz", "torque")}
+
+
+def diffs(a, b):
+    """Largest absolute differences per field, and the scales (max |value|)."""
+    A, B = by_pid(a), by_pid(b)
+    return {k: [float(np.max(np.abs(A[k] - B[k]))), float(np.max(np.abs(B[k])))] for k in A}
+
+
+def history_by_pid(st, c):
+    """{(pid_i, pid_j): (sx, sz)} with pid_i < pid_j, history as seen from pid_i."""
+    m = c.npairs
+    out = {}
+    for i, j, sx, sz in zip(c.pi[:m], c.pj[:m], c.sx[:m], c.sz[:m]):
+        a, b = int(st.pid[i]), int(st.pid[j])
+        if sx == 0.0 and sz == 0.0:
+            continue
+        out[(a, b) if a < b else (b, a)] = (sx, sz) if a < b else (-sx, -sz)
+    return out
+
+
+def history_diff(st_a, ca, st_b, cb):
+    ha, hb = history_by_pid(st_a, ca), history_by_pid(st_b, cb)
+    same = sorted(ha) == sorted(hb)
+    d = max((max(abs(ha[k][0] - hb[k][0]), abs(ha[k][1] - hb[k][1])) for k in ha if k in hb),
+            default=0.0)
+    scale = max((max(abs(v[0]), abs(v[1])) for v in hb.values()), default=0.0)
+    return {"same_pairs": same, "n_pairs": len(hb), "max_diff": float(d), "scale": float(scale)}
+
+
+def case_two_grains(oblique, steps=80, chunk=20):
+    from hopperjam.cuda_engine import ReplicaEngine
+    p = ContactParams(g=0.0)
+    cpu = Engine(two_grains(oblique), p, threads=1)
+    gpu = ReplicaEngine([two_grains(oblique)], p, block=BLOCK, check_every=7)
+    worst = {}
+    hist = {"same_pairs": True, "n_pairs": 0, "max_diff": 0.0, "scale": 0.0}
+    for _ in range(steps // chunk):
+        cpu.run(chunk)
+        gpu.run(chunk)
+        for k, v in diffs(gpu.state(0), cpu.state).items():
+            w = worst.get(k, [0.0, 0.0])
+            worst[k] = [max(w[0], v[0]), max(w[1], v[1])]
+        h = history_diff(gpu.state(0), gpu.contacts(0), cpu.state, cpu.contacts)
+        hist = {"same_pairs": hist["same_pairs"] and h["same_pairs"],
+                "n_pairs": max(hist["n_pairs"], h["n_pairs"]),
+                "max_diff": max(hist["max_diff"], h["max_diff"]),
+                "scale": max(hist["scale"], h["scale"])}
+    return {"diff": worst, "steps": [gpu.state(0).step, cpu.state.step], "history": hist}
+
+
+def case_packing_forces():
+    """Forces on the packing, with the shear history the CPU engine built in 20 steps
+    taken over by the replica engine (setup force call, history not advanced)."""
+    from hopperjam.cuda_engine import ReplicaEngine
+    p = ContactParams()
+    cpu = Engine(packing(), p, threads=1)
+    cpu.run(20)
+    gpu = ReplicaEngine([cpu.state.copy()], p, block=BLOCK, contacts=[cpu.contacts])
+    gpu.state_changed(0)
+    cpu.compute_forces(update=False)
+    out = {"diff": diffs(gpu.state(0), cpu.state)}
+    # per-pair forces, matched by pid
+    def pairs(eng, st):
+        i, j, fx, fz, ov = eng.pair_forces()
+        return {tuple(sorted((int(st.pid[a]), int(st.pid[b])))):
+                ((f, g) if st.pid[a] < st.pid[b] else (-f, -g))
+                for a, b, f, g in zip(i, j, fx, fz)}
+    pg, pc = pairs(gpu.view(0), gpu.state(0)), pairs(cpu, cpu.state)
+    out["pairs"] = {"same_pairs": sorted(pg) == sorted(pc), "n": len(pc),
+                    "max_diff": float(max(max(abs(pg[k][0] - pc[k][0]), abs(pg[k][1] - pc[k][1]))
+                                          for k in pc)),
+                    "scale": float(max(max(abs(v[0]), abs(v[1])) for v in pc.values()))}
+    out["touching_pairs"] = int(cpu.contacts.touching_count())
+    return out
+
+
+def case_packing_trajectory(steps=30):
+    """A short dense trajectory from the same fresh state, a small skin so that the
+    lists are rebuilt (history carried) inside it."""
+    from hopperjam.cuda_engine import ReplicaEngine
+    p = ContactParams(skin=0.004)
+    cpu = Engine(packing(vscale=2.0, seed=1), p, threads=1)
+    gpu = ReplicaEngine([packing(vscale=2.0, seed=1)], p, block=BLOCK, check_every=10,
+                        nb_capacity=3, cell_capacity=2)
+    b0 = cpu.contacts.builds
+    cpu.run(steps)
+    gpu.run(steps)
+    return {"diff": diffs(gpu.state(0), cpu.state), "cpu_builds": cpu.contacts.builds - b0,
+            "grown": [gpu.K, gpu.C],
+            "history": history_diff(gpu.state(0), gpu.contacts(0), cpu.state, cpu.contacts)}
+
+
+def case_replicas(steps=20):
+    """Two different replicas stepped together equal each stepped alone (bit for bit)."""
+    from hopperjam.cuda_engine import ReplicaEngine
+    p = ContactParams(skin=0.004)
+    mk = [lambda: packing(n_grains=18, vscale=2.0, seed=2), lambda: two_grains(True)]
+    both = ReplicaEngine([mk[0](), mk[1]()], p, block=BLOCK, check_every=6)
+    both.run(steps)
+    out = {}
+    for r in range(2):
+        alone = ReplicaEngine([mk[r]()], p, block=BLOCK, check_every=6)
+        alone.run(steps)
+        a, b = by_pid(both.state(r)), by_pid(alone.state(0))
+        out[f"replica{r}"] = {"max_abs_diff": float(max(np.max(np.abs(a[k] - b[k])) for k in a)),
+                              "steps": [both.state(r).step, alone.state(0).step]}
+    # only replica 1 runs: replica 0 must not move
+    x0 = both.state(0).x.copy()
+    both.view(1).run(5)
+    out["view_run"] = {"other_moved": float(np.max(np.abs(both.state(0).x - x0))),
+                       "steps": [both.state(0).step, both.state(1).step]}
+    return out
+
+
+def case_exits(steps=400):
+    """Grains in free fall (no contacts) counted as they cross z = zexit: compared with
+    the crossing count from the kinematics z(t) = z0 + v0 t - g t^2 / 2 (the last grain
+    starts below the line moving up: it crosses upward and is not counted)."""
+    from hopperjam.cuda_engine import ReplicaEngine
+    p = ContactParams()
+    z0 = np.array([0.005, 0.015, 0.5, 3.0, -0.003])
+    st = State.from_arrays([0.0, 2.0, 4.0, 6.0, 8.0], z0, [1.0] * 5, [GRAIN] * 5,
+                           density=unit_mean_mass_density(0.15, "disc"),
+                           vz=[-1.0, -2.0, -0.5, 0.0, 1.0], box=(-2, 10, -5, 5))
+    v0 = st.vz.copy()
+    gpu = ReplicaEngine([st], p, block=BLOCK, zexit=0.0, check_every=50)
+    gpu.run(steps)
+    t = steps * p.dt
+    expected = int(np.count_nonzero((z0 >= 0.0) & (z0 + v0 * t - 0.5 * t * t < 0.0)))
+    return {"counted": int(gpu.exits[0]), "expected": expected}
+
+
+def case_remove():
+    """Engine.remove on both engines (the protocol's opening), then 20 steps."""
+    from hopperjam.cuda_engine import ReplicaEngine
+    p = ContactParams()
+    cpu = Engine(packing(), p, threads=1)
+    gpu = ReplicaEngine([packing()], p, block=BLOCK)
+    cpu.run(10)
+    gpu.run(10)
+    gone = {3, 11, 20}  # pids (a wall disc and two grains)
+    cpu.remove(np.isin(cpu.state.pid, list(gone)))
+    v = gpu.view(0)
+    v.remove(np.isin(v.state.pid, list(gone)))
+    cpu.run(20)
+    v.run(20)
+    return {"diff": diffs(v.state, cpu.state), "n": [v.state.n, cpu.state.n],
+            "history": history_diff(v.state, v.contacts, cpu.state, cpu.contacts)}
+
+
+CASES = {
+    "head_on": lambda: case_two_grains(False),
+    "oblique": lambda: case_two_grains(True),
+    "packing_forces": case_packing_forces,
+    "packing_trajectory": case_packing_trajectory,
+    "replicas": case_replicas,
+    "exits": case_exits,
+    "remove": case_remove,
+}
+
+
+def main(names):
+    try:
+        from numba import cuda  # noqa: F401
+        from hopperjam.kernels.cuda import replicas  # noqa: F401
+    except Exception as e:  # pragma: no cover - depends on the installation
+        print(json.dumps({"skip": f"numba.cuda cannot be imported: {e}"}))
+        return
+    out = {}
+    for name in names or CASES:
+        out[name] = CASES[name]()
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
