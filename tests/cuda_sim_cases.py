@@ -217,6 +217,71 @@ def case_remove():
             "history": history_diff(v.state, v.contacts, cpu.state, cpu.contacts)}
 
 
+def small_hopper():
+    """A 6 d wide hopper (D = 2.5, plugs removed) with three grains: one in the opening
+    moving down fast, one already below the exit line, one on two bottom discs (so
+    that the surface profile has a grain with 2 contacts)."""
+    from hopperjam.geometry import Hopper, build_walls
+    from hopperjam.state import PLUG
+    h = Hopper(width=6.0, wall_height=4.0, D=2.5, exit_depth=2.0)
+    walls = build_walls(h)
+    walls.remove(walls.kind == PLUG)
+    mid = float(h.orifice_centers()[0])
+    gx = np.array([mid - 0.6, mid + 0.55, 0.65])
+    gz = np.array([0.004, -0.012, 0.8971])  # the last pressed 1e-4 d onto two bottom discs
+    n = walls.n
+    dens = unit_mean_mass_density(0.15, "disc")
+    st = State.from_arrays(np.concatenate([walls.x, gx]), np.concatenate([walls.z, gz]),
+                           np.concatenate([walls.diameter, [1.0, 0.9, 1.0]]),
+                           np.concatenate([walls.kind, [GRAIN] * 3]), density=dens,
+                           vx=np.concatenate([np.zeros(n), [0.0, 0.5, 0.0]]),
+                           vz=np.concatenate([np.zeros(n), [-10.0, -10.0, 0.0]]), box=walls.box)
+    st.meta["plugs"] = {}
+    return h, st
+
+
+def case_protocol(steps=40):
+    """The discharge protocol (open, exit counting, reinsertion at the top with the
+    surface from pair_forces) on the GPU engine's view and on the CPU engine: same
+    result rows, same states."""
+    import tempfile
+    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.protocol.discharge import DischargeSettings
+    from hopperjam.protocol.run import DischargeRun
+    from hopperjam.store import Store
+    p = ContactParams()
+    settings = DischargeSettings(check_every=10, remove_depth=0.02)
+    out = {}
+    rows = {}
+    states = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("cpu", "gpu"):
+            h, st = small_hopper()
+            if name == "cpu":
+                eng = Engine(st, p, threads=1)
+            else:
+                eng = ReplicaEngine([st], p, block=BLOCK, zexit=settings.exit_below).view(0)
+            store = Store(os.path.join(tmp, f"{name}.sqlite"))
+            rid = store.new_run("t", "", 0, "test")
+            run = DischargeRun(eng, h.orifice_edges(), h.width, settings, store, rid,
+                               np.random.default_rng(5), n_avalanches=1,
+                               max_time=eng.state.time + steps * p.dt, checkpoint_every_s=1e9)
+            run.run()
+            run.commit()
+            rows[name] = store.exits(rid)
+            states[name] = eng.state
+            out[f"touching_{name}"] = int(eng.pair_forces()[0].shape[0])
+            store.close()
+    out["exits"] = {k: [list(r) for r in v] for k, v in rows.items()}
+    out["diff"] = diffs(states["gpu"], states["cpu"])
+    out["steps"] = [states["gpu"].step, states["cpu"].step]
+    st = states["gpu"]
+    falling = np.flatnonzero(st.kind == GRAIN)[:2]  # the two grains that start moving down
+    out["reinserted_pids"] = sorted(int(st.pid[i]) for i in falling if st.z[i] > 0.5)
+    out["falling_pids"] = sorted(int(st.pid[i]) for i in falling)
+    return out
+
+
 CASES = {
     "head_on": lambda: case_two_grains(False),
     "oblique": lambda: case_two_grains(True),
@@ -225,6 +290,7 @@ CASES = {
     "replicas": case_replicas,
     "exits": case_exits,
     "remove": case_remove,
+    "protocol": case_protocol,
 }
 
 

@@ -59,6 +59,9 @@ def test_defaults_are_the_paper():
     ("fill", "ke_threshold = nan", "fill.ke_threshold", "fill.ke_threshold = nan: must be a finite"),
     ("engine", "threads = 0", "engine.threads", "engine.threads = 0: must be >= 1"),
     ("engine", "kind = 'gpu'", "engine.kind", "engine.kind = 'gpu': must be one of"),
+    ("engine", "replicas = 0", "engine.replicas", "engine.replicas = 0: must be >= 1"),
+    ("engine", "replicas = 4", "engine.replicas",
+     "engine.replicas = 4: must be 1 unless engine.kind = \"cuda\""),
     ("output", "gsd_every = -1", "output.gsd_every", "output.gsd_every = -1: must be > 0"),
     ("wrong", "x = 1", "wrong", "wrong: unknown key"),
 ])
@@ -147,3 +150,9 @@ def test_docs_are_generated_and_current():
     assert "[mg/d]" in md and "[tau]" in md
     committed = (ROOT / "docs" / "config.md").read_text()
     assert committed == md + "\n", "docs/config.md is stale: run `hopperjam config-docs --out docs/config.md`"
+
+
+def test_cuda_engine_with_replicas_is_accepted():
+    cfg = loads_config(_with("engine", "kind = 'cuda'\nreplicas = 64"), "t.toml")
+    assert cfg.engine.kind == "cuda" and cfg.engine.replicas == 64
+    assert loads_config(BASE, "t.toml").engine.replicas == 1

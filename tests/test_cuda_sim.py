@@ -90,3 +90,61 @@ def test_remove_then_run_equals_cpu(results):
     assert r["n"][0] == r["n"][1] == 42
     assert_round_off(r["diff"])
     assert r["history"]["same_pairs"] and r["history"]["max_diff"] <= REL * r["history"]["scale"]
+
+
+def test_discharge_protocol_on_a_view_equals_cpu(results):
+    """DischargeRun (open, exits, reinsertion at the top) on ReplicaView as on Engine."""
+    r = results["protocol"]
+    assert r["steps"] == [40, 40]
+    assert len(r["exits"]["cpu"]) == 2  # both falling grains left (steps 10 and 20)
+    assert r["exits"]["gpu"] == r["exits"]["cpu"]
+    assert r["reinserted_pids"] == [r["falling_pids"][1]]  # the lower one was put back on top
+    assert r["touching_gpu"] == r["touching_cpu"]
+    assert_round_off(r["diff"])
+
+
+def _gpu_present():
+    code = "from numba import cuda; print(int(cuda.is_available()))"
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_ENABLE_CUDASIM"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=120)
+    return p.returncode == 0 and p.stdout.strip() == "1"
+
+
+CFG = """
+[hopper]
+width = 12.0
+wall_height = 14.4
+D = 2.5
+
+[fill]
+height = 9.6
+{engine}
+"""
+
+
+def _hj(tmp_path, engine, *extra):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(CFG.format(engine=engine))
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_ENABLE_CUDASIM"}
+    env["NUMBA_NUM_THREADS"] = "1"
+    return subprocess.run([sys.executable, "-m", "hopperjam.cli", "run", str(cfg), "--out",
+                           str(tmp_path / "o"), *extra], env=env, capture_output=True, text=True,
+                          timeout=240)
+
+
+def test_run_with_replicas_above_one_is_a_one_line_error(tmp_path):
+    p = _hj(tmp_path, "[engine]\nkind = 'cuda'\nreplicas = 4")
+    assert p.returncode == 2
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hopperjam: error: engine.replicas = 4")
+
+
+def test_engine_cuda_without_gpu_is_a_one_line_error(tmp_path):
+    if _gpu_present():
+        pytest.skip("a CUDA GPU is present")
+    p = _hj(tmp_path, "", "--engine", "cuda")
+    assert p.returncode == 2
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hopperjam: error: engine.kind = 'cuda':"), err
+    assert not (tmp_path / "o" / "fill.ckpt.npz").exists()  # refused before the fill

@@ -114,8 +114,8 @@ def cmd_fill(args) -> int:
 
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
-    if cfg.engine.kind != "cpu":
-        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu')")
+    if cfg.engine.kind == "lammps":  # engine.kind = "cuda" fills on the CPU engine too
+        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (cpu or cuda)")
     hopper = cfg.hopper()
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
@@ -276,6 +276,31 @@ def _load_engine(path, threads, *, quiet_threads):
     return eng, rng, extra
 
 
+def _check_cuda():
+    """A one-line UserError unless the GPU engine can run (a GPU, or the simulator)."""
+    try:
+        from .cuda_engine import cuda_available
+    except Exception as e:  # pragma: no cover - an import problem of the installation
+        raise UserError(f"engine.kind = 'cuda': cannot load the GPU engine ({e})") from None
+    ok, why = cuda_available()
+    if not ok:
+        raise UserError(f"engine.kind = 'cuda': {why}")
+
+
+def _cuda_view(eng, settings):
+    """The CPU engine's state, list and shear history moved to a one-replica GPU engine
+    (:class:`hopperjam.cuda_engine.ReplicaEngine`); returns its view (the engine
+    interface the protocol and the checkpoints use)."""
+    from .cuda_engine import ReplicaEngine
+
+    rep = ReplicaEngine([eng.state], eng.params, contacts=[eng.contacts],
+                        zexit=settings.exit_below)
+    view = rep.view(0)
+    if getattr(eng, "_needs_setup", False):
+        view.state_changed()
+    return view
+
+
 def _fill_time(path) -> float:
     """Simulated time [tau] of the state in a fill checkpoint."""
     import numpy as np
@@ -399,8 +424,15 @@ def cmd_run(args) -> int:
                             f"resume it with hopperjam run --resume {out_arg}, or choose "
                             f"another --out")
         out = _out_dir(out_arg)
-    if cfg.engine.kind != "cpu":
-        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu')")
+    kind = args.engine or cfg.engine.kind
+    if kind == "lammps":
+        raise UserError(f"engine.kind = {kind!r}: not available yet (cpu or cuda)")
+    if kind == "cuda":
+        if cfg.engine.replicas != 1:
+            raise UserError(f"engine.replicas = {cfg.engine.replicas}: hopperjam run steps one "
+                            f"hopper (replicas = 1); batched replicas: "
+                            f"hopperjam.protocol.replicas.run_replicas")
+        _check_cuda()
     hopper = cfg.hopper()
     settings = cfg.protocol.discharge_settings()
     rc = cfg.run
@@ -484,6 +516,8 @@ def cmd_run(args) -> int:
               checkpoint_every_s=rc.checkpoint_every, on_avalanche=bar.on_avalanche,
               on_check=bar.on_check)
     if started_fresh:
+        if kind == "cuda":
+            eng = _cuda_view(eng, settings)
         run = DischargeRun(eng, hopper.orifice_edges(), hopper.width, settings, store, run_id,
                            np.random.default_rng(rc.seed), **kw)
         t0 = eng.state.time
@@ -498,6 +532,8 @@ def cmd_run(args) -> int:
         for w in caught:
             print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
         threads = _set_threads(run.engine.threads)
+        if kind == "cuda":  # the checkpoint holds a CPU engine: continue it on the GPU
+            run.engine = run.sim.engine = _cuda_view(run.engine, settings)
         t0 = t_fill if t_fill is not None else run.engine.state.time
     done_before = run.ds.avalanche
     if done_before >= rc.n_avalanches or (max_time is not None and run.engine.state.time >= max_time):
@@ -508,8 +544,9 @@ def cmd_run(args) -> int:
         return 0
 
     word = "resuming" if args.resume else "running"
+    how = "engine cuda" if kind == "cuda" else f"threads {threads}"
     print(f"hopperjam run: {word} {out}/ at t = {run.engine.state.time - t0:.3f} tau, "
-          f"{done_before}/{rc.n_avalanches} avalanches (threads {threads}, run {run_id})",
+          f"{done_before}/{rc.n_avalanches} avalanches ({how}, run {run_id})",
           file=sys.stderr)
     bar.start(run, rc.n_avalanches, t0)
     if started_fresh:
@@ -871,9 +908,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "run.wall_budget is reached. Results and checkpoints go to "
                                    "DIR/results.sqlite; a killed run continues with "
                                    "hopperjam run --resume DIR.",
-                       usage="hopperjam run CONFIG.toml --out DIR [--threads K] [--resume] "
-                             "[--quiet]\n       hopperjam run --resume DIR [CONFIG.toml] "
-                             "[--threads K] [--quiet]")
+                       usage="hopperjam run CONFIG.toml --out DIR [--threads K] "
+                             "[--engine cpu|cuda] [--resume] [--quiet]\n       hopperjam run "
+                             "--resume DIR [CONFIG.toml] [--threads K] [--engine cpu|cuda] "
+                             "[--quiet]")
     r.add_argument("config", nargs="?", default=None, metavar="CONFIG.toml",
                    help="the config (with --resume and no --out: the run folder DIR)")
     r.add_argument("config2", nargs="?", default=None, help=argparse.SUPPRESS)
@@ -884,6 +922,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--threads", type=int, default=None, metavar="K",
                    help="threads (default: engine.threads, else all cores; a resumed run "
                         "keeps its own count unless given, for a bit-identical continuation)")
+    r.add_argument("--engine", choices=["cpu", "cuda"], default=None,
+                   help="engine (default: engine.kind from the config); cuda: the GPU engine "
+                        "(the fill still runs on the CPU)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 

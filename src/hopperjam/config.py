@@ -148,7 +148,20 @@ class EngineSection(_Section):
     threads: Optional[int] = Field(None, ge=1, json_schema_extra=_opt("all cores"), description=(
         "Number of threads [-]; unset: all cores. `--threads` on the command line overrides it."))
     kind: Literal["cpu", "lammps", "cuda"] = Field("cpu", description=(
-        "Engine [-]: `cpu` (numba); `lammps` and `cuda` are reserved names, not available yet."))
+        "Engine [-]: `cpu` (numba); `cuda` (the GPU replica engine, numba-cuda: "
+        "`pip install -e '.[cuda]'`, used by `hopperjam run`); `lammps` is a reserved name, "
+        "not available yet."))
+    replicas: int = Field(1, ge=1, le=65536, description=(
+        "Independent hopper replicas stepped together by the `cuda` engine [-] (one per seed "
+        "or study point); `hopperjam run` takes 1. Must be 1 with `kind = \"cpu\"`."))
+
+    @model_validator(mode="after")
+    def _replicas_need_cuda(self):
+        if self.replicas != 1 and self.kind != "cuda":
+            raise PydanticCustomError(
+                "config_check", "must be 1 unless engine.kind = \"cuda\" (is {kind!r})",
+                {"path": "engine.replicas", "value": self.replicas, "kind": self.kind})
+        return self
 
 
 class OutputSection(_Section):
