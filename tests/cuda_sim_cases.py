@@ -282,6 +282,57 @@ def case_protocol(steps=40):
     return out
 
 
+def case_protocol_replicas(steps=40):
+    """Two replicas of the small hopper, each with its own DischargeRun and seed, run
+    together by run_replicas; the same as each replica's run alone (bit for bit)."""
+    import tempfile
+    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.protocol.discharge import DischargeSettings
+    from hopperjam.protocol.replicas import run_replicas
+    from hopperjam.protocol.run import DischargeRun
+    from hopperjam.store import Store
+    p = ContactParams()
+    settings = DischargeSettings(check_every=10, remove_depth=0.02)
+    seeds = [5, 6]
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        def runs_on(engine, replicas, tag):
+            runs = []
+            for k, r in enumerate(replicas):
+                h, _ = small_hopper()
+                store = Store(os.path.join(tmp, f"{tag}{k}.sqlite"))
+                rid = store.new_run("t", "", seeds[r], "test")
+                v = engine.view(k)
+                runs.append(DischargeRun(v, h.orifice_edges(), h.width, settings, store, rid,
+                                         np.random.default_rng(seeds[r]), n_avalanches=1,
+                                         max_time=v.state.time + steps * p.dt,
+                                         checkpoint_every_s=1e9))
+            return runs
+
+        both = ReplicaEngine([small_hopper()[1], small_hopper()[1]], p, block=BLOCK)
+        runs = run_replicas(both, runs_on(both, [0, 1], "both"))
+        res = {}
+        for r, run in enumerate(runs):
+            run.commit()
+            res[r] = {"exits": [list(e) for e in run.store.exits(run.run_id)],
+                      "x": run.engine.state.x.tolist(), "z": run.engine.state.z.tolist(),
+                      "step": run.engine.state.step}
+        for r in (0, 1):
+            alone = ReplicaEngine([small_hopper()[1]], p, block=BLOCK)
+            run = runs_on(alone, [r], f"alone{r}")[0]
+            run.run()
+            run.commit()
+            st = run.engine.state
+            out[f"replica{r}"] = {
+                "same_exits": res[r]["exits"] == [list(e) for e in run.store.exits(run.run_id)],
+                "n_exits": len(res[r]["exits"]),
+                "max_abs_diff": float(max(np.max(np.abs(np.array(res[r]["x"]) - st.x)),
+                                          np.max(np.abs(np.array(res[r]["z"]) - st.z)))),
+                "steps": [res[r]["step"], st.step]}
+        out["replicas_differ"] = bool(res[0]["x"] != res[1]["x"])  # different seeds
+    return out
+
+
 CASES = {
     "head_on": lambda: case_two_grains(False),
     "oblique": lambda: case_two_grains(True),
@@ -291,6 +342,7 @@ CASES = {
     "exits": case_exits,
     "remove": case_remove,
     "protocol": case_protocol,
+    "protocol_replicas": case_protocol_replicas,
 }
 
 

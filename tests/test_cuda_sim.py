@@ -148,3 +148,14 @@ def test_engine_cuda_without_gpu_is_a_one_line_error(tmp_path):
     err = p.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("hopperjam: error: engine.kind = 'cuda':"), err
     assert not (tmp_path / "o" / "fill.ckpt.npz").exists()  # refused before the fill
+
+
+def test_run_replicas_equals_each_replica_alone(results):
+    """Two replicas (different reinsertion seeds) run together by run_replicas give the
+    rows and states of each run alone, bit for bit."""
+    r = results["protocol_replicas"]
+    for k in ("replica0", "replica1"):
+        assert r[k]["steps"] == [40, 40]
+        assert r[k]["n_exits"] == 2 and r[k]["same_exits"]
+        assert r[k]["max_abs_diff"] == 0.0
+    assert r["replicas_differ"]  # the seeds put the reinserted grain at different places

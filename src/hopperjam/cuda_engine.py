@@ -275,8 +275,18 @@ class ReplicaEngine:
 
     # ------------------------------------------------------- host <-> device
     def _fetch(self, r):
-        """Bring replica r's dynamic arrays to its host State if they are stale."""
+        """Bring replica r's dynamic arrays to its host State if they are stale (all
+        stale replicas at once, in one copy per array, when several are)."""
         if not self._stale[r]:
+            return
+        if np.count_nonzero(self._stale) > 1:
+            full = {k: self.d[k].copy_to_host() for k in _DYNAMIC}
+            for q in np.flatnonzero(self._stale):
+                a, b = int(self.roff[q]), int(self.roff[q + 1])
+                st = self.states_[q]
+                for k in _DYNAMIC:
+                    setattr(st, k, full[k][a:b].copy())
+            self._stale[:] = False
             return
         a, b = int(self.roff[r]), int(self.roff[r + 1])
         st = self.states_[r]
@@ -286,12 +296,21 @@ class ReplicaEngine:
 
     def _push(self):
         """Upload the host states handed out since the last run (they may have been
-        edited in place, as the protocol does)."""
-        for r in np.flatnonzero(self._out):
+        edited in place, as the protocol does); one copy per array when several are."""
+        out = np.flatnonzero(self._out)
+        for r in out:
+            if self.states_[r].n != int(self.roff[r + 1] - self.roff[r]):
+                raise ValueError(f"replica {r}: the number of particles changed: use remove()")
+        if out.size > 1:
+            for q in np.flatnonzero(self._stale):
+                self._fetch(q)
+            for k in _DYNAMIC:
+                self.d[k].copy_to_device(np.concatenate([getattr(st, k) for st in self.states_]))
+            self._out[:] = False
+            return
+        for r in out:
             a, b = int(self.roff[r]), int(self.roff[r + 1])
             st = self.states_[r]
-            if st.n != b - a:
-                raise ValueError(f"replica {r}: the number of particles changed: use remove()")
             for k in _DYNAMIC:
                 self.d[k][a:b].copy_to_device(np.ascontiguousarray(getattr(st, k)))
             self._out[r] = False
