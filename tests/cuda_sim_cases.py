@@ -333,6 +333,18 @@ def case_protocol_replicas(steps=40):
     return out
 
 
+def case_study_batch(steps=20):
+    """validate.avalanche_sizes_batch: two study points (D = 3 and 3.5 in an 8 d wide
+    hopper filled to 3 d, filled on the CPU) as replicas of one engine, a few steps."""
+    from hopperjam.validate import avalanche_sizes_batch
+    pts = [dict(D=3.0), dict(D=3.5)]
+    res = avalanche_sizes_batch(pts, width=8.0, height=3.0, n_avalanches=1, wall_budget=60.0,
+                                seed=0, threads=1, ke_fill=1e-2, max_steps=steps)
+    return {"t_discharge": [r["t_discharge"] for r in res], "n_grains": [r["n_grains"] for r in res],
+            "n_avalanches": [int(r["sizes"].size) for r in res], "steps": steps,
+            "dt": ContactParams().dt}
+
+
 CASES = {
     "head_on": lambda: case_two_grains(False),
     "oblique": lambda: case_two_grains(True),
@@ -343,6 +355,7 @@ CASES = {
     "remove": case_remove,
     "protocol": case_protocol,
     "protocol_replicas": case_protocol_replicas,
+    "study_batch": case_study_batch,
 }
 
 

@@ -159,3 +159,13 @@ def test_run_replicas_equals_each_replica_alone(results):
         assert r[k]["n_exits"] == 2 and r[k]["same_exits"]
         assert r[k]["max_abs_diff"] == 0.0
     assert r["replicas_differ"]  # the seeds put the reinserted grain at different places
+
+
+def test_study_points_as_replicas_run_end_to_end(results):
+    """validate.avalanche_sizes_batch (hopperjam validate --avalanches --engine cuda):
+    CPU fills, both points stepped together for 20 steps, results in the CPU format."""
+    r = results["study_batch"]
+    for t in r["t_discharge"]:
+        assert abs(t - r["steps"] * r["dt"]) < 1e-12
+    assert all(n > 0 for n in r["n_grains"])
+    assert r["n_avalanches"] == [0, 0]  # 20 steps: no avalanche can end yet

@@ -804,14 +804,32 @@ def _validate_avalanches(args) -> int:
                   file=sys.stderr, flush=True)
         return f
 
+    batch = {}
+    if args.engine == "cuda":
+        # every study point is a replica of one GPU engine, all stepped together
+        from .validate import avalanche_sizes_batch
+
+        _check_cuda()
+        pts = [dict(D=D) for D in Ds] + [
+            dict(D=args.D2, n_orifices=2, w=w, width=max(args.width, 2 * args.D2 + w + 12.0))
+            for w in args.w]
+        tags = [f"D={D:g}" for D in Ds] + [f"w={w:g}" for w in args.w]
+        print(f"engine cuda: {len(pts)} study points as replicas (fills on the CPU first)",
+              file=sys.stderr)
+        res = avalanche_sizes_batch(pts, width=args.width, height=args.height,
+                                    n_avalanches=args.n, wall_budget=args.budget, seed=args.seed,
+                                    threads=threads,
+                                    progress=lambda k, row: tick(tags[k])(row))
+        batch = {("D", D): r for D, r in zip(Ds, res[:len(Ds)])}
+        batch.update({("w", w): r for w, r in zip(args.w, res[len(Ds):])})
     print("single orifice: hopper %g d wide, filled to %g d; sizes in grains" % (args.width, args.height))
     print(f"{'D [d]':>6} {'n':>4} {'<s>':>9} {'+-':>7} {'tail lambda':>12} {'lambda/<s>':>10} "
           f"{'KS p':>6} {'t [tau]':>8} {'wall [s]':>8}")
     ok = True
     for D in Ds:
-        r = avalanche_sizes_for(D, width=args.width, height=args.height, n_avalanches=args.n,
-                                wall_budget=args.budget, seed=args.seed, threads=threads,
-                                progress=tick(f"D={D:g}"))
+        r = batch.get(("D", D)) or avalanche_sizes_for(
+            D, width=args.width, height=args.height, n_avalanches=args.n,
+            wall_budget=args.budget, seed=args.seed, threads=threads, progress=tick(f"D={D:g}"))
         m, e = mean_with_error(r["sizes"])
         t = exponential_tail(r["sizes"]) if r["sizes"].size >= 6 else exponential_tail([0])
         out["single"].append(dict(D=D, n=int(r["sizes"].size), mean=m, err=e, tail=t,
@@ -836,9 +854,9 @@ def _validate_avalanches(args) -> int:
     ref = s0.get(args.D2)
     for w in args.w:
         width = max(args.width, 2 * args.D2 + w + 12.0)
-        r = avalanche_sizes_for(args.D2, n_orifices=2, w=w, width=width, height=args.height,
-                                n_avalanches=args.n, wall_budget=args.budget, seed=args.seed,
-                                threads=threads, progress=tick(f"w={w:g}"))
+        r = batch.get(("w", w)) or avalanche_sizes_for(
+            args.D2, n_orifices=2, w=w, width=width, height=args.height, n_avalanches=args.n,
+            wall_budget=args.budget, seed=args.seed, threads=threads, progress=tick(f"w={w:g}"))
         m, e = mean_with_error(r["sizes"] / 2.0)
         nun = int(r["unjams"].sum())
         with_un = int(np.sum(r["unjams"].sum(axis=1) > 0))
@@ -950,6 +968,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "fit <s> = A exp(C D^2) (the paper: C = 0.26); two orifices of width "
                         "--D2 at each gap --w: unjam events and <s>/2 against the single-orifice "
                         "<s>. Small hopper (--width, --height); tens of minutes")
+    v.add_argument("--engine", choices=["cpu", "cuda"], default="cpu",
+                   help="--avalanches: cuda runs every study point as a replica of one GPU "
+                        "engine, all stepped together (fills on the CPU)")
     v.add_argument("--D", type=float, nargs="+", default=None,
                    help="orifice widths [d] (--beverloo: 6 7 8 9 10 11 12; --avalanches: 3 3.5 4)")
     v.add_argument("--D2", type=float, default=3.0,

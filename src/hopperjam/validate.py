@@ -318,6 +318,74 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
                 n_grains=n_grains)
 
 
+def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall_budget=600.0,
+                          seed=0, threads=None, params=ContactParams(), ke_fill=1e-4,
+                          progress=None, max_steps=None):
+    """:func:`avalanche_sizes_for` for several study points at once on the GPU engine.
+
+    ``points``: list of dicts with ``D`` [d] and optionally ``n_orifices``, ``w`` [d],
+    ``width`` [d] (default ``width``). Each point's hopper is filled on the CPU as in
+    :func:`avalanche_sizes_for` (same seed), then all points become replicas of one
+    :class:`~hopperjam.cuda_engine.ReplicaEngine` and their discharge runs advance
+    together (:func:`hopperjam.protocol.replicas.run_replicas`); a point that has its
+    ``n_avalanches`` (or has used ``wall_budget`` seconds) stops costing work.
+    ``progress(k, row)`` is called after each avalanche of point k; ``max_steps``
+    caps the steps (tests). Returns one result dict per point, in
+    :func:`avalanche_sizes_for`'s format (``wall`` is the shared wall time).
+    """
+    import tempfile
+
+    from .cuda_engine import ReplicaEngine
+    from .fill import fill
+    from .geometry import Hopper
+    from .protocol.discharge import DischargeSettings
+    from .protocol.replicas import run_replicas
+    from .protocol.run import DischargeRun
+    from .store import Store
+
+    settings = DischargeSettings()
+    hoppers, fills = [], []
+    for pt in points:
+        wd = float(pt.get("width", width))
+        h = Hopper(width=wd, wall_height=1.2 * wd + 6.0, D=float(pt["D"]),
+                   n_orifices=int(pt.get("n_orifices", 1)), w=float(pt.get("w", 0.0)))
+        r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
+                 threads=threads)
+        hoppers.append(h)
+        fills.append(r.engine)
+    eng = ReplicaEngine([e.state for e in fills], params, contacts=[e.contacts for e in fills],
+                        zexit=settings.exit_below)
+    t0 = [e.state.time for e in fills]
+    wall0 = time.perf_counter()
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = []
+        for k, h in enumerate(hoppers):
+            store = Store(f"{tmp}/r{k}.sqlite")
+            rid = store.new_run("avalanches", "", seed, "validate")
+            cb = None if progress is None else (lambda row, k=k: progress(k, row))
+            runs.append(DischargeRun(eng.view(k), h.orifice_edges(), h.width, settings, store,
+                                     rid, np.random.default_rng(seed), n_avalanches=n_avalanches,
+                                     wall_budget=wall_budget, checkpoint_every_s=1e9,
+                                     on_avalanche=cb))
+        run_replicas(eng, runs, max_steps=max_steps)
+        wall = time.perf_counter() - wall0
+        for k, run in enumerate(runs):
+            run.commit()
+            av = run.store.avalanches(run.run_id)
+            n_or = hoppers[k].n_orifices
+            st = run.engine.state
+            out.append(dict(
+                sizes=np.array([a["size"] for a in av], np.int64),
+                per_orifice=np.array([a["size_per_orifice"] for a in av], np.int64).reshape(-1, n_or),
+                unjams=np.array([a["unjams_per_orifice"] for a in av], np.int64).reshape(-1, n_or),
+                durations=np.array([a["duration"] for a in av], float),
+                events=run.store.events(run.run_id), t_discharge=st.time - t0[k], wall=wall,
+                n_grains=int(np.sum(st.kind == GRAIN))))
+            run.store.close()
+    return out
+
+
 def mean_with_error(s):
     """Mean of the sizes ``s`` and its standard error (sample std / sqrt(n))."""
     s = np.asarray(s, float)
