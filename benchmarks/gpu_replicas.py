@@ -57,7 +57,8 @@ def base_state(path):
 
 
 def cut(st: State, n_grains: int) -> State:
-    """The n lowest grains and the frozen particles within 3 d of one of them."""
+    """The n lowest grains and the frozen particles within 3 d of one of them, in a box
+    that ends 5 d above the highest particle kept."""
     from scipy.spatial import cKDTree
     g = np.flatnonzero(st.kind == GRAIN)
     kg = g[np.argsort(st.z[g], kind="stable")][:n_grains]
@@ -69,6 +70,9 @@ def cut(st: State, n_grains: int) -> State:
     keep[f[dist < 3.0]] = True
     out = st.copy()
     out.remove(~keep)
+    # a box just above the kept particles (the grains flow down): fewer empty cells
+    xlo, xhi, zlo, zhi = out.box
+    out.box = (xlo, xhi, zlo, min(zhi, float(out.z.max() + out.radius.max()) + 5.0))
     return out
 
 
@@ -81,17 +85,29 @@ def jittered(st: State, seed: int) -> State:
     return out
 
 
+def _b(v):
+    return "n/a" if v is None else f"{v:.0f}"
+
+
 def steps_for(work, grains, lo, hi):
     return int(min(hi, max(lo, round(work / max(grains, 1)))))
 
 
-def gpu_case(cuda, base: State, R, params, work, warmup, lo, hi, check_every):
+def free_memory(cuda):
+    try:
+        v = float(cuda.current_context().get_memory_info()[0])
+        return v if np.isfinite(v) else None
+    except Exception:  # the simulator has no real memory figures
+        return None
+
+
+def gpu_case(cuda, base: State, R, params, work, warmup, lo, hi, check_every, block):
     from hopperjam.cuda_engine import ReplicaEngine
-    free0 = cuda.current_context().get_memory_info()[0]
+    free0 = free_memory(cuda)
     eng = ReplicaEngine([jittered(base, s) for s in range(R)], params, check_every=check_every,
-                        record_pairs=False)
+                        record_pairs=False, block=block)
     cuda.synchronize()
-    free1 = cuda.current_context().get_memory_info()[0]
+    free1 = free_memory(cuda)
     grains = R * base.n_grains
     eng.run(warmup)
     cuda.synchronize()
@@ -102,7 +118,9 @@ def gpu_case(cuda, base: State, R, params, work, warmup, lo, hi, check_every):
     sec = time.perf_counter() - t
     out = dict(R=R, N=base.n_grains, particles=eng.N, steps=steps, seconds=sec,
                grain_steps_per_s=grains * steps / sec,
-               mem_used_per_grain_B=(free0 - free1) / grains,
+               mem_used_per_grain_B=(None if free0 is None or free1 is None
+                                     else (free0 - free1) / grains),
+               block=block,
                mem_arrays_per_grain_B=eng.memory_bytes() / grains,
                nb_capacity=eng.K, cell_capacity=eng.C, exits=int(eng.exits.sum()))
     del eng
@@ -128,6 +146,7 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=5000)
     ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--check-every", type=int, default=1000, help="steps between host checks")
+    ap.add_argument("--block", type=int, default=128, help="threads per block")
     ap.add_argument("--cpu-threads", type=int, default=None, help="CPU engine threads (all cores)")
     ap.add_argument("--cpu-steps", type=int, default=1000)
     ap.add_argument("--json", default=None, help="write the results here (default: $OUT/"
@@ -169,18 +188,18 @@ def main(argv=None):
             print(f"CPU engine, N = {c['N']}, {c['threads']} threads: "
                   f"{c['grain_steps_per_s']:.3g} grain-steps/s", flush=True)
         row = gpu_case(cuda, bases[N], R, params, a.work, a.warmup, a.min_steps, a.max_steps,
-                       a.check_every)
+                       a.check_every, a.block)
         row["ratio_to_cpu"] = row["grain_steps_per_s"] / cpu[N]["grain_steps_per_s"]
         rows.append(row)
         print(f"R x N = {R} x {row['N']}: {row['grain_steps_per_s']:.3g} grain-steps/s "
               f"({row['steps']} steps, {row['seconds']:.3g} s), x{row['ratio_to_cpu']:.3g} CPU, "
-              f"{row['mem_used_per_grain_B']:.0f} B/grain", flush=True)
+              f"{_b(row['mem_used_per_grain_B'])} B/grain", flush=True)
     print()
     print(f"{'R x N':>12} {'grain-steps/s':>14} {'vs CPU':>8} {'B/grain (used)':>15} "
           f"{'B/grain (arrays)':>17}")
     for r in rows:
         print(f"{str(r['R']) + ' x ' + str(r['N']):>12} {r['grain_steps_per_s']:14.3g} "
-              f"{r['ratio_to_cpu']:8.3g} {r['mem_used_per_grain_B']:15.0f} "
+              f"{r['ratio_to_cpu']:8.3g} {_b(r['mem_used_per_grain_B']):>15} "
               f"{r['mem_arrays_per_grain_B']:17.0f}")
     out = a.json or os.path.join(os.environ.get("OUT", "."), "gpu_replicas.json")
     res = dict(device=dev, simulator=sim, data=os.path.basename(data), cases=rows,

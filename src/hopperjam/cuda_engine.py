@@ -155,7 +155,7 @@ class ReplicaEngine:
     """
 
     def __init__(self, states, params: ContactParams = ContactParams(), *, zexit=0.0,
-                 check_every=1000, block=128, nb_capacity=12, cell_capacity=8,
+                 check_every=1000, block=128, nb_capacity=8, cell_capacity=8,
                  record_pairs=True, contacts=None):
         self.cuda, self.kr = _cuda()
         states = list(states)

@@ -49,6 +49,13 @@ OK; the first half kick and drift of a run's first step is :func:`k_start`:
    step's half kick and drift, the skin check (sets ``need[1 - p]``), the box check
    and the exit count.
 
+Checked without a GPU (numba-cuda 0.30.4, NVVM/ptxas of CUDA 12.9, sm_90): every kernel
+compiles; k_forces uses 118 registers per thread, the others 32-64, no spills. NVVM
+contracts multiply-adds into FMAs, so on a GPU the law agrees with the CPU engine to
+round-off rather than bit for bit (the simulator runs the Python source: bit for bit in
+the two-grain tests); the law stays exactly antisymmetric, since both threads of a
+pair run the same instructions on exactly negated inputs.
+
 Overflow of a cell or of a neighbour row sets the replica's status to
 CELL_OVERFLOW / NB_OVERFLOW and records the size needed (``grow``): the replica
 stops where it is (drifted, list not rebuilt) until the host grows the buffers
