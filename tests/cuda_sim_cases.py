@@ -181,13 +181,13 @@ def case_replicas(steps=20):
     return out
 
 
-def case_exits(steps=400):
+def case_exits(steps=200):
     """Grains in free fall (no contacts) counted as they cross z = zexit: compared with
     the crossing count from the kinematics z(t) = z0 + v0 t - g t^2 / 2 (the last grain
     starts below the line moving up: it crosses upward and is not counted)."""
     from hopperjam.cuda_engine import ReplicaEngine
     p = ContactParams()
-    z0 = np.array([0.005, 0.015, 0.5, 3.0, -0.003])
+    z0 = np.array([0.002, 0.008, 0.5, 3.0, -0.003])
     st = State.from_arrays([0.0, 2.0, 4.0, 6.0, 8.0], z0, [1.0] * 5, [GRAIN] * 5,
                            density=unit_mean_mass_density(0.15, "disc"),
                            vz=[-1.0, -2.0, -0.5, 0.0, 1.0], box=(-2, 10, -5, 5))
@@ -345,6 +345,44 @@ def case_study_batch(steps=20):
             "dt": ContactParams().dt}
 
 
+def case_replace_and_checkpoint(steps=10):
+    """(a) replace(): a replica refilled with a new system runs as a fresh engine on it,
+    the other replica as if nothing happened; (b) a view's checkpoint (the CPU format),
+    loaded and put on a new replica engine, continues bit for bit."""
+    import tempfile
+    from hopperjam.checkpoint import load_checkpoint, save_checkpoint
+    from hopperjam.cuda_engine import ReplicaEngine
+    p = ContactParams(skin=0.004)
+    a = lambda: packing(n_grains=18, vscale=2.0, seed=3)  # noqa: E731
+    b = lambda: two_grains(True)  # noqa: E731
+    eng = ReplicaEngine([a(), b()], p, block=BLOCK)
+    eng.run(steps)
+    eng.replace(1, packing(n_grains=12, vscale=1.0, seed=4))
+    eng.run(steps)
+    ref0 = ReplicaEngine([a()], p, block=BLOCK).run(2 * steps)
+    ref1 = ReplicaEngine([packing(n_grains=12, vscale=1.0, seed=4)], p, block=BLOCK).run(steps)
+    out = {"replace": [diff_max(eng.state(0), ref0.state(0)), diff_max(eng.state(1), ref1.state(0))],
+           "replace_steps": [eng.state(0).step, eng.state(1).step]}
+    # checkpoint of replica 0 after 2 steps chunks; resume and continue
+    straight = ReplicaEngine([a()], p, block=BLOCK).run(steps).run(steps)
+    first = ReplicaEngine([a()], p, block=BLOCK).run(steps)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "c.npz")
+        save_checkpoint(path, first.view(0))
+        cpu, _, _ = load_checkpoint(path)
+    resumed = ReplicaEngine([cpu.state], cpu.params, block=BLOCK, contacts=[cpu.contacts])
+    resumed.run(steps)
+    out["checkpoint"] = diff_max(resumed.state(0), straight.state(0))
+    out["checkpoint_steps"] = [resumed.state(0).step, straight.state(0).step]
+    return out
+
+
+def diff_max(a, b):
+    """Largest absolute difference over every dynamic field, matched by pid."""
+    A, B = by_pid(a), by_pid(b)
+    return float(max(np.max(np.abs(A[k] - B[k])) for k in A))
+
+
 CASES = {
     "head_on": lambda: case_two_grains(False),
     "oblique": lambda: case_two_grains(True),
@@ -356,6 +394,7 @@ CASES = {
     "protocol": case_protocol,
     "protocol_replicas": case_protocol_replicas,
     "study_batch": case_study_batch,
+    "replace_and_checkpoint": case_replace_and_checkpoint,
 }
 
 

@@ -169,3 +169,11 @@ def test_study_points_as_replicas_run_end_to_end(results):
         assert abs(t - r["steps"] * r["dt"]) < 1e-12
     assert all(n > 0 for n in r["n_grains"])
     assert r["n_avalanches"] == [0, 0]  # 20 steps: no avalanche can end yet
+
+
+def test_replace_and_checkpoint_round_trip(results):
+    r = results["replace_and_checkpoint"]
+    assert r["replace_steps"] == [20, 10]
+    assert r["replace"] == [0.0, 0.0]  # refilled replica = fresh engine; the other untouched
+    assert r["checkpoint_steps"] == [20, 20]
+    assert r["checkpoint"] == 0.0  # resumed from the CPU-format checkpoint: bit for bit
