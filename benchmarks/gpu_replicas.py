@@ -18,6 +18,10 @@ of its arrays' bytes.
     python benchmarks/gpu_replicas.py [--sizes 1x5000 8x2000 64x2000 512x2000]
         [--data hopper_D8_settled.data] [--work 2e9] [--warmup 300] [--json out.json]
 
+On the GPU machine (numba-cuda, numpy, scipy there; no install needed):
+``PYTHONPATH=src python3 benchmarks/gpu_replicas.py`` -- or ``sh benchmarks/gpu_check.sh``,
+which also runs the simulator's test cases on the GPU first.
+
 Without a GPU it stops at once with a message (exit 2); with NUMBA_ENABLE_CUDASIM=1 it
 runs in numba's CUDA simulator (only for tiny settings, e.g.
 ``--sizes 2x30 --work 600 --warmup 2 --min-steps 5 --cpu-steps 20``), to check that it

@@ -22,9 +22,15 @@ HERE = Path(__file__).parent
 REL = 1e-13
 
 
+#: HOPPERJAM_CUDA_REAL=1 runs the same cases on a real GPU instead of the simulator (a
+#: GPU session: benchmarks/gpu_check.sh); the bit-for-bit checks between GPU runs still
+#: hold there, the GPU-vs-CPU ones are to round-off (NVVM contracts to FMAs)
+REAL = os.environ.get("HOPPERJAM_CUDA_REAL", "") == "1"
+
+
 @pytest.fixture(scope="module")
 def results():
-    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="1", NUMBA_NUM_THREADS="1")
+    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
     p = subprocess.run([sys.executable, str(HERE / "cuda_sim_cases.py")], env=env,
                        capture_output=True, text=True, timeout=600)
     if p.returncode != 0:
