@@ -341,6 +341,19 @@ class ReplicaEngine:
                                  sz[:, a:b].copy(), x0[a:b].copy(), z0[a:b].copy()))
         return out
 
+    def _rows(self, name, r):
+        """Replica r's columns of a (K, N) device array, one contiguous copy per row."""
+        a, b = int(self.roff[r]), int(self.roff[r + 1])
+        arr = self.d[name]
+        return np.stack([arr[k, a:b].copy_to_host() for k in range(arr.shape[0])])
+
+    def _host_list(self, r):
+        """Replica r's list as host arrays, without copying the other replicas'."""
+        a, b = int(self.roff[r]), int(self.roff[r + 1])
+        return _HostList(self.d["nnb"][a:b].copy_to_host(), self._rows("nbr", r) - a,
+                         self._rows("sx", r), self._rows("sz", r),
+                         self.d["x0"][a:b].copy_to_host(), self.d["z0"][a:b].copy_to_host())
+
     def _sync_all(self):
         self._push()
         for r in range(self.R):
@@ -348,9 +361,6 @@ class ReplicaEngine:
         self._exits = self.d["exits"].copy_to_host()
 
     # ------------------------------------------------------------ kernels
-    def _args(self, *names):
-        return [self.d[k] for k in names]
-
     def _launch_build(self, p, mode):
         d = self.d
         g = self._grid(self.N)
@@ -533,10 +543,8 @@ class ReplicaEngine:
         a, b = int(self.roff[r]), int(self.roff[r + 1])
         nnb = self.d["nnb"][a:b].copy_to_host()
         K = self.K
-        nbr = self.d["nbr"].copy_to_host()[:, a:b] - a
-        rfx = self.d["rfx"].copy_to_host()[:, a:b]
-        rfz = self.d["rfz"].copy_to_host()[:, a:b]
-        rov = self.d["rov"].copy_to_host()[:, a:b]
+        nbr = self._rows("nbr", r) - a
+        rfx, rfz, rov = self._rows("rfx", r), self._rows("rfz", r), self._rows("rov", r)
         slot, i = np.nonzero(np.arange(K)[:, None] < nnb[None, :])
         j = nbr[slot, i]
         sel = (i < j) & (rov[slot, i] > 0)
@@ -546,8 +554,7 @@ class ReplicaEngine:
 
     def contacts(self, r):
         """Replica r's list as the CPU engine's half list (for checkpoints)."""
-        self._push()
-        return self._host_lists()[r].to_contacts(self.states_[r].n)
+        return self._host_list(r).to_contacts(self.states_[r].n)
 
     # ---------------------------------------------------------- mutations
     def remove(self, r, mask):

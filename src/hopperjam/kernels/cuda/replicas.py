@@ -62,13 +62,10 @@ stops where it is (drifted, list not rebuilt) until the host grows the buffers
 and clears the status; the rebuild is then redone from the same positions, which
 gives the same list and history (building is idempotent).
 """
-import math
-
 from numba import cuda
 
 from ..contact import hooke_history
-from ..step import (N_PRM, P_DT, P_GN, P_GT, P_HALFSKIN, P_KN, P_KT, P_MU,  # noqa: F401
-                    P_OVMAX)
+from ..step import P_DT, P_GN, P_GT, P_HALFSKIN, P_KN, P_KT, P_MU, P_OVMAX
 
 #: the contact law of :mod:`hopperjam.kernels.contact`, compiled for the device from
 #: the same Python source (one law for both engines)
