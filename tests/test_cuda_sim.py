@@ -1,0 +1,185 @@
+"""The replica (GPU) engine against the CPU engine, kernels run in numba's CUDA simulator.
+
+numba reads NUMBA_ENABLE_CUDASIM when numba.cuda is first imported, so the cases run
+in one subprocess (tests/cuda_sim_cases.py) with the variable set; each test checks
+its part of the JSON it prints. Tiny systems (2 to 45 particles, 20 to 80 steps).
+
+Tolerance ("round-off"): the replica engine evaluates every pair with the same law on
+the same numbers, so pair forces agree exactly; only the order of each particle's
+force sum differs (sorted neighbours vs the CPU's pair order), a few ulp of the
+largest term. Allowed: 1e-13 x the field's largest value, after 30 steps of a dense
+packing (measured: 3e-16).
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).parent
+REL = 1e-13
+
+
+#: HOPPERJAM_CUDA_REAL=1 runs the same cases on a real GPU instead of the simulator (a
+#: GPU session: benchmarks/gpu_check.sh); the bit-for-bit checks between GPU runs still
+#: hold there, the GPU-vs-CPU ones are to round-off (NVVM contracts to FMAs)
+REAL = os.environ.get("HOPPERJAM_CUDA_REAL", "") == "1"
+
+
+@pytest.fixture(scope="module")
+def results():
+    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, str(HERE / "cuda_sim_cases.py")], env=env,
+                       capture_output=True, text=True, timeout=600)
+    if p.returncode != 0:
+        raise AssertionError(f"cuda_sim_cases.py failed:\n{p.stderr[-4000:]}")
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    if "skip" in out:
+        pytest.skip(out["skip"])
+    return out
+
+
+def assert_round_off(diff, rel=REL):
+    for field, (d, scale) in diff.items():
+        assert d <= rel * max(scale, 1e-300), f"{field}: |GPU - CPU| = {d:.3g}, scale {scale:.3g}"
+
+
+@pytest.mark.parametrize("case", ["head_on", "oblique"])
+def test_two_grain_collision_equals_cpu(results, case):
+    r = results[case]
+    assert r["steps"] == [80, 80]
+    assert r["diff"]["fx"][1] > 100.0  # the grains did collide (forces ~ kn overlap)
+    assert_round_off(r["diff"])
+    assert r["history"]["same_pairs"]
+    assert r["history"]["max_diff"] <= REL * max(r["history"]["scale"], 1e-300)
+    if case == "oblique":
+        assert r["history"]["scale"] > 0.0  # a tangential history was built and compared
+
+
+def test_packing_forces_equal_cpu(results):
+    r = results["packing_forces"]
+    assert r["touching_pairs"] >= 60  # dense: most neighbour pairs touch
+    assert_round_off(r["diff"])
+    assert r["pairs"]["same_pairs"] and r["pairs"]["n"] == r["touching_pairs"]
+    assert r["pairs"]["max_diff"] <= REL * r["pairs"]["scale"]
+
+
+def test_dense_trajectory_with_rebuilds_and_growth_equals_cpu(results):
+    r = results["packing_trajectory"]
+    assert r["cpu_builds"] >= 2  # the lists were rebuilt inside the trajectory
+    assert r["grown"][0] > 3 and r["grown"][1] > 2  # both capacities grew from their start
+    assert_round_off(r["diff"])
+    h = r["history"]
+    assert h["same_pairs"] and h["n_pairs"] >= 60
+    assert h["max_diff"] <= REL * h["scale"]
+
+
+def test_replicas_together_equal_alone(results):
+    r = results["replicas"]
+    for k in ("replica0", "replica1"):
+        assert r[k]["steps"] == [20, 20]
+        assert r[k]["max_abs_diff"] == 0.0  # deterministic: bit for bit
+    assert r["view_run"]["steps"] == [20, 25]  # a view steps its replica only
+    assert r["view_run"]["other_moved"] == 0.0
+
+
+def test_exit_counter_matches_free_fall(results):
+    r = results["exits"]
+    assert r["expected"] == 2
+    assert r["counted"] == r["expected"]
+
+
+def test_remove_then_run_equals_cpu(results):
+    r = results["remove"]
+    assert r["n"][0] == r["n"][1] == 42
+    assert_round_off(r["diff"])
+    assert r["history"]["same_pairs"] and r["history"]["max_diff"] <= REL * r["history"]["scale"]
+
+
+def test_discharge_protocol_on_a_view_equals_cpu(results):
+    """DischargeRun (open, exits, reinsertion at the top) on ReplicaView as on Engine."""
+    r = results["protocol"]
+    assert r["steps"] == [40, 40]
+    assert len(r["exits"]["cpu"]) == 2  # both falling grains left (steps 10 and 20)
+    assert r["exits"]["gpu"] == r["exits"]["cpu"]
+    assert r["reinserted_pids"] == [r["falling_pids"][1]]  # the lower one was put back on top
+    assert r["touching_gpu"] == r["touching_cpu"]
+    assert_round_off(r["diff"])
+
+
+def _gpu_present():
+    code = "from numba import cuda; print(int(cuda.is_available()))"
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_ENABLE_CUDASIM"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=120)
+    return p.returncode == 0 and p.stdout.strip() == "1"
+
+
+CFG = """
+[hopper]
+width = 12.0
+wall_height = 14.4
+D = 2.5
+
+[fill]
+height = 9.6
+{engine}
+"""
+
+
+def _hj(tmp_path, engine, *extra):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(CFG.format(engine=engine))
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_ENABLE_CUDASIM"}
+    env["NUMBA_NUM_THREADS"] = "1"
+    return subprocess.run([sys.executable, "-m", "hopperjam.cli", "run", str(cfg), "--out",
+                           str(tmp_path / "o"), *extra], env=env, capture_output=True, text=True,
+                          timeout=240)
+
+
+def test_run_with_replicas_above_one_is_a_one_line_error(tmp_path):
+    p = _hj(tmp_path, "[engine]\nkind = 'cuda'\nreplicas = 4")
+    assert p.returncode == 2
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hopperjam: error: engine.replicas = 4")
+
+
+def test_engine_cuda_without_gpu_is_a_one_line_error(tmp_path):
+    if _gpu_present():
+        pytest.skip("a CUDA GPU is present")
+    p = _hj(tmp_path, "", "--engine", "cuda")
+    assert p.returncode == 2
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hopperjam: error: engine.kind = 'cuda':"), err
+    assert not (tmp_path / "o" / "fill.ckpt.npz").exists()  # refused before the fill
+
+
+def test_run_replicas_equals_each_replica_alone(results):
+    """Two replicas (different reinsertion seeds) run together by run_replicas give the
+    rows and states of each run alone, bit for bit."""
+    r = results["protocol_replicas"]
+    for k in ("replica0", "replica1"):
+        assert r[k]["steps"] == [40, 40]
+        assert r[k]["n_exits"] == 2 and r[k]["same_exits"]
+        assert r[k]["max_abs_diff"] == 0.0
+    assert r["replicas_differ"]  # the seeds put the reinserted grain at different places
+
+
+def test_study_points_as_replicas_run_end_to_end(results):
+    """validate.avalanche_sizes_batch (hopperjam validate --avalanches --engine cuda):
+    CPU fills, both points stepped together for 20 steps, results in the CPU format."""
+    r = results["study_batch"]
+    for t in r["t_discharge"]:
+        assert abs(t - r["steps"] * r["dt"]) < 1e-12
+    assert all(n > 0 for n in r["n_grains"])
+    assert r["n_avalanches"] == [0, 0]  # 20 steps: no avalanche can end yet
+
+
+def test_replace_and_checkpoint_round_trip(results):
+    r = results["replace_and_checkpoint"]
+    assert r["replace_steps"] == [20, 10]
+    assert r["replace"] == [0.0, 0.0]  # refilled replica = fresh engine; the other untouched
+    assert r["checkpoint_steps"] == [20, 20]
+    assert r["checkpoint"] == 0.0  # resumed from the CPU-format checkpoint: bit for bit
