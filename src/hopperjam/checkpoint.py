@@ -79,22 +79,31 @@ def save_checkpoint(path, engine: Engine, rng: np.random.Generator | None = None
                     extra: dict | None = None) -> None:
     """Write the engine's full state to ``path`` (an .npz file), atomically."""
     st = engine.state
-    c = engine.contacts
+    kind = getattr(engine, "kind", "cpu")
+    lammps_data = None
+    if kind == "lammps":  # collective under MPI: every rank calls this
+        lammps_data = {"lammps.needs_setup": np.bool_(engine.needs_setup),
+                       "lammps.restart": np.frombuffer(engine.restart_bytes(), np.uint8)}
     data = {f"state.{k}": np.ascontiguousarray(getattr(st, k)) for k in PER_PARTICLE}
     data["box"] = np.asarray(st.box, np.float64)
     data["step"] = np.int64(st.step)
     data["time"] = np.float64(st.time)
     data["meta"] = _dumps(st.meta)
-    for k in _CONTACT_ARRAYS:
-        data[f"contacts.{k}"] = np.ascontiguousarray(getattr(c, k))
-    data["contacts.npairs"] = np.int64(c.npairs)
-    data["contacts.builds"] = np.int64(c.builds)
+    data["engine_kind"] = np.array(kind)
     data["params"] = _dumps(engine.params.as_dict())
     data["threads"] = np.int64(engine.threads)
-    data["rebuilds"] = np.int64(engine.rebuilds)
-    # after state_changed() the saved forces are stale and the next run starts
-    # with a setup force call; the restarted engine must do the same
-    data["needs_setup"] = np.bool_(getattr(engine, "_needs_setup", False))
+    if lammps_data is not None:
+        data.update(lammps_data)
+    else:
+        c = engine.contacts
+        for k in _CONTACT_ARRAYS:
+            data[f"contacts.{k}"] = np.ascontiguousarray(getattr(c, k))
+        data["contacts.npairs"] = np.int64(c.npairs)
+        data["contacts.builds"] = np.int64(c.builds)
+        data["rebuilds"] = np.int64(engine.rebuilds)
+        # after state_changed() the saved forces are stale and the next run starts
+        # with a setup force call; the restarted engine must do the same
+        data["needs_setup"] = np.bool_(getattr(engine, "_needs_setup", False))
     data["rng"] = _dumps(None if rng is None else rng.bit_generator.state)
     data["extra"] = _dumps({} if extra is None else extra)
     data["format"] = np.array(FORMAT)
@@ -129,6 +138,15 @@ def load_checkpoint(path, threads=None) -> tuple[Engine, np.random.Generator | N
         st = State(**{k: np.ascontiguousarray(v) for k, v in arrays.items()},
                    box=tuple(float(b) for b in f["box"]), step=int(f["step"]),
                    time=float(f["time"]), meta=_loads(f["meta"]))
+        kind = str(f["engine_kind"][()]) if "engine_kind" in f else "cpu"
+        if kind == "lammps":
+            from .engines.lammps import LammpsEngine
+
+            params = ContactParams(**_loads(f["params"]))
+            eng = LammpsEngine.from_restart(
+                st, params, int(f["threads"]) if threads is None else int(threads),
+                f["lammps.restart"].tobytes(), needs_setup=bool(f["lammps.needs_setup"]))
+            return eng, _rng_from(_loads(f["rng"])), _loads(f["extra"])
         c = Contacts(**{k: np.ascontiguousarray(f[f"contacts.{k}"]) for k in _CONTACT_ARRAYS},
                      npairs=int(f["contacts.npairs"]), builds=int(f["contacts.builds"]))
         params = ContactParams(**_loads(f["params"]))
@@ -147,9 +165,26 @@ def load_checkpoint(path, threads=None) -> tuple[Engine, np.random.Generator | N
     eng.rebuilds = rebuilds
     if needs_setup:
         eng._needs_setup = True
-    rng = None
-    if rng_state is not None:
-        bg = getattr(np.random, rng_state["bit_generator"])()
-        bg.state = rng_state
-        rng = np.random.Generator(bg)
-    return eng, rng, extra
+    return eng, _rng_from(rng_state), extra
+
+
+def _rng_from(rng_state):
+    if rng_state is None:
+        return None
+    bg = getattr(np.random, rng_state["bit_generator"])()
+    bg.state = rng_state
+    return np.random.Generator(bg)
+
+
+def blob_engine_kind(blob: bytes) -> str:
+    """The engine kind of a checkpoint held as bytes (e.g. in results.sqlite)."""
+    import io
+
+    return checkpoint_engine_kind(io.BytesIO(blob))
+
+
+def checkpoint_engine_kind(path) -> str:
+    """The engine kind ("cpu" or "lammps") of a checkpoint file, without loading it."""
+    src = path if hasattr(path, "read") else os.fspath(path)
+    with np.load(src, allow_pickle=False) as f:
+        return str(f["engine_kind"][()]) if "engine_kind" in f else "cpu"

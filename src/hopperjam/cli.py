@@ -114,8 +114,9 @@ def cmd_fill(args) -> int:
 
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
-    if cfg.engine.kind != "cpu":
-        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu')")
+    if cfg.engine.kind == "cuda":  # "lammps": the fill runs on the numba engine (see cmd_run)
+        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu' "
+                        f"and 'lammps')")
     hopper = cfg.hopper()
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
@@ -360,7 +361,111 @@ def _existing_run(out: Path):
     return None if row is None else int(row[0])
 
 
+class _NoStore:
+    """The results store of MPI ranks > 0: they run the protocol (and the collective
+    checkpoint writes) like rank 0 but write nothing; ``blob``: the checkpoint to
+    resume from."""
+
+    def __init__(self, blob=None):
+        self._blob = blob
+
+    def commit(self, run_id, **kw):
+        pass
+
+    def checkpoint(self, run_id):
+        return None if self._blob is None else (0, 0.0, self._blob)
+
+
+def _run_world():
+    """The MPI world of a ``hopperjam run`` (one rank unless started by mpirun)."""
+    from .engines.mpi import World, launcher_size, world
+
+    if launcher_size() <= 1:
+        return World(None)
+    try:
+        return world()
+    except RuntimeError as e:
+        raise UserError(str(e)) from None
+
+
+def _engine_kind(args, cfg, world) -> str:
+    """The engine of a run: --engine, else engine.kind; checks it can run here."""
+    kind = args.engine or cfg.engine.kind
+    if kind == "cuda":
+        raise UserError("engine.kind = 'cuda': not available yet (only 'cpu' and 'lammps')")
+    if kind == "lammps":
+        from .lammps_ref import LammpsUnavailable, load_lammps
+
+        try:
+            load_lammps()
+        except LammpsUnavailable as e:
+            raise UserError(f"engine 'lammps': {e}") from None
+    if world.size > 1 and kind != "lammps":
+        raise UserError(f"mpirun with {world.size} ranks: only the LAMMPS engine runs on "
+                        f"several ranks (use --engine lammps or engine.kind = \"lammps\")")
+    return kind
+
+
+def _lammps_threads(args, cfg):
+    """OpenMP threads per rank for the LAMMPS engine: --threads, engine.threads, else 1."""
+    return args.threads or cfg.engine.threads or 1
+
+
+def _run_worker(world) -> int:
+    """MPI ranks > 0 of ``hopperjam run``: the same protocol on the same (gathered)
+    data as rank 0, from the plan rank 0 broadcasts; nothing is written."""
+    import warnings
+
+    import numpy as np
+
+    from .engines import convert_engine
+    from .protocol.run import DischargeRun, engine_from_bytes
+
+    world.wait_for_root()  # sleeps (does not spin) while rank 0 fills
+    plan = world.bcast(None)
+    kw = dict(plan["kw"], sync=world.agree)
+    if plan["fresh"]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            eng, _, _ = engine_from_bytes(plan["blob"])
+        eng = convert_engine(eng, plan["kind"], plan["threads"])
+        run = DischargeRun(eng, plan["edges"], plan["width"], plan["settings"], _NoStore(), 0,
+                           np.random.default_rng(plan["seed"]), **kw)
+    else:
+        run = DischargeRun.resume(_NoStore(plan["blob"]), 0, plan["settings"], plan["width"],
+                                  threads=plan["threads"], **kw)
+        mt = plan["kw"]["max_time"]
+        if run.ds.avalanche >= run.n_avalanches or (mt is not None and run.engine.state.time >= mt):
+            return 0
+    if plan["fresh"]:
+        run.commit()
+    run.run()
+    return 0
+
+
+def _share_plan(world, **plan):
+    """Rank 0 sends the run's plan to the other ranks (no-op on one rank)."""
+    if world.size > 1:
+        world.wait_for_root()
+        world.bcast(plan)
+
+
 def cmd_run(args) -> int:
+    world = _run_world()
+    if world.size == 1:
+        return _cmd_run(args, world)
+    if not world.root:
+        return _run_worker(world)
+    try:
+        return _cmd_run(args, world)
+    except BaseException as e:  # the other ranks wait in a collective call: end them
+        if not isinstance(e, SystemExit):
+            _err(e if isinstance(e, (UserError, ValueError, RuntimeError)) else repr(e))
+        world.comm.Abort(EXIT_USER_ERROR)
+        raise
+
+
+def _cmd_run(args, world) -> int:
     import numpy as np
 
     from .config import load_config, loads_config
@@ -399,8 +504,7 @@ def cmd_run(args) -> int:
                             f"resume it with hopperjam run --resume {out_arg}, or choose "
                             f"another --out")
         out = _out_dir(out_arg)
-    if cfg.engine.kind != "cpu":
-        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu')")
+    kind = _engine_kind(args, cfg, world)
     hopper = cfg.hopper()
     settings = cfg.protocol.discharge_settings()
     rc = cfg.run
@@ -483,11 +587,33 @@ def cmd_run(args) -> int:
     kw = dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget, max_time=max_time,
               checkpoint_every_s=rc.checkpoint_every, on_avalanche=bar.on_avalanche,
               on_check=bar.on_check)
+    plan = dict(kind=kind, threads=_lammps_threads(args, cfg) if kind == "lammps" else threads,
+                edges=hopper.orifice_edges(), width=hopper.width, settings=settings,
+                seed=rc.seed, kw=dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget,
+                                      max_time=max_time, checkpoint_every_s=rc.checkpoint_every))
+    if world.size > 1:
+        kw["sync"] = world.agree
     if started_fresh:
+        _share_plan(world, fresh=True, blob=fill_ck.read_bytes() if world.size > 1 else None,
+                    **plan)
+        if kind != "cpu":
+            from .engines import convert_engine
+
+            eng = convert_engine(eng, kind, plan["threads"])
         run = DischargeRun(eng, hopper.orifice_edges(), hopper.width, settings, store, run_id,
                            np.random.default_rng(rc.seed), **kw)
         t0 = eng.state.time
     else:
+        from .checkpoint import blob_engine_kind
+
+        blob = store.checkpoint(run_id)[2]
+        if blob_engine_kind(blob) != kind:
+            raise UserError(f"--resume {out}: the run's checkpoint is of engine "
+                            f"{blob_engine_kind(blob)!r}, this run asks for {kind!r} (a run "
+                            f"keeps its engine: give --engine {blob_engine_kind(blob)})")
+        _share_plan(world, fresh=False, blob=blob, **plan)
+        if kind == "lammps":
+            threads_req = plan["threads"]
         # the saved thread count gives a bit-identical continuation; --threads overrides it
         import warnings
 
@@ -497,7 +623,8 @@ def cmd_run(args) -> int:
                                       threads=threads_req, **kw)
         for w in caught:
             print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
-        threads = _set_threads(run.engine.threads)
+        if kind == "cpu":
+            threads = _set_threads(run.engine.threads)
         t0 = t_fill if t_fill is not None else run.engine.state.time
     done_before = run.ds.avalanche
     if done_before >= rc.n_avalanches or (max_time is not None and run.engine.state.time >= max_time):
@@ -508,8 +635,10 @@ def cmd_run(args) -> int:
         return 0
 
     word = "resuming" if args.resume else "running"
+    how = (f"engine lammps, {world.size} MPI rank{'s' if world.size > 1 else ''} x "
+           f"{run.engine.threads} threads" if kind == "lammps" else f"threads {threads}")
     print(f"hopperjam run: {word} {out}/ at t = {run.engine.state.time - t0:.3f} tau, "
-          f"{done_before}/{rc.n_avalanches} avalanches (threads {threads}, run {run_id})",
+          f"{done_before}/{rc.n_avalanches} avalanches ({how}, run {run_id})",
           file=sys.stderr)
     bar.start(run, rc.n_avalanches, t0)
     if started_fresh:
@@ -790,9 +919,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "run.wall_budget is reached. Results and checkpoints go to "
                                    "DIR/results.sqlite; a killed run continues with "
                                    "hopperjam run --resume DIR.",
-                       usage="hopperjam run CONFIG.toml --out DIR [--threads K] [--resume] "
-                             "[--quiet]\n       hopperjam run --resume DIR [CONFIG.toml] "
-                             "[--threads K] [--quiet]")
+                       usage="hopperjam run CONFIG.toml --out DIR [--threads K] [--engine E] "
+                             "[--resume] [--quiet]\n       hopperjam run --resume DIR "
+                             "[CONFIG.toml] [--threads K] [--engine E] [--quiet]")
     r.add_argument("config", nargs="?", default=None, metavar="CONFIG.toml",
                    help="the config (with --resume and no --out: the run folder DIR)")
     r.add_argument("config2", nargs="?", default=None, help=argparse.SUPPRESS)
@@ -803,6 +932,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--threads", type=int, default=None, metavar="K",
                    help="threads (default: engine.threads, else all cores; a resumed run "
                         "keeps its own count unless given, for a bit-identical continuation)")
+    r.add_argument("--engine", choices=["cpu", "lammps"], default=None,
+                   help="engine of the discharge (default: engine.kind): cpu (numba) or lammps "
+                        "(LAMMPS in-process, pip install hopperjam[lammps]; also under "
+                        "mpirun -np N). The fill always runs on the cpu engine")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 

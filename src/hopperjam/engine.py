@@ -76,7 +76,10 @@ class Engine:
     ``threads``: numba threads for the parallel kernels (None: all cores).
     The neighbour buffers have a fixed capacity; on overflow they are grown
     (to 1.5x what was needed) and the list is built again, here in Python.
+    Implements :class:`hopperjam.engines.base.EngineInterface` (``kind = "cpu"``).
     """
+
+    kind = "cpu"
 
     def __init__(self, state: State, params: ContactParams = ContactParams(), threads=None,
                  contacts: Contacts | None = None):

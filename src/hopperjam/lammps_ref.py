@@ -135,7 +135,7 @@ SETTINGS_COMMANDS = ["units lj", "dimension 2", "atom_style sphere", "boundary f
                      "comm_modify vel yes"]
 
 
-def lammps_from_state(state: State, params=None, threads=1, extra_commands=()):
+def lammps_from_state(state: State, params=None, threads=1, extra_commands=(), pre_commands=()):
     """A LAMMPS instance holding ``state`` with the model of ``params``
     (a :class:`hopperjam.engine.ContactParams`; default: its defaults).
 
@@ -144,7 +144,8 @@ def lammps_from_state(state: State, params=None, threads=1, extra_commands=()):
     mass as a sphere, so LAMMPS gets the same masses; grain = type 1, wall = 2,
     plug = 3). ``fix gravity`` is left out when ``params.g == 0``. Grains with
     I = 1/2 m r^2 get ``fix nve/sphere disc``. ``extra_commands`` run after the
-    model commands (before any run). Returns the instance (call ``.close()``).
+    model commands (before any run); ``pre_commands`` run before ``read_data`` (e.g.
+    ``atom_modify``). Returns the instance (call ``.close()``).
     """
     from .engine import ContactParams
 
@@ -153,6 +154,7 @@ def lammps_from_state(state: State, params=None, threads=1, extra_commands=()):
     lmp = new_lammps(threads)
     try:
         lmp.commands_list(SETTINGS_COMMANDS)
+        lmp.commands_list(list(pre_commands))
         with tempfile.TemporaryDirectory(prefix="hopperjam-lmp-") as tmp:
             path = os.path.join(tmp, "state.data")
             write_data(path, state)  # ids = pid + pid_offset(state)

@@ -48,7 +48,7 @@ class Checkpoint(Operation):
         self.last = _time.monotonic()
 
     def act(self, sim):
-        if sim._stop or _time.monotonic() - self.last >= self.every_s:
+        if self.run.sync(sim._stop or _time.monotonic() - self.last >= self.every_s):
             self.run.commit()
             self.last = _time.monotonic()
 
@@ -62,9 +62,9 @@ class Stopper(Operation):
         r = self.run
         if r.ds.avalanche >= r.n_avalanches:
             sim.stop()
-        elif r.wall_budget is not None and _time.monotonic() - r.t_start >= r.wall_budget:
-            sim.stop()
         elif r.max_time is not None and sim.time >= r.max_time:
+            sim.stop()
+        elif r.sync(r.wall_budget is not None and _time.monotonic() - r.t_start >= r.wall_budget):
             sim.stop()
 
 
@@ -79,8 +79,9 @@ class DischargeRun:
 
     def __init__(self, engine, edges, width, settings: DischargeSettings, store: Store, run_id,
                  rng, n_avalanches=100, wall_budget=None, max_time=None, checkpoint_every_s=60.0,
-                 ds: DischargeState | None = None, on_avalanche=None, on_check=None):
+                 ds: DischargeState | None = None, on_avalanche=None, on_check=None, sync=None):
         self.engine = engine
+        self.sync = sync if sync is not None else (lambda flag: flag)
         self.settings = settings
         self.store = store
         self.run_id = run_id
