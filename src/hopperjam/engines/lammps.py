@@ -48,12 +48,14 @@ Differences from the numba engine, all documented here:
   checked at the end of each :meth:`run` call (ours checks every step); a grain
   leaving the box is LAMMPS' "Lost atoms" error. Both raise SimulationError.
 
-Checkpoints (:mod:`hopperjam.checkpoint`) hold the State plus LAMMPS'
-``write_restart`` file, which carries the contact (shear) history
-(``fix NEIGH_HISTORY``); a resumed run keeps the history but starts with a
-LAMMPS setup (lists rebuilt, forces recomputed), so it is **not bit-identical**
-to the uninterrupted run: it agrees to round-off and then diverges chaotically,
-like any two runs whose floating-point summation order differs.
+Checkpoints (:mod:`hopperjam.checkpoint`) hold the State (forces included) plus
+LAMMPS' ``write_restart`` file, which carries the contact (shear) history
+(``fix NEIGH_HISTORY``). A restored engine does LAMMPS' setup (``run 0``: lists,
+ghost atoms), puts the saved forces and torques of the last step back and goes on
+with ``run N pre no``: on one rank the continued run is bit-identical to the
+uninterrupted one (tested). If the saved engine had a setup pending (the protocol
+had just moved grains), the restored one does that setup too. Under MPI the
+continuation has not been checked bit for bit.
 """
 from __future__ import annotations
 
@@ -405,9 +407,7 @@ class LammpsEngine:
         first (a throwaway instance with a pair style reports its own number c in its
         placeholder fix ``NEIGH_HISTORY_HH_DUMMY<c>``; the next one is c + 1), the id
         in the restart bytes is rewritten to it (a length-prefixed string in the file
-        header) and the file is read once. (Reading a restart whose id does not match
-        and trying again is not safe: measured, the contacts that form afterwards in
-        the second instance got no force.)"""
+        header) and the file is read once."""
         m = _HISTORY_ID.search(blob)
         if m is not None:
             nxt = _next_pair_instance(self.threads)
@@ -429,8 +429,12 @@ class LammpsEngine:
             raise
         finally:
             os.unlink(path)
-        cmds = [c for c in model_commands(self.params, inertia=_inertia_keyword(self.state))
-                if not c.startswith(("pair_style", "pair_coeff"))]
+        # the model again: the pair style too -- the same style only gets its settings
+        # again (history and coefficients stay), which matters: LAMMPS 2025 does not
+        # restore gran/hooke/history's limit_damping flag from a restart file, and an
+        # arbitrary value there clipped the attractive damping force of separating
+        # contacts to zero (measured: a contact that should carry 0.2 mg had none)
+        cmds = model_commands(self.params, inertia=_inertia_keyword(self.state))
         lmp.commands_list(["comm_modify vel yes"] + cmds + list(LOCAL_COMPUTES))
         return lmp
 

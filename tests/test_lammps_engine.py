@@ -1,0 +1,409 @@
+"""The LAMMPS engine (hopperjam.engines.lammps.LammpsEngine) against our numba Engine
+on the same states, and the protocol / CLI running on it (also under mpirun).
+
+Needs the optional ``lammps`` package: pip install hopperjam[lammps].
+"""
+import math
+import os
+import shutil
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hopperjam import lammps_ref as L
+from hopperjam.checkpoint import load_checkpoint, save_checkpoint
+from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines import EngineInterface, convert_engine, make_engine
+from hopperjam.state import GRAIN, PLUG, State
+
+SKIP_REASON = f"LAMMPS Python module not importable; install it with: {L.INSTALL_HINT}"
+HAVE_LAMMPS = L.lammps_available()
+pytestmark = [pytest.mark.lammps, pytest.mark.skipif(not HAVE_LAMMPS, reason=SKIP_REASON)]
+
+
+@pytest.fixture(scope="module")
+def small():
+    """The 300 lowest grains of the shared settled hopper (walls and D = 8 plug kept)."""
+    path = L.default_bench_data()
+    if not path.exists():
+        pytest.skip(f"shared benchmark data {path} not found")
+    return L.bench_state(path, small=True, small_grains=300)
+
+
+def by_pid(st, name):
+    return getattr(st, name)[np.argsort(st.pid)]
+
+
+def pair_table(eng):
+    """{(pid_lo, pid_hi): (fx, fz, overlap)} with the force on pid_lo."""
+    i, j, fx, fz, ov = eng.pair_forces()
+    st = eng.state
+    out = {}
+    for a, b, f1, f2, o in zip(st.pid[i], st.pid[j], fx, fz, ov):
+        s = 1.0 if a < b else -1.0
+        out[(min(a, b), max(a, b))] = (s * f1, s * f2, o)
+    return out
+
+
+def test_engines_implement_the_interface(small):
+    from hopperjam.engines.lammps import LammpsEngine
+
+    st = small.copy()
+    e = Engine(st.copy(), threads=1)
+    le = LammpsEngine(st.copy())
+    assert isinstance(e, EngineInterface) and e.kind == "cpu"
+    assert isinstance(le, EngineInterface) and le.kind == "lammps"
+    assert make_engine("lammps", st.copy()).kind == "lammps"
+    assert convert_engine(e, "cpu") is e
+    le.close()
+
+
+@pytest.mark.parametrize("dz, omega2", [(0.0, 3.0), (0.5, 0.0), (0.8, -20.0)])
+def test_two_grain_collision_identical(dz, omega2):
+    """Head-on, oblique and oblique-sliding collisions under gravity: LammpsEngine
+    (run in pieces of 4 steps) and Engine give the same trajectories."""
+    rad = 0.5 * 0.9 + 0.5 * 1.0
+    x2 = math.sqrt(rad ** 2 - dz ** 2) + 0.02
+    st = State.from_arrays([0.0, x2], [0.0, dz], [1.0, 0.9], [GRAIN, GRAIN],
+                           density=6.0 / np.pi, convention="lammps-sphere",
+                           vx=[1.0, -1.0], omega=[0.0, omega2], box=(-5.0, 5.0, -5.0, 5.0))
+    params = ContactParams(g=1.0)
+    ours = Engine(st.copy(), params, threads=1)
+    le = make_engine("lammps", st.copy(), params)
+    dmax = 0.0
+    for _ in range(400):
+        ours.run(4)
+        le.run(4)
+        for k in ("x", "z"):
+            dmax = max(dmax, np.abs(by_pid(ours.state, k) - by_pid(le.state, k)).max())
+    assert dmax < 1e-10
+    for k in ("vx", "vz", "omega"):
+        assert np.abs(by_pid(ours.state, k) - by_pid(le.state, k)).max() < 1e-8
+    assert np.all(np.abs(by_pid(le.state, "vx") - np.array([1.0, -1.0])) > 0.1)  # collided
+    assert le.state.step == ours.state.step == 1600
+    assert le.state.time == pytest.approx(1600 * params.dt, rel=1e-12)
+
+
+def test_dense_state_agrees_and_pieces_equal_one_run(small):
+    """The small settled packing, plug removed: 400 steps in pieces of 100 are bit for
+    bit LAMMPS' single ``run 400``, and agree with our engine to round-off."""
+    st = small.copy()
+    st.remove(st.kind == PLUG)
+    ref = L.lammps_run(st.copy(), None, 400)
+    le = make_engine("lammps", st.copy())
+    for _ in range(4):
+        le.run(100)
+    assert np.array_equal(le.state.pid + 0, ref["pid"])
+    for k in ("x", "z", "vx", "vz", "omega"):
+        assert np.array_equal(getattr(le.state, k), ref[k]), k
+    ours = Engine(st.copy(), threads=1)
+    ours.run(400)
+    i = ours.state.index_of(le.state.pid)
+    assert np.abs(ours.state.x[i] - le.state.x).max() < 1e-9
+    assert np.abs(ours.state.z[i] - le.state.z).max() < 1e-9
+    g = le.state.kind == GRAIN
+    fscale = np.abs(le.state.fz[g]).max()
+    assert np.abs(ours.state.fz[i][g] - le.state.fz[g]).max() < 1e-12 * fscale
+    assert np.abs(le.state.vz[g]).max() > 1e-3  # the grains above the opening move
+
+
+def test_pair_forces_equal(small):
+    """Per-contact forces: LammpsEngine.pair_forces (pair/local) equals our
+    pair_forces after a setup force call, on the static packing and after 300 steps."""
+    st = small.copy()
+    ours = Engine(st.copy(), threads=1)
+    le = make_engine("lammps", st.copy())
+    for steps in (0, 300):
+        if steps:
+            st2 = st.copy()
+            st2.remove(st2.kind == PLUG)
+            ours = Engine(st2.copy(), threads=1)
+            le = make_engine("lammps", st2.copy())
+            ours.run(steps)
+            le.run(steps)
+        ours.compute_forces(update=False)  # a setup call: current v, history not advanced
+        a, b = pair_table(ours), pair_table(le)
+        # the same touching pairs (up to overlaps at round-off level)
+        assert {k for k in a if a[k][2] > 1e-12} <= set(b)
+        assert {k for k in b if b[k][2] > 1e-12} <= set(a)
+        assert len(a) > (400 if steps == 0 else 20)  # (the cut packing expands when let go)
+        common = set(a) & set(b)
+        fmax = max(abs(v[1]) for v in a.values())
+        assert max(abs(a[k][0] - b[k][0]) + abs(a[k][1] - b[k][1]) for k in common) < 1e-12 * fmax
+        assert max(abs(a[k][2] - b[k][2]) for k in common) < 1e-12
+        if steps:  # the shear history acts: some contact forces have a tangential part
+            i, j, fx, fz, _ = ours.pair_forces()
+            s_ = ours.state
+            nx, nz = s_.x[i] - s_.x[j], s_.z[i] - s_.z[j]
+            ft = np.abs(fx * nz - fz * nx) / np.hypot(nx, nz)
+            assert ft.max() > 1e-3 * fmax
+
+
+def test_remove_keeps_the_history(small):
+    """remove(): the plug goes (delete_atoms), the other contacts keep their shear
+    history, and the run goes on like our engine's after Engine.remove."""
+    st = small.copy()
+    ours = Engine(st.copy(), threads=1)
+    le = make_engine("lammps", st.copy())
+    ours.run(200)
+    le.run(200)
+    n0, nplug = le.state.n, int(np.count_nonzero(le.state.kind == PLUG))
+    assert nplug > 0
+    ours.remove(ours.state.kind == PLUG)
+    le.remove(le.state.kind == PLUG)
+    assert le.state.n == n0 - nplug == int(le.lmp.get_natoms()) == ours.state.n
+    assert not np.any(le.state.kind == PLUG)
+    ours.run(300)
+    le.run(300)
+    i = ours.state.index_of(le.state.pid)
+    assert np.abs(ours.state.x[i] - le.state.x).max() < 1e-9
+    assert np.abs(ours.state.z[i] - le.state.z).max() < 1e-9
+
+
+def test_in_place_changes_are_picked_up(small):
+    """The protocol's way: move a grain (and zero its velocity) in state arrays, then
+    run. LAMMPS must pick it up: the grain falls freely from there, z0 - g t^2 / 2
+    (velocity Verlet is exact under a constant force)."""
+    st = small.copy()
+    le = make_engine("lammps", st)
+    le.run(10)
+    s = le.state
+    g = np.flatnonzero(s.kind == GRAIN)
+    k = g[np.argmin(s.z[g])]
+    pid = int(s.pid[k])
+    x0, z0 = 0.5 * (s.box[0] + s.box[1]), s.z[g].max() + 5.0
+    s.x[k], s.z[k] = x0, z0
+    s.vx[k] = s.vz[k] = s.omega[k] = 0.0
+    le.run(40)
+    k = int(np.flatnonzero(le.state.pid == pid)[0])
+    t = 40 * le.params.dt
+    assert le.state.x[k] == x0
+    assert le.state.z[k] == pytest.approx(z0 - 0.5 * t * t, abs=1e-12)
+    assert le.state.vz[k] == pytest.approx(-t, abs=1e-12)
+
+
+def test_checkpoint_resume_bit_identical(small, tmp_path):
+    """save_checkpoint / load_checkpoint of a LammpsEngine (State + write_restart with
+    the contact history): the continued run equals the uninterrupted one bit for bit."""
+    st = small.copy()
+    st.remove(st.kind == PLUG)
+    le = make_engine("lammps", st)
+    le.run(300)
+    save_checkpoint(tmp_path / "c.npz", le, np.random.default_rng(5), {"a": 1})
+    le2, rng, extra = load_checkpoint(tmp_path / "c.npz")
+    assert le2.kind == "lammps" and extra == {"a": 1} and rng is not None
+    assert le2.state.step == le.state.step
+    for _ in range(3):
+        le.run(400)
+        le2.run(400)
+    for k in ("x", "z", "vx", "vz", "omega"):
+        assert np.array_equal(getattr(le.state, k), getattr(le2.state, k)), k
+    # the history did matter: a fresh LAMMPS instance on the saved state (no history)
+    # does not reproduce the run
+    save_checkpoint(tmp_path / "d.npz", le, None)
+    snap = load_checkpoint(tmp_path / "d.npz")[0].state.copy()
+    fresh = make_engine("lammps", snap)
+    le.run(200)
+    fresh.run(200)
+    assert np.abs(fresh.state.x - le.state.x).max() > 1e-9
+
+
+@pytest.fixture(scope="module")
+def tiny_fill(tmp_path_factory):
+    """A tiny hopper (soft, fast contacts, about 120 grains) filled by the numba engine."""
+    import numba
+
+    from hopperjam.fill import fill
+    from hopperjam.geometry import Hopper
+
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    h = Hopper(width=12, wall_height=14.4, D=2.5)
+    r = fill(h, 9.6, params=ContactParams(kn=2e5, dt=5e-5), seed=1, ke_threshold=1e-5,
+             t_max=40, threads=1)
+    numba.set_num_threads(old)
+    d = tmp_path_factory.mktemp("tinyfill")
+    save_checkpoint(d / "fill.ckpt.npz", r.engine)
+    return h, d / "fill.ckpt.npz"
+
+
+def test_protocol_on_lammps_engine(tiny_fill, tmp_path):
+    """DischargeRun on the LammpsEngine: the orifice opens (plugs deleted), grains leave
+    and are put back at the top, exits land in the database, nothing is lost."""
+    from hopperjam.protocol.discharge import DischargeSettings
+    from hopperjam.protocol.run import DischargeRun
+    from hopperjam.store import Store
+
+    h, ck = tiny_fill
+    eng = convert_engine(load_checkpoint(ck)[0], "lammps", 1)
+    pids = np.sort(eng.state.pid[eng.state.kind == GRAIN])
+    t0 = eng.state.time
+    store = Store(tmp_path / "r.sqlite")
+    rid = store.new_run("discharge", "", 3, "test")
+    run = DischargeRun(eng, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+                       np.random.default_rng(3), n_avalanches=5, max_time=t0 + 4.0,
+                       checkpoint_every_s=1e9)
+    run.run()
+    run.commit()
+    exits = store.exits(rid)
+    assert len(exits) >= 3
+    times = np.array([e[2] for e in exits])
+    assert np.all((times > t0) & (times <= t0 + 4.0 + 1e-9))
+    st = run.engine.state
+    assert not np.any(st.kind == PLUG)
+    assert np.array_equal(np.sort(st.pid[st.kind == GRAIN]), pids)  # every grain still there
+    assert st.n == int(run.engine.lmp.get_natoms())
+    assert run.ds.total_exits == len(exits)
+    # some grain fell far enough to be put back, and LAMMPS has it where the state says
+    assert run.engine.setups >= 2
+    ck2 = store.checkpoint(rid)
+    store.close()
+    from hopperjam.checkpoint import blob_engine_kind
+    assert blob_engine_kind(ck2[2]) == "lammps"
+
+
+def test_unavailable_message(monkeypatch):
+    import hopperjam.lammps_ref as ref
+
+    monkeypatch.setattr(ref, "_lammps_module", None)
+    monkeypatch.setitem(sys.modules, "lammps", None)
+    with pytest.raises(ref.LammpsUnavailable, match=r"pip install hopperjam\[lammps\]"):
+        make_engine("lammps", State.from_arrays([0.0], [0.0], [1.0], [GRAIN], density=1.0))
+
+
+# ------------------------------------------------------------------ the command line
+TINY = """\
+[contact]
+kn = 2e5
+dt = 5e-5
+
+[hopper]
+width = 12.0
+wall_height = 14.4
+D = 2.5
+
+[fill]
+height = 9.6
+seed = 1
+ke_threshold = 1e-5
+t_max = 40.0
+
+[engine]
+threads = 1
+
+[run]
+n_avalanches = 3
+max_time = {max_time}
+seed = 3
+checkpoint_every = 60.0
+fill_checkpoint = "{fill}"
+"""
+
+
+def _env():
+    env = dict(os.environ)
+    env["NUMBA_NUM_THREADS"] = "1"
+    env["OMP_NUM_THREADS"] = "1"
+    # MPICH ranks spin while they wait; on a loaded 2-core machine yielding halves the time
+    env.setdefault("MPIR_CVAR_ENABLE_HEAVY_YIELD", "1")
+    env.setdefault("MPIR_CVAR_POLLS_BEFORE_YIELD", "1")
+    return env
+
+
+def _exits(db):
+    con = sqlite3.connect(db)
+    try:
+        return con.execute("SELECT avalanche, orifice, time FROM exits ORDER BY rowid").fetchall()
+    finally:
+        con.close()
+
+
+@pytest.fixture(scope="module")
+def cli_fill(tiny_fill):
+    """The tiny fill's checkpoint, for run.fill_checkpoint."""
+    return tiny_fill[1]
+
+
+def _run_cli(cmd, tmp, fill, name, max_time=1.5, extra=()):
+    cfg = tmp / f"{name}.toml"
+    cfg.write_text(TINY.format(max_time=max_time, fill=fill))
+    r = subprocess.run([*cmd, "run", str(cfg), "--out", str(tmp / name), "--quiet", *extra],
+                       env=_env(), capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r, _exits(tmp / name / "results.sqlite")
+
+
+def test_cli_run_engine_lammps(cli_fill, tmp_path):
+    """hopperjam run --engine lammps: results in results.sqlite; --resume continues
+    with the LAMMPS engine and refuses to switch engines."""
+    hj = [sys.executable, "-m", "hopperjam.cli"]
+    r, ex = _run_cli(hj, tmp_path, cli_fill, "l", max_time=1.4, extra=["--engine", "lammps"])
+    assert "engine lammps" in r.stderr
+    assert len(ex) >= 1
+    cfg = tmp_path / "l.toml"
+    cfg.write_text(TINY.format(max_time=1.8, fill=cli_fill))
+    r2 = subprocess.run([*hj, "run", "--resume", str(tmp_path / "l"), str(cfg), "--quiet",
+                         "--engine", "cpu"], env=_env(), capture_output=True, text=True,
+                        timeout=300)
+    assert r2.returncode == 2 and "keeps its engine" in r2.stderr
+    r3 = subprocess.run([*hj, "run", "--resume", str(tmp_path / "l"), str(cfg), "--quiet",
+                         "--engine", "lammps"], env=_env(), capture_output=True, text=True,
+                        timeout=300)
+    assert r3.returncode == 0, r3.stderr
+    ex3 = _exits(tmp_path / "l" / "results.sqlite")
+    assert ex3[:len(ex)] == ex  # nothing lost or counted twice
+
+
+def _mpiexec():
+    for name in ("mpiexec", "mpirun"):
+        p = Path(sys.prefix) / "bin" / name
+        if p.exists():
+            return str(p)
+    return shutil.which("mpiexec")
+
+
+def _checkpoint_state(db):
+    """Positions (by pid) and step of the run's checkpoint in results.sqlite."""
+    import io
+
+    con = sqlite3.connect(db)
+    try:
+        blob = con.execute("SELECT blob FROM checkpoints").fetchone()[0]
+    finally:
+        con.close()
+    with np.load(io.BytesIO(blob), allow_pickle=False) as f:
+        o = np.argsort(f["state.pid"])
+        return f["state.pid"][o], f["state.x"][o], f["state.z"][o], int(f["step"])
+
+
+@pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
+def test_mpirun_two_ranks_matches_one(cli_fill, tmp_path):
+    """mpirun -np 2 hopperjam run --engine lammps: one run in the database (rank 0
+    writes), and the same discharge as -np 1 until the runs diverge (the domain
+    decomposition changes the order of the force sums): after 0.6 tau the grains are
+    at the same places to 1e-6 d. (Measured over 6 tau: the first 4 exits at the same
+    sampled times, the 5th 0.1 tau apart.)"""
+    try:
+        import mpi4py  # noqa: F401
+    except ImportError:
+        pytest.skip("mpi4py not installed (pip install hopperjam[lammps])")
+    hj = [sys.executable, "-m", "hopperjam.cli"]
+    _, one = _run_cli(hj, tmp_path, cli_fill, "np1", max_time=0.6, extra=["--engine", "lammps"])
+    r, two = _run_cli([_mpiexec(), "-np", "2", *hj], tmp_path, cli_fill, "np2", max_time=0.6,
+                      extra=["--engine", "lammps"])
+    assert "2 MPI ranks" in r.stderr
+    assert two == one
+    p1, x1, z1, s1 = _checkpoint_state(tmp_path / "np1" / "results.sqlite")
+    p2, x2, z2, s2 = _checkpoint_state(tmp_path / "np2" / "results.sqlite")
+    assert s1 == s2 and np.array_equal(p1, p2)
+    assert max(np.abs(x1 - x2).max(), np.abs(z1 - z2).max()) < 1e-6
+    with np.load(cli_fill) as f:  # the grains above the orifice have moved since the fill
+        zf = dict(zip(f["state.pid"].tolist(), f["state.z"].tolist()))
+    assert np.abs(z1 - np.array([zf[p] for p in p1.tolist()])).max() > 0.1
+    con = sqlite3.connect(tmp_path / "np2" / "results.sqlite")
+    assert con.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 1
+    con.close()
