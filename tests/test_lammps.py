@@ -153,18 +153,10 @@ def test_discharge_trajectory_divergence_time(settled):
     """From the same opened state, LAMMPS and hopperjam stay together until chaos
     amplifies round-off: report the first sampled time at which the positions differ
     by 1e-6 d (must be well past 1000 steps = 0.025 tau)."""
+    from hopperjam.validate import divergence_time
+
     st = settled.copy()
     st.remove(st.kind == PLUG)
-    every, nsteps = 250, 20000
-    ref = L.lammps_run(st.copy(), None, nsteps, sample_every=every)
-    eng = Engine(st, threads=1)
-    first = None
-    for k, step in enumerate(ref["traj_steps"]):
-        if step > 0:
-            eng.run(every)
-        i = st.index_of(ref["pid"])
-        d = max(np.abs(st.x[i] - ref["traj_x"][k]).max(), np.abs(st.z[i] - ref["traj_z"][k]).max())
-        if d > 1e-6 and first is None:
-            first = step
+    first, _, _ = divergence_time(st, nsteps=20000, every=250)
     print(f"positions first differ by 1e-6 d at step {first} (t = {first and first * 2.5e-5} tau)")
     assert first is None or first > 1000

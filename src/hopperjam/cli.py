@@ -831,12 +831,16 @@ def cmd_validate(args) -> int:
 
     if args.beverloo:
         return _validate_beverloo(args)
-    numba.set_num_threads(1)
+    threads = _set_threads(args.threads) if args.threads is not None else 1
+    numba.set_num_threads(threads)
     if args.against == "lammps":
         from .lammps_ref import load_lammps
         load_lammps()  # a clear LammpsUnavailable message if it is not installed
+    elif args.discharge:
+        raise UserError("validate --discharge: needs --against lammps")
     rows = run_validation(against_lammps=args.against == "lammps",
-                          progress=lambda m: print(m, file=sys.stderr))
+                          progress=lambda m: print(m, file=sys.stderr),
+                          discharge=bool(args.discharge), threads=threads)
     if args.json:
         print(json.dumps(rows, indent=1))
     else:
@@ -946,10 +950,17 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("validate", help="check the engine against analytic results (and LAMMPS)",
                        description="Head-on restitution and contact time, rolling and sliding "
                                    "thresholds on an incline, energy conservation; with --against "
-                                   "lammps also forces on the shared settled packing and a "
-                                   "two-grain trajectory against LAMMPS in-process. Prints a "
-                                   "table; exit status 1 if a check fails.")
+                                   "lammps also per-particle and per-contact forces on the shared "
+                                   "settled packing, two-grain normal and oblique trajectories and "
+                                   "the time until a discharge from the same state diverges, "
+                                   "against LAMMPS in-process (--discharge: also the D = 8 "
+                                   "discharge rate). Prints a table; exit status 1 if a check "
+                                   "fails.")
     v.add_argument("--against", choices=["lammps"], default=None)
+    v.add_argument("--discharge", action="store_true",
+                   help="with --against lammps: also the steady discharge rate through the D = 8 "
+                        "orifice of the shared hopper, ours vs LAMMPS (3 tau each; a few "
+                        "minutes on one core)")
     v.add_argument("--json", action="store_true", help="print the rows as JSON")
     v.add_argument("--beverloo", action="store_true",
                    help="instead: steady exit rate W(D) through one non-jamming orifice "

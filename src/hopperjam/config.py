@@ -146,9 +146,13 @@ class EngineSection(_Section):
     """Which engine runs the simulation."""
 
     threads: Optional[int] = Field(None, ge=1, json_schema_extra=_opt("all cores"), description=(
-        "Number of threads [-]; unset: all cores. `--threads` on the command line overrides it."))
+        "Number of threads [-]; unset: all cores (for `lammps`: 1 OpenMP thread per MPI rank). "
+        "`--threads` on the command line overrides it."))
     kind: Literal["cpu", "lammps", "cuda"] = Field("cpu", description=(
-        "Engine [-]: `cpu` (numba); `lammps` and `cuda` are reserved names, not available yet."))
+        "Engine of the discharge run [-]: `cpu` (numba) or `lammps` (LAMMPS in-process, "
+        "`pip install hopperjam[lammps]`; also under `mpirun -np N`, see `hopperjam.engines`); "
+        "the fill always runs on `cpu`. `cuda` is a reserved name, not available yet. "
+        "`hopperjam run --engine` overrides it."))
 
 
 class OutputSection(_Section):

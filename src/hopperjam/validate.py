@@ -144,8 +144,9 @@ def _row(name, measured, reference, tol, unit=""):
                 ok=bool(rel <= tol), unit=unit)
 
 
-def run_validation(against_lammps=False, progress=print):
-    """Run the analytic checks (and the LAMMPS ones) and return the table rows."""
+def run_validation(against_lammps=False, progress=print, discharge=False, threads=1):
+    """Run the analytic checks (and the LAMMPS ones) and return the table rows.
+    ``discharge``: also the D = 8 steady discharge rate against LAMMPS (a few minutes)."""
     rows = []
     t0 = time.time()
     for frozen in (False, True):
@@ -174,12 +175,125 @@ def run_validation(against_lammps=False, progress=print):
     if progress:
         progress(f"analytic checks done in {time.time() - t0:.1f} s")
     if against_lammps:
-        rows += lammps_rows()
+        rows += lammps_rows(progress=progress, discharge=discharge, threads=threads)
     return rows
 
 
-def lammps_rows():
-    """Forces on the shared settled packing and a two-grain collision, against LAMMPS."""
+def _zero_row(check, measured, tol, unit=""):
+    return dict(check=check, measured=measured, reference=0.0, rel_error=measured, tol=tol,
+                ok=bool(measured < tol), unit=unit)
+
+
+def two_grain_trajectory_error(b, nsteps=1600, every=4, g=1.0):
+    """Largest position difference [d] between our trajectory and LAMMPS' (sampled every
+    ``every`` steps, dump with 17 digits) of a two-grain collision with impact
+    parameter ``b`` [d] (0: head-on, normal), under gravity ``g``."""
+    from . import lammps_ref as L
+
+    st = two_discs(v=1.0, gap=0.02, d=(1.0, 0.9), b=b, convention="lammps-sphere")
+    st.vx[1] = -1.0
+    params = ContactParams(g=g)
+    ref = L.lammps_run(st.copy(), params, nsteps, sample_every=every)
+    eng = Engine(st, params, threads=1)
+    err = 0.0
+    for k, step in enumerate(ref["traj_steps"]):
+        if step > 0:
+            eng.run(every)
+        i = st.index_of(ref["pid"])
+        err = max(err, np.abs(st.x[i] - ref["traj_x"][k]).max(),
+                  np.abs(st.z[i] - ref["traj_z"][k]).max())
+    return err
+
+
+def divergence_time(state=None, nsteps=20000, every=250, threshold=1e-6, threads=1):
+    """From the same state (default: the shared settled hopper, plug removed), run our
+    engine and LAMMPS ``nsteps`` steps; return (first sampled step at which the
+    positions differ by more than ``threshold`` [d] or None, its time [tau], the
+    difference at the end [d]). Positions are compared every ``every`` steps
+    (LAMMPS dump with 17 digits)."""
+    from . import lammps_ref as L
+    from .state import PLUG
+
+    if state is None:
+        state = L.bench_state()
+        state.remove(state.kind == PLUG)
+    st = state.copy()
+    ref = L.lammps_run(st.copy(), None, nsteps, threads=threads, sample_every=every)
+    eng = Engine(st, threads=threads)
+    first = None
+    d = 0.0
+    for k, step in enumerate(ref["traj_steps"]):
+        if step > 0:
+            eng.run(every)
+        i = st.index_of(ref["pid"])
+        d = max(np.abs(st.x[i] - ref["traj_x"][k]).max(), np.abs(st.z[i] - ref["traj_z"][k]).max())
+        if d > threshold and first is None:
+            first = int(step)
+    dt = eng.params.dt
+    return first, (None if first is None else first * dt), d
+
+
+def _exit_rate(times, counts, skip):
+    """Slope [grains/tau] of the count of grains below z = 0 after ``skip`` tau, with a
+    Poisson error sqrt(N) / T."""
+    sel = times >= skip
+    t, c = times[sel], counts[sel]
+    slope = np.polyfit(t, c, 1)[0]
+    n = c[-1] - c[0]
+    return float(slope), math.sqrt(max(n, 1)) / (t[-1] - t[0])
+
+
+def discharge_vs_lammps(tau=3.0, skip=1.0, every=2000, threads=1, data_path=None):
+    """Steady discharge through the D ~ 8 orifice of the shared settled hopper, ours
+    and LAMMPS' from the same state (plug deleted, no reinsertion: no grain leaves
+    the box within 3 tau). Every ``every`` steps the grains below the bottom (z < 0)
+    are counted; W [grains/tau] is the slope of that count after ``skip`` tau, with a
+    Poisson error. Returns dict(W_ours, dW_ours, W_lammps, dW_lammps, n_ours,
+    n_lammps, tau)."""
+    from . import lammps_ref as L
+    from .state import GRAIN, PLUG
+
+    st = L.bench_state(data_path)
+    st.remove(st.kind == PLUG)
+    dt = ContactParams().dt
+    nsteps = int(round(tau / dt / every)) * every
+    grain = st.kind == GRAIN
+    ref = L.lammps_run(st.copy(), None, nsteps, threads=threads, sample_every=every)
+    gpid = set(st.pid[grain].tolist())
+    gcol = np.array([p in gpid for p in ref["pid"]])
+    lt = np.asarray(ref["traj_steps"]) * dt
+    lc = (np.asarray(ref["traj_z"])[:, gcol] < 0).sum(axis=1)
+    eng = Engine(st, threads=threads)
+    oc = [int(np.count_nonzero(grain & (st.z < 0)))]
+    for _ in range(nsteps // every):
+        eng.run(every)
+        oc.append(int(np.count_nonzero((st.kind == GRAIN) & (st.z < 0))))
+    ot = np.arange(len(oc)) * every * dt
+    W1, e1 = _exit_rate(ot, np.array(oc), skip)
+    W2, e2 = _exit_rate(lt, lc, skip)
+    return dict(W_ours=W1, dW_ours=e1, W_lammps=W2, dW_lammps=e2, n_ours=oc[-1],
+                n_lammps=int(lc[-1]), tau=nsteps * dt)
+
+
+def stress_rows(state, ref):
+    """Per-grain stresses ours vs LAMMPS' ``compute stress/atom NULL pair``
+    (``ref['sxx'], ref['szz'], ref['sxz']`` of :func:`hopperjam.lammps_ref.lammps_forces`).
+
+    TODO(stress): hopperjam.measure.stress is being written separately; once it exists,
+    compute the per-grain stresses of ``state`` with it and add a row comparing them
+    with ``ref`` (equal to round-off expected). Until then this returns no row (the
+    per-contact force row above already checks what the stresses are made of)."""
+    try:
+        from .measure import stress  # noqa: F401
+    except ImportError:
+        return []
+    return []  # TODO(stress): the comparison, with the API of hopperjam.measure.stress
+
+
+def lammps_rows(progress=None, discharge=False, threads=1):
+    """Checks against LAMMPS on the same states: forces (per particle and per contact)
+    on the shared settled packing, two-grain normal and oblique collisions, the time to
+    chaotic divergence of a discharge, and (``discharge``) the D = 8 discharge rate."""
     from . import lammps_ref as L
     from .io.lammps_data import read_data
 
@@ -191,27 +305,72 @@ def lammps_rows():
     idx = st.index_of(ref["pid"])
     scale = np.abs(np.r_[ref["fx"], ref["fz"]]).max()
     err = max(np.abs(st.fx[idx] - ref["fx"]).max(), np.abs(st.fz[idx] - ref["fz"]).max()) / scale
-    rows.append(dict(check="settled packing: per-particle forces vs LAMMPS (max / max|F|)",
-                     measured=err, reference=0.0, rel_error=err, tol=1e-12, ok=bool(err < 1e-12),
-                     unit=""))
-    st2 = two_discs(v=1.0, gap=1e-4, b=0.4)
-    params = ContactParams(g=0.0)
-    lref = L.lammps_run(st2.copy(), params, nsteps=200)
-    e2 = Engine(st2, params, threads=1)
-    e2.run(200)
-    i2 = e2.state.index_of(lref["pid"]) if "pid" in lref else np.argsort(e2.state.pid)
-    dx = max(np.abs(e2.state.x[i2] - lref["x"]).max(), np.abs(e2.state.z[i2] - lref["z"]).max())
-    rows.append(dict(check="oblique two-grain collision: positions vs LAMMPS after 200 steps [d]",
-                     measured=dx, reference=0.0, rel_error=dx, tol=1e-12, ok=bool(dx < 1e-12),
-                     unit="d"))
+    rows.append(_zero_row("settled packing: per-particle forces vs LAMMPS (max / max|F|)", err,
+                          1e-12))
+    # per-contact forces: ours (Engine.pair_forces) vs LAMMPS compute pair/local
+    pi, pj, pfx, pfz, _ = eng.pair_forces()
+    a, b = st.pid[pi], st.pid[pj]
+    sgn = np.where(a < b, 1.0, -1.0)
+    ours = {(int(min(p, q)), int(max(p, q))): (s_ * fx, s_ * fz)
+            for p, q, s_, fx, fz in zip(a, b, sgn, pfx, pfz)}
+    lmp = {}
+    for p, q, fx, fz in zip(ref["pair_i"], ref["pair_j"], ref["pair_fx"], ref["pair_fz"]):
+        s_ = 1.0 if p < q else -1.0
+        lmp[(int(min(p, q)), int(max(p, q)))] = (s_ * fx, s_ * fz)
+    same = set(ours) == set(lmp)
+    perr = max(abs(ours[k][0] - lmp[k][0]) + abs(ours[k][1] - lmp[k][1])
+               for k in set(ours) & set(lmp)) / scale
+    rows.append(dict(check=f"settled packing: {len(ours)} per-contact forces vs pair/local",
+                     measured=perr, reference=0.0, rel_error=perr, tol=1e-12,
+                     ok=bool(same and perr < 1e-12), unit=""))
+    rows += stress_rows(st, ref)
+    if progress:
+        progress("forces on the settled packing done")
+    for name, bimp in (("normal (head-on)", 0.0), ("oblique", 0.5), ("oblique, sliding", 0.8)):
+        dx = two_grain_trajectory_error(bimp)
+        rows.append(_zero_row(f"two-grain {name} collision: trajectory vs LAMMPS [d]", dx,
+                              1e-10, "d"))
+    first, t_div, d_end = divergence_time(threads=threads)
+    t_min = 1000 * ContactParams().dt
+    tau_cov = 20000 * ContactParams().dt
+    rows.append(dict(check="opened packing: time until positions differ by 1e-6 d [tau]",
+                     measured=t_div if t_div is not None else tau_cov,
+                     reference=t_min, rel_error=float("nan"), tol=float("nan"),
+                     ok=bool(first is None or first > 1000), unit="tau",
+                     note=(f"must exceed {t_min:g} tau; at the end ({tau_cov:g} tau) "
+                           f"{d_end:.2g} d apart" + ("" if first is not None else
+                                                      ", never reached: measured = the span"))))
+    if progress:
+        progress("collisions and divergence time done")
+    if discharge:
+        r = discharge_vs_lammps(threads=threads)
+        sig = math.hypot(r["dW_ours"], r["dW_lammps"])
+        rows.append(dict(check="D=8 steady discharge rate W: ours vs LAMMPS [grains/tau]",
+                         measured=r["W_ours"], reference=r["W_lammps"],
+                         rel_error=abs(r["W_ours"] - r["W_lammps"]) / r["W_lammps"],
+                         tol=3 * sig / r["W_lammps"], ok=bool(abs(r["W_ours"] - r["W_lammps"])
+                                                            <= 3 * sig), unit="grains/tau",
+                         note=(f"ours {r['W_ours']:.2f} +- {r['dW_ours']:.2f}, LAMMPS "
+                               f"{r['W_lammps']:.2f} +- {r['dW_lammps']:.2f} grains/tau "
+                               f"over {r['tau']:g} tau (tol = 3 sigma)")))
+        if progress:
+            progress("discharge rates done")
     return rows
 
 
 def format_table(rows):
     lines = [f"{'check':<68} {'measured':>12} {'reference':>12} {'rel.err':>9} {'tol':>7}  ok"]
+    notes = []
     for r in rows:
+        mark = ""
+        if r.get("note"):
+            notes.append(r["note"])
+            mark = f" [{len(notes)}]"
+        rel = "-" if math.isnan(r["rel_error"]) else f"{r['rel_error']:.2e}"
+        tol = "-" if math.isnan(r["tol"]) else f"{r['tol']:.0e}"
         lines.append(f"{r['check']:<68} {r['measured']:>12.6g} {r['reference']:>12.6g} "
-                     f"{r['rel_error']:>9.2e} {r['tol']:>7.0e}  {'yes' if r['ok'] else 'NO'}")
+                     f"{rel:>9} {tol:>7}  {'yes' if r['ok'] else 'NO'}{mark}")
+    lines += [f"[{k}] {n}" for k, n in enumerate(notes, 1)]
     return "\n".join(lines)
 
 
