@@ -407,3 +407,51 @@ def test_mpirun_two_ranks_matches_one(cli_fill, tmp_path):
     con = sqlite3.connect(tmp_path / "np2" / "results.sqlite")
     assert con.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 1
     con.close()
+
+
+# ------------------------------------------------------------- engine choice, validate
+def _args(engine):
+    import argparse
+
+    return argparse.Namespace(engine=engine)
+
+
+def test_engine_choice_errors(monkeypatch):
+    """--engine / engine.kind: cuda is refused, several MPI ranks need lammps, and a
+    missing lammps package is one line with the install hint."""
+    import hopperjam.lammps_ref as ref
+    from hopperjam.cli import UserError, _engine_kind
+    from hopperjam.config import loads_config
+    from hopperjam.engines.mpi import World
+
+    cfg = loads_config(TINY.format(max_time=1.0, fill="x").replace('fill_checkpoint = "x"\n', ""))
+
+    class Two(World):
+        rank, size = 0, 2
+
+        def __init__(self):
+            pass
+
+    one = World(None)
+    assert _engine_kind(_args(None), cfg, one) == "cpu"
+    assert _engine_kind(_args("lammps"), cfg, one) == "lammps"
+    with pytest.raises(UserError, match="only the LAMMPS engine runs on several ranks"):
+        _engine_kind(_args("cpu"), cfg, Two())
+    with pytest.raises(UserError, match="cuda"):
+        _engine_kind(_args("cuda"), cfg, one)
+    monkeypatch.setattr(ref, "_lammps_module", None)
+    monkeypatch.setitem(sys.modules, "lammps", None)
+    with pytest.raises(UserError, match=r"engine 'lammps': .*pip install hopperjam\[lammps\]"):
+        _engine_kind(_args("lammps"), cfg, one)
+
+
+def test_validate_two_grain_rows_and_table():
+    """The validate rows' two-grain trajectory check (the function the table uses) and
+    the table's notes for rows without a relative error."""
+    from hopperjam.validate import format_table, two_grain_trajectory_error
+
+    assert two_grain_trajectory_error(0.5, nsteps=800) < 1e-10
+    rows = [dict(check="a", measured=0.11, reference=0.025, rel_error=float("nan"),
+                 tol=float("nan"), ok=True, unit="tau", note="must exceed 0.025 tau")]
+    text = format_table(rows)
+    assert "yes [1]" in text and "[1] must exceed 0.025 tau" in text
