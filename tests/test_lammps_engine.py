@@ -258,8 +258,12 @@ def test_protocol_on_lammps_engine(tiny_fill, tmp_path):
     assert np.array_equal(np.sort(st.pid[st.kind == GRAIN]), pids)  # every grain still there
     assert st.n == int(run.engine.lmp.get_natoms())
     assert run.ds.total_exits == len(exits)
-    # some grain fell far enough to be put back, and LAMMPS has it where the state says
-    assert run.engine.setups >= 2
+    # some grains fell far enough to be put back at the top (they leave `crossed`);
+    # each put-back was scattered to LAMMPS and followed by a setup
+    assert len(run.ds.crossed) < run.ds.total_exits
+    assert run.engine.setups >= 3  # first run, after the plug removal, after a put-back
+    g = st.kind == GRAIN
+    assert st.z[g].min() > -h.exit_depth
     ck2 = store.checkpoint(rid)
     store.close()
     from hopperjam.checkpoint import blob_engine_kind
@@ -337,6 +341,20 @@ def _run_cli(cmd, tmp, fill, name, max_time=1.5, extra=()):
     return r, _exits(tmp / name / "results.sqlite")
 
 
+def _checkpoint_state(db):
+    """Positions (by pid) and step of the run's checkpoint in results.sqlite."""
+    import io
+
+    con = sqlite3.connect(db)
+    try:
+        blob = con.execute("SELECT blob FROM checkpoints").fetchone()[0]
+    finally:
+        con.close()
+    with np.load(io.BytesIO(blob), allow_pickle=False) as f:
+        o = np.argsort(f["state.pid"])
+        return f["state.pid"][o], f["state.x"][o], f["state.z"][o], int(f["step"])
+
+
 def test_cli_run_engine_lammps(cli_fill, tmp_path):
     """hopperjam run --engine lammps: results in results.sqlite; --resume continues
     with the LAMMPS engine and refuses to switch engines."""
@@ -356,6 +374,13 @@ def test_cli_run_engine_lammps(cli_fill, tmp_path):
     assert r3.returncode == 0, r3.stderr
     ex3 = _exits(tmp_path / "l" / "results.sqlite")
     assert ex3[:len(ex)] == ex  # nothing lost or counted twice
+    # the stopped-and-resumed run is the uninterrupted one, bit for bit
+    _, exu = _run_cli(hj, tmp_path, cli_fill, "u", max_time=1.8, extra=["--engine", "lammps"])
+    assert exu == ex3 and len(exu) > len(ex) - 1
+    pu, xu, zu, su = _checkpoint_state(tmp_path / "u" / "results.sqlite")
+    pl, xl, zl, sl = _checkpoint_state(tmp_path / "l" / "results.sqlite")
+    assert su == sl and np.array_equal(pu, pl)
+    assert np.array_equal(xu, xl) and np.array_equal(zu, zl)
 
 
 def _mpiexec():
@@ -364,20 +389,6 @@ def _mpiexec():
         if p.exists():
             return str(p)
     return shutil.which("mpiexec")
-
-
-def _checkpoint_state(db):
-    """Positions (by pid) and step of the run's checkpoint in results.sqlite."""
-    import io
-
-    con = sqlite3.connect(db)
-    try:
-        blob = con.execute("SELECT blob FROM checkpoints").fetchone()[0]
-    finally:
-        con.close()
-    with np.load(io.BytesIO(blob), allow_pickle=False) as f:
-        o = np.argsort(f["state.pid"])
-        return f["state.pid"][o], f["state.x"][o], f["state.z"][o], int(f["step"])
 
 
 @pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
