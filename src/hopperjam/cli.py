@@ -7,10 +7,12 @@ Subcommands:
   ``DIR/config.toml`` and prints a summary.
 * ``hopperjam bench --data PATH --steps N [--threads K] [--json] [--vs lammps]``:
   time the engine on a LAMMPS data file (plug particles deleted).
-* ``hopperjam run CONFIG.toml --out DIR [--threads K] [--resume]`` and
-  ``hopperjam run --resume DIR``: a discharge run (fill, or start from
+* ``hopperjam run CONFIG.toml --out DIR [--threads K] [--engine cpu|lammps] [--resume]``
+  and ``hopperjam run --resume DIR``: a discharge run (fill, or start from
   ``run.fill_checkpoint``; open; avalanches until ``run.n_avalanches``), results and
   checkpoints in ``DIR/results.sqlite``; ``--resume`` continues from the last checkpoint.
+  With the LAMMPS engine also under ``mpirun -np N`` (rank 0 writes; see
+  :func:`cmd_run`).
 * ``hopperjam show DIR``: the avalanche table of a run folder.
 * ``hopperjam config-docs [--out FILE]``: the configuration reference (Markdown).
 
@@ -451,6 +453,10 @@ def _share_plan(world, **plan):
 
 
 def cmd_run(args) -> int:
+    """``hopperjam run``. Under mpirun (LAMMPS engine) rank 0 does everything the
+    one-process run does; the other ranks wait (sleeping) for its plan -- the starting
+    engine's bytes, the protocol settings -- and then run the same protocol with it
+    (:func:`_run_worker`), writing nothing. An error on rank 0 aborts the whole job."""
     world = _run_world()
     if world.size == 1:
         return _cmd_run(args, world)
@@ -458,11 +464,12 @@ def cmd_run(args) -> int:
         return _run_worker(world)
     try:
         return _cmd_run(args, world)
-    except BaseException as e:  # the other ranks wait in a collective call: end them
+    except BaseException as e:  # the other ranks wait in a collective call: end them all
         if not isinstance(e, SystemExit):
             _err(e if isinstance(e, (UserError, ValueError, RuntimeError)) else repr(e))
+        sys.stderr.flush()
         world.comm.Abort(EXIT_USER_ERROR)
-        raise
+        os._exit(EXIT_USER_ERROR)
 
 
 def _cmd_run(args, world) -> int:
