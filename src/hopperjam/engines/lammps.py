@@ -69,8 +69,8 @@ import numpy as np
 
 from ..engine import ContactParams, SimulationError, dt_bound
 from ..io.lammps_data import lammps_id_offset
-from ..lammps_ref import (_inertia_keyword, _local_array, lammps_from_state, load_lammps,
-                          model_commands, new_lammps)
+from ..lammps_ref import (_inertia_keyword, _local_array, lammps_from_state, model_commands,
+                          new_lammps)
 from ..state import State
 from .mpi import world as _mpi_world
 
@@ -456,13 +456,4 @@ class LammpsEngine:
         return cls(st, engine.params, engine.threads if threads is None else threads)
 
 
-def lammps_engine_available() -> bool:
-    """True if the LAMMPS module loads (see :func:`hopperjam.lammps_ref.lammps_available`)."""
-    try:
-        load_lammps()
-    except Exception:
-        return False
-    return True
-
-
-__all__ = ["LammpsEngine", "LOCAL_COMPUTES", "lammps_engine_available"]
+__all__ = ["LammpsEngine", "LOCAL_COMPUTES"]
