@@ -312,9 +312,6 @@ def _env():
     env = dict(os.environ)
     env["NUMBA_NUM_THREADS"] = "1"
     env["OMP_NUM_THREADS"] = "1"
-    # MPICH ranks spin while they wait; on a loaded 2-core machine yielding halves the time
-    env.setdefault("MPIR_CVAR_ENABLE_HEAVY_YIELD", "1")
-    env.setdefault("MPIR_CVAR_POLLS_BEFORE_YIELD", "1")
     return env
 
 
