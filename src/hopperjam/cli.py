@@ -7,10 +7,12 @@ Subcommands:
   ``DIR/config.toml`` and prints a summary.
 * ``hopperjam bench --data PATH --steps N [--threads K] [--json] [--vs lammps]``:
   time the engine on a LAMMPS data file (plug particles deleted).
-* ``hopperjam run CONFIG.toml --out DIR [--threads K] [--resume]`` and
-  ``hopperjam run --resume DIR``: a discharge run (fill, or start from
+* ``hopperjam run CONFIG.toml --out DIR [--threads K] [--engine cpu|lammps] [--resume]``
+  and ``hopperjam run --resume DIR``: a discharge run (fill, or start from
   ``run.fill_checkpoint``; open; avalanches until ``run.n_avalanches``), results and
   checkpoints in ``DIR/results.sqlite``; ``--resume`` continues from the last checkpoint.
+  With the LAMMPS engine also under ``mpirun -np N`` (rank 0 writes; see
+  :func:`cmd_run`).
 * ``hopperjam show DIR``: the avalanche table of a run folder.
 * ``hopperjam profile CONFIG.toml --out DIR``: flow profiles v, u, T above a single
   orifice (:func:`hopperjam.measure.profile.run_profile`); DIR/profile.csv, .png, .pdf.
@@ -118,8 +120,7 @@ def cmd_fill(args) -> int:
 
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
-    if cfg.engine.kind == "lammps":  # engine.kind = "cuda" fills on the CPU engine too
-        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (cpu or cuda)")
+    # engine.kind = "lammps" or "cuda": the fill runs on the numba engine (see cmd_run)
     hopper = cfg.hopper()
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
@@ -389,7 +390,120 @@ def _existing_run(out: Path):
     return None if row is None else int(row[0])
 
 
+class _NoStore:
+    """The results store of MPI ranks > 0: they run the protocol (and the collective
+    checkpoint writes) like rank 0 but write nothing; ``blob``: the checkpoint to
+    resume from."""
+
+    def __init__(self, blob=None):
+        self._blob = blob
+
+    def commit(self, run_id, **kw):
+        pass
+
+    def checkpoint(self, run_id):
+        return None if self._blob is None else (0, 0.0, self._blob)
+
+
+def _run_world():
+    """The MPI world of a ``hopperjam run`` (one rank unless started by mpirun)."""
+    from .engines.mpi import World, launcher_size, world
+
+    if launcher_size() <= 1:
+        return World(None)
+    try:
+        return world()
+    except RuntimeError as e:
+        raise UserError(str(e)) from None
+
+
+def _engine_kind(args, cfg, world) -> str:
+    """The engine of a run: --engine, else engine.kind; checks it can run here."""
+    kind = args.engine or cfg.engine.kind
+    if kind == "cuda":
+        if cfg.engine.replicas != 1:
+            raise UserError(f"engine.replicas = {cfg.engine.replicas}: hopperjam run steps one "
+                            f"hopper (replicas = 1); batched replicas: "
+                            f"hopperjam.protocol.replicas.run_replicas")
+        _check_cuda()
+    if kind == "lammps":
+        from .lammps_ref import LammpsUnavailable, load_lammps
+
+        try:
+            load_lammps()
+        except LammpsUnavailable as e:
+            raise UserError(f"engine 'lammps': {e}") from None
+    if world.size > 1 and kind != "lammps":
+        raise UserError(f"mpirun with {world.size} ranks: only the LAMMPS engine runs on "
+                        f"several ranks (use --engine lammps or engine.kind = \"lammps\")")
+    return kind
+
+
+def _lammps_threads(args, cfg):
+    """OpenMP threads per rank for the LAMMPS engine: --threads, engine.threads, else 1."""
+    return args.threads or cfg.engine.threads or 1
+
+
+def _run_worker(world) -> int:
+    """MPI ranks > 0 of ``hopperjam run``: the same protocol on the same (gathered)
+    data as rank 0, from the plan rank 0 broadcasts; nothing is written."""
+    import warnings
+
+    import numpy as np
+
+    from .engines import convert_engine
+    from .protocol.run import DischargeRun, engine_from_bytes
+
+    world.wait_for_root()  # sleeps (does not spin) while rank 0 fills
+    plan = world.bcast(None)
+    kw = dict(plan["kw"], sync=world.agree)
+    if plan["fresh"]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            eng, _, _ = engine_from_bytes(plan["blob"])
+        eng = convert_engine(eng, plan["kind"], plan["threads"])
+        run = DischargeRun(eng, plan["edges"], plan["width"], plan["settings"], _NoStore(), 0,
+                           np.random.default_rng(plan["seed"]), **kw)
+    else:
+        run = DischargeRun.resume(_NoStore(plan["blob"]), 0, plan["settings"], plan["width"],
+                                  threads=plan["threads"], **kw)
+        mt = plan["kw"]["max_time"]
+        if run.ds.avalanche >= run.n_avalanches or (mt is not None and run.engine.state.time >= mt):
+            return 0
+    if plan["fresh"]:
+        run.commit()
+    run.run()
+    return 0
+
+
+def _share_plan(world, **plan):
+    """Rank 0 sends the run's plan to the other ranks (no-op on one rank)."""
+    if world.size > 1:
+        world.wait_for_root()
+        world.bcast(plan)
+
+
 def cmd_run(args) -> int:
+    """``hopperjam run``. Under mpirun (LAMMPS engine) rank 0 does everything the
+    one-process run does; the other ranks wait (sleeping) for its plan -- the starting
+    engine's bytes, the protocol settings -- and then run the same protocol with it
+    (:func:`_run_worker`), writing nothing. An error on rank 0 aborts the whole job."""
+    world = _run_world()
+    if world.size == 1:
+        return _cmd_run(args, world)
+    if not world.root:
+        return _run_worker(world)
+    try:
+        return _cmd_run(args, world)
+    except BaseException as e:  # the other ranks wait in a collective call: end them all
+        if not isinstance(e, SystemExit):
+            _err(e if isinstance(e, (UserError, ValueError, RuntimeError)) else repr(e))
+        sys.stderr.flush()
+        world.comm.Abort(EXIT_USER_ERROR)
+        os._exit(EXIT_USER_ERROR)
+
+
+def _cmd_run(args, world) -> int:
     import numpy as np
 
     from .config import load_config, loads_config
@@ -428,15 +542,7 @@ def cmd_run(args) -> int:
                             f"resume it with hopperjam run --resume {out_arg}, or choose "
                             f"another --out")
         out = _out_dir(out_arg)
-    kind = args.engine or cfg.engine.kind
-    if kind == "lammps":
-        raise UserError(f"engine.kind = {kind!r}: not available yet (cpu or cuda)")
-    if kind == "cuda":
-        if cfg.engine.replicas != 1:
-            raise UserError(f"engine.replicas = {cfg.engine.replicas}: hopperjam run steps one "
-                            f"hopper (replicas = 1); batched replicas: "
-                            f"hopperjam.protocol.replicas.run_replicas")
-        _check_cuda()
+    kind = _engine_kind(args, cfg, world)
     hopper = cfg.hopper()
     settings = cfg.protocol.discharge_settings()
     rc = cfg.run
@@ -519,13 +625,35 @@ def cmd_run(args) -> int:
     kw = dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget, max_time=max_time,
               checkpoint_every_s=rc.checkpoint_every, on_avalanche=bar.on_avalanche,
               on_check=bar.on_check)
+    plan = dict(kind=kind, threads=_lammps_threads(args, cfg) if kind == "lammps" else threads,
+                edges=hopper.orifice_edges(), width=hopper.width, settings=settings,
+                seed=rc.seed, kw=dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget,
+                                      max_time=max_time, checkpoint_every_s=rc.checkpoint_every))
+    if world.size > 1:
+        kw["sync"] = world.agree
     if started_fresh:
+        _share_plan(world, fresh=True, blob=fill_ck.read_bytes() if world.size > 1 else None,
+                    **plan)
         if kind == "cuda":
             eng = _cuda_view(eng, settings)
+        elif kind != "cpu":
+            from .engines import convert_engine
+
+            eng = convert_engine(eng, kind, plan["threads"])
         run = DischargeRun(eng, hopper.orifice_edges(), hopper.width, settings, store, run_id,
                            np.random.default_rng(rc.seed), **kw)
         t0 = eng.state.time
     else:
+        from .checkpoint import blob_engine_kind
+
+        blob = store.checkpoint(run_id)[2]
+        if blob_engine_kind(blob) != kind:
+            raise UserError(f"--resume {out}: the run's checkpoint is of engine "
+                            f"{blob_engine_kind(blob)!r}, this run asks for {kind!r} (a run "
+                            f"keeps its engine: give --engine {blob_engine_kind(blob)})")
+        _share_plan(world, fresh=False, blob=blob, **plan)
+        if kind == "lammps":
+            threads_req = plan["threads"]
         # the saved thread count gives a bit-identical continuation; --threads overrides it
         import warnings
 
@@ -535,8 +663,9 @@ def cmd_run(args) -> int:
                                       threads=threads_req, **kw)
         for w in caught:
             print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
-        threads = _set_threads(run.engine.threads)
-        if kind == "cuda":  # the checkpoint holds a CPU engine: continue it on the GPU
+        if kind == "cpu":
+            threads = _set_threads(run.engine.threads)
+        elif kind == "cuda":  # the checkpoint holds a CPU engine: continue it on the GPU
             run.engine = run.sim.engine = _cuda_view(run.engine, settings)
         t0 = t_fill if t_fill is not None else run.engine.state.time
     done_before = run.ds.avalanche
@@ -548,7 +677,9 @@ def cmd_run(args) -> int:
         return 0
 
     word = "resuming" if args.resume else "running"
-    how = "engine cuda" if kind == "cuda" else f"threads {threads}"
+    how = (f"engine lammps, {world.size} MPI rank{'s' if world.size > 1 else ''} x "
+           f"{run.engine.threads} threads" if kind == "lammps" else
+           "engine cuda" if kind == "cuda" else f"threads {threads}")
     print(f"hopperjam run: {word} {out}/ at t = {run.engine.state.time - t0:.3f} tau, "
           f"{done_before}/{rc.n_avalanches} avalanches ({how}, run {run_id})",
           file=sys.stderr)
@@ -774,12 +905,16 @@ def cmd_validate(args) -> int:
         return _validate_avalanches(args)
     if args.profiles is not None:
         return _validate_profiles(args.profiles)
-    numba.set_num_threads(1)
+    threads = _set_threads(args.threads) if args.threads is not None else 1
+    numba.set_num_threads(threads)
     if args.against == "lammps":
         from .lammps_ref import load_lammps
         load_lammps()  # a clear LammpsUnavailable message if it is not installed
+    elif args.discharge:
+        raise UserError("validate --discharge: needs --against lammps")
     rows = run_validation(against_lammps=args.against == "lammps",
-                          progress=lambda m: print(m, file=sys.stderr))
+                          progress=lambda m: print(m, file=sys.stderr),
+                          discharge=bool(args.discharge), threads=threads)
     if args.json:
         print(json.dumps(rows, indent=1))
     else:
@@ -1033,10 +1168,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "run.wall_budget is reached. Results and checkpoints go to "
                                    "DIR/results.sqlite; a killed run continues with "
                                    "hopperjam run --resume DIR.",
-                       usage="hopperjam run CONFIG.toml --out DIR [--threads K] "
-                             "[--engine cpu|cuda] [--resume] [--quiet]\n       hopperjam run "
-                             "--resume DIR [CONFIG.toml] [--threads K] [--engine cpu|cuda] "
-                             "[--quiet]")
+                       usage="hopperjam run CONFIG.toml --out DIR [--threads K] [--engine E] "
+                             "[--resume] [--quiet]\n       hopperjam run --resume DIR "
+                             "[CONFIG.toml] [--threads K] [--engine E] [--quiet]")
     r.add_argument("config", nargs="?", default=None, metavar="CONFIG.toml",
                    help="the config (with --resume and no --out: the run folder DIR)")
     r.add_argument("config2", nargs="?", default=None, help=argparse.SUPPRESS)
@@ -1047,9 +1181,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--threads", type=int, default=None, metavar="K",
                    help="threads (default: engine.threads, else all cores; a resumed run "
                         "keeps its own count unless given, for a bit-identical continuation)")
-    r.add_argument("--engine", choices=["cpu", "cuda"], default=None,
-                   help="engine (default: engine.kind from the config); cuda: the GPU engine "
-                        "(the fill still runs on the CPU)")
+    r.add_argument("--engine", choices=["cpu", "lammps", "cuda"], default=None,
+                   help="engine of the discharge (default: engine.kind): cpu (numba), lammps "
+                        "(LAMMPS in-process, pip install hopperjam[lammps]; also under "
+                        "mpirun -np N) or cuda (the GPU replica engine, one replica). The fill "
+                        "always runs on the cpu engine")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 
@@ -1060,10 +1196,17 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("validate", help="check the engine against analytic results (and LAMMPS)",
                        description="Head-on restitution and contact time, rolling and sliding "
                                    "thresholds on an incline, energy conservation; with --against "
-                                   "lammps also forces on the shared settled packing and a "
-                                   "two-grain trajectory against LAMMPS in-process. Prints a "
-                                   "table; exit status 1 if a check fails.")
+                                   "lammps also per-particle and per-contact forces on the shared "
+                                   "settled packing, two-grain normal and oblique trajectories and "
+                                   "the time until a discharge from the same state diverges, "
+                                   "against LAMMPS in-process (--discharge: also the D = 8 "
+                                   "discharge rate). Prints a table; exit status 1 if a check "
+                                   "fails.")
     v.add_argument("--against", choices=["lammps"], default=None)
+    v.add_argument("--discharge", action="store_true",
+                   help="with --against lammps: also the steady discharge rate through the D = 8 "
+                        "orifice of the shared hopper, ours vs LAMMPS (3 tau each; a few "
+                        "minutes on one core)")
     v.add_argument("--json", action="store_true", help="print the rows as JSON")
     v.add_argument("--beverloo", action="store_true",
                    help="instead: steady exit rate W(D) through one non-jamming orifice "

@@ -146,11 +146,13 @@ class EngineSection(_Section):
     """Which engine runs the simulation."""
 
     threads: Optional[int] = Field(None, ge=1, json_schema_extra=_opt("all cores"), description=(
-        "Number of threads [-]; unset: all cores. `--threads` on the command line overrides it."))
+        "Number of threads [-]; unset: all cores (for `lammps`: 1 OpenMP thread per MPI rank). "
+        "`--threads` on the command line overrides it."))
     kind: Literal["cpu", "lammps", "cuda"] = Field("cpu", description=(
-        "Engine [-]: `cpu` (numba); `cuda` (the GPU replica engine, numba-cuda: "
-        "`pip install -e '.[cuda]'`, used by `hopperjam run`); `lammps` is a reserved name, "
-        "not available yet."))
+        "Engine of the discharge run [-]: `cpu` (numba); `lammps` (LAMMPS in-process, "
+        "`pip install hopperjam[lammps]`; also under `mpirun -np N`, see `hopperjam.engines`); "
+        "`cuda` (the GPU replica engine, numba-cuda: `pip install -e '.[cuda]'`). The fill "
+        "always runs on `cpu`. `hopperjam run --engine` overrides it."))
     replicas: int = Field(1, ge=1, le=65536, description=(
         "Independent hopper replicas stepped together by the `cuda` engine [-] (one per seed "
         "or study point); `hopperjam run` takes 1. Must be 1 with `kind = \"cpu\"`."))
