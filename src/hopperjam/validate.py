@@ -275,19 +275,24 @@ def discharge_vs_lammps(tau=3.0, skip=1.0, every=2000, threads=1, data_path=None
                 n_lammps=int(lc[-1]), tau=nsteps * dt)
 
 
-def stress_rows(state, ref):
-    """Per-grain stresses ours vs LAMMPS' ``compute stress/atom NULL pair``
-    (``ref['sxx'], ref['szz'], ref['sxz']`` of :func:`hopperjam.lammps_ref.lammps_forces`).
+def stress_rows(engine, ref):
+    """Per-grain stresses ours (:func:`hopperjam.measure.stress.grain_stress`, from the
+    engine's last force evaluation) vs LAMMPS' ``compute stress/atom NULL pair``
+    (``ref['sxx'], ref['szz'], ref['sxz']`` of :func:`hopperjam.lammps_ref.lammps_forces`,
+    pressure x volume, divided here by the grain's area pi r^2): one row, the largest
+    difference over the largest |sigma|."""
+    from .measure.stress import grain_stress
 
-    TODO(stress): hopperjam.measure.stress is being written separately; once it exists,
-    compute the per-grain stresses of ``state`` with it and add a row comparing them
-    with ``ref`` (equal to round-off expected). Until then this returns no row (the
-    per-contact force row above already checks what the stresses are made of)."""
-    try:
-        from .measure import stress  # noqa: F401
-    except ImportError:
-        return []
-    return []  # TODO(stress): the comparison, with the API of hopperjam.measure.stress
+    st = engine.state
+    sxx, szz, sxz = grain_stress(engine)
+    idx = st.index_of(ref["pid"])
+    area = np.pi * st.radius[idx] ** 2
+    grain = st.kind[idx] == GRAIN
+    ours = np.concatenate([sxx[idx][grain], szz[idx][grain], sxz[idx][grain]])
+    lmp = np.concatenate([(ref[k][grain] / area[grain]) for k in ("sxx", "szz", "sxz")])
+    err = float(np.abs(ours - lmp).max() / np.abs(lmp).max())
+    return [_zero_row("settled packing: per-grain stresses sigma_xx, sigma_zz, sigma_xz vs "
+                      "LAMMPS stress/atom / area (max / max|sigma|)", err, 1e-12)]
 
 
 def lammps_rows(progress=None, discharge=False, threads=1):
@@ -323,7 +328,7 @@ def lammps_rows(progress=None, discharge=False, threads=1):
     rows.append(dict(check=f"settled packing: {len(ours)} per-contact forces vs pair/local",
                      measured=perr, reference=0.0, rel_error=perr, tol=1e-12,
                      ok=bool(same and perr < 1e-12), unit=""))
-    rows += stress_rows(st, ref)
+    rows += stress_rows(eng, ref)
     if progress:
         progress("forces on the settled packing done")
     for name, bimp in (("normal (head-on)", 0.0), ("oblique", 0.5), ("oblique, sliding", 0.8)):
