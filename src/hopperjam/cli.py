@@ -832,6 +832,10 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("config-docs", help="print the configuration reference (Markdown)")
     c.add_argument("--out", default=None, metavar="FILE", help="write it to FILE (e.g. docs/config.md)")
     c.set_defaults(func=cmd_config_docs)
+
+    from .study_cli import add_parsers as _study_parsers
+
+    _study_parsers(sub)  # study run / profiles, analyze, figures, reproduce (study_cli.py)
     return p
 
 

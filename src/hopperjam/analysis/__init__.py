@@ -1,0 +1,22 @@
+"""Analysis of studies (:mod:`hopperjam.studies`): compute objects after Kunte, Doshi &
+Orpe. Each takes its parameters in the constructor; ``.compute(...)`` returns ``self``;
+results are guarded (reading one before ``compute`` raises :class:`NotComputed`);
+``.plot(ax=None)`` returns a matplotlib Axes.
+
+* :class:`AvalancheStats`: per point <s>, s_m = <s>/n, standard errors.
+* :class:`S0Fit`: s0(D) from single-orifice points and the fit s0 = A exp(C D^2).
+* :class:`SizeDistribution`: the distribution of s/<s> and its exponential-tail fit.
+* :class:`GapDependence`: s_m(w) and s_m/s0 against w for each D (Fig. 2).
+* :class:`FlowProfiles`: the flow-field profiles v, u, T against x (Fig. 3c-e).
+* :class:`FlowCorrelation`: s_m against u(w), T(w), the exponential fits and the collapse
+  of s_m/s0 against u(w)/u(0), T(w)/T(0) (Fig. 4).
+
+Units: sizes in grains, lengths in d, speeds in d/tau, stresses in mg/d (2D).
+"""
+from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
+                   NotComputed, PointData, ProfileData, S0Fit, SizeDistribution, exp_fit,
+                   load_points, read_profile)
+
+__all__ = ["AnalysisError", "AvalancheStats", "FlowCorrelation", "FlowProfiles", "GapDependence",
+           "NotComputed", "PointData", "ProfileData", "S0Fit", "SizeDistribution", "exp_fit",
+           "load_points", "read_profile"]

@@ -1,0 +1,625 @@
+"""Compute objects for the avalanche statistics, fits and flow correlations of
+Kunte, Doshi & Orpe, "Spontaneous jamming and unjamming in a hopper with multiple exit
+orifices" (the paper). See :mod:`hopperjam.analysis` for the list and docs/conventions.md
+for the definitions.
+
+Units: avalanche sizes s in grains; D, w, x in d; v, u in d/tau; T in mg/d (2D stress).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+class AnalysisError(ValueError):
+    """Data missing or unusable for an analysis (one line)."""
+
+
+class NotComputed(RuntimeError):
+    """A result was read before ``compute()``."""
+
+
+class _Computed:
+    """Base class: ``_result(name)`` raises NotComputed until ``compute`` has run."""
+
+    _done = False
+
+    def _need(self):
+        if not self._done:
+            raise NotComputed(f"{type(self).__name__}: call .compute(...) first")
+
+    def _finish(self):
+        self._done = True
+        return self
+
+    @staticmethod
+    def _axes(ax):
+        if ax is None:
+            import matplotlib
+
+            matplotlib.use("Agg", force=False)
+            import matplotlib.pyplot as plt
+
+            _, ax = plt.subplots(figsize=(4.5, 3.5))
+        return ax
+
+    def table(self) -> list[dict]:
+        self._need()
+        return list(self._rows)
+
+    def to_csv(self, path):
+        """Write :meth:`table` as CSV (temporary name, then rename)."""
+        import os
+
+        rows = self.table()
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        with open(tmp, "w", newline="") as fh:
+            if rows:
+                w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+        os.replace(tmp, path)
+        return path
+
+
+# ------------------------------------------------------------------ data
+@dataclass
+class PointData:
+    """One study point: D, w [d], n_orifices, mu, seed and its avalanche sizes [grains]."""
+
+    key: str
+    D: float
+    w: float
+    n_orifices: int
+    mu: float
+    seed: int
+    sizes: np.ndarray
+    series: str = ""
+
+
+def load_points(study_dir) -> list[PointData]:
+    """Every point of a study folder (``points/*/point.json`` and ``results.sqlite``);
+    points without results have an empty ``sizes``."""
+    from ..studies import read_point
+
+    root = Path(study_dir) / "points"
+    if not root.is_dir():
+        raise AnalysisError(f"{study_dir}: not a study folder (no points/)")
+    out = []
+    for pj in sorted(root.glob("*/point.json")):
+        m = json.loads(pj.read_text())
+        sizes = np.asarray(read_point(pj.parent)["sizes"], dtype=float)
+        out.append(PointData(m["key"], float(m["D"]), float(m["w"]), int(m["n_orifices"]),
+                             float(m["mu"]), int(m["seed"]), sizes, m.get("series", "")))
+    return out
+
+
+def _se(x):
+    return float(np.std(x, ddof=1) / math.sqrt(x.size)) if x.size > 1 else math.nan
+
+
+# --------------------------------------------------------- AvalancheStats
+class AvalancheStats(_Computed):
+    """Per point (seeds pooled when ``pool_seeds``): number of avalanches n, mean size
+    <s> and its standard error std(s)/sqrt(n), the mean size per orifice
+    s_m = <s>/n_orifices (the paper's s_m = <s>/2 for two orifices) and its standard
+    error, and the relative standard error of <s>. Sizes in grains."""
+
+    def __init__(self, pool_seeds: bool = True, min_avalanches: int = 1):
+        self.pool_seeds = pool_seeds
+        self.min_avalanches = int(min_avalanches)
+
+    def compute(self, points: list[PointData]):
+        groups = {}
+        for p in points:
+            k = (p.D, p.w, p.n_orifices, p.mu) + (() if self.pool_seeds else (p.seed,))
+            groups.setdefault(k, []).append(p)
+        rows = []
+        for k in sorted(groups):
+            ps = groups[k]
+            s = np.concatenate([p.sizes for p in ps]) if ps else np.zeros(0)
+            if s.size < self.min_avalanches:
+                continue
+            n_or = ps[0].n_orifices
+            mean = float(s.mean()) if s.size else math.nan
+            se = _se(s)
+            rows.append(dict(D=k[0], w=k[1], n_orifices=n_or, mu=k[3],
+                             seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
+                             s_m=mean / n_or, se_s_m=se / n_or,
+                             rse=se / mean if mean > 0 else math.nan))
+        self._rows = rows
+        self._sizes = {}
+        for k, ps in groups.items():
+            self._sizes.setdefault(k[:4], []).extend(p.sizes for p in ps)
+        self._sizes = {k: np.concatenate(v) for k, v in self._sizes.items()}
+        return self._finish()
+
+    @property
+    def rows(self):
+        self._need()
+        return self._rows
+
+    def sizes(self, D, w, n_orifices, mu):
+        """The pooled sizes of one point [grains]."""
+        self._need()
+        return self._sizes[(D, w, n_orifices, mu)]
+
+    def plot(self, ax=None):
+        """<s> against w for each (D, n_orifices), with standard errors."""
+        ax = self._axes(ax)
+        rows = self.rows
+        for (D, n) in sorted({(r["D"], r["n_orifices"]) for r in rows}):
+            rr = sorted((r for r in rows if r["D"] == D and r["n_orifices"] == n),
+                        key=lambda r: r["w"])
+            ax.errorbar([r["w"] for r in rr], [r["mean_s"] for r in rr],
+                        yerr=[r["se_s"] for r in rr], marker="o", capsize=2,
+                        label=f"D = {D:g} d, {n} orifice{'s' if n > 1 else ''}")
+        ax.set_xlabel("w [d]")
+        ax.set_ylabel(r"$\langle s\rangle$ [grains]")
+        ax.set_yscale("log")
+        ax.legend(fontsize=7)
+        return ax
+
+
+# ------------------------------------------------------------------ fits
+def exp_fit(x, y, dy=None):
+    """Fit y = a exp(b x) as the weighted straight line ln y = ln a + b x
+    (scipy.optimize.curve_fit; weights from the relative errors dy/y, taken as absolute
+    sigmas of ln y; without dy, unweighted with the residual scatter as sigma).
+    Returns dict(a, da, b, db, ln_a, d_ln_a, cov, n)."""
+    from scipy.optimize import curve_fit
+
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    ok = np.isfinite(x) & np.isfinite(y) & (y > 0)
+    if dy is not None:
+        dy = np.asarray(dy, float)
+        ok &= np.isfinite(dy) & (dy > 0)
+    if ok.sum() < 2:
+        raise AnalysisError(f"an exponential fit needs 2 or more positive points, got {ok.sum()}")
+    x, ly = x[ok], np.log(y[ok])
+    sig = dy[ok] / y[ok] if dy is not None else None
+    p0 = np.polyfit(x, ly, 1) if x.size >= 2 else (0.0, ly.mean())
+    popt, pcov = curve_fit(lambda t, la, b: la + b * t, x, ly, p0=(p0[1], p0[0]), sigma=sig,
+                           absolute_sigma=sig is not None)
+    if not np.all(np.isfinite(pcov)):  # two points, unweighted: no scatter to estimate
+        pcov = np.full((2, 2), np.nan)
+    la, b = popt
+    dla, db = np.sqrt(np.diag(pcov))
+    a = math.exp(la)
+    return dict(a=a, da=a * dla, b=float(b), db=float(db), ln_a=float(la), d_ln_a=float(dla),
+                cov=pcov.tolist(), n=int(x.size))
+
+
+class S0Fit(_Computed):
+    """The single-orifice mean avalanche size s0(D) (the paper's Fig. 3b) and the fit
+    s0 = A exp(C D^2) (the paper: "exponential-squared dependence ... e^{0.26 D^2}",
+    after To et al. / Janda et al. 2008), weighted by the standard errors of <s>
+    (:func:`exp_fit` in D^2). ``mu``: only points with this friction (None: all)."""
+
+    PAPER_C = 0.26
+
+    def __init__(self, mu=None):
+        self.mu = mu
+
+    def compute(self, stats: AvalancheStats):
+        rows = [r for r in stats.rows if r["n_orifices"] == 1
+                and (self.mu is None or abs(r["mu"] - self.mu) < 1e-12)]
+        if not rows:
+            raise AnalysisError("no single-orifice points (n_orifices = 1): no s0(D)")
+        self._rows = [dict(D=r["D"], mu=r["mu"], n=r["n"], s0=r["mean_s"], se_s0=r["se_s"])
+                      for r in sorted(rows, key=lambda r: r["D"])]
+        D = np.array([r["D"] for r in self._rows])
+        s = np.array([r["s0"] for r in self._rows])
+        ds = np.array([r["se_s0"] for r in self._rows])
+        self._fit = None
+        if np.unique(D).size >= 2:
+            f = exp_fit(D ** 2, s, ds if np.all(np.isfinite(ds) & (ds > 0)) else None)
+            self._fit = dict(A=f["a"], dA=f["da"], C=f["b"], dC=f["db"], cov=f["cov"], n=f["n"])
+        return self._finish()
+
+    @property
+    def fit(self) -> dict | None:
+        """dict(A [grains], dA, C [1/d^2], dC, cov of (ln A, C)), or None with one D."""
+        self._need()
+        return self._fit
+
+    def s0(self, D) -> tuple[float, float]:
+        """(s0, standard error) at D [grains]: the measured value at that D, else the fit
+        (its error from the covariance of ln A and C)."""
+        self._need()
+        for r in self._rows:
+            if abs(r["D"] - D) < 1e-9:
+                return r["s0"], r["se_s0"]
+        if self._fit is None:
+            return math.nan, math.nan
+        f = self._fit
+        v = f["A"] * math.exp(f["C"] * D * D)
+        J = np.array([1.0, D * D])
+        var = float(J @ np.array(f["cov"]) @ J) if np.all(np.isfinite(f["cov"])) else math.nan
+        return v, v * math.sqrt(var) if var == var else math.nan
+
+    def plot(self, ax=None):
+        """Fig. 3b: s0 against D (log scale) with standard errors and the fit."""
+        ax = self._axes(ax)
+        D = np.array([r["D"] for r in self._rows])
+        ax.errorbar(D, [r["s0"] for r in self._rows], yerr=[r["se_s0"] for r in self._rows],
+                    fmt="o", capsize=2, color="k", label="simulation")
+        if self._fit is not None:
+            f = self._fit
+            xx = np.linspace(D.min() - 0.2, D.max() + 0.2, 100)
+            ax.plot(xx, f["A"] * np.exp(f["C"] * xx ** 2), "r-",
+                    label=rf"$A e^{{C D^2}}$, C = {f['C']:.2f} $\pm$ {f['dC']:.2f} d$^{{-2}}$")
+            # the paper's slope C = 0.26 through the weighted mean of our points
+            w = np.array([r["s0"] for r in self._rows])
+            la = np.mean(np.log(w) - self.PAPER_C * D ** 2)
+            ax.plot(xx, np.exp(la + self.PAPER_C * xx ** 2), "b--", lw=1,
+                    label=r"paper: $e^{0.26 D^2}$ (shifted)")
+        ax.set_yscale("log")
+        ax.set_xlabel("D [d]")
+        ax.set_ylabel(r"$s_0$ [grains]")
+        ax.legend(fontsize=7)
+        return ax
+
+
+# ------------------------------------------------------ SizeDistribution
+class SizeDistribution(_Computed):
+    """The distribution of normalized avalanche sizes x = s/<s> (each point normalized by
+    its own mean, then pooled) and the fit of its exponential tail (the paper: "exhibits
+    an exponential tail for all cases", after Zuriguel et al. 2011): for x > x_min the
+    excess x - x_min of an exponential tail P(X > x) ~ exp(-x / lam) is exponential with
+    mean lam, so lam is estimated (maximum likelihood) by the mean excess, with standard
+    error lam / sqrt(n_tail). For purely exponential sizes lam = 1."""
+
+    def __init__(self, x_min: float = 1.0, min_avalanches: int = 2):
+        self.x_min = float(x_min)
+        self.min_avalanches = int(min_avalanches)
+
+    def compute(self, samples):
+        """``samples``: a dict {label: sizes} or an :class:`AvalancheStats` (every point
+        with at least ``min_avalanches``)."""
+        if isinstance(samples, AvalancheStats):
+            samples = {f"D={r['D']:g}, w={r['w']:g}, n={r['n_orifices']}":
+                       samples.sizes(r["D"], r["w"], r["n_orifices"], r["mu"])
+                       for r in samples.rows}
+        self._x = {}
+        for k, s in samples.items():
+            s = np.asarray(s, float)
+            if s.size >= self.min_avalanches and s.mean() > 0:
+                self._x[k] = s / s.mean()
+        if not self._x:
+            raise AnalysisError("no point with enough avalanches for a size distribution")
+        allx = np.concatenate(list(self._x.values()))
+        self._pooled = np.sort(allx)
+        self._rows = [self._tail(k, x) for k, x in self._x.items()]
+        self._rows.append(self._tail("pooled", allx))
+        return self._finish()
+
+    def _tail(self, label, x):
+        t = x[x > self.x_min] - self.x_min
+        lam = float(t.mean()) if t.size else math.nan
+        return dict(label=label, n=int(x.size), n_tail=int(t.size), lam=lam,
+                    d_lam=lam / math.sqrt(t.size) if t.size else math.nan,
+                    frac_tail=t.size / x.size)
+
+    @property
+    def pooled(self) -> dict:
+        """The pooled tail fit: dict(lam, d_lam, n, n_tail, frac_tail)."""
+        self._need()
+        return self._rows[-1]
+
+    def plot(self, ax=None):
+        """P(s/<s> > x) (log scale) for the pooled sizes, with the tail fit."""
+        ax = self._axes(ax)
+        x = self._pooled
+        ccdf = 1.0 - np.arange(x.size) / x.size
+        ax.step(x, ccdf, where="post", color="k", label=f"simulation ({x.size} avalanches)")
+        r = self.pooled
+        if r["n_tail"]:
+            xx = np.linspace(self.x_min, x.max(), 50)
+            ax.plot(xx, r["frac_tail"] * np.exp(-(xx - self.x_min) / r["lam"]), "r--",
+                    label=rf"tail fit $\lambda$ = {r['lam']:.2f} $\pm$ {r['d_lam']:.2f}")
+        ax.set_yscale("log")
+        ax.set_xlabel(r"$x = s/\langle s\rangle$")
+        ax.set_ylabel(r"$P(s/\langle s\rangle > x)$")
+        ax.legend(fontsize=7)
+        return ax
+
+
+# --------------------------------------------------------- GapDependence
+class GapDependence(_Computed):
+    """s_m(w) for each D (multi-orifice points) and s_m/s0 with s0(D) from
+    :class:`S0Fit` (the paper's Fig. 2a, b). The error of the ratio combines the
+    relative standard errors of s_m and s0 in quadrature."""
+
+    def __init__(self, n_orifices: int | None = None):
+        self.n_orifices = n_orifices
+
+    def compute(self, stats: AvalancheStats, s0: S0Fit | None = None):
+        rows = [r for r in stats.rows if r["n_orifices"] >= 2
+                and (self.n_orifices is None or r["n_orifices"] == self.n_orifices)]
+        if not rows:
+            raise AnalysisError("no multi-orifice points: no s_m(w)")
+        out = []
+        for r in sorted(rows, key=lambda r: (r["D"], r["w"])):
+            s0v, s0e = s0.s0(r["D"]) if s0 is not None else (math.nan, math.nan)
+            ratio = r["s_m"] / s0v if s0v and s0v == s0v else math.nan
+            rel = math.hypot(r["se_s_m"] / r["s_m"] if r["s_m"] else math.nan,
+                             s0e / s0v if s0v else math.nan)
+            out.append(dict(D=r["D"], w=r["w"], n_orifices=r["n_orifices"], mu=r["mu"],
+                            n=r["n"], s_m=r["s_m"], se_s_m=r["se_s_m"], s0=s0v, se_s0=s0e,
+                            ratio=ratio, se_ratio=abs(ratio) * rel))
+        self._rows = out
+        self._s0 = s0
+        return self._finish()
+
+    @property
+    def rows(self):
+        self._need()
+        return self._rows
+
+    def plot(self, ax=None, which: str = "s_m"):
+        """``which`` = "s_m": Fig. 2a (s_m against w, dashed lines at s0(D));
+        "ratio": Fig. 2b (s_m/s0 against w)."""
+        ax = self._axes(ax)
+        Ds = sorted({r["D"] for r in self._rows})
+        for i, D in enumerate(Ds):
+            rr = [r for r in self._rows if r["D"] == D]
+            col = f"C{i}"
+            w = [r["w"] for r in rr]
+            if which == "s_m":
+                ax.errorbar(w, [r["s_m"] for r in rr], yerr=[r["se_s_m"] for r in rr],
+                            marker="o", color=col, capsize=2, label=f"D = {D:g} d")
+                s0 = rr[0]["s0"]
+                if s0 == s0:
+                    ax.axhline(s0, color=col, ls="--", lw=1)
+            else:
+                ax.errorbar(w, [r["ratio"] for r in rr], yerr=[r["se_ratio"] for r in rr],
+                            marker="o", color=col, capsize=2, label=f"D = {D:g} d")
+        if which == "s_m":
+            ax.set_ylabel(r"$s_m = \langle s\rangle / n$ [grains]")
+        else:
+            ax.axhline(1.0, color="k", ls="--", lw=1)
+            ax.set_ylabel(r"$s_m / s_0$")
+        ax.set_yscale("log")
+        ax.set_xlabel("w [d] (edge-to-edge gap)")
+        ax.legend(fontsize=7)
+        return ax
+
+
+# -------------------------------------------------------------- profiles
+@dataclass
+class ProfileData:
+    """A flow-field profile (issue #4's CSV): ``meta`` from the ``# key = value`` lines
+    (at least D, band_center, band_height, bin_width, flowing_time, n_blocks), and the
+    columns x [d, distance from the orifice centre], n, v, v_err, u, u_err [d/tau],
+    T, T_err [mg/d]."""
+
+    meta: dict
+    x: np.ndarray
+    n: np.ndarray
+    v: np.ndarray
+    v_err: np.ndarray
+    u: np.ndarray
+    u_err: np.ndarray
+    T: np.ndarray
+    T_err: np.ndarray
+    path: str = ""
+
+    @property
+    def D(self) -> float:
+        return float(self.meta["D"])
+
+    def at(self, quantity: str, x: float) -> float:
+        """``quantity`` (v, u or T) at distance |x| from the orifice centre, linearly
+        interpolated (NaN outside the measured range)."""
+        xs = np.abs(self.x)
+        order = np.argsort(xs)
+        xs, ys = xs[order], getattr(self, quantity)[order]
+        ok = np.isfinite(ys)
+        xs, ys = xs[ok], ys[ok]
+        if xs.size == 0 or x < xs[0] - 1e-9 or x > xs[-1] + 1e-9:
+            return math.nan
+        return float(np.interp(x, xs, ys))
+
+    def at0(self, quantity: str) -> float:
+        """The value at the orifice centre (the bin nearest x = 0)."""
+        i = int(np.argmin(np.abs(self.x)))
+        return float(getattr(self, quantity)[i])
+
+
+REQUIRED_META = ("D", "band_center", "band_height", "bin_width", "flowing_time", "n_blocks")
+COLUMNS = ("x", "n", "v", "v_err", "u", "u_err", "T", "T_err")
+
+
+def read_profile(path) -> ProfileData:
+    """Read a profile CSV; a missing key or column is an :class:`AnalysisError`."""
+    path = Path(path)
+    meta, lines = {}, []
+    for line in path.read_text().splitlines():
+        s = line.strip()
+        if s.startswith("#"):
+            if "=" in s:
+                k, v = s[1:].split("=", 1)
+                v = v.strip()
+                try:
+                    meta[k.strip()] = float(v)
+                except ValueError:
+                    meta[k.strip()] = v
+        elif s:
+            lines.append(s)
+    miss = [k for k in REQUIRED_META if k not in meta]
+    if miss:
+        raise AnalysisError(f"{path}: profile without '# {miss[0]} = ...'")
+    if not lines:
+        raise AnalysisError(f"{path}: profile without data")
+    rd = csv.DictReader(lines)
+    cols = {c: [] for c in COLUMNS}
+    missing = [c for c in COLUMNS if c not in (rd.fieldnames or [])]
+    if missing:
+        raise AnalysisError(f"{path}: profile has no column {missing[0]!r}")
+    for row in rd:
+        for c in COLUMNS:
+            try:
+                cols[c].append(float(row[c]))
+            except (TypeError, ValueError):
+                cols[c].append(math.nan)
+    arr = {c: np.asarray(v, float) for c, v in cols.items()}
+    return ProfileData(meta=meta, path=str(path), **arr)
+
+
+class FlowProfiles(_Computed):
+    """The flow-field profiles v(x), u(x), T(x) for each D (the paper's Fig. 3c-e) and
+    the ratio u/v against x (the paper: "reaches a value of about 100 by x = 45d")."""
+
+    def __init__(self, x_ratio: float = 45.0):
+        self.x_ratio = float(x_ratio)
+
+    def compute(self, profiles):
+        """``profiles``: ProfileData objects or paths to profile CSVs."""
+        ps = [p if isinstance(p, ProfileData) else read_profile(p) for p in profiles]
+        if not ps:
+            raise AnalysisError("profiles not available")
+        self._p = {p.D: p for p in sorted(ps, key=lambda p: p.D)}
+        rows = []
+        for D, p in self._p.items():
+            xs = np.abs(p.x)
+            xmax = float(xs[np.isfinite(p.u) & np.isfinite(p.v)].max()) if xs.size else math.nan
+            xr = min(self.x_ratio, xmax)
+            u, v = p.at("u", xr), p.at("v", xr)
+            rows.append(dict(D=D, u0=p.at0("u"), v0=p.at0("v"), T0=p.at0("T"), x_ratio=xr,
+                             u_over_v=u / v if v else math.nan, x_max=xmax,
+                             flowing_time=p.meta.get("flowing_time"), path=p.path))
+        self._rows = rows
+        return self._finish()
+
+    @property
+    def profiles(self) -> dict:
+        self._need()
+        return self._p
+
+    def plot(self, ax=None, quantity: str = "v"):
+        """One of Fig. 3c (v), 3d (u), 3e (T) against x >= 0, or ``u/v``."""
+        ax = self._axes(ax)
+        for D, p in self._p.items():
+            sel = p.x >= 0
+            if quantity == "u/v":
+                ax.plot(p.x[sel], p.u[sel] / p.v[sel], marker=".", label=f"D = {D:g} d")
+            else:
+                ax.errorbar(p.x[sel], getattr(p, quantity)[sel],
+                            yerr=getattr(p, f"{quantity}_err")[sel], marker=".", capsize=1,
+                            label=f"D = {D:g} d")
+        label = {"v": "v [d/τ]", "u": "u [d/τ]", "T": "T [mg/d]", "u/v": "u / v"}[quantity]
+        ax.set_xlabel("x [d] (from the orifice centre)")
+        ax.set_ylabel(label)
+        if quantity in ("u/v",):
+            ax.set_yscale("log")
+        ax.legend(fontsize=7)
+        return ax
+
+
+# ------------------------------------------------------- FlowCorrelation
+class FlowCorrelation(_Computed):
+    """s_m against the r.m.s. velocity u(w) and r.m.s. normal stress T(w) of the
+    single-orifice profile of the same D, read at distance ``at`` from the flowing
+    orifice's centre: "w" (x = w, the paper's "all quantities obtained at distance
+    (w)"), "edge" (x = w + D/2, the near edge of the jammed orifice) or "center"
+    (x = w + D, its centre), for gaps w > ``w_min`` (paper: 10 d). Fits (the paper's
+    Fig. 4): s_m = a exp(b u) and s_m = a exp(b T) per D (dashed lines; the paper
+    finds a ~ s0), and the collapse s_m/s0 = a exp(b u/u(0)), = a exp(b T/T(0)) over
+    all D (solid lines)."""
+
+    def __init__(self, at: str = "w", w_min: float = 10.0):
+        if at not in ("w", "edge", "center"):
+            raise AnalysisError(f"at = {at!r}: must be 'w', 'edge' or 'center'")
+        self.at = at
+        self.w_min = float(w_min)
+
+    def x_of(self, D, w) -> float:
+        return {"w": w, "edge": w + 0.5 * D, "center": w + D}[self.at]
+
+    def compute(self, gap: GapDependence, profiles: FlowProfiles):
+        pr = profiles.profiles
+        rows = []
+        for r in gap.rows:
+            if r["w"] <= self.w_min or r["D"] not in pr:
+                continue
+            p = pr[r["D"]]
+            x = self.x_of(r["D"], r["w"])
+            u, T = p.at("u", x), p.at("T", x)
+            rows.append(dict(D=r["D"], w=r["w"], x=x, s_m=r["s_m"], se_s_m=r["se_s_m"],
+                             s0=r["s0"], ratio=r["ratio"], se_ratio=r["se_ratio"], u=u, T=T,
+                             u_norm=u / p.at0("u"), T_norm=T / p.at0("T")))
+        if not rows:
+            raise AnalysisError(f"no multi-orifice point with w > {self.w_min:g} d and a "
+                                f"profile of its D")
+        self._rows = rows
+        fits = {}
+        for q in ("u", "T"):
+            for D in sorted({r["D"] for r in rows}):
+                rr = [r for r in rows if r["D"] == D and np.isfinite(r[q])]
+                try:
+                    fits[(q, D)] = exp_fit([r[q] for r in rr], [r["s_m"] for r in rr],
+                                           _errs(rr, "se_s_m"))
+                except AnalysisError:
+                    pass
+            rr = [r for r in rows if np.isfinite(r[f"{q}_norm"])]
+            try:
+                fits[(f"{q}_norm", None)] = exp_fit([r[f"{q}_norm"] for r in rr],
+                                                    [r["ratio"] for r in rr],
+                                                    _errs(rr, "se_ratio"))
+            except AnalysisError:
+                pass
+        self._fits = fits
+        return self._finish()
+
+    @property
+    def fits(self) -> dict:
+        """{(quantity, D): exp_fit dict}; quantity u, T (per D) or u_norm, T_norm (D None)."""
+        self._need()
+        return self._fits
+
+    def fit_rows(self) -> list[dict]:
+        self._need()
+        return [dict(quantity=q, D=D if D is not None else "all", a=f["a"], da=f["da"],
+                     b=f["b"], db=f["db"], n=f["n"]) for (q, D), f in self._fits.items()]
+
+    def plot(self, ax=None, which: str = "u"):
+        """Fig. 4a (which = "u"), 4b ("T"): s_m against u(w), T(w), dashed exponential
+        fits; 4c ("u_norm"), 4d ("T_norm"): s_m/s0 against u(w)/u(0), T(w)/T(0), solid fit."""
+        ax = self._axes(ax)
+        norm = which.endswith("_norm")
+        ykey, ekey = ("ratio", "se_ratio") if norm else ("s_m", "se_s_m")
+        for i, D in enumerate(sorted({r["D"] for r in self._rows})):
+            rr = [r for r in self._rows if r["D"] == D]
+            ax.errorbar([r[which] for r in rr], [r[ykey] for r in rr],
+                        yerr=[r[ekey] for r in rr], fmt="o", color=f"C{i}", capsize=2,
+                        label=f"D = {D:g} d")
+            f = self._fits.get((which, D))
+            if f is not None and not norm:
+                xs = np.array([r[which] for r in rr])
+                xx = np.linspace(0.0, xs.max() * 1.05, 50)
+                ax.plot(xx, f["a"] * np.exp(f["b"] * xx), "--", color=f"C{i}", lw=1)
+        f = self._fits.get((which, None))
+        if f is not None:
+            xs = np.array([r[which] for r in self._rows])
+            xx = np.linspace(0.0, np.nanmax(xs) * 1.05, 50)
+            ax.plot(xx, f["a"] * np.exp(f["b"] * xx), "k-", lw=1,
+                    label=rf"$a e^{{b x}}$, b = {f['b']:.2g} $\pm$ {f['db']:.1g}")
+        ax.set_yscale("log")
+        ax.set_xlabel({"u": "u(w) [d/τ]", "T": "T(w) [mg/d]", "u_norm": "u(w) / u(0)",
+                       "T_norm": "T(w) / T(0)"}[which])
+        ax.set_ylabel(r"$s_m / s_0$" if norm else r"$s_m$ [grains]")
+        ax.legend(fontsize=7)
+        return ax
+
+
+def _errs(rows, key):
+    e = np.array([r[key] for r in rows], float)
+    return e if e.size and np.all(np.isfinite(e) & (e > 0)) else None

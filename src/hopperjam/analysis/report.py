@@ -1,0 +1,360 @@
+"""A study's whole analysis, its figures (the paper's layout) and the report.
+
+* :func:`analyze`: every compute object on a study folder; tables as CSV in
+  ``STUDY/analysis/`` and as text.
+* :func:`make_figures`: ``STUDY/figures/fig2.{png,pdf}`` (a: s_m(w), b: s_m/s0),
+  ``fig3.{png,pdf}`` (a: schematic, b: s0(D), c-e: v, u, T profiles),
+  ``fig4.{png,pdf}`` (a-d: s_m against u(w), T(w) and the collapse),
+  ``sizes.{png,pdf}`` (distribution of s/<s>).
+* :func:`write_report`: ``STUDY/report.md`` with the figures and the table
+  "paper says / we get".
+
+Units: sizes in grains, lengths in d, speeds in d/tau, stresses in mg/d.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
+                   S0Fit, SizeDistribution, load_points)
+
+
+@dataclass
+class Results:
+    """The analysis of one study; an object is None where its data were missing, and
+    ``notes`` says why."""
+
+    study: Path
+    settings: dict
+    stats: AvalancheStats
+    s0: S0Fit | None = None
+    sizes: SizeDistribution | None = None
+    gap: GapDependence | None = None
+    profiles: FlowProfiles | None = None
+    flow: FlowCorrelation | None = None
+    notes: list = field(default_factory=list)
+
+
+def _settings(study: Path) -> dict:
+    """The study spec's [analysis] table (defaults when the spec is not readable)."""
+    from ..studies import Analysis, load_study
+
+    try:
+        spec, _ = load_study(study / "study.toml")
+        return spec.analysis.model_dump()
+    except Exception:  # noqa: BLE001 -- analysis of a folder without its spec
+        return Analysis().model_dump()
+
+
+def profile_files(study: Path) -> list[Path]:
+    return sorted((Path(study) / "profiles").glob("**/*.csv"))
+
+
+def analyze(study) -> Results:
+    """Run every analysis on the study folder and write its tables to STUDY/analysis/."""
+    study = Path(study)
+    st = _settings(study)
+    pts = load_points(study)
+    stats = AvalancheStats().compute(pts)
+    if not stats.rows:
+        raise AnalysisError(f"{study}: no point has avalanches yet")
+    res = Results(study, st, stats)
+    try:
+        res.s0 = S0Fit().compute(stats)
+    except AnalysisError as e:
+        res.notes.append(f"s0: {e}")
+    try:
+        res.sizes = SizeDistribution(x_min=st["tail_x_min"]).compute(stats)
+    except AnalysisError as e:
+        res.notes.append(f"size distribution: {e}")
+    try:
+        res.gap = GapDependence().compute(stats, res.s0)
+    except AnalysisError as e:
+        res.notes.append(f"gap dependence: {e}")
+    files = profile_files(study)
+    if files:
+        try:
+            res.profiles = FlowProfiles().compute(files)
+        except AnalysisError as e:
+            res.notes.append(f"profiles: {e}")
+    else:
+        res.notes.append("profiles not available (no STUDY/profiles/**/*.csv): Figs. 3c-e and "
+                         "4 and the u/v comparison are skipped")
+    if res.profiles is not None and res.gap is not None:
+        try:
+            res.flow = FlowCorrelation(at=st["profile_at"], w_min=st["fit_w_min"]).compute(
+                res.gap, res.profiles)
+        except AnalysisError as e:
+            res.notes.append(f"flow correlation: {e}")
+    out = study / "analysis"
+    out.mkdir(exist_ok=True)
+    stats.to_csv(out / "points.csv")
+    for name, obj in (("s0.csv", res.s0), ("sizes.csv", res.sizes), ("gap.csv", res.gap),
+                      ("profiles.csv", res.profiles), ("flow.csv", res.flow)):
+        if obj is not None:
+            obj.to_csv(out / name)
+    return res
+
+
+# ----------------------------------------------------------------- text
+def _f(v, fmt=".3g"):
+    if v is None:
+        return "n/a"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "n/a"
+    return format(v, fmt) if isinstance(v, (int, float)) else str(v)
+
+
+def tables_text(res: Results) -> str:
+    """The tables as plain text (what ``hopperjam analyze`` prints)."""
+    L = [f"study {res.study}", "",
+         "points (sizes in grains; se = standard error):",
+         f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'n':>5} {'<s>':>9} {'se':>8} "
+         f"{'s_m':>9} {'se':>8} {'rse':>6}"]
+    for r in res.stats.rows:
+        L.append(f"{r['D']:>5g} {r['w']:>6g} {r['n_orifices']:>4d} {r['mu']:>5g} {r['n']:>5d} "
+                 f"{_f(r['mean_s'], '.1f'):>9} {_f(r['se_s'], '.1f'):>8} "
+                 f"{_f(r['s_m'], '.1f'):>9} {_f(r['se_s_m'], '.1f'):>8} {_f(r['rse'], '.2f'):>6}")
+    if res.s0 is not None:
+        f = res.s0.fit
+        L += ["", "s0(D) = A exp(C D^2):" + (
+            f" A = {f['A']:.3g} +- {f['dA']:.2g} grains, C = {f['C']:.3f} +- {f['dC']:.3f} "
+            f"1/d^2 (paper: C = 0.26)" if f else " one D only, no fit")]
+    if res.sizes is not None:
+        p = res.sizes.pooled
+        L += ["", f"s/<s> tail (x > {res.sizes.x_min:g}): P ~ exp(-x/lam), lam = "
+                  f"{_f(p['lam'], '.2f')} +- {_f(p['d_lam'], '.2f')} ({p['n_tail']} of {p['n']} "
+                  f"avalanches; exponential sizes: lam = 1)"]
+    if res.gap is not None:
+        L += ["", "s_m(w) and s_m/s0:",
+              f"{'D':>5} {'w':>6} {'s_m':>9} {'se':>8} {'s0':>8} {'s_m/s0':>8} {'se':>7}"]
+        for r in res.gap.rows:
+            L.append(f"{r['D']:>5g} {r['w']:>6g} {_f(r['s_m'], '.1f'):>9} "
+                     f"{_f(r['se_s_m'], '.1f'):>8} {_f(r['s0'], '.1f'):>8} "
+                     f"{_f(r['ratio'], '.2f'):>8} {_f(r['se_ratio'], '.2f'):>7}")
+    if res.profiles is not None:
+        L += ["", "profiles (at the orifice centre; u/v at x_ratio):"]
+        for r in res.profiles.table():
+            L.append(f"  D = {r['D']:g}: v(0) = {_f(r['v0'])} d/tau, u(0) = {_f(r['u0'])} d/tau, "
+                     f"T(0) = {_f(r['T0'])} mg/d, u/v = {_f(r['u_over_v'])} at x = "
+                     f"{_f(r['x_ratio'])} d")
+    if res.flow is not None:
+        L += ["", f"fits y = a exp(b x) for w > {res.flow.w_min:g} d (profiles read at "
+                  f"{res.flow.at!r}):"]
+        for r in res.flow.fit_rows():
+            L.append(f"  {r['quantity']:>6} D = {r['D']}: a = {_f(r['a'])} +- {_f(r['da'])}, "
+                     f"b = {_f(r['b'])} +- {_f(r['db'])} ({r['n']} points)")
+    if res.notes:
+        L += ["", "notes:"] + [f"  {n}" for n in res.notes]
+    return "\n".join(L)
+
+
+# --------------------------------------------------------------- figures
+def _save(fig, out: Path, name: str) -> list[Path]:
+    paths = []
+    for ext in ("png", "pdf"):
+        p = out / f"{name}.{ext}"
+        tmp = out / f".{name}.tmp-{os.getpid()}.{ext}"
+        fig.savefig(tmp, dpi=150, bbox_inches="tight")
+        os.replace(tmp, p)
+        paths.append(p)
+    return paths
+
+
+def _blank(ax, text):
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=8,
+            wrap=True)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _schematic(ax):
+    """Fig. 3a: a single-orifice flat-bottomed hopper of width L, fill height H."""
+    L, Hw, H, D = 1.0, 1.2, 0.8, 0.12
+    ax.plot([0, 0], [0, Hw], "k-", lw=3)
+    ax.plot([L, L], [0, Hw], "k-", lw=3)
+    ax.plot([0, 0.5 * (L - D)], [0, 0], "k-", lw=2)
+    ax.plot([0.5 * (L + D), L], [0, 0], "k-", lw=2)
+    ax.fill_between([0, L], 0, H, color="0.85")
+    ax.annotate("", xy=(0, -0.12), xytext=(L, -0.12), arrowprops=dict(arrowstyle="<->"))
+    ax.text(0.5 * L, -0.2, "L", ha="center", va="top")
+    ax.annotate("", xy=(L + 0.08, 0), xytext=(L + 0.08, H), arrowprops=dict(arrowstyle="<->"))
+    ax.text(L + 0.12, 0.5 * H, "H", va="center")
+    ax.text(0.5 * L, 0.05, "D", ha="center", va="bottom")
+    ax.annotate("", xy=(0.2, 1.02), xytext=(0.2, 0.92), arrowprops=dict(arrowstyle="<-"))
+    ax.text(0.23, 0.96, "z", fontsize=8)
+    ax.annotate("", xy=(0.3, 0.92), xytext=(0.2, 0.92), arrowprops=dict(arrowstyle="->"))
+    ax.text(0.31, 0.9, "x", fontsize=8)
+    ax.set_xlim(-0.15, L + 0.3)
+    ax.set_ylim(-0.35, Hw + 0.05)
+    ax.set_aspect("equal")
+    ax.axis("off")
+
+
+def make_figures(res: Results, out=None) -> list[Path]:
+    """Write the figures as PNG and PDF into ``out`` (default STUDY/figures/)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    out = Path(out) if out is not None else res.study / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    # Fig. 2
+    fig, axs = plt.subplots(1, 2, figsize=(9, 3.6))
+    if res.gap is not None:
+        res.gap.plot(axs[0], which="s_m")
+        res.gap.plot(axs[1], which="ratio")
+    else:
+        _blank(axs[0], "no two-orifice points")
+        _blank(axs[1], "no two-orifice points")
+    for ax, t in zip(axs, "ab"):
+        ax.set_title(f"({t})", loc="left", fontsize=9)
+    fig.tight_layout()
+    paths += _save(fig, out, "fig2")
+    plt.close(fig)
+    # Fig. 3
+    fig, axs = plt.subplots(1, 5, figsize=(17, 3.4))
+    _schematic(axs[0])
+    if res.s0 is not None:
+        res.s0.plot(axs[1])
+    else:
+        _blank(axs[1], "no single-orifice points")
+    for ax, q in zip(axs[2:], ("v", "u", "T")):
+        if res.profiles is not None:
+            res.profiles.plot(ax, quantity=q)
+        else:
+            _blank(ax, "profiles not available")
+    for ax, t in zip(axs, "abcde"):
+        ax.set_title(f"({t})", loc="left", fontsize=9)
+    fig.tight_layout()
+    paths += _save(fig, out, "fig3")
+    plt.close(fig)
+    # Fig. 4
+    fig, axs = plt.subplots(2, 2, figsize=(8, 6.5))
+    for ax, q, t in zip(axs.ravel(), ("u", "T", "u_norm", "T_norm"), "abcd"):
+        if res.flow is not None:
+            res.flow.plot(ax, which=q)
+        else:
+            _blank(ax, "profiles not available" if res.profiles is None else
+                   "no two-orifice point with a profile above fit_w_min")
+        ax.set_title(f"({t})", loc="left", fontsize=9)
+    fig.tight_layout()
+    paths += _save(fig, out, "fig4")
+    plt.close(fig)
+    # sizes
+    if res.sizes is not None:
+        fig, ax = plt.subplots(figsize=(4.5, 3.5))
+        res.sizes.plot(ax)
+        fig.tight_layout()
+        paths += _save(fig, out, "sizes")
+        plt.close(fig)
+    return paths
+
+
+# ---------------------------------------------------------------- report
+def comparison(res: Results) -> list[tuple[str, str, str]]:
+    """(paper says, we get, verdict) rows."""
+    rows = []
+    st = res.settings
+    f = res.s0.fit if res.s0 is not None else None
+    if f:
+        ok = abs(f["C"] - 0.26) <= 2 * f["dC"]
+        rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)",
+                     f"s0 = {f['A']:.3g} exp(({f['C']:.3f} +- {f['dC']:.3f}) D^2) from "
+                     f"{f['n']} D values",
+                     "agrees (within 2 se)" if ok else "differs"))
+    else:
+        rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)", "no fit (fewer than 2 single-orifice D)",
+                     "n/a"))
+    g = res.gap.rows if res.gap is not None else []
+    g = [r for r in g if r["ratio"] == r["ratio"]]
+    if g:
+        wmin = min(r["w"] for r in g)
+        small = [r for r in g if r["w"] == wmin]
+        best = max(small, key=lambda r: r["ratio"])
+        rows.append(("s_m larger than s0 by up to about an order of magnitude at small w (Fig. 2)",
+                     f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
+                     f"{wmin:g} d (D = {best['D']:g} d); largest over all w: "
+                     f"{max(r['ratio'] for r in g):.2f}",
+                     "enhanced" if best["ratio"] - 2 * best["se_ratio"] > 1 else
+                     "not significantly enhanced"))
+        wmax = max(r["w"] for r in g)
+        big = [r for r in g if r["w"] == wmax]
+        txt = "; ".join(f"D = {r['D']:g}: {r['ratio']:.2f} +- {r['se_ratio']:.2f}" for r in big)
+        near = all(abs(r["ratio"] - 1) <= 2 * r["se_ratio"] for r in big)
+        rows.append(("s_m -> s0 at large w (Fig. 2a, dashed lines)",
+                     f"s_m/s0 at w = {wmax:g} d: {txt}",
+                     "consistent with 1 (2 se)" if near else "not yet at 1"))
+        cw = st.get("collapse_w_min", 20.0)
+        Ds = sorted({r["D"] for r in g})
+        far = [r for r in g if r["w"] > cw]
+        if len(Ds) >= 2 and far:
+            by_w = {}
+            for r in far:
+                by_w.setdefault(r["w"], []).append(r)
+            spreads = []
+            for w, rr in sorted(by_w.items()):
+                if len(rr) >= 2:
+                    v = np.array([r["ratio"] for r in rr])
+                    e = np.array([r["se_ratio"] for r in rr])
+                    chi2 = float(np.sum((v - np.average(v, weights=1 / e ** 2)) ** 2 / e ** 2))
+                    spreads.append(f"w = {w:g}: chi2/dof = {chi2 / (len(rr) - 1):.2f}")
+            rows.append((f"collapse of s_m/s0 across D for w > 20 d (Fig. 2b; here w > {cw:g} d)",
+                         "; ".join(spreads) or "no w with two or more D", "see chi2/dof (~1: "
+                         "collapse within errors)"))
+        else:
+            rows.append(("collapse of s_m/s0 across D for w > 20 d (Fig. 2b)",
+                         f"n/a: the sweep has {len(Ds)} D value(s) and "
+                         f"{len(far)} point(s) with w > {cw:g} d", "n/a"))
+    else:
+        rows.append(("s_m enhanced at small w, s_m -> s0 at large w (Fig. 2)",
+                     "no two-orifice points with s0", "n/a"))
+    if res.profiles is not None:
+        txt = "; ".join(f"D = {r['D']:g}: u/v = {_f(r['u_over_v'])} at x = {_f(r['x_ratio'])} d"
+                        for r in res.profiles.table())
+        rows.append(("u/v reaches about 100 by x = 45 d (Fig. 3c, d)", txt,
+                     "x = 45 d not in the profile" if all(r["x_ratio"] < 45 - 1e-9 for r in
+                                                          res.profiles.table()) else "see values"))
+    else:
+        rows.append(("u/v reaches about 100 by x = 45 d (Fig. 3c, d)", "profiles not available",
+                     "n/a"))
+    if res.flow is not None:
+        fr = [r for r in res.flow.fit_rows() if r["quantity"] in ("u_norm", "T_norm")]
+        txt = "; ".join(f"s_m/s0 = {r['a']:.2g} exp(({r['b']:.2g} +- {r['db']:.1g}) "
+                        f"{r['quantity'].replace('_norm', '/' + r['quantity'][0] + '(0)')})"
+                        for r in fr)
+        rows.append(("s_m/s0 grows exponentially with u(w)/u(0) and T(w)/T(0), intercept ~ 1 "
+                     "(Fig. 4c, d)", txt or "no fit", "see fits"))
+    return rows
+
+
+def write_report(res: Results, figures: list[Path], extra: dict | None = None) -> Path:
+    """STUDY/report.md: settings, the comparison table, the tables and the figures."""
+    extra = extra or {}
+    L = ["# hopperjam study report", "",
+         f"Study folder: `{res.study}`. Units: sizes in grains, lengths in d, speeds in d/tau, "
+         f"stresses in mg/d. Definitions: docs/conventions.md.", ""]
+    for k, v in extra.items():
+        L.append(f"* {k}: {v}")
+    if extra:
+        L.append("")
+    L += ["## Paper says / we get", "", "| the paper says | we get | verdict |",
+          "| --- | --- | --- |"]
+    for a, b, c in comparison(res):
+        L.append(f"| {a} | {b} | {c} |")
+    L += ["", "## Tables", "", "```", tables_text(res), "```", "", "## Figures", ""]
+    for p in figures:
+        if p.suffix == ".png":
+            L += [f"![{p.stem}](figures/{p.name})", ""]
+    path = res.study / "report.md"
+    tmp = path.with_name(f".report.md.tmp-{os.getpid()}")
+    tmp.write_text("\n".join(L) + "\n")
+    os.replace(tmp, path)
+    return path

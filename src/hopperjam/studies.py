@@ -1,0 +1,947 @@
+"""Studies: sweeps over orifice width D, gap w, number of orifices, friction and seeds.
+
+A study is one TOML file (the *study spec*, validated here with pydantic, like
+:mod:`hopperjam.config`) that names a base run config and lists the points to run::
+
+    base = "../quick.toml"          # a hopperjam run config (relative to this file)
+
+    [overrides]                     # merged into the base config for every point
+    hopper = { width = 32.0, wall_height = 26.0 }
+
+    [stop]                          # per point: a number of avalanches ...
+    n_avalanches = 40
+    # ... or a target relative standard error of <s> (adaptive), within a budget:
+    # target_rse = 0.15, min_avalanches = 8, max_avalanches = 200, chunk = 10
+    max_time = 3000.0               # budget of simulated discharge time per point [tau]
+
+    [[series]]                      # the cartesian product of its lists
+    name = "s0"
+    D = [3.0, 3.5, 4.0]             # orifice widths [d] (or {start, stop, step})
+    n_orifices = [1]                # 1: the single-orifice reference s0(D)
+    seeds = [0]
+
+    [[series]]
+    name = "sweep"
+    D = [3.0]
+    w = {start = 2.5, stop = 20.0, step = 2.5}   # edge-to-edge gaps [d]
+    n_orifices = [2]
+
+    [profiles]                      # flow-field profiles (one orifice), for Figs. 3c-e, 4
+    D = [3.0, 3.5, 4.0]
+
+    [analysis]
+    fit_w_min = 10.0                # s_m vs u(w), T(w) fits use w > fit_w_min [d]
+
+Every point is one ``hopperjam run`` in its own folder ``STUDY/points/<key>/`` with its
+own ``config.toml`` (the base config, the overrides, then the point's D, w, n_orifices,
+mu and seed: ``fill.seed = run.seed = seed``), started from a shared fill in
+``STUDY/fills/<fill-key>/``. A fill depends on everything that shapes the settled
+packing: the ``[grains]``, ``[contact]`` (mu included), ``[hopper]`` (width, height, D,
+n_orifices, w, ...) and ``[fill]`` sections; the fill key is a hash of those sections,
+so in practice there is one fill per point geometry, friction and seed, reused by a
+resumed point and by points that differ only in their stopping rule, protocol or
+``[run]`` settings. Points run in chunks of avalanches (``hopperjam run``, then
+``hopperjam run --resume`` with a higher ``run.n_avalanches``) until the stopping rule
+is met, so resumption, checkpoints and the results database come from the run machinery
+(:mod:`hopperjam.cli`, :mod:`hopperjam.protocol`).
+
+Units: lengths in d, time in tau = sqrt(d/g), avalanche sizes in grains.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import re
+import sqlite3
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
+
+from .config import ConfigError, _from_validation_error, parse_config
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+_MODEL = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+class StudyError(ConfigError):
+    """A study-spec problem; ``str()`` is one line naming the field and value."""
+
+
+class _S(BaseModel):
+    model_config = _MODEL
+
+
+class Range(_S):
+    """An arithmetic range start, start + step, ... up to stop (inclusive, within 1e-9)."""
+
+    start: float = Field(description="First value.")
+    stop: float = Field(description="Last value (inclusive).")
+    step: float = Field(gt=0.0, description="Increment (> 0).")
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.stop < self.start:
+            raise PydanticCustomError("config_check", "must be >= start = {s}",
+                                      {"path": "stop", "value": self.stop, "s": self.start,
+                                       "relative": True})
+        if (self.stop - self.start) / self.step > 10000:
+            raise PydanticCustomError("config_check", "more than 10000 values",
+                                      {"path": "step", "value": self.step, "relative": True})
+        return self
+
+    def values(self) -> list[float]:
+        n = int(math.floor((self.stop - self.start) / self.step + 1e-9))
+        return [round(self.start + i * self.step, 12) for i in range(n + 1)]
+
+
+FloatList = Union[list[float], Range]
+
+
+def _vals(v) -> list:
+    return v.values() if isinstance(v, Range) else list(v)
+
+
+class Stop(_S):
+    """When a point is done: a number of avalanches, or a target relative standard
+    error of <s> (adaptive), always within the budget max_avalanches / max_time."""
+
+    n_avalanches: Optional[int] = Field(None, ge=1, json_schema_extra={
+        "default_text": "adaptive (target_rse)"}, description=(
+        "Avalanches to record per point [-]; exclusive with target_rse."))
+    target_rse: Optional[float] = Field(None, gt=0.0, lt=1.0, json_schema_extra={
+        "default_text": "fixed count (n_avalanches)"}, description=(
+        "Stop a point once the relative standard error of <s>, std(s)/sqrt(n)/<s>, is at most "
+        "this [-] (and at least min_avalanches are recorded); exclusive with n_avalanches."))
+    min_avalanches: int = Field(5, ge=2, description=(
+        "Adaptive mode: fewest avalanches before the target is tested [-]."))
+    max_avalanches: int = Field(500, ge=1, description=(
+        "Budget: most avalanches per point [-] (adaptive mode)."))
+    max_time: Optional[float] = Field(None, gt=0.0, json_schema_extra={"default_text": "no limit"},
+                                      description=(
+        "Budget: most simulated discharge time per point [tau] (run.max_time)."))
+    chunk: int = Field(10, ge=1, description=(
+        "Adaptive mode: avalanches run between two tests of the target [-]."))
+
+    @model_validator(mode="after")
+    def _one_rule(self):
+        if (self.n_avalanches is None) == (self.target_rse is None):
+            raise PydanticCustomError(
+                "config_check", "give exactly one of n_avalanches and target_rse",
+                {"path": "n_avalanches", "value": self.n_avalanches, "relative": True})
+        if self.target_rse is not None and self.max_avalanches < self.min_avalanches:
+            raise PydanticCustomError(
+                "config_check", "must be >= min_avalanches = {m}",
+                {"path": "max_avalanches", "value": self.max_avalanches,
+                 "m": self.min_avalanches, "relative": True})
+        return self
+
+    # ---------------------------------------------------------- decisions
+    def first_target(self) -> int:
+        """run.n_avalanches of a point's first chunk."""
+        if self.n_avalanches is not None:
+            return self.n_avalanches
+        return min(max(self.min_avalanches, self.chunk), self.max_avalanches)
+
+    def expected(self) -> int:
+        """Expected avalanches per point (adaptive: exponential sizes, CV = 1, so
+        rse = 1/sqrt(n) and n = 1/target_rse^2, within the budget)."""
+        if self.n_avalanches is not None:
+            return self.n_avalanches
+        n = math.ceil(1.0 / self.target_rse ** 2)
+        return int(min(max(n, self.min_avalanches), self.max_avalanches))
+
+    def decide(self, sizes) -> tuple[str, int]:
+        """('done' | 'budget' | 'more', next run.n_avalanches) for the sizes so far."""
+        n = len(sizes)
+        if self.n_avalanches is not None:
+            return ("done", n) if n >= self.n_avalanches else ("more", self.n_avalanches)
+        if n >= self.min_avalanches:
+            r = rel_std_error(sizes)
+            if r <= self.target_rse:
+                return "done", n
+        if n >= self.max_avalanches:
+            return "budget", n
+        return "more", min(max(n + self.chunk, self.min_avalanches), self.max_avalanches)
+
+
+def rel_std_error(sizes) -> float:
+    """Relative standard error of the mean, std(s, ddof=1) / sqrt(n) / <s> [-]
+    (inf for fewer than 2 sizes or a zero mean)."""
+    n = len(sizes)
+    if n < 2:
+        return math.inf
+    m = sum(sizes) / n
+    if m <= 0:
+        return math.inf
+    var = sum((s - m) ** 2 for s in sizes) / (n - 1)
+    return math.sqrt(var / n) / m
+
+
+class Series(_S):
+    """A group of points: the cartesian product of D x w x n_orifices x mu x seeds."""
+
+    name: str = Field(description="Name of the series (e.g. `s0`, `sweep`) [-].")
+    D: FloatList = Field(description="Orifice widths D [d] (clear opening, edge to edge).")
+    w: FloatList = Field(default_factory=lambda: [0.0], description=(
+        "Edge-to-edge gaps w between neighbouring orifices [d]; ignored (0) with one orifice."))
+    n_orifices: list[int] = Field(default_factory=lambda: [2], description=(
+        "Numbers of orifices [-]; 1 gives the single-orifice reference s0(D)."))
+    mu: Optional[FloatList] = Field(None, json_schema_extra={"default_text": "the base config's"},
+                                    description="Friction coefficients mu [-].")
+    seeds: list[int] = Field(default_factory=lambda: [0], description=(
+        "Seeds [-]: each gives its own fill (fill.seed) and reinsertion sequence (run.seed)."))
+    overrides: dict[str, dict[str, Any]] = Field(default_factory=dict, description=(
+        "Config overrides for this series only (tables by section), applied after the "
+        "study's."))
+    stop: Optional[Stop] = Field(None, json_schema_extra={"default_text": "the study's [stop]"},
+                                 description="Stopping rule for this series.")
+
+
+class Profiles(_S):
+    """Flow-field profiles through one flowing orifice (issue #4's
+    `hopperjam.measure.profile.run_profile`), one per D."""
+
+    D: FloatList = Field(default_factory=list, description="Orifice widths [d]; empty: none.")
+    overrides: dict[str, dict[str, Any]] = Field(default_factory=dict, description=(
+        "Config overrides for the profile runs (tables by section)."))
+
+
+class Analysis(_S):
+    """Analysis settings."""
+
+    fit_w_min: float = Field(10.0, ge=0.0, description=(
+        "Fits of s_m against u(w), T(w) use the points with w > fit_w_min [d] (paper: 10 d)."))
+    profile_at: str = Field("w", pattern="^(w|edge|center)$", description=(
+        "Where the profiles are read for a gap w: `w` (x = w, the paper's), `edge` "
+        "(x = w + D/2, the jammed orifice's near edge), `center` (x = w + D, its centre) [-]."))
+    tail_x_min: float = Field(1.0, ge=0.0, description=(
+        "Exponential-tail fit of the distribution of s/<s> above this value [-]."))
+    collapse_w_min: float = Field(20.0, ge=0.0, description=(
+        "The report checks the collapse of s_m/s0 for w > collapse_w_min [d] (paper: 20 d)."))
+
+
+class StudySpec(_S):
+    """A whole study (one TOML file)."""
+
+    base: str = Field(description="The base run config (a relative path is taken from the "
+                                  "study file's folder).")
+    workers: Optional[int] = Field(None, ge=1, json_schema_extra={"default_text": "all cores"},
+                                   description="Worker processes (each with 1 numba thread) [-].")
+    checkpoint_every: float = Field(20.0, gt=0.0, description=(
+        "run.checkpoint_every of every point [s] (bounds the work an interruption loses)."))
+    overrides: dict[str, dict[str, Any]] = Field(default_factory=dict, description=(
+        "Config overrides for every point (tables by section, e.g. hopper.width)."))
+    stop: Stop = Field(description="Default stopping rule.")
+    series: list[Series] = Field(min_length=1, description="The series of points.")
+    profiles: Profiles = Field(default_factory=Profiles, description="Flow-field profiles.")
+    analysis: Analysis = Field(default_factory=Analysis, description="Analysis settings.")
+
+
+# ---------------------------------------------------------------- loading
+def _spec_error(e: ValidationError, path) -> StudyError:
+    # config's formatter, with relative config_check paths completed from the location
+    errs = e.errors()
+    for err in errs:
+        ctx = err.get("ctx") or {}
+        if err["type"] == "config_check" and ctx.get("relative"):
+            loc = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in err["loc"])
+            loc = loc.replace(".[", "[")
+            ctx["path"] = f"{loc}.{ctx['path']}" if loc else ctx["path"]
+    ce = _from_validation_error(_Errs(errs), path)
+    return StudyError(str(ce).replace("config error:", "study error:", 1), field=ce.field,
+                      path=path)
+
+
+class _Errs:
+    def __init__(self, errs):
+        self._e = errs
+
+    def errors(self):
+        return self._e
+
+
+def parse_study(data: dict, path=None) -> StudySpec:
+    try:
+        return StudySpec.model_validate(data)
+    except ValidationError as e:
+        raise _spec_error(e, path) from None
+
+
+def load_study(path) -> tuple[StudySpec, Path]:
+    """(spec, its path) from a study TOML file; raises :class:`StudyError`."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise StudyError(f"study error: cannot read {path}: {e.strerror or e}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise StudyError(f"study error: {path}: TOML syntax: {' '.join(str(e).split())}") from None
+    return parse_study(data, path), path
+
+
+# ------------------------------------------------------------------ points
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _num(x) -> str:
+    return f"{x:g}".replace("-", "m")
+
+
+PHYSICS_SECTIONS = ("grains", "contact", "hopper", "fill")
+
+
+@dataclass
+class Point:
+    """One study point. ``D``, ``w`` [d]; ``mu`` [-]; ``config``: the run config as a
+    mapping (without run.n_avalanches / fill_checkpoint, which the runner sets)."""
+
+    key: str
+    series: str
+    D: float
+    w: float
+    n_orifices: int
+    mu: float
+    seed: int
+    stop: Stop
+    config: dict
+
+    @property
+    def fill_key(self) -> str:
+        """The fill this point starts from: a readable prefix and a hash of the
+        sections that shape the packing (grains, contact, hopper, fill)."""
+        phys = {k: self.config.get(k, {}) for k in PHYSICS_SECTIONS}
+        h = hashlib.sha1(json.dumps(phys, sort_keys=True).encode()).hexdigest()[:10]
+        return f"D{_num(self.D)}_n{self.n_orifices}_w{_num(self.w)}_s{self.seed}_{h}"
+
+    def meta(self) -> dict:
+        return dict(key=self.key, series=self.series, D=self.D, w=self.w,
+                    n_orifices=self.n_orifices, mu=self.mu, seed=self.seed,
+                    stop=self.stop.model_dump(), fill_key=self.fill_key)
+
+
+def _read_base(spec: StudySpec, spec_path) -> dict:
+    base = Path(os.path.expanduser(spec.base))
+    if not base.is_absolute() and spec_path is not None:
+        base = Path(spec_path).resolve().parent / base
+    try:
+        return tomllib.loads(base.read_text())
+    except OSError as e:
+        raise StudyError(f"study error: base = {spec.base!r}: cannot read {base}: "
+                         f"{e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise StudyError(f"study error: base = {spec.base!r}: TOML syntax: "
+                         f"{' '.join(str(e).split())}") from None
+
+
+def point_config(base: dict, overrides: list[dict], *, D, w, n, mu, seed,
+                 checkpoint_every) -> dict:
+    """The run config of one point: base, overrides, then the point's values."""
+    cfg = dict(base)
+    for o in overrides:
+        cfg = _merge(cfg, o)
+    hop = dict(cfg.get("hopper", {}))
+    hop.update(D=float(D), n_orifices=int(n), w=float(w))
+    hop.pop("centers", None)
+    cfg["hopper"] = hop
+    con = dict(cfg.get("contact", {}))
+    if mu is not None:
+        con["mu"] = float(mu)
+    cfg["contact"] = con
+    fill = dict(cfg.get("fill", {}))
+    fill["seed"] = int(seed)
+    cfg["fill"] = fill
+    out = dict(cfg.get("output", {}))
+    out.pop("gsd_every", None)  # no trajectories for study points
+    cfg["output"] = out
+    eng = dict(cfg.get("engine", {}))
+    eng["threads"] = 1
+    cfg["engine"] = eng
+    run = dict(cfg.get("run", {}))
+    for k in ("wall_budget", "max_time", "fill_checkpoint"):
+        run.pop(k, None)
+    run.update(seed=int(seed), checkpoint_every=float(checkpoint_every))
+    cfg["run"] = run
+    return cfg
+
+
+def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
+    """Every point of the study, validated (a bad point is a one-line StudyError)."""
+    base = _read_base(spec, spec_path)
+    pts, seen = [], {}
+    for si, s in enumerate(spec.series):
+        stop = s.stop or spec.stop
+        mus = _vals(s.mu) if s.mu is not None else [None]
+        for D in _vals(s.D):
+            for n in s.n_orifices:
+                ws = [0.0] if n == 1 else _vals(s.w)
+                for w in ws:
+                    for mu in mus:
+                        for seed in s.seeds:
+                            cfg = point_config(base, [spec.overrides, s.overrides], D=D, w=w,
+                                               n=n, mu=mu, seed=seed,
+                                               checkpoint_every=spec.checkpoint_every)
+                            cfg["run"]["n_avalanches"] = stop.first_target()
+                            if stop.max_time is not None:
+                                cfg["run"]["max_time"] = float(stop.max_time)
+                            where = (f"series[{si}] ({s.name}) point D = {D:g}, w = {w:g}, "
+                                     f"n_orifices = {n}, mu = {mu}, seed = {seed}")
+                            try:
+                                c = parse_config(cfg)
+                                c.hopper()
+                            except ConfigError as e:
+                                raise StudyError(f"study error: {where}: {e}") from None
+                            mu_v = c.contact.mu
+                            key = (f"D{_num(D)}_n{n}_w{_num(w)}_mu{_num(mu_v)}_s{seed}")
+                            if key in seen:
+                                raise StudyError(f"study error: {where}: the same point as in "
+                                                 f"series {seen[key]}")
+                            seen[key] = s.name
+                            pts.append(Point(key, s.name, float(D), float(w), int(n),
+                                             float(mu_v), int(seed), stop, cfg))
+    return pts
+
+
+def profile_configs(spec: StudySpec, spec_path=None) -> list[tuple[float, dict]]:
+    """(D, config mapping) of each profile run: one orifice, the study's overrides and
+    the profile overrides."""
+    base = _read_base(spec, spec_path)
+    out = []
+    for D in _vals(spec.profiles.D):
+        cfg = point_config(base, [spec.overrides, spec.profiles.overrides], D=D, w=0.0, n=1,
+                           mu=None, seed=0, checkpoint_every=spec.checkpoint_every)
+        try:
+            parse_config(cfg).hopper()
+        except ConfigError as e:
+            raise StudyError(f"study error: profiles D = {D:g}: {e}") from None
+        out.append((float(D), cfg))
+    return out
+
+
+# ------------------------------------------------------------- TOML text
+def dumps_toml(cfg: dict) -> str:
+    import tomli_w
+
+    clean = {k: {kk: vv for kk, vv in v.items() if vv is not None} if isinstance(v, dict) else v
+             for k, v in cfg.items() if v is not None}
+    return tomli_w.dumps(clean)
+
+
+def write_atomic(path: Path, text: str):
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------ worker side
+RESULTS = "results.sqlite"
+
+
+def read_point(pdir) -> dict:
+    """{'sizes': [...], 'status': str | None} of a point folder (no run yet: [] / None)."""
+    db = Path(pdir) / RESULTS
+    if not db.exists():
+        return {"sizes": [], "status": None}
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
+    try:
+        if not con.execute("SELECT name FROM sqlite_master WHERE name='runs'").fetchone():
+            return {"sizes": [], "status": None}
+        row = con.execute("SELECT run_id, status FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
+        if row is None:
+            return {"sizes": [], "status": None}
+        sizes = [r[0] for r in con.execute(
+            "SELECT size FROM avalanches WHERE run_id = ? ORDER BY idx", (row[0],))]
+        return {"sizes": sizes, "status": row[1]}
+    finally:
+        con.close()
+
+
+def _call_cli(argv, log: Path) -> int:
+    """hopperjam.cli.main(argv) with stdout/stderr appended to ``log``."""
+    from . import cli
+
+    with open(log, "a") as fh, contextlib.redirect_stdout(fh), contextlib.redirect_stderr(fh):
+        print(f"$ hopperjam {' '.join(map(str, argv))}", flush=True)
+        return cli.main([str(a) for a in argv])
+
+
+def _last_error(log: Path) -> str:
+    try:
+        lines = [l for l in log.read_text().splitlines() if "error" in l]
+    except OSError:
+        return "(no log)"
+    return lines[-1] if lines else "(see the log)"
+
+
+def fill_task(fdir: str, config_text: str) -> dict:
+    """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists)."""
+    fdir = Path(fdir)
+    ck = fdir / "fill.ckpt.npz"
+    if ck.is_file():
+        return {"fill": str(fdir), "skipped": True}
+    fdir.mkdir(parents=True, exist_ok=True)
+    cfg = fdir / "fill-config.toml"
+    write_atomic(cfg, config_text)
+    t0 = time.perf_counter()
+    rc = _call_cli(["fill", cfg, "--out", fdir, "--threads", 1, "--quiet"], fdir / "log.txt")
+    if rc == 1:  # not settled: the run refuses it; fail the dependent points clearly
+        raise RuntimeError(f"fill {fdir}: did not settle within fill.t_max (see {fdir}/log.txt)")
+    if rc != 0 or not ck.is_file():
+        raise RuntimeError(f"fill {fdir}: {_last_error(fdir / 'log.txt')}")
+    return {"fill": str(fdir), "skipped": False, "wall_s": time.perf_counter() - t0}
+
+
+def point_task(pdir: str, stop: dict) -> dict:
+    """Run (or continue) one point until its stopping rule says done; returns
+    {'key', 'n', 'mean', 'rse', 'reason', 'wall_s'}. The point folder holds
+    ``config.toml`` (written by :meth:`Study.prepare`, ``run.fill_checkpoint`` set)."""
+    pdir = Path(pdir)
+    rule = Stop.model_validate(stop)
+    cfg_path = pdir / "config.toml"
+    log = pdir / "log.txt"
+    t0 = time.perf_counter()
+    reason = None
+    while True:
+        st = read_point(pdir)
+        sizes = st["sizes"]
+        decision, target = rule.decide(sizes)
+        if decision != "more":
+            reason = decision
+            break
+        if st["status"] == "done" and st.get("_last_target", None) is None and sizes and \
+                _max_time_reached(pdir, rule):
+            reason = "budget"
+            break
+        text = cfg_path.read_text()
+        text = re.sub(r"(?m)^n_avalanches = \d+$", f"n_avalanches = {target}", text)
+        write_atomic(cfg_path, text)
+        if st["status"] is None:
+            argv = ["run", cfg_path, "--out", pdir, "--threads", 1, "--quiet"]
+        else:
+            argv = ["run", "--resume", pdir, "--threads", 1, "--quiet"]
+        rc = _call_cli(argv, log)
+        if rc != 0:
+            raise RuntimeError(f"point {pdir.name}: {_last_error(log)}")
+        after = read_point(pdir)
+        if len(after["sizes"]) < target and after["status"] == "done":
+            reason = "budget"  # run.max_time reached
+            sizes = after["sizes"]
+            break
+    sizes = read_point(pdir)["sizes"]
+    n = len(sizes)
+    return {"key": pdir.name, "n": n, "mean": (sum(sizes) / n) if n else math.nan,
+            "rse": rel_std_error(sizes), "reason": reason, "wall_s": time.perf_counter() - t0}
+
+
+def _max_time_reached(pdir: Path, rule: Stop) -> bool:
+    """Whether the stored run has used its run.max_time (from its last checkpoint)."""
+    if rule.max_time is None:
+        return False
+    import numpy as np
+
+    db = pdir / RESULTS
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
+    try:
+        row = con.execute("SELECT time FROM checkpoints ORDER BY run_id DESC LIMIT 1").fetchone()
+    finally:
+        con.close()
+    ck = pdir / "fill.ckpt.npz"
+    if row is None or not ck.is_file():
+        return False
+    with np.load(ck, allow_pickle=False) as f:
+        t_fill = float(f["time"])
+    return row[0] - t_fill >= rule.max_time - 1e-9
+
+
+# ------------------------------------------------------------ executors
+class _LocalExec:
+    """concurrent.futures process pool (spawned workers, one numba thread each)."""
+
+    def __init__(self, workers):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                        initializer=_worker_init)
+        self.workers = workers
+
+    def submit(self, fn, *a):
+        return self.pool.submit(fn, *a)
+
+    def wait(self, futs, timeout):
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        done, _ = wait(futs, timeout=timeout, return_when=FIRST_COMPLETED)
+        return done
+
+    @staticmethod
+    def result(f):
+        return f.result()
+
+    def close(self, cancel=False):
+        self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
+
+
+def _worker_init():
+    os.environ["NUMBA_NUM_THREADS"] = "1"
+
+
+class _DaskExec:
+    """A dask.distributed cluster (``Client(address)``); the workers must see the
+    study folder (a shared file system) and have hopperjam installed."""
+
+    def __init__(self, address, client=None):
+        try:
+            from distributed import Client
+        except ImportError:
+            raise StudyError("--scheduler: dask.distributed is not installed "
+                             "(pip install 'hopperjam[cluster]')") from None
+        self.own = client is None
+        try:
+            self.client = client if client is not None else Client(address, timeout="20s")
+        except (OSError, TimeoutError) as e:
+            raise StudyError(f"--scheduler {address}: cannot connect ({e})") from None
+        info = self.client.scheduler_info()
+        self.workers = max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
+
+    def submit(self, fn, *a):
+        return self.client.submit(fn, *a, pure=False)
+
+    def wait(self, futs, timeout):
+        from distributed import wait
+        from distributed.client import TimeoutError as DTimeout
+
+        try:
+            done, _ = wait(list(futs), timeout=timeout, return_when="FIRST_COMPLETED")
+        except (DTimeout, TimeoutError):
+            return set()
+        return done
+
+    @staticmethod
+    def result(f):
+        return f.result()
+
+    def close(self, cancel=False):
+        if self.own:
+            self.client.close()
+
+
+# ------------------------------------------------------------------ study
+#: a prior for the pre-run estimate of <s> through one orifice [grains]: measured with
+#: this engine on a 24 d wide hopper (D = 3: 21.8, D = 3.5: 102.6), s0 = A exp(C D^2)
+_S0_PRIOR = (0.30, 0.476)
+#: exit rate through one flowing orifice [grains/tau], D = 3-4.5 (measured: 5-10)
+_RATE_PRIOR = 7.0
+
+
+class Study:
+    """A study in folder ``out``: ``study.toml`` (a copy of the spec), ``points/<key>/``
+    (``point.json``, ``config.toml``, ``results.sqlite``, ``log.txt``), ``fills/<key>/``,
+    ``profiles/``; ``study.json`` records the points and their state."""
+
+    def __init__(self, spec: StudySpec, spec_path, out):
+        self.spec = spec
+        self.spec_path = Path(spec_path) if spec_path is not None else None
+        self.out = Path(out)
+        self.points = expand_points(spec, spec_path)
+
+    @classmethod
+    def from_file(cls, path, out):
+        spec, p = load_study(path)
+        return cls(spec, p, out)
+
+    def pdir(self, p: Point) -> Path:
+        return self.out / "points" / p.key
+
+    def fdir(self, p: Point) -> Path:
+        return self.out / "fills" / p.fill_key
+
+    # --------------------------------------------------------------- set-up
+    def prepare(self):
+        """Write the study folder (idempotent): spec copy, per-point config and meta."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "points").mkdir(exist_ok=True)
+        (self.out / "fills").mkdir(exist_ok=True)
+        if self.spec_path is not None:
+            write_atomic(self.out / "study.toml", self.spec_path.read_text())
+        for p in self.points:
+            d = self.pdir(p)
+            d.mkdir(exist_ok=True)
+            cfg = json.loads(json.dumps(p.config))
+            cfg["run"]["fill_checkpoint"] = str((self.fdir(p) / "fill.ckpt.npz").resolve())
+            if not (d / "config.toml").exists():
+                write_atomic(d / "config.toml", dumps_toml(cfg))
+            else:  # keep the current chunk target; refresh the rest of [run]
+                old = tomllib.loads((d / "config.toml").read_text())
+                cfg["run"]["n_avalanches"] = old.get("run", {}).get("n_avalanches",
+                                                                   cfg["run"]["n_avalanches"])
+                phys_old = {k: old.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
+                phys_new = {k: cfg.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
+                if json.dumps(phys_old, sort_keys=True, default=str) != \
+                        json.dumps(phys_new, sort_keys=True, default=str) and \
+                        (d / RESULTS).exists():
+                    raise StudyError(f"study error: {d}: the point was run with other settings "
+                                     f"(the spec or the base config changed); use another --out")
+                write_atomic(d / "config.toml", dumps_toml(cfg))
+            write_atomic(d / "point.json", json.dumps(p.meta(), indent=1))
+            fd = self.fdir(p)
+            fd.mkdir(exist_ok=True)
+        self._write_index()
+
+    def _write_index(self, results=None):
+        idx = {"points": [p.meta() for p in self.points], "updated": time.time()}
+        if results:
+            idx["results"] = results
+        write_atomic(self.out / "study.json", json.dumps(idx, indent=1))
+
+    # ------------------------------------------------------------- progress
+    def counts(self) -> dict:
+        """{key: avalanches recorded} for every point."""
+        out = {}
+        for p in self.points:
+            try:
+                out[p.key] = len(read_point(self.pdir(p))["sizes"])
+            except sqlite3.Error:
+                out[p.key] = 0
+        return out
+
+    def finished(self, p: Point) -> bool:
+        st = read_point(self.pdir(p))
+        dec, _ = p.stop.decide(st["sizes"])
+        if dec != "more":
+            return True
+        return st["status"] == "done" and bool(st["sizes"]) and \
+            _max_time_reached(self.pdir(p), p.stop)
+
+    # ------------------------------------------------------------- estimate
+    def estimate(self, grain_steps_per_s: float, workers: int) -> dict:
+        """Pre-run estimate: grains, simulated time and grain-steps per point from the
+        priors (s0 = A exp(C D^2), exit rate ~7 grains/tau per orifice; two orifices:
+        s_m ~ 3 s0 as a middle guess), and the wall time at the given speed on
+        ``workers`` workers. Returns totals and per-point rows."""
+        rows = []
+        for p in self.points:
+            c = parse_config(p.config)
+            hop = c.hopper_section
+            grains = 0.82 * hop.width * c.fill.height / (math.pi / 4 * (1 + c.grains.p ** 2 / 3))
+            s0 = _S0_PRIOR[0] * math.exp(_S0_PRIOR[1] * p.D ** 2)
+            s = s0 if p.n_orifices == 1 else 3.0 * s0 * p.n_orifices
+            rate = _RATE_PRIOR * (1 if p.n_orifices == 1 else 1.5)
+            have = len(read_point(self.pdir(p))["sizes"]) if (self.pdir(p) / RESULTS).exists() \
+                else 0
+            n_left = max(0, p.stop.expected() - have)
+            t = n_left * (s / rate + 1.5 * c.protocol.t_quiet + 0.5)
+            if p.stop.max_time is not None:
+                t = min(t, p.stop.max_time)
+            fill_t = 0.0 if (self.fdir(p) / "fill.ckpt.npz").is_file() else 30.0
+            steps = (t + fill_t) / c.contact.dt
+            rows.append(dict(key=p.key, grains=int(grains), tau=t, grain_steps=grains * steps))
+        total = sum(r["grain_steps"] for r in rows)
+        wall = total / max(grain_steps_per_s, 1.0) / max(1, min(workers, len(rows) or 1))
+        return {"rows": rows, "grain_steps": total, "wall_s": wall,
+                "speed": grain_steps_per_s, "workers": workers}
+
+    # ---------------------------------------------------------------- run
+    def run(self, *, workers=None, scheduler=None, client=None, progress=True,
+            log=print) -> dict:
+        """Run every unfinished point (fills first, each as soon as needed).
+        ``scheduler``: a dask.distributed address (or ``client``: a Client); else a local
+        process pool of ``workers`` (default: the spec's, else all cores). Returns
+        {key: result or {'error': message}}."""
+        from tqdm import tqdm
+
+        self.prepare()
+        if scheduler is not None or client is not None:
+            ex = _DaskExec(scheduler, client=client)
+        else:
+            n = workers or self.spec.workers or os.cpu_count() or 1
+            ex = _LocalExec(n)
+        todo = [p for p in self.points if not self.finished(p)]
+        results = {p.key: {"key": p.key, "reason": "done before", "skipped": True}
+                   for p in self.points if p not in todo}
+        target = {p.key: p.stop.expected() for p in self.points}
+        counts0 = self.counts()
+        total = sum(max(target[k], counts0[k]) for k in target)
+        bar = tqdm(total=total, initial=sum(min(counts0[k], target[k]) for k in target),
+                   unit="av", desc="study", disable=not progress, dynamic_ncols=True,
+                   file=sys.stderr, mininterval=1.0 if sys.stderr.isatty() else 15.0,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} avalanches "
+                              "[{elapsed}<{remaining}{postfix}]")
+        fills, pend = {}, {}  # fill key -> future; future -> ('fill'|'point', obj)
+        waiting = {}  # fill key -> [points]
+        try:
+            for p in todo:
+                if (self.fdir(p) / "fill.ckpt.npz").is_file():
+                    f = ex.submit(point_task, str(self.pdir(p)), p.stop.model_dump())
+                    pend[f] = ("point", p)
+                    continue
+                waiting.setdefault(p.fill_key, []).append(p)
+                if p.fill_key not in fills:
+                    cfg = json.loads(json.dumps(p.config))
+                    cfg["run"].pop("max_time", None)
+                    f = ex.submit(fill_task, str(self.fdir(p)), dumps_toml(cfg))
+                    fills[p.fill_key] = f
+                    pend[f] = ("fill", p.fill_key)
+            n_points = len(self.points)
+            while pend:
+                done = ex.wait(list(pend), timeout=5.0)
+                for f in done:
+                    kind, obj = pend.pop(f)
+                    try:
+                        r = ex.result(f)
+                        err = None
+                    except Exception as e:  # noqa: BLE001 -- reported per point
+                        r, err = None, " ".join(str(e).split())
+                    if kind == "fill":
+                        for p in waiting.pop(obj, []):
+                            if err is None:
+                                g = ex.submit(point_task, str(self.pdir(p)), p.stop.model_dump())
+                                pend[g] = ("point", p)
+                            else:
+                                results[p.key] = {"key": p.key, "error": err}
+                                log(f"hopperjam study: point {p.key} failed: {err}")
+                    else:
+                        results[obj.key] = r if err is None else {"key": obj.key, "error": err}
+                        if err is not None:
+                            log(f"hopperjam study: point {obj.key} failed: {err}")
+                c = self.counts()
+                got = sum(min(c[k], target[k]) for k in target)
+                # a point that stopped early (rule met or budget) no longer needs its target
+                fin = {k for k, r in results.items() if r and "error" not in r}
+                new_total = sum(c[k] if k in fin else max(target[k], c[k]) for k in target)
+                got = sum(c[k] if k in fin else min(c[k], target[k]) for k in target)
+                if new_total != bar.total:
+                    bar.total = new_total
+                bar.n = got
+                bar.set_postfix_str(f"points {len(results)}/{n_points}, "
+                                    f"{sum(c.values())} avalanches", refresh=False)
+                bar.refresh()
+        except KeyboardInterrupt:
+            ex.close(cancel=True)
+            bar.close()
+            raise
+        bar.close()
+        ex.close()
+        self._write_index(results)
+        return results
+
+
+# ------------------------------------------------------- engine speed
+def measure_speed(seconds=2.0) -> float:
+    """A quick measurement of this machine's engine speed [grain-steps/s, one thread]:
+    the sedimentation start of a small hopper (20 d wide, ~300 grains; the plug
+    closed), 1000 untimed warm-up steps (JIT, list build), then about ``seconds`` of
+    steps. A dilute packing is a little cheaper per grain-step than a settled one,
+    so the estimate built on it is on the short side."""
+    import numba
+
+    from .engine import ContactParams, Engine
+    from .fill import initial_state
+    from .geometry import Hopper
+
+    numba.set_num_threads(1)
+    hop = Hopper(width=20.0, wall_height=24.0, D=3.0, n_orifices=1, w=0.0)
+    st, _ = initial_state(hop, 300, seed=0)
+    eng = Engine(st, ContactParams(), threads=1)
+    eng.run(1000)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        eng.run(500)
+        n += 500
+    return st.n_grains * n / (time.perf_counter() - t0)
+
+
+__all__ = ["StudySpec", "Stop", "Series", "Range", "StudyError", "Study", "Point", "load_study",
+           "parse_study", "expand_points", "point_task", "fill_task", "rel_std_error",
+           "measure_speed", "profile_configs"]
+
+
+# ------------------------------------------------------------- profiles
+PROFILE_MODULE = "hopperjam.measure.profile"
+
+
+def profiles_available() -> bool:
+    """Whether the flow-field profile measurement (issue #4) can be imported."""
+    import importlib
+
+    try:
+        mod = importlib.import_module(PROFILE_MODULE)
+    except ImportError:
+        return False
+    return hasattr(mod, "run_profile")
+
+
+def profile_task(pdir: str, config_text: str) -> dict:
+    """One flow-field profile: ``run_profile(cfg, out=pdir, threads=1)`` of
+    :mod:`hopperjam.measure.profile` (skipped when ``pdir`` already holds a CSV)."""
+    import importlib
+
+    from .config import loads_config
+
+    pdir = Path(pdir)
+    have = sorted(pdir.glob("*.csv"))
+    if have:
+        return {"profile": str(have[0]), "skipped": True}
+    pdir.mkdir(parents=True, exist_ok=True)
+    write_atomic(pdir / "config.toml", config_text)
+    cfg = loads_config(config_text, path=str(pdir / "config.toml"))
+    run_profile = importlib.import_module(PROFILE_MODULE).run_profile
+    t0 = time.perf_counter()
+    with open(pdir / "log.txt", "a") as fh, contextlib.redirect_stdout(fh), \
+            contextlib.redirect_stderr(fh):
+        path = run_profile(cfg, pdir, threads=1, progress=False)
+    return {"profile": str(path), "skipped": False, "wall_s": time.perf_counter() - t0}
+
+
+def run_profiles(spec: StudySpec, spec_path, out, *, workers=None, scheduler=None, client=None,
+                 log=print) -> dict:
+    """Measure the spec's profiles into ``out/profiles/D<D>/`` (all at once on the pool
+    or cluster); {D: csv path or {'error': ...}}. Requires :func:`profiles_available`."""
+    cfgs = profile_configs(spec, spec_path)
+    if not cfgs:
+        return {}
+    if scheduler is not None or client is not None:
+        ex = _DaskExec(scheduler, client=client)
+    else:
+        ex = _LocalExec(min(workers or spec.workers or os.cpu_count() or 1, len(cfgs)))
+    root = Path(out) / "profiles"
+    root.mkdir(parents=True, exist_ok=True)
+    futs = {}
+    for D, cfg in cfgs:
+        futs[ex.submit(profile_task, str(root / f"D{_num(D)}"), dumps_toml(cfg))] = D
+    res = {}
+    try:
+        pend = set(futs)
+        while pend:
+            for f in ex.wait(list(pend), timeout=5.0):
+                pend.discard(f)
+                try:
+                    res[futs[f]] = ex.result(f)["profile"]
+                    log(f"hopperjam study: profile D = {futs[f]:g} d: {res[futs[f]]}")
+                except Exception as e:  # noqa: BLE001
+                    res[futs[f]] = {"error": " ".join(str(e).split())}
+                    log(f"hopperjam study: profile D = {futs[f]:g} d failed: {res[futs[f]]}")
+    finally:
+        ex.close()
+    return res

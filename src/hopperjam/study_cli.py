@@ -1,0 +1,212 @@
+"""Command-line parts for studies: ``hopperjam study run``, ``hopperjam analyze``,
+``hopperjam figures`` and ``hopperjam reproduce`` (added to the main parser by
+:func:`add_parsers`; errors are :class:`hopperjam.cli.UserError` / ValueError lines).
+
+* ``hopperjam study run SPEC.toml --out DIR [--workers K | --scheduler ADDRESS]``: run
+  (or continue) a study; prints the estimated grain-steps and wall time first.
+* ``hopperjam study profiles SPEC.toml --out DIR``: the spec's flow-field profiles.
+* ``hopperjam analyze DIR``: the tables (and DIR/analysis/*.csv).
+* ``hopperjam figures DIR``: DIR/figures/fig2, fig3, fig4, sizes (.png, .pdf).
+* ``hopperjam reproduce --preset quick|paper --out DIR``: all of it and DIR/report.md.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+PRESETS = ("quick", "paper")
+
+
+def preset_path(name: str) -> Path:
+    """configs/studies/<name>.toml of the source tree."""
+    from .cli import UserError
+
+    p = Path(__file__).resolve().parents[2] / "configs" / "studies" / f"{name}.toml"
+    if not p.is_file():
+        raise UserError(f"--preset {name}: {p} not found (presets live in the source "
+                        f"checkout's configs/studies/)")
+    return p
+
+
+def _hms(s):
+    s = int(round(s))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def _estimate(study, workers, log):
+    from .studies import measure_speed
+
+    speed = measure_speed()
+    est = study.estimate(speed, workers)
+    log(f"hopperjam study: {len(study.points)} points, estimated {est['grain_steps']:.3g} "
+        f"grain-steps left, about {_hms(est['wall_s'])} wall on {workers} worker(s) at "
+        f"{speed:.3g} grain-steps/s per worker (measured now; priors: s0 = 0.30 exp(0.476 "
+        f"D^2), 7 grains/tau per orifice)")
+    return est
+
+
+def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True):
+    import os
+
+    from .studies import Study, _DaskExec
+
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    study = Study.from_file(spec_path, out)
+    if scheduler is not None:
+        ex = _DaskExec(scheduler)  # also checks the address early
+        n = ex.workers
+        ex.close()
+    else:
+        n = workers or study.spec.workers or os.cpu_count() or 1
+    if estimate:
+        _estimate(study, n, log)
+    t0 = time.perf_counter()
+    res = study.run(workers=workers, scheduler=scheduler, progress=not quiet, log=log)
+    bad = {k: r for k, r in res.items() if r and "error" in r}
+    n_av = sum(study.counts().values())
+    log(f"hopperjam study: {len(res) - len(bad)}/{len(study.points)} points finished, "
+        f"{n_av} avalanches, {time.perf_counter() - t0:.0f} s wall; results in {out}/points/")
+    return study, res, bad
+
+
+def cmd_study(args) -> int:
+    from .cli import UserError
+
+    if args.study_cmd == "run":
+        if args.workers is not None and args.workers < 1:
+            raise UserError(f"--workers {args.workers}: must be >= 1")
+        _, _, bad = run_study(args.spec, args.out, workers=args.workers,
+                              scheduler=args.scheduler, quiet=args.quiet,
+                              estimate=not args.no_estimate)
+        for k, r in bad.items():
+            print(f"hopperjam: error: point {k}: {r['error']}", file=sys.stderr)
+        return 2 if bad else 0
+    if args.study_cmd == "profiles":
+        return _profiles(args.spec, args.out, args.workers, args.scheduler)
+    raise UserError(f"study {args.study_cmd}: unknown")
+
+
+def _profiles(spec_path, out, workers, scheduler) -> int:
+    from .studies import load_study, profiles_available, run_profiles
+
+    spec, p = load_study(spec_path)
+    if not profiles_available():
+        print("hopperjam study: profiles not available (hopperjam.measure.profile cannot be "
+              "imported); skipped", file=sys.stderr)
+        return 0
+    res = run_profiles(spec, p, out, workers=workers, scheduler=scheduler,
+                       log=lambda m: print(m, file=sys.stderr))
+    return 2 if any(isinstance(v, dict) for v in res.values()) else 0
+
+
+def cmd_analyze(args) -> int:
+    from .analysis.report import analyze, tables_text
+
+    res = analyze(Path(args.dir))
+    print(tables_text(res))
+    print(f"\ntables written to {Path(args.dir) / 'analysis'}/", file=sys.stderr)
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from .analysis.report import analyze, make_figures
+
+    res = analyze(Path(args.dir))
+    paths = make_figures(res)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from .analysis.report import analyze, make_figures, write_report
+    from .studies import load_study, profiles_available, run_profiles
+
+    spec_path = Path(args.spec) if args.spec else preset_path(args.preset)
+    out = Path(args.out)
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    t0 = time.perf_counter()
+    log(f"hopperjam reproduce: {spec_path} -> {out}/")
+    study, res, bad = run_study(spec_path, out, workers=args.workers, scheduler=args.scheduler,
+                                quiet=args.quiet)
+    t_study = time.perf_counter() - t0
+    spec, p = load_study(spec_path)
+    prof_note = "none requested"
+    t1 = time.perf_counter()
+    if spec.profiles.D:
+        if profiles_available():
+            pr = run_profiles(spec, p, out, workers=args.workers, scheduler=args.scheduler,
+                              log=log)
+            failed = [D for D, v in pr.items() if isinstance(v, dict)]
+            prof_note = (f"measured for D = {', '.join(f'{D:g}' for D in pr)}"
+                         + (f"; FAILED for D = {failed}" if failed else ""))
+        else:
+            prof_note = ("profiles not available: hopperjam.measure.profile (issue #4) cannot "
+                         "be imported; the profile-based analyses are skipped")
+            log(f"hopperjam reproduce: {prof_note}")
+    t_prof = time.perf_counter() - t1
+    r = analyze(out)
+    figs = make_figures(r)
+    extra = {"spec": f"`{spec_path}`", "points": f"{len(study.points)} ({len(bad)} failed)",
+             "avalanches": str(sum(study.counts().values())),
+             "wall time": f"study {t_study:.0f} s, profiles {t_prof:.0f} s, total "
+                          f"{time.perf_counter() - t0:.0f} s",
+             "profiles": prof_note}
+    if bad:
+        extra["failed points"] = "; ".join(f"{k}: {v['error']}" for k, v in bad.items())
+    rep = write_report(r, figs, extra)
+    print(f"report: {rep}")
+    return 2 if bad else 0
+
+
+def add_parsers(sub):
+    """Add the study, analyze, figures and reproduce subcommands to the main parser."""
+    s = sub.add_parser("study", help="run a study (sweeps over D, w, n_orifices, mu, seeds)",
+                       description="Studies from a study spec (configs/studies/*.toml; "
+                                   "docs/guide.md).")
+    ss = s.add_subparsers(dest="study_cmd", metavar="STUDY_COMMAND")
+    ss.required = True
+    r = ss.add_parser("run", help="run or continue a study",
+                      description="Run every point of SPEC (fills first, one per geometry and "
+                                  "seed) into DIR/points/<key>/, on a local process pool (one "
+                                  "numba thread per worker) or a dask.distributed cluster. "
+                                  "Running it again skips finished points and continues "
+                                  "partial ones.")
+    r.add_argument("spec", metavar="SPEC.toml")
+    r.add_argument("--out", required=True, metavar="DIR")
+    r.add_argument("--workers", type=int, default=None, metavar="K",
+                   help="local worker processes (default: the spec's workers, else all cores)")
+    r.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a dask.distributed scheduler, e.g. tcp://127.0.0.1:8786 (the workers "
+                        "must see DIR)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--no-estimate", action="store_true",
+                   help="skip the speed measurement and pre-run estimate")
+    pr = ss.add_parser("profiles", help="measure the spec's flow-field profiles")
+    pr.add_argument("spec", metavar="SPEC.toml")
+    pr.add_argument("--out", required=True, metavar="DIR")
+    pr.add_argument("--workers", type=int, default=None, metavar="K")
+    pr.add_argument("--scheduler", default=None, metavar="ADDRESS")
+    for p in (r, pr):
+        p.set_defaults(func=cmd_study)
+
+    a = sub.add_parser("analyze", help="print a study's tables (and write DIR/analysis/*.csv)")
+    a.add_argument("dir", metavar="DIR")
+    a.set_defaults(func=cmd_analyze)
+    f = sub.add_parser("figures", help="write a study's figures (DIR/figures/*.png, *.pdf)")
+    f.add_argument("dir", metavar="DIR")
+    f.set_defaults(func=cmd_figures)
+    rp = sub.add_parser("reproduce", help="the whole study end to end, with a report",
+                        description="Run a preset study (fills, s0(D), the two-orifice sweep), "
+                                    "the profiles (when hopperjam.measure.profile is "
+                                    "available), the analysis and figures, and write "
+                                    "DIR/report.md. Resumable: run it again to continue.")
+    g = rp.add_mutually_exclusive_group(required=True)
+    g.add_argument("--preset", choices=PRESETS)
+    g.add_argument("--spec", default=None, metavar="SPEC.toml", help="instead of a preset")
+    rp.add_argument("--out", required=True, metavar="DIR")
+    rp.add_argument("--workers", type=int, default=None, metavar="K")
+    rp.add_argument("--scheduler", default=None, metavar="ADDRESS")
+    rp.add_argument("--quiet", action="store_true")
+    rp.set_defaults(func=cmd_reproduce)
