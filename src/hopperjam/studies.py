@@ -529,8 +529,7 @@ def point_task(pdir: str, stop: dict) -> dict:
         if decision != "more":
             reason = decision
             break
-        if st["status"] == "done" and st.get("_last_target", None) is None and sizes and \
-                _max_time_reached(pdir, rule):
+        if st["status"] == "done" and _max_time_reached(pdir, rule):
             reason = "budget"
             break
         text = cfg_path.read_text()
@@ -611,13 +610,21 @@ class _DaskExec:
     """A dask.distributed cluster (``Client(address)``); the workers must see the
     study folder (a shared file system) and have hopperjam installed."""
 
-    def __init__(self, address, client=None):
+    def __init__(self, address, client=None, local_workers=None):
         try:
-            from distributed import Client
+            from distributed import Client, LocalCluster
         except ImportError:
             raise StudyError("--scheduler: dask.distributed is not installed "
                              "(pip install 'hopperjam[cluster]')") from None
         self.own = client is None
+        self.cluster = None
+        if client is None and address == "local":
+            # a cluster of our own on this machine, bound to the loopback interface only
+            n = local_workers or os.cpu_count() or 1
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                        host="127.0.0.1", dashboard_address=None,
+                                        env={"NUMBA_NUM_THREADS": "1"})
+            address = self.cluster.scheduler_address
         try:
             self.client = client if client is not None else Client(address, timeout="20s")
         except (OSError, TimeoutError) as e:
@@ -645,6 +652,8 @@ class _DaskExec:
     def close(self, cancel=False):
         if self.own:
             self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
 
 
 # ------------------------------------------------------------------ study
@@ -731,8 +740,7 @@ class Study:
         dec, _ = p.stop.decide(st["sizes"])
         if dec != "more":
             return True
-        return st["status"] == "done" and bool(st["sizes"]) and \
-            _max_time_reached(self.pdir(p), p.stop)
+        return st["status"] == "done" and _max_time_reached(self.pdir(p), p.stop)
 
     # ------------------------------------------------------------- estimate
     def estimate(self, grain_steps_per_s: float, workers: int) -> dict:
@@ -773,7 +781,8 @@ class Study:
 
         self.prepare()
         if scheduler is not None or client is not None:
-            ex = _DaskExec(scheduler, client=client)
+            ex = _DaskExec(scheduler, client=client,
+                           local_workers=workers or self.spec.workers)
         else:
             n = workers or self.spec.workers or os.cpu_count() or 1
             ex = _LocalExec(n)
@@ -804,6 +813,7 @@ class Study:
                     fills[p.fill_key] = f
                     pend[f] = ("fill", p.fill_key)
             n_points = len(self.points)
+            last_refresh = time.monotonic()
             while pend:
                 done = ex.wait(list(pend), timeout=5.0)
                 for f in done:
@@ -836,7 +846,10 @@ class Study:
                 bar.n = got
                 bar.set_postfix_str(f"points {len(results)}/{n_points}, "
                                     f"{sum(c.values())} avalanches", refresh=False)
-                bar.refresh()
+                now = time.monotonic()
+                if done or now - last_refresh >= (5.0 if sys.stderr.isatty() else 60.0):
+                    bar.refresh()
+                    last_refresh = now
         except KeyboardInterrupt:
             ex.close(cancel=True)
             bar.close()
@@ -922,7 +935,7 @@ def run_profiles(spec: StudySpec, spec_path, out, *, workers=None, scheduler=Non
     if not cfgs:
         return {}
     if scheduler is not None or client is not None:
-        ex = _DaskExec(scheduler, client=client)
+        ex = _DaskExec(scheduler, client=client, local_workers=workers or spec.workers)
     else:
         ex = _LocalExec(min(workers or spec.workers or os.cpu_count() or 1, len(cfgs)))
     root = Path(out) / "profiles"

@@ -54,9 +54,12 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     study = Study.from_file(spec_path, out)
     if scheduler is not None:
-        ex = _DaskExec(scheduler)  # also checks the address early
-        n = ex.workers
-        ex.close()
+        if scheduler == "local":
+            n = workers or study.spec.workers or os.cpu_count() or 1
+        else:
+            ex = _DaskExec(scheduler)  # also checks the address early
+            n = ex.workers
+            ex.close()
     else:
         n = workers or study.spec.workers or os.cpu_count() or 1
     if estimate:
@@ -178,8 +181,9 @@ def add_parsers(sub):
     r.add_argument("--workers", type=int, default=None, metavar="K",
                    help="local worker processes (default: the spec's workers, else all cores)")
     r.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="a dask.distributed scheduler, e.g. tcp://127.0.0.1:8786 (the workers "
-                        "must see DIR)")
+                   help="a dask.distributed scheduler, e.g. tcp://10.0.0.5:8786 (the workers "
+                        "must see DIR and have hopperjam installed), or 'local': a "
+                        "LocalCluster of --workers processes bound to 127.0.0.1")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--no-estimate", action="store_true",
                    help="skip the speed measurement and pre-run estimate")

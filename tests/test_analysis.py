@@ -1,0 +1,148 @@
+"""Analysis compute objects on synthetic data with known answers (seeded draws)."""
+import math
+
+import numpy as np
+import pytest
+
+from hopperjam.analysis import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles,
+                                GapDependence, NotComputed, PointData, S0Fit, SizeDistribution,
+                                exp_fit, read_profile)
+
+RNG_SEED = 12345
+
+
+def _point(D, w, n_or, sizes, seed=0):
+    return PointData(f"D{D}_n{n_or}_w{w}_s{seed}", D, w, n_or, 0.5, seed,
+                     np.asarray(sizes, float))
+
+
+def test_exp_fit_exact():
+    x = np.array([0.0, 1.0, 2.0, 3.0])
+    f = exp_fit(x, 2.0 * np.exp(0.3 * x), dy=0.1 * 2.0 * np.exp(0.3 * x))
+    assert f["a"] == pytest.approx(2.0, rel=1e-10)
+    assert f["b"] == pytest.approx(0.3, rel=1e-10)
+    # weighted straight line in ln y with sigma 0.1 at 4 points: var(b) = 0.01 / sum (x - xbar)^2
+    assert f["db"] == pytest.approx(0.1 / math.sqrt(5.0), rel=1e-6)
+    with pytest.raises(AnalysisError):
+        exp_fit([1.0], [1.0])
+
+
+def test_avalanche_stats_and_guard():
+    st = AvalancheStats()
+    with pytest.raises(NotComputed):
+        st.rows
+    sizes = [10, 20, 30, 40]
+    st.compute([_point(3.0, 5.0, 2, sizes[:2], seed=0), _point(3.0, 5.0, 2, sizes[2:], seed=1)])
+    (r,) = st.rows  # the two seeds pooled
+    assert r["n"] == 4 and r["seeds"] == 2
+    assert r["mean_s"] == 25.0 and r["s_m"] == 12.5
+    assert r["se_s"] == pytest.approx(np.std(sizes, ddof=1) / 2.0)
+    assert r["se_s_m"] == pytest.approx(r["se_s"] / 2)
+    assert st.plot().get_xlabel() == "w [d]"
+
+
+def test_s0_fit_recovers_exponential_squared_law():
+    """s0 = A exp(C D^2) with the paper's C = 0.26, exponential avalanche sizes drawn
+    with that mean: the fit recovers C within 3 of its own standard errors."""
+    rng = np.random.default_rng(RNG_SEED)
+    A, C = 0.5, 0.26
+    Ds = [3.0, 3.5, 4.0, 4.5, 5.0]
+    pts = [_point(D, 0.0, 1, rng.exponential(A * math.exp(C * D * D), 300)) for D in Ds]
+    fit = S0Fit().compute(AvalancheStats().compute(pts))
+    f = fit.fit
+    assert 0 < f["dC"] < 0.02
+    assert abs(f["C"] - C) < 3 * f["dC"]
+    assert abs(math.log(f["A"] / A)) < 3 * f["dA"] / f["A"]
+    # s0 at a measured D is the measured mean; elsewhere the fit
+    assert fit.s0(4.0)[0] == pytest.approx(pts[2].sizes.mean())
+    v, e = fit.s0(3.25)
+    assert v == pytest.approx(f["A"] * math.exp(f["C"] * 3.25 ** 2)) and e > 0
+    assert fit.plot().get_yscale() == "log"
+
+
+def test_size_distribution_tail():
+    rng = np.random.default_rng(RNG_SEED)
+    # exponential sizes: the tail of s/<s> has lam = 1
+    d = SizeDistribution(x_min=1.0).compute({"a": rng.exponential(40.0, 2000),
+                                            "b": rng.exponential(400.0, 2000)})
+    p = d.pooled
+    assert p["n"] == 4000
+    assert abs(p["lam"] - 1.0) < 3 * p["d_lam"]
+    # uniform sizes on [0, 2<s>]: s/<s> ~ U(0, 2), excess above 1 is U(0, 1), lam = 1/2
+    u = SizeDistribution(x_min=1.0).compute({"u": rng.uniform(0, 200.0, 4000)})
+    assert abs(u.pooled["lam"] - 0.5) < 3 * u.pooled["d_lam"]
+    assert d.plot() is not None
+
+
+def test_gap_dependence_ratio_and_errors():
+    s0pts = [_point(3.0, 0.0, 1, [10.0, 30.0])]  # s0 = 20 +- 10
+    two = [_point(3.0, 5.0, 2, [100.0, 140.0]), _point(3.0, 20.0, 2, [40.0, 44.0])]
+    st = AvalancheStats().compute(s0pts + two)
+    g = GapDependence().compute(st, S0Fit().compute(st))
+    r5, r20 = g.rows
+    assert r5["s_m"] == 60.0 and r5["ratio"] == pytest.approx(3.0)
+    rel = math.hypot(10.0 / 60.0, 10.0 / 20.0)  # se(s_m) = 20/2 = 10; se(s0) = 10
+    assert r5["se_ratio"] == pytest.approx(3.0 * rel)
+    assert r20["ratio"] == pytest.approx(21.0 / 20.0)
+    ax = g.plot(which="ratio")
+    assert "s_0" in ax.get_ylabel()
+
+
+def _write_profile(path, D, u0=2.0, lu=20.0, T0=50.0, lT=15.0, v0=3.0, lv=3.0, xmax=40):
+    x = np.arange(0.0, xmax + 0.5, 1.0)
+    rows = ["# D = %g" % D, "# band_center = 4.0", "# band_height = 3.0", "# bin_width = 1.0",
+            "# flowing_time = 100.0", "# n_blocks = 10", "x,n,v,v_err,u,u_err,T,T_err"]
+    for xi in x:
+        v, u, T = v0 * math.exp(-xi / lv), u0 * math.exp(-xi / lu), T0 * math.exp(-xi / lT)
+        rows.append(f"{xi},{100},{v},{0.01 * v},{u},{0.01 * u},{T},{0.01 * T}")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_profile_reader(tmp_path):
+    p = read_profile(_write_profile(tmp_path / "p.csv", 3.0))
+    assert p.D == 3.0 and p.meta["n_blocks"] == 10
+    assert p.at("u", 10.0) == pytest.approx(2.0 * math.exp(-0.5), rel=1e-12)
+    assert p.at("u", 10.5) == pytest.approx(0.5 * (p.at("u", 10) + p.at("u", 11)))
+    assert math.isnan(p.at("u", 41.0))
+    bad = tmp_path / "bad.csv"
+    bad.write_text("# D = 3\nx,n\n0,1\n")
+    with pytest.raises(AnalysisError, match="band_center"):
+        read_profile(bad)
+    fp = FlowProfiles(x_ratio=45.0).compute([p])
+    (row,) = fp.table()
+    assert row["x_ratio"] == 40.0  # the profile ends at 40 d
+    assert row["u_over_v"] == pytest.approx(2.0 / 3.0 * math.exp(-40 / 20 + 40 / 3), rel=1e-9)
+    assert fp.plot(quantity="T").get_ylabel() == "T [mg/d]"
+
+
+def test_flow_correlation_recovers_exponential(tmp_path):
+    """s_m(w) = s0 exp(b u(w)) with u from a synthetic profile and b = 1.5 tau/d;
+    two orifices, exponential sizes of mean 2 s_m: the fit of s_m against u(w) (at
+    x = w) recovers b, the intercept is s0, and the collapse fit in u/u(0) has slope
+    b u(0)."""
+    rng = np.random.default_rng(RNG_SEED)
+    D, s0, b, u0 = 3.0, 20.0, 1.5, 2.0
+    prof = read_profile(_write_profile(tmp_path / "p.csv", D, u0=u0))
+    pts = [_point(D, 0.0, 1, rng.exponential(s0, 4000))]
+    ws = [12.0, 16.0, 20.0, 25.0, 30.0, 35.0]
+    for w in ws:
+        s_m = s0 * math.exp(b * prof.at("u", w))
+        pts.append(_point(D, w, 2, rng.exponential(2 * s_m, 1500)))
+    pts.append(_point(D, 5.0, 2, rng.exponential(1e4, 10)))  # w < w_min: left out
+    st = AvalancheStats().compute(pts)
+    g = GapDependence().compute(st, S0Fit().compute(st))
+    fc = FlowCorrelation(at="w", w_min=10.0).compute(g, FlowProfiles().compute([prof]))
+    assert [r["w"] for r in fc.table()] == ws
+    f = fc.fits[("u", D)]
+    assert abs(f["b"] - b) < 3 * f["db"]
+    assert abs(f["a"] - s0) < 3 * f["da"]
+    c = fc.fits[("u_norm", None)]
+    assert abs(c["b"] - b * u0) < 3 * c["db"]
+    # the other conventions read the profile further out
+    fe = FlowCorrelation(at="center", w_min=10.0).compute(g, FlowProfiles().compute([prof]))
+    assert fe.table()[0]["x"] == 12.0 + D
+    for q in ("u", "T", "u_norm", "T_norm"):
+        assert fc.plot(which=q) is not None
+    with pytest.raises(AnalysisError):
+        FlowCorrelation(at="middle")

@@ -1,0 +1,191 @@
+"""Study specs, points, stopping rules, and a tiny study run on a local process pool and
+on a dask LocalCluster (resumable: a second run skips finished points and continues
+partial ones)."""
+import math
+import os
+import sqlite3
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
+                               parse_study, rel_std_error)
+
+TINY = """\
+# a tiny hopper with soft, fast contacts (about 120 grains), as in test_run_cli, settled
+# only to 1e-4 mgd per grain (fast)
+[contact]
+kn = 2e5
+dt = 5e-5
+
+[hopper]
+width = 12.0
+wall_height = 14.4
+D = 2.5
+
+[fill]
+height = 9.6
+seed = 1
+ke_threshold = 1e-4
+t_max = 40.0
+"""
+
+SPEC = """\
+base = "tiny.toml"
+checkpoint_every = 5.0
+[stop]
+n_avalanches = {n}
+max_time = {max_time}
+[[series]]
+name = "s0"
+D = [2.5]
+n_orifices = [1]
+seeds = [{seed}]
+"""
+
+
+def _spec(tmp_path, n=2, seed=0, max_time=60.0, name="study.toml"):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    p = tmp_path / name
+    p.write_text(SPEC.format(n=n, seed=seed, max_time=max_time))
+    return p
+
+
+def _sizes(pdir):
+    con = sqlite3.connect(f"file:{pdir}/results.sqlite?mode=ro", uri=True)
+    try:
+        return [r[0] for r in con.execute("SELECT size FROM avalanches ORDER BY idx")]
+    finally:
+        con.close()
+
+
+# ------------------------------------------------------------------ spec
+def test_spec_points_and_fill_keys(tmp_path):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    data = {"base": "tiny.toml", "stop": {"n_avalanches": 5},
+            "series": [{"name": "s0", "D": [2.5, 3.0], "n_orifices": [1], "seeds": [0, 1]},
+                       {"name": "sweep", "D": [2.5], "w": {"start": 1.0, "stop": 2.0, "step": 0.5},
+                        "n_orifices": [2], "mu": [0.3, 0.5], "overrides": {"hopper": {"width": 16.0}}}]}
+    spec = parse_study(data)
+    pts = expand_points(spec, tmp_path / "x.toml")
+    assert len(pts) == 2 * 2 + 3 * 2
+    sweep = [p for p in pts if p.series == "sweep"]
+    assert sorted({p.w for p in sweep}) == [1.0, 1.5, 2.0]
+    assert all(p.config["hopper"]["width"] == 16.0 for p in sweep)
+    # the point's values go into its config; fills differ with anything physical (mu too)
+    p = sweep[0]
+    assert p.config["contact"]["mu"] == p.mu and p.config["fill"]["seed"] == p.seed
+    assert p.config["run"]["seed"] == p.seed and p.config["engine"]["threads"] == 1
+    assert len({q.fill_key for q in pts}) == len(pts)
+    # the same physics with another stopping rule shares the fill
+    data2 = dict(data, stop={"target_rse": 0.1})
+    pts2 = expand_points(parse_study(data2), tmp_path / "x.toml")
+    assert [q.fill_key for q in pts2] == [q.fill_key for q in pts]
+
+
+@pytest.mark.parametrize("patch, field", [
+    ({"stop": {"n_avalanches": 5, "target_rse": 0.1}}, "stop.n_avalanches"),
+    ({"stop": {"target_rse": 1.5}}, "stop.target_rse"),
+    ({"stop": {"n_avalanches": 0}}, "stop.n_avalanches"),
+    ({"series": [{"name": "a", "D": {"start": 3.0, "stop": 2.0, "step": 0.5}}]}, "series[0].D"),
+    ({"colour": 1}, "colour"),
+])
+def test_spec_errors_name_the_field(patch, field):
+    data = {"base": "tiny.toml", "stop": {"n_avalanches": 5},
+            "series": [{"name": "s0", "D": [2.5], "n_orifices": [1]}]}
+    data.update(patch)
+    with pytest.raises(StudyError) as e:
+        parse_study(data)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("study error: ") and field in msg
+
+
+def test_bad_point_is_one_line(tmp_path):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    spec = parse_study({"base": "tiny.toml", "stop": {"n_avalanches": 5},
+                        "series": [{"name": "x", "D": [2.5], "w": [30.0], "n_orifices": [2]}]})
+    with pytest.raises(StudyError, match=r"series\[0\] \(x\) point D = 2.5, w = 30.*hopper"):
+        expand_points(spec, tmp_path / "s.toml")
+
+
+def test_cli_bad_spec_one_line(tmp_path):
+    p = tmp_path / "bad.toml"
+    (tmp_path / "tiny.toml").write_text(TINY)
+    p.write_text('base = "tiny.toml"\n[stop]\ntarget_rse = -1\n[[series]]\nname = "a"\nD = [3.0]\n')
+    r = subprocess.run([sys.executable, "-m", "hopperjam.cli", "study", "run", str(p), "--out",
+                        str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0
+    assert "stop.target_rse = -1: must be > 0" in r.stderr
+
+
+def test_stop_rules():
+    fixed = Stop(n_avalanches=4)
+    assert fixed.decide([1, 2, 3]) == ("more", 4)
+    assert fixed.decide([1, 2, 3, 4]) == ("done", 4)
+    ad = Stop(target_rse=0.1, min_avalanches=3, max_avalanches=50, chunk=10)
+    assert ad.first_target() == 10
+    assert ad.expected() == 50  # 1 / 0.1^2 = 100, capped by the budget
+    same = [5.0] * 3  # zero spread: rse 0 once min_avalanches are there
+    assert ad.decide(same) == ("done", 3)
+    assert ad.decide([1.0, 9.0]) == ("more", 12)
+    wide = [1.0, 100.0] * 25
+    assert ad.decide(wide) == ("budget", 50)
+    # rel_std_error against its definition
+    s = np.array([3.0, 7.0, 11.0, 20.0])
+    assert rel_std_error(list(s)) == pytest.approx(s.std(ddof=1) / 2.0 / s.mean())
+    assert math.isinf(rel_std_error([4.0]))
+
+
+# ------------------------------------------------------------- execution
+def test_local_pool_run_resume_extend(tmp_path):
+    """Run 1 avalanche; running again does nothing; raising the target to 2 continues
+    the same run (the first avalanche unchanged) until the point's budget of simulated
+    time (stop.max_time) is spent."""
+    spec = _spec(tmp_path, n=1, max_time=6.0)
+    out = tmp_path / "out"
+    res = Study.from_file(spec, out).run(workers=1, progress=False)
+    (key,) = res
+    pdir = out / "points" / key
+    first = _sizes(pdir)
+    assert len(first) == 1 and res[key]["reason"] == "done"
+    fills = list((out / "fills").glob("*/fill.ckpt.npz"))
+    assert len(fills) == 1
+    mtime = fills[0].stat().st_mtime_ns
+    again = Study.from_file(spec, out).run(workers=1, progress=False)
+    assert again[key].get("skipped") and _sizes(pdir) == first
+    spec.write_text(SPEC.format(n=2, seed=0, max_time=6.0))
+    more = Study.from_file(spec, out).run(workers=1, progress=False)
+    assert more[key]["reason"] == "budget"  # the second avalanche did not end by 6 tau
+    assert _sizes(pdir)[:1] == first
+    con = sqlite3.connect(f"file:{pdir}/results.sqlite?mode=ro", uri=True)
+    t_ck = con.execute("SELECT time FROM checkpoints").fetchone()[0]
+    con.close()
+    with np.load(pdir / "fill.ckpt.npz") as f:
+        assert t_ck - float(f["time"]) >= 6.0 - 1e-9  # the run went on to the budget
+    assert fills[0].stat().st_mtime_ns == mtime  # the fill was reused, not remade
+    # a finished point (budget spent) is skipped the next time
+    assert Study.from_file(spec, out).run(workers=1, progress=False)[key].get("skipped")
+    # the analysis reads the study folder
+    from hopperjam.analysis.report import analyze, tables_text
+
+    r = analyze(out)
+    assert r.stats.rows[0]["n"] == len(_sizes(pdir))
+    assert "profiles not available" in tables_text(r)
+
+
+def test_dask_local_cluster(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    spec = _spec(tmp_path, n=1, seed=0)
+    out = tmp_path / "dout"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol="tcp", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        addr = cluster.scheduler_address
+        assert addr.startswith("tcp://127.0.0.1:")
+        res = Study.from_file(spec, out).run(scheduler=addr, progress=False)
+    (key,) = res
+    assert res[key]["n"] == 1 and res[key]["reason"] == "done"
+    assert len(_sizes(out / "points" / key)) == 1
