@@ -189,3 +189,13 @@ def test_dask_local_cluster(tmp_path):
     (key,) = res
     assert res[key]["n"] == 1 and res[key]["reason"] == "done"
     assert len(_sizes(out / "points" / key)) == 1
+
+
+def test_study_docs_current():
+    from pathlib import Path
+
+    from hopperjam.studies import study_markdown
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "study.md"
+    assert doc.read_text() == study_markdown() + "\n", \
+        "docs/study.md is stale: run hopperjam study docs --out docs/study.md"

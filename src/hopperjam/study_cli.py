@@ -87,6 +87,18 @@ def cmd_study(args) -> int:
         return 2 if bad else 0
     if args.study_cmd == "profiles":
         return _profiles(args.spec, args.out, args.workers, args.scheduler)
+    if args.study_cmd == "docs":
+        import os
+
+        from .studies import study_markdown, write_atomic
+
+        text = study_markdown() + "\n"
+        if args.out is None:
+            sys.stdout.write(text)
+        else:
+            write_atomic(Path(args.out), text)
+            print(f"wrote {args.out}", file=sys.stderr)
+        return 0
     raise UserError(f"study {args.study_cmd}: unknown")
 
 
@@ -192,7 +204,9 @@ def add_parsers(sub):
     pr.add_argument("--out", required=True, metavar="DIR")
     pr.add_argument("--workers", type=int, default=None, metavar="K")
     pr.add_argument("--scheduler", default=None, metavar="ADDRESS")
-    for p in (r, pr):
+    dc = ss.add_parser("docs", help="print the study-spec reference (Markdown)")
+    dc.add_argument("--out", default=None, metavar="FILE", help="e.g. docs/study.md")
+    for p in (r, pr, dc):
         p.set_defaults(func=cmd_study)
 
     a = sub.add_parser("analyze", help="print a study's tables (and write DIR/analysis/*.csv)")
