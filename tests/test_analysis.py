@@ -146,3 +146,38 @@ def test_flow_correlation_recovers_exponential(tmp_path):
         assert fc.plot(which=q) is not None
     with pytest.raises(AnalysisError):
         FlowCorrelation(at="middle")
+
+
+def test_figures_and_report(tmp_path):
+    """The figures (PNG and PDF, the paper's panels) and the report's comparison table
+    from a synthetic study with s0 = 0.5 exp(0.26 D^2) and profiles."""
+    from hopperjam.analysis.report import Results, comparison, make_figures, write_report
+
+    rng = np.random.default_rng(RNG_SEED)
+    pts, profs = [], []
+    for D in (3.0, 3.5):
+        s0 = 0.5 * math.exp(0.26 * D * D)
+        pts.append(_point(D, 0.0, 1, rng.exponential(s0, 200)))
+        profs.append(read_profile(_write_profile(tmp_path / f"p{D}.csv", D, xmax=45)))
+        for w in (2.5, 12.0, 25.0):
+            pts.append(_point(D, w, 2, rng.exponential(2 * s0 * (1 + 20 / w), 100)))
+    st = AvalancheStats().compute(pts)
+    s0f = S0Fit().compute(st)
+    gap = GapDependence().compute(st, s0f)
+    fp = FlowProfiles().compute(profs)
+    res = Results(tmp_path, {"collapse_w_min": 20.0}, st, s0f, SizeDistribution().compute(st),
+                  gap, fp, FlowCorrelation(w_min=10.0).compute(gap, fp))
+    figs = make_figures(res, tmp_path / "figures")
+    names = sorted(p.name for p in figs)
+    assert names == sorted(f"{n}.{e}" for n in ("fig2", "fig3", "fig4", "sizes")
+                           for e in ("png", "pdf"))
+    assert all(p.stat().st_size > 1000 for p in figs)
+    rows = comparison(res)
+    assert rows[0][0].startswith("s0 ~ exp(0.26 D^2)")
+    assert f"{s0f.fit['C']:.3f}" in rows[0][1]
+    small = [r for r in rows if "order of magnitude" in r[0]][0]
+    assert "at w = 2.5 d" in small[1] and small[2] == "enhanced"
+    collapse = [r for r in rows if r[0].startswith("collapse")][0]
+    assert "w = 25: chi2/dof" in collapse[1]
+    rep = write_report(res, figs).read_text()
+    assert "| the paper says | we get | verdict |" in rep and "figures/fig4.png" in rep

@@ -553,24 +553,32 @@ def point_task(pdir: str, stop: dict) -> dict:
             "rse": rel_std_error(sizes), "reason": reason, "wall_s": time.perf_counter() - t0}
 
 
+def _time_used(pdir: Path):
+    """Simulated discharge time [tau] of a point's run at its last checkpoint, or None."""
+    import numpy as np
+
+    db, ck = Path(pdir) / RESULTS, Path(pdir) / "fill.ckpt.npz"
+    if not db.exists() or not ck.is_file():
+        return None
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
+    try:
+        has = con.execute("SELECT name FROM sqlite_master WHERE name='checkpoints'").fetchone()
+        row = con.execute("SELECT time FROM checkpoints ORDER BY run_id DESC LIMIT 1"
+                          ).fetchone() if has else None
+    finally:
+        con.close()
+    if row is None:
+        return None
+    with np.load(ck, allow_pickle=False) as f:
+        return float(row[0]) - float(f["time"])
+
+
 def _max_time_reached(pdir: Path, rule: Stop) -> bool:
     """Whether the stored run has used its run.max_time (from its last checkpoint)."""
     if rule.max_time is None:
         return False
-    import numpy as np
-
-    db = pdir / RESULTS
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
-    try:
-        row = con.execute("SELECT time FROM checkpoints ORDER BY run_id DESC LIMIT 1").fetchone()
-    finally:
-        con.close()
-    ck = pdir / "fill.ckpt.npz"
-    if row is None or not ck.is_file():
-        return False
-    with np.load(ck, allow_pickle=False) as f:
-        t_fill = float(f["time"])
-    return row[0] - t_fill >= rule.max_time - 1e-9
+    used = _time_used(pdir)
+    return used is not None and used >= rule.max_time - 1e-9
 
 
 # ------------------------------------------------------------ executors
@@ -660,8 +668,9 @@ class _DaskExec:
 #: a prior for the pre-run estimate of <s> through one orifice [grains]: measured with
 #: this engine on a 24 d wide hopper (D = 3: 21.8, D = 3.5: 102.6), s0 = A exp(C D^2)
 _S0_PRIOR = (0.30, 0.476)
-#: exit rate through one flowing orifice [grains/tau], D = 3-4.5 (measured: 5-10)
-_RATE_PRIOR = 7.0
+#: exit rate through one flowing orifice [grains/tau] (measured 5-10 on a 24 d hopper at
+#: D = 3-3.5; the quick study's first D = 3 avalanches came out at 1.3-2.5, intermittent)
+_RATE_PRIOR = 4.0
 
 
 class Study:
@@ -759,9 +768,13 @@ class Study:
             have = len(read_point(self.pdir(p))["sizes"]) if (self.pdir(p) / RESULTS).exists() \
                 else 0
             n_left = max(0, p.stop.expected() - have)
-            t = n_left * (s / rate + 1.5 * c.protocol.t_quiet + 0.5)
+            t_av = s / rate + 1.5 * c.protocol.t_quiet + 0.5
+            used = _time_used(self.pdir(p))
+            if have >= 2 and used:  # a resumed point: its own pace so far
+                t_av = used / have
+            t = n_left * t_av
             if p.stop.max_time is not None:
-                t = min(t, p.stop.max_time)
+                t = min(t, max(0.0, p.stop.max_time - (used or 0.0)))
             fill_t = 0.0 if (self.fdir(p) / "fill.ckpt.npz").is_file() else 30.0
             steps = (t + fill_t) / c.contact.dt
             rows.append(dict(key=p.key, grains=int(grains), tau=t, grain_steps=grains * steps))

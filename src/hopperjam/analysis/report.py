@@ -156,11 +156,16 @@ def tables_text(res: Results) -> str:
 
 # --------------------------------------------------------------- figures
 def _save(fig, out: Path, name: str) -> list[Path]:
+    from matplotlib.ticker import NullFormatter
+
+    for ax in fig.axes:  # no labels on minor log ticks (clutter, and slow mathtext)
+        if ax.get_yscale() == "log":
+            ax.yaxis.set_minor_formatter(NullFormatter())
     paths = []
     for ext in ("png", "pdf"):
         p = out / f"{name}.{ext}"
         tmp = out / f".{name}.tmp-{os.getpid()}.{ext}"
-        fig.savefig(tmp, dpi=150, bbox_inches="tight")
+        fig.savefig(tmp, dpi=150)
         os.replace(tmp, p)
         paths.append(p)
     return paths
@@ -186,7 +191,7 @@ def _schematic(ax):
     ax.annotate("", xy=(L + 0.08, 0), xytext=(L + 0.08, H), arrowprops=dict(arrowstyle="<->"))
     ax.text(L + 0.12, 0.5 * H, "H", va="center")
     ax.text(0.5 * L, 0.05, "D", ha="center", va="bottom")
-    ax.annotate("", xy=(0.2, 1.02), xytext=(0.2, 0.92), arrowprops=dict(arrowstyle="<-"))
+    ax.annotate("", xy=(0.2, 1.02), xytext=(0.2, 0.92), arrowprops=dict(arrowstyle="->"))
     ax.text(0.23, 0.96, "z", fontsize=8)
     ax.annotate("", xy=(0.3, 0.92), xytext=(0.2, 0.92), arrowprops=dict(arrowstyle="->"))
     ax.text(0.31, 0.9, "x", fontsize=8)
@@ -220,7 +225,10 @@ def make_figures(res: Results, out=None) -> list[Path]:
     paths += _save(fig, out, "fig2")
     plt.close(fig)
     # Fig. 3
-    fig, axs = plt.subplots(1, 5, figsize=(17, 3.4))
+    fig = plt.figure(figsize=(12, 7))
+    gs = fig.add_gridspec(2, 6)
+    axs = [fig.add_subplot(gs[0, 0:2]), fig.add_subplot(gs[0, 2:5]),
+           fig.add_subplot(gs[1, 0:2]), fig.add_subplot(gs[1, 2:4]), fig.add_subplot(gs[1, 4:6])]
     _schematic(axs[0])
     if res.s0 is not None:
         res.s0.plot(axs[1])
