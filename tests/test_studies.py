@@ -199,3 +199,66 @@ def test_study_docs_current():
     doc = Path(__file__).resolve().parents[1] / "docs" / "study.md"
     assert doc.read_text() == study_markdown() + "\n", \
         "docs/study.md is stale: run hopperjam study docs --out docs/study.md"
+
+
+def test_profile_task_with_a_stand_in_module(tmp_path, monkeypatch):
+    """The profile step calls hopperjam.measure.profile.run_profile(cfg, DIR, threads=1,
+    progress=False) with a validated single-orifice config and skips a folder that
+    already holds a CSV; the analysis picks the CSV up from STUDY/profiles/. (A stand-in
+    module: the real one is issue #4's.)"""
+    import types
+
+    from hopperjam import studies
+    from hopperjam.analysis.report import profile_files
+
+    calls = []
+
+    def run_profile(cfg, out, threads=None, progress=True):
+        calls.append((cfg.hopper_section.n_orifices, cfg.hopper_section.D, threads, progress))
+        p = out / "profile.csv"
+        p.write_text("# D = %g\n# band_center = 4\n# band_height = 3\n# bin_width = 1\n"
+                     "# flowing_time = 1\n# n_blocks = 2\nx,n,v,v_err,u,u_err,T,T_err\n"
+                     "0,1,1,0.1,1,0.1,1,0.1\n1,1,0.5,0.1,0.8,0.1,0.9,0.1\n" % cfg.hopper_section.D)
+        return p
+
+    mod = types.ModuleType("hopperjam.measure.profile")
+    mod.run_profile = run_profile
+    monkeypatch.setitem(sys.modules, "hopperjam.measure", types.ModuleType("hopperjam.measure"))
+    monkeypatch.setitem(sys.modules, "hopperjam.measure.profile", mod)
+    assert studies.profiles_available()
+    spec_path = _spec(tmp_path)
+    text = spec_path.read_text() + "[profiles]\nD = [2.5, 3.0]\n"
+    spec_path.write_text(text)
+    spec, p = load_study(spec_path)
+    cfgs = studies.profile_configs(spec, p)
+    assert [D for D, _ in cfgs] == [2.5, 3.0]
+    out = tmp_path / "st"
+    for D, cfg in cfgs:
+        r = studies.profile_task(str(out / "profiles" / f"D{D:g}"), studies.dumps_toml(cfg))
+        assert not r["skipped"]
+    assert calls == [(1, 2.5, 1, False), (1, 3.0, 1, False)]
+    again = studies.profile_task(str(out / "profiles" / "D2.5"), studies.dumps_toml(cfgs[0][1]))
+    assert again["skipped"] and len(calls) == 2
+    assert [f.parent.name for f in profile_files(out)] == ["D2.5", "D3"]
+
+
+@pytest.mark.slow
+def test_reproduce_tiny_end_to_end(tmp_path):
+    """hopperjam reproduce on a tiny spec: study, analysis, figures, report (slow)."""
+    (tmp_path / "tiny.toml").write_text(TINY)
+    spec = tmp_path / "tiny_study.toml"
+    spec.write_text('base = "tiny.toml"\ncheckpoint_every = 5.0\n[stop]\nn_avalanches = 3\n'
+                    'max_time = 40.0\n[[series]]\nname = "s0"\nD = [2.5, 3.0]\n'
+                    'n_orifices = [1]\n[[series]]\nname = "sweep"\nD = [2.5]\nw = [1.0, 3.0]\n'
+                    'n_orifices = [2]\noverrides = { hopper = { width = 16.0 } }\n')
+    out = tmp_path / "rep"
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "hopperjam.cli", "reproduce", "--spec", str(spec),
+                        "--out", str(out), "--workers", "2", "--quiet"], capture_output=True,
+                       text=True, timeout=1800, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = (out / "report.md").read_text()
+    assert "| the paper says | we get | verdict |" in rep
+    for n in ("fig2", "fig3", "fig4", "sizes"):
+        assert (out / "figures" / f"{n}.png").stat().st_size > 1000
+    assert (out / "analysis" / "points.csv").read_text().count("\n") == 5
