@@ -261,4 +261,57 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert "| the paper says | we get | verdict |" in rep
     for n in ("fig2", "fig3", "fig4", "sizes"):
         assert (out / "figures" / f"{n}.png").stat().st_size > 1000
-    assert (out / "analysis" / "points.csv").read_text().count("\n") == 5
+    from hopperjam.analysis import load_points
+
+    pts = load_points(out)
+    assert len(pts) == 4
+    with_av = [p for p in pts if p.sizes.size]
+    assert (out / "analysis" / "points.csv").read_text().count("\n") == 1 + len(with_av)
+    if len(with_av) < 4:
+        assert "without a complete avalanche" in rep
+
+
+@pytest.mark.slow
+def test_study_killed_and_rerun_keeps_avalanches(tmp_path):
+    """kill -9 of a running study (the whole process group, workers included) once an
+    avalanche is committed; running it again keeps every committed avalanche and
+    finishes the point (slow)."""
+    import signal
+    import time
+
+    spec = _spec(tmp_path, n=4, max_time=200.0)
+    out = tmp_path / "k"
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "hopperjam.cli", "study", "run", str(spec), "--out", str(out),
+           "--workers", "1", "--quiet", "--no-estimate"]
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    pdir = None
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < 600:
+            time.sleep(1.0)
+            dbs = list((out / "points").glob("*/results.sqlite"))
+            if dbs and _committed(dbs[0]) >= 1:
+                pdir = dbs[0].parent
+                break
+        assert pdir is not None and p.poll() is None
+        before = _sizes(pdir)
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-2000:]
+    after = _sizes(pdir)
+    assert len(after) == 4 and after[:len(before)] == before
+
+
+def _committed(db):
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5)
+        try:
+            return con.execute("SELECT COUNT(*) FROM avalanches").fetchone()[0]
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return 0

@@ -64,6 +64,10 @@ def analyze(study) -> Results:
     if not stats.rows:
         raise AnalysisError(f"{study}: no point has avalanches yet")
     res = Results(study, st, stats)
+    empty = [p.key for p in pts if p.sizes.size == 0]
+    if empty:
+        res.notes.append(f"{len(empty)} point(s) without a complete avalanche yet (left out): "
+                         + ", ".join(empty))
     try:
         res.s0 = S0Fit().compute(stats)
     except AnalysisError as e:
