@@ -35,14 +35,15 @@ def _hms(s):
 
 
 def _estimate(study, workers, log):
-    from .studies import measure_speed
+    from .studies import _RATE_PRIOR, _S0_PRIOR, measure_speed
 
     speed = measure_speed()
     est = study.estimate(speed, workers)
     log(f"hopperjam study: {len(study.points)} points, estimated {est['grain_steps']:.3g} "
         f"grain-steps left, about {_hms(est['wall_s'])} wall on {workers} worker(s) at "
-        f"{speed:.3g} grain-steps/s per worker (measured now; priors: s0 = 0.30 exp(0.476 "
-        f"D^2), 7 grains/tau per orifice)")
+        f"{speed:.3g} grain-steps/s per worker (measured now; priors: s0 = "
+        f"{_S0_PRIOR[0]:g} exp({_S0_PRIOR[1]:g} D^2), {_RATE_PRIOR:g} grains/tau per orifice, "
+        f"or a resumed point's own pace; budgets cap it)")
     return est
 
 
