@@ -176,7 +176,7 @@ def test_figures_and_report(tmp_path):
     assert rows[0][0].startswith("s0 ~ exp(0.26 D^2)")
     assert f"{s0f.fit['C']:.3f}" in rows[0][1]
     small = [r for r in rows if "order of magnitude" in r[0]][0]
-    assert "at w = 2.5 d" in small[1] and small[2] == "enhanced"
+    assert "at w = 2.5 d" in small[1] and small[2].startswith("enhanced")
     collapse = [r for r in rows if r[0].startswith("collapse")][0]
     assert "w = 25: chi2/dof" in collapse[1]
     rep = write_report(res, figs).read_text()

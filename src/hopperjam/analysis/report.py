@@ -160,11 +160,12 @@ def tables_text(res: Results) -> str:
 
 # --------------------------------------------------------------- figures
 def _save(fig, out: Path, name: str) -> list[Path]:
-    from matplotlib.ticker import NullFormatter
+    from matplotlib.ticker import LogFormatter
 
-    for ax in fig.axes:  # no labels on minor log ticks (clutter, and slow mathtext)
+    for ax in fig.axes:  # minor log ticks labelled in plain numbers (within a decade or so)
         if ax.get_yscale() == "log":
-            ax.yaxis.set_minor_formatter(NullFormatter())
+            ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False,
+                                                      minor_thresholds=(1, 0.4)))
     paths = []
     for ext in ("png", "pdf"):
         p = out / f"{name}.{ext}"
@@ -278,10 +279,13 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
     f = res.s0.fit if res.s0 is not None else None
     if f:
         ok = abs(f["C"] - 0.26) <= 2 * f["dC"]
+        if not math.isfinite(f["dC"]) or f["dC"] > 0.13:
+            verdict = "inconclusive (standard error of C above half the paper's value)"
+        else:
+            verdict = "agrees (within 2 se)" if ok else "differs (more than 2 se)"
         rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)",
                      f"s0 = {f['A']:.3g} exp(({f['C']:.3f} +- {f['dC']:.3f}) D^2) from "
-                     f"{f['n']} D values",
-                     "agrees (within 2 se)" if ok else "differs"))
+                     f"{f['n']} D values", verdict))
     else:
         rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)", "no fit (fewer than 2 single-orifice D)",
                      "n/a"))
@@ -295,8 +299,9 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                      f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
                      f"{wmin:g} d (D = {best['D']:g} d); largest over all w: "
                      f"{max(r['ratio'] for r in g):.2f}",
-                     "enhanced" if best["ratio"] - 2 * best["se_ratio"] > 1 else
-                     "not significantly enhanced"))
+                     "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
+                     else "reduced (by more than 2 se)" if best["ratio"] + 2 * best["se_ratio"] < 1
+                     else "not significantly different from 1"))
         wmax = max(r["w"] for r in g)
         big = [r for r in g if r["w"] == wmax]
         txt = "; ".join(f"D = {r['D']:g}: {r['ratio']:.2f} +- {r['se_ratio']:.2f}" for r in big)
