@@ -181,3 +181,12 @@ def test_figures_and_report(tmp_path):
     assert "w = 25: chi2/dof" in collapse[1]
     rep = write_report(res, figs).read_text()
     assert "| the paper says | we get | verdict |" in rep and "figures/fig4.png" in rep
+
+
+def test_unfinished_avalanche_columns():
+    p = _point(3.0, 2.5, 2, [10.0, 20.0, 30.0])
+    p.open_size = 140
+    (r,) = AvalancheStats().compute([p]).rows
+    assert r["open_s"] == 140 and r["mean_s"] == 20.0
+    # exponential sizes, one right-censored at 140: MLE mean = (sum + 140) / n_complete
+    assert r["mean_s_cens"] == pytest.approx((60.0 + 140.0) / 3)

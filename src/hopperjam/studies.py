@@ -459,7 +459,8 @@ RESULTS = "results.sqlite"
 
 
 def read_point(pdir) -> dict:
-    """{'sizes': [...], 'status': str | None} of a point folder (no run yet: [] / None)."""
+    """{'sizes': [...], 'status': str | None, 'open_size': int} of a point folder (no run
+    yet: [] / None / 0); open_size: exits of the unfinished avalanche so far."""
     db = Path(pdir) / RESULTS
     if not db.exists():
         return {"sizes": [], "status": None}
@@ -472,7 +473,11 @@ def read_point(pdir) -> dict:
             return {"sizes": [], "status": None}
         sizes = [r[0] for r in con.execute(
             "SELECT size FROM avalanches WHERE run_id = ? ORDER BY idx", (row[0],))]
-        return {"sizes": sizes, "status": row[1]}
+        # exits of the avalanche still in progress at the last commit (a lower bound of
+        # its size: a budget that ends a point inside a long avalanche censors it)
+        open_size = con.execute("SELECT COUNT(*) FROM exits WHERE run_id = ? AND avalanche = ?",
+                                (row[0], len(sizes))).fetchone()[0]
+        return {"sizes": sizes, "status": row[1], "open_size": int(open_size)}
     finally:
         con.close()
 

@@ -81,6 +81,7 @@ class PointData:
     seed: int
     sizes: np.ndarray
     series: str = ""
+    open_size: int = 0  #: exits of the avalanche unfinished at the last commit [grains]
 
 
 def load_points(study_dir) -> list[PointData]:
@@ -94,9 +95,11 @@ def load_points(study_dir) -> list[PointData]:
     out = []
     for pj in sorted(root.glob("*/point.json")):
         m = json.loads(pj.read_text())
-        sizes = np.asarray(read_point(pj.parent)["sizes"], dtype=float)
+        st = read_point(pj.parent)
+        sizes = np.asarray(st["sizes"], dtype=float)
         out.append(PointData(m["key"], float(m["D"]), float(m["w"]), int(m["n_orifices"]),
-                             float(m["mu"]), int(m["seed"]), sizes, m.get("series", "")))
+                             float(m["mu"]), int(m["seed"]), sizes, m.get("series", ""),
+                             int(st.get("open_size", 0))))
     return out
 
 
@@ -109,7 +112,12 @@ class AvalancheStats(_Computed):
     """Per point (seeds pooled when ``pool_seeds``): number of avalanches n, mean size
     <s> and its standard error std(s)/sqrt(n), the mean size per orifice
     s_m = <s>/n_orifices (the paper's s_m = <s>/2 for two orifices) and its standard
-    error, and the relative standard error of <s>. Sizes in grains."""
+    error, the relative standard error of <s>, and open_s: the largest number of exits
+    of an avalanche left unfinished when a point stopped (not in <s>; when it exceeds
+    <s>, the budget has censored a long avalanche and <s> is biased low), and
+    mean_s_cens = (sum of the sizes + the unfinished exits) / n, the maximum-likelihood
+    mean of exponentially distributed sizes with the unfinished avalanches taken as
+    right-censored (for reference; the figures and fits use <s>). Sizes in grains."""
 
     def __init__(self, pool_seeds: bool = True, min_avalanches: int = 1):
         self.pool_seeds = pool_seeds
@@ -132,7 +140,10 @@ class AvalancheStats(_Computed):
             rows.append(dict(D=k[0], w=k[1], n_orifices=n_or, mu=k[3],
                              seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
                              s_m=mean / n_or, se_s_m=se / n_or,
-                             rse=se / mean if mean > 0 else math.nan))
+                             rse=se / mean if mean > 0 else math.nan,
+                             open_s=int(max(p.open_size for p in ps)),
+                             mean_s_cens=(float(s.sum()) + sum(p.open_size for p in ps))
+                             / s.size if s.size else math.nan))
         self._rows = rows
         self._sizes = {}
         for k, ps in groups.items():

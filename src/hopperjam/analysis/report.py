@@ -64,6 +64,12 @@ def analyze(study) -> Results:
     if not stats.rows:
         raise AnalysisError(f"{study}: no point has avalanches yet")
     res = Results(study, st, stats)
+    cens = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (open {r['open_s']} > <s> = "
+            f"{r['mean_s']:.0f})" for r in stats.rows if r["open_s"] > r["mean_s"]]
+    if cens:
+        res.notes.append("censored by the budget (D/w/n_orifices; an unfinished avalanche "
+                         "larger than the mean, left out of <s>, which is then biased low): "
+                         + ", ".join(cens))
     empty = [p.key for p in pts if p.sizes.size == 0]
     if empty:
         res.notes.append(f"{len(empty)} point(s) without a complete avalanche yet (left out): "
@@ -117,13 +123,16 @@ def _f(v, fmt=".3g"):
 def tables_text(res: Results) -> str:
     """The tables as plain text (what ``hopperjam analyze`` prints)."""
     L = [f"study {res.study}", "",
-         "points (sizes in grains; se = standard error):",
+         "points (sizes in grains; se = standard error; open = exits of an avalanche left "
+         "unfinished at the end, not counted; <s>c = (sum s + open) / n, the exponential "
+         "MLE with it censored):",
          f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'n':>5} {'<s>':>9} {'se':>8} "
-         f"{'s_m':>9} {'se':>8} {'rse':>6}"]
+         f"{'s_m':>9} {'se':>8} {'rse':>6} {'open':>6} {'<s>c':>7}"]
     for r in res.stats.rows:
         L.append(f"{r['D']:>5g} {r['w']:>6g} {r['n_orifices']:>4d} {r['mu']:>5g} {r['n']:>5d} "
                  f"{_f(r['mean_s'], '.1f'):>9} {_f(r['se_s'], '.1f'):>8} "
-                 f"{_f(r['s_m'], '.1f'):>9} {_f(r['se_s_m'], '.1f'):>8} {_f(r['rse'], '.2f'):>6}")
+                 f"{_f(r['s_m'], '.1f'):>9} {_f(r['se_s_m'], '.1f'):>8} {_f(r['rse'], '.2f'):>6} "
+                 f"{r['open_s']:>6d} {_f(r['mean_s_cens'], '.1f'):>7}")
     if res.s0 is not None:
         f = res.s0.fit
         L += ["", "s0(D) = A exp(C D^2):" + (
@@ -295,9 +304,16 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
         wmin = min(r["w"] for r in g)
         small = [r for r in g if r["w"] == wmin]
         best = max(small, key=lambda r: r["ratio"])
+        cens = ""
+        for r in res.stats.rows:
+            if (r["D"], r["w"], r["n_orifices"]) == (best["D"], best["w"], best["n_orifices"]) \
+                    and r["open_s"] > 0 and best["s0"] == best["s0"]:
+                cens = (f"; counting the unfinished avalanche ({r['open_s']} exits so far) as "
+                        f"censored: s_m/s0 = "
+                        f"{r['mean_s_cens'] / r['n_orifices'] / best['s0']:.2f}")
         rows.append(("s_m larger than s0 by up to about an order of magnitude at small w (Fig. 2)",
                      f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
-                     f"{wmin:g} d (D = {best['D']:g} d); largest over all w: "
+                     f"{wmin:g} d (D = {best['D']:g} d){cens}; largest over all w: "
                      f"{max(r['ratio'] for r in g):.2f}",
                      "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
                      else "reduced (by more than 2 se)" if best["ratio"] + 2 * best["se_ratio"] < 1
