@@ -304,10 +304,11 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
         wmin = min(r["w"] for r in g)
         small = [r for r in g if r["w"] == wmin]
         best = max(small, key=lambda r: r["ratio"])
-        cens = ""
+        cens, censored = "", False
         for r in res.stats.rows:
             if (r["D"], r["w"], r["n_orifices"]) == (best["D"], best["w"], best["n_orifices"]) \
                     and r["open_s"] > 0 and best["s0"] == best["s0"]:
+                censored = r["open_s"] > r["mean_s"]
                 cens = (f"; counting the unfinished avalanche ({r['open_s']} exits so far) as "
                         f"censored: s_m/s0 = "
                         f"{r['mean_s_cens'] / r['n_orifices'] / best['s0']:.2f}")
@@ -315,7 +316,8 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                      f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
                      f"{wmin:g} d (D = {best['D']:g} d){cens}; largest over all w: "
                      f"{max(r['ratio'] for r in g):.2f}",
-                     "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
+                     "inconclusive: the budget cut off a long avalanche (see <s>c)" if censored
+                     else "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
                      else "reduced (by more than 2 se)" if best["ratio"] + 2 * best["se_ratio"] < 1
                      else "not significantly different from 1"))
         wmax = max(r["w"] for r in g)
