@@ -1067,7 +1067,8 @@ def cmd_profile(args) -> int:
     cfg = load_config(cfg_path)
     _check_single(cfg)
     if cfg.engine.kind != "cpu":
-        raise UserError(f"engine.kind = {cfg.engine.kind!r}: not available yet (only 'cpu')")
+        raise UserError(f"engine.kind = {cfg.engine.kind!r}: hopperjam profile runs on the "
+                        f"cpu engine only (set engine.kind = \"cpu\")")
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
     out = _out_dir(args.out)
