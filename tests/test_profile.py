@@ -286,3 +286,17 @@ def test_report_ratios():
     assert "x = 10, 20, 45 d not reached" in text
     nv, nu, nT = (p.normalised(q)[-1] for q in "vuT")
     assert ok == (nv < nu and nv < nT)
+
+
+def test_flowing_time_target_is_reached_despite_round_off():
+    # 8000 samples of 0.0025 tau in blocks of 2 tau sum to 20 - 3e-14 tau, not 20: the
+    # target check must allow for that (a profile run once never stopped because of it)
+    smp, ds, eng, dt = make_sampler()
+    nb = smp.n_bins
+    smp.acc = ProfileAccumulator(nb, block_time=2.0)
+    for _ in range(8000):
+        smp.acc.add(np.zeros((9, nb)), 0.0025)
+    assert smp.acc.flowing_time != 20.0  # the round-off this test is about
+    assert abs(smp.acc.flowing_time - 20.0) < 1e-9
+    assert smp.reached(20.0)
+    assert not smp.reached(20.0 + smp.dt_s)

@@ -516,7 +516,7 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
         if ck is None:
             run.commit()
         wall0 = time.monotonic()
-        if sampler.flowing_time < pc.t_flow:
+        if not sampler.reached(pc.t_flow):
             try:
                 run.run()
             finally:
@@ -524,7 +524,7 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
                 run.commit()
         else:
             bar.close()
-        done = sampler.flowing_time >= pc.t_flow
+        done = sampler.reached(pc.t_flow)
         store.set_status(run_id, "done" if done else "stopped")
         run.wall = time.monotonic() - wall0
     finally:
@@ -560,7 +560,7 @@ class _FlowStop(Operation):
         self.trigger = Periodic(sampler.period)
 
     def act(self, sim):
-        if self.sampler.flowing_time >= self.target:
+        if self.sampler.reached(self.target):
             sim.stop()
 
 

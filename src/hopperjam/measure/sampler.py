@@ -197,6 +197,12 @@ class FlowSampler(Operation):
         """Flowing time accumulated so far [tau]."""
         return self.acc.flowing_time
 
+    def reached(self, target):
+        """Whether ``target`` tau of flowing time are accumulated, to within half a
+        sample (the flowing time is a float sum of dt_s: 8000 samples of 0.0025 tau
+        add up to 20 - 3e-14, so an exact comparison would never be true)."""
+        return self.acc.flowing_time >= float(target) - 0.5 * self.dt_s
+
     # ------------------------------------------------------------- sample
     def measure(self, engine):
         """The per-bin sums of the current state (one sample), or None when there is
@@ -258,7 +264,7 @@ class FlowSampler(Operation):
         keep = []
         for t, s in self.pending:
             if t <= last_exit + 1e-12:
-                if self.limit is not None and self.acc.flowing_time >= self.limit - 0.5 * self.dt_s:
+                if self.limit is not None and self.reached(self.limit):
                     keep.append((t, s))  # the target is reached: held for a longer run
                     continue
                 self.acc.add(s, self.dt_s)
