@@ -291,8 +291,7 @@ def stress_rows(engine, ref):
     ours = np.concatenate([sxx[idx][grain], szz[idx][grain], sxz[idx][grain]])
     lmp = np.concatenate([(ref[k][grain] / area[grain]) for k in ("sxx", "szz", "sxz")])
     err = float(np.abs(ours - lmp).max() / np.abs(lmp).max())
-    return [_zero_row("settled packing: per-grain stresses sigma_xx, sigma_zz, sigma_xz vs "
-                      "LAMMPS stress/atom / area (max / max|sigma|)", err, 1e-12)]
+    return [_zero_row("settled packing: per-grain stresses vs stress/atom / area", err, 1e-12)]
 
 
 def lammps_rows(progress=None, discharge=False, threads=1):
