@@ -612,7 +612,32 @@ class _LocalExec:
         return f.result()
 
     def close(self, cancel=False):
+        if cancel:
+            _interrupt_children()
         self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
+
+
+def _interrupt_children(grace=15.0):
+    """Stop the worker processes of an interrupted study: SIGINT first (a worker's
+    ``hopperjam run`` stops as on Ctrl-C; its results are those of its last
+    checkpoint, the database is never left half-written), then SIGTERM after ``grace``
+    seconds. A Ctrl-C in a terminal reaches the workers by itself; a signal sent to the
+    main process alone (``kill -INT``, ``timeout``, a batch system) does not."""
+    import multiprocessing as mp
+    import signal
+
+    children = mp.active_children()
+    for c in children:
+        try:
+            os.kill(c.pid, signal.SIGINT)
+        except OSError:
+            pass
+    end = time.monotonic() + grace
+    for c in children:
+        c.join(max(0.0, end - time.monotonic()))
+        if c.is_alive():
+            c.terminate()
+            c.join(5.0)
 
 
 def _worker_init():
