@@ -140,25 +140,34 @@ def _out_dir(path) -> Path:
     return out
 
 
+def fill_from_config(cfg, hopper, threads, quiet=False):
+    """The sedimentation fill of ``hopper`` with the settings of ``cfg`` (its [fill],
+    [contact] and [grains] sections), with a progress bar unless ``quiet``; returns
+    the :class:`~hopperjam.fill.FillResult` (settled or not)."""
+    from .fill import fill
+
+    f = cfg.fill
+    bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(quiet))
+    try:
+        return fill(hopper, f.height, params=cfg.contact_params(), seed=f.seed,
+                    convention=cfg.grains.mass_convention, density=cfg.density,
+                    ke_threshold=f.ke_threshold, t_max=f.t_max,
+                    packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
+                    threads=threads, check_every=f.check_every, hold=f.hold, progress=bar)
+    finally:
+        bar.close()
+
+
 def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
     """Fill the hopper by sedimentation, write DIR/fill.ckpt.npz, fill.data, fill.gsd,
     config.toml and print the summary (a warning when it did not settle); returns the
     :class:`~hopperjam.fill.FillResult`."""
     from . import checkpoint, io  # noqa: F401
-    from .fill import fill
     from .io import gsd_writer, lammps_data  # noqa: F401
 
     f = cfg.fill
-    bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(quiet))
     wall0 = time.perf_counter()
-    try:
-        res = fill(hopper, f.height, params=cfg.contact_params(), seed=f.seed,
-                   convention=cfg.grains.mass_convention, density=cfg.density,
-                   ke_threshold=f.ke_threshold, t_max=f.t_max,
-                   packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
-                   threads=threads, check_every=f.check_every, hold=f.hold, progress=bar)
-    finally:
-        bar.close()
+    res = fill_from_config(cfg, hopper, threads, quiet=quiet)
     wall = time.perf_counter() - wall0
     _write_fill_outputs(out, cfg_path, res, cfg, wall)
 

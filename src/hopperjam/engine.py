@@ -70,6 +70,18 @@ def dt_bound(params: ContactParams, state: State):
     return DT_FRACTION_OF_CONTACT_TIME * tc
 
 
+def check_params(params: ContactParams, state: State):
+    """Raise ValueError unless kn, kt > 0 and dt is within :func:`dt_bound` (every
+    engine checks its parameters with this)."""
+    bound = dt_bound(params, state)
+    if params.dt > bound:
+        raise ValueError(
+            f"dt = {params.dt:g} tau is above the stability bound {bound:.3g} tau "
+            f"(1/10 of the shortest binary contact time for kn = {params.kn:g})")
+    if params.kn <= 0 or params.kt_ <= 0:
+        raise ValueError("kn and kt must be > 0")
+
+
 class Engine:
     """Velocity-Verlet DEM of a 2D state with Hookean contacts and shear history.
 
@@ -85,13 +97,7 @@ class Engine:
                  contacts: Contacts | None = None):
         self.state = state
         self.params = params
-        bound = dt_bound(params, state)
-        if params.dt > bound:
-            raise ValueError(
-                f"dt = {params.dt:g} tau is above the stability bound {bound:.3g} tau "
-                f"(1/10 of the shortest binary contact time for kn = {params.kn:g})")
-        if params.kn <= 0 or params.kt_ <= 0:
-            raise ValueError("kn and kt must be > 0")
+        check_params(params, state)
         self.threads = int(threads) if threads else numba.config.NUMBA_NUM_THREADS
         self._info = np.zeros(2, np.int64)
         self._gforce = None

@@ -67,7 +67,7 @@ import tempfile
 
 import numpy as np
 
-from ..engine import ContactParams, SimulationError, dt_bound
+from ..engine import ContactParams, SimulationError, check_params
 from ..io.lammps_data import lammps_id_offset
 from ..lammps_ref import (_inertia_keyword, _local_array, lammps_from_state, model_commands,
                           new_lammps)
@@ -126,13 +126,7 @@ class LammpsEngine:
 
     def __init__(self, state: State, params: ContactParams = ContactParams(), threads=1,
                  *, _restart: bytes | None = None, _restart_setup: bool = True):
-        bound = dt_bound(params, state)
-        if params.dt > bound:
-            raise ValueError(
-                f"dt = {params.dt:g} tau is above the stability bound {bound:.3g} tau "
-                f"(1/10 of the shortest binary contact time for kn = {params.kn:g})")
-        if params.kn <= 0 or params.kt_ <= 0:
-            raise ValueError("kn and kt must be > 0")
+        check_params(params, state)
         order = np.argsort(state.pid, kind="stable")
         if not np.array_equal(order, np.arange(state.n)):
             state.permute(order)

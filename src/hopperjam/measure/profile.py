@@ -364,9 +364,8 @@ def _start_engine(cfg, out, threads, progress, config_path):
     """The filled hopper: run.fill_checkpoint, else DIR/fill.ckpt.npz of an earlier
     start, else a fresh fill (saved to DIR/fill.ckpt.npz)."""
     from ..checkpoint import save_checkpoint
-    from ..cli import UserError, _compare_configs, _FillProgress, _load_engine, _tmp_name
+    from ..cli import UserError, _compare_configs, _load_engine, _tmp_name, fill_from_config
     from ..config import loads_config, parse_config
-    from ..fill import fill
     from ..state import PLUG
 
     fill_ck = out / "fill.ckpt.npz"
@@ -389,15 +388,7 @@ def _start_engine(cfg, out, threads, progress, config_path):
             raise UserError(f"{path}: no plug particles (not a fill, or already opened)")
         return eng
     f = cfg.fill
-    bar = _FillProgress(f.t_max, f.ke_threshold, disable=not progress)
-    try:
-        res = fill(cfg.hopper(), f.height, params=cfg.contact_params(), seed=f.seed,
-                   convention=cfg.grains.mass_convention, density=cfg.density,
-                   ke_threshold=f.ke_threshold, t_max=f.t_max,
-                   packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
-                   threads=threads, check_every=f.check_every, hold=f.hold, progress=bar)
-    finally:
-        bar.close()
+    res = fill_from_config(cfg, cfg.hopper(), threads, quiet=not progress)
     if not res.settled:
         raise UserError(f"the fill did not settle within fill.t_max = {f.t_max:g} tau (raise "
                         f"fill.t_max or fill.ke_threshold)")
