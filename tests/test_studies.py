@@ -315,3 +315,17 @@ def _committed(db):
             con.close()
     except sqlite3.Error:
         return 0
+
+
+def test_progress_tally_after_resume():
+    """A point finished in an earlier run (stopped early: rule met or budget spent)
+    counts what it has, not its adaptive maximum: a resumed study whose points are all
+    finished shows n == total (it showed 45/175 before)."""
+    from hopperjam.studies import progress_tally
+
+    target = {"a": 60, "b": 60, "c": 55}
+    counts = {"a": 20, "b": 25, "c": 70}
+    assert progress_tally(counts, target, {"a", "b", "c"}) == (115, 115)
+    # unfinished points count at least their target; one past it counts what it has
+    assert progress_tally(counts, target, {"a"}) == (20 + 25 + 55, 20 + 60 + 70)
+    assert progress_tally({"a": 0, "b": 0, "c": 0}, target, set()) == (0, 175)

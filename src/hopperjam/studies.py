@@ -703,6 +703,15 @@ _S0_PRIOR = (0.30, 0.476)
 _RATE_PRIOR = 4.0
 
 
+def progress_tally(counts: dict, target: dict, finished: set) -> tuple:
+    """(avalanches done, avalanches expected) for the study's progress bar: a finished
+    point (in this run or an earlier one) counts the avalanches it has, an unfinished
+    one at least its expected number ``target[key]``."""
+    got = sum(counts[k] if k in finished else min(counts[k], target[k]) for k in target)
+    tot = sum(counts[k] if k in finished else max(target[k], counts[k]) for k in target)
+    return got, tot
+
+
 class Study:
     """A study in folder ``out``: ``study.toml`` (a copy of the spec), ``points/<key>/``
     (``point.json``, ``config.toml``, ``results.sqlite``, ``log.txt``), ``fills/<key>/``,
@@ -833,9 +842,13 @@ class Study:
         results = {p.key: {"key": p.key, "reason": "done before", "skipped": True}
                    for p in self.points if p not in todo}
         target = {p.key: p.stop.expected() for p in self.points}
-        counts0 = self.counts()
-        total = sum(max(target[k], counts0[k]) for k in target)
-        bar = tqdm(total=total, initial=sum(min(counts0[k], target[k]) for k in target),
+
+        def tally(c):
+            return progress_tally(c, target, {k for k, r in results.items()
+                                              if r and "error" not in r})
+
+        got0, total = tally(self.counts())
+        bar = tqdm(total=total, initial=got0,
                    unit="av", desc="study", disable=not progress, dynamic_ncols=True,
                    file=sys.stderr, mininterval=1.0 if sys.stderr.isatty() else 15.0,
                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} avalanches "
@@ -879,11 +892,8 @@ class Study:
                         if err is not None:
                             log(f"hopperjam study: point {obj.key} failed: {err}")
                 c = self.counts()
-                got = sum(min(c[k], target[k]) for k in target)
                 # a point that stopped early (rule met or budget) no longer needs its target
-                fin = {k for k, r in results.items() if r and "error" not in r}
-                new_total = sum(c[k] if k in fin else max(target[k], c[k]) for k in target)
-                got = sum(c[k] if k in fin else min(c[k], target[k]) for k in target)
+                got, new_total = tally(c)
                 if new_total != bar.total:
                     bar.total = new_total
                 bar.n = got
