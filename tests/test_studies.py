@@ -329,3 +329,78 @@ def test_progress_tally_after_resume():
     # unfinished points count at least their target; one past it counts what it has
     assert progress_tally(counts, target, {"a"}) == (20 + 25 + 55, 20 + 60 + 70)
     assert progress_tally({"a": 0, "b": 0, "c": 0}, target, set()) == (0, 175)
+
+
+def test_study_interrupt_of_main_process_alone(tmp_path):
+    """SIGINT sent to the study's main process only (as ``kill -INT``, ``timeout`` or a
+    batch system do; a terminal's Ctrl-C reaches the whole process group) stops its
+    workers too, within the grace time, and leaves no process behind; running the
+    same command again resumes the point from its checkpoint and keeps what it had."""
+    import signal
+    import time
+
+    # a point far too long to end by itself during the test (5000 tau: minutes)
+    spec = _spec(tmp_path, n=10 ** 6, max_time=5000.0)
+    spec.write_text(spec.read_text().replace("checkpoint_every = 5.0",
+                                             "checkpoint_every = 0.5"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "hopperjam.cli", "study", "run", str(spec), "--out", str(out),
+           "--workers", "1", "--quiet", "--no-estimate"]
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    # a session of its own: the signal below goes to the main process and nowhere else
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 240.0
+        db = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            dbs = list(out.glob("points/*/results.sqlite"))
+            if dbs:
+                con = sqlite3.connect(f"file:{dbs[0]}?mode=ro", uri=True)
+                try:
+                    n_ck = con.execute("SELECT COUNT(*) FROM checkpoints").fetchone()[0]
+                except sqlite3.OperationalError:
+                    n_ck = 0
+                con.close()
+                if n_ck:
+                    db = dbs[0]
+                    break
+            time.sleep(0.5)
+        assert db is not None, "the point never wrote a checkpoint"
+        assert proc.poll() is None, "the study ended before it could be interrupted"
+        os.kill(proc.pid, signal.SIGINT)
+        t_int = time.monotonic()
+        text, _ = proc.communicate(timeout=120.0)
+        # the workers got SIGINT at once (SIGTERM after 15 s): the study does not wait
+        # for its running point to end
+        assert time.monotonic() - t_int < 60.0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, text
+    assert "interrupted" in text
+    # no live process left in the session (a dead worker not yet reaped by init, state
+    # Z, is not running)
+    ps = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(proc.pid)],
+                        capture_output=True, text=True).stdout.splitlines()
+    live = [ln for ln in ps if ln.split()[1][0] != "Z"]
+    assert live == [], live
+    before = _sizes(db.parent)
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    t_stop = con.execute("SELECT MAX(time) FROM checkpoints").fetchone()[0]
+    con.close()
+    with np.load(db.parent / "fill.ckpt.npz") as f:
+        t_fill = float(f["time"])
+    # the same command continues the point (to a budget 5 tau past where it stopped)
+    # and keeps its avalanches
+    budget = math.ceil(t_stop - t_fill) + 5.0
+    spec.write_text(spec.read_text().replace("max_time = 5000.0", f"max_time = {budget}"))
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    after = _sizes(db.parent)
+    assert after[:len(before)] == before
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    t_ck = con.execute("SELECT MAX(time) FROM checkpoints").fetchone()[0]
+    con.close()
+    assert t_ck - t_fill >= budget - 1e-9
