@@ -19,6 +19,7 @@ from hopperjam.checkpoint import load_checkpoint, save_checkpoint
 from hopperjam.engine import ContactParams, Engine
 from hopperjam.engines import EngineInterface, convert_engine, make_engine
 from hopperjam.state import GRAIN, PLUG, State
+from tiny import tiny_hopper
 
 SKIP_REASON = f"LAMMPS Python module not importable; install it with: {L.INSTALL_HINT}"
 HAVE_LAMMPS = L.lammps_available()
@@ -280,25 +281,7 @@ def test_unavailable_message(monkeypatch):
 
 
 # ------------------------------------------------------------------ the command line
-TINY = """\
-[contact]
-kn = 2e5
-dt = 5e-5
-
-[hopper]
-width = 12.0
-wall_height = 14.4
-D = 2.5
-
-[fill]
-height = 9.6
-seed = 1
-ke_threshold = 1e-5
-t_max = 40.0
-
-[engine]
-threads = 1
-
+TINY = tiny_hopper(ke_threshold=1e-5) + """\
 [run]
 n_avalanches = 3
 max_time = {max_time}

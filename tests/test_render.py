@@ -16,26 +16,9 @@ from hopperjam.io.gsd_writer import GSDWriter, read_frames
 from hopperjam.io.trajectory import CLOSED, FLOWING, JAMMED, truncate_after
 from hopperjam.render import FROZEN_COLOR, RunFrames, draw_frame, render_movie
 from hopperjam.state import GRAIN, PLUG, WALL, State
+from tiny import tiny_hopper
 
-TINY = """\
-[contact]
-kn = 2e5
-dt = 5e-5
-
-[hopper]
-width = 12.0
-wall_height = 14.4
-D = 2.5
-
-[fill]
-height = 9.6
-seed = 1
-ke_threshold = 1e-4
-t_max = 40.0
-
-[engine]
-threads = 1
-
+TINY = tiny_hopper(ke_threshold=1e-4) + """\
 [output]
 gsd_every = 0.5
 

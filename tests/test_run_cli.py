@@ -10,27 +10,10 @@ import time
 from pathlib import Path
 
 import pytest
+from tiny import tiny_hopper
 
-TINY = """\
-# a tiny hopper with soft, fast contacts (about 120 grains)
-[contact]
-kn = 2e5
-dt = 5e-5
-
-[hopper]
-width = 12.0
-wall_height = 14.4
-D = 2.5
-
-[fill]
-height = 9.6
-seed = 1
-ke_threshold = 1e-5
-t_max = 40.0
-
-[engine]
-threads = 1
-
+# the tiny hopper (tests/tiny.py), about 120 grains
+TINY = tiny_hopper(ke_threshold=1e-5) + """\
 [run]
 n_avalanches = {n}
 max_time = {max_time}

@@ -12,25 +12,11 @@ import pytest
 
 from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
                                parse_study, rel_std_error)
+from tiny import tiny_hopper
 
-TINY = """\
-# a tiny hopper with soft, fast contacts (about 120 grains), as in test_run_cli, settled
-# only to 1e-4 mgd per grain (fast)
-[contact]
-kn = 2e5
-dt = 5e-5
-
-[hopper]
-width = 12.0
-wall_height = 14.4
-D = 2.5
-
-[fill]
-height = 9.6
-seed = 1
-ke_threshold = 1e-4
-t_max = 40.0
-"""
+# the tiny hopper (tests/tiny.py), settled only to 1e-4 mgd per grain (fast); the study
+# sets the threads
+TINY = tiny_hopper(ke_threshold=1e-4, threads=None)
 
 SPEC = """\
 base = "tiny.toml"
