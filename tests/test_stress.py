@@ -59,15 +59,16 @@ def test_stress_matches_lammps_settled_packing():
     from hopperjam.io.lammps_data import read_data
 
     st = read_data(path)
-    ref = L.lammps_stress(st)
+    ref = L.lammps_forces(st)
     eng = Engine(st, threads=1)
     eng.compute_forces(update=False)
     sxx, szz, sxz = grain_stress(eng)
     idx = eng.state.index_of(ref["pid"])
     area = np.pi * ref["radius"] ** 2
     np.testing.assert_array_equal(eng.state.radius[idx], ref["radius"])
-    for key in ("virial", "pair"):
-        lxx, lzz, lxz = ref[f"{key}_xx"] / area, ref[f"{key}_zz"] / area, ref[f"{key}_xz"] / area
+    # compute stress/atom NULL pair, and NULL virial
+    for key in (("sxx", "szz", "sxz"), ("vir_xx", "vir_zz", "vir_xz")):
+        lxx, lzz, lxz = (ref[k] / area for k in key)
         scale = max(np.abs(lxx).max(), np.abs(lzz).max())
         assert scale > 1.0  # a loaded packing: tens of mg/d at the bottom
         for ours, theirs in ((sxx, lxx), (szz, lzz), (sxz, lxz)):

@@ -194,7 +194,11 @@ def lammps_forces(state: State, params=None):
     Returns a dict of arrays ordered by ascending ``pid`` (key ``pid``):
     ``fx, fz, torque`` (LAMMPS fx, fy, tz; gravity included for grains);
     ``sxx, szz, sxz``: ``compute stress/atom NULL pair`` xx, yy, xy (pressure x
-    volume units [mg d]: -1/2 sum over the particle's contacts of dx_k F_l);
+    volume units [mg d]: -1/2 sum over the particle's contacts of dx_k F_l; the kinetic
+    term is left out: ``NULL`` temperature, no ``ke`` keyword); ``vir_xx, vir_zz,
+    vir_xz``: the same from ``compute stress/atom NULL virial`` (equal to ``pair`` here:
+    there are no fixes that add a virial); divide by pi r^2 for the 2D stress [mg/d]
+    (:mod:`hopperjam.measure.stress`); ``radius`` [d];
     ``frozen`` (bool); and the per-contact forces of the touching pairs:
     ``pair_i, pair_j`` (pids), ``pair_fx, pair_fz`` (the force on pair_i by pair_j:
     ``compute pair/local fx fy p1 p2`` -- for gran styles fx, fy are the normal
@@ -208,6 +212,7 @@ def lammps_forces(state: State, params=None):
     """
     lmp = lammps_from_state(state, params, extra_commands=[
         "compute sa all stress/atom NULL pair",
+        "compute sv all stress/atom NULL virial",
         "compute pl all pair/local dist fx fy p1 p2",
         "compute pa all property/local patom1 patom2",
     ])
@@ -220,8 +225,8 @@ def lammps_forces(state: State, params=None):
         x = _by_id(lmp, "x", order)
         rad = _by_id(lmp, "radius", order)
         typ = _by_id(lmp, "type", order)
-        sa = np.array(lmp.numpy.extract_compute("sa", lm.LMP_STYLE_ATOM, lm.LMP_TYPE_ARRAY),
-                      copy=True)[order]
+        sa, sv = (np.array(lmp.numpy.extract_compute(c, lm.LMP_STYLE_ATOM, lm.LMP_TYPE_ARRAY),
+                           copy=True)[order] for c in ("sa", "sv"))
         # copy at once: these are views of LAMMPS memory
         pl = _local_array(lmp, "pl", 5)
         pa = _local_array(lmp, "pa", 2)
@@ -270,39 +275,10 @@ def lammps_forces(state: State, params=None):
         "frozen_raw_fx": f[frozen, 0], "frozen_raw_fz": f[frozen, 1],
         "frozen_raw_torque": tq[frozen, 2],
         "sxx": sa[:, 0], "szz": sa[:, 1], "sxz": sa[:, 3],
+        "vir_xx": sv[:, 0], "vir_zz": sv[:, 1], "vir_xz": sv[:, 3], "radius": rad,
         "pair_i": pi_id[touching] - off, "pair_j": pj_id[touching] - off,
         "pair_fx": pfx[touching], "pair_fz": pfy[touching], "pair_dist": dist[touching],
     }
-
-
-def lammps_stress(state: State, params=None):
-    """Per-atom stress from LAMMPS for ``state`` as is (``run 0``, no history update).
-
-    Runs ``compute stress/atom NULL virial`` and ``compute stress/atom NULL pair``
-    (the kinetic term left out: ``NULL`` temperature, no ``ke`` keyword) and returns a
-    dict of arrays ordered by ascending ``pid``: ``pid``, ``radius`` [d], and for each
-    keyword ``k`` in (``virial``, ``pair``) the components ``k_xx, k_zz, k_xz``
-    (LAMMPS xx, yy, xy) in LAMMPS' units of pressure x volume [mg d] -- i.e.
-    -sum_j 1/2 r_ij,a F_ij,b. Divide by pi r^2 for the 2D stress [mg/d]
-    (:mod:`hopperjam.measure.stress`).
-    """
-    lmp = lammps_from_state(state, params, extra_commands=[
-        "compute sv all stress/atom NULL virial",
-        "compute sp all stress/atom NULL pair",
-    ])
-    try:
-        lmp.command("run 0")
-        lm = load_lammps()
-        ids, order = _atom_ids(lmp)
-        rad = _by_id(lmp, "radius", order)
-        out = {"pid": ids - pid_offset(state), "radius": rad}
-        for key, cid in (("virial", "sv"), ("pair", "sp")):
-            a = np.array(lmp.numpy.extract_compute(cid, lm.LMP_STYLE_ATOM, lm.LMP_TYPE_ARRAY),
-                         copy=True)[order]
-            out[f"{key}_xx"], out[f"{key}_zz"], out[f"{key}_xz"] = a[:, 0], a[:, 1], a[:, 3]
-    finally:
-        lmp.close()
-    return out
 
 
 def lammps_run(state: State, params=None, nsteps=1000, threads=1, sample_every=None):
@@ -554,6 +530,6 @@ def format_table(rows, small=False):
 
 
 __all__ = ["LammpsUnavailable", "load_lammps", "lammps_available", "new_lammps",
-           "lammps_from_state", "model_commands", "lammps_forces", "lammps_stress", "lammps_run",
+           "lammps_from_state", "model_commands", "lammps_forces", "lammps_run",
            "lammps_bench", "hopperjam_bench", "bench_state", "compare_speed", "format_table",
            "default_bench_dir", "default_bench_data", "INSTALL_HINT"]
