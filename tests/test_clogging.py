@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from hopperjam.validate import (avalanche_sizes_for, exponential_tail, mean_with_error,
+from hopperjam.validate import (avalanche_sizes_for, enhancement, exponential_tail, mean_with_error,
                                 s0_fit)
 
 
@@ -32,6 +32,25 @@ def test_mean_with_error():
     m, e = mean_with_error(s)
     assert m == 3.0
     assert math.isclose(e, np.std(s, ddof=1) / 2.0)
+
+
+def test_enhancement_ratio_error_and_p():
+    """s_m/s0 on seeded exponential sizes: a true ratio of 2 is recovered within 3 of
+    its stated errors and is clearly above 1 (small p); a true ratio of 1 is not
+    (p not small); the error is the propagated one."""
+    rng = np.random.default_rng(7)
+    one = rng.exponential(40.0, 400)
+    two = 2.0 * rng.exponential(80.0, 300)  # s_m = s/2 has mean 80
+    e = enhancement(two, one)
+    assert abs(e["ratio"] - 2.0) < 3 * e["err"]
+    assert e["z"] > 5 and e["p"] < 1e-6
+    same = enhancement(2.0 * rng.exponential(40.0, 300), one)
+    assert abs(same["ratio"] - 1.0) < 3 * same["err"] and same["p"] > 1e-3
+    # exact propagation on a tiny case: both relative errors 1/2
+    e = enhancement([2.0, 6.0], [1.0, 3.0])  # s_m = 1, 3: mean 2 +- 1; s0: 2 +- 1
+    assert e["ratio"] == pytest.approx(1.0)
+    assert e["err"] == pytest.approx(math.hypot(0.5, 0.5))
+    assert math.isnan(enhancement([5.0], [1.0, 2.0])["err"])
 
 
 def test_s0_fit_exact_and_noisy():

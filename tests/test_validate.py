@@ -13,3 +13,40 @@ def test_beverloo_fit_recovers_synthetic_law():
     assert f["C"] == pytest.approx(1.3, abs=3 * f["dC"] + 1e-9)
     assert f["k"] == pytest.approx(1.2, abs=3 * f["dk"] + 1e-9)
     assert f["b"] == pytest.approx(1.5, abs=3 * f["db"] + 1e-9)
+
+
+def test_validate_avalanches_table_and_json(monkeypatch, capsys):
+    """``hopperjam validate --avalanches`` wiring: each point's sizes go into the table
+    and the JSON (the simulations replaced by seeded exponential sizes; the physics is
+    in tests/test_clogging.py), s_m/s0 comes with its error and p-value, and the exit
+    status is 0 when the checks pass."""
+    import json
+
+    import hopperjam.validate as V
+    from hopperjam import cli
+
+    rng = np.random.default_rng(3)
+    means = {(1, 3.0): 40.0, (1, 3.5): 80.0, (1, 4.0): 300.0, (2, 3.0): 2 * 100.0}
+    calls = []
+
+    def fake(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50, **kw):
+        calls.append((D, n_orifices, w, width, height, n_avalanches))
+        s = rng.exponential(means[(n_orifices, D)], n_avalanches).astype(np.int64) + 1
+        return dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_orifices), int),
+                    durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
+                    n_grains=100)
+
+    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    rc = cli.main(["validate", "--avalanches", "--D", "3", "3.5", "4", "--D2", "3",
+                   "--w", "5", "--n", "200", "--width", "20", "--height", "15", "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    res = json.loads(out[out.index("{"):])
+    assert [p["n"] for p in res["single"]] == [200, 200, 200]
+    assert res["fit"]["C"] > 0
+    (two,) = res["double"]
+    assert two["width"] == 23.0  # widened so that the gap fits: 2 D + w + 12
+    assert calls[-1] == (3.0, 2, 5.0, 23.0, 15.0, 200)
+    assert two["ratio"] == pytest.approx(two["sm"] / res["single"][0]["mean"])
+    assert abs(two["ratio"] - 2.5) < 3 * two["ratio_err"] and two["p_not_above"] < 1e-6
+    assert two["unjams"] == 400

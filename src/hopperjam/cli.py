@@ -961,7 +961,8 @@ def _validate_avalanches(args) -> int:
 
     import numpy as np
 
-    from .validate import avalanche_sizes_for, exponential_tail, mean_with_error, s0_fit
+    from .validate import (avalanche_sizes_for, enhancement, exponential_tail, mean_with_error,
+                           s0_fit)
 
     for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
                     ("--height", args.height)):
@@ -1024,8 +1025,9 @@ def _validate_avalanches(args) -> int:
     if args.w:
         print(f"two orifices of D = {args.D2:g} d; unjams = a jammed orifice resuming while the "
               f"other flows")
-        print(f"{'w [d]':>6} {'n':>4} {'<s>/2':>9} {'+-':>7} {'/s0':>6} {'unjams':>7} "
-              f"{'av. with unjam':>14} {'t [tau]':>8} {'wall [s]':>8}")
+        print(f"{'w [d]':>6} {'n':>4} {'<s>/2':>9} {'+-':>7} {'/s0':>6} {'+-':>5} "
+              f"{'p(<=s0)':>8} {'unjams':>7} {'av. with unjam':>14} {'t [tau]':>8} "
+              f"{'wall [s]':>8}")
     ref = s0.get(args.D2)
     for w in args.w:
         width = max(args.width, 2 * args.D2 + w + 12.0)
@@ -1035,12 +1037,15 @@ def _validate_avalanches(args) -> int:
         m, e = mean_with_error(r["sizes"] / 2.0)
         nun = int(r["unjams"].sum())
         with_un = int(np.sum(r["unjams"].sum(axis=1) > 0))
-        ratio = m / ref["mean"] if ref else float("nan")
+        nan = float("nan")
+        en = enhancement(r["sizes"], ref["sizes"]) if ref else dict(ratio=nan, err=nan, p=nan)
         out["double"].append(dict(w=w, width=width, n=int(r["sizes"].size), sm=m, err=e,
+                                  ratio=en["ratio"], ratio_err=en["err"], p_not_above=en["p"],
                                   unjams=nun, avalanches_with_unjam=with_un,
                                   sizes=r["sizes"].tolist(), t=r["t_discharge"], wall=r["wall"]))
-        print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {ratio:>6.2f} {nun:>7d} "
-              f"{with_un:>14d} {r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
+        print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {en['ratio']:>6.2f} "
+              f"{en['err']:>5.2f} {en['p']:>8.2g} {nun:>7d} {with_un:>14d} "
+              f"{r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
         ok &= nun > 0
     if args.json:
         print(json.dumps(out, indent=1))
