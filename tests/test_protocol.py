@@ -130,7 +130,7 @@ def test_avalanches_recorded_consistently(filled, tmp_path):
     assert st.n_grains == n0  # the number of grains never changes
     assert not np.any(st.kind == PLUG)
     H = measure_fill_height(st, h.width, base=0.5 * h.bottom_diameter)
-    assert abs(H - H0) < 1.5  # constant fill height (within about 1 d)
+    assert abs(H - H0) < 1.0  # constant fill height (within 1 d; it moved 0.16 d here)
 
 
 def test_same_seed_same_avalanches(filled, tmp_path):
