@@ -613,8 +613,11 @@ class _LocalExec:
 
     def close(self, cancel=False):
         if cancel:
+            # no new point starts (queued ones are cancelled), then the running ones stop
+            self.pool.shutdown(wait=False, cancel_futures=True)
             _interrupt_children()
-        self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
+        else:
+            self.pool.shutdown(wait=True)
 
 
 def _interrupt_children(grace=15.0):
@@ -641,7 +644,18 @@ def _interrupt_children(grace=15.0):
 
 
 def _worker_init():
+    import signal
+
     os.environ["NUMBA_NUM_THREADS"] = "1"
+    # the first SIGINT stops the worker's run as Ctrl-C does (hopperjam run keeps its
+    # last checkpoint); later ones (the study forwards SIGINT, and a terminal or GNU
+    # timeout may signal the worker too) are ignored, so they cannot break the pool's
+    # bookkeeping with a traceback; SIGTERM after the grace time ends the worker
+    def once(signum, frame):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, once)
 
 
 class _DaskExec:
@@ -904,8 +918,17 @@ class Study:
                     bar.refresh()
                     last_refresh = now
         except KeyboardInterrupt:
-            ex.close(cancel=True)
-            bar.close()
+            import signal
+
+            # a second SIGINT (Ctrl-C twice; GNU timeout signals the command and then its
+            # whole process group) must not cut the clean-up short: that left the workers
+            # running queued points, and the exit waiting for them
+            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                ex.close(cancel=True)
+                bar.close()
+            finally:
+                signal.signal(signal.SIGINT, old)
             raise
         bar.close()
         ex.close()
