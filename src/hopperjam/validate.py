@@ -563,11 +563,14 @@ def enhancement(s_two, s_one):
     ``s_two`` are the avalanche sizes of the two-orifice hopper (both orifices
     together), ``s_one`` those of the single-orifice hopper, at the same D. Returns
     dict(ratio = <s_two/2> / <s_one>, err (first-order propagation of the two standard
-    errors), z = (ratio - 1) / err, p): ``p`` is the one-sided Mann-Whitney U p-value
+    errors: :func:`hopperjam.analysis.core.ratio_with_error`, as in the study
+    analysis), z = (ratio - 1) / err, p): ``p`` is the one-sided Mann-Whitney U p-value
     that s_two/2 is not stochastically larger than s_one (small p: clearly above; it
     makes no assumption on the distributions' form).
     """
     from scipy.stats import mannwhitneyu
+
+    from .analysis.core import ratio_with_error
 
     a = np.asarray(s_two, float) / 2.0
     b = np.asarray(s_one, float)
@@ -576,8 +579,7 @@ def enhancement(s_two, s_one):
     if a.size < 2 or b.size < 2 or mb <= 0:
         nan = float("nan")
         return dict(ratio=ma / mb if mb > 0 else nan, err=nan, z=nan, p=nan)
-    r = ma / mb
-    err = r * math.hypot(ea / ma if ma > 0 else 0.0, eb / mb)
+    r, err = ratio_with_error(ma, ea, mb, eb)
     p = float(mannwhitneyu(a, b, alternative="greater").pvalue)
     return dict(ratio=float(r), err=float(err), z=float((r - 1.0) / err) if err > 0 else
                 float("nan"), p=p)

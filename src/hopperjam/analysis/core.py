@@ -107,6 +107,15 @@ def _se(x):
     return float(np.std(x, ddof=1) / math.sqrt(x.size)) if x.size > 1 else math.nan
 
 
+def ratio_with_error(a, se_a, b, se_b) -> tuple[float, float]:
+    """(a / b, its standard error): the relative standard errors of a and b combined in
+    quadrature (first-order propagation, a and b independent); nan where b is 0 or nan,
+    or a is 0."""
+    ratio = a / b if b and b == b else math.nan
+    rel = math.hypot(se_a / a if a else math.nan, se_b / b if b else math.nan)
+    return ratio, abs(ratio) * rel
+
+
 # --------------------------------------------------------- AvalancheStats
 class AvalancheStats(_Computed):
     """Per point (seeds pooled when ``pool_seeds``): number of avalanches n, mean size
@@ -360,12 +369,10 @@ class GapDependence(_Computed):
         out = []
         for r in sorted(rows, key=lambda r: (r["D"], r["w"])):
             s0v, s0e = s0.s0(r["D"]) if s0 is not None else (math.nan, math.nan)
-            ratio = r["s_m"] / s0v if s0v and s0v == s0v else math.nan
-            rel = math.hypot(r["se_s_m"] / r["s_m"] if r["s_m"] else math.nan,
-                             s0e / s0v if s0v else math.nan)
+            ratio, se_ratio = ratio_with_error(r["s_m"], r["se_s_m"], s0v, s0e)
             out.append(dict(D=r["D"], w=r["w"], n_orifices=r["n_orifices"], mu=r["mu"],
                             n=r["n"], s_m=r["s_m"], se_s_m=r["se_s_m"], s0=s0v, se_s0=s0e,
-                            ratio=ratio, se_ratio=abs(ratio) * rel))
+                            ratio=ratio, se_ratio=se_ratio))
         self._rows = out
         self._s0 = s0
         return self._finish()
