@@ -165,3 +165,30 @@ def test_resume_from_checkpoint_gives_the_same_sequence(filled, tmp_path):
     assert [a["size"] for a in store.avalanches(rid)] == [a["size"] for a in sref.avalanches(rref)]
     assert store.exits(rid) == sref.exits(rref)
     assert store.events(rid) == sref.events(rref)
+
+
+def test_one_orifice_open_in_a_two_orifice_hopper(tmp_path):
+    """``open_orifices = [0]``: orifice 1 keeps its plug the whole run, no grain leaves
+    through it, and an avalanche ends when orifice 0 alone is jammed (the control that
+    separates the second orifice's effect from the hopper's width)."""
+    h = Hopper(width=14, wall_height=16.8, D=2.5, n_orifices=2, w=3.0)
+    r = fill(h, 9.6, params=FAST, seed=1, ke_threshold=1e-5, t_max=40, threads=1)
+    st = r.engine.state
+    plug1 = np.sort(np.asarray(st.meta["plugs"][1], np.int64))
+    plug0 = np.asarray(st.meta["plugs"][0], np.int64)
+    store = Store(tmp_path / "c.sqlite")
+    rid = store.new_run("t", "", 3, "test")
+    run = DischargeRun(r.engine, h.orifice_edges(), h.width, DischargeSettings(open_orifices=[0]),
+                       store, rid, np.random.default_rng(3), n_avalanches=2,
+                       max_time=st.time + 120)
+    run.run()
+    run.commit()
+    av = store.avalanches(rid)
+    assert len(av) == 2
+    assert all(a["size_per_orifice"][0] == a["size"] > 0 for a in av)
+    assert all(a["size_per_orifice"][1] == 0 for a in av)
+    assert all(e[1] == 0 for e in store.exits(rid))
+    assert {e[1] for e in store.events(rid) if e[2] == "jam"} == {0}
+    st = run.engine.state
+    assert np.array_equal(np.sort(st.pid[st.kind == PLUG]), plug1)  # orifice 1 still plugged
+    assert not np.any(np.isin(st.pid, plug0))

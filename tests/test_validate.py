@@ -50,3 +50,39 @@ def test_validate_avalanches_table_and_json(monkeypatch, capsys):
     assert two["ratio"] == pytest.approx(two["sm"] / res["single"][0]["mean"])
     assert abs(two["ratio"] - 2.5) < 3 * two["ratio_err"] and two["p_not_above"] < 1e-6
     assert two["unjams"] == 400
+
+
+def test_validate_avalanches_control(monkeypatch, capsys):
+    """``--control``: each two-orifice hopper is run again with orifice 0 open only (same
+    width, seed and height); its sizes are compared with s0 (two-sided) and with s_m."""
+    import json
+
+    import hopperjam.validate as V
+    from hopperjam import cli
+
+    rng = np.random.default_rng(5)
+    calls = []
+
+    def fake(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50,
+             open_orifices=None, **kw):
+        calls.append((n_orifices, w, width, open_orifices))
+        mean = 40.0 if n_orifices == 1 or open_orifices == [0] else 160.0
+        s = rng.exponential(mean, n_avalanches).astype(np.int64) + 1
+        return dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_orifices), int),
+                    durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
+                    n_grains=100)
+
+    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    rc = cli.main(["validate", "--avalanches", "--D", "3", "--D2", "3", "--w", "5", "10",
+                   "--n", "300", "--width", "20", "--height", "15", "--control", "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "control" in out
+    res = json.loads(out[out.index("{"):])
+    assert calls[-2:] == [(2, 5.0, 23.0, [0]), (2, 10.0, 28.0, [0])]
+    for c, two in zip(res["control"], res["double"]):
+        assert c["width"] == two["width"] and c["n"] == 300
+        # same distribution as s0: ratio near 1 and no rank difference called
+        assert abs(c["ratio_s0"] - 1.0) < 3 * c["ratio_s0_err"] and c["p_equal_s0"] > 1e-3
+        # s_m / 2 = 80 against s_c = 40: clearly above
+        assert abs(c["sm_over_sc"] - 2.0) < 3 * c["sm_over_sc_err"] and c["p_not_above"] < 1e-6

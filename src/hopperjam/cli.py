@@ -961,8 +961,8 @@ def _validate_avalanches(args) -> int:
 
     import numpy as np
 
-    from .validate import (avalanche_sizes_for, enhancement, exponential_tail, mean_with_error,
-                           s0_fit)
+    from .validate import (avalanche_sizes_for, compare_sizes, enhancement, exponential_tail,
+                           mean_with_error, s0_fit)
 
     for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
                     ("--height", args.height)):
@@ -990,6 +990,9 @@ def _validate_avalanches(args) -> int:
             dict(D=args.D2, n_orifices=2, w=w, width=max(args.width, 2 * args.D2 + w + 12.0))
             for w in args.w]
         tags = [f"D={D:g}" for D in Ds] + [f"w={w:g}" for w in args.w]
+        if args.control:
+            pts += [dict(p, open_orifices=[0]) for p in pts[len(Ds):]]
+            tags += [f"control w={w:g}" for w in args.w]
         print(f"engine cuda: {len(pts)} study points as replicas (fills on the CPU first)",
               file=sys.stderr)
         res = avalanche_sizes_batch(pts, width=args.width, height=args.height,
@@ -997,7 +1000,8 @@ def _validate_avalanches(args) -> int:
                                     threads=threads,
                                     progress=lambda k, row: tick(tags[k])(row))
         batch = {("D", D): r for D, r in zip(Ds, res[:len(Ds)])}
-        batch.update({("w", w): r for w, r in zip(args.w, res[len(Ds):])})
+        batch.update({("w", w): r for w, r in zip(args.w, res[len(Ds):len(Ds) + len(args.w)])})
+        batch.update({("c", w): r for w, r in zip(args.w, res[len(Ds) + len(args.w):])})
     print("single orifice: hopper %g d wide, filled to %g d; sizes in grains" % (args.width, args.height))
     print(f"{'D [d]':>6} {'n':>4} {'<s>':>9} {'+-':>7} {'tail lambda':>12} {'lambda/<s>':>10} "
           f"{'KS p':>6} {'t [tau]':>8} {'wall [s]':>8}")
@@ -1047,6 +1051,35 @@ def _validate_avalanches(args) -> int:
               f"{en['err']:>5.2f} {en['p']:>8.2g} {nun:>7d} {with_un:>14d} "
               f"{r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
         ok &= nun > 0
+    if args.control and args.w:
+        # the same two-orifice hopper (same fill) with orifice 0 open and orifice 1 plugged:
+        # separates the second orifice's effect from the hopper's width
+        out["control"] = []
+        print(f"control: the two-orifice hopper with orifice 0 open only (orifice 1 plugged); "
+              f"s_c against the single-orifice s0 (two-sided p) and s_m against s_c "
+              f"(one-sided p)")
+        print(f"{'w [d]':>6} {'n':>4} {'<s_c>':>9} {'+-':>7} {'s_c/s0':>6} {'+-':>5} "
+              f"{'p(=s0)':>8} {'s_m/s_c':>7} {'+-':>5} {'p(<=s_c)':>8} {'t [tau]':>8} "
+              f"{'wall [s]':>8}")
+        for w, two in zip(args.w, out["double"]):
+            r = batch.get(("c", w)) or avalanche_sizes_for(
+                args.D2, n_orifices=2, w=w, width=two["width"], height=args.height,
+                n_avalanches=args.n, wall_budget=args.budget, seed=args.seed, threads=threads,
+                progress=tick(f"control w={w:g}"), open_orifices=[0])
+            m, e = mean_with_error(r["sizes"])
+            nan = float("nan")
+            c0 = (compare_sizes(r["sizes"], ref["sizes"], "two-sided") if ref
+                  else dict(ratio=nan, err=nan, p=nan))
+            cm = enhancement(two["sizes"], r["sizes"])
+            out["control"].append(dict(w=w, width=two["width"], n=int(r["sizes"].size), mean=m,
+                                       err=e, ratio_s0=c0["ratio"], ratio_s0_err=c0["err"],
+                                       p_equal_s0=c0["p"], sm_over_sc=cm["ratio"],
+                                       sm_over_sc_err=cm["err"], p_not_above=cm["p"],
+                                       sizes=r["sizes"].tolist(), t=r["t_discharge"],
+                                       wall=r["wall"]))
+            print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {c0['ratio']:>6.2f} "
+                  f"{c0['err']:>5.2f} {c0['p']:>8.2g} {cm['ratio']:>7.2f} {cm['err']:>5.2f} "
+                  f"{cm['p']:>8.2g} {r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
     if args.json:
         print(json.dumps(out, indent=1))
     return 0 if ok else 1
@@ -1233,6 +1266,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "fit <s> = A exp(C D^2) (the paper: C = 0.26); two orifices of width "
                         "--D2 at each gap --w: unjam events and <s>/2 against the single-orifice "
                         "<s>. Small hopper (--width, --height); tens of minutes")
+    v.add_argument("--control", action="store_true",
+                   help="--avalanches: also run each two-orifice hopper with orifice 0 open "
+                        "and orifice 1 plugged (same fill), and compare its sizes with s0 "
+                        "(the effect of the wider hopper) and with s_m (the effect of the "
+                        "second orifice)")
     v.add_argument("--engine", choices=["cpu", "cuda"], default="cpu",
                    help="--avalanches: cuda runs every study point as a replica of one GPU "
                         "engine, all stepped together (fills on the CPU)")

@@ -404,7 +404,9 @@ def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, 
         store = Store(f"{tmp}/r.sqlite")
         rid = store.new_run("beverloo", "", seed, "validate")
         t0 = r.engine.state.time
-        run = DischargeRun(r.engine, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+        settings = DischargeSettings(open_orifices=None if open_orifices is None
+                                     else [int(k) for k in open_orifices])
+        run = DischargeRun(r.engine, h.orifice_edges(), h.width, settings, store, rid,
                            np.random.default_rng(seed), n_avalanches=10 ** 9,
                            max_time=t0 + t_flow, checkpoint_every_s=1e9)
         run.run()
@@ -435,16 +437,18 @@ def beverloo_fit(D, W, dW):
 # ------------------------------------------- avalanche statistics (clogging)
 def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50,
                         wall_budget=600.0, seed=0, threads=None, params=ContactParams(),
-                        ke_fill=1e-4, progress=None):
+                        ke_fill=1e-4, progress=None, open_orifices=None):
     """Run the discharge protocol on a small hopper and return its avalanches.
 
     A hopper ``width`` [d] wide with ``n_orifices`` orifices of width ``D`` [d] at
     edge-to-edge gap ``w`` [d] is filled to ``height`` [d] (settled to ``ke_fill``
     mgd per grain), opened, and run until ``n_avalanches`` avalanches are recorded
     or ``wall_budget`` seconds have passed. ``progress(row)`` is called after each
-    avalanche. Returns dict(sizes (n,), per_orifice (n, n_orifices), unjams (n,
-    n_orifices), durations (n,) [tau], events (list of (avalanche, orifice, kind,
-    time)), t_discharge [tau], wall [s], n_grains).
+    avalanche. ``open_orifices`` (indices, default all) opens only those orifices; the
+    others stay plugged (the control of one orifice open in a two-orifice hopper).
+    Returns dict(sizes (n,), per_orifice (n, n_orifices), unjams (n, n_orifices),
+    durations (n,) [tau], events (list of (avalanche, orifice, kind, time)),
+    t_discharge [tau], wall [s], n_grains).
     """
     import tempfile
 
@@ -487,7 +491,8 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
     """:func:`avalanche_sizes_for` for several study points at once on the GPU engine.
 
     ``points``: list of dicts with ``D`` [d] and optionally ``n_orifices``, ``w`` [d],
-    ``width`` [d] (default ``width``). Each point's hopper is filled on the CPU as in
+    ``width`` [d] (default ``width``), ``open_orifices`` (as in
+    :func:`avalanche_sizes_for`). Each point's hopper is filled on the CPU as in
     :func:`avalanche_sizes_for` (same seed), then all points become replicas of one
     :class:`~hopperjam.cuda_engine.ReplicaEngine` and their discharge runs advance
     together (:func:`hopperjam.protocol.replicas.run_replicas`); a point that has its
@@ -497,6 +502,7 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
     :func:`avalanche_sizes_for`'s format (``wall`` is the shared wall time).
     """
     import tempfile
+    from dataclasses import replace
 
     from .cuda_engine import ReplicaEngine
     from .fill import fill
@@ -527,7 +533,9 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
             store = Store(f"{tmp}/r{k}.sqlite")
             rid = store.new_run("avalanches", "", seed, "validate")
             cb = None if progress is None else (lambda row, k=k: progress(k, row))
-            runs.append(DischargeRun(eng.view(k), h.orifice_edges(), h.width, settings, store,
+            oo = points[k].get("open_orifices")
+            st_k = replace(settings, open_orifices=None if oo is None else [int(i) for i in oo])
+            runs.append(DischargeRun(eng.view(k), h.orifice_edges(), h.width, st_k, store,
                                      rid, np.random.default_rng(seed), n_avalanches=n_avalanches,
                                      wall_budget=wall_budget, checkpoint_every_s=1e9,
                                      on_avalanche=cb))
@@ -557,32 +565,43 @@ def mean_with_error(s):
     return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
 
 
-def enhancement(s_two, s_one):
-    """How much two orifices enlarge the avalanches: s_m / s0.
+def compare_sizes(a, b, alternative="greater"):
+    """Ratio of the mean sizes ``<a> / <b>`` with its error, and a rank test.
 
-    ``s_two`` are the avalanche sizes of the two-orifice hopper (both orifices
-    together), ``s_one`` those of the single-orifice hopper, at the same D. Returns
-    dict(ratio = <s_two/2> / <s_one>, err (first-order propagation of the two standard
-    errors: :func:`hopperjam.analysis.core.ratio_with_error`, as in the study
-    analysis), z = (ratio - 1) / err, p): ``p`` is the one-sided Mann-Whitney U p-value
-    that s_two/2 is not stochastically larger than s_one (small p: clearly above; it
-    makes no assumption on the distributions' form).
+    Returns dict(ratio, err (first-order propagation of the two standard errors:
+    :func:`hopperjam.analysis.core.ratio_with_error`, as in the study analysis),
+    z = (ratio - 1) / err, p): ``p`` is the Mann-Whitney U p-value against "a and b
+    come from the same distribution", one-sided (``alternative="greater"``: small p,
+    a is clearly above b) or ``"two-sided"``; it makes no assumption on the
+    distributions' form. NaN where either sample has fewer than 2 sizes.
     """
     from scipy.stats import mannwhitneyu
 
     from .analysis.core import ratio_with_error
 
-    a = np.asarray(s_two, float) / 2.0
-    b = np.asarray(s_one, float)
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
     ma, ea = mean_with_error(a)
     mb, eb = mean_with_error(b)
     if a.size < 2 or b.size < 2 or mb <= 0:
         nan = float("nan")
         return dict(ratio=ma / mb if mb > 0 else nan, err=nan, z=nan, p=nan)
     r, err = ratio_with_error(ma, ea, mb, eb)
-    p = float(mannwhitneyu(a, b, alternative="greater").pvalue)
+    p = float(mannwhitneyu(a, b, alternative=alternative).pvalue)
     return dict(ratio=float(r), err=float(err), z=float((r - 1.0) / err) if err > 0 else
                 float("nan"), p=p)
+
+
+def enhancement(s_two, s_one):
+    """How much two orifices enlarge the avalanches: s_m / s0.
+
+    ``s_two`` are the avalanche sizes of the two-orifice hopper (both orifices
+    together), ``s_one`` those of the single-orifice hopper, at the same D. Returns
+    :func:`compare_sizes` of s_two/2 against s_one, one-sided: ``p`` is the
+    probability that s_two/2 is not stochastically larger than s_one (small p:
+    clearly above).
+    """
+    return compare_sizes(np.asarray(s_two, float) / 2.0, s_one, "greater")
 
 
 def exponential_tail(s, quantile=0.5):
