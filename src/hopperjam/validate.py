@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from .analysis.core import mean_with_error  # noqa: F401  (part of this module's API)
 from .engine import ContactParams, Engine
 from .kernels.contact import contact_time, restitution
 from .kernels.neighbors import brute_force_pairs
@@ -555,14 +556,6 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
                 n_grains=int(np.sum(st.kind == GRAIN))))
             run.store.close()
     return out
-
-
-def mean_with_error(s):
-    """Mean of the sizes ``s`` and its standard error (sample std / sqrt(n))."""
-    s = np.asarray(s, float)
-    if s.size < 2:
-        return float(s.mean()) if s.size else float("nan"), float("nan")
-    return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
 
 
 def compare_sizes(a, b, alternative="greater"):

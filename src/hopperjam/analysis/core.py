@@ -103,8 +103,13 @@ def load_points(study_dir) -> list[PointData]:
     return out
 
 
-def _se(x):
-    return float(np.std(x, ddof=1) / math.sqrt(x.size)) if x.size > 1 else math.nan
+def mean_with_error(s) -> tuple[float, float]:
+    """Mean of the sizes ``s`` and its standard error (sample std / sqrt(n)); the mean
+    is nan for no sizes, the error nan for fewer than two."""
+    s = np.asarray(s, float)
+    if s.size < 2:
+        return float(s.mean()) if s.size else math.nan, math.nan
+    return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
 
 
 def ratio_with_error(a, se_a, b, se_b) -> tuple[float, float]:
@@ -144,8 +149,7 @@ class AvalancheStats(_Computed):
             if s.size < self.min_avalanches:
                 continue
             n_or = ps[0].n_orifices
-            mean = float(s.mean()) if s.size else math.nan
-            se = _se(s)
+            mean, se = mean_with_error(s)
             rows.append(dict(D=k[0], w=k[1], n_orifices=n_or, mu=k[3],
                              seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
                              s_m=mean / n_or, se_s_m=se / n_or,
