@@ -207,3 +207,32 @@ def test_dt_above_bound_refused():
     st = two_discs(v=1.0)
     with pytest.raises(ValueError, match="dt = 0.001 tau is above the stability bound"):
         Engine(st, ContactParams(dt=1e-3))
+
+
+def test_kernels_run_with_the_engines_thread_count(monkeypatch):
+    """``Engine(threads=1)`` runs its parallel kernels on a numba pool of one thread
+    (a larger pool only waits at the barriers: 5 s against up to 580 s for a fill on a
+    busy machine), and the caller's numba setting is restored afterwards, also when the
+    run fails."""
+    import numba
+
+    import hopperjam.engine as E
+
+    seen = []
+    real_advance = E.ks.advance
+
+    def spy(*a):
+        seen.append(numba.get_num_threads())
+        return real_advance(*a)
+
+    monkeypatch.setattr(E.ks, "advance", spy)
+    caller = numba.config.NUMBA_NUM_THREADS
+    numba.set_num_threads(caller)
+    eng = Engine(two_discs(v=1.0), ContactParams(g=0.0), threads=1)
+    eng.run(50)
+    assert seen and set(seen) == {1}
+    assert numba.get_num_threads() == caller
+    eng.state.vx[0] = 1e6  # a failing run (the grain leaves the box) restores it as well
+    with pytest.raises(SimulationError):
+        eng.run(10)
+    assert numba.get_num_threads() == caller

@@ -5,6 +5,7 @@ Units: d, m, tau = sqrt(d/g) (so g = 1).
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numba
@@ -82,10 +83,32 @@ def check_params(params: ContactParams, state: State):
         raise ValueError("kn and kt must be > 0")
 
 
+@contextmanager
+def numba_threads(k):
+    """Run the enclosed kernels with ``k`` numba threads (at most numba's pool size),
+    then restore the caller's setting. The parallel kernels split their work into one
+    chunk per row of the per-thread buffers; a pool larger than that only adds threads
+    that wait at every region's barrier, which on a busy machine (other processes on
+    the cores) costs a scheduler slice per parallel region: measured here, a
+    one-thread fill took 5 s with numba's pool at 1 and up to 580 s at 2 with two other
+    runs on the 2 cores."""
+    k = max(1, min(int(k), numba.config.NUMBA_NUM_THREADS))
+    old = numba.get_num_threads()
+    if old != k:
+        numba.set_num_threads(k)
+    try:
+        yield
+    finally:
+        if old != k:
+            numba.set_num_threads(old)
+
+
 class Engine:
     """Velocity-Verlet DEM of a 2D state with Hookean contacts and shear history.
 
-    ``threads``: numba threads for the parallel kernels (None: all cores).
+    ``threads``: numba threads for the parallel kernels (None: all cores); the kernels
+    run with exactly this many (:func:`numba_threads`), whatever the caller's numba
+    setting.
     The neighbour buffers have a fixed capacity; on overflow they are grown
     (to 1.5x what was needed) and the list is built again, here in Python.
     Implements :class:`hopperjam.engines.base.EngineInterface` (``kind = "cpu"``).
@@ -246,10 +269,11 @@ class Engine:
         st = self.state
         c = self.contacts
         pfx, pfz, ptq, pov = self._pf
-        ks.compute_forces(1.0 if update else 0.0, st.x, st.z, st.vx, st.vz, st.omega, st.radius,
-                          c.pi, c.pj, self._prs, self._pme, c.npairs, c.sx, c.sz, self._G,
-                          pfx, pfz, ptq, pov, self._F, self.prm, self._maxov)
-        ks.reduce_forces(st.fx, st.fz, st.torque, self._F, self.gforce)
+        with numba_threads(self.threads):
+            ks.compute_forces(1.0 if update else 0.0, st.x, st.z, st.vx, st.vz, st.omega,
+                              st.radius, c.pi, c.pj, self._prs, self._pme, c.npairs, c.sx, c.sz,
+                              self._G, pfx, pfz, ptq, pov, self._F, self.prm, self._maxov)
+            ks.reduce_forces(st.fx, st.fz, st.torque, self._F, self.gforce)
         self._needs_setup = False
 
     def pair_forces(self):
@@ -265,6 +289,10 @@ class Engine:
     def run(self, nsteps):
         """Advance ``nsteps`` steps. Raises :class:`SimulationError` on failure,
         leaving the state as it was at the failing step."""
+        with numba_threads(self.threads):
+            return self._run(nsteps)
+
+    def _run(self, nsteps):
         if self._needs_setup:
             self.compute_forces(update=False)
         st = self.state
