@@ -90,3 +90,18 @@ def test_single_orifice_avalanches_and_two_orifice_unjamming():
     assert "unjam" in [e[2] for e in two["events"]]
     if two["sizes"].size:
         assert two["sizes"].mean() / 2 > m0 + 2 * e0
+
+
+def test_avalanche_sizes_for_one_orifice_open():
+    """``open_orifices = [0]`` reaches the protocol: on the tiny two-orifice hopper (soft,
+    fast contacts) every grain of the avalanches leaves through orifice 0, and without it
+    both orifices flow."""
+    from hopperjam.engine import ContactParams
+
+    kw = dict(n_orifices=2, w=3.0, width=14.0, height=9.6, n_avalanches=1, wall_budget=300,
+              seed=1, threads=1, params=ContactParams(kn=2e5, dt=5e-5), ke_fill=1e-5)
+    c = avalanche_sizes_for(2.5, open_orifices=[0], **kw)
+    assert c["sizes"].size == 1
+    assert np.all(c["per_orifice"][:, 0] == c["sizes"]) and np.all(c["per_orifice"][:, 1] == 0)
+    both = avalanche_sizes_for(2.5, **kw)
+    assert both["per_orifice"][:, 1].sum() > 0

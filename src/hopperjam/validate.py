@@ -467,7 +467,9 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
         store = Store(f"{tmp}/r.sqlite")
         rid = store.new_run("avalanches", "", seed, "validate")
         t0 = r.engine.state.time
-        run = DischargeRun(r.engine, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+        settings = DischargeSettings(open_orifices=None if open_orifices is None
+                                     else [int(k) for k in open_orifices])
+        run = DischargeRun(r.engine, h.orifice_edges(), h.width, settings, store, rid,
                            np.random.default_rng(seed), n_avalanches=n_avalanches,
                            wall_budget=wall_budget, checkpoint_every_s=1e9,
                            on_avalanche=progress)
