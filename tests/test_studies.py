@@ -390,3 +390,42 @@ def test_study_interrupt_of_main_process_alone(tmp_path):
     t_ck = con.execute("SELECT MAX(time) FROM checkpoints").fetchone()[0]
     con.close()
     assert t_ck - t_fill >= budget - 1e-9
+
+
+def test_worker_sigint_idle_then_busy(tmp_path):
+    """A study worker's SIGINT handler: idle (waiting for a task) it raises nothing (it
+    used to print a traceback from the pool's loop) and refuses the next task; a second
+    SIGINT is ignored. Busy, the first SIGINT interrupts the task."""
+    code = f"""
+import os, signal, time
+from hopperjam import studies
+studies._worker_init()
+os.kill(os.getpid(), signal.SIGINT)
+time.sleep(0.2)
+os.kill(os.getpid(), signal.SIGINT)
+time.sleep(0.2)
+print("idle: no exception")
+try:
+    studies.fill_task({str(tmp_path / 'f')!r}, "")
+except KeyboardInterrupt:
+    print("queued task refused")
+print("folder made:", os.path.exists({str(tmp_path / 'f')!r}))
+studies._WORKER["stop"] = False
+signal.signal(signal.SIGINT, signal.SIG_DFL)
+studies._worker_init()
+
+@studies._task
+def busy():
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(5)
+    return "not interrupted"
+try:
+    print(busy())
+except KeyboardInterrupt:
+    print("busy task interrupted")
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[:4] == ["idle: no exception", "queued task refused",
+                                        "folder made: False", "busy task interrupted"], r.stdout
+    assert "Traceback" not in r.stderr

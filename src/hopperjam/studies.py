@@ -499,6 +499,29 @@ def _last_error(log: Path) -> str:
     return lines[-1] if lines else "(see the log)"
 
 
+# the worker's state for its SIGINT handler (_worker_init): whether a task is running,
+# and whether the worker was told to stop
+_WORKER = {"busy": False, "stop": False}
+
+
+def _task(fn):
+    """A study task: a worker told to stop (SIGINT) while idle refuses the tasks still
+    queued for it, and a SIGINT during the task interrupts it (see _worker_init)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(*a, **kw):
+        _WORKER["busy"] = True  # set before the check: a SIGINT in between is not lost
+        try:
+            if _WORKER["stop"]:
+                raise KeyboardInterrupt
+            return fn(*a, **kw)
+        finally:
+            _WORKER["busy"] = False
+    return run
+
+
+@_task
 def fill_task(fdir: str, config_text: str) -> dict:
     """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists)."""
     fdir = Path(fdir)
@@ -517,6 +540,7 @@ def fill_task(fdir: str, config_text: str) -> dict:
     return {"fill": str(fdir), "skipped": False, "wall_s": time.perf_counter() - t0}
 
 
+@_task
 def point_task(pdir: str, stop: dict) -> dict:
     """Run (or continue) one point until its stopping rule says done; returns
     {'key', 'n', 'mean', 'rse', 'reason', 'wall_s'}. The point folder holds
@@ -650,10 +674,15 @@ def _worker_init():
     # the first SIGINT stops the worker's run as Ctrl-C does (hopperjam run keeps its
     # last checkpoint); later ones (the study forwards SIGINT, and a terminal or GNU
     # timeout may signal the worker too) are ignored, so they cannot break the pool's
-    # bookkeeping with a traceback; SIGTERM after the grace time ends the worker
+    # bookkeeping with a traceback; SIGTERM after the grace time ends the worker. An
+    # idle worker (waiting for a task) only notes it: raising there printed a
+    # traceback from the pool's loop; it refuses the tasks still queued for it and
+    # leaves when the pool shuts down
     def once(signum, frame):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        raise KeyboardInterrupt
+        _WORKER["stop"] = True
+        if _WORKER["busy"]:
+            raise KeyboardInterrupt
 
     signal.signal(signal.SIGINT, once)
 
@@ -981,6 +1010,7 @@ def profiles_available() -> bool:
     return hasattr(mod, "run_profile")
 
 
+@_task
 def profile_task(pdir: str, config_text: str) -> dict:
     """One flow-field profile: ``run_profile(cfg, out=pdir, threads=1)`` of
     :mod:`hopperjam.measure.profile` (skipped when ``pdir`` already holds a CSV)."""
