@@ -86,3 +86,56 @@ def test_validate_avalanches_control(monkeypatch, capsys):
         assert abs(c["ratio_s0"] - 1.0) < 3 * c["ratio_s0_err"] and c["p_equal_s0"] > 1e-3
         # s_m / 2 = 80 against s_c = 40: clearly above
         assert abs(c["sm_over_sc"] - 2.0) < 3 * c["sm_over_sc_err"] and c["p_not_above"] < 1e-6
+
+
+def test_validate_avalanches_pools_seeds(monkeypatch, capsys):
+    """``--seed 0 1 2``: every point runs once per seed and the sizes are pooled (the
+    table's n and mean are those of the pooled sizes; the JSON keeps them per seed)."""
+    import json
+
+    import hopperjam.validate as V
+    from hopperjam import cli
+
+    seen = []
+
+    def fake(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50, seed=0, **kw):
+        seen.append((n_orifices, seed))
+        s = np.arange(1, n_avalanches + 1, dtype=np.int64) * (seed + 1) * n_orifices
+        return dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_orifices), int),
+                    durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
+                    n_grains=100)
+
+    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    cli.main(["validate", "--avalanches", "--D", "3", "--D2", "3", "--w", "5", "--n", "4",
+              "--seed", "0", "1", "2", "--json"])
+    out = capsys.readouterr().out
+    res = json.loads(out[out.index("{"):])
+    assert sorted(seen) == [(1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)]
+    assert res["seeds"] == [0, 1, 2]
+    one, two = res["single"][0], res["double"][0]
+    assert one["sizes_by_seed"] == [[1, 2, 3, 4], [2, 4, 6, 8], [3, 6, 9, 12]]
+    assert one["n"] == 12 and one["mean"] == pytest.approx(60 / 12)
+    assert one["t"] == 30.0
+    assert two["n"] == 12 and two["sm"] == pytest.approx(one["mean"])  # <s>/2, sizes doubled
+
+
+def test_validate_avalanches_workers_run_the_same_points():
+    """``--workers 2``: the points run in separate processes and give the sizes that the
+    same point and seed give in-process (a D = 2 orifice in a hopper 8 d wide, filled to
+    4 d: it clogs within seconds)."""
+    import json
+    import subprocess
+    import sys
+
+    args = ["--D", "2", "--w", "--n", "2", "--width", "8", "--height", "4", "--budget", "120"]
+    r = subprocess.run([sys.executable, "-m", "hopperjam.cli", "validate", "--avalanches", *args,
+                        "--workers", "2", "--seed", "0", "1", "--json"],
+                       capture_output=True, text=True, timeout=600)
+    res = json.loads(r.stdout[r.stdout.index("{"):])
+    (one,) = res["single"]
+    assert [len(s) for s in one["sizes_by_seed"]] == [2, 2]
+    from hopperjam.validate import avalanche_sizes_for
+
+    ref = avalanche_sizes_for(2.0, width=8.0, height=4.0, n_avalanches=2, wall_budget=120,
+                              seed=1, threads=1)
+    assert one["sizes_by_seed"][1] == ref["sizes"].tolist()

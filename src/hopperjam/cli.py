@@ -952,68 +952,115 @@ def _validate_beverloo(args) -> int:
     return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
 
 
+def _print_avalanche(tag, row):
+    """Progress of ``validate --avalanches``: one line per avalanche, on stderr."""
+    print(f"  {tag}: avalanche {row['idx'] + 1}: s = {row['size']} "
+          f"(per orifice {row['size_per_orifice']}, unjams {row['unjams_per_orifice']})",
+          file=sys.stderr, flush=True)
+
+
+def _pool_runs(runs):
+    """One point's results over several seeds: sizes, per-orifice sizes and unjams
+    concatenated, discharge and wall times summed, sizes per seed kept."""
+    import numpy as np
+
+    return dict(sizes=np.concatenate([r["sizes"] for r in runs]),
+                per_orifice=np.concatenate([r["per_orifice"] for r in runs]),
+                unjams=np.concatenate([r["unjams"] for r in runs]),
+                t_discharge=float(sum(r["t_discharge"] for r in runs)),
+                wall=float(sum(r["wall"] for r in runs)),
+                by_seed=[r["sizes"].tolist() for r in runs])
+
+
 def _validate_avalanches(args) -> int:
     """Clogging statistics: s0(D), its exponential tail and exp(C D^2) growth; unjamming
-    with two orifices."""
+    with two orifices (and the one-orifice control). Every point runs once per seed
+    (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine."""
+    import functools
     import json
 
     import numba
 
     import numpy as np
 
-    from .validate import (avalanche_sizes_for, compare_sizes, enhancement, exponential_tail,
-                           mean_with_error, s0_fit)
+    from . import validate as V
+    from .validate import compare_sizes, enhancement, exponential_tail, mean_with_error, s0_fit
 
     for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
-                    ("--height", args.height)):
+                    ("--height", args.height), ("--workers", args.workers)):
         if not v > 0:
             raise UserError(f"validate {name} = {v:g}: must be > 0")
+    if args.workers > 1 and args.engine == "cuda":
+        raise UserError(f"validate --workers {args.workers}: the cuda engine runs every point "
+                        f"in one process (leave --workers out)")
+    seeds = list(dict.fromkeys(args.seed))
     Ds = args.D or [3.0, 3.5, 4.0]
     threads = args.threads or 1
     numba.set_num_threads(threads)
-    out = {"single": [], "double": []}
+    out = {"seeds": seeds, "single": [], "double": []}
 
-    def tick(tag):
-        def f(row):
-            print(f"  {tag}: avalanche {row['idx'] + 1}: s = {row['size']} "
-                  f"(per orifice {row['size_per_orifice']}, unjams {row['unjams_per_orifice']})",
-                  file=sys.stderr, flush=True)
-        return f
+    # the points: (key, tag, avalanche_sizes_for keywords without the seed)
+    common = dict(height=args.height, n_avalanches=args.n, wall_budget=args.budget)
+    points = [(("D", D), f"D={D:g}", dict(D=D, width=args.width, **common)) for D in Ds]
+    width_w = {w: max(args.width, 2 * args.D2 + w + 12.0) for w in args.w}
+    points += [(("w", w), f"w={w:g}", dict(D=args.D2, n_orifices=2, w=w, width=width_w[w],
+                                            **common)) for w in args.w]
+    if args.control:
+        # the same two-orifice hopper (same fill) with orifice 0 open and orifice 1
+        # plugged: separates the second orifice's effect from the hopper's width
+        points += [(("c", w), f"control w={w:g}",
+                    dict(D=args.D2, n_orifices=2, w=w, width=width_w[w], open_orifices=[0],
+                         **common)) for w in args.w]
+    runs = {}  # (key, seed) -> result
 
-    batch = {}
+    def label(tag, sd):
+        return f"{tag} seed {sd}" if len(seeds) > 1 else tag
+
     if args.engine == "cuda":
-        # every study point is a replica of one GPU engine, all stepped together
-        from .validate import avalanche_sizes_batch
-
+        # every point is a replica of one GPU engine, all stepped together (per seed)
         _check_cuda()
-        pts = [dict(D=D) for D in Ds] + [
-            dict(D=args.D2, n_orifices=2, w=w, width=max(args.width, 2 * args.D2 + w + 12.0))
-            for w in args.w]
-        tags = [f"D={D:g}" for D in Ds] + [f"w={w:g}" for w in args.w]
-        if args.control:
-            pts += [dict(p, open_orifices=[0]) for p in pts[len(Ds):]]
-            tags += [f"control w={w:g}" for w in args.w]
-        print(f"engine cuda: {len(pts)} study points as replicas (fills on the CPU first)",
+        print(f"engine cuda: {len(points)} study points as replicas (fills on the CPU first)",
               file=sys.stderr)
-        res = avalanche_sizes_batch(pts, width=args.width, height=args.height,
-                                    n_avalanches=args.n, wall_budget=args.budget, seed=args.seed,
-                                    threads=threads,
-                                    progress=lambda k, row: tick(tags[k])(row))
-        batch = {("D", D): r for D, r in zip(Ds, res[:len(Ds)])}
-        batch.update({("w", w): r for w, r in zip(args.w, res[len(Ds):len(Ds) + len(args.w)])})
-        batch.update({("c", w): r for w, r in zip(args.w, res[len(Ds) + len(args.w):])})
-    print("single orifice: hopper %g d wide, filled to %g d; sizes in grains" % (args.width, args.height))
+        for sd in seeds:
+            pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
+            res = V.avalanche_sizes_batch(
+                pts, width=args.width, height=args.height, n_avalanches=args.n,
+                wall_budget=args.budget, seed=sd, threads=threads,
+                progress=lambda k, row: _print_avalanche(label(points[k][1], sd), row))
+            runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
+    elif args.workers > 1:
+        # one point and seed per process, one numba thread each
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=args.workers,
+                                 mp_context=mp.get_context("spawn")) as pool:
+            futs = {(key, sd): pool.submit(
+                V.avalanche_sizes_for, **kw, seed=sd, threads=1,
+                progress=functools.partial(_print_avalanche, label(tag, sd)))
+                for key, tag, kw in points for sd in seeds}
+            runs = {k: f.result() for k, f in futs.items()}
+    else:
+        for key, tag, kw in points:
+            for sd in seeds:
+                runs[(key, sd)] = V.avalanche_sizes_for(
+                    **kw, seed=sd, threads=threads,
+                    progress=functools.partial(_print_avalanche, label(tag, sd)))
+    res = {key: _pool_runs([runs[(key, sd)] for sd in seeds]) for key, _, _ in points}
+
+    print(f"single orifice: hopper {args.width:g} d wide, filled to {args.height:g} d; sizes "
+          f"in grains; seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
+          f"{' pooled' if len(seeds) > 1 else ''}")
     print(f"{'D [d]':>6} {'n':>4} {'<s>':>9} {'+-':>7} {'tail lambda':>12} {'lambda/<s>':>10} "
           f"{'KS p':>6} {'t [tau]':>8} {'wall [s]':>8}")
     ok = True
     for D in Ds:
-        r = batch.get(("D", D)) or avalanche_sizes_for(
-            D, width=args.width, height=args.height, n_avalanches=args.n,
-            wall_budget=args.budget, seed=args.seed, threads=threads, progress=tick(f"D={D:g}"))
+        r = res[("D", D)]
         m, e = mean_with_error(r["sizes"])
         t = exponential_tail(r["sizes"]) if r["sizes"].size >= 6 else exponential_tail([0])
         out["single"].append(dict(D=D, n=int(r["sizes"].size), mean=m, err=e, tail=t,
-                                  sizes=r["sizes"].tolist(), t=r["t_discharge"], wall=r["wall"]))
+                                  sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
+                                  t=r["t_discharge"], wall=r["wall"]))
         print(f"{D:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {t['lam']:>12.1f} "
               f"{t['lam_over_mean']:>10.2f} {t['ks_p']:>6.2f} {r['t_discharge']:>8.0f} "
               f"{r['wall']:>8.0f}", flush=True)
@@ -1025,58 +1072,49 @@ def _validate_avalanches(args) -> int:
         print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.3g} +- "
               f"{f['dA']:.2g}, chi2/dof = {f['chi2']:.2f}/{f['dof']} (paper: C = 0.26)")
         ok &= f["C"] > 2 * f["dC"]
-    s0 = {p["D"]: p for p in out["single"]}
+    ref = res.get(("D", args.D2))
+    nan = float("nan")
     if args.w:
         print(f"two orifices of D = {args.D2:g} d; unjams = a jammed orifice resuming while the "
               f"other flows")
         print(f"{'w [d]':>6} {'n':>4} {'<s>/2':>9} {'+-':>7} {'/s0':>6} {'+-':>5} "
               f"{'p(<=s0)':>8} {'unjams':>7} {'av. with unjam':>14} {'t [tau]':>8} "
               f"{'wall [s]':>8}")
-    ref = s0.get(args.D2)
     for w in args.w:
-        width = max(args.width, 2 * args.D2 + w + 12.0)
-        r = batch.get(("w", w)) or avalanche_sizes_for(
-            args.D2, n_orifices=2, w=w, width=width, height=args.height, n_avalanches=args.n,
-            wall_budget=args.budget, seed=args.seed, threads=threads, progress=tick(f"w={w:g}"))
+        r = res[("w", w)]
         m, e = mean_with_error(r["sizes"] / 2.0)
         nun = int(r["unjams"].sum())
         with_un = int(np.sum(r["unjams"].sum(axis=1) > 0))
-        nan = float("nan")
         en = enhancement(r["sizes"], ref["sizes"]) if ref else dict(ratio=nan, err=nan, p=nan)
-        out["double"].append(dict(w=w, width=width, n=int(r["sizes"].size), sm=m, err=e,
+        out["double"].append(dict(w=w, width=width_w[w], n=int(r["sizes"].size), sm=m, err=e,
                                   ratio=en["ratio"], ratio_err=en["err"], p_not_above=en["p"],
                                   unjams=nun, avalanches_with_unjam=with_un,
-                                  sizes=r["sizes"].tolist(), t=r["t_discharge"], wall=r["wall"]))
+                                  sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
+                                  t=r["t_discharge"], wall=r["wall"]))
         print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {en['ratio']:>6.2f} "
               f"{en['err']:>5.2f} {en['p']:>8.2g} {nun:>7d} {with_un:>14d} "
               f"{r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
         ok &= nun > 0
     if args.control and args.w:
-        # the same two-orifice hopper (same fill) with orifice 0 open and orifice 1 plugged:
-        # separates the second orifice's effect from the hopper's width
         out["control"] = []
-        print(f"control: the two-orifice hopper with orifice 0 open only (orifice 1 plugged); "
-              f"s_c against the single-orifice s0 (two-sided p) and s_m against s_c "
-              f"(one-sided p)")
+        print("control: the two-orifice hopper with orifice 0 open only (orifice 1 plugged); "
+              "s_c against the single-orifice s0 (two-sided p) and s_m against s_c "
+              "(one-sided p)")
         print(f"{'w [d]':>6} {'n':>4} {'<s_c>':>9} {'+-':>7} {'s_c/s0':>6} {'+-':>5} "
               f"{'p(=s0)':>8} {'s_m/s_c':>7} {'+-':>5} {'p(<=s_c)':>8} {'t [tau]':>8} "
               f"{'wall [s]':>8}")
-        for w, two in zip(args.w, out["double"]):
-            r = batch.get(("c", w)) or avalanche_sizes_for(
-                args.D2, n_orifices=2, w=w, width=two["width"], height=args.height,
-                n_avalanches=args.n, wall_budget=args.budget, seed=args.seed, threads=threads,
-                progress=tick(f"control w={w:g}"), open_orifices=[0])
+        for w in args.w:
+            r = res[("c", w)]
             m, e = mean_with_error(r["sizes"])
-            nan = float("nan")
             c0 = (compare_sizes(r["sizes"], ref["sizes"], "two-sided") if ref
                   else dict(ratio=nan, err=nan, p=nan))
-            cm = enhancement(two["sizes"], r["sizes"])
-            out["control"].append(dict(w=w, width=two["width"], n=int(r["sizes"].size), mean=m,
+            cm = enhancement(res[("w", w)]["sizes"], r["sizes"])
+            out["control"].append(dict(w=w, width=width_w[w], n=int(r["sizes"].size), mean=m,
                                        err=e, ratio_s0=c0["ratio"], ratio_s0_err=c0["err"],
                                        p_equal_s0=c0["p"], sm_over_sc=cm["ratio"],
                                        sm_over_sc_err=cm["err"], p_not_above=cm["p"],
-                                       sizes=r["sizes"].tolist(), t=r["t_discharge"],
-                                       wall=r["wall"]))
+                                       sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
+                                       t=r["t_discharge"], wall=r["wall"]))
             print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {c0['ratio']:>6.2f} "
                   f"{c0['err']:>5.2f} {c0['p']:>8.2g} {cm['ratio']:>7.2f} {cm['err']:>5.2f} "
                   f"{cm['p']:>8.2g} {r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
@@ -1286,7 +1324,13 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--width", type=float, default=24.0,
                    help="hopper width for --avalanches [d] (two orifices: widened to fit)")
     v.add_argument("--height", type=float, default=20.0, help="fill height for --avalanches [d]")
-    v.add_argument("--seed", type=int, default=0, help="seed for --avalanches")
+    v.add_argument("--seed", type=int, nargs="+", default=[0],
+                   help="seeds for --avalanches: each gives its own fill and arch-breaking "
+                        "draws; with several, every point runs once per seed and the sizes "
+                        "are pooled")
+    v.add_argument("--workers", type=int, default=1, metavar="K",
+                   help="--avalanches: run the points (and seeds) on K processes at once, one "
+                        "numba thread each (default 1: one after another)")
     v.add_argument("--t-flow", type=float, default=20.0, dest="t_flow",
                    help="discharge time per D for --beverloo [tau] (the first 3 tau are skipped)")
     v.add_argument("--threads", type=int, default=None, metavar="K")
