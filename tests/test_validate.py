@@ -139,3 +139,43 @@ def test_validate_avalanches_workers_run_the_same_points():
     ref = avalanche_sizes_for(2.0, width=8.0, height=4.0, n_avalanches=2, wall_budget=120,
                               seed=1, threads=1)
     assert one["sizes_by_seed"][1] == ref["sizes"].tolist()
+
+
+def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, capsys):
+    """``--engine cuda``: per seed, one batch of replicas holds every point (single
+    orifices, two orifices, controls with orifice 1 plugged), and each result lands in
+    its own row (the GPU is replaced by seeded sizes; the batch itself is tested under
+    the CUDA simulator in tests/test_cuda_sim.py)."""
+    import json
+
+    import hopperjam.validate as V
+    from hopperjam import cli
+
+    batches = []
+
+    def fake_batch(points, seed=0, n_avalanches=50, **kw):
+        batches.append((seed, [dict(p) for p in points]))
+        out = []
+        for p in points:
+            n_or = p.get("n_orifices", 1)
+            mean = 40.0 if n_or == 1 or p.get("open_orifices") == [0] else 160.0
+            s = np.random.default_rng(seed).exponential(mean, n_avalanches).astype(np.int64) + 1
+            out.append(dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_or), int),
+                            durations=np.ones(s.size), events=[], t_discharge=1.0, wall=1.0,
+                            n_grains=100))
+        return out
+
+    monkeypatch.setattr(cli, "_check_cuda", lambda: None)
+    monkeypatch.setattr(V, "avalanche_sizes_batch", fake_batch)
+    rc = cli.main(["validate", "--avalanches", "--engine", "cuda", "--D", "3", "--w", "5",
+                   "--control", "--n", "300", "--seed", "0", "7", "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert [b[0] for b in batches] == [0, 7]
+    pts = batches[0][1]
+    assert [(p["D"], p.get("n_orifices", 1), p.get("w", 0.0), p.get("open_orifices"))
+            for p in pts] == [(3.0, 1, 0.0, None), (3.0, 2, 5.0, None), (3.0, 2, 5.0, [0])]
+    res = json.loads(out[out.index("{"):])
+    assert res["single"][0]["n"] == res["double"][0]["n"] == res["control"][0]["n"] == 600
+    c = res["control"][0]
+    assert abs(c["ratio_s0"] - 1.0) < 0.1 and abs(c["sm_over_sc"] - 2.0) < 0.3
