@@ -319,8 +319,9 @@ def test_progress_tally_after_resume():
 
 def test_study_interrupt_of_main_process_alone(tmp_path):
     """SIGINT sent to the study's main process only (as ``kill -INT``, ``timeout`` or a
-    batch system do; a terminal's Ctrl-C reaches the whole process group) stops its
-    workers too, within the grace time, and leaves no process behind; running the
+    batch system do; a terminal's Ctrl-C reaches the whole process group), and again a
+    second later, stops its workers too, within the grace time, and leaves no process
+    behind; running the
     same command again resumes the point from its checkpoint and keeps what it had."""
     import signal
     import time
@@ -356,6 +357,11 @@ def test_study_interrupt_of_main_process_alone(tmp_path):
         assert proc.poll() is None, "the study ended before it could be interrupted"
         os.kill(proc.pid, signal.SIGINT)
         t_int = time.monotonic()
+        # a second SIGINT during the clean-up (Ctrl-C twice; GNU timeout signals the
+        # command and then its process group) must not cut it short
+        time.sleep(1.0)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGINT)
         text, _ = proc.communicate(timeout=120.0)
         # the workers got SIGINT at once (SIGTERM after 15 s): the study does not wait
         # for its running point to end
