@@ -179,3 +179,17 @@ def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, caps
     assert res["single"][0]["n"] == res["double"][0]["n"] == res["control"][0]["n"] == 600
     c = res["control"][0]
     assert abs(c["ratio_s0"] - 1.0) < 0.1 and abs(c["sm_over_sc"] - 2.0) < 0.3
+
+
+def test_discharge_rate_counts_exits_after_the_skip():
+    """validate.discharge_rate (behind ``validate --beverloo``) on a small hopper with
+    soft, fast contacts: grains flow through a D = 5 orifice, and W is the exits after
+    t_skip over the time (equal blocks: their mean rate is the total rate)."""
+    from hopperjam.engine import ContactParams
+    from hopperjam.validate import discharge_rate
+
+    W, dW, n = discharge_rate(5.0, width=14.0, height=8.0, t_flow=5.0, t_skip=1.0, threads=1,
+                              params=ContactParams(kn=2e5, dt=5e-5), ke_fill=1e-3)
+    assert n > 10
+    assert W == pytest.approx(n / 4.0, rel=1e-12)
+    assert dW >= 0.0

@@ -405,9 +405,7 @@ def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, 
         store = Store(f"{tmp}/r.sqlite")
         rid = store.new_run("beverloo", "", seed, "validate")
         t0 = r.engine.state.time
-        settings = DischargeSettings(open_orifices=None if open_orifices is None
-                                     else [int(k) for k in open_orifices])
-        run = DischargeRun(r.engine, h.orifice_edges(), h.width, settings, store, rid,
+        run = DischargeRun(r.engine, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
                            np.random.default_rng(seed), n_avalanches=10 ** 9,
                            max_time=t0 + t_flow, checkpoint_every_s=1e9)
         run.run()
