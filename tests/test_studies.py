@@ -435,3 +435,26 @@ except KeyboardInterrupt:
     assert r.stdout.split("\n")[:4] == ["idle: no exception", "queued task refused",
                                         "folder made: False", "busy task interrupted"], r.stdout
     assert "Traceback" not in r.stderr
+
+
+def test_worker_init_then_a_run_and_a_compile():
+    """A study worker (``_worker_init``: one numba thread) runs an engine and then compiles
+    a new kernel: numba reloads its config at each compile and refused the pool size
+    that the worker had changed after numba's import ("Cannot set NUMBA_NUM_THREADS to a
+    different value once the threads have been launched"; every profile task of
+    ``hopperjam reproduce`` failed so)."""
+    code = """
+import numba
+from hopperjam import studies
+from hopperjam.engine import ContactParams, Engine
+from hopperjam.validate import two_discs
+studies._worker_init()
+Engine(two_discs(v=1.0), ContactParams(g=0.0), threads=1).run(10)
+f = numba.njit(lambda x: x + 1)
+print(f(1), numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
+"""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_NUM_THREADS"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["2", "1", "1"]

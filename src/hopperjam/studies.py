@@ -671,6 +671,16 @@ def _worker_init():
     import signal
 
     os.environ["NUMBA_NUM_THREADS"] = "1"
+    # numba may be imported already (unpickling this initializer imports hopperjam) and
+    # have read the machine's default; reload its config now, before any thread is
+    # launched: numba reloads it at every compile and refuses a pool size that changed
+    # after the launch ("Cannot set NUMBA_NUM_THREADS to a different value ...", seen
+    # when a profile task compiled a kernel after its first run)
+    import numba
+    import numba.core.config
+
+    numba.core.config.reload_config()
+    numba.set_num_threads(1)
     # the first SIGINT stops the worker's run as Ctrl-C does (hopperjam run keeps its
     # last checkpoint); later ones (the study forwards SIGINT, and a terminal or GNU
     # timeout may signal the worker too) are ignored, so they cannot break the pool's
