@@ -1021,8 +1021,8 @@ def _validate_avalanches(args) -> int:
         _check_cuda()
         print(f"engine cuda: {len(points)} study points as replicas (fills on the CPU first)",
               file=sys.stderr)
+        pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
         for sd in seeds:
-            pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
             res = V.avalanche_sizes_batch(
                 pts, width=args.width, height=args.height, n_avalanches=args.n,
                 wall_budget=args.budget, seed=sd, threads=threads,
@@ -1072,8 +1072,8 @@ def _validate_avalanches(args) -> int:
         print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.3g} +- "
               f"{f['dA']:.2g}, chi2/dof = {f['chi2']:.2f}/{f['dof']} (paper: C = 0.26)")
         ok &= f["C"] > 2 * f["dC"]
-    ref = res.get(("D", args.D2))
-    nan = float("nan")
+    # the single-orifice sizes at D2 (none: the ratios against s0 are nan)
+    ref = res[("D", args.D2)]["sizes"] if ("D", args.D2) in res else np.zeros(0)
     if args.w:
         print(f"two orifices of D = {args.D2:g} d; unjams = a jammed orifice resuming while the "
               f"other flows")
@@ -1085,7 +1085,7 @@ def _validate_avalanches(args) -> int:
         m, e = mean_with_error(r["sizes"] / 2.0)
         nun = int(r["unjams"].sum())
         with_un = int(np.sum(r["unjams"].sum(axis=1) > 0))
-        en = enhancement(r["sizes"], ref["sizes"]) if ref else dict(ratio=nan, err=nan, p=nan)
+        en = enhancement(r["sizes"], ref)
         out["double"].append(dict(w=w, width=width_w[w], n=int(r["sizes"].size), sm=m, err=e,
                                   ratio=en["ratio"], ratio_err=en["err"], p_not_above=en["p"],
                                   unjams=nun, avalanches_with_unjam=with_un,
@@ -1106,8 +1106,7 @@ def _validate_avalanches(args) -> int:
         for w in args.w:
             r = res[("c", w)]
             m, e = mean_with_error(r["sizes"])
-            c0 = (compare_sizes(r["sizes"], ref["sizes"], "two-sided") if ref
-                  else dict(ratio=nan, err=nan, p=nan))
+            c0 = compare_sizes(r["sizes"], ref, "two-sided")
             cm = enhancement(res[("w", w)]["sizes"], r["sizes"])
             out["control"].append(dict(w=w, width=width_w[w], n=int(r["sizes"].size), mean=m,
                                        err=e, ratio_s0=c0["ratio"], ratio_s0_err=c0["err"],

@@ -218,7 +218,7 @@ class ProtocolSection(_Section):
             remove_depth=self.remove_depth, t_quiet=self.t_quiet, v_rest=self.v_rest,
             rest_height=self.rest_height, k_arch=self.k_arch, max_breaks=self.max_breaks,
             insert_gap=self.insert_gap,
-            open_orifices=None if self.open_orifices is None else list(self.open_orifices))
+            open_orifices=self.open_orifices)
 
 
 class RunSection(_Section):

@@ -465,9 +465,8 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
         store = Store(f"{tmp}/r.sqlite")
         rid = store.new_run("avalanches", "", seed, "validate")
         t0 = r.engine.state.time
-        settings = DischargeSettings(open_orifices=None if open_orifices is None
-                                     else [int(k) for k in open_orifices])
-        run = DischargeRun(r.engine, h.orifice_edges(), h.width, settings, store, rid,
+        run = DischargeRun(r.engine, h.orifice_edges(), h.width,
+                           DischargeSettings(open_orifices=open_orifices), store, rid,
                            np.random.default_rng(seed), n_avalanches=n_avalanches,
                            wall_budget=wall_budget, checkpoint_every_s=1e9,
                            on_avalanche=progress)
@@ -534,8 +533,7 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
             store = Store(f"{tmp}/r{k}.sqlite")
             rid = store.new_run("avalanches", "", seed, "validate")
             cb = None if progress is None else (lambda row, k=k: progress(k, row))
-            oo = points[k].get("open_orifices")
-            st_k = replace(settings, open_orifices=None if oo is None else [int(i) for i in oo])
+            st_k = replace(settings, open_orifices=points[k].get("open_orifices"))
             runs.append(DischargeRun(eng.view(k), h.orifice_edges(), h.width, st_k, store,
                                      rid, np.random.default_rng(seed), n_avalanches=n_avalanches,
                                      wall_budget=wall_budget, checkpoint_every_s=1e9,

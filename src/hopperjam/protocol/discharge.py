@@ -59,7 +59,11 @@ class DischargeSettings:
     k_arch: int = 3
     max_breaks: int = 10
     insert_gap: float = 0.5
-    open_orifices: list | None = None
+    open_orifices: list | None = None  # orifice indices to open (None: all)
+
+    def __post_init__(self):
+        if self.open_orifices is not None:
+            self.open_orifices = [int(k) for k in self.open_orifices]
 
 
 @dataclass
