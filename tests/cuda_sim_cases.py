@@ -336,13 +336,25 @@ def case_protocol_replicas(steps=40):
 def case_study_batch(steps=20):
     """validate.avalanche_sizes_batch: two study points (D = 3 and 3.5 in an 8 d wide
     hopper filled to 3 d, filled on the CPU) as replicas of one engine, a few steps."""
+    import sqlite3
+    import tempfile
     from hopperjam.validate import avalanche_sizes_batch
     pts = [dict(D=3.0), dict(D=3.5)]
-    res = avalanche_sizes_batch(pts, width=8.0, height=3.0, n_avalanches=1, wall_budget=60.0,
-                                seed=0, threads=1, ke_fill=1e-2, max_steps=steps)
+    kw = dict(width=8.0, height=3.0, wall_budget=60.0, seed=0, threads=1, ke_fill=1e-2,
+              max_steps=steps)
+    with tempfile.TemporaryDirectory() as tmp:
+        db = f"{tmp}/av.sqlite"
+        res = avalanche_sizes_batch(pts, n_avalanches=1, store_path=db, **kw)
+        # the store now holds both points' runs (0 avalanches each): asked for 0, the
+        # batch reads them back and runs nothing
+        back = avalanche_sizes_batch(pts, n_avalanches=0, store_path=db, **kw)
+        with sqlite3.connect(db) as c:
+            stored = c.execute("SELECT status FROM runs ORDER BY run_id").fetchall()
     return {"t_discharge": [r["t_discharge"] for r in res], "n_grains": [r["n_grains"] for r in res],
             "n_avalanches": [int(r["sizes"].size) for r in res], "steps": steps,
-            "dt": ContactParams().dt}
+            "dt": ContactParams().dt, "stored": [s[0] for s in stored],
+            "back_t_discharge": [r["t_discharge"] for r in back],
+            "back_n_grains": [r["n_grains"] for r in back]}
 
 
 def case_replace_and_checkpoint(steps=10):

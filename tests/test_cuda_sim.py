@@ -169,12 +169,17 @@ def test_run_replicas_equals_each_replica_alone(results):
 
 def test_study_points_as_replicas_run_end_to_end(results):
     """validate.avalanche_sizes_batch (hopperjam validate --avalanches --engine cuda):
-    CPU fills, both points stepped together for 20 steps, results in the CPU format."""
+    CPU fills, both points stepped together for 20 steps, results in the CPU format,
+    kept in the store."""
     r = results["study_batch"]
     for t in r["t_discharge"]:
         assert abs(t - r["steps"] * r["dt"]) < 1e-12
     assert all(n > 0 for n in r["n_grains"])
     assert r["n_avalanches"] == [0, 0]  # 20 steps: no avalanche can end yet
+    # kept in the store when the batch ends, read back without running again
+    assert r["stored"] == ["stopped", "stopped"]
+    assert r["back_t_discharge"] == r["t_discharge"]
+    assert r["back_n_grains"] == r["n_grains"]
 
 
 def test_replace_and_checkpoint_round_trip(results):

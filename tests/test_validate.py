@@ -15,7 +15,7 @@ def test_beverloo_fit_recovers_synthetic_law():
     assert f["b"] == pytest.approx(1.5, abs=3 * f["db"] + 1e-9)
 
 
-def test_validate_avalanches_table_and_json(monkeypatch, capsys):
+def test_validate_avalanches_table_and_json(monkeypatch, capsys, tmp_path):
     """``hopperjam validate --avalanches`` wiring: each point's sizes go into the table
     and the JSON (the simulations replaced by seeded exponential sizes; the physics is
     in tests/test_clogging.py), s_m/s0 comes with its error and p-value, and the exit
@@ -37,6 +37,7 @@ def test_validate_avalanches_table_and_json(monkeypatch, capsys):
                     n_grains=100)
 
     monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches.sqlite
     rc = cli.main(["validate", "--avalanches", "--D", "3", "3.5", "4", "--D2", "3",
                    "--w", "5", "--n", "200", "--width", "20", "--height", "15", "--json"])
     out = capsys.readouterr().out
@@ -52,7 +53,7 @@ def test_validate_avalanches_table_and_json(monkeypatch, capsys):
     assert two["unjams"] == 400
 
 
-def test_validate_avalanches_control(monkeypatch, capsys):
+def test_validate_avalanches_control(monkeypatch, capsys, tmp_path):
     """``--control``: each two-orifice hopper is run again with orifice 0 open only (same
     width, seed and height); its sizes are compared with s0 (two-sided) and with s_m."""
     import json
@@ -73,6 +74,7 @@ def test_validate_avalanches_control(monkeypatch, capsys):
                     n_grains=100)
 
     monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches.sqlite
     rc = cli.main(["validate", "--avalanches", "--D", "3", "--D2", "3", "--w", "5", "10",
                    "--n", "300", "--width", "20", "--height", "15", "--control", "--json"])
     out = capsys.readouterr().out
@@ -88,7 +90,7 @@ def test_validate_avalanches_control(monkeypatch, capsys):
         assert abs(c["sm_over_sc"] - 2.0) < 3 * c["sm_over_sc_err"] and c["p_not_above"] < 1e-6
 
 
-def test_validate_avalanches_pools_seeds(monkeypatch, capsys):
+def test_validate_avalanches_pools_seeds(monkeypatch, capsys, tmp_path):
     """``--seed 0 1 2``: every point runs once per seed and the sizes are pooled (the
     table's n and mean are those of the pooled sizes; the JSON keeps them per seed)."""
     import json
@@ -106,6 +108,7 @@ def test_validate_avalanches_pools_seeds(monkeypatch, capsys):
                     n_grains=100)
 
     monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches.sqlite
     cli.main(["validate", "--avalanches", "--D", "3", "--D2", "3", "--w", "5", "--n", "4",
               "--seed", "0", "1", "2", "--json"])
     out = capsys.readouterr().out
@@ -119,18 +122,65 @@ def test_validate_avalanches_pools_seeds(monkeypatch, capsys):
     assert two["n"] == 12 and two["sm"] == pytest.approx(one["mean"])  # <s>/2, sizes doubled
 
 
-def test_validate_avalanches_workers_run_the_same_points():
-    """``--workers 2``: the points run in separate processes and give the sizes that the
-    same point and seed give in-process (a D = 2 orifice in a hopper 8 d wide, filled to
-    4 d: it clogs within seconds)."""
+def test_avalanche_point_continues_its_stored_run(tmp_path):
+    """``store_path``: a point already in the store is read back, not run again; asked
+    for more avalanches, its run continues from its checkpoint and gives exactly the
+    sizes of one uninterrupted run (a D = 2 orifice in a hopper 8 d wide, filled to 4 d:
+    it clogs within seconds)."""
+    from hopperjam.store import Store
+    from hopperjam.validate import avalanche_sizes_for, point_name
+
+    db = tmp_path / "av.sqlite"
+    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1)
+    first = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
+    again = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
+    assert again["sizes"].tolist() == first["sizes"].tolist()
+    assert again["t_discharge"] == first["t_discharge"]
+    with Store(db) as st:
+        (rid,) = [r[0] for r in st.db.execute("SELECT run_id FROM runs")]
+        assert st.run_info(rid)["name"] == point_name(2.0, width=8.0, height=4.0, seed=1)
+        assert st.run_info(rid)["status"] == "done"
+    more = avalanche_sizes_for(2.0, n_avalanches=3, store_path=db, **kw)
+    straight = avalanche_sizes_for(2.0, n_avalanches=3, **kw)
+    assert more["sizes"].tolist() == straight["sizes"].tolist()
+    assert more["sizes"].tolist()[:2] == first["sizes"].tolist()
+    assert more["t_discharge"] == straight["t_discharge"]
+    assert more["wall"] > first["wall"]  # summed over the calls
+    assert len(more["events"]) == len(straight["events"])
+    # another seed is another point
+    assert point_name(2.0, width=8.0, height=4.0, seed=2) != point_name(2.0, width=8.0,
+                                                                        height=4.0, seed=1)
+
+
+def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
+    """``--workers 2`` with two seeds, stopped by SIGINT to the main process after the
+    first avalanche (as GNU timeout or a batch system does): exit 130, one line, no
+    traceback. The same command again continues from the store and gives the sizes that
+    the same point and seed give in one uninterrupted in-process run."""
     import json
+    import signal
     import subprocess
     import sys
 
-    args = ["--D", "2", "--w", "--n", "2", "--width", "8", "--height", "4", "--budget", "120"]
-    r = subprocess.run([sys.executable, "-m", "hopperjam.cli", "validate", "--avalanches", *args,
-                        "--workers", "2", "--seed", "0", "1", "--json"],
-                       capture_output=True, text=True, timeout=600)
+    db = tmp_path / "av.sqlite"
+    cmd = [sys.executable, "-m", "hopperjam.cli", "validate", "--avalanches", "--D", "2", "--w",
+           "--n", "2", "--width", "8", "--height", "4", "--budget", "120", "--workers", "2",
+           "--seed", "0", "1", "--store", str(db), "--json"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = []
+    for line in p.stderr:
+        err.append(line)
+        if "avalanche 1:" in line:
+            p.send_signal(signal.SIGINT)
+            break
+    rest_out, rest_err = p.communicate(timeout=120)
+    err = "".join(err) + rest_err
+    assert p.returncode == 130, err
+    assert "validate: interrupted" in err and str(db) in err
+    assert "Traceback" not in err, err
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode in (0, 1) and "Traceback" not in r.stderr, r.stderr  # 1: too few to pass
+    assert f"results in {db}" in r.stderr
     res = json.loads(r.stdout[r.stdout.index("{"):])
     (one,) = res["single"]
     assert [len(s) for s in one["sizes_by_seed"]] == [2, 2]
@@ -139,9 +189,35 @@ def test_validate_avalanches_workers_run_the_same_points():
     ref = avalanche_sizes_for(2.0, width=8.0, height=4.0, n_avalanches=2, wall_budget=120,
                               seed=1, threads=1)
     assert one["sizes_by_seed"][1] == ref["sizes"].tolist()
+    import sqlite3
+
+    with sqlite3.connect(db) as c:  # each point and seed continued its run: not filled again
+        assert c.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 2
+    # all there now: a third call reads both back
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert "(2 of 2 point runs finished there before)" in r.stderr, r.stderr
 
 
-def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, capsys):
+@pytest.mark.parametrize("kind", ["not a database", "folder"])
+def test_validate_avalanches_bad_store(tmp_path, capsys, kind):
+    """A --store that is not a results database: one line naming the option and the
+    file, exit 2, the file left as it was."""
+    from hopperjam import cli
+
+    path = tmp_path / "x.sqlite"
+    if kind == "folder":
+        path.mkdir()
+    else:
+        path.write_text("my notes, not a database\n" * 100)
+    rc = cli.main(["validate", "--avalanches", "--D", "3", "--w", "--store", str(path)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and f"--store {path}" in err, err
+    if kind != "folder":
+        assert path.read_text() == "my notes, not a database\n" * 100
+
+
+def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, capsys, tmp_path):
     """``--engine cuda``: per seed, one batch of replicas holds every point (single
     orifices, two orifices, controls with orifice 1 plugged), and each result lands in
     its own row (the GPU is replaced by seeded sizes; the batch itself is tested under
@@ -167,6 +243,7 @@ def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, caps
 
     monkeypatch.setattr(cli, "_check_cuda", lambda: None)
     monkeypatch.setattr(V, "avalanche_sizes_batch", fake_batch)
+    monkeypatch.chdir(tmp_path)
     rc = cli.main(["validate", "--avalanches", "--engine", "cuda", "--D", "3", "--w", "5",
                    "--control", "--n", "300", "--seed", "0", "7", "--json"])
     out = capsys.readouterr().out

@@ -972,18 +972,101 @@ def _pool_runs(runs):
                 by_seed=[r["sizes"].tolist() for r in runs])
 
 
+def _avalanche_store(path) -> Path:
+    """The results database of ``validate --avalanches``: created (with its folder) when
+    missing; a file that is not one is a UserError."""
+    import sqlite3
+
+    from .store import Store
+
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"validate --store {path}: is a folder (give a file, e.g. "
+                        f"{path / 'validate-avalanches.sqlite'})")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Store(path).close()
+    except sqlite3.DatabaseError as e:
+        raise UserError(f"validate --store {path}: not a results database ({e})") from None
+    return path
+
+
+def _stored_points(store_path, kws, seeds, n) -> int:
+    """How many of the point runs (``avalanche_sizes_for`` keywords ``kws`` x ``seeds``)
+    ``store_path`` holds with at least ``n`` avalanches."""
+    from .store import Store
+    from .validate import point_name
+
+    stop = {"n_avalanches", "wall_budget"}
+    have = 0
+    with Store(store_path) as st:
+        for kw in kws:
+            for sd in seeds:
+                rid = st.find_run(point_name(**{k: v for k, v in kw.items() if k not in stop},
+                                             seed=sd))
+                have += rid is not None and len(st.avalanches(rid)) >= n
+    return have
+
+
+def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label):
+    """Run every point once per seed into ``runs[(key, seed)]``: on the GPU engine (one
+    batch of replicas per seed), on ``--workers`` processes, or one after another; each
+    point's run is kept in ``store_path`` (None: nowhere)."""
+    import functools
+
+    from . import validate as V
+
+    if args.engine == "cuda":
+        # every point is a replica of one GPU engine, all stepped together (per seed)
+        _check_cuda()
+        print(f"engine cuda: {len(points)} study points as replicas (fills on the CPU first)",
+              file=sys.stderr)
+        pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
+        for sd in seeds:
+            res = V.avalanche_sizes_batch(
+                pts, width=args.width, height=args.height, n_avalanches=args.n,
+                wall_budget=args.budget, seed=sd, threads=threads, store_path=store_path,
+                progress=lambda k, row: _print_avalanche(label(points[k][1], sd), row))
+            runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
+    elif args.workers > 1:
+        # one point and seed per process, one numba thread each
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from .studies import _interrupt_children, _worker_init, avalanche_point_task
+
+        pool = ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"),
+                                   initializer=_worker_init)
+        try:
+            futs = {(key, sd): pool.submit(avalanche_point_task, dict(
+                **kw, seed=sd, threads=1, store_path=store_path,
+                progress=functools.partial(_print_avalanche, label(tag, sd))))
+                for key, tag, kw in points for sd in seeds}
+            runs.update({k: f.result() for k, f in futs.items()})
+        except KeyboardInterrupt:
+            # no queued point starts; the running ones stop at their last checkpoint
+            pool.shutdown(wait=False, cancel_futures=True)
+            _interrupt_children()
+            raise
+        pool.shutdown(wait=True)
+    else:
+        for key, tag, kw in points:
+            for sd in seeds:
+                runs[(key, sd)] = V.avalanche_sizes_for(
+                    **kw, seed=sd, threads=threads, store_path=store_path,
+                    progress=functools.partial(_print_avalanche, label(tag, sd)))
+
+
 def _validate_avalanches(args) -> int:
     """Clogging statistics: s0(D), its exponential tail and exp(C D^2) growth; unjamming
     with two orifices (and the one-orifice control). Every point runs once per seed
     (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine."""
-    import functools
     import json
 
     import numba
 
     import numpy as np
 
-    from . import validate as V
     from .validate import compare_sizes, enhancement, exponential_tail, mean_with_error, s0_fit
 
     for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
@@ -998,6 +1081,7 @@ def _validate_avalanches(args) -> int:
     threads = args.threads or 1
     numba.set_num_threads(threads)
     out = {"seeds": seeds, "single": [], "double": []}
+    store_path = None if args.no_store else _avalanche_store(args.store)
 
     # the points: (key, tag, avalanche_sizes_for keywords without the seed)
     common = dict(height=args.height, n_avalanches=args.n, wall_budget=args.budget)
@@ -1016,36 +1100,18 @@ def _validate_avalanches(args) -> int:
     def label(tag, sd):
         return f"{tag} seed {sd}" if len(seeds) > 1 else tag
 
-    if args.engine == "cuda":
-        # every point is a replica of one GPU engine, all stepped together (per seed)
-        _check_cuda()
-        print(f"engine cuda: {len(points)} study points as replicas (fills on the CPU first)",
-              file=sys.stderr)
-        pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
-        for sd in seeds:
-            res = V.avalanche_sizes_batch(
-                pts, width=args.width, height=args.height, n_avalanches=args.n,
-                wall_budget=args.budget, seed=sd, threads=threads,
-                progress=lambda k, row: _print_avalanche(label(points[k][1], sd), row))
-            runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
-    elif args.workers > 1:
-        # one point and seed per process, one numba thread each
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(max_workers=args.workers,
-                                 mp_context=mp.get_context("spawn")) as pool:
-            futs = {(key, sd): pool.submit(
-                V.avalanche_sizes_for, **kw, seed=sd, threads=1,
-                progress=functools.partial(_print_avalanche, label(tag, sd)))
-                for key, tag, kw in points for sd in seeds}
-            runs = {k: f.result() for k, f in futs.items()}
-    else:
-        for key, tag, kw in points:
-            for sd in seeds:
-                runs[(key, sd)] = V.avalanche_sizes_for(
-                    **kw, seed=sd, threads=threads,
-                    progress=functools.partial(_print_avalanche, label(tag, sd)))
+    if store_path is not None:
+        have = _stored_points(store_path, [kw for _, _, kw in points], seeds, args.n)
+        print(f"validate --avalanches: results in {store_path} ({have} of "
+              f"{len(points) * len(seeds)} point runs finished there before)", file=sys.stderr)
+    try:
+        _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label)
+    except KeyboardInterrupt:
+        where = (f"{store_path} keeps each point's avalanches up to its last checkpoint: "
+                 f"run the same command again to continue" if store_path is not None else
+                 "nothing was kept (--no-store)")
+        print(f"validate: interrupted; {where}", file=sys.stderr)
+        return 130
     res = {key: _pool_runs([runs[(key, sd)] for sd in seeds]) for key, _, _ in points}
 
     print(f"single orifice: hopper {args.width:g} d wide, filled to {args.height:g} d; sizes "
@@ -1327,6 +1393,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds for --avalanches: each gives its own fill and arch-breaking "
                         "draws; with several, every point runs once per seed and the sizes "
                         "are pooled")
+    v.add_argument("--store", default="runs/validate-avalanches.sqlite", metavar="FILE",
+                   help="--avalanches: results database that keeps every point's run, with a "
+                        "checkpoint each minute; the same command again continues an "
+                        "interrupted run and reads finished points back (a larger --n "
+                        "extends them). Default runs/validate-avalanches.sqlite")
+    v.add_argument("--no-store", action="store_true", dest="no_store",
+                   help="--avalanches: keep nothing (a temporary database per point)")
     v.add_argument("--workers", type=int, default=1, metavar="K",
                    help="--avalanches: run the points (and seeds) on K processes at once, one "
                         "numba thread each (default 1: one after another)")

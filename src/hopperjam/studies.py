@@ -522,6 +522,15 @@ def _task(fn):
 
 
 @_task
+def avalanche_point_task(kw: dict) -> dict:
+    """One point and seed of ``hopperjam validate --avalanches --workers``:
+    :func:`hopperjam.validate.avalanche_sizes_for` with keywords ``kw``."""
+    from .validate import avalanche_sizes_for
+
+    return avalanche_sizes_for(**kw)
+
+
+@_task
 def fill_task(fdir: str, config_text: str) -> dict:
     """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists)."""
     fdir = Path(fdir)

@@ -434,23 +434,66 @@ def beverloo_fit(D, W, dW):
 
 
 # ------------------------------------------- avalanche statistics (clogging)
+def point_name(D, n_orifices=1, w=0.0, width=24.0, height=20.0, seed=0,
+               params=ContactParams(), ke_fill=1e-4, open_orifices=None):
+    """The name under which :func:`avalanche_sizes_for` keeps a point's run in its store:
+    every input that changes the hopper, the fill or the discharge (not the stopping
+    rule: a run asked for more avalanches continues the stored one), and the package
+    version (a run is never continued by another release)."""
+    import dataclasses
+    import json
+
+    from . import __version__
+    from .protocol.discharge import DischargeSettings
+
+    ident = dict(D=float(D), n_orifices=int(n_orifices), w=float(w), width=float(width),
+                 height=float(height), seed=int(seed), ke_fill=float(ke_fill),
+                 open_orifices=DischargeSettings(open_orifices=open_orifices).open_orifices,
+                 contact=dataclasses.asdict(params), version=__version__)
+    return "validate-avalanches " + json.dumps(ident, sort_keys=True)
+
+
+def _point_result(store, rid, n_avalanches, n_orifices, t0, t_end, wall, n_grains):
+    """A point's result dict from its stored run (its first ``n_avalanches``)."""
+    av = store.avalanches(rid)[:n_avalanches]
+    if len(av) == n_avalanches and n_avalanches > 0:
+        t_end = min(t_end, av[-1]["end_time"])  # a longer stored run: up to the n-th end
+    events = [e for e in store.events(rid) if e[0] < n_avalanches]
+    return dict(sizes=np.array([a["size"] for a in av], np.int64),
+                per_orifice=np.array([a["size_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
+                unjams=np.array([a["unjams_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
+                durations=np.array([a["duration"] for a in av], float),
+                events=events, t_discharge=t_end - t0, wall=wall, n_grains=n_grains)
+
+
 def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50,
                         wall_budget=600.0, seed=0, threads=None, params=ContactParams(),
-                        ke_fill=1e-4, progress=None, open_orifices=None):
+                        ke_fill=1e-4, progress=None, open_orifices=None, store_path=None,
+                        checkpoint_every_s=60.0):
     """Run the discharge protocol on a small hopper and return its avalanches.
 
     A hopper ``width`` [d] wide with ``n_orifices`` orifices of width ``D`` [d] at
     edge-to-edge gap ``w`` [d] is filled to ``height`` [d] (settled to ``ke_fill``
     mgd per grain), opened, and run until ``n_avalanches`` avalanches are recorded
-    or ``wall_budget`` seconds have passed. ``progress(row)`` is called after each
-    avalanche. ``open_orifices`` (indices, default all) opens only those orifices; the
-    others stay plugged (the control of one orifice open in a two-orifice hopper).
+    or ``wall_budget`` seconds (of this call) have passed. ``progress(row)`` is called
+    after each avalanche. ``open_orifices`` (indices, default all) opens only those
+    orifices; the others stay plugged (the control of one orifice open in a two-orifice
+    hopper).
+
+    ``store_path``: a results database (:class:`~hopperjam.store.Store`) that keeps the
+    run under :func:`point_name`, with a checkpoint every ``checkpoint_every_s`` seconds:
+    a call for a point already there continues its run (nothing to do when it has its
+    avalanches), so an interrupted call loses at most the time since the last
+    checkpoint. None: a temporary database, gone after the call.
+
     Returns dict(sizes (n,), per_orifice (n, n_orifices), unjams (n, n_orifices),
     durations (n,) [tau], events (list of (avalanche, orifice, kind, time)),
-    t_discharge [tau], wall [s], n_grains).
+    t_discharge [tau], wall [s] (over all calls), n_grains).
     """
+    import json
     import tempfile
 
+    from .cli import code_version
     from .fill import fill
     from .geometry import Hopper
     from .protocol.discharge import DischargeSettings
@@ -458,36 +501,39 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
     from .store import Store
 
     h = Hopper(width=width, wall_height=1.2 * width + 6.0, D=D, n_orifices=n_orifices, w=w)
-    r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
-             threads=threads)
-    wall0 = time.perf_counter()
+    settings = DischargeSettings(open_orifices=open_orifices)
+    name = point_name(D, n_orifices, w, width, height, seed, params, ke_fill, open_orifices)
+    kw = dict(n_avalanches=n_avalanches, wall_budget=wall_budget,
+              checkpoint_every_s=checkpoint_every_s, on_avalanche=progress)
     with tempfile.TemporaryDirectory() as tmp:
-        store = Store(f"{tmp}/r.sqlite")
-        rid = store.new_run("avalanches", "", seed, "validate")
-        t0 = r.engine.state.time
-        run = DischargeRun(r.engine, h.orifice_edges(), h.width,
-                           DischargeSettings(open_orifices=open_orifices), store, rid,
-                           np.random.default_rng(seed), n_avalanches=n_avalanches,
-                           wall_budget=wall_budget, checkpoint_every_s=1e9,
-                           on_avalanche=progress)
-        run.run()
-        run.commit()
-        av = store.avalanches(rid)
-        events = store.events(rid)
-        t_end = run.engine.state.time
-        store.close()
-    n_grains = int(np.sum(r.engine.state.kind == GRAIN))
-    return dict(sizes=np.array([a["size"] for a in av], np.int64),
-                per_orifice=np.array([a["size_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
-                unjams=np.array([a["unjams_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
-                durations=np.array([a["duration"] for a in av], float),
-                events=events, t_discharge=t_end - t0, wall=time.perf_counter() - wall0,
-                n_grains=n_grains)
+        store = Store(store_path if store_path is not None else f"{tmp}/r.sqlite")
+        try:
+            rid = store.find_run(name)
+            if rid is not None and store.checkpoint(rid) is not None:
+                t0 = json.loads(store.run_info(rid)["config"])["t0"]
+                run = DischargeRun.resume(store, rid, settings, h.width, threads=threads, **kw)
+            else:  # new (or killed before its first checkpoint): fill, open, run
+                r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
+                         threads=threads)
+                t0 = r.engine.state.time
+                rid = store.new_run(name, json.dumps({"t0": t0}), seed, code_version())
+                run = DischargeRun(r.engine, h.orifice_edges(), h.width, settings, store, rid,
+                                   np.random.default_rng(seed), **kw)
+                run.commit()  # the filled hopper: from now on an interrupted call resumes
+            if run.ds.avalanche < n_avalanches:
+                run.run()
+                run.commit()
+            store.set_status(rid, "done" if run.ds.avalanche >= n_avalanches else "stopped")
+            st = run.engine.state
+            return _point_result(store, rid, n_avalanches, n_orifices, t0, st.time,
+                                 run.wall_used(), int(np.sum(st.kind == GRAIN)))
+        finally:
+            store.close()
 
 
 def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall_budget=600.0,
                           seed=0, threads=None, params=ContactParams(), ke_fill=1e-4,
-                          progress=None, max_steps=None):
+                          progress=None, max_steps=None, store_path=None):
     """:func:`avalanche_sizes_for` for several study points at once on the GPU engine.
 
     ``points``: list of dicts with ``D`` [d] and optionally ``n_orifices``, ``w`` [d],
@@ -498,62 +544,89 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
     together (:func:`hopperjam.protocol.replicas.run_replicas`); a point that has its
     ``n_avalanches`` (or has used ``wall_budget`` seconds) stops costing work.
     ``progress(k, row)`` is called after each avalanche of point k; ``max_steps``
-    caps the steps (tests). Returns one result dict per point, in
-    :func:`avalanche_sizes_for`'s format (``wall`` is the shared wall time).
+    caps the steps (tests). ``store_path``: as in :func:`avalanche_sizes_for`, but a
+    point is kept only when the batch ends: a point already stored with its
+    ``n_avalanches`` is read back and not run; any other runs from its fill again.
+    Returns one result dict per point, in :func:`avalanche_sizes_for`'s format
+    (``wall`` is the shared wall time).
     """
+    import json
     import tempfile
-    from dataclasses import replace
 
-    from .cuda_engine import ReplicaEngine
+    from .cli import code_version
     from .fill import fill
     from .geometry import Hopper
     from .protocol.discharge import DischargeSettings
-    from .protocol.replicas import run_replicas
-    from .protocol.run import DischargeRun
+    from .protocol.run import engine_from_bytes
     from .store import Store
 
     settings = DischargeSettings()
-    hoppers, fills = [], []
-    for pt in points:
-        wd = float(pt.get("width", width))
-        h = Hopper(width=wd, wall_height=1.2 * wd + 6.0, D=float(pt["D"]),
-                   n_orifices=int(pt.get("n_orifices", 1)), w=float(pt.get("w", 0.0)))
-        r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
-                 threads=threads)
-        hoppers.append(h)
-        fills.append(r.engine)
+    out = [None] * len(points)
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(store_path if store_path is not None else f"{tmp}/r.sqlite")
+        try:
+            todo, hoppers, fills, names = [], [], [], []
+            for k, pt in enumerate(points):
+                wd = float(pt.get("width", width))
+                h = Hopper(width=wd, wall_height=1.2 * wd + 6.0, D=float(pt["D"]),
+                           n_orifices=int(pt.get("n_orifices", 1)), w=float(pt.get("w", 0.0)))
+                name = point_name(pt["D"], h.n_orifices, pt.get("w", 0.0), wd, height, seed,
+                                  params, ke_fill, pt.get("open_orifices"))
+                rid = store.find_run(name)
+                if rid is not None and len(store.avalanches(rid)) >= n_avalanches:
+                    ck = store.checkpoint(rid)
+                    t0 = json.loads(store.run_info(rid)["config"])["t0"]
+                    stored, _, extra = engine_from_bytes(ck[2], threads=threads)
+                    out[k] = _point_result(store, rid, n_avalanches, h.n_orifices, t0, ck[1],
+                                           float(extra.get("wall_used", 0.0)),
+                                           int(np.sum(stored.state.kind == GRAIN)))
+                    continue
+                r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill,
+                         t_max=80.0, threads=threads)
+                todo.append(k)
+                hoppers.append(h)
+                fills.append(r.engine)
+                names.append(name)
+            if todo:
+                _batch(todo, points, hoppers, fills, names, store, settings, params, seed,
+                       n_avalanches, wall_budget, progress, max_steps, out, code_version())
+        finally:
+            store.close()
+    return out
+
+
+def _batch(todo, points, hoppers, fills, names, store, settings, params, seed, n_avalanches,
+           wall_budget, progress, max_steps, out, version):
+    """The replicas of :func:`avalanche_sizes_batch`: points ``todo`` (their hoppers,
+    fills and run names), stepped together; their results go into ``out``."""
+    import json
+    from dataclasses import replace
+
+    from .cuda_engine import ReplicaEngine
+    from .protocol.replicas import run_replicas
+    from .protocol.run import DischargeRun
+
     eng = ReplicaEngine([e.state for e in fills], params, contacts=[e.contacts for e in fills],
                         zexit=settings.exit_below)
     t0 = [e.state.time for e in fills]
     wall0 = time.perf_counter()
-    out = []
-    with tempfile.TemporaryDirectory() as tmp:
-        runs = []
-        for k, h in enumerate(hoppers):
-            store = Store(f"{tmp}/r{k}.sqlite")
-            rid = store.new_run("avalanches", "", seed, "validate")
-            cb = None if progress is None else (lambda row, k=k: progress(k, row))
-            st_k = replace(settings, open_orifices=points[k].get("open_orifices"))
-            runs.append(DischargeRun(eng.view(k), h.orifice_edges(), h.width, st_k, store,
-                                     rid, np.random.default_rng(seed), n_avalanches=n_avalanches,
-                                     wall_budget=wall_budget, checkpoint_every_s=1e9,
-                                     on_avalanche=cb))
-        run_replicas(eng, runs, max_steps=max_steps)
-        wall = time.perf_counter() - wall0
-        for k, run in enumerate(runs):
-            run.commit()
-            av = run.store.avalanches(run.run_id)
-            n_or = hoppers[k].n_orifices
-            st = run.engine.state
-            out.append(dict(
-                sizes=np.array([a["size"] for a in av], np.int64),
-                per_orifice=np.array([a["size_per_orifice"] for a in av], np.int64).reshape(-1, n_or),
-                unjams=np.array([a["unjams_per_orifice"] for a in av], np.int64).reshape(-1, n_or),
-                durations=np.array([a["duration"] for a in av], float),
-                events=run.store.events(run.run_id), t_discharge=st.time - t0[k], wall=wall,
-                n_grains=int(np.sum(st.kind == GRAIN))))
-            run.store.close()
-    return out
+    runs = []
+    for r, (k, h) in enumerate(zip(todo, hoppers)):
+        rid = store.new_run(names[r], json.dumps({"t0": t0[r]}), seed, version)
+        cb = None if progress is None else (lambda row, k=k: progress(k, row))
+        st_k = replace(settings, open_orifices=points[k].get("open_orifices"))
+        runs.append(DischargeRun(eng.view(r), h.orifice_edges(), h.width, st_k, store, rid,
+                                 np.random.default_rng(seed), n_avalanches=n_avalanches,
+                                 wall_budget=wall_budget, checkpoint_every_s=1e9,
+                                 on_avalanche=cb))
+    run_replicas(eng, runs, max_steps=max_steps)
+    wall = time.perf_counter() - wall0
+    for r, run in enumerate(runs):
+        run.commit()
+        store.set_status(run.run_id, "done" if run.ds.avalanche >= n_avalanches else "stopped")
+        st = run.engine.state
+        out[todo[r]] = _point_result(store, run.run_id, n_avalanches, hoppers[r].n_orifices,
+                                     t0[r], st.time, wall, int(np.sum(st.kind == GRAIN)))
 
 
 def compare_sizes(a, b, alternative="greater"):

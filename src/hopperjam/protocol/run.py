@@ -75,12 +75,17 @@ class DischargeRun:
 
     ``edges`` (n, 2): orifice edges [d]; ``width``: hopper inner width [d];
     ``store``/``run_id``: where results go; ``rng``: numpy Generator (reinsertion).
+    ``wall_before`` [s]: wall time the run used before this invocation (a resumed run's
+    is read from its checkpoint); :meth:`wall_used` adds this invocation's, and every
+    checkpoint keeps it. ``wall_budget`` counts this invocation only.
     """
 
     def __init__(self, engine, edges, width, settings: DischargeSettings, store: Store, run_id,
                  rng, n_avalanches=100, wall_budget=None, max_time=None, checkpoint_every_s=60.0,
-                 ds: DischargeState | None = None, on_avalanche=None, on_check=None, sync=None):
+                 ds: DischargeState | None = None, on_avalanche=None, on_check=None, sync=None,
+                 wall_before=0.0):
         self.engine = engine
+        self.wall_before = float(wall_before)
         self.sync = sync if sync is not None else (lambda flag: flag)
         self.settings = settings
         self.store = store
@@ -101,10 +106,15 @@ class DischargeRun:
         ops.append(Checkpoint(self, settings.check_every, checkpoint_every_s))
         self.sim = Simulation(engine, ops)
 
+    def wall_used(self):
+        """Wall time [s] the run has used, over all its invocations."""
+        return self.wall_before + (_time.monotonic() - self.t_start)
+
     def commit(self):
         """Write pending rows and a checkpoint in one transaction."""
         av, ex, ev = self.ds.take_rows()
-        blob = engine_to_bytes(self.engine, self.rng, {"discharge": self.ds.to_json()})
+        blob = engine_to_bytes(self.engine, self.rng, {"discharge": self.ds.to_json(),
+                                                       "wall_used": self.wall_used()})
         st = self.engine.state
         self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev,
                           checkpoint=(st.step, st.time, blob))
@@ -121,6 +131,7 @@ class DischargeRun:
             raise ValueError(f"run {run_id} has no checkpoint to resume from")
         engine, rng, extra = engine_from_bytes(ck[2], threads=threads)
         ds = DischargeState.from_json(extra["discharge"])
+        kw.setdefault("wall_before", float(extra.get("wall_used", 0.0)))
         return cls(engine, ds.edges, width, settings, store, run_id, rng, ds=ds, **kw)
 
 
