@@ -270,3 +270,43 @@ def test_discharge_rate_counts_exits_after_the_skip():
     assert n > 10
     assert W == pytest.approx(n / 4.0, rel=1e-12)
     assert dW >= 0.0
+
+
+def test_show_lists_the_runs_of_a_store(tmp_path, capsys):
+    """``hopperjam show FILE``: one line per stored run, with its avalanche count, mean
+    size and standard error and, for a validate --avalanches point, its parameters;
+    ``--run N`` prints that run's avalanches; a wrong N or a file that is not a
+    database is one line."""
+    import math
+
+    from hopperjam import cli
+    from hopperjam.store import Store
+    from hopperjam.validate import point_name
+
+    db = tmp_path / "av.sqlite"
+    sizes = [3, 10, 41]
+    with Store(db) as st:
+        rid = st.new_run(point_name(3.0, n_orifices=2, w=10.0, width=28.0, height=15.0, seed=11,
+                                    open_orifices=[0]), "{}", 11, "test")
+        st.commit(rid, avalanches=[dict(idx=k, size=s, size_per_orifice=[s, 0],
+                                        unjams_per_orifice=[0, 0], start_time=k, end_time=k + 0.5,
+                                        duration=0.5, steps=100) for k, s in enumerate(sizes)])
+        st.set_status(rid, "done")
+        st.new_run("something else", "", 0, "test")
+    assert cli.main(["show", str(db)]) == 0
+    out = capsys.readouterr().out
+    line = [ln for ln in out.splitlines() if ln.strip().startswith("1 ")][0]
+    se = math.sqrt(sum((s - 18.0) ** 2 for s in sizes) / 2 / 3)
+    assert line.split()[:6] == ["1", "done", "3", "18.00", "+-", f"{se:.2f}"]
+    assert "D=3 orifices 2 w=10 open [0] width 28 height 15 seed 11" in line
+    assert "something else" in out
+    assert cli.main(["show", str(db), "--run", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "3 avalanches, mean s = 18.00" in out and "seed 11" in out.splitlines()[0]
+    assert cli.main(["show", str(db), "--run", "9"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--run 9" in err and "runs 1, 2" in err
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not a database\n" * 50)
+    assert cli.main(["show", str(bad)]) == 2
+    assert "not a results database" in capsys.readouterr().err

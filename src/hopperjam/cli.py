@@ -781,31 +781,95 @@ def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
 # ---------------------------------------------------------------------- show
 def cmd_show(args) -> int:
     out = Path(args.dir)
+    if out.is_file():
+        return _show_store(out, args.run)
     run_id = _existing_run(out) if out.is_dir() else None
     if run_id is None:
         raise UserError(f"{out}: no run in {out / RESULTS}")
+    if args.run is not None and args.run != run_id:
+        raise UserError(f"show --run {args.run}: {out / RESULTS} holds run {run_id}")
     store = _open_store(out)
     try:
-        info = store.run_info(run_id)
-        av = store.avalanches(run_id)
-        ck = store.checkpoint(run_id)
-        print(f"run {run_id} ({info['name']}): status {info['status']}, seed {info['seed']}, "
-              f"code {info['code_version']}"
-              + (f", checkpoint at step {ck[0]}, t = {ck[1]:.3f} tau" if ck else ""))
-        print(f"{'idx':>5} {'size':>6} {'per orifice':>14} {'unjams':>10} {'start':>10} "
-              f"{'end':>10} {'duration':>9}")
-        for a in av:
-            print(f"{a['idx']:>5} {a['size']:>6} {str(a['size_per_orifice']):>14} "
-                  f"{str(a['unjams_per_orifice']):>10} {a['start_time']:>10.3f} "
-                  f"{a['end_time']:>10.3f} {a['duration']:>9.3f}")
-        if av:
-            import numpy as np
-
-            s = np.array([a["size"] for a in av], float)
-            se = f"{s.std(ddof=1) / math.sqrt(s.size):.2f}" if s.size > 1 else "n/a"
-            print(f"{len(av)} avalanches, mean s = {s.mean():.2f} +- {se} (standard error)")
+        _print_run(store, run_id)
     finally:
         store.close()
+    return 0
+
+
+def _mean_se(sizes) -> str:
+    """'<s> +- se' of a list of sizes (se: standard error; n/a for one size)."""
+    s = [float(x) for x in sizes]
+    m = sum(s) / len(s)
+    se = (f"{math.sqrt(sum((x - m) ** 2 for x in s) / (len(s) - 1) / len(s)):.2f}"
+          if len(s) > 1 else "n/a")
+    return f"{m:.2f} +- {se}"
+
+
+def _print_run(store, run_id):
+    """One run's avalanche table (times in tau, sizes in grains)."""
+    info = store.run_info(run_id)
+    av = store.avalanches(run_id)
+    ck = store.checkpoint(run_id)
+    print(f"run {run_id} ({_run_label(info['name'])}): status {info['status']}, seed {info['seed']}, "
+          f"code {info['code_version']}"
+          + (f", checkpoint at step {ck[0]}, t = {ck[1]:.3f} tau" if ck else ""))
+    print(f"{'idx':>5} {'size':>6} {'per orifice':>14} {'unjams':>10} {'start':>10} "
+          f"{'end':>10} {'duration':>9}")
+    for a in av:
+        print(f"{a['idx']:>5} {a['size']:>6} {str(a['size_per_orifice']):>14} "
+              f"{str(a['unjams_per_orifice']):>10} {a['start_time']:>10.3f} "
+              f"{a['end_time']:>10.3f} {a['duration']:>9.3f}")
+    if av:
+        print(f"{len(av)} avalanches, mean s = {_mean_se([a['size'] for a in av])} "
+              f"(standard error)")
+
+
+def _run_label(name) -> str:
+    """A short label of a stored run: a ``validate --avalanches`` point's parameters
+    (:func:`hopperjam.validate.point_name`), else the run's name."""
+    prefix = "validate-avalanches "
+    if not name.startswith(prefix):
+        return name
+    try:
+        p = json.loads(name[len(prefix):])
+        lab = f"D={p['D']:g} orifices {p['n_orifices']}"
+        if p["n_orifices"] > 1:
+            lab += f" w={p['w']:g}"
+        if p.get("open_orifices") is not None:
+            lab += f" open {p['open_orifices']}"
+        return lab + f" width {p['width']:g} height {p['height']:g} seed {p['seed']}"
+    except (ValueError, KeyError, TypeError):
+        return name
+
+
+def _show_store(path, run=None) -> int:
+    """``hopperjam show FILE``: the runs of a results database (e.g. the
+    ``validate --avalanches`` store), one line each; ``--run N``: that run's table."""
+    import sqlite3
+
+    from .store import Store
+
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        rows = con.execute("SELECT run_id, name, status FROM runs ORDER BY run_id").fetchall()
+        con.close()
+    except sqlite3.DatabaseError as e:
+        raise UserError(f"{path}: not a results database ({e})") from None
+    if run is not None:
+        if run not in [r[0] for r in rows]:
+            raise UserError(f"show --run {run}: no such run in {path} (runs "
+                            f"{', '.join(str(r[0]) for r in rows) or 'none'})")
+        with Store(path) as st:
+            _print_run(st, run)
+        return 0
+    print(f"{path}: {len(rows)} run{'s' if len(rows) != 1 else ''} (sizes in grains; "
+          f"hopperjam show {path} --run N for one run's avalanches)")
+    print(f"{'run':>4} {'status':>8} {'n':>5} {'<s> +- se':>16}  point")
+    with Store(path) as st:
+        for rid, name, status in rows:
+            sizes = [a["size"] for a in st.avalanches(rid)]
+            ms = _mean_se(sizes) if sizes else "-"
+            print(f"{rid:>4} {status:>8} {len(sizes):>5} {ms:>16}  {_run_label(name)}")
     return 0
 
 
@@ -1340,8 +1404,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 
-    sh = sub.add_parser("show", help="print the avalanche table of a run folder")
-    sh.add_argument("dir", metavar="DIR")
+    sh = sub.add_parser("show", help="print the avalanche table of a run folder, or the runs "
+                                     "of a results database")
+    sh.add_argument("dir", metavar="DIR|FILE",
+                    help="a run folder (its results.sqlite), or a results database such as "
+                         "the validate --avalanches store: one line per run")
+    sh.add_argument("--run", type=int, default=None, metavar="N",
+                    help="the avalanche table of run N")
     sh.set_defaults(func=cmd_show)
 
     v = sub.add_parser("validate", help="check the engine against analytic results (and LAMMPS)",
