@@ -170,7 +170,7 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     err = []
     for line in p.stderr:
         err.append(line)
-        if "avalanche 1:" in line:
+        if "avalanche 1/2:" in line:
             p.send_signal(signal.SIGINT)
             break
     rest_out, rest_err = p.communicate(timeout=120)
@@ -310,3 +310,33 @@ def test_show_lists_the_runs_of_a_store(tmp_path, capsys):
     bad.write_text("not a database\n" * 50)
     assert cli.main(["show", str(bad)]) == 2
     assert "not a results database" in capsys.readouterr().err
+
+
+def test_avalanche_log_eta(monkeypatch, capsys):
+    """validate --avalanches' line per avalanche: count out of n and an ETA from the
+    rate since this call's first avalanche, capped by the budget left; it survives
+    pickling (the --workers path) with its clock restarted."""
+    import pickle
+
+    from hopperjam import cli
+
+    clock = [1000.0]
+    monkeypatch.setattr(cli.time, "monotonic", lambda: clock[0])
+    log = cli._AvalancheLog("w=5", n=10, budget=3600.0)
+    row = dict(size=7, size_per_orifice=[3, 4], unjams_per_orifice=[0, 1])
+    clock[0] += 100.0
+    log(dict(row, idx=2))  # resumed at 3 avalanches: no rate yet
+    clock[0] += 60.0
+    log(dict(row, idx=4))  # 2 avalanches in 60 s: 5 left take 150 s
+    clock[0] += 3400.0
+    log(dict(row, idx=5))  # 3 in 3460 s: 4 left would take 4613 s; 40 s of budget left
+    log(dict(row, idx=9))
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == ("  w=5: avalanche 3/10: s = 7 (per orifice [3, 4], unjams [0, 1]), "
+                        "at most 0:58:20 left (--budget)")
+    assert lines[1].endswith("avalanche 5/10: s = 7 (per orifice [3, 4], unjams [0, 1]), "
+                             "ETA 0:02:30")
+    assert lines[2].endswith("ETA 0:00:40") and lines[3].endswith("point done")
+    clock[0] = 5.0
+    again = pickle.loads(pickle.dumps(log))
+    assert again.first is None and again.t0 == 5.0 and again.n == 10

@@ -1016,11 +1016,50 @@ def _validate_beverloo(args) -> int:
     return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
 
 
-def _print_avalanche(tag, row):
-    """Progress of ``validate --avalanches``: one line per avalanche, on stderr."""
-    print(f"  {tag}: avalanche {row['idx'] + 1}: s = {row['size']} "
-          f"(per orifice {row['size_per_orifice']}, unjams {row['unjams_per_orifice']})",
-          file=sys.stderr, flush=True)
+def _hms(seconds) -> str:
+    """Seconds as h:mm:ss."""
+    s = int(round(max(0.0, seconds)))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class _AvalancheLog:
+    """Progress of one point of ``validate --avalanches``: a line per avalanche on
+    stderr, with the point's count out of ``n`` and an ETA, from this call's rate of
+    avalanches (from the second one on), capped by what is left of the point's wall
+    ``budget`` [s] (counted here from the call's start, the fill included: the cap is
+    a little early). Picklable: a worker process starts its clock when it gets it."""
+
+    def __init__(self, tag, n, budget):
+        self.tag, self.n, self.budget = tag, int(n), float(budget)
+        self._start()
+
+    def _start(self):
+        self.t0 = time.monotonic()
+        self.first = None  # (count, time) of this call's first avalanche
+
+    def __getstate__(self):
+        return dict(tag=self.tag, n=self.n, budget=self.budget)
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._start()
+
+    def __call__(self, row):
+        now = time.monotonic()
+        k = row["idx"] + 1
+        left = max(0.0, self.budget - (now - self.t0))
+        if self.first is None:
+            self.first = (k, now)
+        if k >= self.n:
+            eta = ", point done"
+        elif k > self.first[0]:
+            rate = (k - self.first[0]) / (now - self.first[1])
+            eta = f", ETA {_hms(min((self.n - k) / rate, left))}"
+        else:
+            eta = f", at most {_hms(left)} left (--budget)"
+        print(f"  {self.tag}: avalanche {k}/{self.n}: s = {row['size']} "
+              f"(per orifice {row['size_per_orifice']}, unjams {row['unjams_per_orifice']})"
+              f"{eta}", file=sys.stderr, flush=True)
 
 
 def _pool_runs(runs):
@@ -1076,9 +1115,10 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
     """Run every point once per seed into ``runs[(key, seed)]``: on the GPU engine (one
     batch of replicas per seed), on ``--workers`` processes, or one after another; each
     point's run is kept in ``store_path`` (None: nowhere)."""
-    import functools
-
     from . import validate as V
+
+    def log(tag, sd):
+        return _AvalancheLog(label(tag, sd), args.n, args.budget)
 
     if args.engine == "cuda":
         # every point is a replica of one GPU engine, all stepped together (per seed)
@@ -1087,10 +1127,11 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
               file=sys.stderr)
         pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
         for sd in seeds:
+            logs = [log(tag, sd) for _, tag, _ in points]
             res = V.avalanche_sizes_batch(
                 pts, width=args.width, height=args.height, n_avalanches=args.n,
                 wall_budget=args.budget, seed=sd, threads=threads, store_path=store_path,
-                progress=lambda k, row: _print_avalanche(label(points[k][1], sd), row))
+                progress=lambda k, row: logs[k](row))
             runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
     elif args.workers > 1:
         # one point and seed per process, one numba thread each
@@ -1104,7 +1145,7 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
         try:
             futs = {(key, sd): pool.submit(avalanche_point_task, dict(
                 **kw, seed=sd, threads=1, store_path=store_path,
-                progress=functools.partial(_print_avalanche, label(tag, sd))))
+                progress=log(tag, sd)))
                 for key, tag, kw in points for sd in seeds}
             runs.update({k: f.result() for k, f in futs.items()})
         except KeyboardInterrupt:
@@ -1118,7 +1159,7 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
             for sd in seeds:
                 runs[(key, sd)] = V.avalanche_sizes_for(
                     **kw, seed=sd, threads=threads, store_path=store_path,
-                    progress=functools.partial(_print_avalanche, label(tag, sd)))
+                    progress=log(tag, sd))
 
 
 def _validate_avalanches(args) -> int:
@@ -1168,6 +1209,15 @@ def _validate_avalanches(args) -> int:
         have = _stored_points(store_path, [kw for _, _, kw in points], seeds, args.n)
         print(f"validate --avalanches: results in {store_path} ({have} of "
               f"{len(points) * len(seeds)} point runs finished there before)", file=sys.stderr)
+    else:
+        have = 0
+    left = len(points) * len(seeds) - have
+    if left:
+        par = len(points) if args.engine == "cuda" else args.workers  # cuda: a batch per seed
+        print(f"validate --avalanches: {left} point run{'s' if left != 1 else ''} to go, at "
+              f"most {_hms(math.ceil(left / par) * args.budget)} of wall time (--budget "
+              f"{args.budget:g} s each{f', {par} at a time' if par > 1 else ''}; fills extra)",
+              file=sys.stderr)
     try:
         _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label)
     except KeyboardInterrupt:
