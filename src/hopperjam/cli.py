@@ -797,12 +797,11 @@ def cmd_show(args) -> int:
 
 
 def _mean_se(sizes) -> str:
-    """'<s> +- se' of a list of sizes (se: standard error; n/a for one size)."""
-    s = [float(x) for x in sizes]
-    m = sum(s) / len(s)
-    se = (f"{math.sqrt(sum((x - m) ** 2 for x in s) / (len(s) - 1) / len(s)):.2f}"
-          if len(s) > 1 else "n/a")
-    return f"{m:.2f} +- {se}"
+    """'<s> +- se' of a list of sizes (``analysis.core.mean_with_error``; n/a for one)."""
+    from .analysis.core import mean_with_error
+
+    m, e = mean_with_error(sizes)
+    return f"{m:.2f} +- {e:.2f}" if e == e else f"{m:.2f} +- n/a"
 
 
 def _print_run(store, run_id):
