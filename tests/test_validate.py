@@ -152,6 +152,29 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
                                                                         height=4.0, seed=1)
 
 
+def test_avalanche_point_advanced_by_another_process_is_one_error(tmp_path):
+    """Two commands on one store and point: the one that resumed from the older
+    checkpoint cannot write its avalanches over the other's (the rows' primary key);
+    it raises a ValueError (one line in the CLI), and the store keeps the other's."""
+    import sqlite3
+
+    from hopperjam.validate import avalanche_sizes_for
+
+    db = tmp_path / "av.sqlite"
+    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1, store_path=db)
+    avalanche_sizes_for(2.0, n_avalanches=1, **kw)
+    with sqlite3.connect(db) as c:
+        old = c.execute("SELECT step, time, blob FROM checkpoints").fetchone()
+    done = avalanche_sizes_for(2.0, n_avalanches=2, **kw)  # "the other process"
+    with sqlite3.connect(db) as c:  # this one had loaded the older checkpoint
+        c.execute("UPDATE checkpoints SET step = ?, time = ?, blob = ?", old)
+    with pytest.raises(ValueError, match="advanced by another process"):
+        avalanche_sizes_for(2.0, n_avalanches=2, **kw)
+    with sqlite3.connect(db) as c:
+        sizes = [r[0] for r in c.execute("SELECT size FROM avalanches ORDER BY idx")]
+    assert sizes == done["sizes"].tolist()
+
+
 def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     """``--workers 2`` with two seeds, stopped by SIGINT to the main process after the
     first avalanche (as GNU timeout or a batch system does): exit 130, one line, no

@@ -1147,8 +1147,9 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
                 progress=log(tag, sd)))
                 for key, tag, kw in points for sd in seeds}
             runs.update({k: f.result() for k, f in futs.items()})
-        except KeyboardInterrupt:
-            # no queued point starts; the running ones stop at their last checkpoint
+        except BaseException:
+            # Ctrl-C, or a point failed: no queued point starts, and the running ones
+            # stop at their last checkpoint
             pool.shutdown(wait=False, cancel_futures=True)
             _interrupt_children()
             raise

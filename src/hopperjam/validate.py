@@ -491,6 +491,7 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
     t_discharge [tau], wall [s] (over all calls), n_grains).
     """
     import json
+    import sqlite3
     import tempfile
 
     from .cli import code_version
@@ -521,8 +522,14 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
                                    np.random.default_rng(seed), **kw)
                 run.commit()  # the filled hopper: from now on an interrupted call resumes
             if run.ds.avalanche < n_avalanches:
-                run.run()
-                run.commit()
+                try:
+                    run.run()
+                    run.commit()
+                except sqlite3.IntegrityError:
+                    raise ValueError(f"{store_path}: the stored run {rid} of this point was "
+                                     f"advanced by another process meanwhile (two commands "
+                                     f"on one --store?); run it again when that one is "
+                                     f"done") from None
             store.set_status(rid, "done" if run.ds.avalanche >= n_avalanches else "stopped")
             st = run.engine.state
             return _point_result(store, rid, n_avalanches, n_orifices, t0, st.time,
