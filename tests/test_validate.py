@@ -363,3 +363,40 @@ def test_avalanche_log_eta(monkeypatch, capsys):
     clock[0] = 5.0
     again = pickle.loads(pickle.dumps(log))
     assert again.first is None and again.t0 == 5.0 and again.n == 10
+
+
+def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
+    """``--plot FILE``: the figure of the size distributions, <s>(D) with its fit and
+    s_m/s0 against w (with the control); a wrong format is refused before anything runs."""
+    import json
+
+    import hopperjam.validate as V
+    from hopperjam import cli
+
+    rng = np.random.default_rng(8)
+
+    def fake(D, n_orifices=1, w=0.0, n_avalanches=50, open_orifices=None, **kw):
+        mean = 40.0 * np.exp(0.3 * (D ** 2 - 9)) * (2 if n_orifices == 2 else 1)
+        mean *= 0.5 if open_orifices == [0] else 1.0
+        s = rng.exponential(mean, n_avalanches).astype(np.int64) + 1
+        return dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_orifices), int),
+                    durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
+                    n_grains=100)
+
+    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    monkeypatch.chdir(tmp_path)
+    args = ["validate", "--avalanches", "--D", "3", "3.5", "--w", "5", "10", "--n", "50",
+            "--control", "--json"]
+    assert cli.main(args + ["--plot", "fig.txt"]) == 2
+    assert "--plot fig.txt: unknown figure format 'txt'" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # refused before the store was made
+    cli.main(args + ["--plot", "fig.png"])
+    out = capsys.readouterr().out
+    assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    fig = V.plot_avalanche_check(json.loads(out[out.index("{"):]), tmp_path / "again.pdf")
+    a, b, c = fig.axes
+    assert len(a.get_lines()) == 2 + 2 + 2  # two D's, two w's, two controls
+    assert b.get_yscale() == "log" and len(b.get_lines()) >= 1  # the fit curve
+    legend = [t.get_text() for t in c.get_legend().get_texts()]
+    assert legend == [r"$s_m/s_0$, two orifices", r"$s_c/s_0$, orifice 1 plugged"]
+    assert (tmp_path / "again.pdf").stat().st_size > 1000

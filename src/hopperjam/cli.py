@@ -1178,6 +1178,16 @@ def _validate_avalanches(args) -> int:
                     ("--height", args.height), ("--workers", args.workers)):
         if not v > 0:
             raise UserError(f"validate {name} = {v:g}: must be > 0")
+    if args.plot is not None:
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        kinds = FigureCanvasBase.get_supported_filetypes()
+        suffix = Path(args.plot).suffix.lstrip(".").lower()
+        if suffix not in kinds:
+            raise UserError(f"validate --plot {args.plot}: unknown figure format "
+                            f"{suffix or '(no suffix)'!r} (one of {', '.join(sorted(kinds))})")
+        if not Path(args.plot).parent.is_dir():
+            raise UserError(f"validate --plot {args.plot}: no folder {Path(args.plot).parent}")
     if args.workers > 1 and args.engine == "cuda":
         raise UserError(f"validate --workers {args.workers}: the cuda engine runs every point "
                         f"in one process (leave --workers out)")
@@ -1299,6 +1309,11 @@ def _validate_avalanches(args) -> int:
                   f"{cm['p']:>8.2g} {r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
     if args.json:
         print(json.dumps(out, indent=1))
+    if args.plot is not None:
+        from .validate import plot_avalanche_check
+
+        plot_avalanche_check(out, args.plot)
+        print(f"validate: figure {args.plot}", file=sys.stderr)
     return 0 if ok else 1
 
 
@@ -1517,6 +1532,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "checkpoint each minute; the same command again continues an "
                         "interrupted run and reads finished points back (a larger --n "
                         "extends them). Default runs/validate-avalanches.sqlite")
+    v.add_argument("--plot", default=None, metavar="FILE",
+                   help="--avalanches: also draw the size distributions, <s>(D) with its fit "
+                        "and s_m/s0 against w into FILE (.png, .pdf, .svg)")
     v.add_argument("--no-store", action="store_true", dest="no_store",
                    help="--avalanches: keep nothing (a temporary database per point)")
     v.add_argument("--workers", type=int, default=1, metavar="K",

@@ -714,3 +714,75 @@ def s0_fit(D, s, ds):
     A = math.exp(beta[0])
     return dict(A=A, dA=A * math.sqrt(cov[0, 0]), C=float(beta[1]), dC=math.sqrt(cov[1, 1]),
                 chi2=chi2, dof=int(D.size - 2))
+
+
+def plot_avalanche_check(res, path):
+    """The figure of ``hopperjam validate --avalanches --plot PATH``, from its JSON
+    result ``res`` (keys single, double, control, fit): (a) P(S > s), log scale, of the
+    single-orifice sizes s at each D, of s/2 with two orifices at each w and of the
+    control's sizes (orifice 1 plugged); (b) <s> against D with the fit A exp(C D^2),
+    when there are single-orifice points; (c) s_m/s0 against w, and the control's
+    s_c/s0, when there are two-orifice points. Sizes in grains, lengths in d. Writes
+    ``path`` (any format matplotlib knows, by its suffix) and returns the Figure."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    single = [p for p in res.get("single", []) if p["n"]]
+    double = [p for p in res.get("double", []) if p["n"]]
+    control = [p for p in res.get("control", []) if p["n"]]
+    panels = 1 + bool(single) + bool(double)
+    fig, axs = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
+    axs = list(axs[0])
+    ax = axs.pop(0)
+
+    def ccdf(sizes, **kw):
+        s = np.sort(np.asarray(sizes, float))
+        ax.step(s, 1.0 - np.arange(s.size) / s.size, where="post", **kw)
+
+    for p in single:
+        ccdf(p["sizes"], label=f"one orifice, D = {p['D']:g} (n = {p['n']})")
+    for p in double:
+        ccdf(np.asarray(p["sizes"]) / 2.0, ls="--",
+             label=f"two orifices, w = {p['w']:g}: s/2 (n = {p['n']})")
+    for p in control:
+        ccdf(p["sizes"], ls=":", label=f"control, w = {p['w']:g} (n = {p['n']})")
+    ax.set_yscale("log")
+    ax.set_xlabel("avalanche size s [grains]")
+    ax.set_ylabel("P(S > s)")
+    ax.set_title("(a) size distributions", fontsize=9)
+    ax.legend(fontsize=6)
+    if single:
+        ax = axs.pop(0)
+        D = np.array([p["D"] for p in single])
+        ax.errorbar(D, [p["mean"] for p in single], yerr=[p["err"] for p in single], fmt="o",
+                    color="k", capsize=3, label="simulation")
+        f = res.get("fit")
+        if f:
+            dd = np.linspace(D.min(), D.max(), 50)
+            ax.plot(dd, f["A"] * np.exp(f["C"] * dd ** 2), "r--",
+                    label=rf"$A\,e^{{C D^2}}$, C = {f['C']:.3f} $\pm$ {f['dC']:.3f}")
+        ax.set_yscale("log")
+        ax.set_xlabel("D [d]")
+        ax.set_ylabel(r"$\langle s\rangle$ [grains]")
+        ax.set_title("(b) one orifice", fontsize=9)
+        ax.legend(fontsize=7)
+    if double:
+        ax = axs.pop(0)
+        ax.errorbar([p["w"] for p in double], [p["ratio"] for p in double],
+                    yerr=[p["ratio_err"] for p in double], fmt="o-", color="k", capsize=3,
+                    label=r"$s_m/s_0$, two orifices")
+        if control:
+            ax.errorbar([p["w"] for p in control], [p["ratio_s0"] for p in control],
+                        yerr=[p["ratio_s0_err"] for p in control], fmt="s:", color="tab:blue",
+                        capsize=3, label=r"$s_c/s_0$, orifice 1 plugged")
+        ax.axhline(1.0, color="0.6", lw=0.8)
+        ax.set_xlabel("gap w [d]")
+        ax.set_ylabel("ratio to the single-orifice <s>")
+        ax.set_title("(c) unjamming by the neighbour", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return fig
