@@ -721,7 +721,7 @@ def plot_avalanche_check(res, path):
     result ``res`` (keys single, double, control, fit): (a) P(S > s), log scale, of the
     single-orifice sizes s at each D, of s/2 with two orifices at each w and of the
     control's sizes (orifice 1 plugged); (b) <s> against D with the fit A exp(C D^2),
-    when there are single-orifice points; (c) s_m/s0 against w, and the control's
+    when there are two D or more; (c) s_m/s0 against w, and the control's
     s_c/s0, when there are two-orifice points. Sizes in grains, lengths in d. Writes
     ``path`` (any format matplotlib knows, by its suffix) and returns the Figure."""
     import matplotlib
@@ -732,7 +732,7 @@ def plot_avalanche_check(res, path):
     single = [p for p in res.get("single", []) if p["n"]]
     double = [p for p in res.get("double", []) if p["n"]]
     control = [p for p in res.get("control", []) if p["n"]]
-    panels = 1 + bool(single) + bool(double)
+    panels = 1 + (len(single) >= 2) + bool(double)
     fig, axs = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
     axs = list(axs[0])
     ax = axs.pop(0)
@@ -753,7 +753,7 @@ def plot_avalanche_check(res, path):
     ax.set_ylabel("P(S > s)")
     ax.set_title("(a) size distributions", fontsize=9)
     ax.legend(fontsize=6)
-    if single:
+    if len(single) >= 2:
         ax = axs.pop(0)
         D = np.array([p["D"] for p in single])
         ax.errorbar(D, [p["mean"] for p in single], yerr=[p["err"] for p in single], fmt="o",
