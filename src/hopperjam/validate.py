@@ -736,6 +736,7 @@ def plot_avalanche_check(res, path):
     fig, axs = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
     axs = list(axs[0])
     ax = axs.pop(0)
+    letters = iter("abc")
 
     def ccdf(sizes, **kw):
         s = np.sort(np.asarray(sizes, float))
@@ -751,7 +752,7 @@ def plot_avalanche_check(res, path):
     ax.set_yscale("log")
     ax.set_xlabel("avalanche size s [grains]")
     ax.set_ylabel("P(S > s)")
-    ax.set_title("(a) size distributions", fontsize=9)
+    ax.set_title(f"({next(letters)}) size distributions", fontsize=9)
     ax.legend(fontsize=6)
     if len(single) >= 2:
         ax = axs.pop(0)
@@ -766,7 +767,7 @@ def plot_avalanche_check(res, path):
         ax.set_yscale("log")
         ax.set_xlabel("D [d]")
         ax.set_ylabel(r"$\langle s\rangle$ [grains]")
-        ax.set_title("(b) one orifice", fontsize=9)
+        ax.set_title(f"({next(letters)}) one orifice", fontsize=9)
         ax.legend(fontsize=7)
     if double:
         ax = axs.pop(0)
@@ -780,7 +781,7 @@ def plot_avalanche_check(res, path):
         ax.axhline(1.0, color="0.6", lw=0.8)
         ax.set_xlabel("gap w [d]")
         ax.set_ylabel("ratio to the single-orifice <s>")
-        ax.set_title("(c) unjamming by the neighbour", fontsize=9)
+        ax.set_title(f"({next(letters)}) unjamming by the neighbour", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
