@@ -400,3 +400,33 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
     legend = [t.get_text() for t in c.get_legend().get_texts()]
     assert legend == [r"$s_m/s_0$, two orifices", r"$s_c/s_0$, orifice 1 plugged"]
     assert (tmp_path / "again.pdf").stat().st_size > 1000
+
+
+def test_validate_avalanches_says_when_a_point_is_stored_by_another_version(monkeypatch,
+                                                                             capsys, tmp_path):
+    """A point stored only by another hopperjam version is not continued (its name
+    includes the version); the command says so in one line before it starts it again."""
+    import json
+
+    import hopperjam.validate as V
+    from hopperjam import cli
+    from hopperjam.store import Store
+
+    def fake(D, n_orifices=1, n_avalanches=50, **kw):
+        s = np.arange(1, n_avalanches + 1, dtype=np.int64)
+        return dict(sizes=s, per_orifice=np.c_[s], unjams=np.zeros((s.size, n_orifices), int),
+                    durations=np.ones(s.size), events=[], t_discharge=1.0, wall=1.0,
+                    n_grains=100)
+
+    db = tmp_path / "av.sqlite"
+    name = V.point_name(3.0, width=24.0, height=20.0, seed=0)
+    prefix = "validate-avalanches "
+    old = json.loads(name[len(prefix):])
+    old["version"] = "0.0.1"
+    with Store(db) as st:
+        st.new_run(prefix + json.dumps(old, sort_keys=True), "{}", 0, "0.0.1")
+    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    cli.main(["validate", "--avalanches", "--D", "3", "--w", "--n", "5", "--store", str(db)])
+    err = capsys.readouterr().err
+    assert "(0 of 1 point runs finished there before)" in err
+    assert "1 of them is there only from another hopperjam version, and starts again" in err

@@ -1093,21 +1093,32 @@ def _avalanche_store(path) -> Path:
     return path
 
 
-def _stored_points(store_path, kws, seeds, n) -> int:
-    """How many of the point runs (``avalanche_sizes_for`` keywords ``kws`` x ``seeds``)
-    ``store_path`` holds with at least ``n`` avalanches."""
+def _stored_points(store_path, kws, seeds, n) -> tuple[int, int]:
+    """Of the point runs (``avalanche_sizes_for`` keywords ``kws`` x ``seeds``): how many
+    ``store_path`` holds with at least ``n`` avalanches, and how many it holds only from
+    another package version (not continued: :func:`hopperjam.validate.point_name`)."""
     from .store import Store
     from .validate import point_name
 
     stop = {"n_avalanches", "wall_budget"}
-    have = 0
+    prefix = "validate-avalanches "
+
+    def unversioned(name):
+        d = json.loads(name[len(prefix):])
+        d.pop("version", None)
+        return json.dumps(d, sort_keys=True)
+
+    have = other = 0
     with Store(store_path) as st:
+        names = [r[0] for r in st.db.execute("SELECT name FROM runs")]
+        older = {unversioned(nm) for nm in names if nm.startswith(prefix)}
         for kw in kws:
             for sd in seeds:
-                rid = st.find_run(point_name(**{k: v for k, v in kw.items() if k not in stop},
-                                             seed=sd))
+                name = point_name(**{k: v for k, v in kw.items() if k not in stop}, seed=sd)
+                rid = st.find_run(name)
                 have += rid is not None and len(st.avalanches(rid)) >= n
-    return have
+                other += rid is None and unversioned(name) in older
+    return have, other
 
 
 def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label):
@@ -1216,9 +1227,14 @@ def _validate_avalanches(args) -> int:
         return f"{tag} seed {sd}" if len(seeds) > 1 else tag
 
     if store_path is not None:
-        have = _stored_points(store_path, [kw for _, _, kw in points], seeds, args.n)
+        have, other = _stored_points(store_path, [kw for _, _, kw in points], seeds, args.n)
         print(f"validate --avalanches: results in {store_path} ({have} of "
               f"{len(points) * len(seeds)} point runs finished there before)", file=sys.stderr)
+        if other:
+            is_, start = ("is", "starts") if other == 1 else ("are", "start")
+            print(f"validate --avalanches: {other} of them {is_} there only from another "
+                  f"hopperjam version, and {start} again (a run is never continued by "
+                  f"another version)", file=sys.stderr)
     else:
         have = 0
     left = len(points) * len(seeds) - have
