@@ -420,11 +420,10 @@ def test_validate_avalanches_says_when_a_point_is_stored_by_another_version(monk
 
     db = tmp_path / "av.sqlite"
     name = V.point_name(3.0, width=24.0, height=20.0, seed=0)
-    prefix = "validate-avalanches "
-    old = json.loads(name[len(prefix):])
+    old = V.parse_point_name(name)
     old["version"] = "0.0.1"
     with Store(db) as st:
-        st.new_run(prefix + json.dumps(old, sort_keys=True), "{}", 0, "0.0.1")
+        st.new_run(V.POINT_PREFIX + json.dumps(old, sort_keys=True), "{}", 0, "0.0.1")
     monkeypatch.setattr(V, "avalanche_sizes_for", fake)
     cli.main(["validate", "--avalanches", "--D", "3", "--w", "--n", "5", "--store", str(db)])
     err = capsys.readouterr().err

@@ -826,11 +826,12 @@ def _print_run(store, run_id):
 def _run_label(name) -> str:
     """A short label of a stored run: a ``validate --avalanches`` point's parameters
     (:func:`hopperjam.validate.point_name`), else the run's name."""
-    prefix = "validate-avalanches "
-    if not name.startswith(prefix):
+    from .validate import parse_point_name
+
+    p = parse_point_name(name)
+    if p is None:
         return name
     try:
-        p = json.loads(name[len(prefix):])
         lab = f"D={p['D']:g} orifices {p['n_orifices']}"
         if p["n_orifices"] > 1:
             lab += f" w={p['w']:g}"
@@ -1098,20 +1099,19 @@ def _stored_points(store_path, kws, seeds, n) -> tuple[int, int]:
     ``store_path`` holds with at least ``n`` avalanches, and how many it holds only from
     another package version (not continued: :func:`hopperjam.validate.point_name`)."""
     from .store import Store
-    from .validate import point_name
+    from .validate import parse_point_name, point_name
 
     stop = {"n_avalanches", "wall_budget"}
-    prefix = "validate-avalanches "
 
-    def unversioned(name):
-        d = json.loads(name[len(prefix):])
-        d.pop("version", None)
-        return json.dumps(d, sort_keys=True)
+    def unversioned(name):  # a point's parameters without the version, or None
+        d = parse_point_name(name)
+        return None if d is None else json.dumps({k: v for k, v in d.items()
+                                                  if k != "version"}, sort_keys=True)
 
     have = other = 0
     with Store(store_path) as st:
         names = [r[0] for r in st.db.execute("SELECT name FROM runs")]
-        older = {unversioned(nm) for nm in names if nm.startswith(prefix)}
+        older = {unversioned(nm) for nm in names} - {None}
         for kw in kws:
             for sd in seeds:
                 name = point_name(**{k: v for k, v in kw.items() if k not in stop}, seed=sd)

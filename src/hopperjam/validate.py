@@ -434,6 +434,10 @@ def beverloo_fit(D, W, dW):
 
 
 # ------------------------------------------- avalanche statistics (clogging)
+#: how the run names of :func:`point_name` begin
+POINT_PREFIX = "validate-avalanches "
+
+
 def point_name(D, n_orifices=1, w=0.0, width=24.0, height=20.0, seed=0,
                params=ContactParams(), ke_fill=1e-4, open_orifices=None):
     """The name under which :func:`avalanche_sizes_for` keeps a point's run in its store:
@@ -450,7 +454,20 @@ def point_name(D, n_orifices=1, w=0.0, width=24.0, height=20.0, seed=0,
                  height=float(height), seed=int(seed), ke_fill=float(ke_fill),
                  open_orifices=DischargeSettings(open_orifices=open_orifices).open_orifices,
                  contact=dataclasses.asdict(params), version=__version__)
-    return "validate-avalanches " + json.dumps(ident, sort_keys=True)
+    return POINT_PREFIX + json.dumps(ident, sort_keys=True)
+
+
+def parse_point_name(name):
+    """The parameters of a :func:`point_name` (a dict), or None for another run name."""
+    import json
+
+    if not name.startswith(POINT_PREFIX):
+        return None
+    try:
+        d = json.loads(name[len(POINT_PREFIX):])
+    except ValueError:
+        return None
+    return d if isinstance(d, dict) else None
 
 
 def _point_result(store, rid, n_avalanches, n_orifices, t0, t_end, wall, n_grains):
