@@ -282,9 +282,11 @@ def case_protocol(steps=40):
     return out
 
 
-def case_protocol_replicas(steps=40):
+def case_protocol_replicas(steps=40, start=(0, 0)):
     """Two replicas of the small hopper, each with its own DischargeRun and seed, run
-    together by run_replicas; the same as each replica's run alone (bit for bit)."""
+    together by run_replicas; the same as each replica's run alone (bit for bit).
+    ``start``: the replicas' first steps (different: their checks fall on different
+    launches, as for fills that settled at different times)."""
     import tempfile
     from hopperjam.cuda_engine import ReplicaEngine
     from hopperjam.protocol.discharge import DischargeSettings
@@ -295,6 +297,11 @@ def case_protocol_replicas(steps=40):
     settings = DischargeSettings(check_every=10, remove_depth=0.02)
     seeds = [5, 6]
     out = {}
+
+    def hopper_at(r):
+        st = small_hopper()[1]
+        st.step, st.time = int(start[r]), start[r] * p.dt
+        return st
     with tempfile.TemporaryDirectory() as tmp:
         def runs_on(engine, replicas, tag):
             runs = []
@@ -309,7 +316,7 @@ def case_protocol_replicas(steps=40):
                                          checkpoint_every_s=1e9))
             return runs
 
-        both = ReplicaEngine([small_hopper()[1], small_hopper()[1]], p, block=BLOCK)
+        both = ReplicaEngine([hopper_at(0), hopper_at(1)], p, block=BLOCK)
         runs = run_replicas(both, runs_on(both, [0, 1], "both"))
         res = {}
         for r, run in enumerate(runs):
@@ -318,7 +325,7 @@ def case_protocol_replicas(steps=40):
                       "x": run.engine.state.x.tolist(), "z": run.engine.state.z.tolist(),
                       "step": run.engine.state.step}
         for r in (0, 1):
-            alone = ReplicaEngine([small_hopper()[1]], p, block=BLOCK)
+            alone = ReplicaEngine([hopper_at(r)], p, block=BLOCK)
             run = runs_on(alone, [r], f"alone{r}")[0]
             run.run()
             run.commit()
@@ -335,12 +342,13 @@ def case_protocol_replicas(steps=40):
 
 def case_study_batch(steps=20):
     """validate.avalanche_sizes_batch: two study points (D = 3 and 3.5 in an 8 d wide
-    hopper filled to 3 d, filled on the CPU) as replicas of one engine, a few steps."""
+    hopper filled to 3 d, filled on the CPU; settled to 1e-3 m g d per grain, so the
+    fills end at different steps) as replicas of one engine, a few steps."""
     import sqlite3
     import tempfile
     from hopperjam.validate import avalanche_sizes_batch
     pts = [dict(D=3.0), dict(D=3.5)]
-    kw = dict(width=8.0, height=3.0, wall_budget=60.0, seed=0, threads=1, ke_fill=1e-2,
+    kw = dict(width=8.0, height=3.0, wall_budget=60.0, seed=0, threads=1, ke_fill=1e-3,
               max_steps=steps)
     with tempfile.TemporaryDirectory() as tmp:
         db = f"{tmp}/av.sqlite"
@@ -349,10 +357,11 @@ def case_study_batch(steps=20):
         # batch reads them back and runs nothing
         back = avalanche_sizes_batch(pts, n_avalanches=0, store_path=db, **kw)
         with sqlite3.connect(db) as c:
-            stored = c.execute("SELECT status FROM runs ORDER BY run_id").fetchall()
+            stored = c.execute("SELECT status, config FROM runs ORDER BY run_id").fetchall()
     return {"t_discharge": [r["t_discharge"] for r in res], "n_grains": [r["n_grains"] for r in res],
             "n_avalanches": [int(r["sizes"].size) for r in res], "steps": steps,
             "dt": ContactParams().dt, "stored": [s[0] for s in stored],
+            "t0": [json.loads(s[1])["t0"] for s in stored],
             "back_t_discharge": [r["t_discharge"] for r in back],
             "back_n_grains": [r["n_grains"] for r in back]}
 
@@ -405,6 +414,7 @@ CASES = {
     "remove": case_remove,
     "protocol": case_protocol,
     "protocol_replicas": case_protocol_replicas,
+    "protocol_replicas_offset": lambda: case_protocol_replicas(start=(0, 1003)),
     "study_batch": case_study_batch,
     "replace_and_checkpoint": case_replace_and_checkpoint,
 }

@@ -167,11 +167,24 @@ def test_run_replicas_equals_each_replica_alone(results):
     assert r["replicas_differ"]  # the seeds put the reinserted grain at different places
 
 
+def test_protocol_on_replicas_at_different_steps(results):
+    """Replica 1 starts at step 1003, replica 0 at 0 (fills settle at different steps;
+    1003 puts its checks between replica 0's): run together, each still equals its run
+    alone, bit for bit. (Replica 1 stops at its first check after its 40 steps, 1050.)"""
+    r = results["protocol_replicas_offset"]
+    assert r["replica0"]["steps"] == [40, 40]
+    assert r["replica1"]["steps"] == [1050, 1050]
+    for k in ("replica0", "replica1"):
+        assert r[k]["n_exits"] == 2 and r[k]["same_exits"]
+        assert r[k]["max_abs_diff"] == 0.0
+
+
 def test_study_points_as_replicas_run_end_to_end(results):
     """validate.avalanche_sizes_batch (hopperjam validate --avalanches --engine cuda):
     CPU fills, both points stepped together for 20 steps, results in the CPU format,
     kept in the store."""
     r = results["study_batch"]
+    assert r["t0"][0] != r["t0"][1]  # the fills settled at different times
     for t in r["t_discharge"]:
         assert abs(t - r["steps"] * r["dt"]) < 1e-12
     assert all(n > 0 for n in r["n_grains"])

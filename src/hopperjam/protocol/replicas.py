@@ -17,29 +17,34 @@ from __future__ import annotations
 def run_replicas(engine, runs, max_steps=None):
     """Run ``runs`` (one DischargeRun per replica, ``runs[r].engine`` a view of replica
     r of ``engine``) until each has stopped, or ``max_steps`` more steps. Returns the
-    runs. All replicas must be at the same step (e.g. copies of one fill)."""
+    runs.
+
+    The replicas may be at different steps (fills that settled at different times, runs
+    resumed from their checkpoints): every kernel launch advances all active replicas
+    by the same number of steps, so each keeps its offset, and each replica's operations
+    act at its own steps, as in its run alone. Replicas whose steps agree modulo the
+    operations' periods (fills and checkpoints end on check steps) share their host
+    checks; others add checks of their own."""
     sims = [run.sim for run in runs]
     for r, run in enumerate(runs):
         if getattr(run.engine, "engine", None) is not engine or run.engine.r != r:
             raise ValueError(f"runs[{r}] is not on view {r} of this engine")
         run.sim._stop = False
-    steps = {sim.step for sim in sims}
-    if len(steps) != 1:
-        raise ValueError(f"the replicas are at different steps {sorted(steps)}")
-    step = steps.pop()
-    end = None if max_steps is None else step + int(max_steps)
+    base = [sim.step for sim in sims]  # replica r is at step base[r] + a
+    a = 0
     active = list(range(len(runs)))
     while active:
-        nxt = min(op.trigger.next_after(step) for r in active for op in sims[r].operations)
-        if end is not None:
-            nxt = min(nxt, end)
-        engine.run(nxt - step, replicas=active)
-        step = nxt
+        nxt = min(op.trigger.next_after(base[r] + a) - base[r]
+                  for r in active for op in sims[r].operations)
+        if max_steps is not None:
+            nxt = min(nxt, int(max_steps))
+        engine.run(nxt - a, replicas=active)
+        a = nxt
         for r in active:
             for op in sims[r].operations:
-                if op.trigger(step):
+                if op.trigger(base[r] + a):
                     op.act(sims[r])
         active = [r for r in active if not sims[r]._stop]
-        if end is not None and step >= end:
+        if max_steps is not None and a >= int(max_steps):
             break
     return runs
