@@ -10,6 +10,7 @@ as a Python thread.
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 import sys
@@ -346,7 +347,7 @@ def case_study_batch(steps=20):
     fills end at different steps) as replicas of one engine, a few steps."""
     import sqlite3
     import tempfile
-    from hopperjam.validate import avalanche_sizes_batch
+    from hopperjam.validate import avalanche_sizes_batch, avalanche_sizes_for
     pts = [dict(D=3.0), dict(D=3.5)]
     kw = dict(width=8.0, height=3.0, wall_budget=60.0, seed=0, threads=1, ke_fill=1e-3,
               max_steps=steps)
@@ -358,12 +359,40 @@ def case_study_batch(steps=20):
         back = avalanche_sizes_batch(pts, n_avalanches=0, store_path=db, **kw)
         with sqlite3.connect(db) as c:
             stored = c.execute("SELECT status, config FROM runs ORDER BY run_id").fetchall()
+        # the same 20 steps as two calls of 10 (an interrupted batch, run again): the
+        # second continues both points from their checkpoints
+        db2 = f"{tmp}/split.sqlite"
+        kw2 = dict(kw, max_steps=steps // 2)
+        avalanche_sizes_batch(pts, n_avalanches=1, store_path=db2, **kw2)
+        split = avalanche_sizes_batch(pts, n_avalanches=1, store_path=db2, **kw2)
+
+        def final(path):
+            with sqlite3.connect(path) as c:
+                n_runs = c.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+                blobs = [b for b, in c.execute("SELECT blob FROM checkpoints ORDER BY run_id")]
+            xs = []
+            for b in blobs:
+                with np.load(io.BytesIO(b)) as f:
+                    xs.append(np.concatenate([f["state.x"], f["state.z"], f["state.vx"]]))
+            return n_runs, xs
+
+        # a point the CPU engine filled and stored (asked for 0 avalanches: filled,
+        # checkpointed, not run) continues on the GPU engine as if the batch had filled it
+        db3 = f"{tmp}/cpu.sqlite"
+        avalanche_sizes_for(3.0, n_avalanches=0, store_path=db3,
+                            **{k: v for k, v in kw.items() if k != "max_steps"})
+        avalanche_sizes_batch(pts, n_avalanches=1, store_path=db3, **kw)
+        (n1, x1), (n2, x2), (n3, x3) = final(db), final(db2), final(db3)
     return {"t_discharge": [r["t_discharge"] for r in res], "n_grains": [r["n_grains"] for r in res],
             "n_avalanches": [int(r["sizes"].size) for r in res], "steps": steps,
             "dt": ContactParams().dt, "stored": [s[0] for s in stored],
             "t0": [json.loads(s[1])["t0"] for s in stored],
             "back_t_discharge": [r["t_discharge"] for r in back],
-            "back_n_grains": [r["n_grains"] for r in back]}
+            "back_n_grains": [r["n_grains"] for r in back],
+            "split_t_discharge": [r["t_discharge"] for r in split], "runs": [n1, n2],
+            "split_max_abs_diff": [float(np.max(np.abs(a - b))) for a, b in zip(x1, x2)],
+            "cpu_runs": n3, "cpu_max_abs_diff": [float(np.max(np.abs(a - b)))
+                                                 for a, b in zip(x1, x3)]}
 
 
 def case_replace_and_checkpoint(steps=10):

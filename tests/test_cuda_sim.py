@@ -193,6 +193,15 @@ def test_study_points_as_replicas_run_end_to_end(results):
     assert r["stored"] == ["stopped", "stopped"]
     assert r["back_t_discharge"] == r["t_discharge"]
     assert r["back_n_grains"] == r["n_grains"]
+    # interrupted after 10 steps and run again: each point continued from its
+    # checkpoint (no new fill, no new run) and ends where the 20 straight steps do
+    assert r["runs"] == [2, 2]
+    assert r["split_t_discharge"] == r["t_discharge"]
+    assert r["split_max_abs_diff"] == [0.0, 0.0]
+    # point 0 filled and stored by the CPU engine, continued by the batch: its run, not
+    # a new one, and the batch's states (the CPU fill is the batch's fill)
+    assert r["cpu_runs"] == 2
+    assert r["cpu_max_abs_diff"] == [0.0, 0.0]
 
 
 def test_replace_and_checkpoint_round_trip(results):

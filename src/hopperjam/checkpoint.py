@@ -188,3 +188,13 @@ def checkpoint_engine_kind(path) -> str:
     src = path if hasattr(path, "read") else os.fspath(path)
     with np.load(src, allow_pickle=False) as f:
         return str(f["engine_kind"][()]) if "engine_kind" in f else "cpu"
+
+
+def blob_summary(blob: bytes) -> dict:
+    """What a checkpoint held as bytes says without building its engine: dict(step,
+    time [tau], kind (n,) int8: the particles' kinds, ``state.GRAIN`` etc., extra)."""
+    import io
+
+    with np.load(io.BytesIO(blob), allow_pickle=False) as f:
+        return dict(step=int(f["step"]), time=float(f["time"]),
+                    kind=f["state.kind"].astype(PER_PARTICLE["kind"]), extra=_loads(f["extra"]))

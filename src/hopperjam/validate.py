@@ -483,6 +483,52 @@ def _point_result(store, rid, n_avalanches, n_orifices, t0, t_end, wall, n_grain
                 events=events, t_discharge=t_end - t0, wall=wall, n_grains=n_grains)
 
 
+def _run_t0(store, rid):
+    """The time [tau] at which the point's discharge began (its fill's end)."""
+    import json
+
+    return json.loads(store.run_info(rid)["config"])["t0"]
+
+
+def _finished_result(store, name, n_avalanches, n_orifices):
+    """The result of the point's stored run when its last checkpoint has its
+    ``n_avalanches``, read from the store (the engine is not built); None when there is
+    none or it is short."""
+    from .checkpoint import blob_summary
+
+    rid = store.find_run(name)
+    ck = None if rid is None else store.checkpoint(rid)
+    if ck is None:
+        return None
+    c = blob_summary(ck[2])
+    if c["extra"]["discharge"]["avalanche"] < n_avalanches:
+        return None
+    return _point_result(store, rid, n_avalanches, n_orifices, _run_t0(store, rid), c["time"],
+                         float(c["extra"].get("wall_used", 0.0)), int(np.sum(c["kind"] == GRAIN)))
+
+
+def _start_point(store, name, hopper, height, params, seed, ke_fill, threads):
+    """Where a point's discharge run starts: the last checkpoint of its stored run, or
+    (none yet, or killed before its first checkpoint) a fresh fill under a new run.
+    Returns (run_id, t0 [tau], engine (CPU), rng, DischargeState or None (new: not yet
+    opened, nothing committed), wall time [s] used before)."""
+    import json
+
+    from .cli import code_version
+    from .fill import fill
+    from .protocol.run import load_run
+
+    rid = store.find_run(name)
+    if rid is not None and store.checkpoint(rid) is not None:
+        engine, rng, ds, wall_before = load_run(store, rid, threads)
+        return rid, _run_t0(store, rid), engine, rng, ds, wall_before
+    r = fill(hopper, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
+             threads=threads)
+    t0 = r.engine.state.time
+    rid = store.new_run(name, json.dumps({"t0": t0}), seed, code_version())
+    return rid, t0, r.engine, np.random.default_rng(seed), None, 0.0
+
+
 def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50,
                         wall_budget=600.0, seed=0, threads=None, params=ContactParams(),
                         ke_fill=1e-4, progress=None, open_orifices=None, store_path=None,
@@ -507,12 +553,9 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
     durations (n,) [tau], events (list of (avalanche, orifice, kind, time)),
     t_discharge [tau], wall [s] (over all calls), n_grains).
     """
-    import json
     import sqlite3
     import tempfile
 
-    from .cli import code_version
-    from .fill import fill
     from .geometry import Hopper
     from .protocol.discharge import DischargeSettings
     from .protocol.run import DischargeRun
@@ -521,32 +564,29 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
     h = Hopper(width=width, wall_height=1.2 * width + 6.0, D=D, n_orifices=n_orifices, w=w)
     settings = DischargeSettings(open_orifices=open_orifices)
     name = point_name(D, n_orifices, w, width, height, seed, params, ke_fill, open_orifices)
-    kw = dict(n_avalanches=n_avalanches, wall_budget=wall_budget,
-              checkpoint_every_s=checkpoint_every_s, on_avalanche=progress)
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_path if store_path is not None else f"{tmp}/r.sqlite")
         try:
-            rid = store.find_run(name)
-            if rid is not None and store.checkpoint(rid) is not None:
-                t0 = json.loads(store.run_info(rid)["config"])["t0"]
-                run = DischargeRun.resume(store, rid, settings, h.width, threads=threads, **kw)
-            else:  # new (or killed before its first checkpoint): fill, open, run
-                r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
-                         threads=threads)
-                t0 = r.engine.state.time
-                rid = store.new_run(name, json.dumps({"t0": t0}), seed, code_version())
-                run = DischargeRun(r.engine, h.orifice_edges(), h.width, settings, store, rid,
-                                   np.random.default_rng(seed), **kw)
+            done = _finished_result(store, name, n_avalanches, n_orifices)
+            if done is not None:
+                return done
+            rid, t0, engine, rng, ds, wall_before = _start_point(
+                store, name, h, height, params, seed, ke_fill, threads)
+            run = DischargeRun(engine, h.orifice_edges(), h.width, settings, store, rid, rng,
+                               n_avalanches=n_avalanches, wall_budget=wall_budget,
+                               checkpoint_every_s=checkpoint_every_s, ds=ds,
+                               on_avalanche=progress, wall_before=wall_before)
+            if ds is None:
                 run.commit()  # the filled hopper: from now on an interrupted call resumes
-            if run.ds.avalanche < n_avalanches:
-                try:
+            try:
+                if run.ds.avalanche < n_avalanches:
                     run.run()
                     run.commit()
-                except sqlite3.IntegrityError:
-                    raise ValueError(f"{store_path}: the stored run {rid} of this point was "
-                                     f"advanced by another process meanwhile (two commands "
-                                     f"on one --store?); run it again when that one is "
-                                     f"done") from None
+            except sqlite3.IntegrityError:
+                raise ValueError(f"{store_path}: the stored run {rid} of this point was "
+                                 f"advanced by another process meanwhile (two commands "
+                                 f"on one --store?); run it again when that one is "
+                                 f"done") from None
             store.set_status(rid, "done" if run.ds.avalanche >= n_avalanches else "stopped")
             st = run.engine.state
             return _point_result(store, rid, n_avalanches, n_orifices, t0, st.time,
@@ -557,7 +597,8 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
 
 def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall_budget=600.0,
                           seed=0, threads=None, params=ContactParams(), ke_fill=1e-4,
-                          progress=None, max_steps=None, store_path=None):
+                          progress=None, max_steps=None, store_path=None,
+                          checkpoint_every_s=60.0):
     """:func:`avalanche_sizes_for` for several study points at once on the GPU engine.
 
     ``points``: list of dicts with ``D`` [d] and optionally ``n_orifices``, ``w`` [d],
@@ -568,20 +609,16 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
     together (:func:`hopperjam.protocol.replicas.run_replicas`); a point that has its
     ``n_avalanches`` (or has used ``wall_budget`` seconds) stops costing work.
     ``progress(k, row)`` is called after each avalanche of point k; ``max_steps``
-    caps the steps (tests). ``store_path``: as in :func:`avalanche_sizes_for`, but a
-    point is kept only when the batch ends: a point already stored with its
-    ``n_avalanches`` is read back and not run; any other runs from its fill again.
-    Returns one result dict per point, in :func:`avalanche_sizes_for`'s format
-    (``wall`` is the shared wall time).
+    caps the steps (tests). ``store_path``, ``checkpoint_every_s``: as in
+    :func:`avalanche_sizes_for`, the same runs: a point stored with its
+    ``n_avalanches`` is read back and not run, any other continues from its last
+    checkpoint (by either engine). Returns one result dict per point, in
+    :func:`avalanche_sizes_for`'s format (``wall`` is the shared wall time of this call).
     """
-    import json
     import tempfile
 
-    from .cli import code_version
-    from .fill import fill
     from .geometry import Hopper
     from .protocol.discharge import DischargeSettings
-    from .protocol.run import engine_from_bytes
     from .store import Store
 
     settings = DischargeSettings()
@@ -589,60 +626,54 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_path if store_path is not None else f"{tmp}/r.sqlite")
         try:
-            todo, hoppers, fills, names = [], [], [], []
+            todo, hoppers, starts = [], [], []
             for k, pt in enumerate(points):
                 wd = float(pt.get("width", width))
                 h = Hopper(width=wd, wall_height=1.2 * wd + 6.0, D=float(pt["D"]),
                            n_orifices=int(pt.get("n_orifices", 1)), w=float(pt.get("w", 0.0)))
                 name = point_name(pt["D"], h.n_orifices, pt.get("w", 0.0), wd, height, seed,
                                   params, ke_fill, pt.get("open_orifices"))
-                rid = store.find_run(name)
-                if rid is not None and len(store.avalanches(rid)) >= n_avalanches:
-                    ck = store.checkpoint(rid)
-                    t0 = json.loads(store.run_info(rid)["config"])["t0"]
-                    stored, _, extra = engine_from_bytes(ck[2], threads=threads)
-                    out[k] = _point_result(store, rid, n_avalanches, h.n_orifices, t0, ck[1],
-                                           float(extra.get("wall_used", 0.0)),
-                                           int(np.sum(stored.state.kind == GRAIN)))
-                    continue
-                r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill,
-                         t_max=80.0, threads=threads)
-                todo.append(k)
-                hoppers.append(h)
-                fills.append(r.engine)
-                names.append(name)
+                out[k] = _finished_result(store, name, n_avalanches, h.n_orifices)
+                if out[k] is None:
+                    todo.append(k)
+                    hoppers.append(h)
+                    starts.append(_start_point(store, name, h, height, params, seed, ke_fill,
+                                               threads))
             if todo:
-                _batch(todo, points, hoppers, fills, names, store, settings, params, seed,
-                       n_avalanches, wall_budget, progress, max_steps, out, code_version())
+                _batch(todo, points, hoppers, starts, store, settings, params, n_avalanches,
+                       wall_budget, progress, max_steps, out, checkpoint_every_s)
         finally:
             store.close()
     return out
 
 
-def _batch(todo, points, hoppers, fills, names, store, settings, params, seed, n_avalanches,
-           wall_budget, progress, max_steps, out, version):
-    """The replicas of :func:`avalanche_sizes_batch`: points ``todo`` (their hoppers,
-    fills and run names), stepped together; their results go into ``out``."""
-    import json
+def _batch(todo, points, hoppers, starts, store, settings, params, n_avalanches, wall_budget,
+           progress, max_steps, out, checkpoint_every_s):
+    """The replicas of :func:`avalanche_sizes_batch`: points ``todo`` (their hoppers and
+    :func:`_start_point`), stepped together; their results go into ``out``."""
     from dataclasses import replace
 
     from .cuda_engine import ReplicaEngine
     from .protocol.replicas import run_replicas
     from .protocol.run import DischargeRun
 
-    eng = ReplicaEngine([e.state for e in fills], params, contacts=[e.contacts for e in fills],
+    engines = [s[2] for s in starts]
+    eng = ReplicaEngine([e.state for e in engines], params, contacts=[e.contacts for e in engines],
                         zexit=settings.exit_below)
-    t0 = [e.state.time for e in fills]
+    for r, e in enumerate(engines):
+        if getattr(e, "_needs_setup", False):  # its forces are stale (a fill's removals)
+            eng.state_changed(r)
     wall0 = time.perf_counter()
     runs = []
-    for r, (k, h) in enumerate(zip(todo, hoppers)):
-        rid = store.new_run(names[r], json.dumps({"t0": t0[r]}), seed, version)
+    for r, (k, h, (rid, _, _, rng, ds, wall_before)) in enumerate(zip(todo, hoppers, starts)):
         cb = None if progress is None else (lambda row, k=k: progress(k, row))
         st_k = replace(settings, open_orifices=points[k].get("open_orifices"))
-        runs.append(DischargeRun(eng.view(r), h.orifice_edges(), h.width, st_k, store, rid,
-                                 np.random.default_rng(seed), n_avalanches=n_avalanches,
-                                 wall_budget=wall_budget, checkpoint_every_s=1e9,
-                                 on_avalanche=cb))
+        runs.append(DischargeRun(eng.view(r), h.orifice_edges(), h.width, st_k, store, rid, rng,
+                                 n_avalanches=n_avalanches, wall_budget=wall_budget,
+                                 checkpoint_every_s=checkpoint_every_s, ds=ds,
+                                 on_avalanche=cb, wall_before=wall_before))
+        if ds is None:
+            runs[-1].commit()  # the filled hopper: an interrupted batch resumes from here
     run_replicas(eng, runs, max_steps=max_steps)
     wall = time.perf_counter() - wall0
     for r, run in enumerate(runs):
@@ -650,7 +681,7 @@ def _batch(todo, points, hoppers, fills, names, store, settings, params, seed, n
         store.set_status(run.run_id, "done" if run.ds.avalanche >= n_avalanches else "stopped")
         st = run.engine.state
         out[todo[r]] = _point_result(store, run.run_id, n_avalanches, hoppers[r].n_orifices,
-                                     t0[r], st.time, wall, int(np.sum(st.kind == GRAIN)))
+                                     starts[r][1], st.time, wall, int(np.sum(st.kind == GRAIN)))
 
 
 def compare_sizes(a, b, alternative="greater"):

@@ -126,13 +126,21 @@ class DischargeRun:
     @classmethod
     def resume(cls, store: Store, run_id, settings, width, threads=None, **kw):
         """Continue run ``run_id`` from its last checkpoint in ``store``."""
-        ck = store.checkpoint(run_id)
-        if ck is None:
-            raise ValueError(f"run {run_id} has no checkpoint to resume from")
-        engine, rng, extra = engine_from_bytes(ck[2], threads=threads)
-        ds = DischargeState.from_json(extra["discharge"])
-        kw.setdefault("wall_before", float(extra.get("wall_used", 0.0)))
+        engine, rng, ds, wall_before = load_run(store, run_id, threads)
+        kw.setdefault("wall_before", wall_before)
         return cls(engine, ds.edges, width, settings, store, run_id, rng, ds=ds, **kw)
+
+
+def load_run(store: Store, run_id, threads=None):
+    """The last checkpoint of run ``run_id``: (engine (CPU), rng, DischargeState, wall
+    time [s] used so far), what :meth:`DischargeRun.resume` continues from (or, on
+    another engine, e.g. a replica of the GPU engine, the caller)."""
+    ck = store.checkpoint(run_id)
+    if ck is None:
+        raise ValueError(f"run {run_id} has no checkpoint to resume from")
+    engine, rng, extra = engine_from_bytes(ck[2], threads=threads)
+    return (engine, rng, DischargeState.from_json(extra["discharge"]),
+            float(extra.get("wall_used", 0.0)))
 
 
 class _Callback(Operation):
