@@ -9,8 +9,9 @@ OUT=${OUT:-.}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import numba, numba_cuda; print('numba', numba.__version__, 'numba-cuda', numba_cuda.__version__)" || true
 # 1. the simulator's test cases, on the GPU, against the CPU engine
-NUMBA_ENABLE_CUDASIM=0 python3 tests/cuda_sim_cases.py > "$OUT/cases_gpu.json" 2> "$OUT/cases_gpu.err"
+#    (run once, with one CPU thread as the tests' own run; the tests then check that JSON)
+NUMBA_ENABLE_CUDASIM=0 NUMBA_NUM_THREADS=1 python3 tests/cuda_sim_cases.py > "$OUT/cases_gpu.json" 2> "$OUT/cases_gpu.err"
 echo "cases: exit $?"
-HOPPERJAM_CUDA_REAL=1 python3 -m pytest -q -p no:cacheprovider tests/test_cuda_sim.py -k "not one_line_error" 2>&1 | tail -15
+HOPPERJAM_CUDA_REAL=1 HOPPERJAM_CUDA_CASES="$OUT/cases_gpu.json" python3 -m pytest -q -p no:cacheprovider tests/test_cuda_sim.py -k "not one_line_error" 2>&1 | tail -15
 # 2. speed and memory
 python3 benchmarks/gpu_replicas.py --json "$OUT/gpu_replicas.json" "$@"

@@ -26,16 +26,24 @@ REL = 1e-13
 #: GPU session: benchmarks/gpu_check.sh); the bit-for-bit checks between GPU runs still
 #: hold there, the GPU-vs-CPU ones are to round-off (NVVM contracts to FMAs)
 REAL = os.environ.get("HOPPERJAM_CUDA_REAL", "") == "1"
+#: HOPPERJAM_CUDA_CASES=FILE: check the JSON that a run of cuda_sim_cases.py (with
+#: NUMBA_NUM_THREADS=1) already wrote to FILE instead of running the cases again (the GPU
+#: session runs them once, for its record and these tests)
+CASES_FILE = os.environ.get("HOPPERJAM_CUDA_CASES", "")
 
 
 @pytest.fixture(scope="module")
 def results():
-    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
-    p = subprocess.run([sys.executable, str(HERE / "cuda_sim_cases.py")], env=env,
-                       capture_output=True, text=True, timeout=600)
-    if p.returncode != 0:
-        raise AssertionError(f"cuda_sim_cases.py failed:\n{p.stderr[-4000:]}")
-    out = json.loads(p.stdout.strip().splitlines()[-1])
+    if CASES_FILE:
+        text = Path(CASES_FILE).read_text()
+    else:
+        env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
+        p = subprocess.run([sys.executable, str(HERE / "cuda_sim_cases.py")], env=env,
+                           capture_output=True, text=True, timeout=600)
+        if p.returncode != 0:
+            raise AssertionError(f"cuda_sim_cases.py failed:\n{p.stderr[-4000:]}")
+        text = p.stdout
+    out = json.loads(text.strip().splitlines()[-1])
     if "skip" in out:
         pytest.skip(out["skip"])
     return out
@@ -210,3 +218,106 @@ def test_replace_and_checkpoint_round_trip(results):
     assert r["replace"] == [0.0, 0.0]  # refilled replica = fresh engine; the other untouched
     assert r["checkpoint_steps"] == [20, 20]
     assert r["checkpoint"] == 0.0  # resumed from the CPU-format checkpoint: bit for bit
+
+
+STUDY_BASE = """\
+[hopper]
+width = 8.0
+wall_height = 15.6
+D = 3.0
+
+[fill]
+height = 3.0
+ke_threshold = 1e-3
+t_max = 40.0
+
+[protocol]
+check_every = 10
+"""
+
+STUDY_SPEC = """\
+base = "base.toml"
+[stop]
+n_avalanches = 1
+max_time = {max_time}
+[[series]]
+name = "s0"
+D = [3.0, 3.5]
+n_orifices = [1]
+seeds = [0]
+"""
+
+
+def _final_states(out):
+    """{point key: (step, x, z, vx) of its last checkpoint} of a study folder."""
+    import io
+    import sqlite3
+
+    import numpy as np
+    res = {}
+    for db in sorted(Path(out).glob("points/*/results.sqlite")):
+        with sqlite3.connect(db) as c:
+            step, blob = c.execute("SELECT step, blob FROM checkpoints").fetchone()
+        with np.load(io.BytesIO(blob)) as f:
+            res[db.parent.name] = (step, f["state.x"], f["state.z"], f["state.vx"])
+    return res
+
+
+def _same_to_round_off(a, b):
+    import numpy as np
+    assert sorted(a) == sorted(b) and len(a) == 2
+    for k in a:
+        assert a[k][0] == b[k][0], k  # the same steps
+        for u, v in zip(a[k][1:], b[k][1:]):
+            assert np.max(np.abs(u - v)) <= REL * max(np.max(np.abs(u)), 1.0), k
+
+
+def test_study_run_engine_cuda_equals_cpu_and_either_engine_continues(tmp_path):
+    """hopperjam study run --engine cuda (two points D = 3 and 3.5, fills settled at
+    different steps, as replicas of one GPU engine; 20 steps each, to run.max_time): the
+    points' stores hold what the CPU study's hold, to round-off. Run again, nothing is
+    done. With a larger max_time, the CPU study's points continue on the GPU and the GPU
+    study's on the CPU: the same again. And hopperjam run --resume DIR --engine cuda
+    continues a point (its checkpoint is in the CPU format)."""
+    import shutil
+
+    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
+    (tmp_path / "base.toml").write_text(STUDY_BASE)
+    spec1, spec2 = tmp_path / "s1.toml", tmp_path / "s2.toml"
+    spec1.write_text(STUDY_SPEC.format(max_time=0.00055))  # 22 steps: stops at its 3rd check
+    spec2.write_text(STUDY_SPEC.format(max_time=0.00105))  # 20 more
+    cpu, gpu = tmp_path / "cpu", tmp_path / "gpu"
+
+    def study(spec, out, *engine):
+        p = subprocess.run([sys.executable, "-m", "hopperjam.cli", "study", "run", str(spec),
+                            "--out", str(out), "--workers", "1", "--no-estimate", "--quiet",
+                            *engine], env=env, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+        return p.stderr
+
+    study(spec1, cpu)
+    (gpu / "fills").mkdir(parents=True)
+    for f in (cpu / "fills").iterdir():  # the same fills (deterministic): made once
+        shutil.copytree(f, gpu / "fills" / f.name)
+    err = study(spec1, gpu, "--engine", "cuda")
+    assert "2 point(s) as replicas of one GPU engine" in err
+    first = _final_states(gpu)
+    assert {k: v[0] for k, v in first.items()} == {"D3_n1_w0_mu0.5_s0": 488030,
+                                                   "D3.5_n1_w0_mu0.5_s0": 494030}
+    _same_to_round_off(first, _final_states(cpu))
+    err = study(spec1, gpu, "--engine", "cuda")  # finished: read back, nothing run
+    assert "replicas" not in err and "2/2 points finished" in err
+    assert {k: v[0] for k, v in _final_states(gpu).items()} == {k: v[0] for k, v in first.items()}
+    study(spec2, cpu, "--engine", "cuda")
+    study(spec2, gpu)
+    second = _final_states(cpu)
+    assert [v[0] - first[k][0] for k, v in second.items()] == [20, 20]
+    _same_to_round_off(second, _final_states(gpu))
+    pdir = cpu / "points" / "D3_n1_w0_mu0.5_s0"
+    cfg = (pdir / "config.toml").read_text().replace("max_time = 0.00105", "max_time = 0.00155")
+    (pdir / "config.toml").write_text(cfg)
+    p = subprocess.run([sys.executable, "-m", "hopperjam.cli", "run", "--resume", str(pdir),
+                        "--engine", "cuda", "--quiet"], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert _final_states(cpu)["D3_n1_w0_mu0.5_s0"][0] == 488070

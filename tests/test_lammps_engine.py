@@ -347,7 +347,7 @@ def test_cli_run_engine_lammps(cli_fill, tmp_path):
     r2 = subprocess.run([*hj, "run", "--resume", str(tmp_path / "l"), str(cfg), "--quiet",
                          "--engine", "cpu"], env=_env(), capture_output=True, text=True,
                         timeout=300)
-    assert r2.returncode == 2 and "keeps its engine" in r2.stderr
+    assert r2.returncode == 2 and "a LAMMPS run continues on LAMMPS" in r2.stderr
     r3 = subprocess.run([*hj, "run", "--resume", str(tmp_path / "l"), str(cfg), "--quiet",
                          "--engine", "lammps"], env=_env(), capture_output=True, text=True,
                         timeout=300)

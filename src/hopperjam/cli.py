@@ -656,10 +656,11 @@ def _cmd_run(args, world) -> int:
         from .checkpoint import blob_engine_kind
 
         blob = store.checkpoint(run_id)[2]
-        if blob_engine_kind(blob) != kind:
-            raise UserError(f"--resume {out}: the run's checkpoint is of engine "
-                            f"{blob_engine_kind(blob)!r}, this run asks for {kind!r} (a run "
-                            f"keeps its engine: give --engine {blob_engine_kind(blob)})")
+        fmt = blob_engine_kind(blob)  # "lammps", or "cpu" (also written by cuda runs)
+        if fmt != ("lammps" if kind == "lammps" else "cpu"):
+            raise UserError(f"--resume {out}: the run's checkpoint is of engine {fmt!r}, this "
+                            f"run asks for {kind!r} (a LAMMPS run continues on LAMMPS, a cpu "
+                            f"or cuda run on cpu or cuda: give --engine {fmt})")
         _share_plan(world, fresh=False, blob=blob, **plan)
         if kind == "lammps":
             threads_req = plan["threads"]

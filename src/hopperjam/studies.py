@@ -790,6 +790,12 @@ class Study:
         spec, p = load_study(path)
         return cls(spec, p, out)
 
+    def fill_config_text(self, p: Point) -> str:
+        """The config (TOML) that ``hopperjam fill`` makes point ``p``'s fill with."""
+        cfg = json.loads(json.dumps(p.config))
+        cfg["run"].pop("max_time", None)
+        return dumps_toml(cfg)
+
     def pdir(self, p: Point) -> Path:
         return self.out / "points" / p.key
 
@@ -925,9 +931,7 @@ class Study:
                     continue
                 waiting.setdefault(p.fill_key, []).append(p)
                 if p.fill_key not in fills:
-                    cfg = json.loads(json.dumps(p.config))
-                    cfg["run"].pop("max_time", None)
-                    f = ex.submit(fill_task, str(self.fdir(p)), dumps_toml(cfg))
+                    f = ex.submit(fill_task, str(self.fdir(p)), self.fill_config_text(p))
                     fills[p.fill_key] = f
                     pend[f] = ("fill", p.fill_key)
             n_points = len(self.points)

@@ -16,6 +16,10 @@ import time
 from pathlib import Path
 
 PRESETS = ("quick", "paper")
+ENGINE_HELP = ("cpu: one point per worker process; cuda: every point a replica of one GPU "
+               "engine, stepped together (fills on --workers CPU processes first; the "
+               "results and checkpoints are the CPU engine's, so either engine continues a "
+               "point)")
 
 
 def preset_path(name: str) -> Path:
@@ -47,26 +51,36 @@ def _estimate(study, workers, log):
     return est
 
 
-def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True):
+def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True,
+              engine="cpu"):
     import os
 
+    from .cli import UserError, _check_cuda
     from .studies import Study, _DaskExec
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    if engine == "cuda":
+        if scheduler is not None:
+            raise UserError(f"--scheduler {scheduler}: with --engine cuda the points run as "
+                            f"replicas on this machine's GPU (a scheduler runs CPU workers)")
+        _check_cuda()
     study = Study.from_file(spec_path, out)
-    if scheduler is not None:
-        if scheduler == "local":
-            n = workers or study.spec.workers or os.cpu_count() or 1
-        else:
+    if engine == "cuda":
+        from .study_cuda import run_study_cuda
+
+        t0 = time.perf_counter()
+        res = run_study_cuda(study, workers=workers, progress=not quiet, log=log)
+    else:
+        if scheduler is not None and scheduler != "local":
             ex = _DaskExec(scheduler)  # also checks the address early
             n = ex.workers
             ex.close()
-    else:
-        n = workers or study.spec.workers or os.cpu_count() or 1
-    if estimate:
-        _estimate(study, n, log)
-    t0 = time.perf_counter()
-    res = study.run(workers=workers, scheduler=scheduler, progress=not quiet, log=log)
+        else:
+            n = workers or study.spec.workers or os.cpu_count() or 1
+        if estimate:
+            _estimate(study, n, log)
+        t0 = time.perf_counter()
+        res = study.run(workers=workers, scheduler=scheduler, progress=not quiet, log=log)
     bad = {k: r for k, r in res.items() if r and "error" in r}
     n_av = sum(study.counts().values())
     log(f"hopperjam study: {len(res) - len(bad)}/{len(study.points)} points finished, "
@@ -82,7 +96,7 @@ def cmd_study(args) -> int:
             raise UserError(f"--workers {args.workers}: must be >= 1")
         _, _, bad = run_study(args.spec, args.out, workers=args.workers,
                               scheduler=args.scheduler, quiet=args.quiet,
-                              estimate=not args.no_estimate)
+                              estimate=not args.no_estimate, engine=args.engine)
         for k, r in bad.items():
             print(f"hopperjam: error: point {k}: {r['error']}", file=sys.stderr)
         return 2 if bad else 0
@@ -145,7 +159,7 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     log(f"hopperjam reproduce: {spec_path} -> {out}/")
     study, res, bad = run_study(spec_path, out, workers=args.workers, scheduler=args.scheduler,
-                                quiet=args.quiet)
+                                quiet=args.quiet, engine=args.engine)
     t_study = time.perf_counter() - t0
     spec, p = load_study(spec_path)
     prof_note = "none requested"
@@ -198,6 +212,7 @@ def add_parsers(sub):
                         "must see DIR and have hopperjam installed), or 'local': a "
                         "LocalCluster of --workers processes bound to 127.0.0.1")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--engine", choices=("cpu", "cuda"), default="cpu", help=ENGINE_HELP)
     r.add_argument("--no-estimate", action="store_true",
                    help="skip the speed measurement and pre-run estimate")
     pr = ss.add_parser("profiles", help="measure the spec's flow-field profiles")
@@ -228,4 +243,6 @@ def add_parsers(sub):
     rp.add_argument("--workers", type=int, default=None, metavar="K")
     rp.add_argument("--scheduler", default=None, metavar="ADDRESS")
     rp.add_argument("--quiet", action="store_true")
+    rp.add_argument("--engine", choices=("cpu", "cuda"), default="cpu",
+                    help=ENGINE_HELP + " (the profiles run on the CPU)")
     rp.set_defaults(func=cmd_reproduce)

@@ -14,10 +14,11 @@ counts exits per replica between checks (``engine.exits``).
 from __future__ import annotations
 
 
-def run_replicas(engine, runs, max_steps=None):
+def run_replicas(engine, runs, max_steps=None, replicas=None):
     """Run ``runs`` (one DischargeRun per replica, ``runs[r].engine`` a view of replica
-    r of ``engine``) until each has stopped, or ``max_steps`` more steps. Returns the
-    runs.
+    r of ``engine``) until each has stopped, or ``max_steps`` more steps. ``replicas``:
+    the indices to run (default all; the others are neither stepped nor acted on, e.g.
+    runs that are done while others get more avalanches). Returns the runs.
 
     The replicas may be at different steps (fills that settled at different times, runs
     resumed from their checkpoints): every kernel launch advances all active replicas
@@ -29,10 +30,11 @@ def run_replicas(engine, runs, max_steps=None):
     for r, run in enumerate(runs):
         if getattr(run.engine, "engine", None) is not engine or run.engine.r != r:
             raise ValueError(f"runs[{r}] is not on view {r} of this engine")
-        run.sim._stop = False
+    active = list(range(len(runs))) if replicas is None else sorted({int(r) for r in replicas})
+    for r in active:
+        sims[r]._stop = False
     base = [sim.step for sim in sims]  # replica r is at step base[r] + a
     a = 0
-    active = list(range(len(runs)))
     while active:
         nxt = min(op.trigger.next_after(base[r] + a) - base[r]
                   for r in active for op in sims[r].operations)
