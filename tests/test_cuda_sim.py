@@ -321,3 +321,24 @@ def test_study_run_engine_cuda_equals_cpu_and_either_engine_continues(tmp_path):
                        timeout=300)
     assert p.returncode == 0, p.stderr
     assert _final_states(cpu)["D3_n1_w0_mu0.5_s0"][0] == 488070
+
+
+@pytest.mark.parametrize("extra, start", [
+    ([], "hopperjam: error: engine.kind = 'cuda':"),
+    (["--scheduler", "local"], "hopperjam: error: --scheduler local: with --engine cuda"),
+])
+def test_study_run_engine_cuda_bad_use_is_a_one_line_error(tmp_path, extra, start):
+    """No GPU (and no simulator), or a scheduler with --engine cuda: one line, exit 2,
+    before anything is written."""
+    if not extra and _gpu_present():
+        pytest.skip("a CUDA GPU is present")
+    (tmp_path / "base.toml").write_text(STUDY_BASE)
+    spec = tmp_path / "s.toml"
+    spec.write_text(STUDY_SPEC.format(max_time=0.00055))
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_ENABLE_CUDASIM"}
+    p = subprocess.run([sys.executable, "-m", "hopperjam.cli", "study", "run", str(spec),
+                        "--out", str(tmp_path / "o"), "--engine", "cuda", *extra], env=env,
+                       capture_output=True, text=True, timeout=120)
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and err[0].startswith(start), p.stderr
+    assert not (tmp_path / "o").exists()

@@ -1634,4 +1634,9 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # python -m hopperjam.cli: this file then runs as __main__, a second copy of the module;
+    # the other modules raise hopperjam.cli.UserError, which only the package module's
+    # main catches (this copy's UserError is another class)
+    from hopperjam.cli import main as _main
+
+    sys.exit(_main())
