@@ -15,7 +15,19 @@ engine (free memory before minus after building it, from
 ``cuda.current_context().get_memory_info()``) per grain, and the engine's own count
 of its arrays' bytes.
 
+With the protocol (``--protocol RxN ...``, default 64x2000 and 512x2000; ``--protocol``
+alone: none): the same replicas, each with its own
+:class:`~hopperjam.protocol.run.DischargeRun` (the orifice of the shared hopper,
+open; exit counting, reinsertion at the top, jam detection every ``check_every`` = 100
+steps, on the host) stepped together by
+:func:`~hopperjam.protocol.replicas.run_replicas` for ``--protocol-steps`` steps: the
+end-to-end rate, the share of the wall time spent outside the kernels (the protocol
+and the state copies between device and host) and the host time per check and replica;
+the CPU engine runs one replica with the protocol for comparison. This is the rate a
+study gets (``study run --engine cuda``).
+
     python benchmarks/gpu_replicas.py [--sizes 1x5000 8x2000 64x2000 512x2000]
+        [--protocol 64x2000 512x2000] [--protocol-steps 2000]
         [--data hopper_D8_settled.data] [--work 2e9] [--warmup 300] [--json out.json]
 
 On the GPU machine (numba-cuda, numpy, scipy there; no install needed):
@@ -47,6 +59,12 @@ DATA_CANDIDATES = [os.path.join(HERE, "data", "hopper_D8_settled.data"),
                    os.path.join(HERE, "..", "shared", "bench", "hopper_D8_settled.data"),
                    os.path.join(HERE, "..", "..", "shared", "bench", "hopper_D8_settled.data")]
 DEFAULT_SIZES = ["1x5000", "8x2000", "64x2000", "512x2000"]
+DEFAULT_PROTOCOL = ["64x2000", "512x2000"]
+#: the orifice of the shared hopper: between the bottom discs at x = 35.575 and 44.075
+#: (d = 0.85) once its plug is removed [d]; the inner width for reinsertion (a grain put
+#: back never overlaps anything, walls included) [d]
+BENCH_EDGES = [(36.0, 43.65)]
+BENCH_WIDTH = 80.0
 
 
 def fail(msg):
@@ -131,6 +149,92 @@ def gpu_case(cuda, base: State, R, params, work, warmup, lo, hi, check_every, bl
     return out
 
 
+class _Timed:
+    """Wraps an engine's ``run`` to add up the wall time spent in it [s]."""
+
+    def __init__(self, engine, sync=None):
+        self.engine, self.sync, self.seconds = engine, sync, 0.0
+        self._run = engine.run
+        engine.run = self
+
+    def __call__(self, *a, **kw):
+        t = time.perf_counter()
+        out = self._run(*a, **kw)
+        if self.sync is not None:
+            self.sync()
+        self.seconds += time.perf_counter() - t
+        return out
+
+
+def _protocol_runs(engines, tmp):
+    """One DischargeRun per engine (a view of a replica, or a CPU engine), opened at its
+    next step, results in one store under ``tmp``."""
+    from hopperjam.protocol.discharge import DischargeSettings
+    from hopperjam.protocol.run import DischargeRun
+    from hopperjam.store import Store
+
+    store = Store(os.path.join(tmp, "bench.sqlite"))
+    runs = []
+    for r, e in enumerate(engines):
+        rid = store.new_run(f"bench{r}", "", r, "bench")
+        runs.append(DischargeRun(e, BENCH_EDGES, BENCH_WIDTH, DischargeSettings(), store, rid,
+                                 np.random.default_rng(r), n_avalanches=10 ** 9,
+                                 checkpoint_every_s=1e9))
+    return store, runs
+
+
+def protocol_case(cuda, base: State, R, params, steps, block):
+    """R replicas with the discharge protocol for ``steps`` steps (see the module)."""
+    import tempfile
+
+    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.protocol.discharge import DischargeSettings
+    from hopperjam.protocol.replicas import run_replicas
+
+    eng = ReplicaEngine([jittered(base, s) for s in range(R)], params, block=block,
+                        zexit=DischargeSettings().exit_below)
+    with tempfile.TemporaryDirectory() as tmp:
+        store, runs = _protocol_runs([eng.view(r) for r in range(R)], tmp)
+        run_replicas(eng, runs, max_steps=min(200, steps))  # warm-up: compilation, lists
+        cuda.synchronize()
+        kern = _Timed(eng, cuda.synchronize)
+        t = time.perf_counter()
+        run_replicas(eng, runs, max_steps=steps)
+        cuda.synchronize()
+        sec = time.perf_counter() - t
+        exits = sum(run.ds.total_exits for run in runs)
+        store.close()
+    grains = R * base.n_grains
+    host = sec - kern.seconds
+    checks = steps / DischargeSettings().check_every
+    return dict(R=R, N=base.n_grains, steps=steps, seconds=sec,
+                grain_steps_per_s=grains * steps / sec, kernel_seconds=kern.seconds,
+                host_fraction=host / sec, host_ms_per_check_replica=1e3 * host / checks / R,
+                exits=int(exits), block=block)
+
+
+def cpu_protocol_rate(base: State, params, threads, steps):
+    """One replica with the discharge protocol on the CPU engine."""
+    import tempfile
+
+    from hopperjam.protocol.discharge import DischargeSettings
+
+    eng = Engine(base.copy(), params, threads=threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        store, (run,) = _protocol_runs([eng], tmp)
+        run.sim.run(max_steps=min(200, steps))
+        kern = _Timed(eng)
+        t = time.perf_counter()
+        run.sim.run(max_steps=steps)
+        sec = time.perf_counter() - t
+        store.close()
+    host = sec - kern.seconds
+    return dict(N=base.n_grains, threads=eng.threads, steps=steps, seconds=sec,
+                grain_steps_per_s=base.n_grains * steps / sec, host_fraction=host / sec,
+                host_ms_per_check=1e3 * host / (steps / DischargeSettings().check_every),
+                exits=int(run.ds.total_exits))
+
+
 def cpu_rate(base: State, params, threads, steps, warmup):
     eng = Engine(base.copy(), params, threads=threads)
     eng.run(warmup)
@@ -153,15 +257,26 @@ def main(argv=None):
     ap.add_argument("--block", type=int, default=128, help="threads per block")
     ap.add_argument("--cpu-threads", type=int, default=None, help="CPU engine threads (all cores)")
     ap.add_argument("--cpu-steps", type=int, default=1000)
+    ap.add_argument("--protocol", nargs="*", default=DEFAULT_PROTOCOL, metavar="RxN",
+                    help="R x N cases with the discharge protocol (none: --protocol alone)")
+    ap.add_argument("--protocol-steps", type=int, default=2000,
+                    help="timed steps of each protocol case (after 200 untimed)")
     ap.add_argument("--json", default=None, help="write the results here (default: $OUT/"
                     "gpu_replicas.json if OUT is set, else gpu_replicas.json)")
     a = ap.parse_args(argv)
 
-    try:
-        cases = [tuple(int(v) for v in s.lower().split("x")) for s in a.sizes]
-        assert all(len(c) == 2 and c[0] >= 1 and c[1] >= 1 for c in cases)
-    except (ValueError, AssertionError):
-        fail(f"--sizes {' '.join(a.sizes)}: each must be RxN with R, N >= 1 (e.g. 64x2000)")
+    def sizes(arg, values):
+        try:
+            out = [tuple(int(v) for v in s.lower().split("x")) for s in values]
+            assert all(len(c) == 2 and c[0] >= 1 and c[1] >= 1 for c in out)
+        except (ValueError, AssertionError):
+            fail(f"{arg} {' '.join(values)}: each must be RxN with R, N >= 1 (e.g. 64x2000)")
+        return out
+
+    cases = sizes("--sizes", a.sizes)
+    pcases = sizes("--protocol", a.protocol)
+    if a.protocol_steps < 1:
+        fail(f"--protocol-steps {a.protocol_steps}: must be >= 1")
     try:
         from numba import cuda
     except Exception as e:
@@ -198,6 +313,23 @@ def main(argv=None):
         print(f"R x N = {R} x {row['N']}: {row['grain_steps_per_s']:.3g} grain-steps/s "
               f"({row['steps']} steps, {row['seconds']:.3g} s), x{row['ratio_to_cpu']:.3g} CPU, "
               f"{_b(row['mem_used_per_grain_B'])} B/grain", flush=True)
+    prows, pcpu = [], {}
+    for R, N in pcases:
+        if N not in bases:
+            bases[N] = cut(full, N)
+        if N not in pcpu:
+            c = cpu_protocol_rate(bases[N], params, a.cpu_threads, a.cpu_steps)
+            pcpu[N] = c
+            print(f"CPU engine with the protocol, N = {c['N']}, {c['threads']} threads: "
+                  f"{c['grain_steps_per_s']:.3g} grain-steps/s, host "
+                  f"{c['host_ms_per_check']:.3g} ms per check", flush=True)
+        row = protocol_case(cuda, bases[N], R, params, a.protocol_steps, a.block)
+        row["ratio_to_cpu"] = row["grain_steps_per_s"] / pcpu[N]["grain_steps_per_s"]
+        prows.append(row)
+        print(f"with the protocol, R x N = {R} x {row['N']}: {row['grain_steps_per_s']:.3g} "
+              f"grain-steps/s, x{row['ratio_to_cpu']:.3g} CPU, {100 * row['host_fraction']:.0f} % "
+              f"of the time outside the kernels ({row['host_ms_per_check_replica']:.3g} ms per "
+              f"check and replica), {row['exits']} exits", flush=True)
     print()
     print(f"{'R x N':>12} {'grain-steps/s':>14} {'vs CPU':>8} {'B/grain (used)':>15} "
           f"{'B/grain (arrays)':>17}")
@@ -205,9 +337,17 @@ def main(argv=None):
         print(f"{str(r['R']) + ' x ' + str(r['N']):>12} {r['grain_steps_per_s']:14.3g} "
               f"{r['ratio_to_cpu']:8.3g} {_b(r['mem_used_per_grain_B']):>15} "
               f"{r['mem_arrays_per_grain_B']:17.0f}")
+    if prows:
+        print(f"\nwith the protocol (check every 100 steps on the host):\n{'R x N':>12} "
+              f"{'grain-steps/s':>14} {'vs CPU':>8} {'outside kernels':>16} {'ms/check/replica':>17}")
+        for r in prows:
+            print(f"{str(r['R']) + ' x ' + str(r['N']):>12} {r['grain_steps_per_s']:14.3g} "
+                  f"{r['ratio_to_cpu']:8.3g} {100 * r['host_fraction']:15.0f}% "
+                  f"{r['host_ms_per_check_replica']:17.3g}")
     out = a.json or os.path.join(os.environ.get("OUT", "."), "gpu_replicas.json")
     res = dict(device=dev, simulator=sim, data=os.path.basename(data), cases=rows,
-               cpu={str(k): v for k, v in cpu.items()}, goal_grain_steps_per_s=1e9)
+               cpu={str(k): v for k, v in cpu.items()}, protocol_cases=prows,
+               protocol_cpu={str(k): v for k, v in pcpu.items()}, goal_grain_steps_per_s=1e9)
     tmp = out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(res, fh, indent=1)
