@@ -18,8 +18,9 @@ of its arrays' bytes.
 With the protocol (``--protocol RxN ...``, default 64x2000 and 512x2000; ``--protocol``
 alone: none): the same replicas, each with its own
 :class:`~hopperjam.protocol.run.DischargeRun` (the orifice of the shared hopper,
-open; exit counting, reinsertion at the top, jam detection every ``check_every`` = 100
-steps, on the host) stepped together by
+open; exit counting, reinsertion at the top, jam detection every
+``--protocol-check-every`` K steps, 100 (the default config's) and 1000, on the host)
+stepped together by
 :func:`~hopperjam.protocol.replicas.run_replicas` for ``--protocol-steps`` steps: the
 end-to-end rate, the share of the wall time spent outside the kernels (the protocol
 and the state copies between device and host) and the host time per check and replica;
@@ -166,9 +167,10 @@ class _Timed:
         return out
 
 
-def _protocol_runs(engines, tmp):
+def _protocol_runs(engines, tmp, check_every=100):
     """One DischargeRun per engine (a view of a replica, or a CPU engine), opened at its
-    next step, results in one store under ``tmp``."""
+    next step, the protocol's checks every ``check_every`` steps, results in one store
+    under ``tmp``."""
     from hopperjam.protocol.discharge import DischargeSettings
     from hopperjam.protocol.run import DischargeRun
     from hopperjam.store import Store
@@ -177,13 +179,14 @@ def _protocol_runs(engines, tmp):
     runs = []
     for r, e in enumerate(engines):
         rid = store.new_run(f"bench{r}", "", r, "bench")
-        runs.append(DischargeRun(e, BENCH_EDGES, BENCH_WIDTH, DischargeSettings(), store, rid,
+        runs.append(DischargeRun(e, BENCH_EDGES, BENCH_WIDTH,
+                                 DischargeSettings(check_every=check_every), store, rid,
                                  np.random.default_rng(r), n_avalanches=10 ** 9,
                                  checkpoint_every_s=1e9))
     return store, runs
 
 
-def protocol_case(cuda, base: State, R, params, steps, block):
+def protocol_case(cuda, base: State, R, params, steps, block, check_every=100):
     """R replicas with the discharge protocol for ``steps`` steps (see the module)."""
     import tempfile
 
@@ -194,7 +197,7 @@ def protocol_case(cuda, base: State, R, params, steps, block):
     eng = ReplicaEngine([jittered(base, s) for s in range(R)], params, block=block,
                         zexit=DischargeSettings().exit_below)
     with tempfile.TemporaryDirectory() as tmp:
-        store, runs = _protocol_runs([eng.view(r) for r in range(R)], tmp)
+        store, runs = _protocol_runs([eng.view(r) for r in range(R)], tmp, check_every)
         run_replicas(eng, runs, max_steps=min(200, steps))  # warm-up: compilation, lists
         cuda.synchronize()
         kern = _Timed(eng, cuda.synchronize)
@@ -206,22 +209,20 @@ def protocol_case(cuda, base: State, R, params, steps, block):
         store.close()
     grains = R * base.n_grains
     host = sec - kern.seconds
-    checks = steps / DischargeSettings().check_every
-    return dict(R=R, N=base.n_grains, steps=steps, seconds=sec,
+    checks = steps / check_every
+    return dict(R=R, N=base.n_grains, steps=steps, seconds=sec, check_every=check_every,
                 grain_steps_per_s=grains * steps / sec, kernel_seconds=kern.seconds,
                 host_fraction=host / sec, host_ms_per_check_replica=1e3 * host / checks / R,
                 exits=int(exits), block=block)
 
 
-def cpu_protocol_rate(base: State, params, threads, steps):
+def cpu_protocol_rate(base: State, params, threads, steps, check_every=100):
     """One replica with the discharge protocol on the CPU engine."""
     import tempfile
 
-    from hopperjam.protocol.discharge import DischargeSettings
-
     eng = Engine(base.copy(), params, threads=threads)
     with tempfile.TemporaryDirectory() as tmp:
-        store, (run,) = _protocol_runs([eng], tmp)
+        store, (run,) = _protocol_runs([eng], tmp, check_every)
         run.sim.run(max_steps=min(200, steps))
         kern = _Timed(eng)
         t = time.perf_counter()
@@ -230,8 +231,8 @@ def cpu_protocol_rate(base: State, params, threads, steps):
         store.close()
     host = sec - kern.seconds
     return dict(N=base.n_grains, threads=eng.threads, steps=steps, seconds=sec,
-                grain_steps_per_s=base.n_grains * steps / sec, host_fraction=host / sec,
-                host_ms_per_check=1e3 * host / (steps / DischargeSettings().check_every),
+                check_every=check_every, grain_steps_per_s=base.n_grains * steps / sec,
+                host_fraction=host / sec, host_ms_per_check=1e3 * host / (steps / check_every),
                 exits=int(run.ds.total_exits))
 
 
@@ -261,6 +262,9 @@ def main(argv=None):
                     help="R x N cases with the discharge protocol (none: --protocol alone)")
     ap.add_argument("--protocol-steps", type=int, default=2000,
                     help="timed steps of each protocol case (after 200 untimed)")
+    ap.add_argument("--protocol-check-every", type=int, nargs="+", default=[100, 1000],
+                    metavar="K", help="steps between the protocol's host checks, each case "
+                    "with each (protocol.check_every; the default config's is 100)")
     ap.add_argument("--json", default=None, help="write the results here (default: $OUT/"
                     "gpu_replicas.json if OUT is set, else gpu_replicas.json)")
     a = ap.parse_args(argv)
@@ -277,6 +281,9 @@ def main(argv=None):
     pcases = sizes("--protocol", a.protocol)
     if a.protocol_steps < 1:
         fail(f"--protocol-steps {a.protocol_steps}: must be >= 1")
+    if min(a.protocol_check_every) < 1:
+        fail(f"--protocol-check-every {' '.join(map(str, a.protocol_check_every))}: each "
+             f"must be >= 1")
     try:
         from numba import cuda
     except Exception as e:
@@ -314,22 +321,23 @@ def main(argv=None):
               f"({row['steps']} steps, {row['seconds']:.3g} s), x{row['ratio_to_cpu']:.3g} CPU, "
               f"{_b(row['mem_used_per_grain_B'])} B/grain", flush=True)
     prows, pcpu = [], {}
-    for R, N in pcases:
+    for (R, N), K in ((c, k) for c in pcases for k in a.protocol_check_every):
         if N not in bases:
             bases[N] = cut(full, N)
-        if N not in pcpu:
-            c = cpu_protocol_rate(bases[N], params, a.cpu_threads, a.cpu_steps)
-            pcpu[N] = c
-            print(f"CPU engine with the protocol, N = {c['N']}, {c['threads']} threads: "
-                  f"{c['grain_steps_per_s']:.3g} grain-steps/s, host "
+        if (N, K) not in pcpu:
+            c = cpu_protocol_rate(bases[N], params, a.cpu_threads, a.cpu_steps, K)
+            pcpu[N, K] = c
+            print(f"CPU engine with the protocol (check every {K}), N = {c['N']}, "
+                  f"{c['threads']} threads: {c['grain_steps_per_s']:.3g} grain-steps/s, host "
                   f"{c['host_ms_per_check']:.3g} ms per check", flush=True)
-        row = protocol_case(cuda, bases[N], R, params, a.protocol_steps, a.block)
-        row["ratio_to_cpu"] = row["grain_steps_per_s"] / pcpu[N]["grain_steps_per_s"]
+        row = protocol_case(cuda, bases[N], R, params, a.protocol_steps, a.block, K)
+        row["ratio_to_cpu"] = row["grain_steps_per_s"] / pcpu[N, K]["grain_steps_per_s"]
         prows.append(row)
-        print(f"with the protocol, R x N = {R} x {row['N']}: {row['grain_steps_per_s']:.3g} "
-              f"grain-steps/s, x{row['ratio_to_cpu']:.3g} CPU, {100 * row['host_fraction']:.0f} % "
-              f"of the time outside the kernels ({row['host_ms_per_check_replica']:.3g} ms per "
-              f"check and replica), {row['exits']} exits", flush=True)
+        print(f"with the protocol (check every {K}), R x N = {R} x {row['N']}: "
+              f"{row['grain_steps_per_s']:.3g} grain-steps/s, x{row['ratio_to_cpu']:.3g} CPU, "
+              f"{100 * row['host_fraction']:.0f} % of the time outside the kernels "
+              f"({row['host_ms_per_check_replica']:.3g} ms per check and replica), "
+              f"{row['exits']} exits", flush=True)
     print()
     print(f"{'R x N':>12} {'grain-steps/s':>14} {'vs CPU':>8} {'B/grain (used)':>15} "
           f"{'B/grain (arrays)':>17}")
@@ -338,16 +346,17 @@ def main(argv=None):
               f"{r['ratio_to_cpu']:8.3g} {_b(r['mem_used_per_grain_B']):>15} "
               f"{r['mem_arrays_per_grain_B']:17.0f}")
     if prows:
-        print(f"\nwith the protocol (check every 100 steps on the host):\n{'R x N':>12} "
+        print(f"\nwith the protocol (host checks every K steps):\n{'R x N':>12} {'K':>5} "
               f"{'grain-steps/s':>14} {'vs CPU':>8} {'outside kernels':>16} {'ms/check/replica':>17}")
         for r in prows:
-            print(f"{str(r['R']) + ' x ' + str(r['N']):>12} {r['grain_steps_per_s']:14.3g} "
+            print(f"{str(r['R']) + ' x ' + str(r['N']):>12} {r['check_every']:5d} "
+                  f"{r['grain_steps_per_s']:14.3g} "
                   f"{r['ratio_to_cpu']:8.3g} {100 * r['host_fraction']:15.0f}% "
                   f"{r['host_ms_per_check_replica']:17.3g}")
     out = a.json or os.path.join(os.environ.get("OUT", "."), "gpu_replicas.json")
     res = dict(device=dev, simulator=sim, data=os.path.basename(data), cases=rows,
                cpu={str(k): v for k, v in cpu.items()}, protocol_cases=prows,
-               protocol_cpu={str(k): v for k, v in pcpu.items()}, goal_grain_steps_per_s=1e9)
+               protocol_cpu=list(pcpu.values()), goal_grain_steps_per_s=1e9)
     tmp = out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(res, fh, indent=1)

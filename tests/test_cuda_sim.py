@@ -342,3 +342,26 @@ def test_study_run_engine_cuda_bad_use_is_a_one_line_error(tmp_path, extra, star
     err = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(err) == 1 and err[0].startswith(start), p.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_gpu_benchmark_script_runs_end_to_end(tmp_path):
+    """benchmarks/gpu_replicas.py (what a GPU session runs, once) in the simulator at a
+    tiny setting: the raw and the protocol cases both run and land in its JSON."""
+    from hopperjam.lammps_ref import default_bench_data
+    data = default_bench_data()
+    if not data.exists():
+        pytest.skip(f"shared benchmark data {data} not found")
+    out = tmp_path / "g.json"
+    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, str(HERE.parent / "benchmarks" / "gpu_replicas.py"),
+                        "--sizes", "1x10", "--work", "30", "--warmup", "1", "--min-steps", "3",
+                        "--max-steps", "3", "--cpu-steps", "20", "--protocol", "1x10",
+                        "--protocol-steps", "4", "--protocol-check-every", "2", "4",
+                        "--data", str(data), "--json", str(out)], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert [(c["R"], c["N"], c["steps"]) for c in res["cases"]] == [(1, 10, 3)]
+    assert [(c["R"], c["check_every"], c["steps"]) for c in res["protocol_cases"]] == \
+        [(1, 2, 4), (1, 4, 4)]
+    assert all(c["grain_steps_per_s"] > 0 for c in res["cases"] + res["protocol_cases"])
