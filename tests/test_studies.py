@@ -458,3 +458,75 @@ print(f(1), numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
                        timeout=120, env=env)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["2", "1", "1"]
+
+
+class _CpuReplicas:
+    """A stand-in for hopperjam.cuda_engine.ReplicaEngine that steps each replica on its
+    own CPU engine (one thread): what study run --engine cuda does around the engine (the
+    chunks of the stopping rule, the replicas that stop while others go on, the stores)
+    runs on it as on a GPU, and must give the CPU study's avalanches exactly."""
+
+    def __init__(self, states, params, *, contacts, zexit=0.0, **kw):
+        from hopperjam.engine import Engine
+        self.engines = [Engine(st, params, threads=1, contacts=c)
+                        for st, c in zip(states, contacts)]
+        self.launches = []
+
+    def state_changed(self, r):
+        self.engines[r].state_changed()
+
+    def run(self, nsteps, replicas=None):
+        reps = range(len(self.engines)) if replicas is None else list(replicas)
+        self.launches.append(len(reps))
+        for r in reps:
+            self.engines[r].run(nsteps)
+        return self
+
+    def view(self, r):
+        return _CpuView(self, r)
+
+
+class _CpuView:
+    def __init__(self, engine, r):
+        self.engine, self.r = engine, r
+        self._e = engine.engines[r]
+
+    def __getattr__(self, name):  # state, params, contacts, threads, rebuilds, ...
+        return getattr(self._e, name)
+
+    def run(self, nsteps):
+        self._e.run(nsteps)
+        return self
+
+
+def test_study_cuda_loop_equals_the_cpu_study(tmp_path, monkeypatch):
+    """study run --engine cuda's loop (hopperjam.study_cuda) with the replica engine
+    replaced by CPU engines: two points (seeds 0 and 1) in adaptive chunks (2 avalanches,
+    then 3, within 22 tau: seed 0 records its 2 and goes on, seed 1 has 1 when its time is
+    up) record exactly the CPU study's avalanches; run again, both are done before."""
+    import hopperjam.cuda_engine as ce
+    from hopperjam.study_cuda import run_study_cuda
+
+    (tmp_path / "tiny.toml").write_text(TINY)
+    spec = tmp_path / "a.toml"
+    spec.write_text('base = "tiny.toml"\ncheckpoint_every = 5.0\n[stop]\ntarget_rse = 0.01\n'
+                    'min_avalanches = 2\nmax_avalanches = 3\nchunk = 1\nmax_time = 22.0\n'
+                    '[[series]]\nname = "s0"\nD = [2.5]\nn_orifices = [1]\nseeds = [0, 1]\n')
+    ref = Study.from_file(spec, tmp_path / "cpu").run(workers=2, progress=False)
+    made = []
+    monkeypatch.setattr(ce, "ReplicaEngine",
+                        lambda *a, **kw: made.append(_CpuReplicas(*a, **kw)) or made[-1])
+    res = run_study_cuda(Study.from_file(spec, tmp_path / "gpu"), workers=2, progress=False,
+                         log=lambda m: None)
+    assert sorted(res) == sorted(ref) and len(res) == 2
+    for k in ref:
+        cpu = _sizes(tmp_path / "cpu" / "points" / k)
+        assert _sizes(tmp_path / "gpu" / "points" / k) == cpu and len(cpu) >= 1
+        assert (res[k]["n"], res[k]["reason"]) == (ref[k]["n"], ref[k]["reason"])
+    # seed 0 finished its first chunk and was given the next (the target raised to 3)
+    assert sorted(r["n"] for r in res.values()) == [1, 2]
+    (eng,) = made
+    assert max(eng.launches) == 2  # the two points stepped together
+    again = run_study_cuda(Study.from_file(spec, tmp_path / "gpu"), progress=False,
+                           log=lambda m: None)
+    assert all(r.get("skipped") for r in again.values()) and len(made) == 1
