@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+from hopperjam.cuda_engine import ReplicaEngine
 from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
                                parse_study, rel_std_error)
 from tiny import tiny_hopper
@@ -466,11 +467,17 @@ class _CpuReplicas:
     chunks of the stopping rule, the replicas that stop while others go on, the stores)
     runs on it as on a GPU, and must give the CPU study's avalanches exactly."""
 
+    made = []
+
     def __init__(self, states, params, *, contacts, zexit=0.0, **kw):
         from hopperjam.engine import Engine
         self.engines = [Engine(st, params, threads=1, contacts=c)
                         for st, c in zip(states, contacts)]
         self.launches = []
+        self.made.append(self)
+
+    # the real one, on this class (taken before the test puts this class in its place)
+    from_engines = classmethod(ReplicaEngine.from_engines.__func__)
 
     def state_changed(self, r):
         self.engines[r].state_changed()
@@ -513,9 +520,9 @@ def test_study_cuda_loop_equals_the_cpu_study(tmp_path, monkeypatch):
                     'min_avalanches = 2\nmax_avalanches = 3\nchunk = 1\nmax_time = 22.0\n'
                     '[[series]]\nname = "s0"\nD = [2.5]\nn_orifices = [1]\nseeds = [0, 1]\n')
     ref = Study.from_file(spec, tmp_path / "cpu").run(workers=2, progress=False)
-    made = []
-    monkeypatch.setattr(ce, "ReplicaEngine",
-                        lambda *a, **kw: made.append(_CpuReplicas(*a, **kw)) or made[-1])
+    made = _CpuReplicas.made
+    made.clear()
+    monkeypatch.setattr(ce, "ReplicaEngine", _CpuReplicas)
     res = run_study_cuda(Study.from_file(spec, tmp_path / "gpu"), workers=2, progress=False,
                          log=lambda m: None)
     assert sorted(res) == sorted(ref) and len(res) == 2

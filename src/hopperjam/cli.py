@@ -307,12 +307,7 @@ def _cuda_view(eng, settings):
     interface the protocol and the checkpoints use)."""
     from .cuda_engine import ReplicaEngine
 
-    rep = ReplicaEngine([eng.state], eng.params, contacts=[eng.contacts],
-                        zexit=settings.exit_below)
-    view = rep.view(0)
-    if getattr(eng, "_needs_setup", False):
-        view.state_changed()
-    return view
+    return ReplicaEngine.from_engines([eng], zexit=settings.exit_below).view(0)
 
 
 def _fill_time(path) -> float:

@@ -196,6 +196,28 @@ class ReplicaEngine:
             self._layout([_HostList.empty(st, self.K) for st in states])
             self._rebuild_and_setup(np.ones(self.R, bool))
 
+    @classmethod
+    def from_engines(cls, engines, **kw):
+        """The replica engine that continues CPU engines (:class:`hopperjam.engine.Engine`,
+        e.g. fills or loaded checkpoints), one replica each: their states, lists and shear
+        histories, and their forces (set up again where the engine needed it, e.g. after
+        ``state_changed``). They must share their contact parameters. ``kw``: as the
+        constructor (``zexit``, ...)."""
+        engines = list(engines)
+        if not engines:
+            raise ValueError("engines: give at least one")
+        params = engines[0].params
+        for r, e in enumerate(engines):
+            if e.params != params:
+                raise ValueError(f"engines[{r}]: other contact parameters than engines[0] "
+                                 f"(one replica engine has one set)")
+        out = cls([e.state for e in engines], params, contacts=[e.contacts for e in engines],
+                  **kw)
+        for r, e in enumerate(engines):
+            if getattr(e, "_needs_setup", False):
+                out.state_changed(r)
+        return out
+
     # ------------------------------------------------------------ layout
     def _layout(self, lists):
         """(Re)build every device array from the host states and lists."""

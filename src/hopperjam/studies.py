@@ -585,10 +585,15 @@ def point_task(pdir: str, stop: dict) -> dict:
             reason = "budget"  # run.max_time reached
             sizes = after["sizes"]
             break
-    sizes = read_point(pdir)["sizes"]
+    return point_result(pdir.name, read_point(pdir)["sizes"], reason, time.perf_counter() - t0)
+
+
+def point_result(key, sizes, reason, wall_s) -> dict:
+    """What a study reports of a point it ran: {'key', 'n', 'mean' [grains], 'rse',
+    'reason' ('done' | 'budget'), 'wall_s' [s]}."""
     n = len(sizes)
-    return {"key": pdir.name, "n": n, "mean": (sum(sizes) / n) if n else math.nan,
-            "rse": rel_std_error(sizes), "reason": reason, "wall_s": time.perf_counter() - t0}
+    return {"key": key, "n": n, "mean": (sum(sizes) / n) if n else math.nan,
+            "rse": rel_std_error(sizes), "reason": reason, "wall_s": wall_s}
 
 
 def _time_used(pdir: Path):

@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from .studies import RESULTS, _LocalExec, fill_task, rel_std_error
+from .studies import RESULTS, _LocalExec, fill_task, point_result
 
 
 def _make_fills(study, points, workers, log):
@@ -65,7 +65,7 @@ class _Point:
 
     def __init__(self, study, p):
         from .checkpoint import load_checkpoint
-        from .cli import RUN_NAME, _existing_run, _fill_time, code_version
+        from .cli import RUN_NAME, _existing_run, _fill_time, _tmp_name, code_version
         from .config import load_config
         from .protocol.run import load_run
         from .store import Store
@@ -82,9 +82,13 @@ class _Point:
             self.engine, self.rng, self.ds, self.wall_before = load_run(self.store, rid, 1)
         else:  # as hopperjam run CONFIG: from the fill, a copy of it kept in the folder
             if not fill_ck.is_file():
-                tmp = fill_ck.with_name(f".{fill_ck.name}.{os.getpid()}.tmp")
-                shutil.copyfile(rc.fill_checkpoint_path(cfg_path), tmp)
-                os.replace(tmp, fill_ck)
+                tmp = _tmp_name(fill_ck)
+                try:
+                    shutil.copyfile(rc.fill_checkpoint_path(cfg_path), tmp)
+                    os.replace(tmp, fill_ck)
+                finally:
+                    if tmp.exists():
+                        tmp.unlink()
             self.engine, _, _ = load_checkpoint(fill_ck, threads=1)
             self.rng, self.ds, self.wall_before = np.random.default_rng(rc.seed), None, 0.0
             if rid is None:
@@ -152,12 +156,8 @@ def _run_group(group, bar, log) -> dict:
     from .protocol.replicas import run_replicas
     from .protocol.run import DischargeRun
 
-    eng = ReplicaEngine([pt.engine.state for pt in group], group[0].engine.params,
-                        contacts=[pt.engine.contacts for pt in group],
-                        zexit=[pt.settings.exit_below for pt in group])
-    for r, pt in enumerate(group):
-        if getattr(pt.engine, "_needs_setup", False):  # a fill's forces are stale
-            eng.state_changed(r)
+    eng = ReplicaEngine.from_engines([pt.engine for pt in group],
+                                     zexit=[pt.settings.exit_below for pt in group])
     log(f"hopperjam study: {len(group)} point(s) as replicas of one GPU engine "
         f"({sum(int(pt.engine.state.n) for pt in group)} particles)")
     t0 = time.perf_counter()
@@ -188,11 +188,9 @@ def _run_group(group, bar, log) -> dict:
                 more.append(r)
                 continue
             pt.store.set_status(pt.rid, "done")
-            n = len(sizes)
-            out[pt.p.key] = {"key": pt.p.key, "n": n, "mean": float(np.mean(sizes)) if n else
-                             float("nan"), "rse": rel_std_error(sizes),
-                             "reason": decision if decision != "more" else "budget",
-                             "wall_s": time.perf_counter() - t0}
+            out[pt.p.key] = point_result(pt.p.key, sizes,
+                                         decision if decision != "more" else "budget",
+                                         time.perf_counter() - t0)
         active = more
     return out
 

@@ -640,14 +640,14 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
                     starts.append(_start_point(store, name, h, height, params, seed, ke_fill,
                                                threads))
             if todo:
-                _batch(todo, points, hoppers, starts, store, settings, params, n_avalanches,
+                _batch(todo, points, hoppers, starts, store, settings, n_avalanches,
                        wall_budget, progress, max_steps, out, checkpoint_every_s)
         finally:
             store.close()
     return out
 
 
-def _batch(todo, points, hoppers, starts, store, settings, params, n_avalanches, wall_budget,
+def _batch(todo, points, hoppers, starts, store, settings, n_avalanches, wall_budget,
            progress, max_steps, out, checkpoint_every_s):
     """The replicas of :func:`avalanche_sizes_batch`: points ``todo`` (their hoppers and
     :func:`_start_point`), stepped together; their results go into ``out``."""
@@ -657,12 +657,7 @@ def _batch(todo, points, hoppers, starts, store, settings, params, n_avalanches,
     from .protocol.replicas import run_replicas
     from .protocol.run import DischargeRun
 
-    engines = [s[2] for s in starts]
-    eng = ReplicaEngine([e.state for e in engines], params, contacts=[e.contacts for e in engines],
-                        zexit=settings.exit_below)
-    for r, e in enumerate(engines):
-        if getattr(e, "_needs_setup", False):  # its forces are stale (a fill's removals)
-            eng.state_changed(r)
+    eng = ReplicaEngine.from_engines([s[2] for s in starts], zexit=settings.exit_below)
     wall0 = time.perf_counter()
     runs = []
     for r, (k, h, (rid, _, _, rng, ds, wall_before)) in enumerate(zip(todo, hoppers, starts)):
