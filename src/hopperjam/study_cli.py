@@ -103,8 +103,6 @@ def cmd_study(args) -> int:
     if args.study_cmd == "profiles":
         return _profiles(args.spec, args.out, args.workers, args.scheduler)
     if args.study_cmd == "docs":
-        import os
-
         from .studies import study_markdown, write_atomic
 
         text = study_markdown() + "\n"
