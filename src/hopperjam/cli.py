@@ -1095,7 +1095,7 @@ def _stored_points(store_path, kws, seeds, n) -> tuple[int, int]:
     ``store_path`` holds with at least ``n`` avalanches, and how many it holds only from
     another package version (not continued: :func:`hopperjam.validate.point_name`)."""
     from .store import Store
-    from .validate import parse_point_name, point_name
+    from .validate import parse_point_name, point_name, stored_point
 
     stop = {"n_avalanches", "wall_budget"}
 
@@ -1111,9 +1111,9 @@ def _stored_points(store_path, kws, seeds, n) -> tuple[int, int]:
         for kw in kws:
             for sd in seeds:
                 name = point_name(**{k: v for k, v in kw.items() if k not in stop}, seed=sd)
-                rid = st.find_run(name)
-                have += rid is not None and len(st.avalanches(rid)) >= n
-                other += rid is None and unversioned(name) in older
+                got = stored_point(st, name)  # what the run would continue from
+                have += got is not None and got[2] >= n
+                other += st.find_run(name) is None and unversioned(name) in older
     return have, other
 
 

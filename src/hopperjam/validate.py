@@ -490,10 +490,10 @@ def _run_t0(store, rid):
     return json.loads(store.run_info(rid)["config"])["t0"]
 
 
-def _finished_result(store, name, n_avalanches, n_orifices):
-    """The result of the point's stored run when its last checkpoint has its
-    ``n_avalanches``, read from the store (the engine is not built); None when there is
-    none or it is short."""
+def stored_point(store, name):
+    """The point's stored run and what its last checkpoint says, without building the
+    engine: (run_id, :func:`hopperjam.checkpoint.blob_summary` of the checkpoint, the
+    avalanches recorded by then), or None when there is no run with a checkpoint."""
     from .checkpoint import blob_summary
 
     rid = store.find_run(name)
@@ -501,8 +501,17 @@ def _finished_result(store, name, n_avalanches, n_orifices):
     if ck is None:
         return None
     c = blob_summary(ck[2])
-    if c["extra"]["discharge"]["avalanche"] < n_avalanches:
+    return rid, c, int(c["extra"]["discharge"]["avalanche"])
+
+
+def _finished_result(store, name, n_avalanches, n_orifices):
+    """The result of the point's stored run when its last checkpoint has its
+    ``n_avalanches``, read from the store (the engine is not built); None when there is
+    none or it is short."""
+    got = stored_point(store, name)
+    if got is None or got[2] < n_avalanches:
         return None
+    rid, c, _ = got
     return _point_result(store, rid, n_avalanches, n_orifices, _run_t0(store, rid), c["time"],
                          float(c["extra"].get("wall_used", 0.0)), int(np.sum(c["kind"] == GRAIN)))
 
