@@ -19,11 +19,14 @@ With the protocol (``--protocol RxN ...``, default 64x2000 and 512x2000; ``--pro
 alone: none): the same replicas, each with its own
 :class:`~hopperjam.protocol.run.DischargeRun` (the orifice of the shared hopper,
 open; exit counting, reinsertion at the top, jam detection every
-``--protocol-check-every`` K steps, 100 (the default config's) and 1000, on the host)
+``--protocol-check-every`` K steps, 100 (the default config's) and 1000; the device scan
+answers each check for all replicas, states are downloaded only to put grains back)
 stepped together by
 :func:`~hopperjam.protocol.replicas.run_replicas` for ``--protocol-steps`` steps: the
-end-to-end rate, the share of the wall time spent outside the kernels (the protocol
-and the state copies between device and host) and the host time per check and replica;
+end-to-end rate, the share of the wall time spent outside the stepping kernels (the
+protocol, its device scan and the state copies between device and host), the host time
+per check and replica, the scan's time per check and the replica states downloaded per
+check;
 the CPU engine runs one replica with the protocol for comparison. This is the rate a
 study gets (``study run --engine cuda``).
 
@@ -201,6 +204,8 @@ def protocol_case(cuda, base: State, R, params, steps, block, check_every=100):
         run_replicas(eng, runs, max_steps=min(200, steps))  # warm-up: compilation, lists
         cuda.synchronize()
         kern = _Timed(eng, cuda.synchronize)
+        scan = _Wrapped(eng, "_scan")
+        fetch = _Wrapped(eng, "_fetch", when=lambda r: bool(eng._stale[r]))
         t = time.perf_counter()
         run_replicas(eng, runs, max_steps=steps)
         cuda.synchronize()
@@ -213,7 +218,25 @@ def protocol_case(cuda, base: State, R, params, steps, block, check_every=100):
     return dict(R=R, N=base.n_grains, steps=steps, seconds=sec, check_every=check_every,
                 grain_steps_per_s=grains * steps / sec, kernel_seconds=kern.seconds,
                 host_fraction=host / sec, host_ms_per_check_replica=1e3 * host / checks / R,
-                exits=int(exits), block=block)
+                scan_ms_per_check=1e3 * scan.seconds / checks, scans=scan.calls,
+                state_downloads_per_check=fetch.calls / checks, exits=int(exits), block=block)
+
+
+class _Wrapped:
+    """Wraps the engine's method ``name`` to count its calls (those where ``when(*args)``
+    holds) and add up their wall time [s]."""
+
+    def __init__(self, engine, name, when=None):
+        self.fn, self.when, self.calls, self.seconds = getattr(engine, name), when, 0, 0.0
+        setattr(engine, name, self)
+
+    def __call__(self, *a):
+        if self.when is None or self.when(*a):
+            self.calls += 1
+        t = time.perf_counter()
+        out = self.fn(*a)
+        self.seconds += time.perf_counter() - t
+        return out
 
 
 def cpu_protocol_rate(base: State, params, threads, steps, check_every=100):
@@ -336,7 +359,9 @@ def main(argv=None):
         print(f"with the protocol (check every {K}), R x N = {R} x {row['N']}: "
               f"{row['grain_steps_per_s']:.3g} grain-steps/s, x{row['ratio_to_cpu']:.3g} CPU, "
               f"{100 * row['host_fraction']:.0f} % of the time outside the kernels "
-              f"({row['host_ms_per_check_replica']:.3g} ms per check and replica), "
+              f"({row['host_ms_per_check_replica']:.3g} ms per check and replica; the "
+              f"device scan {row['scan_ms_per_check']:.3g} ms per check; "
+              f"{row['state_downloads_per_check']:.3g} replica states downloaded per check), "
               f"{row['exits']} exits", flush=True)
     print()
     print(f"{'R x N':>12} {'grain-steps/s':>14} {'vs CPU':>8} {'B/grain (used)':>15} "
@@ -347,12 +372,14 @@ def main(argv=None):
               f"{r['mem_arrays_per_grain_B']:17.0f}")
     if prows:
         print(f"\nwith the protocol (host checks every K steps):\n{'R x N':>12} {'K':>5} "
-              f"{'grain-steps/s':>14} {'vs CPU':>8} {'outside kernels':>16} {'ms/check/replica':>17}")
+              f"{'grain-steps/s':>14} {'vs CPU':>8} {'outside kernels':>16} {'ms/check/replica':>17} "
+              f"{'scan ms/check':>14} {'states/check':>13}")
         for r in prows:
             print(f"{str(r['R']) + ' x ' + str(r['N']):>12} {r['check_every']:5d} "
                   f"{r['grain_steps_per_s']:14.3g} "
                   f"{r['ratio_to_cpu']:8.3g} {100 * r['host_fraction']:15.0f}% "
-                  f"{r['host_ms_per_check_replica']:17.3g}")
+                  f"{r['host_ms_per_check_replica']:17.3g} {r['scan_ms_per_check']:14.3g} "
+                  f"{r['state_downloads_per_check']:13.3g}")
     out = a.json or os.path.join(os.environ.get("OUT", "."), "gpu_replicas.json")
     res = dict(device=dev, simulator=sim, data=os.path.basename(data), cases=rows,
                cpu={str(k): v for k, v in cpu.items()}, protocol_cases=prows,

@@ -427,6 +427,104 @@ def case_replace_and_checkpoint(steps=10):
     return out
 
 
+def case_scan():
+    """The protocol's device scan (ReplicaEngine.discharge_scan) against scan_state on
+    the host, for three replicas with one, two and three rest regions and 2, 4 and 6
+    grains below their floor (the room for exits starts at 2 and grows); then after an
+    edit of one replica's host state (uploaded before the scan) and after 5 steps."""
+    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.protocol.discharge import scan_state
+    specs = [(0.0, -1.1, [(0.5, 3.5, 3.0)]),
+             (-0.5, -1.1, [(0.0, 2.0, 2.0), (3.0, 5.5, 1.5)]),
+             (0.0, -5.0, [(0.0, 2.0, 2.0), (2.0, 4.0, 2.5), (4.0, 6.0, 1.0)])]
+    states = []
+    for r in range(3):
+        st = packing(seed=r)
+        g = np.flatnonzero(st.kind == GRAIN)
+        for m, i in enumerate(g[-(2 + 2 * r):]):  # top-row grains moved below the floor
+            st.x[i] = -2.0 + 1.1 * m
+            st.z[i] = -1.0 - 0.3 * (m % 2)
+        states.append(st)
+    eng = ReplicaEngine(states, ContactParams(), block=BLOCK)
+    eng._scan_cap = 2
+
+    def compare(a, b):
+        oa, ob = np.argsort(a.pid), np.argsort(b.pid)
+        return {"pids": a.pid[oa].tolist(), "same_pids": a.pid[oa].tolist() == b.pid[ob].tolist(),
+                "x_diff": float(np.max(np.abs(a.x[oa] - b.x[ob]), initial=0.0)),
+                "n_gone": [a.n_gone, b.n_gone],
+                "v2_diff": float(np.max(np.abs(a.v2max - b.v2max))),
+                "v2_scale": float(np.max(b.v2max)), "n_regions": [len(a.v2max), len(b.v2max)]}
+
+    out = {}
+    for tag in ("start", "edited", "run"):
+        if tag == "edited":
+            st = eng.state(1)
+            i = int(np.flatnonzero(st.kind == GRAIN)[0])
+            st.x[i], st.z[i] = 7.0, -1.5  # a grain moved below both lines of replica 1
+        if tag == "run":
+            eng.run(5)
+        dev = [eng.discharge_scan(r, *specs[r]) for r in range(3)]
+        out[tag] = [compare(dev[r], scan_state(eng.state(r), *specs[r])) for r in range(3)]
+    out["cap"] = eng._scan_cap
+    counts = []  # the device's contact count against the one from the recorded pairs
+    for r in range(3):
+        i, j, *_ = eng.pair_forces(r)
+        n = eng.states_[r].n
+        ref = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+        dev = eng.contact_counts(r)
+        counts.append({"same": dev.tolist() == ref.tolist(), "touching": int(i.size)})
+    out["contact_counts"] = counts
+    return out
+
+
+def case_scan_traffic(steps=40):
+    """Two replicas (packings, nothing near the exit line) with the discharge protocol:
+    after the opening, the checks download no state, only the scan (one for both
+    replicas at each check)."""
+    import tempfile
+    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.protocol.discharge import DischargeSettings
+    from hopperjam.protocol.replicas import run_replicas
+    from hopperjam.protocol.run import DischargeRun
+    from hopperjam.store import Store
+    settings = DischargeSettings(check_every=10)
+    eng = ReplicaEngine([packing(seed=0), packing(seed=1)], ContactParams(), block=BLOCK)
+    count = {"fetch": 0, "fetch_all": 0, "scan": 0}
+
+    def counting(name, fn):
+        def wrapped(*a):
+            if np.any(eng._stale):
+                count[name] += 1
+            return fn(*a)
+        return wrapped
+    eng._fetch = counting("fetch", eng._fetch)
+    eng._fetch_all = counting("fetch_all", eng._fetch_all)
+    scan = eng._scan
+
+    def counting_scan():
+        count["scan"] += 1
+        scan()
+    eng._scan = counting_scan
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(os.path.join(tmp, "t.sqlite"))
+        runs = []
+        for r in range(2):
+            rid = store.new_run(f"t{r}", "", r, "test")
+            runs.append(DischargeRun(eng.view(r), [(2.0, 3.0)], 5.0, settings, store, rid,
+                                     np.random.default_rng(r), n_avalanches=1,
+                                     checkpoint_every_s=1e9))
+        run_replicas(eng, runs, max_steps=1)  # the opening (remove: a re-layout)
+        for k in count:
+            count[k] = 0
+        run_replicas(eng, runs, max_steps=steps - 1)
+        out = dict(count, stale=eng._stale.tolist(),
+                   steps=[eng.view(r).step for r in range(2)],
+                   exits=[run.ds.total_exits for run in runs])
+        store.close()
+    return out
+
+
 def diff_max(a, b):
     """Largest absolute difference over every dynamic field, matched by pid."""
     A, B = by_pid(a), by_pid(b)
@@ -446,6 +544,8 @@ CASES = {
     "protocol_replicas_offset": lambda: case_protocol_replicas(start=(0, 1003)),
     "study_batch": case_study_batch,
     "replace_and_checkpoint": case_replace_and_checkpoint,
+    "scan": case_scan,
+    "scan_traffic": case_scan_traffic,
 }
 
 

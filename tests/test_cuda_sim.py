@@ -117,6 +117,39 @@ def test_discharge_protocol_on_a_view_equals_cpu(results):
     assert_round_off(r["diff"])
 
 
+def test_protocol_scan_on_the_device_equals_the_host(results):
+    """ReplicaEngine.discharge_scan (the protocol's per-check question answered on the
+    device) equals scan_state on the downloaded state: one, two and three rest regions,
+    2, 4 and 6 grains below the floor (the room for them grows from 2), after an edit of
+    a replica's host state, and after 5 steps."""
+    r = results["scan"]
+    assert [c["pids"] for c in r["start"]] == [[43, 44], [41, 42, 43, 44],
+                                                [39, 40, 41, 42, 43, 44]]
+    assert r["edited"][1]["pids"] == [9, 41, 42, 43, 44]  # the edited grain is seen
+    assert r["cap"] >= 6
+    for tag in ("start", "edited", "run"):
+        for c in r[tag]:
+            assert c["same_pids"] and c["x_diff"] == 0.0
+            assert c["n_gone"][0] == c["n_gone"][1]
+            assert c["n_regions"][0] == c["n_regions"][1]
+            assert c["v2_diff"] <= REL * c["v2_scale"]
+    assert [c["n_gone"][0] for c in r["start"]] == [1, 2, 0]
+    assert all(c["v2_scale"] > 0 for c in r["start"])
+    # the contacts per particle the reinsertion's surface uses, counted on the device
+    assert all(c["same"] and c["touching"] > 20 for c in r["contact_counts"])
+
+
+def test_protocol_checks_download_no_state(results):
+    """With nothing to put back and no avalanche ending, the protocol's checks on two
+    replicas download neither replica's state: one device scan per check answers both
+    (4 checks in 39 steps, plus one when the second replica first asks its question)."""
+    r = results["scan_traffic"]
+    assert r["steps"] == [40, 40] and r["exits"] == [0, 0]
+    assert r["fetch"] == 0 and r["fetch_all"] == 0
+    assert r["stale"] == [True, True]
+    assert r["scan"] == 5
+
+
 def _gpu_present():
     code = "from numba import cuda; print(int(cuda.is_available()))"
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_ENABLE_CUDASIM"}
@@ -365,3 +398,5 @@ def test_gpu_benchmark_script_runs_end_to_end(tmp_path):
     assert [(c["R"], c["check_every"], c["steps"]) for c in res["protocol_cases"]] == \
         [(1, 2, 4), (1, 4, 4)]
     assert all(c["grain_steps_per_s"] > 0 for c in res["cases"] + res["protocol_cases"])
+    # the device scan answers every check (2 and 1 checks in 4 steps), one per check
+    assert [c["scans"] for c in res["protocol_cases"]] == [2, 1]

@@ -7,7 +7,7 @@ from hopperjam.engine import ContactParams
 from hopperjam.fill import fill, measure_fill_height
 from hopperjam.geometry import Hopper
 from hopperjam.protocol.discharge import (Discharge, DischargeSettings, DischargeState,
-                                          contact_counts, surface_profile)
+                                          contact_counts, scan_state, surface_profile)
 from hopperjam.protocol.run import DischargeRun
 from hopperjam.protocol.schedule import Operation, Periodic, Simulation
 from hopperjam.state import GRAIN, PLUG
@@ -43,6 +43,29 @@ def test_periodic_trigger():
     t = Periodic(100, phase=7)
     assert [s for s in range(0, 400) if t(s)] == [7, 107, 207, 307]
     assert t.next_after(7) == 107 and t.next_after(6) == 7 and t.next_after(300) == 307
+
+
+def test_scan_state_answers_the_checks_question():
+    """Six particles placed by hand: grains below the exit line and below the line where
+    they are put back; the largest v^2 among the grains of each rest region (0 < z <
+    height, strictly between the edges); a frozen wall disc and a grain on an edge
+    ignored; an empty region gives 0."""
+    from hopperjam.state import WALL, State
+    x = [1.0, 2.0, 3.0, 1.5, 2.5, 4.0, 1.0]
+    z = [-0.5, -6.0, 0.5, 1.0, 3.0, 0.5, -1.0]
+    vx = [0.0, 0.0, 3.0, 1.0, 5.0, 2.0, 0.0]
+    vz = [-1.0, -2.0, 4.0, 1.0, 0.0, 9.0, 0.0]
+    kind = [GRAIN] * 6 + [WALL]
+    st = State.from_arrays(x, z, [1.0] * 7, kind, density=1.0, vx=vx, vz=vz,
+                           box=(-5, 10, -10, 10))
+    sc = scan_state(st, 0.0, -5.0, [(0.5, 3.5, 2.0), (3.0, 4.0, 1.0), (6.0, 8.0, 1.0)])
+    assert sorted(sc.pid.tolist()) == [int(st.pid[0]), int(st.pid[1])]
+    assert sorted(sc.x.tolist()) == [1.0, 2.0]
+    assert sc.n_gone == 1
+    # region 0 holds grains 2 (v^2 = 25) and 3 (2); grain 4 is above its height.
+    # Region 1 (3 < x < 4): grain 2 sits on its left edge, grain 5 on its right one, so
+    # neither is inside. Region 2 is empty.
+    assert sc.v2max.tolist() == [25.0, 0.0, 0.0]
 
 
 def test_schedule_acts_at_trigger_steps_only(filled):

@@ -10,9 +10,11 @@ state would, to round-off (the force sums run in another order). Units: d, m, ta
 
 Kernels and layout: :mod:`hopperjam.kernels.cuda.replicas`. The host talks to the
 device only every ``check_every`` steps (a few integers per replica: step counters,
-status, exit counters), at the end of a run, and when a caller asks for a replica's
-state (downloaded lazily; uploaded again before the next run, so that the
-discharge protocol may edit it in place as it does the CPU engine's).
+status, exit counters), at the end of a run, when the discharge protocol checks
+(:meth:`ReplicaEngine.discharge_scan`: a few numbers per replica, all replicas in one
+scan) and when a caller asks for a replica's state (downloaded lazily, that replica's
+slices only; uploaded again before the next run, so that the discharge protocol may
+edit it in place as it does the CPU engine's).
 
 :class:`ReplicaView` is one replica seen through the CPU engine's interface
 (``state``, ``run``, ``remove``, ``pair_forces``, ``state_changed``, ``contacts``),
@@ -188,6 +190,13 @@ class ReplicaEngine:
         self._exits = np.zeros(self.R, np.int64)
         self._stale = np.zeros(self.R, bool)   # host state older than the device's
         self._out = np.zeros(self.R, bool)     # host state handed out: upload before a run
+        # the discharge protocol's device scan (discharge_scan): each replica's question
+        # (None: never asked), whether its last answer still holds, the answers
+        self._scan_spec = [None] * self.R
+        self._scan_ok = np.zeros(self.R, bool)
+        self._scan_cap = 32
+        self._scan_nomax = 1
+        self._scan_dev = None
         if contacts is not None:
             lists = [_HostList.from_contacts(c, st.n, self.K) for c, st in zip(contacts, states)]
             self.K = max(self.K, max(h.nbr.shape[0] for h in lists))
@@ -291,24 +300,18 @@ class ReplicaEngine:
         self._steps = steps
         self._stale[:] = False
         self._out[:] = False
+        self._scan_ok[:] = False
+        self._scan_dev = None
 
     def _grid(self, n):
         return max(1, (n + self.block - 1) // self.block), self.block
 
     # ------------------------------------------------------- host <-> device
     def _fetch(self, r):
-        """Bring replica r's dynamic arrays to its host State if they are stale (all
-        stale replicas at once, in one copy per array, when several are)."""
+        """Bring replica r's dynamic arrays to its host State if they are stale (its
+        slices only: the protocol asks for a few replicas' states per check, those
+        that put grains back or end an avalanche; :meth:`_fetch_all` brings all)."""
         if not self._stale[r]:
-            return
-        if np.count_nonzero(self._stale) > 1:
-            full = {k: self.d[k].copy_to_host() for k in _DYNAMIC}
-            for q in np.flatnonzero(self._stale):
-                a, b = int(self.roff[q]), int(self.roff[q + 1])
-                st = self.states_[q]
-                for k in _DYNAMIC:
-                    setattr(st, k, full[k][a:b].copy())
-            self._stale[:] = False
             return
         a, b = int(self.roff[r]), int(self.roff[r + 1])
         st = self.states_[r]
@@ -316,16 +319,31 @@ class ReplicaEngine:
             setattr(st, k, self.d[k][a:b].copy_to_host())
         self._stale[r] = False
 
+    def _fetch_all(self):
+        """Bring every stale replica's arrays to the host, in one copy per array."""
+        stale = np.flatnonzero(self._stale)
+        if stale.size <= 1:
+            for q in stale:
+                self._fetch(q)
+            return
+        full = {k: self.d[k].copy_to_host() for k in _DYNAMIC}
+        for q in stale:
+            a, b = int(self.roff[q]), int(self.roff[q + 1])
+            st = self.states_[q]
+            for k in _DYNAMIC:
+                setattr(st, k, full[k][a:b].copy())
+        self._stale[:] = False
+
     def _push(self):
         """Upload the host states handed out since the last run (they may have been
-        edited in place, as the protocol does); one copy per array when several are."""
+        edited in place, as the protocol does): each one's slices, or one copy per
+        array when more than a quarter of the replicas are out."""
         out = np.flatnonzero(self._out)
         for r in out:
             if self.states_[r].n != int(self.roff[r + 1] - self.roff[r]):
                 raise ValueError(f"replica {r}: the number of particles changed: use remove()")
-        if out.size > 1:
-            for q in np.flatnonzero(self._stale):
-                self._fetch(q)
+        if out.size > 1 and 4 * out.size > self.R:
+            self._fetch_all()
             for k in _DYNAMIC:
                 self.d[k].copy_to_device(np.concatenate([getattr(st, k) for st in self.states_]))
             self._out[:] = False
@@ -342,6 +360,7 @@ class ReplicaEngine:
         next run)."""
         self._fetch(r)
         self._out[r] = True
+        self._scan_ok[r] = False
         return self.states_[r]
 
     @property
@@ -378,8 +397,7 @@ class ReplicaEngine:
 
     def _sync_all(self):
         self._push()
-        for r in range(self.R):
-            self._fetch(r)
+        self._fetch_all()
         self._exits = self.d["exits"].copy_to_host()
 
     # ------------------------------------------------------------ kernels
@@ -439,8 +457,8 @@ class ReplicaEngine:
         d["need"].copy_to_device(np.zeros((2, R), np.int32))
         d["sel"].copy_to_device(np.zeros(R, np.int32))
         self._check_errors(d["status"].copy_to_host())
-        for r in np.flatnonzero(sel):
-            self._stale[r] = True
+        self._stale |= sel
+        self._scan_ok &= ~sel
         self.rebuilds += 1
 
     def _grow(self, over, status):
@@ -480,6 +498,7 @@ class ReplicaEngine:
         info = self.d["info"].copy_to_host()
         self._steps = self.d["steps"][self._p].copy_to_host()
         self._stale[:] = True
+        self._scan_ok[:] = False
         self._set_clocks()
         i = int(info[r] - self.roff[r])
         st = self.state(r)
@@ -542,6 +561,7 @@ class ReplicaEngine:
                 break
         self._steps = steps
         self._stale |= sel
+        self._scan_ok &= ~sel
         self._set_clocks()
         return self
 
@@ -573,6 +593,93 @@ class ReplicaEngine:
         i, j, slot = i[sel], j[sel], slot[sel]
         return (i.astype(np.int32), j.astype(np.int32), rfx[slot, i], rfz[slot, i],
                 rov[slot, i])
+
+    def discharge_scan(self, r, exit_below, remove_below, regions):
+        """Replica r's answer to the discharge protocol's per-check question, computed on
+        the device without downloading its state: a
+        :class:`~hopperjam.protocol.discharge.Scan` of its grains below ``exit_below``
+        (pids, x [d]), the number below ``remove_below`` [d], and the largest v^2
+        [(d/tau)^2] in each rest region ``regions`` [(left, right, height), d], as
+        :func:`hopperjam.protocol.discharge.scan_state` computes from a state.
+
+        The first call of a replica registers its question. A call for a replica whose
+        state changed since its last answer (a run, an upload, a state handed out)
+        scans every such registered replica at once: two small kernels and two
+        downloads of a few numbers per replica for all of them."""
+        from .protocol.discharge import Scan
+
+        spec = (float(exit_below), float(remove_below),
+                tuple((float(a), float(b), float(h)) for a, b, h in regions))
+        if self._scan_spec[r] != spec:
+            self._scan_spec[r] = spec
+            self._scan_ok[r] = False
+            self._scan_dev = None
+        if not self._scan_ok[r]:
+            self._scan()
+        si, sf, nomax = self._scan_host
+        n = int(si[r, 0])
+        idx = si[r, 2:2 + n]
+        no = len(spec[2])
+        return Scan(self.states_[r].pid[idx], sf[r, nomax:nomax + n].copy(), int(si[r, 1]),
+                    sf[r, :no].copy())
+
+    def _scan(self):
+        """Scan every registered replica whose answer is out of date (see
+        :meth:`discharge_scan`); grows the room for exits when it overflows."""
+        cuda, kr = self.cuda, self.kr
+        reg = np.array([sp is not None for sp in self._scan_spec])
+        son = reg & ~self._scan_ok
+        self._push()
+        while True:
+            if self._scan_dev is None:  # new buffers: every registered replica again
+                self._scan_ok[:] = False
+                son = reg.copy()
+                nomax = max(1, max(len(sp[2]) for sp in self._scan_spec if sp is not None))
+                zb = np.zeros(self.R)
+                zg = np.zeros(self.R)
+                nor = np.zeros(self.R, np.int32)
+                oreg = np.zeros((self.R, nomax, 3))
+                for q, sp in enumerate(self._scan_spec):
+                    if sp is not None:
+                        zb[q], zg[q], nor[q] = sp[0], sp[1], len(sp[2])
+                        if sp[2]:
+                            oreg[q, :len(sp[2])] = sp[2]
+                to = cuda.to_device
+                self._scan_dev = dict(
+                    zb=to(zb), zg=to(zg), nor=to(nor), oreg=to(oreg), son=to(son.astype(np.int8)),
+                    si=to(np.zeros((self.R, 2 + self._scan_cap), np.int32)),
+                    sf=to(np.zeros((self.R, nomax + self._scan_cap))), nomax=nomax)
+                self._scan_host = (np.zeros((self.R, 2 + self._scan_cap), np.int32),
+                                   np.zeros((self.R, nomax + self._scan_cap)), nomax)
+            sd = self._scan_dev
+            d = self.d
+            sd["son"].copy_to_device(son.astype(np.int8))
+            kr.k_scan_reset[self._grid(self.R)](sd["son"], sd["si"], sd["sf"], sd["nomax"])
+            kr.k_scan[self._grid(self.N)](d["x"], d["z"], d["vx"], d["vz"], d["frozen"],
+                                          d["rep"], d["roff"], sd["son"], sd["zb"], sd["zg"],
+                                          sd["nor"], sd["oreg"], sd["si"], sd["sf"], sd["nomax"])
+            si = sd["si"].copy_to_host()
+            sf = sd["sf"].copy_to_host()
+            need = int(si[son, 0].max()) if son.any() else 0
+            if need <= self._scan_cap:
+                break
+            self._scan_cap = max(2 * self._scan_cap, need)
+            self._scan_dev = None
+        hi, hf, _ = self._scan_host
+        hi[son] = si[son]
+        hf[son] = sf[son]
+        self._scan_ok |= son
+
+    def contact_counts(self, r):
+        """Replica r's touching contacts per particle (n,), from its last force
+        evaluation: as :func:`hopperjam.protocol.discharge.contact_counts` gives from
+        :meth:`pair_forces`, counted on the device (one download of n integers)."""
+        if not self.record_pairs:
+            raise RuntimeError("contact_counts needs record_pairs=True")
+        a, b = int(self.roff[r]), int(self.roff[r + 1])
+        out = self.cuda.device_array(b - a, np.int32)
+        self.kr.k_contact_count[self._grid(b - a)](a, self.d["nnb"], self.d["rov"], out)
+        return out.copy_to_host().astype(np.int64)
 
     def contacts(self, r):
         """Replica r's list as the CPU engine's half list (for checkpoints)."""
@@ -644,6 +751,24 @@ class ReplicaView:
     @property
     def params(self):
         return self.engine.params
+
+    @property
+    def step(self):
+        """This replica's step, without downloading its state."""
+        return self.engine.states_[self.r].step
+
+    @property
+    def time(self):
+        """This replica's time [tau], without downloading its state."""
+        return self.engine.states_[self.r].time
+
+    def contact_counts(self):
+        """:meth:`ReplicaEngine.contact_counts` of this replica."""
+        return self.engine.contact_counts(self.r)
+
+    def discharge_scan(self, exit_below, remove_below, regions):
+        """:meth:`ReplicaEngine.discharge_scan` of this replica."""
+        return self.engine.discharge_scan(self.r, exit_below, remove_below, regions)
 
     @property
     def rebuilds(self):

@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -115,8 +116,44 @@ class DischargeState:
 
 
 # ----------------------------------------------------------------- helpers
+class Scan(NamedTuple):
+    """What one protocol check needs to know of a state (see :func:`scan_state`)."""
+
+    pid: np.ndarray       # (n,) int64: grains with centre below the exit line
+    x: np.ndarray         # (n,) their x [d]
+    n_gone: int           # grains with centre below the line where they are put back
+    v2max: np.ndarray     # (n_orifices,) largest v^2 in each rest region [(d/tau)^2], 0 if empty
+
+
+def scan_state(state, exit_below, remove_below, regions):
+    """The protocol check's question about ``state``, answered on the host: the grains
+    whose centre is below ``exit_below`` [d] (pids, x), how many are below
+    ``remove_below`` [d], and for each rest region (left, right, height) [d] the largest
+    v^2 of the grains with left < x < right and 0 < z < height (0 for none).
+
+    Engines that keep their state elsewhere answer it themselves without handing the
+    state over (``engine.discharge_scan``, the GPU replicas: the same answer from the
+    same numbers)."""
+    st = state
+    grain = st.kind == GRAIN
+    below = np.flatnonzero(grain & (st.z < exit_below))
+    n_gone = int(np.count_nonzero(grain & (st.z < remove_below)))
+    up = grain & (st.z > 0)
+    v2max = np.zeros(len(regions))
+    for o, (left, right, h) in enumerate(regions):
+        sel = up & (st.x > left) & (st.x < right) & (st.z < h)
+        if sel.any():
+            v2max[o] = float(np.max(st.vx[sel] * st.vx[sel] + st.vz[sel] * st.vz[sel]))
+    return Scan(st.pid[below].astype(np.int64), st.x[below].copy(), n_gone, v2max)
+
+
 def contact_counts(engine):
-    """Number of touching contacts of each particle (N,), from the last force evaluation."""
+    """Number of touching contacts of each particle (N,), from the last force evaluation
+    (counted by the engine where it can: ``engine.contact_counts()``, the GPU replicas,
+    without downloading the pairs)."""
+    f = getattr(engine, "contact_counts", None)
+    if f is not None:
+        return f()
     i, j, *_ = engine.pair_forces()
     n = engine.state.n
     return np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
@@ -269,6 +306,16 @@ class Discharge(Operation):
         self._lo = e[:, 0] - 0.5
         self._hi = e[:, 1] + 0.5
         self._mid = 0.5 * (e[:, 0] + e[:, 1])
+        self._regions = [(float(a), float(b), float(b - a) if settings.rest_height is None
+                          else float(settings.rest_height)) for a, b in ds.edges]
+
+    def scan(self, engine):
+        """This check's :class:`Scan` of the engine's state: from the engine itself where
+        it answers it (``discharge_scan``: the GPU replicas, no state download), else
+        from its state on the host."""
+        args = (self.s.exit_below, -self.s.remove_depth, self._regions)
+        f = getattr(engine, "discharge_scan", None)
+        return f(*args) if f is not None else scan_state(engine.state, *args)
 
     # which orifice a grain at x left through
     def orifice_of(self, x):
@@ -279,16 +326,15 @@ class Discharge(Operation):
         ds, s = self.ds, self.s
         if not ds.opened:
             return
-        st = sim.engine.state
-        t = st.time
-        grain = st.kind == GRAIN
+        eng = sim.engine
+        t = sim.time
+        sc = self.scan(eng)
         # 1. exits
-        below = np.flatnonzero(grain & (st.z < s.exit_below))
-        for i in below[np.argsort(st.pid[below])]:
-            pid = int(st.pid[i])
+        order = np.argsort(sc.pid)
+        for pid, x in zip(sc.pid[order].tolist(), sc.x[order].tolist()):
             if pid in ds.crossed:
                 continue
-            o = self.orifice_of(st.x[i])
+            o = self.orifice_of(x)
             ds.crossed[pid] = o
             ds.av_exits[o] += 1
             ds.total_exits += 1
@@ -298,23 +344,21 @@ class Discharge(Operation):
                 ds.jammed[o] = False
                 ds.av_unjams[o] += 1
                 ds.rows_events.append((ds.avalanche, o, "unjam", t))
-        # 2. put back the grains that fell far enough
-        gone = np.flatnonzero(grain & (st.z < -s.remove_depth))
-        if gone.size:
+        # 2. put back the grains that fell far enough (the only time a check needs the
+        # whole state, with the end of an avalanche)
+        if sc.n_gone:
+            st = eng.state
+            gone = np.flatnonzero((st.kind == GRAIN) & (st.z < -s.remove_depth))
             gone = gone[np.argsort(st.pid[gone])]
-            self._reinsert(sim.engine, gone)
+            self._reinsert(eng, gone)
             for i in gone:
                 ds.crossed.pop(int(st.pid[i]), None)
-        # 3. jams
-        rest_h = s.rest_height
-        speed = np.hypot(st.vx, st.vz)
-        for o, (left, right) in enumerate(ds.edges):
+        # 3. jams: the grains above the opening (0 < z < rest height) are at rest; an
+        # empty region counts as at rest (a high arch resting beside the opening)
+        for o in range(len(ds.edges)):
             if o in ds.closed or ds.jammed[o] or t - ds.last_exit[o] < s.t_quiet:
                 continue
-            h = (right - left) if rest_h is None else rest_h
-            sel = grain & (st.x > left) & (st.x < right) & (st.z > 0) & (st.z < h)
-            # an empty region counts as at rest: a high arch resting beside the opening
-            if np.any(sel) and speed[sel].max() >= s.v_rest:
+            if math.sqrt(sc.v2max[o]) >= s.v_rest:
                 continue
             ds.jammed[o] = True
             ds.jam_time[o] = max(ds.last_exit[o], ds.av_start_time)

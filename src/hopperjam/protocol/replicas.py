@@ -6,10 +6,14 @@ advances all unfinished replicas together in the replica engine's kernels up to 
 next step at which some operation is due, then lets every replica's due operations
 act in order, exactly as :meth:`Simulation.run` does for one engine. A replica whose
 run has stopped (its avalanches recorded, its time or wall budget used) is no longer
-stepped, so it costs no work. The protocol itself (exits, reinsertion, jams, arch
-breaking) runs on the host, on each replica's state (downloaded in one copy per array
-for all replicas at each check, uploaded again before the next steps); the device
-counts exits per replica between checks (``engine.exits``).
+stepped, so it costs no work. The protocol's decisions (exits, reinsertion, jams, arch
+breaking) are taken on the host, but a check needs no replica's state: the device
+answers its question for all replicas at once
+(:meth:`~hopperjam.cuda_engine.ReplicaEngine.discharge_scan`: the grains below the exit
+line, how many are to be put back, the largest speed above each opening), a few numbers
+per replica. Only a replica that puts grains back or ends an avalanche downloads its
+state (its slices of the arrays; uploaded again before the next steps), and its contact
+counts for the surface (counted on the device).
 """
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ import numpy as np
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..store import Store
 from .discharge import Discharge, DischargeSettings, DischargeState, Open
-from .schedule import Operation, Periodic, Simulation
+from .schedule import Operation, Periodic, Simulation, engine_step
 
 
 def engine_to_bytes(engine, rng, extra):
@@ -98,7 +98,7 @@ class DischargeRun:
         self.t_start = _time.monotonic()
         ops = []
         if not self.ds.opened:
-            ops.append(Open(self.ds, settings, engine.state.step + 1))
+            ops.append(Open(self.ds, settings, engine_step(engine) + 1))
         ops.append(Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche))
         if on_check is not None:
             ops.append(_Callback(on_check, settings.check_every))

@@ -27,6 +27,12 @@ class Periodic:
         return self.phase + k * self.period
 
 
+def engine_step(engine) -> int:
+    """The engine's step: an engine that keeps its state elsewhere (a GPU replica) tells
+    it without handing its state over (``engine.step``), the others from their state."""
+    return engine.step if hasattr(type(engine), "step") else engine.state.step
+
+
 class Operation:
     """Something done to a simulation at the steps its trigger selects."""
 
@@ -46,11 +52,12 @@ class Simulation:
 
     @property
     def step(self):
-        return self.engine.state.step
+        return engine_step(self.engine)
 
     @property
     def time(self):
-        return self.engine.state.time
+        e = self.engine
+        return e.time if hasattr(type(e), "time") else e.state.time
 
     def stop(self):
         self._stop = True

@@ -326,3 +326,68 @@ def k_finish(p, x, z, vx, vz, w, fx, fz, tq, inv_m, inv_I, x0, z0, rep, roff, st
         _kick(i, vx, vz, w, fx, fz, tq, inv_m, inv_I, hdt)
         _drift(i, r, 1 - p, x, z, vx, vz, inv_m, x0, z0, box, zexit, prm, need, status, info,
                exits)
+
+
+# ------------------------------------------------------------ protocol scan
+#: the discharge protocol's per-check question, answered on the device (one thread per
+#: particle, all replicas at once) so that the host downloads a few numbers per replica
+#: instead of its state (:meth:`hopperjam.cuda_engine.ReplicaEngine.discharge_scan`).
+#: Per replica r with ``son[r]`` set: ``zb[r]`` the exit line, ``zg[r]`` the line below
+#: which a grain is put back, ``nor[r]`` orifices with rest regions ``oreg[r, o]`` =
+#: (left, right, height) [d]. Out: ``si[r, 0]`` grains with z < zb (their local indices
+#: in ``si[r, 2:]`` as far as there is room, in ``sf[r, nomax:]`` their x), ``si[r, 1]``
+#: grains with z < zg, ``sf[r, o]`` the largest v^2 [(d/tau)^2] of the grains with
+#: left < x < right and 0 < z < height (0 when there are none).
+
+
+@cuda.jit
+def k_scan_reset(son, si, sf, nomax):
+    """Zero the counters and v^2 maxima of the replicas to scan (one thread per replica)."""
+    r = cuda.grid(1)
+    if r >= son.shape[0] or son[r] == 0:
+        return
+    si[r, 0] = 0
+    si[r, 1] = 0
+    for o in range(nomax):
+        sf[r, o] = 0.0
+
+
+@cuda.jit
+def k_scan(x, z, vx, vz, frozen, rep, roff, son, zb, zg, nor, oreg, si, sf, nomax):
+    """The protocol scan of every grain of the replicas with son[r] set (see above)."""
+    i = cuda.grid(1)
+    if i >= x.shape[0] or frozen[i] != 0:
+        return
+    r = rep[i]
+    if son[r] == 0:
+        return
+    xi = x[i]
+    zi = z[i]
+    if zi < zb[r]:
+        k = cuda.atomic.add(si, (r, 0), 1)
+        cap = si.shape[1] - 2
+        if k < cap:
+            si[r, 2 + k] = i - roff[r]
+            sf[r, nomax + k] = xi
+    if zi < zg[r]:
+        cuda.atomic.add(si, (r, 1), 1)
+    if zi <= 0.0:
+        return
+    for o in range(nor[r]):
+        if xi > oreg[r, o, 0] and xi < oreg[r, o, 1] and zi < oreg[r, o, 2]:
+            cuda.atomic.max(sf, (r, o), vx[i] * vx[i] + vz[i] * vz[i])
+
+
+@cuda.jit
+def k_contact_count(a, nnb, rov, out):
+    """Touching contacts (overlap > 0 at the last force evaluation with pairs recorded)
+    of particles a .. a + out.size - 1, into out (local index)."""
+    k = cuda.grid(1)
+    if k >= out.shape[0]:
+        return
+    i = a + k
+    c = 0
+    for m in range(nnb[i]):
+        if rov[m, i] > 0.0:
+            c += 1
+    out[k] = c
