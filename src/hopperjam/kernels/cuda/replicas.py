@@ -50,7 +50,8 @@ OK; the first half kick and drift of a run's first step is :func:`k_start`:
    and the exit count.
 
 Checked without a GPU (numba-cuda 0.30.4, NVVM/ptxas of CUDA 12.9, sm_90): every kernel
-compiles; k_forces uses 118 registers per thread, the others 32-64, no spills. NVVM
+compiles; k_forces uses 118 registers per thread, the others 24-64, no spills (the
+protocol's k_scan, k_scan_reset and k_contact_count: 30, 24 and 30). NVVM
 contracts multiply-adds into FMAs, so on a GPU the law agrees with the CPU engine to
 round-off rather than bit for bit (the simulator runs the Python source: bit for bit in
 the two-grain tests); the law stays exactly antisymmetric, since both threads of a
