@@ -241,10 +241,12 @@ def small_hopper():
     return h, st
 
 
-def case_protocol(steps=40):
+def case_protocol(steps=40, jams=False):
     """The discharge protocol (open, exit counting, reinsertion at the top with the
     surface from pair_forces) on the GPU engine's view and on the CPU engine: same
-    result rows, same states."""
+    result rows, same states. ``jams``: with t_quiet = 10 steps and v_rest = 100 d/tau,
+    so that orifices jam at the checks (from the device scan's speeds on the GPU),
+    avalanches end, arches are found and broken."""
     import tempfile
     from hopperjam.cuda_engine import ReplicaEngine
     from hopperjam.protocol.discharge import DischargeSettings
@@ -252,9 +254,13 @@ def case_protocol(steps=40):
     from hopperjam.store import Store
     p = ContactParams()
     settings = DischargeSettings(check_every=10, remove_depth=0.02)
+    if jams:
+        settings = DischargeSettings(check_every=10, remove_depth=0.02, t_quiet=10 * p.dt,
+                                     v_rest=100.0)
     out = {}
     rows = {}
     states = {}
+    results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("cpu", "gpu"):
             h, st = small_hopper()
@@ -270,10 +276,15 @@ def case_protocol(steps=40):
             run.run()
             run.commit()
             rows[name] = store.exits(rid)
+            results[name] = {"events": [list(e) for e in store.events(rid)],
+                             "avalanches": [{k: a[k] for k in ("size", "size_per_orifice",
+                                                               "start_time", "end_time")}
+                                            for a in store.avalanches(rid)]}
             states[name] = eng.state
             out[f"touching_{name}"] = int(eng.pair_forces()[0].shape[0])
             store.close()
     out["exits"] = {k: [list(r) for r in v] for k, v in rows.items()}
+    out["results"] = results
     out["diff"] = diffs(states["gpu"], states["cpu"])
     out["steps"] = [states["gpu"].step, states["cpu"].step]
     st = states["gpu"]
@@ -540,6 +551,7 @@ CASES = {
     "exits": case_exits,
     "remove": case_remove,
     "protocol": case_protocol,
+    "protocol_jams": lambda: case_protocol(jams=True),
     "protocol_replicas": case_protocol_replicas,
     "protocol_replicas_offset": lambda: case_protocol_replicas(start=(0, 1003)),
     "study_batch": case_study_batch,

@@ -117,6 +117,18 @@ def test_discharge_protocol_on_a_view_equals_cpu(results):
     assert_round_off(r["diff"])
 
 
+def test_discharge_protocol_jams_and_ends_avalanches_on_a_view_as_on_cpu(results):
+    """With a short t_quiet the orifice jams at a check, the avalanche ends and its arch
+    is broken: the same jam event and avalanche row on the GPU view as on the CPU."""
+    r = results["protocol_jams"]
+    cpu, gpu = r["results"]["cpu"], r["results"]["gpu"]
+    assert [e[2] for e in cpu["events"]] == ["jam"]
+    assert [a["size"] for a in cpu["avalanches"]] == [2]
+    assert gpu == cpu
+    assert r["exits"]["gpu"] == r["exits"]["cpu"]
+    assert_round_off(r["diff"])
+
+
 def test_protocol_scan_on_the_device_equals_the_host(results):
     """ReplicaEngine.discharge_scan (the protocol's per-check question answered on the
     device) equals scan_state on the downloaded state: one, two and three rest regions,
