@@ -195,7 +195,6 @@ class ReplicaEngine:
         self._scan_spec = [None] * self.R
         self._scan_ok = np.zeros(self.R, bool)
         self._scan_cap = 32
-        self._scan_nomax = 1
         self._scan_dev = None
         if contacts is not None:
             lists = [_HostList.from_contacts(c, st.n, self.K) for c, st in zip(contacts, states)]
@@ -365,6 +364,7 @@ class ReplicaEngine:
 
     @property
     def states(self):
+        self._fetch_all()  # one copy per array for all of them
         return [self.state(r) for r in range(self.R)]
 
     def _host_lists(self):
