@@ -444,7 +444,7 @@ def case_scan():
     grains below their floor (the room for exits starts at 2 and grows); then after an
     edit of one replica's host state (uploaded before the scan) and after 5 steps."""
     from hopperjam.cuda_engine import ReplicaEngine
-    from hopperjam.protocol.discharge import scan_state
+    from hopperjam.protocol.discharge import Scan, scan_state
     specs = [(0.0, -1.1, [(0.5, 3.5, 3.0)]),
              (-0.5, -1.1, [(0.0, 2.0, 2.0), (3.0, 5.5, 1.5)]),
              (0.0, -5.0, [(0.0, 2.0, 2.0), (2.0, 4.0, 2.5), (4.0, 6.0, 1.0)])]
@@ -475,7 +475,7 @@ def case_scan():
             st.x[i], st.z[i] = 7.0, -1.5  # a grain moved below both lines of replica 1
         if tag == "run":
             eng.run(5)
-        dev = [eng.discharge_scan(r, *specs[r]) for r in range(3)]
+        dev = [Scan(*eng.discharge_scan(r, *specs[r])) for r in range(3)]
         out[tag] = [compare(dev[r], scan_state(eng.state(r), *specs[r])) for r in range(3)]
     out["cap"] = eng._scan_cap
     counts = []  # the device's contact count against the one from the recorded pairs

@@ -596,18 +596,16 @@ class ReplicaEngine:
 
     def discharge_scan(self, r, exit_below, remove_below, regions):
         """Replica r's answer to the discharge protocol's per-check question, computed on
-        the device without downloading its state: a
-        :class:`~hopperjam.protocol.discharge.Scan` of its grains below ``exit_below``
-        (pids, x [d]), the number below ``remove_below`` [d], and the largest v^2
-        [(d/tau)^2] in each rest region ``regions`` [(left, right, height), d], as
+        the device without downloading its state: (pids (n,), x (n,) [d]) of its grains
+        below ``exit_below``, the number below ``remove_below`` [d], and the largest v^2
+        [(d/tau)^2] in each rest region ``regions`` [(left, right, height), d] (0 where
+        empty), the fields of the :class:`~hopperjam.protocol.discharge.Scan` that
         :func:`hopperjam.protocol.discharge.scan_state` computes from a state.
 
         The first call of a replica registers its question. A call for a replica whose
         state changed since its last answer (a run, an upload, a state handed out)
         scans every such registered replica at once: two small kernels and two
         downloads of a few numbers per replica for all of them."""
-        from .protocol.discharge import Scan
-
         spec = (float(exit_below), float(remove_below),
                 tuple((float(a), float(b), float(h)) for a, b, h in regions))
         if self._scan_spec[r] != spec:
@@ -620,8 +618,8 @@ class ReplicaEngine:
         n = int(si[r, 0])
         idx = si[r, 2:2 + n]
         no = len(spec[2])
-        return Scan(self.states_[r].pid[idx], sf[r, nomax:nomax + n].copy(), int(si[r, 1]),
-                    sf[r, :no].copy())
+        return (self.states_[r].pid[idx], sf[r, nomax:nomax + n].copy(), int(si[r, 1]),
+                sf[r, :no].copy())
 
     def _scan(self):
         """Scan every registered replica whose answer is out of date (see

@@ -315,7 +315,7 @@ class Discharge(Operation):
         from its state on the host."""
         args = (self.s.exit_below, -self.s.remove_depth, self._regions)
         f = getattr(engine, "discharge_scan", None)
-        return f(*args) if f is not None else scan_state(engine.state, *args)
+        return Scan(*f(*args)) if f is not None else scan_state(engine.state, *args)
 
     # which orifice a grain at x left through
     def orifice_of(self, x):
