@@ -614,7 +614,8 @@ class ReplicaEngine:
             self._scan_dev = None
         if not self._scan_ok[r]:
             self._scan()
-        si, sf, nomax = self._scan_host
+        si, sf = self._scan_host
+        nomax = self._scan_dev["nomax"]
         n = int(si[r, 0])
         idx = si[r, 2:2 + n]
         no = len(spec[2])
@@ -624,31 +625,14 @@ class ReplicaEngine:
     def _scan(self):
         """Scan every registered replica whose answer is out of date (see
         :meth:`discharge_scan`); grows the room for exits when it overflows."""
-        cuda, kr = self.cuda, self.kr
+        kr = self.kr
         reg = np.array([sp is not None for sp in self._scan_spec])
         son = reg & ~self._scan_ok
         self._push()
         while True:
             if self._scan_dev is None:  # new buffers: every registered replica again
-                self._scan_ok[:] = False
+                self._scan_buffers()
                 son = reg.copy()
-                nomax = max(1, max(len(sp[2]) for sp in self._scan_spec if sp is not None))
-                zb = np.zeros(self.R)
-                zg = np.zeros(self.R)
-                nor = np.zeros(self.R, np.int32)
-                oreg = np.zeros((self.R, nomax, 3))
-                for q, sp in enumerate(self._scan_spec):
-                    if sp is not None:
-                        zb[q], zg[q], nor[q] = sp[0], sp[1], len(sp[2])
-                        if sp[2]:
-                            oreg[q, :len(sp[2])] = sp[2]
-                to = cuda.to_device
-                self._scan_dev = dict(
-                    zb=to(zb), zg=to(zg), nor=to(nor), oreg=to(oreg), son=to(son.astype(np.int8)),
-                    si=to(np.zeros((self.R, 2 + self._scan_cap), np.int32)),
-                    sf=to(np.zeros((self.R, nomax + self._scan_cap))), nomax=nomax)
-                self._scan_host = (np.zeros((self.R, 2 + self._scan_cap), np.int32),
-                                   np.zeros((self.R, nomax + self._scan_cap)), nomax)
             sd = self._scan_dev
             d = self.d
             sd["son"].copy_to_device(son.astype(np.int8))
@@ -663,10 +647,33 @@ class ReplicaEngine:
                 break
             self._scan_cap = max(2 * self._scan_cap, need)
             self._scan_dev = None
-        hi, hf, _ = self._scan_host
+        hi, hf = self._scan_host
         hi[son] = si[son]
         hf[son] = sf[son]
         self._scan_ok |= son
+
+    def _scan_buffers(self):
+        """The scan's device arrays from the registered questions (the exit lines, the
+        rest regions, room for ``_scan_cap`` exits per replica) and their host copies;
+        every answer is then out of date."""
+        to = self.cuda.to_device
+        nomax = max(1, max(len(sp[2]) for sp in self._scan_spec if sp is not None))
+        zb = np.zeros(self.R)
+        zg = np.zeros(self.R)
+        nor = np.zeros(self.R, np.int32)
+        oreg = np.zeros((self.R, nomax, 3))
+        for q, sp in enumerate(self._scan_spec):
+            if sp is not None:
+                zb[q], zg[q], nor[q] = sp[0], sp[1], len(sp[2])
+                if sp[2]:
+                    oreg[q, :len(sp[2])] = sp[2]
+        shape_i, shape_f = (self.R, 2 + self._scan_cap), (self.R, nomax + self._scan_cap)
+        self._scan_dev = dict(zb=to(zb), zg=to(zg), nor=to(nor), oreg=to(oreg),
+                              son=to(np.zeros(self.R, np.int8)),
+                              si=to(np.zeros(shape_i, np.int32)), sf=to(np.zeros(shape_f)),
+                              nomax=nomax)
+        self._scan_host = (np.zeros(shape_i, np.int32), np.zeros(shape_f))
+        self._scan_ok[:] = False
 
     def contact_counts(self, r):
         """Replica r's touching contacts per particle (n,), from its last force
