@@ -121,6 +121,28 @@ def test_reinsertion_keeps_every_grain(filled):
     assert st.z[g].max() < h.wall_height + 5.0
 
 
+def test_first_clear_equals_brute_force():
+    """The free-spot kernel picks the candidate that the all-pairs numpy test picks:
+    random discs and candidates, some clear, some touching within the 0.01 d clearance,
+    the placed grain itself ignored."""
+    from hopperjam.kernels.placement import first_clear
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n = int(rng.integers(1, 200))
+        x, z = rng.uniform(0, 10, n), rng.uniform(0, 10, n)
+        rad = rng.uniform(0.4, 0.6, n)
+        skip = int(rng.integers(0, n))
+        r = 0.5
+        xs, zs = rng.uniform(0, 10, 16), rng.uniform(0, 10, 16)
+        if trial % 3 == 0:  # a candidate exactly at the skipped grain: clear if nothing else
+            xs[0], zs[0] = x[skip], z[skip]
+        d2 = (x[None, :] - xs[:, None]) ** 2 + (z[None, :] - zs[:, None]) ** 2
+        d2[:, skip] = np.inf
+        ok = np.all(d2 > (rad[None, :] + r + 0.01) ** 2, axis=1)
+        want = int(np.argmax(ok)) if ok.any() else -1
+        assert first_clear(x, z, rad, xs, zs, r, skip, 0.01) == want
+
+
 def run_protocol(filled, n_avalanches, path, seed=3, **kw):
     h, eng = fresh(filled)
     store = Store(path)

@@ -43,6 +43,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..kernels.placement import first_clear
 from ..state import GRAIN, PLUG
 from .schedule import Operation, Periodic
 
@@ -174,7 +175,8 @@ def surface_profile(state, counts, width, half_width=1.0):
         np.maximum.at(top, np.clip(b + s, 0, nb - 1), h)
 
     def surface(xs):
-        return top[np.clip((np.asarray(xs) / 0.5).astype(np.int64), 0, nb - 1)]
+        k = (np.asarray(xs) / 0.5).astype(np.int64)
+        return top[np.minimum(np.maximum(k, 0), nb - 1)]
     return surface
 
 
@@ -188,11 +190,8 @@ def place_at_top(state, idx, rng, width, surface_fn, gap, tries=64):
         while True:
             xs = rng.uniform(r, width - r, size=tries)
             zs = surface_fn(xs) + gap + r + z_extra
-            d2 = (state.x[None, :] - xs[:, None]) ** 2 + (state.z[None, :] - zs[:, None]) ** 2
-            d2[:, i] = np.inf
-            ok = np.all(d2 > (state.radius[None, :] + r + 0.01) ** 2, axis=1)
-            if ok.any():
-                k = int(np.argmax(ok))
+            k = first_clear(state.x, state.z, state.radius, xs, zs, r, i, 0.01)
+            if k >= 0:
                 state.x[i], state.z[i] = xs[k], zs[k]
                 break
             z_extra += 1.0
