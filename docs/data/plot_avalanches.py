@@ -1,9 +1,12 @@
-"""Draw docs/figures/avalanches_D3.png from docs/data/avalanches_D3.json (the D = 3 d
-runs of ``hopperjam validate --avalanches``, every seed pooled), with the figure of
+"""Draw the avalanche-size figure of one of docs/data/avalanches_*.json (the runs of
+``hopperjam validate --avalanches`` at one D, every seed pooled), with the figure of
 ``validate --avalanches --plot``: P(S > s) of each point, and s_m/s0 and s_c/s0 against
-the gap w. Sizes in grains, lengths in d.
+the gap w. Sizes in grains, lengths in d. Prints each point's ratio as docs/validation.md
+gives it.
 
-    python docs/data/plot_avalanches_D3.py [OUT.png]
+    python docs/data/plot_avalanches.py [DATA.json [OUT.png]]
+
+DATA defaults to avalanches_D3.json; OUT to docs/figures/<DATA's stem>.png.
 """
 import json
 import sys
@@ -20,8 +23,10 @@ def pooled(point):
     return np.concatenate([np.asarray(r["sizes"], np.int64) for r in point["runs"]])
 
 
-def main(out):
-    pts = json.loads((HERE / "avalanches_D3.json").read_text())["points"]
+def ratios(data):
+    """The figure's numbers from the data file ``data``: {"single": [...], "double":
+    [...], "control": [...]}, the form ``plot_avalanche_check`` draws."""
+    pts = json.loads(Path(data).read_text())["points"]
     s0 = pooled(pts["single"])
     m, e = mean_with_error(s0)
     res = {"single": [dict(D=pts["single"]["D"], n=int(s0.size), mean=m, err=e,
@@ -38,7 +43,14 @@ def main(out):
             en = enhancement(s, s0)
             res["double"].append(dict(w=p["w"], n=int(s.size), sizes=s.tolist(),
                                       ratio=en["ratio"], ratio_err=en["err"]))
+    return res
+
+
+def main(data, out):
+    res = ratios(data)
     plot_avalanche_check(res, out)
+    r = res["single"][0]
+    print(f"single D = {r['D']:g}: n = {r['n']}, s0 = {r['mean']:.1f} +- {r['err']:.1f}")
     for r in res["double"]:
         print(f"w = {r['w']:g}: n = {r['n']}, s_m/s0 = {r['ratio']:.2f} +- {r['ratio_err']:.2f}")
     for r in res["control"]:
@@ -47,4 +59,5 @@ def main(out):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else HERE.parent / "figures" / "avalanches_D3.png")
+    data = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "avalanches_D3.json"
+    main(data, sys.argv[2] if len(sys.argv) > 2 else HERE.parent / "figures" / f"{data.stem}.png")
