@@ -126,11 +126,14 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
     """``store_path``: a point already in the store is read back, not run again; asked
     for more avalanches, its run continues from its checkpoint and gives exactly the
     sizes of one uninterrupted run (a D = 2 orifice in a hopper 8 d wide, filled to 4 d:
-    it clogs within seconds)."""
+    it clogs within seconds). A run row left without a checkpoint (a call killed between
+    its fill and its first commit) is taken up again, not duplicated."""
     from hopperjam.store import Store
     from hopperjam.validate import avalanche_sizes_for, point_name
 
     db = tmp_path / "av.sqlite"
+    with Store(db) as st:  # killed before its first checkpoint: no results, no checkpoint
+        orphan = st.new_run(point_name(2.0, width=8.0, height=4.0, seed=1), "{}", 1, "old")
     kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1)
     first = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
     again = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
@@ -138,6 +141,7 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
     assert again["t_discharge"] == first["t_discharge"]
     with Store(db) as st:
         (rid,) = [r[0] for r in st.db.execute("SELECT run_id FROM runs")]
+        assert rid == orphan and st.run_info(rid)["code_version"] != "old"
         assert st.run_info(rid)["name"] == point_name(2.0, width=8.0, height=4.0, seed=1)
         assert st.run_info(rid)["status"] == "done"
     more = avalanche_sizes_for(2.0, n_avalanches=3, store_path=db, **kw)

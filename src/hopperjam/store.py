@@ -78,6 +78,13 @@ class Store:
             return None
         return dict(zip(("name", "config", "seed", "code_version", "status"), row))
 
+    def set_config(self, run_id, config_text, code_version):
+        """Replace a run's config and code version (a run started again from scratch
+        because it was killed before its first checkpoint)."""
+        with self.db:
+            self.db.execute("UPDATE runs SET config = ?, code_version = ?, status = 'running' "
+                            "WHERE run_id = ?", (config_text, code_version, run_id))
+
     def set_status(self, run_id, status):
         with self.db:
             self.db.execute("UPDATE runs SET status = ? WHERE run_id = ?", (status, run_id))

@@ -518,7 +518,9 @@ def _finished_result(store, name, n_avalanches, n_orifices):
 
 def _start_point(store, name, hopper, height, params, seed, ke_fill, threads):
     """Where a point's discharge run starts: the last checkpoint of its stored run, or
-    (none yet, or killed before its first checkpoint) a fresh fill under a new run.
+    (none yet, or killed before its first checkpoint) a fresh fill. A run row killed
+    before its first checkpoint holds no results (they are written only with a
+    checkpoint), so the fresh fill goes under that run again rather than a new one.
     Returns (run_id, t0 [tau], engine (CPU), rng, DischargeState or None (new: not yet
     opened, nothing committed), wall time [s] used before)."""
     import json
@@ -534,7 +536,10 @@ def _start_point(store, name, hopper, height, params, seed, ke_fill, threads):
     r = fill(hopper, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
              threads=threads)
     t0 = r.engine.state.time
-    rid = store.new_run(name, json.dumps({"t0": t0}), seed, code_version())
+    if rid is None:
+        rid = store.new_run(name, json.dumps({"t0": t0}), seed, code_version())
+    else:
+        store.set_config(rid, json.dumps({"t0": t0}), code_version())
     return rid, t0, r.engine, np.random.default_rng(seed), None, 0.0
 
 
