@@ -244,6 +244,46 @@ def test_validate_avalanches_bad_store(tmp_path, capsys, kind):
         assert path.read_text() == "my notes, not a database\n" * 100
 
 
+@pytest.mark.parametrize("argv, msg", [
+    (["--avalanches", "--D", "3", "--D2", "0", "--w", "5"],
+     "validate --D2 = 0 (point w=5, hopper 24 d wide): must be > 0"),
+    (["--avalanches", "--D", "3", "--D2", "3", "--w", "5", "-5"],
+     "validate --w = -5 (point w=-5, hopper 24 d wide): must be >= 0"),
+    (["--avalanches", "--D", "3", "--D2", "3", "--w", "0"],
+     "validate --w = 0 (point w=0, hopper 24 d wide): orifices 0 and 1 overlap (gap 0 d)"),
+    (["--avalanches", "--D", "3", "--seed", "0", "-1"], "validate --seed = -1: must be >= 0"),
+    (["--avalanches", "--D", "3", "30", "--width", "20"],
+     "validate --width = 20 (point D=30, hopper 20 d wide): orifice 0's left edge x = -5 d is "
+     "closer than 1 d to the left wall"),
+    (["--avalanches", "--D", "3", "--width", "20", "--height", "29"],
+     "validate --height = 29 (point D=3, hopper 20 d wide): must be <= 28 d (the hopper's "
+     "walls are 30 d high)"),
+    (["--beverloo", "--D", "8", "39"],
+     "validate --D = 39 (the hopper 40 d wide): orifice 0's left edge x = 0.5 d is closer "
+     "than 1 d to the left wall"),
+    (["--beverloo", "--t-flow", "1"],
+     "validate --t-flow = 1: must be > 3 tau (the first 3 tau of the flow are skipped)"),
+])
+def test_validate_bad_point_stops_before_any_run(monkeypatch, tmp_path, capsys, argv, msg):
+    """A bad point anywhere in the list is one line naming the flag and its value, exit
+    2, before any point runs (the good ones first would spend their budgets) and before
+    the --store is made."""
+    import hopperjam.validate as V
+    from hopperjam import cli
+
+    def no_run(*a, **kw):
+        raise AssertionError("a point ran")
+
+    monkeypatch.setattr(V, "avalanche_sizes_for", no_run)
+    monkeypatch.setattr(V, "discharge_rate", no_run)
+    db = tmp_path / "sub" / "av.sqlite"
+    rc = cli.main(["validate", *argv, "--store", str(db)])
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == ""
+    assert err == f"hopperjam: error: {msg}\n"
+    assert not db.parent.exists()
+
+
 def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, capsys, tmp_path):
     """``--engine cuda``: per seed, one batch of replicas holds every point (single
     orifices, two orifices, controls with orifice 1 plugged), and each result lands in

@@ -999,10 +999,19 @@ def _validate_beverloo(args) -> int:
 
     threads = args.threads or numba.config.NUMBA_NUM_THREADS
     numba.set_num_threads(threads)
+    from .validate import discharge_hopper
+
+    Ds = args.D or [6, 7, 8, 9, 10, 11, 12]
+    t_skip = 3.0  # discharge_rate's default: the start of the flow is not counted
+    if not args.t_flow > t_skip:
+        raise UserError(f"validate --t-flow = {args.t_flow:g}: must be > {t_skip:g} tau (the "
+                        f"first {t_skip:g} tau of the flow are skipped)")
+    for D in Ds:  # the hopper of discharge_rate
+        _check_hopper_flags(discharge_hopper(D), {"D": ("--D", D)}, " (the hopper 40 d wide)")
     rows = []
     print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}")
-    for D in args.D or [6, 7, 8, 9, 10, 11, 12]:
-        W, dW, n = discharge_rate(D, t_flow=args.t_flow, threads=threads)
+    for D in Ds:
+        W, dW, n = discharge_rate(D, t_flow=args.t_flow, t_skip=t_skip, threads=threads)
         rows.append((D, W, dW))
         print(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", flush=True)
     f = beverloo_fit(*zip(*rows))
@@ -1010,6 +1019,33 @@ def _validate_beverloo(args) -> int:
     print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
           f"k = {f['k_free']:.2f})")
     return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
+
+
+def _check_hopper_flags(hopper, flags, where="", height=None):
+    """Raise :class:`UserError` in the terms of the command line if ``hopper`` (a
+    :class:`~hopperjam.geometry.Hopper` built from ``validate``'s flags) is invalid or
+    its walls cannot hold a fill ``height`` [d]. ``flags``: hopper field -> (the flag it
+    came from, the flag's value), e.g. ``{"D": ("--D2", 3.0)}``; a problem with a field
+    not there is put on the ``"D"`` entry. ``where``: the point, for the message. Called
+    for every point before any runs, so that a bad one stops the command before the good
+    ones have spent their budgets."""
+    import re
+
+    from .fill import FILL_TOP_CLEARANCE
+    from .geometry import GeometryError
+
+    try:
+        hopper.validate()
+    except GeometryError as e:
+        m = re.match(r"hopper\.(\w+) = .*?: (.*)$", str(e))
+        if m is None:
+            raise UserError(f"validate{where}: {e}") from None
+        flag, value = flags.get(m.group(1), flags["D"])
+        raise UserError(f"validate {flag} = {value:g}{where}: {m.group(2)}") from None
+    top = hopper.wall_height - FILL_TOP_CLEARANCE
+    if height is not None and height > top:
+        raise UserError(f"validate --height = {height:g}{where}: must be <= {top:g} d (the "
+                        f"hopper's walls are {hopper.wall_height:g} d high)")
 
 
 def _hms(seconds) -> str:
@@ -1203,7 +1239,6 @@ def _validate_avalanches(args) -> int:
     threads = args.threads or 1
     numba.set_num_threads(threads)
     out = {"seeds": seeds, "single": [], "double": []}
-    store_path = None if args.no_store else _avalanche_store(args.store)
 
     # the points: (key, tag, avalanche_sizes_for keywords without the seed)
     common = dict(height=args.height, n_avalanches=args.n, wall_budget=args.budget)
@@ -1217,6 +1252,22 @@ def _validate_avalanches(args) -> int:
         points += [(("c", w), f"control w={w:g}",
                     dict(D=args.D2, n_orifices=2, w=w, width=width_w[w], open_orifices=[0],
                          **common)) for w in args.w]
+    # every point and seed checked before any runs (a bad one found late would stop the
+    # command after the good ones had spent their budgets)
+    from .validate import avalanche_hopper
+
+    for sd in seeds:
+        if sd < 0:
+            raise UserError(f"validate --seed = {sd}: must be >= 0")
+    for (kind, _), tag, kw in points:
+        flags = {"D": ("--D" if kind == "D" else "--D2", kw["D"]),
+                 "width": ("--width", args.width)}
+        if kind != "D":
+            flags["w"] = ("--w", kw["w"])
+        _check_hopper_flags(avalanche_hopper(kw["D"], kw.get("n_orifices", 1), kw.get("w", 0.0),
+                                             kw["width"]),
+                            flags, f" (point {tag}, hopper {kw['width']:g} d wide)", args.height)
+    store_path = None if args.no_store else _avalanche_store(args.store)
     runs = {}  # (key, seed) -> result
 
     def label(tag, sd):

@@ -380,6 +380,23 @@ def format_table(rows):
 
 
 # ------------------------------------------------- discharge rate (Beverloo)
+def discharge_hopper(D, width=40.0):
+    """The hopper of :func:`discharge_rate`: one orifice of width ``D`` [d], ``width``
+    [d] wide, walls 1.2 ``width`` high (not validated)."""
+    from .geometry import Hopper
+
+    return Hopper(width=width, wall_height=1.2 * width, D=D)
+
+
+def avalanche_hopper(D, n_orifices=1, w=0.0, width=24.0):
+    """The hopper of :func:`avalanche_sizes_for`: ``n_orifices`` orifices of width ``D``
+    [d] at edge-to-edge gap ``w`` [d], ``width`` [d] wide, walls 1.2 ``width`` + 6 d
+    high (not validated)."""
+    from .geometry import Hopper
+
+    return Hopper(width=width, wall_height=1.2 * width + 6.0, D=D, n_orifices=n_orifices, w=w)
+
+
 def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, threads=None,
                    params=ContactParams(), ke_fill=1e-4, blocks=4):
     """Steady exit rate W [grains/tau] through one orifice of width D [d].
@@ -393,12 +410,11 @@ def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, 
     import tempfile
 
     from .fill import fill
-    from .geometry import Hopper
     from .protocol.discharge import DischargeSettings
     from .protocol.run import DischargeRun
     from .store import Store
 
-    h = Hopper(width=width, wall_height=1.2 * width, D=D)
+    h = discharge_hopper(D, width)
     r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=60.0,
              threads=threads)
     with tempfile.TemporaryDirectory() as tmp:
@@ -570,12 +586,11 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
     import sqlite3
     import tempfile
 
-    from .geometry import Hopper
     from .protocol.discharge import DischargeSettings
     from .protocol.run import DischargeRun
     from .store import Store
 
-    h = Hopper(width=width, wall_height=1.2 * width + 6.0, D=D, n_orifices=n_orifices, w=w)
+    h = avalanche_hopper(D, n_orifices, w, width)
     settings = DischargeSettings(open_orifices=open_orifices)
     name = point_name(D, n_orifices, w, width, height, seed, params, ke_fill, open_orifices)
     with tempfile.TemporaryDirectory() as tmp:
@@ -631,7 +646,6 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
     """
     import tempfile
 
-    from .geometry import Hopper
     from .protocol.discharge import DischargeSettings
     from .store import Store
 
@@ -643,8 +657,8 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
             todo, hoppers, starts = [], [], []
             for k, pt in enumerate(points):
                 wd = float(pt.get("width", width))
-                h = Hopper(width=wd, wall_height=1.2 * wd + 6.0, D=float(pt["D"]),
-                           n_orifices=int(pt.get("n_orifices", 1)), w=float(pt.get("w", 0.0)))
+                h = avalanche_hopper(float(pt["D"]), int(pt.get("n_orifices", 1)),
+                                     float(pt.get("w", 0.0)), wd)
                 name = point_name(pt["D"], h.n_orifices, pt.get("w", 0.0), wd, height, seed,
                                   params, ke_fill, pt.get("open_orifices"))
                 out[k] = _finished_result(store, name, n_avalanches, h.n_orifices)
