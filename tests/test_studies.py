@@ -108,6 +108,31 @@ def test_cli_bad_spec_one_line(tmp_path):
     assert "stop.target_rse = -1: must be > 0" in r.stderr
 
 
+@pytest.mark.parametrize("cmd", [["study", "run", "SPEC"], ["reproduce", "--spec", "SPEC"]])
+@pytest.mark.parametrize("kind", ["file", "under a file"])
+def test_cli_bad_out_one_line_before_the_speed_measurement(tmp_path, monkeypatch, capsys, cmd,
+                                                           kind):
+    """A --out that is a file, or cannot be made: one line naming --out, exit 2, at once
+    (not after the speed measurement of the estimate), the file left as it was."""
+    import hopperjam.studies as S
+    from hopperjam import cli
+
+    def no_speed(*a, **kw):
+        raise AssertionError("the speed was measured")
+
+    monkeypatch.setattr(S, "measure_speed", no_speed)
+    spec = _spec(tmp_path)
+    f = tmp_path / "notes.txt"
+    f.write_text("keep me\n")
+    out = f if kind == "file" else f / "sub"
+    why = "exists and is not a directory" if kind == "file" else "cannot be made (Not a directory)"
+    rc = cli.main([str(spec) if a == "SPEC" else a for a in cmd] + ["--out", str(out)])
+    o, err = capsys.readouterr()
+    assert rc == 2 and o == ""
+    assert err == f"hopperjam: error: --out {out}: {why}\n"
+    assert f.read_text() == "keep me\n"
+
+
 def test_stop_rules():
     fixed = Stop(n_avalanches=4)
     assert fixed.decide([1, 2, 3]) == ("more", 4)

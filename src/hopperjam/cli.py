@@ -134,7 +134,10 @@ def _out_dir(path) -> Path:
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot be made ({e.strerror or e})") from None
     if not os.access(out, os.W_OK):
         raise UserError(f"--out {out}: not writable")
     return out

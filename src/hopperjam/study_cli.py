@@ -55,7 +55,7 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
               engine="cpu"):
     import os
 
-    from .cli import UserError, _check_cuda
+    from .cli import UserError, _check_cuda, _out_dir
     from .studies import Study, _DaskExec
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
@@ -65,6 +65,7 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
                             f"replicas on this machine's GPU (a scheduler runs CPU workers)")
         _check_cuda()
     study = Study.from_file(spec_path, out)
+    _out_dir(out)  # before the speed measurement: a bad --out is one line, at once
     if engine == "cuda":
         from .study_cuda import run_study_cuda
 
@@ -151,15 +152,17 @@ def cmd_reproduce(args) -> int:
     from .analysis.report import analyze, make_figures, write_report
     from .studies import load_study, profiles_available, run_profiles
 
+    from .cli import _out_dir
+
     spec_path = Path(args.spec) if args.spec else preset_path(args.preset)
-    out = Path(args.out)
+    spec, p = load_study(spec_path)  # a bad spec or --out: one line, before anything else
+    out = _out_dir(args.out)
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     t0 = time.perf_counter()
     log(f"hopperjam reproduce: {spec_path} -> {out}/")
     study, res, bad = run_study(spec_path, out, workers=args.workers, scheduler=args.scheduler,
                                 quiet=args.quiet, engine=args.engine)
     t_study = time.perf_counter() - t0
-    spec, p = load_study(spec_path)
     prof_note = "none requested"
     t1 = time.perf_counter()
     if spec.profiles.D:
