@@ -137,3 +137,34 @@ def test_states_from_events_table(tmp_path):
     assert fr.states_from_events(7.0, 2, True).tolist() == [JAMMED, FLOWING]
     assert fr.states_from_events(7.0, 2, False).tolist() == [CLOSED, CLOSED]
     fr.close()
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--times", "1", "nan"], "--times nan: must be a finite time [tau]"),
+    (["--vmax", "-1"], "--vmax -1: must be a finite speed > 0 [d/tau]"),
+    (["--vmax", "nan"], "--vmax nan: must be a finite speed > 0 [d/tau]"),
+    (["--movie", "MOVIE.gif", "--fps", "nan"], "--fps nan: must be > 0"),
+    (["--movie", "MOVIE.gif", "--every", "0"], "--every 0: must be >= 1"),
+    (["--movie", "MOVIE.avi"], "--movie MOVIE.avi: the name must end in .mp4 or .gif"),
+    (["--times", "1", "--movie", "NOWHERE/m.gif"],
+     "--movie NOWHERE/m.gif: no folder NOWHERE"),
+])
+def test_render_bad_option_is_one_line_before_any_picture(run_dir, tmp_path, capsys, argv,
+                                                           msg):
+    """A bad option, the movie's too, is one line naming it and its value, exit 2, and
+    no snapshot is written first (the --out folder is not even made)."""
+    from hopperjam import cli
+
+    sub = {"MOVIE": str(tmp_path / "m"), "NOWHERE": str(tmp_path / "nowhere")}
+
+    def fill_in(a):
+        for k, v in sub.items():
+            a = a.replace(k, v)
+        return a
+
+    out = tmp_path / "pics"
+    rc = cli.main(["render", str(run_dir), "--out", str(out)] + [fill_in(a) for a in argv])
+    o, err = capsys.readouterr()
+    assert rc == 2 and o == ""
+    assert err == f"hopperjam: error: {fill_in(msg)}\n"
+    assert not out.exists()

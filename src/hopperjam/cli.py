@@ -1441,11 +1441,13 @@ def cmd_profile(args) -> int:
 
 # -------------------------------------------------------------------- render
 def cmd_render(args) -> int:
-    from .render import render_movie, render_snapshots
+    from .render import check_options, render_movie, render_snapshots
 
     d = Path(args.dir)
     if not d.is_dir():
         raise UserError(f"render: {d}: no such directory")
+    # all of them before the first picture is written
+    check_options(args.times, args.vmax, args.movie, args.fps, args.every)
     out = _out_dir(args.out) if args.out else d
     if args.movie is None or args.times:
         paths = render_snapshots(d, args.times, out, vmax=args.vmax)

@@ -17,6 +17,7 @@ written (no ffmpeg), a GIF is written beside it and the returned note says so.
 """
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -217,6 +218,28 @@ def _vmax_for(frames, idx):
     return max(float(np.percentile(sp, 99)) if sp.size else 1.0, 1e-3)
 
 
+def check_options(times=None, vmax=None, movie=None, fps=10.0, every=1):
+    """Raise ValueError, one line naming the option and its value, for a bad snapshot
+    time [tau], colour-scale top ``vmax`` [d/tau], ``movie`` path (.mp4 or .gif, in a
+    folder that exists), ``fps`` or ``every`` (checked with ``movie`` only)."""
+    for t in times or ():
+        if not math.isfinite(t):
+            raise ValueError(f"--times {t:g}: must be a finite time [tau]")
+    if vmax is not None and not (math.isfinite(vmax) and vmax > 0):
+        raise ValueError(f"--vmax {vmax:g}: must be a finite speed > 0 [d/tau]")
+    if movie is None:
+        return
+    path = Path(movie)
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise ValueError(f"--movie {path}: the name must end in .mp4 or .gif")
+    if not path.parent.is_dir():
+        raise ValueError(f"--movie {path}: no folder {path.parent}")
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"--fps {fps:g}: must be > 0")
+    if every < 1:
+        raise ValueError(f"--every {every}: must be >= 1")
+
+
 def render_snapshots(run_dir, times=None, out_dir=None, vmax=None):
     """PNG snapshots of a run folder at ``times`` [tau] after its first frame (for
     ``hopperjam run``: the opening; the nearest frames; default: the last frame),
@@ -227,6 +250,7 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None):
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
+    check_options(times, vmax)
     frames = RunFrames(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else Path(run_dir)
     try:
@@ -281,14 +305,9 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1):
     import imageio.v3 as iio
     import matplotlib.pyplot as plt
 
+    check_options(vmax=vmax, movie=path, fps=fps, every=every)
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in (".mp4", ".gif"):
-        raise ValueError(f"--movie {path}: the name must end in .mp4 or .gif")
-    if fps <= 0:
-        raise ValueError(f"--fps {fps:g}: must be > 0")
-    if every < 1:
-        raise ValueError(f"--every {every}: must be >= 1")
     frames = RunFrames(run_dir)
     try:
         idx = list(range(0, len(frames), int(every)))
