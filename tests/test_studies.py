@@ -133,6 +133,17 @@ def test_cli_bad_out_one_line_before_the_speed_measurement(tmp_path, monkeypatch
     assert f.read_text() == "keep me\n"
 
 
+def test_study_docs_out_into_a_missing_folder_is_one_line(tmp_path, capsys):
+    from hopperjam import cli
+
+    out = tmp_path / "nowhere" / "study.md"
+    assert cli.main(["study", "docs", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == (f"hopperjam: error: study docs --out {out}: no folder "
+                                       f"{out.parent}\n")
+    assert cli.main(["study", "docs", "--out", str(tmp_path / "study.md")]) == 0
+    assert (tmp_path / "study.md").read_text().startswith("# Study spec reference")
+
+
 def test_stop_rules():
     fixed = Stop(n_avalanches=4)
     assert fixed.decide([1, 2, 3]) == ("more", 4)

@@ -110,6 +110,8 @@ def cmd_study(args) -> int:
         if args.out is None:
             sys.stdout.write(text)
         else:
+            if not Path(args.out).parent.is_dir():
+                raise UserError(f"study docs --out {args.out}: no folder {Path(args.out).parent}")
             write_atomic(Path(args.out), text)
             print(f"wrote {args.out}", file=sys.stderr)
         return 0
