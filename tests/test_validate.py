@@ -15,6 +15,46 @@ def test_beverloo_fit_recovers_synthetic_law():
     assert f["b"] == pytest.approx(1.5, abs=3 * f["db"] + 1e-9)
 
 
+@pytest.mark.parametrize("Ds, rc, last", [
+    (["8"], 0, "no fit: the fits need 3 widths or more (--D); the rates only"),
+    (["6", "8"], 0, "no fit: the fits need 3 widths or more (--D); the rates only"),
+    (["6", "8", "10"], 0, "exponent free: needs 4 widths or more (--D); not fitted"),
+    (["6", "7", "8", "9", "10", "11", "12"], 0, "exponent free: b = 1.50 +- "),
+    (["6", "7", "8", "9"], 1, "no fit: a rate has no error (too few exits in 1 tau of counted "
+                              "flow; raise --t-flow)"),
+])
+def test_validate_beverloo_rows_fits_and_progress(monkeypatch, capsys, Ds, rc, last):
+    """``validate --beverloo`` wiring, the rates replaced by the law W = 1.3 (D - 1.2)^1.5
+    (1 % errors; none for the last case): a row per D, the fits that the number of widths
+    allows (no traceback with one or two), the progress callbacks of the fill and the
+    flow driven, exit 1 when a rate has no error."""
+    import hopperjam.validate as V
+    from hopperjam import cli
+
+    calls = []
+
+    def fake_rate(D, t_flow=20.0, t_skip=3.0, progress=None, fill_progress=None, **kw):
+        calls.append((D, t_flow, t_skip))
+        fill_progress(1.0, 1e-3)
+        for t in (0.0, 0.5 * t_flow, t_flow):
+            progress(t)
+        W = 1.3 * (D - 1.2) ** 1.5
+        return W, (0.01 * W if rc == 0 else 0.0), 100
+
+    monkeypatch.setattr(V, "discharge_rate", fake_rate)
+    t_flow = "4" if rc else "20"
+    assert cli.main(["validate", "--beverloo", "--D", *Ds, "--t-flow", t_flow]) == rc
+    out, err = capsys.readouterr()
+    assert [c[0] for c in calls] == [float(D) for D in Ds]
+    assert all(c[1:] == (float(t_flow), 3.0) for c in calls)
+    lines = out.splitlines()
+    assert [float(ln.split()[0]) for ln in lines[1:1 + len(Ds)]] == [float(D) for D in Ds]
+    assert lines[-1].startswith(last), out
+    assert "Traceback" not in err and f"beverloo D = {Ds[-1]} ({len(Ds)}/{len(Ds)})" in err
+    if len(Ds) >= 3 and rc == 0:
+        assert "W = C (D - k)^(3/2): C = 1.300 +- " in out
+
+
 def test_validate_avalanches_table_and_json(monkeypatch, capsys, tmp_path):
     """``hopperjam validate --avalanches`` wiring: each point's sizes go into the table
     and the JSON (the simulations replaced by seeded exponential sizes; the physics is

@@ -1011,14 +1011,48 @@ def _validate_beverloo(args) -> int:
                         f"first {t_skip:g} tau of the flow are skipped)")
     for D in Ds:  # the hopper of discharge_rate
         _check_hopper_flags(discharge_hopper(D), {"D": ("--D", D)}, " (the hopper 40 d wide)")
+    from tqdm import tqdm
+
     rows = []
-    print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}")
-    for D in Ds:
-        W, dW, n = discharge_rate(D, t_flow=args.t_flow, t_skip=t_skip, threads=threads)
-        rows.append((D, W, dW))
-        print(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", flush=True)
+    print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}", flush=True)
+    # over the flow time of every D [tau]; the fills are not on it, but every D's fill
+    # costs about the same (the same hopper), so the ETA from the average rate since the
+    # start (smoothing 0) is right from the second D on, and high during the first
+    bar = tqdm(total=len(Ds) * args.t_flow, unit="tau", dynamic_ncols=True, file=sys.stderr,
+               smoothing=0, desc=f"beverloo D = {Ds[0]:g} (1/{len(Ds)})",
+               bar_format="{desc}{percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} tau of "
+                          "flow [{elapsed}<{remaining}{postfix}]")
+    try:
+        def flowing(t, base):
+            if t == 0.0 or bar.postfix:
+                bar.set_postfix_str("", refresh=False)
+            bar.update(base + t - bar.n)
+
+        for k, D in enumerate(Ds):
+            bar.set_description(f"beverloo D = {D:g} ({k + 1}/{len(Ds)})", refresh=False)
+            base = k * args.t_flow
+            W, dW, n = discharge_rate(
+                D, t_flow=args.t_flow, t_skip=t_skip, threads=threads,
+                progress=lambda t, b=base: flowing(t, b),
+                fill_progress=lambda t, ke: bar.set_postfix_str(
+                    f"filling: t = {t:.1f} tau, KE = {ke:.1e} mgd per grain"))
+            bar.update(base + args.t_flow - bar.n)
+            rows.append((D, W, dW))
+            bar.write(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", file=sys.stdout)
+    finally:
+        bar.close()
+    if not all(dW > 0 for _, _, dW in rows):
+        print(f"no fit: a rate has no error (too few exits in {args.t_flow - t_skip:g} tau "
+              f"of counted flow; raise --t-flow)")
+        return 1
+    if len(rows) < 3:
+        print("no fit: the fits need 3 widths or more (--D); the rates only")
+        return 0
     f = beverloo_fit(*zip(*rows))
     print(f"W = C (D - k)^(3/2): C = {f['C']:.3f} +- {f['dC']:.3f}, k = {f['k']:.2f} +- {f['dk']:.2f}")
+    if len(rows) < 4:
+        print("exponent free: needs 4 widths or more (--D); not fitted")
+        return 0
     print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
           f"k = {f['k_free']:.2f})")
     return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1

@@ -398,14 +398,18 @@ def avalanche_hopper(D, n_orifices=1, w=0.0, width=24.0):
 
 
 def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, threads=None,
-                   params=ContactParams(), ke_fill=1e-4, blocks=4):
+                   params=ContactParams(), ke_fill=1e-4, blocks=4, progress=None,
+                   fill_progress=None):
     """Steady exit rate W [grains/tau] through one orifice of width D [d].
 
     A hopper ``width`` wide is filled to ``height`` (settled to ``ke_fill`` mgd per
     grain: the flow erases what is left), opened, and run with the discharge
     protocol (constant fill height) for ``t_flow`` tau. W is the number of exits
     after the first ``t_skip`` tau divided by the time; its error is the standard
-    error over ``blocks`` equal time blocks. Returns (W, error, n_exits).
+    error over ``blocks`` equal time blocks. ``progress(t)``, if given, is called
+    with the flow time so far [tau] every protocol check, and ``fill_progress(t, ke)``
+    during the fill (:func:`hopperjam.fill.fill`'s ``progress``). Returns (W, error,
+    n_exits).
     """
     import tempfile
 
@@ -416,14 +420,16 @@ def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, 
 
     h = discharge_hopper(D, width)
     r = fill(h, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=60.0,
-             threads=threads)
+             threads=threads, progress=fill_progress)
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(f"{tmp}/r.sqlite")
         rid = store.new_run("beverloo", "", seed, "validate")
         t0 = r.engine.state.time
         run = DischargeRun(r.engine, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
                            np.random.default_rng(seed), n_avalanches=10 ** 9,
-                           max_time=t0 + t_flow, checkpoint_every_s=1e9)
+                           max_time=t0 + t_flow, checkpoint_every_s=1e9,
+                           on_check=None if progress is None else
+                           (lambda sim: progress(sim.time - t0)))
         run.run()
         run.commit()
         times = np.array([e[2] for e in store.exits(rid)]) - t0
@@ -435,13 +441,21 @@ def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, 
 
 
 def beverloo_fit(D, W, dW):
-    """Fit W = C (D - k)^(3/2) and, with the exponent b free, W = C (D - k)^b.
-    Returns dict(C, dC, k, dk, b, db, C_free, k_free)."""
+    """Fit W = C (D - k)^(3/2) and, with the exponent b free, W = C (D - k)^b
+    (weights 1/dW^2, all dW > 0). Returns dict(C, dC, k, dk, b, db, C_free, k_free);
+    with fewer than 4 points b, db, C_free and k_free are nan (the free fit would have
+    no degree of freedom left). Needs 3 points or more."""
     from scipy.optimize import curve_fit
 
     D, W, dW = map(np.asarray, (D, W, dW))
+    if D.size < 3:
+        raise ValueError(f"beverloo_fit: {D.size} points; needs 3 or more")
     f32 = lambda d, c, k: c * np.clip(d - k, 1e-9, None) ** 1.5  # noqa: E731
     p, cov = curve_fit(f32, D, W, p0=(1.0, 1.0), sigma=dW, absolute_sigma=True)
+    if D.size < 4:
+        e = np.sqrt(np.diag(cov))
+        nan = float("nan")
+        return dict(C=p[0], dC=e[0], k=p[1], dk=e[1], C_free=nan, k_free=nan, b=nan, db=nan)
     fb = lambda d, c, k, b: c * np.clip(d - k, 1e-9, None) ** b  # noqa: E731
     q, covq = curve_fit(fb, D, W, p0=(p[0], p[1], 1.5), sigma=dW, absolute_sigma=True,
                         maxfev=20000)
