@@ -60,6 +60,31 @@ def test_run_writes_trajectory_with_orifice_states(run_dir):
     assert np.diff([f["step"] for f in frames[1:]]).tolist() == [period] * 5
 
 
+def test_ovito_opens_the_run_trajectory(run_dir):
+    """OVITO (the viewer the README points to) reads every frame of a run's trajectory:
+    the particle count (the plug grains in the first frame only), the positions and the
+    per-frame log of the orifice states."""
+    ovito_io = pytest.importorskip("ovito.io", reason="ovito (pip install ovito) not importable")
+    path = run_dir / "trajectory.gsd"
+    frames = read_frames(path)
+    pipe = ovito_io.import_file(str(path))
+    assert pipe.source.num_frames == len(frames)
+    for k in (0, len(frames) - 1):
+        data = pipe.compute(k)
+        f = frames[k]
+        assert data.particles.count == f["kind"].size
+        assert data.attributes["Timestep"] == f["step"]
+        # one orifice: OVITO gives the number, several: a tuple (an int8 array was a
+        # string cut at its first 0, closed: '' for this first frame)
+        states = np.atleast_1d(data.attributes["hopperjam/orifice_state"])
+        assert states.tolist() == f["log"]["hopperjam/orifice_state"].tolist()
+        order = np.argsort(f["pid"])
+        pos = np.asarray(data.particles.positions)
+        origin = data.attributes["hopperjam/origin"]
+        np.testing.assert_allclose(pos[:, 0] + origin[0], f["x"][order], atol=1e-5)
+        np.testing.assert_allclose(pos[:, 1] + origin[1], f["z"][order], atol=1e-5)
+
+
 def test_truncate_after(tmp_path):
     st = State.from_arrays([1.0, 2.0], [1.0, 1.0], [1, 1], [GRAIN, GRAIN], density=1.0)
     p = tmp_path / "t.gsd"

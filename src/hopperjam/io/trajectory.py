@@ -6,8 +6,9 @@
 of the protocol as frame log entries:
 
 * ``hopperjam/orifice_edges`` (n, 2) float64: left and right edge of each orifice [d];
-* ``hopperjam/orifice_state`` (n,) int8: 0 closed (plugged, or not opened yet),
-  1 flowing (open, not jammed), 2 jammed;
+* ``hopperjam/orifice_state`` (n,) uint8: 0 closed (plugged, or not opened yet),
+  1 flowing (open, not jammed), 2 jammed (uint8, not int8: GSD's int8 is its character
+  type, and OVITO shows an int8 array as a string that ends at the first 0, closed);
 * ``hopperjam/avalanche`` (1,) int64: the avalanche counter of the protocol.
 
 Frames are flushed as they are written. A resumed run first drops the frames written
@@ -28,9 +29,9 @@ STATE_NAMES = ("closed", "flowing", "jammed")
 
 
 def orifice_states(ds):
-    """(n,) int8 states (CLOSED / FLOWING / JAMMED) from a DischargeState."""
+    """(n,) uint8 states (CLOSED / FLOWING / JAMMED) from a DischargeState."""
     n = len(ds.edges)
-    out = np.zeros(n, np.int8)
+    out = np.zeros(n, np.uint8)
     if ds.opened:
         for o in range(n):
             if o in ds.closed:
