@@ -484,6 +484,16 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
     legend = [t.get_text() for t in c.get_legend().get_texts()]
     assert legend == [r"$s_m/s_0$, two orifices", r"$s_c/s_0$, orifice 1 plugged"]
     assert (tmp_path / "again.pdf").stat().st_size > 1000
+    # the optional centred orifice in a wider hopper (docs/data/plot_avalanches.py)
+    res = json.loads(out[out.index("{"):])
+    res["wide"] = [dict(w=10.0, width=29.0, n=3, sizes=[5, 50, 500], ratio_s0=1.2,
+                        ratio_s0_err=0.3)]
+    a, _, c = V.plot_avalanche_check(res, tmp_path / "wide.png").axes
+    assert len(a.get_lines()) == 2 + 2 + 2 + 1
+    assert "one orifice, centred, 29 d wide (n = 3)" in [t.get_text() for t in
+                                                         a.get_legend().get_texts()]
+    assert [t.get_text() for t in c.get_legend().get_texts()][-1] == (
+        r"$s/s_0$, one centred orifice, same width")
 
 
 def test_validate_avalanches_says_when_a_point_is_stored_by_another_version(monkeypatch,

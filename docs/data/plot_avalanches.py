@@ -30,12 +30,19 @@ def ratios(data):
     s0 = pooled(pts["single"])
     m, e = mean_with_error(s0)
     res = {"single": [dict(D=pts["single"]["D"], n=int(s0.size), mean=m, err=e,
-                           sizes=s0.tolist())], "double": [], "control": []}
+                           sizes=s0.tolist())], "double": [], "control": [], "wide": []}
     for key, p in sorted(pts.items(), key=lambda kv: kv[1].get("w", 0.0)):
         if key == "single":
             continue
         s = pooled(p)
-        if p.get("open_orifices") is not None:
+        if p["n_orifices"] == 1:
+            # one centred orifice in a wider hopper: that of the two-orifice point whose
+            # width 2 D + w + 12 d it has (validate --avalanches' rule)
+            c = compare_sizes(s, s0, "two-sided")
+            res["wide"].append(dict(w=p["width"] - 2 * p["D"] - 12.0, width=p["width"],
+                                    n=int(s.size), sizes=s.tolist(), ratio_s0=c["ratio"],
+                                    ratio_s0_err=c["err"]))
+        elif p.get("open_orifices") is not None:
             c = compare_sizes(s, s0, "two-sided")
             res["control"].append(dict(w=p["w"], n=int(s.size), sizes=s.tolist(),
                                        ratio_s0=c["ratio"], ratio_s0_err=c["err"]))
@@ -56,6 +63,9 @@ def main(data, out):
     for r in res["control"]:
         print(f"control w = {r['w']:g}: n = {r['n']}, s_c/s0 = {r['ratio_s0']:.2f} +- "
               f"{r['ratio_s0_err']:.2f}")
+    for r in res["wide"]:
+        print(f"one centred orifice, {r['width']:g} d wide: n = {r['n']}, s/s0 = "
+              f"{r['ratio_s0']:.2f} +- {r['ratio_s0_err']:.2f}")
 
 
 if __name__ == "__main__":

@@ -803,12 +803,15 @@ def s0_fit(D, s, ds):
 
 def plot_avalanche_check(res, path):
     """The figure of ``hopperjam validate --avalanches --plot PATH``, from its JSON
-    result ``res`` (keys single, double, control, fit): (a) P(S > s), log scale, of the
-    single-orifice sizes s at each D, of s/2 with two orifices at each w and of the
-    control's sizes (orifice 1 plugged); (b) <s> against D with the fit A exp(C D^2),
-    when there are two D or more; (c) s_m/s0 against w, and the control's
-    s_c/s0, when there are two-orifice points. Sizes in grains, lengths in d. Writes
-    ``path`` (any format matplotlib knows, by its suffix) and returns the Figure."""
+    result ``res`` (keys single, double, control, fit; optional wide): (a) P(S > s), log
+    scale, of the single-orifice sizes s at each D, of s/2 with two orifices at each w
+    and of the control's sizes (orifice 1 plugged); (b) <s> against D with the fit
+    A exp(C D^2), when there are two D or more; (c) s_m/s0 against w, and the control's
+    s_c/s0, when there are two-orifice points. ``wide`` (not in the command's result):
+    one centred orifice in the hopper of the two-orifice point at ``w`` (its
+    ``width``), drawn in (a) and, as s/s0 (``ratio_s0``, ``ratio_s0_err``), in (c).
+    Sizes in grains, lengths in d. Writes ``path`` (any format matplotlib knows, by its
+    suffix) and returns the Figure."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -817,6 +820,7 @@ def plot_avalanche_check(res, path):
     single = [p for p in res.get("single", []) if p["n"]]
     double = [p for p in res.get("double", []) if p["n"]]
     control = [p for p in res.get("control", []) if p["n"]]
+    wide = [p for p in res.get("wide", []) if p["n"]]
     panels = 1 + (len(single) >= 2) + bool(double)
     fig, axs = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
     axs = list(axs[0])
@@ -834,6 +838,9 @@ def plot_avalanche_check(res, path):
              label=f"two orifices, w = {p['w']:g}: s/2 (n = {p['n']})")
     for p in control:
         ccdf(p["sizes"], ls=":", label=f"control, w = {p['w']:g} (n = {p['n']})")
+    for p in wide:
+        ccdf(p["sizes"], ls="-.", label=f"one orifice, centred, {p['width']:g} d wide "
+                                         f"(n = {p['n']})")
     ax.set_yscale("log")
     ax.set_xlabel("avalanche size s [grains]")
     ax.set_ylabel("P(S > s)")
@@ -863,6 +870,10 @@ def plot_avalanche_check(res, path):
             ax.errorbar([p["w"] for p in control], [p["ratio_s0"] for p in control],
                         yerr=[p["ratio_s0_err"] for p in control], fmt="s:", color="tab:blue",
                         capsize=3, label=r"$s_c/s_0$, orifice 1 plugged")
+        if wide:
+            ax.errorbar([p["w"] for p in wide], [p["ratio_s0"] for p in wide],
+                        yerr=[p["ratio_s0_err"] for p in wide], fmt="^", color="tab:green",
+                        capsize=3, label=r"$s/s_0$, one centred orifice, same width")
         ax.axhline(1.0, color="0.6", lw=0.8)
         ax.set_xlabel("gap w [d]")
         ax.set_ylabel("ratio to the single-orifice <s>")
