@@ -146,3 +146,21 @@ def test_config_docs_stdout():
     r = run("config-docs")
     assert r.returncode == 0
     assert r.stdout.startswith("# Configuration reference")
+
+
+@pytest.mark.parametrize("load, cores, threads, busy", [
+    (0.1, 2, 2, False), (0.9, 2, 2, True), (1.2, 2, 1, False), (1.6, 2, 1, True),
+    (2.4, 2, 2, True), (3.0, 16, 4, False),
+])
+def test_bench_says_when_the_machine_is_busy(monkeypatch, load, cores, threads, busy):
+    """The note of ``hopperjam bench`` on a busy machine: the load average of the last
+    minute above 0.5 on the cores the benchmark would use (the others may carry it)."""
+    from hopperjam import cli
+
+    monkeypatch.setattr(cli.os, "getloadavg", lambda: (load, 0.0, 0.0))
+    monkeypatch.setattr(cli.os, "cpu_count", lambda: cores)
+    note = cli._busy_note(threads)
+    assert (note is not None) == busy
+    if busy:
+        assert note.startswith(f"hopperjam bench: note: the load average is {load:.1f} on "
+                               f"{cores} cores before the run")

@@ -873,6 +873,24 @@ def _show_store(path, run=None) -> int:
 
 
 # --------------------------------------------------------------------- bench
+def _busy_note(threads) -> str | None:
+    """A warning line when other processes keep this machine's cores busy (the load
+    average of the last minute, taken before the benchmark starts, above 0.5 on a core
+    the benchmark would use): timings taken then are low, and a ratio against LAMMPS
+    depends on how each engine's threads meet the other work. None when idle, or where
+    the load average is not known."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
+    cores = os.cpu_count() or 1
+    if load <= 0.5 + max(0, cores - int(threads)):
+        return None
+    return (f"hopperjam bench: note: the load average is {load:.1f} on {cores} cores before "
+            f"the run; other processes share the CPU, so these timings are low (time on an "
+            f"idle machine for figures to quote)")
+
+
 def cmd_bench(args) -> int:
     if args.steps < 1:
         raise UserError(f"--steps {args.steps}: must be >= 1")
@@ -889,6 +907,7 @@ def cmd_bench(args) -> int:
     from .state import PLUG
 
     threads = _set_threads(args.threads)
+    note = _busy_note(threads)  # the load before the run; said after the result
     st = read_data(data, convention="lammps-sphere")
     st.remove(st.kind == PLUG)
     if st.n_grains == 0:
@@ -916,6 +935,8 @@ def cmd_bench(args) -> int:
         print(f"{res['grain_steps_per_s']:.4g} grain-steps/s  ({grains} grains x {args.steps} steps "
               f"in {seconds:.3f} s, {threads} threads; {st.n} particles incl. walls; "
               f"{args.warmup} warm-up steps untimed)")
+    if note:
+        print(note, file=sys.stderr)
     return 0
 
 
@@ -934,6 +955,7 @@ def _bench_vs(args, data: Path) -> int:
     import numba
 
     k = _set_threads(args.threads) if args.threads is not None else numba.get_num_threads()
+    note = _busy_note(k)  # the load before the run; said after the result
     rows = lammps_ref.compare_speed(data_path=data, nsteps=args.steps, threads=(k,),
                                     warmup=args.warmup)
     if args.json:
@@ -942,6 +964,8 @@ def _bench_vs(args, data: Path) -> int:
         print(lammps_ref.format_table(rows))
     else:
         print(json.dumps(rows, indent=1))
+    if note:
+        print(note, file=sys.stderr)
     return 0
 
 
