@@ -7,17 +7,21 @@ Subcommands:
   ``DIR/config.toml`` and prints a summary.
 * ``hopperjam bench --data PATH --steps N [--threads K] [--json] [--vs lammps]``:
   time the engine on a LAMMPS data file (plug particles deleted).
-* ``hopperjam run CONFIG.toml --out DIR [--threads K] [--engine cpu|lammps] [--resume]``
+* ``hopperjam run CONFIG.toml --out DIR [--threads K] [--engine cpu|lammps|cuda] [--resume]``
   and ``hopperjam run --resume DIR``: a discharge run (fill, or start from
   ``run.fill_checkpoint``; open; avalanches until ``run.n_avalanches``), results and
   checkpoints in ``DIR/results.sqlite``; ``--resume`` continues from the last checkpoint.
   With the LAMMPS engine also under ``mpirun -np N`` (rank 0 writes; see
   :func:`cmd_run`).
-* ``hopperjam show DIR``: the avalanche table of a run folder.
+* ``hopperjam show DIR | FILE [--run N]``: the avalanche table of a run folder, or the
+  runs of a results database.
 * ``hopperjam profile CONFIG.toml --out DIR``: flow profiles v, u, T above a single
   orifice (:func:`hopperjam.measure.profile.run_profile`); DIR/profile.csv, .png, .pdf.
 * ``hopperjam render DIR [--times ...] [--movie OUT.mp4|OUT.gif]``: pictures of a run.
-* ``hopperjam validate [--against lammps] | --beverloo | --profiles DIR ...``: checks.
+* ``hopperjam validate [--against lammps] | --beverloo | --avalanches | --profiles DIR ...``:
+  checks against analytic results, LAMMPS and the paper.
+* ``hopperjam study ...``, ``analyze``, ``figures``, ``reproduce``: studies
+  (:mod:`hopperjam.study_cli`).
 * ``hopperjam config-docs [--out FILE]``: the configuration reference (Markdown).
 
 User errors (bad config, geometry, missing or bad files, a failed simulation) are
@@ -1585,8 +1589,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the run in DIR from its last checkpoint (config: CONFIG if "
                         "given, else DIR/config.toml)")
     r.add_argument("--threads", type=int, default=None, metavar="K",
-                   help="threads (default: engine.threads, else all cores; a resumed run "
-                        "keeps its own count unless given, for a bit-identical continuation)")
+                   help="threads (default: engine.threads, else all cores, with the lammps "
+                        "engine 1 per rank; a resumed run keeps its own count unless given, "
+                        "for a bit-identical continuation)")
     r.add_argument("--engine", choices=["cpu", "lammps", "cuda"], default=None,
                    help="engine of the discharge (default: engine.kind): cpu (numba), lammps "
                         "(LAMMPS in-process, pip install hopperjam[lammps]; also under "
@@ -1695,7 +1700,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "run with output.gsd_every; else DIR/fill.gsd) coloured by "
                                     "speed, frozen particles grey, each orifice marked flowing / "
                                     "jammed / closed. PNG snapshots at --times (default: the last "
-                                    "frame) and, with --movie, an MP4 (imageio-ffmpeg) or GIF.")
+                                    "frame; with --movie and no --times, none) and, with "
+                                    "--movie, an MP4 (imageio-ffmpeg) or GIF.")
     rd.add_argument("dir", metavar="DIR")
     rd.add_argument("--times", type=float, nargs="+", default=None, metavar="T",
                     help="simulated times [tau] of the snapshots (the nearest frames)")
