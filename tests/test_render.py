@@ -91,7 +91,7 @@ def test_truncate_after(tmp_path):
     with GSDWriter(p, "w") as w:
         for step in (0, 10, 20, 30):
             st.step = step
-            w.write(st, {"hopperjam/orifice_state": np.array([FLOWING], np.int8)})
+            w.write(st, {"hopperjam/orifice_state": np.array([FLOWING], np.uint8)})
     assert truncate_after(p, 20) == 3
     fr = read_frames(p)
     assert [f["step"] for f in fr] == [0, 10, 20]
