@@ -1052,7 +1052,7 @@ def _validate_beverloo(args) -> int:
                           "flow [{elapsed}<{remaining}{postfix}]")
     try:
         def flowing(t, base):
-            if t == 0.0 or bar.postfix:
+            if bar.postfix:  # the fill's
                 bar.set_postfix_str("", refresh=False)
             bar.update(base + t - bar.n)
 
@@ -1094,19 +1094,14 @@ def _check_hopper_flags(hopper, flags, where="", height=None):
     not there is put on the ``"D"`` entry. ``where``: the point, for the message. Called
     for every point before any runs, so that a bad one stops the command before the good
     ones have spent their budgets."""
-    import re
-
     from .fill import FILL_TOP_CLEARANCE
     from .geometry import GeometryError
 
     try:
         hopper.validate()
     except GeometryError as e:
-        m = re.match(r"hopper\.(\w+) = .*?: (.*)$", str(e))
-        if m is None:
-            raise UserError(f"validate{where}: {e}") from None
-        flag, value = flags.get(m.group(1), flags["D"])
-        raise UserError(f"validate {flag} = {value:g}{where}: {m.group(2)}") from None
+        flag, value = flags.get(e.field, flags["D"])
+        raise UserError(f"validate {flag} = {value:g}{where}: {e.why}") from None
     top = hopper.wall_height - FILL_TOP_CLEARANCE
     if height is not None and height > top:
         raise UserError(f"validate --height = {height:g}{where}: must be <= {top:g} d (the "

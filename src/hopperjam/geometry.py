@@ -50,7 +50,14 @@ _EPS = 1e-9
 
 
 class GeometryError(ValueError):
-    """An invalid hopper or fill specification; the message names the field."""
+    """An invalid hopper or fill specification; the message names the field. From
+    :meth:`Hopper.validate` also in parts: ``field`` (the Hopper attribute, e.g. ``"w"``)
+    and ``why`` (the message after the value); None otherwise."""
+
+    def __init__(self, msg, field=None, why=None):
+        super().__init__(msg)
+        self.field = field
+        self.why = why
 
 
 def _fmt(v):
@@ -93,7 +100,7 @@ class Hopper:
     def validate(self) -> None:
         """Raise :class:`GeometryError` (naming the field) if the hopper is invalid."""
         def bad(field, value, why):
-            raise GeometryError(f"hopper.{field} = {_fmt(value)}: {why}")
+            raise GeometryError(f"hopper.{field} = {_fmt(value)}: {why}", field=field, why=why)
 
         for f in ("width", "wall_height", "D", "w", "p", "exit_depth"):
             v = getattr(self, f)
