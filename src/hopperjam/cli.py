@@ -1030,15 +1030,16 @@ def _validate_beverloo(args) -> int:
 
     threads = args.threads or numba.config.NUMBA_NUM_THREADS
     numba.set_num_threads(threads)
-    from .validate import discharge_hopper
+    from .validate import BEVERLOO_T_SKIP, discharge_hopper
 
     Ds = args.D or [6, 7, 8, 9, 10, 11, 12]
-    t_skip = 3.0  # discharge_rate's default: the start of the flow is not counted
+    t_skip = BEVERLOO_T_SKIP
     if not args.t_flow > t_skip:
         raise UserError(f"validate --t-flow = {args.t_flow:g}: must be > {t_skip:g} tau (the "
                         f"first {t_skip:g} tau of the flow are skipped)")
     for D in Ds:  # the hopper of discharge_rate
-        _check_hopper_flags(discharge_hopper(D), {"D": ("--D", D)}, " (the hopper 40 d wide)")
+        h = discharge_hopper(D)
+        _check_hopper_flags(h, {"D": ("--D", D)}, f" (the hopper {h.width:g} d wide)")
     from tqdm import tqdm
 
     rows = []

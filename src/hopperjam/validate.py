@@ -380,6 +380,10 @@ def format_table(rows):
 
 
 # ------------------------------------------------- discharge rate (Beverloo)
+#: the start of the flow [tau] that :func:`discharge_rate` does not count
+BEVERLOO_T_SKIP = 3.0
+
+
 def discharge_hopper(D, width=40.0):
     """The hopper of :func:`discharge_rate`: one orifice of width ``D`` [d], ``width``
     [d] wide, walls 1.2 ``width`` high (not validated)."""
@@ -397,8 +401,8 @@ def avalanche_hopper(D, n_orifices=1, w=0.0, width=24.0):
     return Hopper(width=width, wall_height=1.2 * width + 6.0, D=D, n_orifices=n_orifices, w=w)
 
 
-def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=3.0, seed=0, threads=None,
-                   params=ContactParams(), ke_fill=1e-4, blocks=4, progress=None,
+def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=BEVERLOO_T_SKIP, seed=0,
+                   threads=None, params=ContactParams(), ke_fill=1e-4, blocks=4, progress=None,
                    fill_progress=None):
     """Steady exit rate W [grains/tau] through one orifice of width D [d].
 
