@@ -1,0 +1,55 @@
+"""s0(D): the single-orifice avalanche sizes of every docs/data/avalanches_D*.json (the
+point "single" of each, every seed pooled), their exponential tails and the fit
+<s> = A exp(C D^2) (the paper's Fig. 3b: C = 0.26), drawn with the figure of
+``hopperjam validate --avalanches --plot``: (a) P(S > s) at each D, (b) <s> against D
+with the fit. Sizes in grains, lengths in d. Prints the table of docs/validation.md.
+
+    python docs/data/plot_s0.py [OUT.png]
+
+OUT defaults to docs/figures/s0_D.png.
+"""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from hopperjam.validate import exponential_tail, mean_with_error, plot_avalanche_check, s0_fit
+
+HERE = Path(__file__).resolve().parent
+
+
+def singles(folder=HERE):
+    """[{D, n, mean, err, sizes, seeds, width}], one per data file with a "single"
+    point, sorted by D."""
+    out = []
+    for f in sorted(folder.glob("avalanches_D*.json")):
+        p = json.loads(f.read_text())["points"].get("single")
+        if p is None:
+            continue
+        s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
+        m, e = mean_with_error(s)
+        out.append(dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
+                        seeds=[r["seed"] for r in p["runs"]], width=p["width"]))
+    return sorted(out, key=lambda r: r["D"])
+
+
+def main(out):
+    single = singles()
+    if len(single) < 2:
+        raise SystemExit(f"plot_s0: {len(single)} single-orifice point(s) in {HERE}; "
+                         "the fit needs two D or more")
+    fit = s0_fit([p["D"] for p in single], [p["mean"] for p in single],
+                 [p["err"] for p in single])
+    plot_avalanche_check({"single": single, "fit": fit}, out)
+    print("| D [d] | seeds | n | <s> +- se [grains] | tail scale / <s> | KS p |")
+    for p in single:
+        t = exponential_tail(p["sizes"])
+        print(f"| {p['D']:g} | {', '.join(map(str, p['seeds']))} | {p['n']} | "
+              f"{p['mean']:.1f} +- {p['err']:.1f} | {t['lam_over_mean']:.2f} | {t['ks_p']:.2f} |")
+    print(f"<s> = A exp(C D^2): C = {fit['C']:.3f} +- {fit['dC']:.3f}, A = {fit['A']:.2f} +- "
+          f"{fit['dA']:.2f}, chi2/dof = {fit['chi2']:.2f}/{fit['dof']}  (the paper: C = 0.26)")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else HERE.parent / "figures" / "s0_D.png")

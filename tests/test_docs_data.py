@@ -1,0 +1,133 @@
+"""docs/validation.md's avalanche numbers against the sizes they come from.
+
+The tables of "Clogging and unjamming" quote means, errors, counts and ratios of the
+runs kept in docs/data/avalanches_D*.json; these tests recompute them with the scripts
+beside the data (plot_s0.py, plot_avalanches.py) and the package's statistics, so a
+table edited by hand, or data added without the table, fails here. Each quoted
+number must match to the digits it is quoted with.
+"""
+import importlib.util
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "docs" / "data"
+DOC = (ROOT / "docs" / "validation.md").read_text()
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, DATA / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def table(header_start):
+    """The rows (lists of cells, ** removed) of the markdown table whose header line
+    starts with ``header_start``."""
+    lines = DOC.splitlines()
+    i = next(k for k, ln in enumerate(lines) if ln.startswith(header_start))
+    rows = []
+    for ln in lines[i + 2:]:
+        if not ln.startswith("|"):
+            break
+        rows.append([c.strip().replace("**", "") for c in ln.strip().strip("|").split("|")])
+    return rows
+
+
+def pm(cell):
+    """'40.8 +- 2.8' -> (40.8, 2.8, decimals of each)."""
+    a, b = (t.strip() for t in cell.split("+-"))
+    dec = lambda t: len(t.split(".")[1]) if "." in t else 0  # noqa: E731
+    return float(a), float(b), dec(a), dec(b)
+
+
+def assert_quoted(cell, value, err, what):
+    v, e, dv, de = pm(cell)
+    assert round(value, dv) == pytest.approx(v), f"{what}: quoted {cell}, data {value:.4g}"
+    assert round(err, de) == pytest.approx(e), f"{what}: quoted {cell}, data +- {err:.4g}"
+
+
+def test_data_files_are_consistent():
+    """Every run's sizes are positive integers; per-orifice sizes, where kept, add up
+    to them; unjam counts, where kept, have one column per orifice."""
+    files = sorted(DATA.glob("avalanches_D*.json"))
+    assert files
+    for f in files:
+        for key, p in json.loads(f.read_text())["points"].items():
+            for r in p["runs"]:
+                s = np.asarray(r["sizes"])
+                assert s.size and s.dtype.kind == "i" and (s > 0).all(), (f.name, key)
+                if r.get("per_orifice") is not None:
+                    po = np.asarray(r["per_orifice"])
+                    assert po.shape == (s.size, p["n_orifices"]), (f.name, key)
+                    assert (po.sum(axis=1) == s).all(), (f.name, key)
+                if r.get("unjams") is not None:
+                    assert np.asarray(r["unjams"]).shape == (s.size, p["n_orifices"])
+
+
+def test_single_orifice_table_and_fit_match_the_data():
+    s0 = _script("plot_s0")
+    from hopperjam.validate import exponential_tail, s0_fit
+
+    single = {p["D"]: p for p in s0.singles()}
+    rows = table("| D [d] | n | <s> +- se [grains] | tail scale")
+    assert sorted(float(r[0]) for r in rows) == sorted(single)
+    for D, n, mean, tail, ks in rows:
+        p = single[float(D)]
+        assert int(n) == p["n"], f"D = {D}: n"
+        assert_quoted(mean, p["mean"], p["err"], f"D = {D}: <s>")
+        t = exponential_tail(p["sizes"])
+        assert float(tail) == pytest.approx(round(t["lam_over_mean"], 2)), f"D = {D}: tail"
+        assert float(ks) == pytest.approx(round(t["ks_p"], 2)), f"D = {D}: KS p"
+    f = s0_fit(*zip(*[(p["D"], p["mean"], p["err"]) for p in single.values()]))
+    m = re.search(r"C = ([\d.]+) \+- ([\d.]+)\*\* \(the\s+paper: 0\.26\), A = ([\d.]+) \+- "
+                  r"([\d.]+), chi2/dof = ([\d.]+)/(\d+)", DOC)
+    assert m, "the fit's sentence"
+    assert_quoted(f"{m[1]} +- {m[2]}", f["C"], f["dC"], "C")
+    assert_quoted(f"{m[3]} +- {m[4]}", f["A"], f["dA"], "A")
+    assert float(m[5]) == pytest.approx(round(f["chi2"], 2)) and int(m[6]) == f["dof"]
+
+
+def test_two_orifice_tables_match_the_data():
+    av = _script("plot_avalanches")
+    d3 = av.ratios(DATA / "avalanches_D3.json")
+    by_w = {r["w"]: r for r in d3["double"]}
+    rows = table("| w [d] | seeds | n | s_m +- se | s_m / s0 |")
+    assert sorted(float(r[0]) for r in rows) == sorted(by_w)
+    for r in rows:
+        p = by_w[float(r[0])]
+        assert int(r[2]) == p["n"], f"D = 3, w = {r[0]}: n"
+        assert_quoted(r[4], p["ratio"], p["ratio_err"], f"D = 3, w = {r[0]}: s_m/s0")
+    d35 = av.ratios(DATA / "avalanches_D35.json")
+    by_dw = {(3.0, r["w"]): r for r in d3["double"]}
+    by_dw.update({(3.5, r["w"]): r for r in d35["double"]})
+    for r in table("| D [d] | w [d] | n | s_m +- se | s0 +- se | s_m / s0 |"):
+        p = by_dw[(float(r[0]), float(r[1]))]
+        assert int(r[2]) == p["n"], f"D = {r[0]}, w = {r[1]}: n"
+        assert_quoted(r[5], p["ratio"], p["ratio_err"], f"D = {r[0]}, w = {r[1]}: s_m/s0")
+    s35 = d35["single"][0]
+    for r in table("| D [d] | w [d] | n | s_m +- se | s0 +- se | s_m / s0 |"):
+        if r[0] == "3.5":
+            assert_quoted(r[4], s35["mean"], s35["err"], "D = 3.5: s0")
+
+
+def test_control_tables_match_the_data():
+    av = _script("plot_avalanches")
+    for name, header in [("avalanches_D3.json", "| control, w [d] | hopper width [d] |"),
+                         ("avalanches_D35.json", "| D [d] | w [d] | hopper [d] | n | s_c")]:
+        res = av.ratios(DATA / name)
+        ctrl = {r["w"]: r for r in res["control"]}
+        wide = {r["width"]: r for r in res["wide"]}
+        rows = table(header)
+        assert rows
+        for r in rows:
+            cells = r[1:] if header.startswith("| D") else r
+            w, width, n, _, ratio = cells[:5]
+            p = wide[float(width)] if w.startswith("one centred") else ctrl[float(w)]
+            assert int(n) == p["n"], f"{name}, {w}: n"
+            assert_quoted(ratio, p["ratio_s0"], p["ratio_s0_err"], f"{name}, {w}: s/s0")
