@@ -52,8 +52,9 @@ Checkpoints (:mod:`hopperjam.checkpoint`) hold the State (forces included) plus
 LAMMPS' ``write_restart`` file, which carries the contact (shear) history
 (``fix NEIGH_HISTORY``). A restored engine does LAMMPS' setup (``run 0``: lists,
 ghost atoms), puts the saved forces and torques of the last step back and goes on
-with ``run N pre no``: on one rank the continued run is bit-identical to the
-uninterrupted one (tested). If the saved engine had a setup pending (the protocol
+with ``run N pre no``; the saved engine does the same setup right after writing the
+restart, so on one rank the continued run is bit-identical to the uninterrupted one
+(tested). If the saved engine had a setup pending (the protocol
 had just moved grains), the restored one does that setup too. Under MPI the
 continuation has not been checked bit for bit.
 """
@@ -156,12 +157,21 @@ class LammpsEngine:
             raise RuntimeError(f"LAMMPS holds {natoms} atoms, the state {state.n}")
         self._snapshot()
         if _restart is not None and not _restart_setup:
-            self._restore_forces()
+            self._setup_keeping_forces()
 
-    def _restore_forces(self):
-        """After a restart: LAMMPS' setup (``run 0``: lists, ghosts), then the saved
-        forces and torques of the last step put back, so that the next run continues
-        with ``pre no`` exactly as the uninterrupted run would."""
+    def _setup_keeping_forces(self):
+        """LAMMPS' setup (``run 0``: atoms sorted, neighbour lists and ghosts built),
+        then the forces and torques of the last step (``state``'s) put back, so that the
+        next run goes on with ``pre no`` as if no setup had happened, but from lists
+        and an atom order that depend only on the current positions and atom order.
+
+        Done after a restart, and by the saved engine itself after writing the restart
+        (:meth:`restart_bytes`): both then continue from the same setup, bit for bit.
+        Without the second, the uninterrupted engine kept the atom order of its last
+        sort (step 0, or a multiple of LAMMPS' sort interval) and lists from its last
+        rebuild, while the restored one sorted and built them at the checkpoint's
+        step; the force sums then ran in another order wherever a grain had changed
+        sort bin in between (seen as 1e-18 differences within 10 steps)."""
         st = self.state
         saved = (st.fx.copy(), st.fz.copy(), st.torque.copy())
         self._command("run 0 post no")
@@ -385,9 +395,12 @@ class LammpsEngine:
         try:
             self._command(f"write_restart {path}")
             with open(path, "rb") as fh:
-                return fh.read() if self.world.root else b""
+                blob = fh.read() if self.world.root else b""
         finally:
             os.unlink(path)
+        if not self._needs_setup:  # else the next runs of both start with a setup
+            self._setup_keeping_forces()
+        return blob
 
     def _from_restart(self, blob: bytes):
         """A LAMMPS instance from ``write_restart`` bytes (read by rank 0), with the
