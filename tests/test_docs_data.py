@@ -110,10 +110,8 @@ def test_two_orifice_tables_match_the_data():
         p = by_dw[(float(r[0]), float(r[1]))]
         assert int(r[2]) == p["n"], f"D = {r[0]}, w = {r[1]}: n"
         assert_quoted(r[5], p["ratio"], p["ratio_err"], f"D = {r[0]}, w = {r[1]}: s_m/s0")
-    s35 = d35["single"][0]
-    for r in table("| D [d] | w [d] | n | s_m +- se | s0 +- se | s_m / s0 |"):
-        if r[0] == "3.5":
-            assert_quoted(r[4], s35["mean"], s35["err"], "D = 3.5: s0")
+        s0 = (d3 if r[0] == "3" else d35)["single"][0]
+        assert_quoted(r[4], s0["mean"], s0["err"], f"D = {r[0]}: s0")
 
 
 def test_control_tables_match_the_data():
