@@ -72,19 +72,18 @@ def test_data_files_are_consistent():
 
 def test_single_orifice_table_and_fit_match_the_data():
     s0 = _script("plot_s0")
-    from hopperjam.validate import exponential_tail, s0_fit
-
-    single = {p["D"]: p for p in s0.singles()}
+    points = s0.singles()
+    single = {p["D"]: p for p in points}
     rows = table("| D [d] | n | <s> +- se [grains] | tail scale")
     assert sorted(float(r[0]) for r in rows) == sorted(single)
     for D, n, mean, tail, ks in rows:
         p = single[float(D)]
         assert int(n) == p["n"], f"D = {D}: n"
         assert_quoted(mean, p["mean"], p["err"], f"D = {D}: <s>")
-        t = exponential_tail(p["sizes"])
+        t = p["tail"]
         assert float(tail) == pytest.approx(round(t["lam_over_mean"], 2)), f"D = {D}: tail"
         assert float(ks) == pytest.approx(round(t["ks_p"], 2)), f"D = {D}: KS p"
-    f = s0_fit(*zip(*[(p["D"], p["mean"], p["err"]) for p in single.values()]))
+    f = s0.fit(points)
     m = re.search(r"C = ([\d.]+) \+- ([\d.]+)\*\* \(the\s+paper: 0\.26\), A = ([\d.]+) \+- "
                   r"([\d.]+), chi2/dof = ([\d.]+)/(\d+)", DOC)
     assert m, "the fit's sentence"

@@ -20,8 +20,9 @@ HERE = Path(__file__).resolve().parent
 
 
 def singles(folder=HERE):
-    """[{D, n, mean, err, sizes, seeds, width}], one per data file with a "single"
-    point, sorted by D."""
+    """[{D, n, mean, err, sizes, seeds, width, tail}], one per data file with a "single"
+    point, sorted by D (tail: :func:`~hopperjam.validate.exponential_tail` of the
+    sizes)."""
     out = []
     for f in sorted(folder.glob("avalanches_D*.json")):
         p = json.loads(f.read_text())["points"].get("single")
@@ -30,8 +31,15 @@ def singles(folder=HERE):
         s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
         m, e = mean_with_error(s)
         out.append(dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
-                        seeds=[r["seed"] for r in p["runs"]], width=p["width"]))
+                        seeds=[r["seed"] for r in p["runs"]], width=p["width"],
+                        tail=exponential_tail(s)))
     return sorted(out, key=lambda r: r["D"])
+
+
+def fit(single):
+    """:func:`~hopperjam.validate.s0_fit` of the points of :func:`singles`."""
+    return s0_fit([p["D"] for p in single], [p["mean"] for p in single],
+                  [p["err"] for p in single])
 
 
 def main(out):
@@ -39,16 +47,15 @@ def main(out):
     if len(single) < 2:
         raise SystemExit(f"plot_s0: {len(single)} single-orifice point(s) in {HERE}; "
                          "the fit needs two D or more")
-    fit = s0_fit([p["D"] for p in single], [p["mean"] for p in single],
-                 [p["err"] for p in single])
-    plot_avalanche_check({"single": single, "fit": fit}, out)
+    f = fit(single)
+    plot_avalanche_check({"single": single, "fit": f}, out)
     print("| D [d] | seeds | n | <s> +- se [grains] | tail scale / <s> | KS p |")
     for p in single:
-        t = exponential_tail(p["sizes"])
+        t = p["tail"]
         print(f"| {p['D']:g} | {', '.join(map(str, p['seeds']))} | {p['n']} | "
               f"{p['mean']:.1f} +- {p['err']:.1f} | {t['lam_over_mean']:.2f} | {t['ks_p']:.2f} |")
-    print(f"<s> = A exp(C D^2): C = {fit['C']:.3f} +- {fit['dC']:.3f}, A = {fit['A']:.2f} +- "
-          f"{fit['dA']:.2f}, chi2/dof = {fit['chi2']:.2f}/{fit['dof']}  (the paper: C = 0.26)")
+    print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.2f} +- "
+          f"{f['dA']:.2f}, chi2/dof = {f['chi2']:.2f}/{f['dof']}  (the paper: C = 0.26)")
 
 
 if __name__ == "__main__":
