@@ -866,7 +866,8 @@ class Study:
     # ------------------------------------------------------------- estimate
     def estimate(self, grain_steps_per_s: float, workers: int) -> dict:
         """Pre-run estimate: grains, simulated time and grain-steps per point from the
-        priors (s0 = A exp(C D^2), exit rate ~7 grains/tau per orifice; two orifices:
+        priors (s0 = A exp(C D^2) with ``_S0_PRIOR``; an exit rate of ``_RATE_PRIOR``
+        = 4 grains/tau through one orifice, 1.5 times that through two; two orifices:
         s_m ~ 3 s0 as a middle guess), and the wall time at the given speed on
         ``workers`` workers. Returns totals and per-point rows."""
         rows = []
