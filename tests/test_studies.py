@@ -163,7 +163,7 @@ def test_stop_rules():
 
 
 # ------------------------------------------------------------- execution
-def test_local_pool_run_resume_extend(tmp_path):
+def test_local_pool_run_resume_extend(tmp_path, capsys):
     """Run 1 avalanche; running again does nothing; raising the target to 2 continues
     the same run (the first avalanche unchanged) until the point's budget of simulated
     time (stop.max_time) is spent."""
@@ -180,8 +180,13 @@ def test_local_pool_run_resume_extend(tmp_path):
     again = Study.from_file(spec, out).run(workers=1, progress=False)
     assert again[key].get("skipped") and _sizes(pdir) == first
     spec.write_text(SPEC.format(n=2, seed=0, max_time=6.0))
-    more = Study.from_file(spec, out).run(workers=1, progress=False)
+    capsys.readouterr()
+    more = Study.from_file(spec, out).run(workers=1, progress=True)
     assert more[key]["reason"] == "budget"  # the second avalanche did not end by 6 tau
+    # the progress bar runs over the work (grain-steps) and ends full although the point
+    # ended on its time budget short of its avalanches
+    last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "100%" in last and "G grain-steps" in last and "points 1/1, 1/1 avalanches" in last
     assert _sizes(pdir)[:1] == first
     con = sqlite3.connect(f"file:{pdir}/results.sqlite?mode=ro", uri=True)
     t_ck = con.execute("SELECT time FROM checkpoints").fetchone()[0]
@@ -352,6 +357,27 @@ def test_progress_tally_after_resume():
     # unfinished points count at least their target; one past it counts what it has
     assert progress_tally(counts, target, {"a"}) == (20 + 25 + 55, 20 + 60 + 70)
     assert progress_tally({"a": 0, "b": 0, "c": 0}, target, set()) == (0, 175)
+
+
+def test_point_fraction_and_work_tally():
+    """A point's fraction is the further of avalanches/target and time/budget (1 when
+    finished); the work done is the fill (once made) plus the run part in proportion to
+    the fraction's advance over what was left of it at the start."""
+    from hopperjam.studies import point_fraction, work_tally
+
+    assert point_fraction(3, None, 12, 200.0, False) == 0.25
+    assert point_fraction(3, 100.0, 12, 200.0, False) == 0.5  # time is further
+    assert point_fraction(30, 10.0, 12, 200.0, False) == 1.0  # capped
+    assert point_fraction(0, 50.0, 12, None, False) == 0.0  # no time budget
+    assert point_fraction(0, None, 12, 200.0, True) == 1.0
+    rows = {"a": {"grain_steps": 10.0, "fill_grain_steps": 2.0},  # fill still to make
+            "b": {"grain_steps": 6.0, "fill_grain_steps": 0.0}}  # resumed at 0.5
+    f0 = {"a": 0.0, "b": 0.5}
+    assert work_tally(rows, f0, f0, {"a": False, "b": True}) == (0.0, 16.0)
+    # a's fill made and a quarter of its run; b from 0.5 to 0.75: half of what was left
+    assert work_tally(rows, f0, {"a": 0.25, "b": 0.75}, {"a": True, "b": True}) == \
+        (2.0 + 2.0 + 3.0, 16.0)
+    assert work_tally(rows, f0, {"a": 1.0, "b": 1.0}, {"a": True, "b": True}) == (16.0, 16.0)
 
 
 def test_study_interrupt_of_main_process_alone(tmp_path):

@@ -779,6 +779,41 @@ def progress_tally(counts: dict, target: dict, finished: set) -> tuple:
     return got, tot
 
 
+def point_fraction(n_av: int, t_used, target: int, max_time, finished: bool) -> float:
+    """How far a point's run is, in [0, 1]: its avalanches over the expected number
+    ``target``, or its simulated discharge time ``t_used`` [tau] over its budget
+    ``max_time`` [tau], whichever is further (a point that ends on its time budget
+    gets there by time); 1 once finished (rule met, budget spent or failed)."""
+    if finished:
+        return 1.0
+    f = min(1.0, n_av / target) if target else 0.0
+    if max_time and t_used:
+        f = max(f, min(1.0, t_used / max_time))
+    return f
+
+
+def work_tally(rows: dict, frac0: dict, frac: dict, filled: dict) -> tuple:
+    """(grain-steps done, grain-steps expected) since the start of a run, for the study's
+    progress bar and its ETA. ``rows[key]``: the pre-run estimate of the point's remaining
+    work (:meth:`Study.estimate` rows: ``grain_steps`` in all, ``fill_grain_steps`` of it
+    for a fill still to make); ``frac0``/``frac``: :func:`point_fraction` at the start and
+    now; ``filled[key]``: whether its fill exists now. A point's run part counts as done
+    in proportion to its fraction's advance over what was left of it at the start."""
+    done = total = 0.0
+    for k, r in rows.items():
+        fill = r.get("fill_grain_steps", 0.0)
+        run = r["grain_steps"] - fill
+        total += r["grain_steps"]
+        if filled.get(k):
+            done += fill
+        left = 1.0 - frac0.get(k, 0.0)
+        if left > 0:
+            done += run * min(1.0, max(0.0, frac.get(k, 0.0) - frac0.get(k, 0.0)) / left)
+        else:
+            done += run
+    return done, total
+
+
 class Study:
     """A study in folder ``out``: ``study.toml`` (a copy of the spec), ``points/<key>/``
     (``point.json``, ``config.toml``, ``results.sqlite``, ``log.txt``), ``fills/<key>/``,
@@ -890,7 +925,8 @@ class Study:
                 t = min(t, max(0.0, p.stop.max_time - (used or 0.0)))
             fill_t = 0.0 if (self.fdir(p) / "fill.ckpt.npz").is_file() else 30.0
             steps = (t + fill_t) / c.contact.dt
-            rows.append(dict(key=p.key, grains=int(grains), tau=t, grain_steps=grains * steps))
+            rows.append(dict(key=p.key, grains=int(grains), tau=t, grain_steps=grains * steps,
+                             fill_grain_steps=grains * fill_t / c.contact.dt))
         total = sum(r["grain_steps"] for r in rows)
         wall = total / max(grain_steps_per_s, 1.0) / max(1, min(workers, len(rows) or 1))
         return {"rows": rows, "grain_steps": total, "wall_s": wall,
@@ -921,12 +957,38 @@ class Study:
             return progress_tally(c, target, {k for k, r in results.items()
                                               if r and "error" not in r})
 
-        got0, total = tally(self.counts())
-        bar = tqdm(total=total, initial=got0,
-                   unit="av", desc="study", disable=not progress, dynamic_ncols=True,
+        # the bar runs over the estimated grain-steps left (its ETA follows the work, as
+        # points end on their time budget as often as on their avalanche count); the
+        # avalanches are its postfix
+        rows = {r["key"]: r for r in self.estimate(1.0, 1)["rows"] if r["key"] in
+                {p.key for p in todo}}
+
+        def used(p):
+            try:
+                return _time_used(self.pdir(p))
+            except sqlite3.Error:  # (a database a worker is creating just now)
+                return None
+
+        def fractions(c):
+            return {p.key: point_fraction(c[p.key], used(p), target[p.key], p.stop.max_time,
+                                          p.key in results)
+                    for p in todo}
+
+        def filled():  # (a point that ended, or failed, has no fill work left either)
+            return {p.key: p.key in results or (self.fdir(p) / "fill.ckpt.npz").is_file()
+                    for p in todo}
+
+        c0 = self.counts()
+        frac0 = fractions(c0)
+        done0, work = work_tally(rows, frac0, frac0, filled())
+        work = max(work, 1.0)
+        got, expect = tally(c0)
+        bar = tqdm(postfix=f"points {len(results)}/{len(self.points)}, {got}/{expect} avalanches",
+                   total=work / 1e9, initial=done0 / 1e9,
+                   unit="Ggs", desc="study", disable=not progress, dynamic_ncols=True,
                    file=sys.stderr, mininterval=1.0 if sys.stderr.isatty() else 15.0,
-                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} avalanches "
-                              "[{elapsed}<{remaining}{postfix}]")
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.3g}/{total:.3g} G "
+                              "grain-steps [{elapsed}<{remaining}{postfix}]")
         fills, pend = {}, {}  # fill key -> future; future -> ('fill'|'point', obj)
         waiting = {}  # fill key -> [points]
         try:
@@ -963,16 +1025,16 @@ class Study:
                         results[obj.key] = r if err is None else {"key": obj.key, "error": err}
                         if err is not None:
                             log(f"hopperjam study: point {obj.key} failed: {err}")
-                c = self.counts()
-                # a point that stopped early (rule met or budget) no longer needs its target
-                got, new_total = tally(c)
-                if new_total != bar.total:
-                    bar.total = new_total
-                bar.n = got
-                bar.set_postfix_str(f"points {len(results)}/{n_points}, "
-                                    f"{sum(c.values())} avalanches", refresh=False)
                 now = time.monotonic()
-                if done or now - last_refresh >= (5.0 if sys.stderr.isatty() else 60.0):
+                if progress and (done or now - last_refresh >=
+                                 (5.0 if sys.stderr.isatty() else 60.0)):
+                    c = self.counts()
+                    # a point that stopped early (rule met or budget) no longer needs its
+                    # target
+                    got, expect = tally(c)
+                    bar.n = work_tally(rows, frac0, fractions(c), filled())[0] / 1e9
+                    bar.set_postfix_str(f"points {len(results)}/{n_points}, "
+                                        f"{got}/{expect} avalanches", refresh=False)
                     bar.refresh()
                     last_refresh = now
         except KeyboardInterrupt:
