@@ -25,7 +25,9 @@ def pooled(point):
 
 def ratios(data):
     """The figure's numbers from the data file ``data``: {"single": [...], "double":
-    [...], "control": [...]}, the form ``plot_avalanche_check`` draws."""
+    [...], "control": [...], "wide": [...]}, the form ``plot_avalanche_check`` draws
+    ("wide": one centred orifice in a hopper wider than the single point's, its mean
+    size and its ratio to s0 with the two-sided rank test's p)."""
     pts = json.loads(Path(data).read_text())["points"]
     s0 = pooled(pts["single"])
     m, e = mean_with_error(s0)
@@ -39,9 +41,10 @@ def ratios(data):
             # one centred orifice in a wider hopper: that of the two-orifice point whose
             # width 2 D + w + 12 d it has (validate --avalanches' rule)
             c = compare_sizes(s, s0, "two-sided")
+            mw, ew = mean_with_error(s)
             res["wide"].append(dict(w=p["width"] - 2 * p["D"] - 12.0, width=p["width"],
-                                    n=int(s.size), sizes=s.tolist(), ratio_s0=c["ratio"],
-                                    ratio_s0_err=c["err"]))
+                                    n=int(s.size), sizes=s.tolist(), mean=mw, err=ew,
+                                    ratio_s0=c["ratio"], ratio_s0_err=c["err"], p=c["p"]))
         elif p.get("open_orifices") is not None:
             c = compare_sizes(s, s0, "two-sided")
             res["control"].append(dict(w=p["w"], n=int(s.size), sizes=s.tolist(),
@@ -64,8 +67,9 @@ def main(data, out):
         print(f"control w = {r['w']:g}: n = {r['n']}, s_c/s0 = {r['ratio_s0']:.2f} +- "
               f"{r['ratio_s0_err']:.2f}")
     for r in res["wide"]:
-        print(f"one centred orifice, {r['width']:g} d wide: n = {r['n']}, s/s0 = "
-              f"{r['ratio_s0']:.2f} +- {r['ratio_s0_err']:.2f}")
+        print(f"one centred orifice, {r['width']:g} d wide: n = {r['n']}, <s> = "
+              f"{r['mean']:.1f} +- {r['err']:.1f}, s/s0 = {r['ratio_s0']:.2f} +- "
+              f"{r['ratio_s0_err']:.2f} (two-sided p = {r['p']:.2g})")
 
 
 if __name__ == "__main__":

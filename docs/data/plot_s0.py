@@ -2,7 +2,9 @@
 point "single" of each, every seed pooled), their exponential tails and the fit
 <s> = A exp(C D^2) (the paper's Fig. 3b: C = 0.26), drawn with the figure of
 ``hopperjam validate --avalanches --plot``: (a) P(S > s) at each D, (b) <s> against D
-with the fit. Sizes in grains, lengths in d. Prints the table of docs/validation.md.
+with the fit; with them, as open markers and dash-dotted lines, the other single-orifice
+points (one centred orifice in a wider hopper). Sizes in grains, lengths in d. Prints
+the table of docs/validation.md.
 
     python docs/data/plot_s0.py [OUT.png]
 
@@ -36,6 +38,23 @@ def singles(folder=HERE):
     return sorted(out, key=lambda r: r["D"])
 
 
+def wider(folder=HERE):
+    """[{D, n, mean, err, sizes, seeds, width, key}]: the other single-orifice points of
+    the data files (one centred orifice in a hopper wider than the "single" point's),
+    sorted by D and width."""
+    out = []
+    for f in sorted(folder.glob("avalanches_D*.json")):
+        pts = json.loads(f.read_text())["points"]
+        for key, p in pts.items():
+            if key == "single" or p["n_orifices"] != 1 or "single" not in pts:
+                continue
+            s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
+            m, e = mean_with_error(s)
+            out.append(dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
+                            seeds=[r["seed"] for r in p["runs"]], width=p["width"], key=key))
+    return sorted(out, key=lambda r: (r["D"], r["width"]))
+
+
 def fit(single):
     """:func:`~hopperjam.validate.s0_fit` of the points of :func:`singles`."""
     return s0_fit([p["D"] for p in single], [p["mean"] for p in single],
@@ -48,7 +67,8 @@ def main(out):
         raise SystemExit(f"plot_s0: {len(single)} single-orifice point(s) in {HERE}; "
                          "the fit needs two D or more")
     f = fit(single)
-    plot_avalanche_check({"single": single, "fit": f}, out)
+    wide = wider()
+    plot_avalanche_check({"single": single, "fit": f, "single_wide": wide}, out)
     print("| D [d] | seeds | n | <s> +- se [grains] | tail scale / <s> | KS p |")
     for p in single:
         t = p["tail"]
@@ -56,6 +76,10 @@ def main(out):
               f"{p['mean']:.1f} +- {p['err']:.1f} | {t['lam_over_mean']:.2f} | {t['ks_p']:.2f} |")
     print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.2f} +- "
           f"{f['dA']:.2f}, chi2/dof = {f['chi2']:.2f}/{f['dof']}  (the paper: C = 0.26)")
+    for p in wide:
+        print(f"wider hopper: D = {p['D']:g}, {p['width']:g} d wide, seeds "
+              f"{', '.join(map(str, p['seeds']))}: n = {p['n']}, <s> = {p['mean']:.1f} +- "
+              f"{p['err']:.1f}")
 
 
 if __name__ == "__main__":

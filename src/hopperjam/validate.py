@@ -814,6 +814,8 @@ def plot_avalanche_check(res, path):
     s_c/s0, when there are two-orifice points. ``wide`` (not in the command's result):
     one centred orifice in the hopper of the two-orifice point at ``w`` (its
     ``width``), drawn in (a) and, as s/s0 (``ratio_s0``, ``ratio_s0_err``), in (c).
+    ``single_wide`` (optional): one orifice in hoppers wider than the single points'
+    (D, n, mean, err, sizes, width), drawn in (a) and, as open markers, in (b).
     Sizes in grains, lengths in d. Writes ``path`` (any format matplotlib knows, by its
     suffix) and returns the Figure."""
     import matplotlib
@@ -825,6 +827,7 @@ def plot_avalanche_check(res, path):
     double = [p for p in res.get("double", []) if p["n"]]
     control = [p for p in res.get("control", []) if p["n"]]
     wide = [p for p in res.get("wide", []) if p["n"]]
+    single_wide = [p for p in res.get("single_wide", []) if p["n"]]
     panels = 1 + (len(single) >= 2) + bool(double)
     fig, axs = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
     axs = list(axs[0])
@@ -845,6 +848,9 @@ def plot_avalanche_check(res, path):
     for p in wide:
         ccdf(p["sizes"], ls="-.", label=f"one orifice, centred, {p['width']:g} d wide "
                                          f"(n = {p['n']})")
+    for p in single_wide:
+        ccdf(p["sizes"], ls="-.", label=f"one orifice, D = {p['D']:g}, {p['width']:g} d wide "
+                                         f"(n = {p['n']})")
     ax.set_yscale("log")
     ax.set_xlabel("avalanche size s [grains]")
     ax.set_ylabel("P(S > s)")
@@ -854,7 +860,14 @@ def plot_avalanche_check(res, path):
         ax = axs.pop(0)
         D = np.array([p["D"] for p in single])
         ax.errorbar(D, [p["mean"] for p in single], yerr=[p["err"] for p in single], fmt="o",
-                    color="k", capsize=3, label="simulation")
+                    color="k", capsize=3, label="simulation" if not single_wide or len(
+                        {p["width"] for p in single}) != 1 else
+                    f"hopper {single[0]['width']:g} d wide")
+        for wd in sorted({p["width"] for p in single_wide}):
+            q = [p for p in single_wide if p["width"] == wd]
+            ax.errorbar([p["D"] for p in q], [p["mean"] for p in q],
+                        yerr=[p["err"] for p in q], fmt="o", mfc="none", capsize=3,
+                        label=f"hopper {wd:g} d wide")
         f = res.get("fit")
         if f:
             dd = np.linspace(D.min(), D.max(), 50)
