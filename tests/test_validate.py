@@ -494,6 +494,20 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
                                                          a.get_legend().get_texts()]
     assert [t.get_text() for t in c.get_legend().get_texts()][-1] == (
         r"$s/s_0$, one centred orifice, same width")
+    # the optional single-orifice points of wider hoppers (docs/data/plot_s0.py): a line
+    # in (a), an open marker in (b), and (b)'s filled markers then name their width
+    res["single_wide"] = [dict(D=3.5, n=3, mean=60.0, err=20.0, sizes=[5, 50, 125],
+                               width=39.0)]
+    for p in res["single"]:
+        p["width"] = 20.0
+    a, b, _ = V.plot_avalanche_check(res, tmp_path / "single_wide.png").axes
+    assert len(a.get_lines()) == 2 + 2 + 2 + 1 + 1
+    assert "one orifice, D = 3.5, 39 d wide (n = 3)" in [t.get_text() for t in
+                                                         a.get_legend().get_texts()]
+    assert [t.get_text() for t in b.get_legend().get_texts()][1:] == [
+        "hopper 20 d wide", "hopper 39 d wide"]
+    (bars,) = [c for c in b.containers if c.get_label() == "hopper 39 d wide"]
+    assert bars.lines[0].get_xydata().tolist() == [[3.5, 60.0]]
 
 
 def test_validate_avalanches_says_when_a_point_is_stored_by_another_version(monkeypatch,

@@ -859,10 +859,10 @@ def plot_avalanche_check(res, path):
     if len(single) >= 2:
         ax = axs.pop(0)
         D = np.array([p["D"] for p in single])
+        widths = {p.get("width") for p in single}
         ax.errorbar(D, [p["mean"] for p in single], yerr=[p["err"] for p in single], fmt="o",
-                    color="k", capsize=3, label="simulation" if not single_wide or len(
-                        {p["width"] for p in single}) != 1 else
-                    f"hopper {single[0]['width']:g} d wide")
+                    color="k", capsize=3, label=f"hopper {widths.pop():g} d wide" if
+                    single_wide and len(widths) == 1 and None not in widths else "simulation")
         for wd in sorted({p["width"] for p in single_wide}):
             q = [p for p in single_wide if p["width"] == wd]
             ax.errorbar([p["D"] for p in q], [p["mean"] for p in q],
