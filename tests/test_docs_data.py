@@ -128,3 +128,31 @@ def test_control_tables_match_the_data():
             p = wide[float(width)] if w.startswith("one centred") else ctrl[float(w)]
             assert int(n) == p["n"], f"{name}, {w}: n"
             assert_quoted(ratio, p["ratio_s0"], p["ratio_s0_err"], f"{name}, {w}: s/s0")
+
+
+def test_wider_hopper_sentence_matches_the_data():
+    """The D = 4 d point of a wider hopper: its n, <s> and ratio to the 20 d hopper's,
+    and the fit with it in place of the 20 d point, as validation.md quotes them."""
+    s0, av = _script("plot_s0"), _script("plot_avalanches")
+    text = " ".join(DOC.split())
+    m = re.search(r"one centred orifice of D = 4 d in a hopper (\d+) d wide [^.]*?: n = (\d+), "
+                  r"<s> = ([\d.]+ \+- [\d.]+) grains, ([\d.]+ \+- [\d.]+) of the 20 d "
+                  r"hopper's \(two-sided p = ([\d.e-]+)\)", text)
+    assert m, "the wider D = 4 d hopper's sentence"
+    wide = {r["width"]: r for r in av.ratios(DATA / "avalanches_D4.json")["wide"]}
+    p = wide[float(m[1])]
+    assert int(m[2]) == p["n"]
+    assert_quoted(m[3], p["mean"], p["err"], "D = 4, wide: <s>")
+    assert_quoted(m[4], p["ratio_s0"], p["ratio_s0_err"], "D = 4, wide: s/s0")
+    assert float(m[5]) == pytest.approx(float(f"{p['p']:.1g}"))
+    single = [dict(q) for q in s0.singles()]
+    for q in single:
+        if q["D"] == 4.0:
+            q.update(mean=p["mean"], err=p["err"])
+    f = s0.fit(single)
+    m = re.search(r"in place of the 20 d one, the fit gives C = ([\d.]+ \+- [\d.]+), "
+                  r"A = ([\d.]+ \+- [\d.]+), chi2/dof = ([\d.]+)/(\d+)", text)
+    assert m, "the fit with the wider hopper's D = 4 d point"
+    assert_quoted(m[1], f["C"], f["dC"], "C (wider D = 4)")
+    assert_quoted(m[2], f["A"], f["dA"], "A (wider D = 4)")
+    assert float(m[3]) == pytest.approx(round(f["chi2"], 2)) and int(m[4]) == f["dof"]
