@@ -46,7 +46,8 @@ def wider(folder=HERE):
     for f in sorted(folder.glob("avalanches_D*.json")):
         pts = json.loads(f.read_text())["points"]
         for key, p in pts.items():
-            if key == "single" or p["n_orifices"] != 1 or "single" not in pts:
+            if (key == "single" or p["n_orifices"] != 1 or "single" not in pts
+                    or p["width"] <= pts["single"]["width"]):
                 continue
             s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
             m, e = mean_with_error(s)
