@@ -21,6 +21,15 @@ from hopperjam.validate import exponential_tail, mean_with_error, plot_avalanche
 HERE = Path(__file__).resolve().parent
 
 
+def _summary(p):
+    """A single-orifice point of a data file, every seed pooled: {D, n, mean, err,
+    sizes, seeds, width}."""
+    s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
+    m, e = mean_with_error(s)
+    return dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
+                seeds=[r["seed"] for r in p["runs"]], width=p["width"])
+
+
 def singles(folder=HERE):
     """[{D, n, mean, err, sizes, seeds, width, tail}], one per data file with a "single"
     point, sorted by D (tail: :func:`~hopperjam.validate.exponential_tail` of the
@@ -30,11 +39,8 @@ def singles(folder=HERE):
         p = json.loads(f.read_text())["points"].get("single")
         if p is None:
             continue
-        s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
-        m, e = mean_with_error(s)
-        out.append(dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
-                        seeds=[r["seed"] for r in p["runs"]], width=p["width"],
-                        tail=exponential_tail(s)))
+        d = _summary(p)
+        out.append(dict(d, tail=exponential_tail(np.asarray(d["sizes"], np.int64))))
     return sorted(out, key=lambda r: r["D"])
 
 
@@ -49,10 +55,7 @@ def wider(folder=HERE):
             if (key == "single" or p["n_orifices"] != 1 or "single" not in pts
                     or p["width"] <= pts["single"]["width"]):
                 continue
-            s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
-            m, e = mean_with_error(s)
-            out.append(dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
-                            seeds=[r["seed"] for r in p["runs"]], width=p["width"], key=key))
+            out.append(dict(_summary(p), key=key))
     return sorted(out, key=lambda r: (r["D"], r["width"]))
 
 

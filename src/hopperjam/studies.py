@@ -960,8 +960,8 @@ class Study:
         # the bar runs over the estimated grain-steps left (its ETA follows the work, as
         # points end on their time budget as often as on their avalanche count); the
         # avalanches are its postfix
-        rows = {r["key"]: r for r in self.estimate(1.0, 1)["rows"] if r["key"] in
-                {p.key for p in todo}}
+        todo_keys = {p.key for p in todo}
+        rows = {r["key"]: r for r in self.estimate(1.0, 1)["rows"] if r["key"] in todo_keys}
 
         def used(p):
             try:

@@ -860,9 +860,11 @@ def plot_avalanche_check(res, path):
         ax = axs.pop(0)
         D = np.array([p["D"] for p in single])
         widths = {p.get("width") for p in single}
+        label = "simulation"
+        if single_wide and len(widths) == 1 and None not in widths:
+            label = f"hopper {next(iter(widths)):g} d wide"  # beside the wider hoppers'
         ax.errorbar(D, [p["mean"] for p in single], yerr=[p["err"] for p in single], fmt="o",
-                    color="k", capsize=3, label=f"hopper {widths.pop():g} d wide" if
-                    single_wide and len(widths) == 1 and None not in widths else "simulation")
+                    color="k", capsize=3, label=label)
         for wd in sorted({p["width"] for p in single_wide}):
             q = [p for p in single_wide if p["width"] == wd]
             ax.errorbar([p["D"] for p in q], [p["mean"] for p in q],
