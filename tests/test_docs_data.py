@@ -145,11 +145,9 @@ def test_wider_hopper_sentence_matches_the_data():
     assert_quoted(m[3], p["mean"], p["err"], "D = 4, wide: <s>")
     assert_quoted(m[4], p["ratio_s0"], p["ratio_s0_err"], "D = 4, wide: s/s0")
     assert float(m[5]) == pytest.approx(float(f"{p['p']:.1g}"))
-    single = [dict(q) for q in s0.singles()]
-    for q in single:
-        if q["D"] == 4.0:
-            q.update(mean=p["mean"], err=p["err"])
-    f = s0.fit(single)
+    (w4,) = [q for q in s0.wider() if q["D"] == 4.0 and q["width"] == float(m[1])]
+    assert (w4["n"], w4["mean"], w4["err"]) == (p["n"], p["mean"], p["err"])
+    f = s0.fit_in_place(s0.singles(), w4)
     m = re.search(r"in place of the 20 d one, the fit gives C = ([\d.]+ \+- [\d.]+), "
                   r"A = ([\d.]+ \+- [\d.]+), chi2/dof = ([\d.]+)/(\d+)", text)
     assert m, "the fit with the wider hopper's D = 4 d point"

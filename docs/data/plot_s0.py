@@ -65,6 +65,13 @@ def fit(single):
                   [p["err"] for p in single])
 
 
+def fit_in_place(single, wide):
+    """:func:`fit` with the point ``wide`` (of :func:`wider`) in place of the point of
+    ``single`` at its D."""
+    return fit([dict(q, mean=wide["mean"], err=wide["err"]) if q["D"] == wide["D"] else q
+                for q in single])
+
+
 def main(out):
     single = singles()
     if len(single) < 2:
@@ -84,6 +91,10 @@ def main(out):
         print(f"wider hopper: D = {p['D']:g}, {p['width']:g} d wide, seeds "
               f"{', '.join(map(str, p['seeds']))}: n = {p['n']}, <s> = {p['mean']:.1f} +- "
               f"{p['err']:.1f}")
+        g = fit_in_place(single, p)
+        print(f"  with it in place of the {single[0]['width']:g} d point: C = {g['C']:.3f} +- "
+              f"{g['dC']:.3f}, A = {g['A']:.2f} +- {g['dA']:.2f}, chi2/dof = "
+              f"{g['chi2']:.2f}/{g['dof']}")
 
 
 if __name__ == "__main__":

@@ -982,8 +982,11 @@ class Study:
         frac0 = fractions(c0)
         done0, work = work_tally(rows, frac0, frac0, filled())
         work = max(work, 1.0)
-        got, expect = tally(c0)
-        bar = tqdm(postfix=f"points {len(results)}/{len(self.points)}, {got}/{expect} avalanches",
+        def postfix(c):  # a point that stopped early no longer needs its target
+            got, expect = tally(c)
+            return f"points {len(results)}/{len(self.points)}, {got}/{expect} avalanches"
+
+        bar = tqdm(postfix=postfix(c0),
                    total=work / 1e9, initial=done0 / 1e9,
                    unit="Ggs", desc="study", disable=not progress, dynamic_ncols=True,
                    file=sys.stderr, mininterval=1.0 if sys.stderr.isatty() else 15.0,
@@ -1002,7 +1005,6 @@ class Study:
                     f = ex.submit(fill_task, str(self.fdir(p)), self.fill_config_text(p))
                     fills[p.fill_key] = f
                     pend[f] = ("fill", p.fill_key)
-            n_points = len(self.points)
             last_refresh = time.monotonic()
             while pend:
                 done = ex.wait(list(pend), timeout=5.0)
@@ -1029,12 +1031,8 @@ class Study:
                 if progress and (done or now - last_refresh >=
                                  (5.0 if sys.stderr.isatty() else 60.0)):
                     c = self.counts()
-                    # a point that stopped early (rule met or budget) no longer needs its
-                    # target
-                    got, expect = tally(c)
                     bar.n = work_tally(rows, frac0, fractions(c), filled())[0] / 1e9
-                    bar.set_postfix_str(f"points {len(results)}/{n_points}, "
-                                        f"{got}/{expect} avalanches", refresh=False)
+                    bar.set_postfix_str(postfix(c), refresh=False)
                     bar.refresh()
                     last_refresh = now
         except KeyboardInterrupt:
