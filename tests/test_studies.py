@@ -133,6 +133,37 @@ def test_cli_bad_out_one_line_before_the_speed_measurement(tmp_path, monkeypatch
     assert f.read_text() == "keep me\n"
 
 
+def test_cli_estimate_is_made_once_and_drives_the_bar(tmp_path, monkeypatch, capsys):
+    """`study run` measures the speed, prints the estimate line, and hands that same
+    estimate to Study.run (whose progress bar runs over its grain-steps) instead of
+    Study.run making its own."""
+    import hopperjam.studies as S
+    from hopperjam import cli
+
+    monkeypatch.setattr(S, "measure_speed", lambda *a, **kw: 2.0e7)
+    made, given = [], []
+    real = S.Study.estimate
+
+    def estimate(self, speed, workers):
+        made.append((speed, workers))
+        return real(self, speed, workers)
+
+    def run(self, **kw):
+        given.append(kw["estimate"])
+        return {p.key: {"key": p.key} for p in self.points}
+
+    monkeypatch.setattr(S.Study, "estimate", estimate)
+    monkeypatch.setattr(S.Study, "run", run)
+    assert cli.main(["study", "run", str(_spec(tmp_path)), "--out", str(tmp_path / "o"),
+                     "--workers", "1"]) == 0
+    assert made == [(2.0e7, 1)]
+    (est,) = given
+    assert est["speed"] == 2.0e7 and len(est["rows"]) == 1
+    err = capsys.readouterr().err
+    assert f"estimated {est['grain_steps']:.3g} grain-steps left" in err
+    assert "at 2e+07 grain-steps/s per worker" in err
+
+
 def test_study_docs_out_into_a_missing_folder_is_one_line(tmp_path, capsys):
     from hopperjam import cli
 

@@ -934,11 +934,12 @@ class Study:
 
     # ---------------------------------------------------------------- run
     def run(self, *, workers=None, scheduler=None, client=None, progress=True,
-            log=print) -> dict:
+            log=print, estimate=None) -> dict:
         """Run every unfinished point (fills first, each as soon as needed).
         ``scheduler``: a dask.distributed address (or ``client``: a Client); else a local
-        process pool of ``workers`` (default: the spec's, else all cores). Returns
-        {key: result or {'error': message}}."""
+        process pool of ``workers`` (default: the spec's, else all cores). ``estimate``:
+        this study's :meth:`estimate`, made just before (the progress bar's work; made
+        here when None). Returns {key: result or {'error': message}}."""
         from tqdm import tqdm
 
         self.prepare()
@@ -961,7 +962,8 @@ class Study:
         # points end on their time budget as often as on their avalanche count); the
         # avalanches are its postfix
         todo_keys = {p.key for p in todo}
-        rows = {r["key"]: r for r in self.estimate(1.0, 1)["rows"] if r["key"] in todo_keys}
+        est = estimate if estimate is not None else self.estimate(1.0, 1)
+        rows = {r["key"]: r for r in est["rows"] if r["key"] in todo_keys}
 
         def used(p):
             try:

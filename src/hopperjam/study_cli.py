@@ -78,10 +78,10 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
             ex.close()
         else:
             n = workers or study.spec.workers or os.cpu_count() or 1
-        if estimate:
-            _estimate(study, n, log)
+        est = _estimate(study, n, log) if estimate else None
         t0 = time.perf_counter()
-        res = study.run(workers=workers, scheduler=scheduler, progress=not quiet, log=log)
+        res = study.run(workers=workers, scheduler=scheduler, progress=not quiet, log=log,
+                        estimate=est)
     bad = {k: r for k, r in res.items() if r and "error" in r}
     n_av = sum(study.counts().values())
     log(f"hopperjam study: {len(res) - len(bad)}/{len(study.points)} points finished, "
