@@ -332,7 +332,7 @@ def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, caps
     import json
 
     import hopperjam.validate as V
-    from hopperjam import cli
+    from hopperjam import cli, validate_cli
 
     batches = []
 
@@ -348,7 +348,7 @@ def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, caps
                             n_grains=100))
         return out
 
-    monkeypatch.setattr(cli, "_check_cuda", lambda: None)
+    monkeypatch.setattr(validate_cli, "_check_cuda", lambda: None)
     monkeypatch.setattr(V, "avalanche_sizes_batch", fake_batch)
     monkeypatch.chdir(tmp_path)
     rc = cli.main(["validate", "--avalanches", "--engine", "cuda", "--D", "3", "--w", "5",
@@ -425,11 +425,11 @@ def test_avalanche_log_eta(monkeypatch, capsys):
     pickling (the --workers path) with its clock restarted."""
     import pickle
 
-    from hopperjam import cli
+    from hopperjam import validate_cli
 
     clock = [1000.0]
-    monkeypatch.setattr(cli.time, "monotonic", lambda: clock[0])
-    log = cli._AvalancheLog("w=5", n=10, budget=3600.0)
+    monkeypatch.setattr(validate_cli.time, "monotonic", lambda: clock[0])
+    log = validate_cli._AvalancheLog("w=5", n=10, budget=3600.0)
     row = dict(size=7, size_per_orifice=[3, 4], unjams_per_orifice=[0, 1])
     clock[0] += 100.0
     log(dict(row, idx=2))  # resumed at 3 avalanches: no rate yet

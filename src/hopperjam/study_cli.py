@@ -33,12 +33,8 @@ def preset_path(name: str) -> Path:
     return p
 
 
-def _hms(s):
-    s = int(round(s))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
 def _estimate(study, workers, log):
+    from .cli import _hms
     from .studies import _RATE_PRIOR, _S0_PRIOR, measure_speed
 
     speed = measure_speed()

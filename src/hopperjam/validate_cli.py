@@ -1,0 +1,558 @@
+"""Command-line part for ``hopperjam validate`` (added to the main parser by
+:func:`add_parser`; errors are :class:`hopperjam.cli.UserError` lines):
+
+* ``hopperjam validate [--against lammps [--discharge]]``: the engine against analytic
+  results (two-grain collision, restitution, friction thresholds, energy) and LAMMPS.
+* ``hopperjam validate --beverloo``: the steady exit rate W(D) and its 2D Beverloo fit.
+* ``hopperjam validate --avalanches``: clogging statistics of small hoppers (one orifice
+  at each --D, two at each gap --w), kept in a results database that resumes.
+* ``hopperjam validate --profiles DIR ...``: the flow-profile checks of ``hopperjam
+  profile`` runs.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from .cli import UserError, _check_cuda, _hms, _set_threads
+
+def cmd_validate(args) -> int:
+    import json
+
+    import numba
+
+    from .validate import format_table, run_validation
+
+    if args.beverloo and args.avalanches:
+        raise UserError("validate: choose one of --beverloo and --avalanches")
+    if args.beverloo:
+        return _validate_beverloo(args)
+    if args.avalanches:
+        return _validate_avalanches(args)
+    if args.profiles is not None:
+        return _validate_profiles(args.profiles)
+    threads = _set_threads(args.threads) if args.threads is not None else 1
+    numba.set_num_threads(threads)
+    if args.against == "lammps":
+        from .lammps_ref import load_lammps
+        load_lammps()  # a clear LammpsUnavailable message if it is not installed
+    elif args.discharge:
+        raise UserError("validate --discharge: needs --against lammps")
+    rows = run_validation(against_lammps=args.against == "lammps",
+                          progress=lambda m: print(m, file=sys.stderr),
+                          discharge=bool(args.discharge), threads=threads)
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        print(format_table(rows))
+    return 0 if all(r["ok"] for r in rows) else 1
+
+
+def _validate_beverloo(args) -> int:
+    """Steady discharge rate W(D) through one orifice and the 2D Beverloo fit."""
+    import numba
+
+    from .validate import beverloo_fit, discharge_rate
+
+    threads = args.threads or numba.config.NUMBA_NUM_THREADS
+    numba.set_num_threads(threads)
+    from .validate import BEVERLOO_T_SKIP, discharge_hopper
+
+    Ds = args.D or [6, 7, 8, 9, 10, 11, 12]
+    t_skip = BEVERLOO_T_SKIP
+    if not args.t_flow > t_skip:
+        raise UserError(f"validate --t-flow = {args.t_flow:g}: must be > {t_skip:g} tau (the "
+                        f"first {t_skip:g} tau of the flow are skipped)")
+    for D in Ds:  # the hopper of discharge_rate
+        h = discharge_hopper(D)
+        _check_hopper_flags(h, {"D": ("--D", D)}, f" (the hopper {h.width:g} d wide)")
+    from tqdm import tqdm
+
+    rows = []
+    print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}", flush=True)
+    # over the flow time of every D [tau]; the fills are not on it, but every D's fill
+    # costs about the same (the same hopper), so the ETA from the average rate since the
+    # start (smoothing 0) is right from the second D on, and high during the first
+    bar = tqdm(total=len(Ds) * args.t_flow, unit="tau", dynamic_ncols=True, file=sys.stderr,
+               smoothing=0, desc=f"beverloo D = {Ds[0]:g} (1/{len(Ds)})",
+               bar_format="{desc}{percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} tau of "
+                          "flow [{elapsed}<{remaining}{postfix}]")
+    try:
+        def flowing(t, base):
+            if bar.postfix:  # the fill's
+                bar.set_postfix_str("", refresh=False)
+            bar.update(base + t - bar.n)
+
+        for k, D in enumerate(Ds):
+            bar.set_description(f"beverloo D = {D:g} ({k + 1}/{len(Ds)})", refresh=False)
+            base = k * args.t_flow
+            W, dW, n = discharge_rate(
+                D, t_flow=args.t_flow, t_skip=t_skip, threads=threads,
+                progress=lambda t, b=base: flowing(t, b),
+                fill_progress=lambda t, ke: bar.set_postfix_str(
+                    f"filling: t = {t:.1f} tau, KE = {ke:.1e} mgd per grain"))
+            bar.update(base + args.t_flow - bar.n)
+            rows.append((D, W, dW))
+            bar.write(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", file=sys.stdout)
+    finally:
+        bar.close()
+    if not all(dW > 0 for _, _, dW in rows):
+        print(f"no fit: a rate has no error (too few exits in {args.t_flow - t_skip:g} tau "
+              f"of counted flow; raise --t-flow)")
+        return 1
+    if len(rows) < 3:
+        print("no fit: the fits need 3 widths or more (--D); the rates only")
+        return 0
+    f = beverloo_fit(*zip(*rows))
+    print(f"W = C (D - k)^(3/2): C = {f['C']:.3f} +- {f['dC']:.3f}, k = {f['k']:.2f} +- {f['dk']:.2f}")
+    if len(rows) < 4:
+        print("exponent free: needs 4 widths or more (--D); not fitted")
+        return 0
+    print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
+          f"k = {f['k_free']:.2f})")
+    return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
+
+
+def _check_hopper_flags(hopper, flags, where="", height=None):
+    """Raise :class:`UserError` in the terms of the command line if ``hopper`` (a
+    :class:`~hopperjam.geometry.Hopper` built from ``validate``'s flags) is invalid or
+    its walls cannot hold a fill ``height`` [d]. ``flags``: hopper field -> (the flag it
+    came from, the flag's value), e.g. ``{"D": ("--D2", 3.0)}``; a problem with a field
+    not there is put on the ``"D"`` entry. ``where``: the point, for the message. Called
+    for every point before any runs, so that a bad one stops the command before the good
+    ones have spent their budgets."""
+    from .fill import FILL_TOP_CLEARANCE
+    from .geometry import GeometryError
+
+    try:
+        hopper.validate()
+    except GeometryError as e:
+        flag, value = flags.get(e.field, flags["D"])
+        raise UserError(f"validate {flag} = {value:g}{where}: {e.why}") from None
+    top = hopper.wall_height - FILL_TOP_CLEARANCE
+    if height is not None and height > top:
+        raise UserError(f"validate --height = {height:g}{where}: must be <= {top:g} d (the "
+                        f"hopper's walls are {hopper.wall_height:g} d high)")
+
+
+class _AvalancheLog:
+    """Progress of one point of ``validate --avalanches``: a line per avalanche on
+    stderr, with the point's count out of ``n`` and an ETA, from this call's rate of
+    avalanches (from the second one on), capped by what is left of the point's wall
+    ``budget`` [s] (counted here from the call's start, the fill included: the cap is
+    a little early). Picklable: a worker process starts its clock when it gets it."""
+
+    def __init__(self, tag, n, budget):
+        self.tag, self.n, self.budget = tag, int(n), float(budget)
+        self._start()
+
+    def _start(self):
+        self.t0 = time.monotonic()
+        self.first = None  # (count, time) of this call's first avalanche
+
+    def __getstate__(self):
+        return dict(tag=self.tag, n=self.n, budget=self.budget)
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._start()
+
+    def __call__(self, row):
+        now = time.monotonic()
+        k = row["idx"] + 1
+        left = max(0.0, self.budget - (now - self.t0))
+        if self.first is None:
+            self.first = (k, now)
+        if k >= self.n:
+            eta = ", point done"
+        elif k > self.first[0]:
+            rate = (k - self.first[0]) / (now - self.first[1])
+            eta = f", ETA {_hms(min((self.n - k) / rate, left))}"
+        else:
+            eta = f", at most {_hms(left)} left (--budget)"
+        print(f"  {self.tag}: avalanche {k}/{self.n}: s = {row['size']} "
+              f"(per orifice {row['size_per_orifice']}, unjams {row['unjams_per_orifice']})"
+              f"{eta}", file=sys.stderr, flush=True)
+
+
+def _pool_runs(runs):
+    """One point's results over several seeds: sizes, per-orifice sizes and unjams
+    concatenated, discharge and wall times summed, sizes per seed kept."""
+    import numpy as np
+
+    return dict(sizes=np.concatenate([r["sizes"] for r in runs]),
+                per_orifice=np.concatenate([r["per_orifice"] for r in runs]),
+                unjams=np.concatenate([r["unjams"] for r in runs]),
+                t_discharge=float(sum(r["t_discharge"] for r in runs)),
+                wall=float(sum(r["wall"] for r in runs)),
+                by_seed=[r["sizes"].tolist() for r in runs])
+
+
+def _avalanche_store(path) -> Path:
+    """The results database of ``validate --avalanches``: created (with its folder) when
+    missing; a file that is not one is a UserError."""
+    import sqlite3
+
+    from .store import Store
+
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"validate --store {path}: is a folder (give a file, e.g. "
+                        f"{path / 'validate-avalanches.sqlite'})")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Store(path).close()
+    except sqlite3.DatabaseError as e:
+        raise UserError(f"validate --store {path}: not a results database ({e})") from None
+    return path
+
+
+def _stored_points(store_path, kws, seeds, n) -> tuple[int, int]:
+    """Of the point runs (``avalanche_sizes_for`` keywords ``kws`` x ``seeds``): how many
+    ``store_path`` holds with at least ``n`` avalanches, and how many it holds only from
+    another package version (not continued: :func:`hopperjam.validate.point_name`)."""
+    from .store import Store
+    from .validate import parse_point_name, point_name, stored_point
+
+    stop = {"n_avalanches", "wall_budget"}
+
+    def unversioned(name):  # a point's parameters without the version, or None
+        d = parse_point_name(name)
+        return None if d is None else json.dumps({k: v for k, v in d.items()
+                                                  if k != "version"}, sort_keys=True)
+
+    have = other = 0
+    with Store(store_path) as st:
+        names = [r[0] for r in st.db.execute("SELECT name FROM runs")]
+        older = {unversioned(nm) for nm in names} - {None}
+        for kw in kws:
+            for sd in seeds:
+                name = point_name(**{k: v for k, v in kw.items() if k not in stop}, seed=sd)
+                got = stored_point(st, name)  # what the run would continue from
+                have += got is not None and got[2] >= n
+                other += st.find_run(name) is None and unversioned(name) in older
+    return have, other
+
+
+def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label):
+    """Run every point once per seed into ``runs[(key, seed)]``: on the GPU engine (one
+    batch of replicas per seed), on ``--workers`` processes, or one after another; each
+    point's run is kept in ``store_path`` (None: nowhere)."""
+    from . import validate as V
+
+    def log(tag, sd):
+        return _AvalancheLog(label(tag, sd), args.n, args.budget)
+
+    if args.engine == "cuda":
+        # every point is a replica of one GPU engine, all stepped together (per seed)
+        _check_cuda()
+        print(f"engine cuda: {len(points)} study points as replicas (fills on the CPU first)",
+              file=sys.stderr)
+        pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
+        for sd in seeds:
+            logs = [log(tag, sd) for _, tag, _ in points]
+            res = V.avalanche_sizes_batch(
+                pts, width=args.width, height=args.height, n_avalanches=args.n,
+                wall_budget=args.budget, seed=sd, threads=threads, store_path=store_path,
+                progress=lambda k, row: logs[k](row))
+            runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
+    elif args.workers > 1:
+        # one point and seed per process, one numba thread each
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from .studies import _interrupt_children, _worker_init, avalanche_point_task
+
+        pool = ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"),
+                                   initializer=_worker_init)
+        try:
+            futs = {(key, sd): pool.submit(avalanche_point_task, dict(
+                **kw, seed=sd, threads=1, store_path=store_path,
+                progress=log(tag, sd)))
+                for key, tag, kw in points for sd in seeds}
+            runs.update({k: f.result() for k, f in futs.items()})
+        except BaseException:
+            # Ctrl-C, or a point failed: no queued point starts, and the running ones
+            # stop at their last checkpoint
+            pool.shutdown(wait=False, cancel_futures=True)
+            _interrupt_children()
+            raise
+        pool.shutdown(wait=True)
+    else:
+        for key, tag, kw in points:
+            for sd in seeds:
+                runs[(key, sd)] = V.avalanche_sizes_for(
+                    **kw, seed=sd, threads=threads, store_path=store_path,
+                    progress=log(tag, sd))
+
+
+def _validate_avalanches(args) -> int:
+    """Clogging statistics: s0(D), its exponential tail and exp(C D^2) growth; unjamming
+    with two orifices (and the one-orifice control). Every point runs once per seed
+    (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine."""
+    import json
+
+    import numba
+
+    import numpy as np
+
+    from .validate import compare_sizes, enhancement, exponential_tail, mean_with_error, s0_fit
+
+    for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
+                    ("--height", args.height), ("--workers", args.workers)):
+        if not v > 0:
+            raise UserError(f"validate {name} = {v:g}: must be > 0")
+    if args.plot is not None:
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        kinds = FigureCanvasBase.get_supported_filetypes()
+        suffix = Path(args.plot).suffix.lstrip(".").lower()
+        if suffix not in kinds:
+            raise UserError(f"validate --plot {args.plot}: unknown figure format "
+                            f"{suffix or '(no suffix)'!r} (one of {', '.join(sorted(kinds))})")
+        if not Path(args.plot).parent.is_dir():
+            raise UserError(f"validate --plot {args.plot}: no folder {Path(args.plot).parent}")
+    if args.workers > 1 and args.engine == "cuda":
+        raise UserError(f"validate --workers {args.workers}: the cuda engine runs every point "
+                        f"in one process (leave --workers out)")
+    seeds = list(dict.fromkeys(args.seed))
+    Ds = args.D or [3.0, 3.5, 4.0]
+    threads = args.threads or 1
+    numba.set_num_threads(threads)
+    out = {"seeds": seeds, "single": [], "double": []}
+
+    # the points: (key, tag, avalanche_sizes_for keywords without the seed)
+    common = dict(height=args.height, n_avalanches=args.n, wall_budget=args.budget)
+    points = [(("D", D), f"D={D:g}", dict(D=D, width=args.width, **common)) for D in Ds]
+    width_w = {w: max(args.width, 2 * args.D2 + w + 12.0) for w in args.w}
+    points += [(("w", w), f"w={w:g}", dict(D=args.D2, n_orifices=2, w=w, width=width_w[w],
+                                            **common)) for w in args.w]
+    if args.control:
+        # the same two-orifice hopper (same fill) with orifice 0 open and orifice 1
+        # plugged: separates the second orifice's effect from the hopper's width
+        points += [(("c", w), f"control w={w:g}",
+                    dict(D=args.D2, n_orifices=2, w=w, width=width_w[w], open_orifices=[0],
+                         **common)) for w in args.w]
+    # every point and seed checked before any runs (a bad one found late would stop the
+    # command after the good ones had spent their budgets)
+    from .validate import avalanche_hopper
+
+    for sd in seeds:
+        if sd < 0:
+            raise UserError(f"validate --seed = {sd}: must be >= 0")
+    for (kind, _), tag, kw in points:
+        flags = {"D": ("--D" if kind == "D" else "--D2", kw["D"]),
+                 "width": ("--width", args.width)}
+        if kind != "D":
+            flags["w"] = ("--w", kw["w"])
+        _check_hopper_flags(avalanche_hopper(kw["D"], kw.get("n_orifices", 1), kw.get("w", 0.0),
+                                             kw["width"]),
+                            flags, f" (point {tag}, hopper {kw['width']:g} d wide)", args.height)
+    store_path = None if args.no_store else _avalanche_store(args.store)
+    runs = {}  # (key, seed) -> result
+
+    def label(tag, sd):
+        return f"{tag} seed {sd}" if len(seeds) > 1 else tag
+
+    if store_path is not None:
+        have, other = _stored_points(store_path, [kw for _, _, kw in points], seeds, args.n)
+        print(f"validate --avalanches: results in {store_path} ({have} of "
+              f"{len(points) * len(seeds)} point runs finished there before)", file=sys.stderr)
+        if other:
+            is_, start = ("is", "starts") if other == 1 else ("are", "start")
+            print(f"validate --avalanches: {other} of them {is_} there only from another "
+                  f"hopperjam version, and {start} again (a run is never continued by "
+                  f"another version)", file=sys.stderr)
+    else:
+        have = 0
+    left = len(points) * len(seeds) - have
+    if left:
+        par = len(points) if args.engine == "cuda" else args.workers  # cuda: a batch per seed
+        print(f"validate --avalanches: {left} point run{'s' if left != 1 else ''} to go, at "
+              f"most {_hms(math.ceil(left / par) * args.budget)} of wall time (--budget "
+              f"{args.budget:g} s each{f', {par} at a time' if par > 1 else ''}; fills extra)",
+              file=sys.stderr)
+    try:
+        _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label)
+    except KeyboardInterrupt:
+        where = (f"{store_path} keeps each point's avalanches up to its last checkpoint: "
+                 f"run the same command again to continue" if store_path is not None else
+                 "nothing was kept (--no-store)")
+        print(f"validate: interrupted; {where}", file=sys.stderr)
+        return 130
+    res = {key: _pool_runs([runs[(key, sd)] for sd in seeds]) for key, _, _ in points}
+
+    print(f"single orifice: hopper {args.width:g} d wide, filled to {args.height:g} d; sizes "
+          f"in grains; seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
+          f"{' pooled' if len(seeds) > 1 else ''}")
+    print(f"{'D [d]':>6} {'n':>4} {'<s>':>9} {'+-':>7} {'tail lambda':>12} {'lambda/<s>':>10} "
+          f"{'KS p':>6} {'t [tau]':>8} {'wall [s]':>8}")
+    ok = True
+    for D in Ds:
+        r = res[("D", D)]
+        m, e = mean_with_error(r["sizes"])
+        t = exponential_tail(r["sizes"]) if r["sizes"].size >= 6 else exponential_tail([0])
+        out["single"].append(dict(D=D, n=int(r["sizes"].size), mean=m, err=e, tail=t,
+                                  sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
+                                  t=r["t_discharge"], wall=r["wall"]))
+        print(f"{D:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {t['lam']:>12.1f} "
+              f"{t['lam_over_mean']:>10.2f} {t['ks_p']:>6.2f} {r['t_discharge']:>8.0f} "
+              f"{r['wall']:>8.0f}", flush=True)
+        ok &= bool(t["ks_p"] > 0.01)
+    good = [p for p in out["single"] if p["n"] >= 2 and p["err"] > 0]
+    if len(good) >= 2:
+        f = s0_fit([p["D"] for p in good], [p["mean"] for p in good], [p["err"] for p in good])
+        out["fit"] = f
+        print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.3g} +- "
+              f"{f['dA']:.2g}, chi2/dof = {f['chi2']:.2f}/{f['dof']} (paper: C = 0.26)")
+        ok &= f["C"] > 2 * f["dC"]
+    # the single-orifice sizes at D2 (none: the ratios against s0 are nan)
+    ref = res[("D", args.D2)]["sizes"] if ("D", args.D2) in res else np.zeros(0)
+    if args.w:
+        print(f"two orifices of D = {args.D2:g} d; unjams = a jammed orifice resuming while the "
+              f"other flows")
+        print(f"{'w [d]':>6} {'n':>4} {'<s>/2':>9} {'+-':>7} {'/s0':>6} {'+-':>5} "
+              f"{'p(<=s0)':>8} {'unjams':>7} {'av. with unjam':>14} {'t [tau]':>8} "
+              f"{'wall [s]':>8}")
+    for w in args.w:
+        r = res[("w", w)]
+        m, e = mean_with_error(r["sizes"] / 2.0)
+        nun = int(r["unjams"].sum())
+        with_un = int(np.sum(r["unjams"].sum(axis=1) > 0))
+        en = enhancement(r["sizes"], ref)
+        out["double"].append(dict(w=w, width=width_w[w], n=int(r["sizes"].size), sm=m, err=e,
+                                  ratio=en["ratio"], ratio_err=en["err"], p_not_above=en["p"],
+                                  unjams=nun, avalanches_with_unjam=with_un,
+                                  sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
+                                  t=r["t_discharge"], wall=r["wall"]))
+        print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {en['ratio']:>6.2f} "
+              f"{en['err']:>5.2f} {en['p']:>8.2g} {nun:>7d} {with_un:>14d} "
+              f"{r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
+        ok &= nun > 0
+    if args.control and args.w:
+        out["control"] = []
+        print("control: the two-orifice hopper with orifice 0 open only (orifice 1 plugged); "
+              "s_c against the single-orifice s0 (two-sided p) and s_m against s_c "
+              "(one-sided p)")
+        print(f"{'w [d]':>6} {'n':>4} {'<s_c>':>9} {'+-':>7} {'s_c/s0':>6} {'+-':>5} "
+              f"{'p(=s0)':>8} {'s_m/s_c':>7} {'+-':>5} {'p(<=s_c)':>8} {'t [tau]':>8} "
+              f"{'wall [s]':>8}")
+        for w in args.w:
+            r = res[("c", w)]
+            m, e = mean_with_error(r["sizes"])
+            c0 = compare_sizes(r["sizes"], ref, "two-sided")
+            cm = enhancement(res[("w", w)]["sizes"], r["sizes"])
+            out["control"].append(dict(w=w, width=width_w[w], n=int(r["sizes"].size), mean=m,
+                                       err=e, ratio_s0=c0["ratio"], ratio_s0_err=c0["err"],
+                                       p_equal_s0=c0["p"], sm_over_sc=cm["ratio"],
+                                       sm_over_sc_err=cm["err"], p_not_above=cm["p"],
+                                       sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
+                                       t=r["t_discharge"], wall=r["wall"]))
+            print(f"{w:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {c0['ratio']:>6.2f} "
+                  f"{c0['err']:>5.2f} {c0['p']:>8.2g} {cm['ratio']:>7.2f} {cm['err']:>5.2f} "
+                  f"{cm['p']:>8.2g} {r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
+    if args.json:
+        print(json.dumps(out, indent=1))
+    if args.plot is not None:
+        from .validate import plot_avalanche_check
+
+        plot_avalanche_check(out, args.plot)
+        print(f"validate: figure {args.plot}", file=sys.stderr)
+    return 0 if ok else 1
+
+
+def _validate_profiles(dirs) -> int:
+    """The flow-profile checks on DIR/profile.csv of each folder (or CSV files)."""
+    from .measure.profile import FlowProfile, profile_report
+
+    if not dirs:
+        raise UserError("validate --profiles: give at least one DIR (a hopperjam profile "
+                        "output folder) or profile CSV")
+    profs, names = [], []
+    for d in dirs:
+        p = Path(d)
+        csv = p / "profile.csv" if p.is_dir() else p
+        if not csv.is_file():
+            raise UserError(f"--profiles {d}: no {csv}")
+        profs.append(FlowProfile.from_csv(csv))
+        names.append(str(d))
+    text, ok = profile_report(profs, names)
+    print(text)
+    return 0 if ok else 1
+
+
+def add_parser(sub):
+    """Add the validate subcommand to the main parser."""
+    v = sub.add_parser("validate", help="check the engine against analytic results (and LAMMPS)",
+                       description="Head-on restitution and contact time, rolling and sliding "
+                                   "thresholds on an incline, energy conservation; with --against "
+                                   "lammps also per-particle and per-contact forces on the shared "
+                                   "settled packing, two-grain normal and oblique trajectories and "
+                                   "the time until a discharge from the same state diverges, "
+                                   "against LAMMPS in-process (--discharge: also the D = 8 "
+                                   "discharge rate). Prints a table; exit status 1 if a check "
+                                   "fails.")
+    v.add_argument("--against", choices=["lammps"], default=None)
+    v.add_argument("--discharge", action="store_true",
+                   help="with --against lammps: also the steady discharge rate through the D = 8 "
+                        "orifice of the shared hopper, ours vs LAMMPS (3 tau each; a few "
+                        "minutes on one core)")
+    v.add_argument("--json", action="store_true", help="print the rows as JSON")
+    v.add_argument("--beverloo", action="store_true",
+                   help="instead: steady exit rate W(D) through one non-jamming orifice "
+                        "(hopper 40 d wide, filled to 30 d, constant fill height) and the 2D "
+                        "Beverloo fit W = C (D - k)^(3/2); about 90 s per D on 2 cores")
+    v.add_argument("--avalanches", action="store_true",
+                   help="instead: clogging statistics. Single orifice at each --D: avalanche "
+                        "sizes, <s> with its standard error, the exponential-tail test and the "
+                        "fit <s> = A exp(C D^2) (the paper: C = 0.26); two orifices of width "
+                        "--D2 at each gap --w: unjam events and <s>/2 against the single-orifice "
+                        "<s>. Small hopper (--width, --height); tens of minutes")
+    v.add_argument("--control", action="store_true",
+                   help="--avalanches: also run each two-orifice hopper with orifice 0 open "
+                        "and orifice 1 plugged (same fill), and compare its sizes with s0 "
+                        "(the effect of the wider hopper) and with s_m (the effect of the "
+                        "second orifice)")
+    v.add_argument("--engine", choices=["cpu", "cuda"], default="cpu",
+                   help="--avalanches: cuda runs every study point as a replica of one GPU "
+                        "engine, all stepped together (fills on the CPU)")
+    v.add_argument("--D", type=float, nargs="+", default=None,
+                   help="orifice widths [d] (--beverloo: 6 7 8 9 10 11 12; --avalanches: 3 3.5 4)")
+    v.add_argument("--D2", type=float, default=3.0,
+                   help="orifice width of the two-orifice runs of --avalanches [d]")
+    v.add_argument("--w", type=float, nargs="*", default=[5.0, 10.0, 20.0],
+                   help="edge-to-edge gaps of the two-orifice runs of --avalanches [d]")
+    v.add_argument("--n", type=int, default=60, help="avalanches per point for --avalanches")
+    v.add_argument("--budget", type=float, default=600.0,
+                   help="wall-time budget per point for --avalanches [s]")
+    v.add_argument("--width", type=float, default=24.0,
+                   help="hopper width for --avalanches [d] (two orifices: widened to fit)")
+    v.add_argument("--height", type=float, default=20.0, help="fill height for --avalanches [d]")
+    v.add_argument("--seed", type=int, nargs="+", default=[0],
+                   help="seeds for --avalanches: each gives its own fill and arch-breaking "
+                        "draws; with several, every point runs once per seed and the sizes "
+                        "are pooled")
+    v.add_argument("--store", default="runs/validate-avalanches.sqlite", metavar="FILE",
+                   help="--avalanches: results database that keeps every point's run, with a "
+                        "checkpoint each minute; the same command again continues an "
+                        "interrupted run and reads finished points back (a larger --n "
+                        "extends them). Default runs/validate-avalanches.sqlite")
+    v.add_argument("--plot", default=None, metavar="FILE",
+                   help="--avalanches: also draw the size distributions, <s>(D) with its fit "
+                        "and s_m/s0 against w into FILE (.png, .pdf, .svg)")
+    v.add_argument("--no-store", action="store_true", dest="no_store",
+                   help="--avalanches: keep nothing (a temporary database per point)")
+    v.add_argument("--workers", type=int, default=1, metavar="K",
+                   help="--avalanches: run the points (and seeds) on K processes at once, one "
+                        "numba thread each (default 1: one after another)")
+    v.add_argument("--t-flow", type=float, default=20.0, dest="t_flow",
+                   help="discharge time per D for --beverloo [tau] (the first 3 tau are skipped)")
+    v.add_argument("--threads", type=int, default=None, metavar="K")
+    v.add_argument("--profiles", nargs="*", default=None, metavar="DIR",
+                   help="instead: the flow-profile checks on DIR/profile.csv of hopperjam "
+                        "profile runs (u/v at x = 10, 20, 45 d; v decays faster than u and T; "
+                        "collapse of the normalised profiles across D)")
+    v.set_defaults(func=cmd_validate)
