@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from hopperjam.cuda_engine import ReplicaEngine
+from hopperjam.state import GRAIN
 from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
                                parse_study, rel_std_error)
 from tiny import tiny_hopper
@@ -200,6 +201,8 @@ def test_local_pool_run_resume_extend(tmp_path, capsys):
     time (stop.max_time) is spent."""
     spec = _spec(tmp_path, n=1, max_time=6.0)
     out = tmp_path / "out"
+    (row,) = Study.from_file(spec, out).estimate(1.0, 1)["rows"]
+    assert row["fill_grain_steps"] > 0 and row["grain_steps"] > row["fill_grain_steps"]
     res = Study.from_file(spec, out).run(workers=1, progress=False)
     (key,) = res
     pdir = out / "points" / key
@@ -207,6 +210,8 @@ def test_local_pool_run_resume_extend(tmp_path, capsys):
     assert len(first) == 1 and res[key]["reason"] == "done"
     fills = list((out / "fills").glob("*/fill.ckpt.npz"))
     assert len(fills) == 1
+    with np.load(fills[0]) as f:  # the estimate's grains are those the fill inserted
+        assert row["grains"] == int(np.sum(f["state.kind"] == GRAIN))
     mtime = fills[0].stat().st_mtime_ns
     again = Study.from_file(spec, out).run(workers=1, progress=False)
     assert again[key].get("skipped") and _sizes(pdir) == first
@@ -225,8 +230,10 @@ def test_local_pool_run_resume_extend(tmp_path, capsys):
     with np.load(pdir / "fill.ckpt.npz") as f:
         assert t_ck - float(f["time"]) >= 6.0 - 1e-9  # the run went on to the budget
     assert fills[0].stat().st_mtime_ns == mtime  # the fill was reused, not remade
-    # a finished point (budget spent) is skipped the next time
+    # a finished point (budget spent) is skipped the next time, and has no work left
     assert Study.from_file(spec, out).run(workers=1, progress=False)[key].get("skipped")
+    (row,) = Study.from_file(spec, out).estimate(1.0, 1)["rows"]
+    assert row["tau"] == 0.0 and row["grain_steps"] == 0.0
     # the analysis reads the study folder
     from hopperjam.analysis.report import analyze, tables_text
 

@@ -63,7 +63,14 @@ def mean_grain_area(p):
 
 def n_grains_for_height(hopper: Hopper, fill_height, packing_fraction=0.82):
     """N = packing_fraction * width * H / mean grain area (rounded)."""
-    return int(round(packing_fraction * hopper.width * fill_height / mean_grain_area(hopper.p)))
+    return n_grains_for(hopper.width, fill_height, hopper.p, packing_fraction)
+
+
+def n_grains_for(width, fill_height, p, packing_fraction=0.82):
+    """The grains of a fill to ``fill_height`` [d] in a hopper ``width`` [d] wide,
+    diameters uniform in [1-p, 1+p] d: packing_fraction * width * H / mean grain area,
+    rounded (what :func:`fill` inserts)."""
+    return int(round(packing_fraction * width * fill_height / mean_grain_area(p)))
 
 
 def measure_fill_height(state: State, width, base=0.0, slab=0.25):

@@ -900,6 +900,8 @@ class Study:
 
     # ------------------------------------------------------------- estimate
     def estimate(self, grain_steps_per_s: float, workers: int) -> dict:
+        from .fill import n_grains_for
+
         """Pre-run estimate: grains, simulated time and grain-steps per point from the
         priors (s0 = A exp(C D^2) with ``_S0_PRIOR``; an exit rate of ``_RATE_PRIOR``
         = 4 grains/tau through one orifice, 1.5 times that through two; two orifices:
@@ -909,7 +911,7 @@ class Study:
         for p in self.points:
             c = parse_config(p.config)
             hop = c.hopper_section
-            grains = 0.82 * hop.width * c.fill.height / (math.pi / 4 * (1 + c.grains.p ** 2 / 3))
+            grains = n_grains_for(hop.width, c.fill.height, c.grains.p, c.fill.packing_fraction)
             s0 = _S0_PRIOR[0] * math.exp(_S0_PRIOR[1] * p.D ** 2)
             s = s0 if p.n_orifices == 1 else 3.0 * s0 * p.n_orifices
             rate = _RATE_PRIOR * (1 if p.n_orifices == 1 else 1.5)
