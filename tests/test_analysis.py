@@ -88,13 +88,14 @@ def test_gap_dependence_ratio_and_errors():
     assert "s_0" in ax.get_ylabel()
 
 
-def _write_profile(path, D, u0=2.0, lu=20.0, T0=50.0, lT=15.0, v0=3.0, lv=3.0, xmax=40):
+def _write_profile(path, D, u0=2.0, lu=20.0, T0=50.0, lT=15.0, v0=3.0, lv=3.0, xmax=40,
+                   v_err_rel=0.01):
     x = np.arange(0.0, xmax + 0.5, 1.0)
     rows = ["# D = %g" % D, "# band_center = 4.0", "# band_height = 3.0", "# bin_width = 1.0",
             "# flowing_time = 100.0", "# n_blocks = 10", "x,n,v,v_err,u,u_err,T,T_err"]
     for xi in x:
         v, u, T = v0 * math.exp(-xi / lv), u0 * math.exp(-xi / lu), T0 * math.exp(-xi / lT)
-        rows.append(f"{xi},{100},{v},{0.01 * v},{u},{0.01 * u},{T},{0.01 * T}")
+        rows.append(f"{xi},{100},{v},{v_err_rel * v},{u},{0.01 * u},{T},{0.01 * T}")
     path.write_text("\n".join(rows) + "\n")
     return path
 
@@ -113,7 +114,38 @@ def test_profile_reader(tmp_path):
     (row,) = fp.table()
     assert row["x_ratio"] == 40.0  # the profile ends at 40 d
     assert row["u_over_v"] == pytest.approx(2.0 / 3.0 * math.exp(-40 / 20 + 40 / 3), rel=1e-9)
+    # 1 % errors on u and v: resolved, and 1.41 % on the ratio
+    assert row["v_resolved"] and row["u_over_v_err"] == pytest.approx(
+        row["u_over_v"] * math.sqrt(2) * 0.01, rel=1e-6)
     assert fp.plot(quantity="T").get_ylabel() == "T [mg/d]"
+
+
+def test_velocity_ratio_bound_where_v_is_noise(tmp_path):
+    """Far from the orifice v falls into its noise: u/v is then reported as the lower
+    bound u / (v + 2 v_err), in the analysis table, the report text and the plot."""
+    from hopperjam.analysis.core import format_ratio, velocity_ratio
+    from hopperjam.analysis.report import _uv
+
+    r = velocity_ratio(1.0, 0.1, 0.01, 0.01)  # v = 1 se: not resolved
+    assert not r["resolved"] and r["lower"] == pytest.approx(1.0 / 0.03)
+    assert r["ratio"] == pytest.approx(100.0)
+    assert format_ratio(dict(r, v=0.01, v_err=0.01)) == ("> 33.3 (v = 0.01 +- 0.01 d/tau, "
+                                                          "not resolved from 0)")
+    r = velocity_ratio(1.0, 0.1, 0.1, 0.01)  # v = 10 se
+    assert r["resolved"] and r["err"] == pytest.approx(10.0 * math.hypot(0.1, 0.1))
+    assert format_ratio(r) == "10 +- 1.4"
+    assert not velocity_ratio(1.0, 0.1, -0.05, 0.01)["resolved"]
+    assert math.isnan(velocity_ratio(1.0, 0.1, -0.05, 0.01)["lower"])  # v + 2 se < 0
+    nan_err = velocity_ratio(1.0, math.nan, 0.1, math.nan)  # one block: no errors
+    assert nan_err["resolved"] and format_ratio(nan_err) == "10"
+    # a profile whose v errors are 100 %: v = 1 se everywhere
+    fp = FlowProfiles(x_ratio=30.0).compute([read_profile(_write_profile(
+        tmp_path / "p.csv", 3.0, v_err_rel=1.0))])
+    (row,) = fp.table()
+    assert not row["v_resolved"]
+    assert row["u_over_v_min"] == pytest.approx(row["u_over_v"] / 3.0, rel=1e-9)
+    assert _uv(row).startswith(f"> {row['u_over_v'] / 3:.3g} (v = ")
+    assert len(fp.plot(quantity="u/v").lines[0].get_xdata()) == 0  # nothing resolved
 
 
 def test_flow_correlation_recovers_exponential(tmp_path):

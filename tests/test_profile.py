@@ -2,6 +2,7 @@
 maths against numpy on synthetic samples, the sampler's gating (flowing samples only,
 grains moved by the protocol left out), checkpoints, the CSV format, plots."""
 import json
+import math
 
 import matplotlib
 
@@ -281,8 +282,10 @@ def test_plot_returns_axes_and_normalises():
 def test_report_ratios():
     p = computed_profile()
     text, ok = profile_report([p])
-    ratio = p.at("u", 7.5) / p.at("v", 7.5)
-    assert f"{ratio:8.2f}" in text
+    u, ue, v, ve = (p.at(q, 7.5) for q in ("u", "u_err", "v", "v_err"))
+    assert v > 2 * ve  # resolved from 0: the ratio with its standard error
+    err = u / v * math.hypot(ue / u, ve / v)
+    assert f"u/v at x =  7.5 d: {u / v:.3g} +- {err:.2g}" in text
     assert "x = 10, 20, 45 d not reached" in text
     nv, nu, nT = (p.normalised(q)[-1] for q in "vuT")
     assert ok == (nv < nu and nv < nT)

@@ -106,7 +106,13 @@ def test_validate_profiles_cli(first):
     assert r.returncode in (0, 1), r.stderr
     assert "u/v at x =    7 d" in r.stdout and "v decays faster than u and T" in r.stdout
     p = FlowProfile.from_csv(d / "profile.csv")
-    assert f"{p.at('u', 7) / p.at('v', 7):8.2f}" in r.stdout
+    (line,) = [ln for ln in r.stdout.splitlines() if "u/v at x =    7 d" in ln]
+    u, ue, v, ve = (p.at(q, 7) for q in ("u", "u_err", "v", "v_err"))
+    if v > 2 * ve:  # v resolved from 0: the ratio and its standard error
+        err = u / v * np.hypot(ue / u, ve / v)
+        assert f"7 d: {u / v:.3g} +- {err:.2g}" in line
+    else:  # else the lower bound u / (v + 2 se)
+        assert f"7 d: > {u / (v + 2 * ve):.3g} (v = {v:.2g} +- {ve:.2g} d/tau" in line
     r = _hj("validate", "--profiles", d / "nothing")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 

@@ -496,9 +496,43 @@ def read_profile(path) -> ProfileData:
     return ProfileData(meta=meta, path=str(path), **arr)
 
 
+def velocity_ratio(u, u_err, v, v_err, k=2.0) -> dict:
+    """The ratio u/v of the r.m.s. to the mean velocity [d/tau each] with its standard
+    error (first-order propagation of the standard errors ``u_err``, ``v_err``), and
+    whether v is resolved from 0: v > ``k`` v_err. Far from the orifice the mean
+    velocity falls into its noise and u/v alone means nothing; then ``lower`` is the
+    bound u / (v + k v_err), the ratio with v ``k`` standard errors above its measured
+    value (NaN where that is not positive). An error that is NaN (fewer than 2 blocks)
+    counts as resolved, with a NaN error. Returns {ratio, err, resolved, lower}."""
+    u, ue, v, ve = (float(a) for a in (u, u_err, v, v_err))
+    ratio = u / v if v else math.nan
+    resolved = not (math.isfinite(ve) and v <= k * ve)
+    err = abs(ratio) * math.hypot(ue / u if u else math.nan, ve / v if v else math.nan)
+    top = v + k * ve
+    lower = u / top if math.isfinite(top) and top > 0 else math.nan
+    return dict(ratio=ratio, err=err, resolved=resolved, lower=lower)
+
+
+def format_ratio(r: dict) -> str:
+    """:func:`velocity_ratio`'s result as text: "29.4 +- 12" when v is resolved, else
+    "> 62.8 (v = 1.1e-05 +- 2.5e-05 d/tau, not resolved from 0)" (given ``v`` and
+    ``v_err`` in ``r``)."""
+    if r["resolved"]:
+        if not math.isfinite(r["ratio"]):
+            return "n/a"
+        e = f" +- {r['err']:.2g}" if math.isfinite(r["err"]) else ""
+        return f"{r['ratio']:.3g}{e}"
+    bound = f"> {r['lower']:.3g}" if math.isfinite(r["lower"]) else "n/a"
+    return f"{bound} (v = {r['v']:.2g} +- {r['v_err']:.2g} d/tau, not resolved from 0)"
+
+
 class FlowProfiles(_Computed):
     """The flow-field profiles v(x), u(x), T(x) for each D (the paper's Fig. 3c-e) and
-    the ratio u/v against x (the paper: "reaches a value of about 100 by x = 45d")."""
+    the ratio u/v against x (the paper: "reaches a value of about 100 by x = 45d").
+    Table rows: D, u0, v0, T0 (at the orifice centre), x_ratio (``x_ratio`` or the
+    profile's largest x), u_over_v there with u_over_v_err, v_x, v_x_err (v there),
+    v_resolved and u_over_v_min (:func:`velocity_ratio`: the lower bound where v is
+    not resolved from 0), x_max, flowing_time, path."""
 
     def __init__(self, x_ratio: float = 45.0):
         self.x_ratio = float(x_ratio)
@@ -514,9 +548,11 @@ class FlowProfiles(_Computed):
             xs = np.abs(p.x)
             xmax = float(xs[np.isfinite(p.u) & np.isfinite(p.v)].max()) if xs.size else math.nan
             xr = min(self.x_ratio, xmax)
-            u, v = p.at("u", xr), p.at("v", xr)
+            v, ve = p.at("v", xr), p.at("v_err", xr)
+            r = velocity_ratio(p.at("u", xr), p.at("u_err", xr), v, ve)
             rows.append(dict(D=D, u0=p.at0("u"), v0=p.at0("v"), T0=p.at0("T"), x_ratio=xr,
-                             u_over_v=u / v if v else math.nan, x_max=xmax,
+                             u_over_v=r["ratio"], u_over_v_err=r["err"], v_x=v, v_x_err=ve,
+                             v_resolved=r["resolved"], u_over_v_min=r["lower"], x_max=xmax,
                              flowing_time=p.meta.get("flowing_time"), path=p.path))
         self._rows = rows
         return self._finish()
@@ -527,11 +563,13 @@ class FlowProfiles(_Computed):
         return self._p
 
     def plot(self, ax=None, quantity: str = "v"):
-        """One of Fig. 3c (v), 3d (u), 3e (T) against x >= 0, or ``u/v``."""
+        """One of Fig. 3c (v), 3d (u), 3e (T) against x >= 0, or ``u/v`` (only where v
+        is resolved from 0, v > 2 v_err: :func:`velocity_ratio`)."""
         ax = self._axes(ax)
         for D, p in self._p.items():
             sel = p.x >= 0
             if quantity == "u/v":
+                sel &= ~(p.v <= 2.0 * p.v_err)  # (a NaN error keeps the bin)
                 ax.plot(p.x[sel], p.u[sel] / p.v[sel], marker=".", label=f"D = {D:g} d")
             else:
                 ax.errorbar(p.x[sel], getattr(p, quantity)[sel],

@@ -289,7 +289,11 @@ def profile_report(profiles, names=None):
     """The validation printout: u/v at x = 10, 20, 45 d (or the largest x there is),
     whether v decays faster than u and T (their values at the largest x, normalised
     by x = 0), and for several profiles how well the normalised curves collapse.
-    Returns (text, ok) with ok = v decays faster than u and T in every profile."""
+    Returns (text, ok) with ok = v decays faster than u and T in every profile. u/v
+    comes with its standard error, or as a lower bound where v is not resolved from 0
+    (:func:`hopperjam.analysis.core.velocity_ratio`)."""
+    from ..analysis.core import format_ratio, velocity_ratio
+
     lines = []
     ok = True
     for k, p in enumerate(profiles):
@@ -303,10 +307,12 @@ def profile_report(profiles, names=None):
             if xx in shown:
                 continue
             shown.add(xx)
-            ratio = p.at("u", xx) / p.at("v", xx)
+            v, ve = p.at("v", xx), p.at("v_err", xx)
+            ratio = velocity_ratio(p.at("u", xx), p.at("u_err", xx), v, ve)
             note = "" if xx == x else (f"  (x = {', '.join(f'{r:g}' for r in REPORT_X if r > xm)}"
                                       f" d not reached: largest x = {xm:g} d)")
-            lines.append(f"  u/v at x = {xx:>4g} d: {ratio:8.2f}{note}")
+            lines.append(f"  u/v at x = {xx:>4g} d: "
+                         f"{format_ratio(dict(ratio, v=v, v_err=ve)):>8}{note}")
         kx = int(np.argmin(np.abs(p.x - xm)))
         nv, nu, nT = (p.normalised(q)[kx] for q in "vuT")
         faster = bool(nv < nu and nv < nT)
