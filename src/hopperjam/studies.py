@@ -766,7 +766,9 @@ class _DaskExec:
 #: this engine on a 24 d wide hopper (D = 3: 21.8, D = 3.5: 102.6), s0 = A exp(C D^2)
 _S0_PRIOR = (0.30, 0.476)
 #: exit rate through one flowing orifice [grains/tau] (measured 5-10 on a 24 d hopper at
-#: D = 3-3.5; the quick study's first D = 3 avalanches came out at 1.3-2.5, intermittent)
+#: D = 3-3.5; the quick study's first D = 3 avalanches came out at 1.3-2.5, intermittent;
+#: the D = 4 d runs of docs/data/avalanches_D4.json: 4.0 (20 d hopper) and 3.7 (30 d)
+#: over their whole discharge, the time between avalanches included)
 _RATE_PRIOR = 4.0
 
 
@@ -900,13 +902,13 @@ class Study:
 
     # ------------------------------------------------------------- estimate
     def estimate(self, grain_steps_per_s: float, workers: int) -> dict:
-        from .fill import n_grains_for
-
         """Pre-run estimate: grains, simulated time and grain-steps per point from the
         priors (s0 = A exp(C D^2) with ``_S0_PRIOR``; an exit rate of ``_RATE_PRIOR``
         = 4 grains/tau through one orifice, 1.5 times that through two; two orifices:
         s_m ~ 3 s0 as a middle guess), and the wall time at the given speed on
         ``workers`` workers. Returns totals and per-point rows."""
+        from .fill import n_grains_for
+
         rows = []
         for p in self.points:
             c = parse_config(p.config)
