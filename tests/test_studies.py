@@ -1,6 +1,7 @@
 """Study specs, points, stopping rules, and a tiny study run on a local process pool and
 on a dask LocalCluster (resumable: a second run skips finished points and continues
 partial ones)."""
+import json
 import math
 import os
 import sqlite3
@@ -13,7 +14,7 @@ import pytest
 from hopperjam.cuda_engine import ReplicaEngine
 from hopperjam.state import GRAIN
 from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
-                               parse_study, rel_std_error)
+                               parse_study, rel_std_error, study_status)
 from tiny import tiny_hopper
 
 # the tiny hopper (tests/tiny.py), settled only to 1e-4 mgd per grain (fast); the study
@@ -215,10 +216,17 @@ def test_local_pool_run_resume_extend(tmp_path, capsys):
     mtime = fills[0].stat().st_mtime_ns
     again = Study.from_file(spec, out).run(workers=1, progress=False)
     assert again[key].get("skipped") and _sizes(pdir) == first
+    assert study_status(out)["points"][0]["why"] == "stop rule"
     spec.write_text(SPEC.format(n=2, seed=0, max_time=6.0))
+    Study.from_file(spec, out).prepare()  # the new target: the point is partial now
+    (row,) = study_status(out)["points"]
+    assert (row["state"], row["n"], row["expected"]) == ("partial", 1, 2)
+    assert 0.0 < row["t_used"] < 6.0 and row["max_time"] == 6.0
     capsys.readouterr()
     more = Study.from_file(spec, out).run(workers=1, progress=True)
     assert more[key]["reason"] == "budget"  # the second avalanche did not end by 6 tau
+    (row,) = study_status(out)["points"]
+    assert (row["state"], row["why"], row["n"]) == ("done", "max time", 1)
     # the progress bar runs over the work (grain-steps) and ends full although the point
     # ended on its time budget short of its avalanches
     last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
@@ -366,10 +374,57 @@ def test_study_killed_and_rerun_keeps_avalanches(tmp_path):
     finally:
         os.killpg(p.pid, signal.SIGKILL)
         p.wait()
+    # `study status` of the interrupted study: the point is partial, with what it stored
+    (row,) = study_status(out)["points"]
+    assert row["state"] == "partial" and row["n"] == len(before) and row["expected"] == 4
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stderr[-2000:]
     after = _sizes(pdir)
     assert len(after) == 4 and after[:len(before)] == before
+    (row,) = study_status(out)["points"]
+    assert (row["state"], row["why"], row["n"]) == ("done", "stop rule", 4)
+    assert row["mean"] == pytest.approx(np.mean(after))
+    assert row["se"] == pytest.approx(np.std(after, ddof=1) / 2.0)
+
+
+def test_study_status_states(tmp_path, capsys):
+    """`hopperjam study status DIR`: a prepared study's points are "not started"; a
+    point the last `study run` reported an error for is "failed", with the error; the
+    table has a line per point, --json the same rows; a folder that is no study is
+    one line, exit 2."""
+    from hopperjam import cli
+
+    (tmp_path / "tiny.toml").write_text(TINY)
+    spec = tmp_path / "two.toml"
+    spec.write_text(SPEC.format(n=2, seed=0, max_time=60.0).replace("D = [2.5]",
+                                                                     "D = [2.5, 3.0]"))
+    out = tmp_path / "o"
+    study = Study.from_file(spec, out)
+    study.prepare()
+    st = study_status(out)
+    assert [r["state"] for r in st["points"]] == ["not started"] * 2
+    assert st["totals"]["not started"] == 2 and st["totals"]["avalanches"] == 0
+    assert all(r["n"] == 0 and math.isnan(r["mean"]) and r["t_used"] is None
+               for r in st["points"])
+    k0, k1 = (p.key for p in study.points)
+    study._write_index({k0: {"key": k0, "error": "fill failed: boom"}})
+    rows = {r["key"]: r for r in study_status(out)["points"]}
+    assert (rows[k0]["state"], rows[k0]["error"]) == ("failed", "fill failed: boom")
+    assert rows[k1]["state"] == "not started" and rows[k1]["error"] is None
+    assert cli.main(["study", "status", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == (f"study {out}: 2 points: 0 done, 0 partial, 1 failed, 1 not started; "
+                        f"0 avalanches")
+    assert lines[2].startswith(k0) and lines[2].endswith("failed: fill failed: boom")
+    assert lines[3].startswith(k1) and lines[3].endswith("not started") and len(lines) == 4
+    assert cli.main(["study", "status", str(out), "--json"]) == 0
+    js = json.loads(capsys.readouterr().out)
+    assert [r["state"] for r in js["points"]] == ["failed", "not started"]
+    assert js["points"][0]["mean"] is None
+    assert cli.main(["study", "status", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"hopperjam: error: study status {tmp_path}: no study.json there")
+    assert err.count("\n") == 1
 
 
 def _committed(db):

@@ -618,10 +618,75 @@ def _time_used(pdir: Path):
 
 def _max_time_reached(pdir: Path, rule: Stop) -> bool:
     """Whether the stored run has used its run.max_time (from its last checkpoint)."""
-    if rule.max_time is None:
-        return False
-    used = _time_used(pdir)
-    return used is not None and used >= rule.max_time - 1e-9
+    return rule.max_time is not None and _budget_spent(_time_used(pdir), rule)
+
+
+def _budget_spent(used, rule: Stop) -> bool:
+    """Whether ``used`` [tau] of simulated discharge time (None: no checkpoint yet)
+    spends the rule's max_time."""
+    return rule.max_time is not None and used is not None and used >= rule.max_time - 1e-9
+
+
+STATES = ("done", "partial", "failed", "not started")
+
+
+def study_status(out) -> dict:
+    """The state of a study folder ``out``, read only (safe beside a running study): its
+    points as ``study run`` last wrote them (``out/study.json``) and what each has
+    stored. Returns {"points": [{key, series, D, w, n_orifices, seed, n (avalanches),
+    expected (the stop rule's expected number), t_used [tau] (simulated discharge time at
+    the last checkpoint, None before one), max_time [tau], mean, se [grains] (NaN for
+    fewer than 1 / 2 avalanches), open (exits of the unfinished avalanche), state, why,
+    error}], "totals": {state: count, "avalanches": n}}. state: "done" (why: "stop rule"
+    met, "max avalanches" or "max time" spent), "failed" (the last ``study run`` reported an error for it
+    and it is not done), "partial" (avalanches or a checkpoint stored, not finished:
+    running now, or interrupted), "not started". A folder without study.json is a
+    :class:`StudyError`."""
+    out = Path(out)
+    try:
+        idx = json.loads((out / "study.json").read_text())
+    except OSError:
+        raise StudyError(f"study status {out}: no study.json there (not a study folder; "
+                         f"'hopperjam study run SPEC --out {out}' makes one)") from None
+    except ValueError as e:
+        raise StudyError(f"study status {out}: study.json is not JSON ({e})") from None
+    errors = {k: r["error"] for k, r in (idx.get("results") or {}).items()
+              if isinstance(r, dict) and "error" in r}
+    rows = []
+    for m in idx.get("points", []):
+        pdir = out / "points" / m["key"]
+        stop = Stop(**m["stop"])
+        try:
+            st = read_point(pdir)
+            used = _time_used(pdir)
+        except sqlite3.Error:  # (a database a worker is creating just now)
+            st, used = {"sizes": [], "status": None}, None
+        sizes = st["sizes"]
+        n = len(sizes)
+        mean = sum(sizes) / n if n else math.nan
+        se = (math.sqrt(sum((x - mean) ** 2 for x in sizes) / (n - 1) / n) if n >= 2
+              else math.nan)
+        # (Study.finished's rule)
+        dec = stop.decide(sizes)[0]
+        why = {"done": "stop rule", "budget": "max avalanches"}.get(dec)
+        if why is None and st["status"] == "done" and _budget_spent(used, stop):
+            why = "max time"
+        if why is not None:
+            state = "done"
+        elif m["key"] in errors:
+            state = "failed"
+        elif n or used is not None or st["status"] is not None:
+            state = "partial"
+        else:
+            state = "not started"
+        rows.append(dict(key=m["key"], series=m.get("series"), D=m["D"], w=m["w"],
+                         n_orifices=m["n_orifices"], seed=m["seed"], n=n,
+                         expected=stop.expected(), t_used=used, max_time=stop.max_time,
+                         mean=mean, se=se, open=int(st.get("open_size", 0)), state=state,
+                         why=why, error=errors.get(m["key"]) if state == "failed" else None))
+    totals = {s: sum(r["state"] == s for r in rows) for s in STATES}
+    totals["avalanches"] = sum(r["n"] for r in rows)
+    return {"points": rows, "totals": totals}
 
 
 # ------------------------------------------------------------ executors
@@ -1087,7 +1152,7 @@ def measure_speed(seconds=2.0) -> float:
 
 __all__ = ["StudySpec", "Stop", "Series", "Range", "StudyError", "Study", "Point", "load_study",
            "parse_study", "expand_points", "point_task", "fill_task", "rel_std_error",
-           "measure_speed", "profile_configs"]
+           "measure_speed", "profile_configs", "study_status"]
 
 
 # ------------------------------------------------------------- profiles

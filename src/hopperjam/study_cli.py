@@ -5,6 +5,7 @@
 * ``hopperjam study run SPEC.toml --out DIR [--workers K | --scheduler ADDRESS]``: run
   (or continue) a study; prints the estimated grain-steps and wall time first.
 * ``hopperjam study profiles SPEC.toml --out DIR``: the spec's flow-field profiles.
+* ``hopperjam study status DIR [--json]``: where a study stands, per point (read only).
 * ``hopperjam analyze DIR``: the tables (and DIR/analysis/*.csv).
 * ``hopperjam figures DIR``: DIR/figures/fig2, fig3, fig4, sizes (.png, .pdf).
 * ``hopperjam reproduce --preset quick|paper --out DIR``: all of it and DIR/report.md.
@@ -111,7 +112,40 @@ def cmd_study(args) -> int:
             write_atomic(Path(args.out), text)
             print(f"wrote {args.out}", file=sys.stderr)
         return 0
+    if args.study_cmd == "status":
+        return _status(args.dir, args.json)
     raise UserError(f"study {args.study_cmd}: unknown")
+
+
+def _status(out, as_json) -> int:
+    """Print :func:`~hopperjam.studies.study_status` as a table (or JSON)."""
+    import json
+    import math
+
+    from .studies import STATES, study_status
+
+    st = study_status(out)
+    if as_json:  # (NaN, for no mean yet, as null)
+        rows = [{k: None if isinstance(v, float) and math.isnan(v) else v
+                 for k, v in r.items()} for r in st["points"]]
+        print(json.dumps(dict(st, points=rows), indent=1))
+        return 0
+    tot = st["totals"]
+    print(f"study {out}: {len(st['points'])} points: "
+          + ", ".join(f"{tot[s]} {s}" for s in STATES) + f"; {tot['avalanches']} avalanches")
+    print(f"{'point':<28} {'n':>5} {'expect':>6} {'t [tau]':>15} {'<s> [grains]':>18} "
+          f"{'open':>5}  state")
+    for r in st["points"]:
+        t = "-" if r["t_used"] is None else f"{r['t_used']:.0f}"
+        t += "" if r["max_time"] is None else f"/{r['max_time']:g}"
+        s = "-" if math.isnan(r["mean"]) else (
+            f"{r['mean']:.1f}" + ("" if math.isnan(r["se"]) else f" +- {r['se']:.1f}"))
+        state = r["state"] + (f" ({r['why']})" if r["why"] else "")
+        if r["error"]:
+            state += f": {r['error']}"
+        print(f"{r['key']:<28} {r['n']:>5} {r['expected']:>6} {t:>15} {s:>18} "
+              f"{r['open']:>5}  {state}")
+    return 0
 
 
 def _profiles(spec_path, out, workers, scheduler) -> int:
@@ -221,7 +255,15 @@ def add_parsers(sub):
     pr.add_argument("--scheduler", default=None, metavar="ADDRESS")
     dc = ss.add_parser("docs", help="print the study-spec reference (Markdown)")
     dc.add_argument("--out", default=None, metavar="FILE", help="e.g. docs/study.md")
-    for p in (r, pr, dc):
+    st = ss.add_parser("status", help="where a study stands, per point (read only)",
+                       description="Per point of the study folder DIR: avalanches stored and "
+                                   "expected, simulated discharge time used and allowed "
+                                   "[tau], <s> with its standard error [grains], the exits of "
+                                   "an unfinished avalanche, and done / partial / failed / "
+                                   "not started. Reads only: safe beside a running study.")
+    st.add_argument("dir", metavar="DIR")
+    st.add_argument("--json", action="store_true", help="the same as JSON")
+    for p in (r, pr, dc, st):
         p.set_defaults(func=cmd_study)
 
     a = sub.add_parser("analyze", help="print a study's tables (and write DIR/analysis/*.csv)")
