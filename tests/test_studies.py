@@ -421,6 +421,15 @@ def test_study_status_states(tmp_path, capsys):
     js = json.loads(capsys.readouterr().out)
     assert [r["state"] for r in js["points"]] == ["failed", "not started"]
     assert js["points"][0]["mean"] is None
+    assert cli.main(["show", str(out)]) == 2  # a study folder is not a run folder
+    assert capsys.readouterr().err == (
+        f"hopperjam: error: {out}: a study folder, not a run folder ('hopperjam study status "
+        f"{out}' shows its points; 'hopperjam show {out}/points/<key>' one point's "
+        f"avalanches)\n")
+    assert cli.main(["show", str(tmp_path / "nope")]) == 2
+    assert capsys.readouterr().err == f"hopperjam: error: {tmp_path / 'nope'}: no such folder\n"
+    assert cli.main(["show", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == f"hopperjam: error: {tmp_path}: no results.sqlite there\n"
     assert cli.main(["study", "status", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"hopperjam: error: study status {tmp_path}: no study.json there")

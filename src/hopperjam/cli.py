@@ -793,8 +793,14 @@ def cmd_show(args) -> int:
     if out.is_file():
         return _show_store(out, args.run)
     run_id = _existing_run(out) if out.is_dir() else None
+    if run_id is None and (out / "study.json").is_file():
+        raise UserError(f"{out}: a study folder, not a run folder ('hopperjam study status "
+                        f"{out}' shows its points; 'hopperjam show {out}/points/<key>' one "
+                        f"point's avalanches)")
     if run_id is None:
-        raise UserError(f"{out}: no run in {out / RESULTS}")
+        why = "no such folder" if not out.exists() else (
+            f"no run in {out / RESULTS}" if (out / RESULTS).is_file() else f"no {RESULTS} there")
+        raise UserError(f"{out}: {why}")
     if args.run is not None and args.run != run_id:
         raise UserError(f"show --run {args.run}: {out / RESULTS} holds run {run_id}")
     store = _open_store(out)
@@ -1201,6 +1207,10 @@ def main(argv=None) -> int:
     except (UserError, SimulationError, ValueError) as e:
         # ConfigError, GeometryError and DataFileError are ValueErrors
         return _err(e)
+    except BrokenPipeError:  # (output piped into head, say): stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
     except FileNotFoundError as e:
         return _err(f"{e.filename}: no such file")
     except OSError as e:
