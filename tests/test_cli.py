@@ -164,3 +164,23 @@ def test_bench_says_when_the_machine_is_busy(monkeypatch, load, cores, threads, 
     if busy:
         assert note.startswith(f"hopperjam bench: note: the load average is {load:.1f} on "
                                f"{cores} cores before the run")
+
+
+def test_output_into_a_closed_pipe_stops_quietly(tmp_path):
+    """`hopperjam ... | head`: once the reader has gone, the command stops with exit
+    status 1 and nothing on stderr (it printed 'hopperjam: error: Broken pipe')."""
+    script = tmp_path / "long_show.py"
+    script.write_text("import sys\n"
+                      "from hopperjam import cli\n"
+                      "def long_table(args):\n"
+                      "    for _ in range(20000):\n"
+                      "        print('x' * 100)\n"
+                      "    return 0\n"
+                      "cli.cmd_show = long_table  # 2 MB of output, more than a pipe holds\n"
+                      "sys.exit(cli.main(['show', '.']))\n")
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE)
+    assert p.stdout.read(10) == b"x" * 10
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 1 and err == ""

@@ -1203,7 +1203,9 @@ def main(argv=None) -> int:
     except ImportError:  # pragma: no cover
         SimulationError = RuntimeError
     try:
-        return args.func(args)
+        rc = args.func(args)
+        sys.stdout.flush()  # (inside the try: a closed pipe is caught below)
+        return rc
     except (UserError, SimulationError, ValueError) as e:
         # ConfigError, GeometryError and DataFileError are ValueErrors
         return _err(e)
