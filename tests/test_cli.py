@@ -164,6 +164,41 @@ def test_bench_says_when_the_machine_is_busy(monkeypatch, load, cores, threads, 
     if busy:
         assert note.startswith(f"hopperjam bench: note: the load average is {load:.1f} on "
                                f"{cores} cores before the run")
+    run_note = cli._busy_note(threads, "run")
+    assert (run_note is not None) == busy
+    if busy:
+        assert run_note.startswith(f"hopperjam run: note: the load average is {load:.1f} on "
+                                   f"{cores} cores; other processes hold cores that this "
+                                   f"run's {threads} threads need")
+        assert run_note.endswith("--threads 1 avoids it")
+
+
+def test_run_with_threads_on_a_busy_machine_says_so(tmp_path, monkeypatch, capsys):
+    """`hopperjam run --threads K` (K > 1) on a machine whose cores others keep busy: one
+    note line before the work (here the run then stops on a missing fill checkpoint, so
+    that nothing runs); with --threads 1, or --quiet, no note."""
+    import numba
+
+    from hopperjam import cli
+    from tiny import tiny_hopper
+
+    k = numba.config.NUMBA_NUM_THREADS
+    if k < 2:
+        pytest.skip("one core: --threads 2 is refused here")
+    monkeypatch.setattr(cli.os, "getloadavg", lambda: (k + 1.0, 0.0, 0.0))
+    monkeypatch.setattr(cli.os, "cpu_count", lambda: k)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(tiny_hopper(threads=None) + '[run]\nfill_checkpoint = "missing.npz"\n')
+    for i, (extra, said) in enumerate([([], True), (["--quiet"], False), ([], False)]):
+        threads = "2" if i < 2 else "1"
+        rc = cli.main(["run", str(cfg), "--out", str(tmp_path / f"o{i}"), "--threads",
+                       threads, *extra])
+        err = capsys.readouterr().err.splitlines()
+        assert rc == 2 and err[-1].startswith("hopperjam: error: run.fill_checkpoint")
+        assert len(err) == (2 if said else 1)
+        if said:
+            assert err[0].startswith(f"hopperjam run: note: the load average is {k + 1:.1f}")
+    numba.set_num_threads(k)
 
 
 def test_output_into_a_closed_pipe_stops_quietly(tmp_path):

@@ -568,6 +568,9 @@ def _cmd_run(args, world) -> int:
     else:
         threads_req = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads_req)
+    note = _busy_note(threads, "run") if kind == "cpu" and threads > 1 else None
+    if note and not args.quiet and world.rank == 0:
+        print(note, file=sys.stderr)
     fill_ck = out / "fill.ckpt.npz"
     store = None
     if args.resume:
@@ -889,12 +892,13 @@ def _show_store(path, run=None) -> int:
 
 
 # --------------------------------------------------------------------- bench
-def _busy_note(threads) -> str | None:
+def _busy_note(threads, command="bench") -> str | None:
     """A warning line when other processes keep this machine's cores busy (the load
-    average of the last minute, taken before the benchmark starts, above 0.5 on a core
-    the benchmark would use): timings taken then are low, and a ratio against LAMMPS
-    depends on how each engine's threads meet the other work. None when idle, or where
-    the load average is not known."""
+    average of the last minute, taken before the work starts, above 0.5 on a core it
+    would use). ``command`` "bench": timings taken then are low, and a ratio against
+    LAMMPS depends on how each engine's threads meet the other work; "run": a run of
+    several threads waits at every step for the thread the system has put aside. None
+    when idle, or where the load average is not known."""
     try:
         load = os.getloadavg()[0]
     except (AttributeError, OSError):
@@ -902,9 +906,13 @@ def _busy_note(threads) -> str | None:
     cores = os.cpu_count() or 1
     if load <= 0.5 + max(0, cores - int(threads)):
         return None
-    return (f"hopperjam bench: note: the load average is {load:.1f} on {cores} cores before "
-            f"the run; other processes share the CPU, so these timings are low (time on an "
-            f"idle machine for figures to quote)")
+    head = f"hopperjam {command}: note: the load average is {load:.1f} on {cores} cores"
+    if command == "run":
+        return (f"{head}; other processes hold cores that this run's {threads} threads need, "
+                f"and each step waits for its slowest thread (tens of times slower at "
+                f"worst: docs/guide.md, Troubleshooting); --threads 1 avoids it")
+    return (f"{head} before the run; other processes share the CPU, so these timings are "
+            f"low (time on an idle machine for figures to quote)")
 
 
 def cmd_bench(args) -> int:
