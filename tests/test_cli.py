@@ -168,8 +168,8 @@ def test_bench_says_when_the_machine_is_busy(monkeypatch, load, cores, threads, 
     assert (run_note is not None) == busy
     if busy:
         assert run_note.startswith(f"hopperjam run: note: the load average is {load:.1f} on "
-                                   f"{cores} cores; other processes hold cores that this "
-                                   f"run's {threads} threads need")
+                                   f"{cores} cores; other processes hold cores that its "
+                                   f"{threads} threads need")
         assert run_note.endswith("--threads 1 avoids it")
 
 

@@ -135,6 +135,7 @@ def cmd_fill(args) -> int:
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
     out = _out_dir(args.out)
+    _say_if_busy(threads, "fill", args.quiet)
     print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
     res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
     return 0 if res.settled else EXIT_NOT_SETTLED
@@ -568,9 +569,8 @@ def _cmd_run(args, world) -> int:
     else:
         threads_req = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads_req)
-    note = _busy_note(threads, "run") if kind == "cpu" and threads > 1 else None
-    if note and not args.quiet and world.rank == 0:
-        print(note, file=sys.stderr)
+    if kind == "cpu":
+        _say_if_busy(threads, "run", args.quiet)
     fill_ck = out / "fill.ckpt.npz"
     store = None
     if args.resume:
@@ -896,9 +896,9 @@ def _busy_note(threads, command="bench") -> str | None:
     """A warning line when other processes keep this machine's cores busy (the load
     average of the last minute, taken before the work starts, above 0.5 on a core it
     would use). ``command`` "bench": timings taken then are low, and a ratio against
-    LAMMPS depends on how each engine's threads meet the other work; "run": a run of
-    several threads waits at every step for the thread the system has put aside. None
-    when idle, or where the load average is not known."""
+    LAMMPS depends on how each engine's threads meet the other work; "run", "fill",
+    "profile": a simulation of several threads waits at every step for the thread the
+    system has put aside. None when idle, or where the load average is not known."""
     try:
         load = os.getloadavg()[0]
     except (AttributeError, OSError):
@@ -907,12 +907,19 @@ def _busy_note(threads, command="bench") -> str | None:
     if load <= 0.5 + max(0, cores - int(threads)):
         return None
     head = f"hopperjam {command}: note: the load average is {load:.1f} on {cores} cores"
-    if command == "run":
-        return (f"{head}; other processes hold cores that this run's {threads} threads need, "
-                f"and each step waits for its slowest thread (tens of times slower at "
-                f"worst: docs/guide.md, Troubleshooting); --threads 1 avoids it")
+    if command != "bench":
+        return (f"{head}; other processes hold cores that its {threads} threads need, and "
+                f"each step waits for its slowest thread (tens of times slower at worst: "
+                f"docs/guide.md, Troubleshooting); --threads 1 avoids it")
     return (f"{head} before the run; other processes share the CPU, so these timings are "
             f"low (time on an idle machine for figures to quote)")
+
+
+def _say_if_busy(threads, command, quiet=False):
+    """Print :func:`_busy_note` for a simulation of ``threads`` > 1 threads (stderr)."""
+    note = _busy_note(threads, command) if threads > 1 and not quiet else None
+    if note:
+        print(note, file=sys.stderr)
 
 
 def cmd_bench(args) -> int:
@@ -1023,6 +1030,7 @@ def cmd_profile(args) -> int:
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
     out = _out_dir(args.out)
+    _say_if_busy(threads, "profile", args.quiet)
     tmp = _tmp_name(out / "config.toml")
     try:
         shutil.copyfile(cfg_path, tmp)
