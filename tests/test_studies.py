@@ -434,6 +434,21 @@ def test_study_status_states(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith(f"hopperjam: error: study status {tmp_path}: no study.json there")
     assert err.count("\n") == 1
+    # a study.json that study run did not write, a point without its stop rule, a file
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for text, why in [("[1]", "study.json is not the index that study run writes"),
+                      ('{"points": [{"key": "x"}]}', "study.json point 0 is not one that "
+                                                      "study run writes (no 'stop')"),
+                      ("{", "study.json is not JSON")]:
+        (bad / "study.json").write_text(text)
+        assert cli.main(["study", "status", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"hopperjam: error: study status {bad}: {why}")
+        assert err.count("\n") == 1
+    assert cli.main(["study", "status", str(spec)]) == 2
+    assert capsys.readouterr().err == (f"hopperjam: error: study status {spec}: not a folder "
+                                       f"(give the study's --out folder)\n")
 
 
 def _committed(db):

@@ -65,7 +65,7 @@ from typing import Any, Optional, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
-from .config import ConfigError, _from_validation_error, parse_config
+from .config import ConfigError, _from_validation_error, _one, parse_config
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -643,6 +643,8 @@ def study_status(out) -> dict:
     running now, or interrupted), "not started". A folder without study.json is a
     :class:`StudyError`."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise StudyError(f"study status {out}: not a folder (give the study's --out folder)")
     try:
         idx = json.loads((out / "study.json").read_text())
     except OSError:
@@ -650,12 +652,24 @@ def study_status(out) -> dict:
                          f"'hopperjam study run SPEC --out {out}' makes one)") from None
     except ValueError as e:
         raise StudyError(f"study status {out}: study.json is not JSON ({e})") from None
+    if not isinstance(idx, dict) or not isinstance(idx.get("points"), list) or \
+            not isinstance(idx.get("results") or {}, dict):
+        raise StudyError(f"study status {out}: study.json is not the index that study run "
+                         f"writes (no list of points)")
     errors = {k: r["error"] for k, r in (idx.get("results") or {}).items()
               if isinstance(r, dict) and "error" in r}
     rows = []
-    for m in idx.get("points", []):
-        pdir = out / "points" / m["key"]
-        stop = Stop(**m["stop"])
+    for i, m in enumerate(idx["points"]):
+        try:
+            pdir = out / "points" / m["key"]
+            stop = Stop(**m["stop"])
+            {m[k] for k in ("D", "w", "n_orifices", "seed")}
+        except (KeyError, TypeError, ValidationError) as e:
+            why = f"no {e}" if isinstance(e, KeyError) else (
+                "stop." + "; ".join(_one(err)[1] for err in e.errors())
+                if isinstance(e, ValidationError) else str(e))
+            raise StudyError(f"study status {out}: study.json point {i} is not one that "
+                             f"study run writes ({why})") from None
         try:
             st = read_point(pdir)
             used = _time_used(pdir)
