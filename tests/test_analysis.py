@@ -222,3 +222,26 @@ def test_unfinished_avalanche_columns():
     assert r["open_s"] == 140 and r["mean_s"] == 20.0
     # exponential sizes, one right-censored at 140: MLE mean = (sum + 140) / n_complete
     assert r["mean_s_cens"] == pytest.approx((60.0 + 140.0) / 3)
+
+
+@pytest.mark.parametrize("point_json, db, why", [
+    ('{"D": 3}', None, "point.json: not a point.json that study run writes (no 'key')"),
+    ("not json", None, "point.json: not a point.json that study run writes (Expecting value"),
+    ('{"key": "p", "D": 3, "w": 0, "n_orifices": 1, "mu": 0.5, "seed": 0}', b"garbage",
+     "results.sqlite: not a results database (file is not a database)"),
+])
+def test_damaged_point_folder_is_one_line(tmp_path, capsys, point_json, db, why):
+    """`hopperjam analyze` / `figures` of a study folder with a damaged point (its
+    point.json, or a results.sqlite that is not a database): one line naming the file,
+    exit 2, no traceback."""
+    from hopperjam import cli
+
+    pdir = tmp_path / "points" / "p"
+    pdir.mkdir(parents=True)
+    (pdir / "point.json").write_text(point_json)
+    if db is not None:
+        (pdir / "results.sqlite").write_bytes(db * 200)
+    for cmd in ("analyze", "figures"):
+        assert cli.main([cmd, str(tmp_path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"hopperjam: error: {pdir}/{why}") and err.count("\n") == 1

@@ -92,14 +92,24 @@ def load_points(study_dir) -> list[PointData]:
     root = Path(study_dir) / "points"
     if not root.is_dir():
         raise AnalysisError(f"{study_dir}: not a study folder (no points/)")
+    import sqlite3
+
     out = []
     for pj in sorted(root.glob("*/point.json")):
-        m = json.loads(pj.read_text())
-        st = read_point(pj.parent)
+        try:
+            m = json.loads(pj.read_text())
+            meta = (m["key"], float(m["D"]), float(m["w"]), int(m["n_orifices"]),
+                    float(m["mu"]), int(m["seed"]))
+        except (ValueError, KeyError, TypeError) as e:
+            why = f"no {e}" if isinstance(e, KeyError) else str(e)
+            raise AnalysisError(f"{pj}: not a point.json that study run writes ({why})") from None
+        try:
+            st = read_point(pj.parent)
+        except sqlite3.DatabaseError as e:
+            raise AnalysisError(f"{pj.parent / 'results.sqlite'}: not a results database "
+                                f"({e})") from None
         sizes = np.asarray(st["sizes"], dtype=float)
-        out.append(PointData(m["key"], float(m["D"]), float(m["w"]), int(m["n_orifices"]),
-                             float(m["mu"]), int(m["seed"]), sizes, m.get("series", ""),
-                             int(st.get("open_size", 0))))
+        out.append(PointData(*meta, sizes, m.get("series", ""), int(st.get("open_size", 0))))
     return out
 
 
