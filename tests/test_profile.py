@@ -303,3 +303,22 @@ def test_flowing_time_target_is_reached_despite_round_off():
     assert abs(smp.acc.flowing_time - 20.0) < 1e-9
     assert smp.reached(20.0)
     assert not smp.reached(20.0 + smp.dt_s)
+
+
+@pytest.mark.parametrize("body, why", [
+    ("x,y\n", "header 'x,y' is not 'x,n,v,v_err,u,u_err,T,T_err'"),
+    ("x,n,v,v_err,u,u_err,T,T_err\n", "a profile table without rows"),
+    ("x,n,v,v_err,u,u_err,T,T_err\n0,1,2\n", "line 8: 3 values, not 8"),
+    ("x,n,v,v_err,u,u_err,T,T_err\n0,1,a,0,0,0,0,0\n",
+     "line 8: could not convert string to float: 'a'"),
+])
+def test_profile_table_errors_name_the_file_and_line(tmp_path, body, why):
+    """A damaged profile.csv (wrong header, no rows, a short or non-numeric row): a
+    ValueError naming the file (and line), which the command line prints as one line."""
+    head = "".join(f"# {k} = 1\n" for k in ("D", "band_center", "band_height", "bin_width",
+                                             "flowing_time", "n_blocks"))
+    p = tmp_path / "profile.csv"
+    p.write_text(head + body)
+    with pytest.raises(ValueError) as e:
+        FlowProfile.from_csv(p)
+    assert str(e.value) == f"{p}: {why}"

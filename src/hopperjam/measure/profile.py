@@ -181,7 +181,7 @@ class FlowProfile:
         """Read a table written by :meth:`to_csv` (a computed profile)."""
         path = Path(path)
         meta, rows, header = {}, [], None
-        for ln in path.read_text().splitlines():
+        for i, ln in enumerate(path.read_text().splitlines(), 1):
             if ln.startswith("#"):
                 k, _, v = ln[1:].partition("=")
                 meta[k.strip()] = _parse_meta(v.strip())
@@ -191,11 +191,19 @@ class FlowProfile:
                     raise ValueError(f"{path}: header {','.join(header)!r} is not "
                                      f"{','.join(CSV_COLUMNS)!r}")
             elif ln.strip():
-                rows.append([float(c) for c in ln.split(",")])
+                cells = ln.split(",")
+                try:
+                    if len(cells) != len(CSV_COLUMNS):
+                        raise ValueError(f"{len(cells)} values, not {len(CSV_COLUMNS)}")
+                    rows.append([float(c) for c in cells])
+                except ValueError as e:
+                    raise ValueError(f"{path}: line {i}: {e}") from None
         missing = [k for k in REQUIRED_META if k not in meta]
         if header is None or missing:
             raise ValueError(f"{path}: not a hopperjam profile table"
                              + (f" (missing {', '.join(missing)})" if missing else ""))
+        if not rows:
+            raise ValueError(f"{path}: a profile table without rows")
         a = np.array(rows, np.float64).reshape(-1, len(CSV_COLUMNS))
         p = cls(meta["band_center"], meta["band_height"], meta["bin_width"], meta.get("x_max"))
         p._r = {c: a[:, i] for i, c in enumerate(CSV_COLUMNS)}
