@@ -131,26 +131,45 @@ def test_control_tables_match_the_data():
 
 
 def test_wider_hopper_sentence_matches_the_data():
-    """The D = 4 d point of a wider hopper: its n, <s> and ratio to the 20 d hopper's,
-    and the fit with it in place of the 20 d point, as validation.md quotes them."""
+    """The D = 4 d points of wider hoppers: each one's n, <s> and ratio to the 20 d
+    hopper's, and the fit with it in place of the 20 d point, as validation.md quotes
+    them (every such sentence, and one for every wider hopper in the data)."""
     s0, av = _script("plot_s0"), _script("plot_avalanches")
     text = " ".join(DOC.split())
-    m = re.search(r"one centred orifice of D = 4 d in a hopper (\d+) d wide [^.]*?: n = (\d+), "
-                  r"<s> = ([\d.]+ \+- [\d.]+) grains, ([\d.]+ \+- [\d.]+) of the 20 d "
-                  r"hopper's \(two-sided p = ([\d.e-]+)\)", text)
-    assert m, "the wider D = 4 d hopper's sentence"
     wide = {r["width"]: r for r in av.ratios(DATA / "avalanches_D4.json")["wide"]}
-    p = wide[float(m[1])]
-    assert int(m[2]) == p["n"]
-    assert_quoted(m[3], p["mean"], p["err"], "D = 4, wide: <s>")
-    assert_quoted(m[4], p["ratio_s0"], p["ratio_s0_err"], "D = 4, wide: s/s0")
-    assert float(m[5]) == pytest.approx(float(f"{p['p']:.1g}"))
-    (w4,) = [q for q in s0.wider() if q["D"] == 4.0 and q["width"] == float(m[1])]
-    assert (w4["n"], w4["mean"], w4["err"]) == (p["n"], p["mean"], p["err"])
-    f = s0.fit_in_place(s0.singles(), w4)
-    m = re.search(r"in place of the 20 d one, the fit gives C = ([\d.]+ \+- [\d.]+), "
-                  r"A = ([\d.]+ \+- [\d.]+), chi2/dof = ([\d.]+)/(\d+)", text)
-    assert m, "the fit with the wider hopper's D = 4 d point"
-    assert_quoted(m[1], f["C"], f["dC"], "C (wider D = 4)")
-    assert_quoted(m[2], f["A"], f["dA"], "A (wider D = 4)")
-    assert float(m[3]) == pytest.approx(round(f["chi2"], 2)) and int(m[4]) == f["dof"]
+    said = set()
+    for m in re.finditer(r"one centred orifice of D = 4 d in a hopper (\d+) d wide [^.]*?: "
+                         r"n = (\d+), <s> = ([\d.]+ \+- [\d.]+) grains, ([\d.]+ \+- [\d.]+) "
+                         r"of the 20 d hopper's \(two-sided p = ([\d.e-]+)\)", text):
+        p = wide[float(m[1])]
+        said.add(float(m[1]))
+        assert int(m[2]) == p["n"]
+        assert_quoted(m[3], p["mean"], p["err"], f"D = 4, {m[1]} d: <s>")
+        assert_quoted(m[4], p["ratio_s0"], p["ratio_s0_err"], f"D = 4, {m[1]} d: s/s0")
+        assert float(m[5]) == pytest.approx(float(f"{p['p']:.1g}"))
+    assert said == set(wide), "a sentence for each wider D = 4 d hopper"
+    fitted = set()
+    for m in re.finditer(r"With the (\d+) d point in place of the 20 d one, the fit gives "
+                         r"C = ([\d.]+ \+- [\d.]+), A = ([\d.]+ \+- [\d.]+), "
+                         r"chi2/dof = ([\d.]+)/(\d+)", text):
+        (w4,) = [q for q in s0.wider() if q["D"] == 4.0 and q["width"] == float(m[1])]
+        p = wide[float(m[1])]
+        assert (w4["n"], w4["mean"], w4["err"]) == (p["n"], p["mean"], p["err"])
+        f = s0.fit_in_place(s0.singles(), w4)
+        fitted.add(float(m[1]))
+        assert_quoted(m[2], f["C"], f["dC"], f"C ({m[1]} d at D = 4)")
+        assert_quoted(m[3], f["A"], f["dA"], f"A ({m[1]} d at D = 4)")
+        assert float(m[4]) == pytest.approx(round(f["chi2"], 2)) and int(m[5]) == f["dof"]
+    assert fitted == set(wide), "the fit with each wider D = 4 d hopper's point"
+
+
+def test_study_estimate_prior_is_the_measured_law():
+    """The s0 prior of the study estimate (studies._S0_PRIOR = (A, C), s0 = A exp(C D^2))
+    is validation.md's fit with the widest hopper's D = 4 d point in place of the 20 d
+    one, rounded: data added to docs/data without the prior fails here."""
+    from hopperjam.studies import _S0_PRIOR
+
+    s0 = _script("plot_s0")
+    widest = max((q for q in s0.wider() if q["D"] == 4.0), key=lambda q: q["width"])
+    f = s0.fit_in_place(s0.singles(), widest)
+    assert _S0_PRIOR == (round(f["A"], 2), round(f["C"], 3))

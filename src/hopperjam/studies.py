@@ -841,9 +841,11 @@ class _DaskExec:
 
 
 # ------------------------------------------------------------------ study
-#: a prior for the pre-run estimate of <s> through one orifice [grains]: measured with
-#: this engine on a 24 d wide hopper (D = 3: 21.8, D = 3.5: 102.6), s0 = A exp(C D^2)
-_S0_PRIOR = (0.30, 0.476)
+#: a prior for the pre-run estimate of <s> through one orifice [grains], s0 = A exp(C D^2):
+#: the fit of docs/validation.md (one orifice, D = 3 and 3.5 d in a 20 d hopper, D = 4 d in
+#: the widest hopper measured; tests/test_docs_data.py keeps it equal to the data). It was
+#: (0.30, 0.476) from two early points in a 24 d hopper: 1.6 times the measured <s> at D = 4 d
+_S0_PRIOR = (2.24, 0.321)
 #: exit rate through one flowing orifice [grains/tau] (measured 5-10 on a 24 d hopper at
 #: D = 3-3.5; the quick study's first D = 3 avalanches came out at 1.3-2.5, intermittent;
 #: the D = 4 d runs of docs/data/avalanches_D4.json: 4.0 (20 d hopper) and 3.7 (30 d)
