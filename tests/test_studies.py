@@ -216,7 +216,9 @@ def test_local_pool_run_resume_extend(tmp_path, capsys):
     mtime = fills[0].stat().st_mtime_ns
     again = Study.from_file(spec, out).run(workers=1, progress=False)
     assert again[key].get("skipped") and _sizes(pdir) == first
-    assert study_status(out)["points"][0]["why"] == "stop rule"
+    st = study_status(out)
+    assert st["points"][0]["why"] == "stop rule"
+    assert (st["totals"]["fills"], st["totals"]["fills_made"]) == (1, 1)
     spec.write_text(SPEC.format(n=2, seed=0, max_time=6.0))
     Study.from_file(spec, out).prepare()  # the new target: the point is partial now
     (row,) = study_status(out)["points"]
@@ -414,7 +416,7 @@ def test_study_status_states(tmp_path, capsys):
     assert cli.main(["study", "status", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == (f"study {out}: 2 points: 0 done, 0 partial, 1 failed, 1 not started; "
-                        f"0 avalanches")
+                        f"0 avalanches; fills 0/2 made")
     assert lines[2].startswith(k0) and lines[2].endswith("failed: fill failed: boom")
     assert lines[3].startswith(k1) and lines[3].endswith("not started") and len(lines) == 4
     assert cli.main(["study", "status", str(out), "--json"]) == 0

@@ -637,7 +637,9 @@ def study_status(out) -> dict:
     expected (the stop rule's expected number), t_used [tau] (simulated discharge time at
     the last checkpoint, None before one), max_time [tau], mean, se [grains] (NaN for
     fewer than 1 / 2 avalanches), open (exits of the unfinished avalanche), state, why,
-    error}], "totals": {state: count, "avalanches": n}}. state: "done" (why: "stop rule"
+    error}], "totals": {state: count, "avalanches": n, "fills": f, "fills_made": k}}
+    (fills: the distinct fills the points need; made: those whose checkpoint exists).
+    state: "done" (why: "stop rule"
     met, "max avalanches" or "max time" spent), "failed" (the last ``study run`` reported an error for it
     and it is not done), "partial" (avalanches or a checkpoint stored, not finished:
     running now, or interrupted), "not started". A folder without study.json is a
@@ -700,6 +702,9 @@ def study_status(out) -> dict:
                          why=why, error=errors.get(m["key"]) if state == "failed" else None))
     totals = {s: sum(r["state"] == s for r in rows) for s in STATES}
     totals["avalanches"] = sum(r["n"] for r in rows)
+    fills = {m.get("fill_key") for m in idx["points"]} - {None}
+    totals["fills"] = len(fills)
+    totals["fills_made"] = sum((out / "fills" / k / "fill.ckpt.npz").is_file() for k in fills)
     return {"points": rows, "totals": totals}
 
 

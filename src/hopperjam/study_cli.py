@@ -132,7 +132,8 @@ def _status(out, as_json) -> int:
         return 0
     tot = st["totals"]
     print(f"study {out}: {len(st['points'])} points: "
-          + ", ".join(f"{tot[s]} {s}" for s in STATES) + f"; {tot['avalanches']} avalanches")
+          + ", ".join(f"{tot[s]} {s}" for s in STATES) + f"; {tot['avalanches']} avalanches; "
+          f"fills {tot['fills_made']}/{tot['fills']} made")
     print(f"{'point':<28} {'n':>5} {'expect':>6} {'t [tau]':>15} {'<s> [grains]':>18} "
           f"{'open':>5}  state")
     for r in st["points"]:
