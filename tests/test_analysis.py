@@ -144,7 +144,7 @@ def test_velocity_ratio_bound_where_v_is_noise(tmp_path):
     (row,) = fp.table()
     assert not row["v_resolved"]
     assert row["u_over_v_min"] == pytest.approx(row["u_over_v"] / 3.0, rel=1e-9)
-    assert _uv(row).startswith(f"> {row['u_over_v'] / 3:.3g} (v = ")
+    assert _uv(row).startswith(f"u/v > {row['u_over_v'] / 3:.3g} (v = ")
     assert len(fp.plot(quantity="u/v").lines[0].get_xdata()) == 0  # nothing resolved
 
 

@@ -121,11 +121,12 @@ def _f(v, fmt=".3g"):
 
 
 def _uv(row) -> str:
-    """A :class:`~hopperjam.analysis.core.FlowProfiles` row's u/v as text (a lower bound
-    where v is not resolved from 0)."""
-    return format_ratio(dict(ratio=row["u_over_v"], err=row["u_over_v_err"],
-                             resolved=row["v_resolved"], lower=row["u_over_v_min"],
-                             v=row["v_x"], v_err=row["v_x_err"]))
+    """A :class:`~hopperjam.analysis.core.FlowProfiles` row's u/v as text: "u/v = 29.4 +-
+    12", or "u/v > 62.8 (v = ... not resolved from 0)" where v is not resolved."""
+    t = format_ratio(dict(ratio=row["u_over_v"], err=row["u_over_v_err"],
+                          resolved=row["v_resolved"], lower=row["u_over_v_min"],
+                          v=row["v_x"], v_err=row["v_x_err"]))
+    return f"u/v {t}" if t.startswith(">") else f"u/v = {t}"
 
 
 def tables_text(res: Results) -> str:
@@ -162,7 +163,7 @@ def tables_text(res: Results) -> str:
         L += ["", "profiles (at the orifice centre; u/v at x_ratio):"]
         for r in res.profiles.table():
             L.append(f"  D = {r['D']:g}: v(0) = {_f(r['v0'])} d/tau, u(0) = {_f(r['u0'])} d/tau, "
-                     f"T(0) = {_f(r['T0'])} mg/d, u/v = {_uv(r)} at x = "
+                     f"T(0) = {_f(r['T0'])} mg/d, {_uv(r)} at x = "
                      f"{_f(r['x_ratio'])} d")
     if res.flow is not None:
         L += ["", f"fits y = a exp(b x) for w > {res.flow.w_min:g} d (profiles read at "
@@ -360,7 +361,7 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
         rows.append(("s_m enhanced at small w, s_m -> s0 at large w (Fig. 2)",
                      "no two-orifice points with s0", "n/a"))
     if res.profiles is not None:
-        txt = "; ".join(f"D = {r['D']:g}: u/v = {_uv(r)} at x = {_f(r['x_ratio'])} d"
+        txt = "; ".join(f"D = {r['D']:g}: {_uv(r)} at x = {_f(r['x_ratio'])} d"
                         for r in res.profiles.table())
         rows.append(("u/v reaches about 100 by x = 45 d (Fig. 3c, d)", txt,
                      "x = 45 d not in the profile" if all(r["x_ratio"] < 45 - 1e-9 for r in
