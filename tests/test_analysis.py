@@ -245,3 +245,39 @@ def test_damaged_point_folder_is_one_line(tmp_path, capsys, point_json, db, why)
         assert cli.main([cmd, str(tmp_path)]) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"hopperjam: error: {pdir}/{why}") and err.count("\n") == 1
+
+
+def test_report_notes_avalanches_larger_than_the_hopper(tmp_path):
+    """A point whose mean avalanche exceeds its hopper's contents (the fill's grains,
+    from the point's config.toml) gets a note in the analysis: the hopper may be too
+    small for its D. The points table carries the contents."""
+    import json
+
+    from hopperjam.analysis.report import analyze
+    from hopperjam.config import loads_config
+    from hopperjam.store import Store
+    from tiny import tiny_hopper
+
+    pdir = tmp_path / "points" / "D2.5_n1_w0_mu0.5_s0"
+    pdir.mkdir(parents=True)
+    cfg = tiny_hopper()
+    (pdir / "config.toml").write_text(cfg)
+    (pdir / "point.json").write_text(json.dumps(dict(key=pdir.name, D=2.5, w=0.0, n_orifices=1,
+                                                     mu=0.5, seed=0)))
+    grains = loads_config(cfg).fill_grains()
+    assert 100 < grains < 140  # the tiny hopper: about 120 grains
+    with Store(pdir / "results.sqlite") as st:
+        rid = st.new_run("discharge", cfg, 0, "test")
+        st.commit(rid, avalanches=[dict(idx=i, size=s, size_per_orifice=[s],
+                                        unjams_per_orifice=[0], start_time=0.0, end_time=1.0,
+                                        duration=1.0, steps=1) for i, s in
+                                   enumerate([200, 300, 400])])
+    r = analyze(tmp_path)
+    assert r.stats.rows[0]["grains"] == grains
+    (note,) = [n for n in r.notes if n.startswith("mean avalanche larger")]
+    assert note.endswith(f"2.5/0/1 (<s> = 300 > {grains} grains)")
+    # sizes below the contents: no such note
+    with Store(pdir / "results.sqlite") as st:
+        st.db.execute("UPDATE avalanches SET size = 10")
+        st.db.commit()
+    assert not [n for n in analyze(tmp_path).notes if n.startswith("mean avalanche larger")]

@@ -406,6 +406,15 @@ class Config(BaseModel):
         return ContactParams(kn=c.kn, kt=c.kt, gamma_n=c.gamma_n, gamma_t=c.gamma_t, mu=c.mu,
                              dt=c.dt, skin=c.skin, overlap_max=c.overlap_max)
 
+    def fill_grains(self) -> int:
+        """The grains the fill of this config inserts, i.e. the hopper's contents
+        (:func:`hopperjam.geometry.n_grains_for` of hopper.width, fill.height, grains.p
+        and fill.packing_fraction)."""
+        from .geometry import n_grains_for
+
+        return n_grains_for(self.hopper_section.width, self.fill.height, self.grains.p,
+                            self.fill.packing_fraction)
+
     def hopper_obj(self):
         """The :class:`hopperjam.geometry.Hopper` (not validated)."""
         from .geometry import Hopper

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .engine import ContactParams, Engine
-from .geometry import GeometryError, Hopper, build_walls
+from .geometry import GeometryError, Hopper, build_walls, mean_grain_area, n_grains_for  # noqa: F401
 from .state import GRAIN, WALL, State, mass_and_inertia
 
 #: the target fill height must stay this far [d] below the wall top
@@ -56,21 +56,9 @@ class FillResult:
     n_grains: int
 
 
-def mean_grain_area(p):
-    """<pi d^2 / 4> for d uniform in [1-p, 1+p] [d^2]."""
-    return 0.25 * math.pi * (1.0 + p * p / 3.0)
-
-
 def n_grains_for_height(hopper: Hopper, fill_height, packing_fraction=0.82):
     """N = packing_fraction * width * H / mean grain area (rounded)."""
     return n_grains_for(hopper.width, fill_height, hopper.p, packing_fraction)
-
-
-def n_grains_for(width, fill_height, p, packing_fraction=0.82):
-    """The grains of a fill to ``fill_height`` [d] in a hopper ``width`` [d] wide,
-    diameters uniform in [1-p, 1+p] d: packing_fraction * width * H / mean grain area,
-    rounded (what :func:`fill` inserts)."""
-    return int(round(packing_fraction * width * fill_height / mean_grain_area(p)))
 
 
 def measure_fill_height(state: State, width, base=0.0, slab=0.25):

@@ -993,13 +993,10 @@ class Study:
         = 4 grains/tau through one orifice, 1.5 times that through two; two orifices:
         s_m ~ 3 s0 as a middle guess), and the wall time at the given speed on
         ``workers`` workers. Returns totals and per-point rows."""
-        from .fill import n_grains_for
-
         rows = []
         for p in self.points:
             c = parse_config(p.config)
-            hop = c.hopper_section
-            grains = n_grains_for(hop.width, c.fill.height, c.grains.p, c.fill.packing_fraction)
+            grains = c.fill_grains()
             s0 = _S0_PRIOR[0] * math.exp(_S0_PRIOR[1] * p.D ** 2)
             s = s0 if p.n_orifices == 1 else 3.0 * s0 * p.n_orifices
             rate = _RATE_PRIOR * (1 if p.n_orifices == 1 else 1.5)

@@ -71,7 +71,8 @@ class _Computed:
 # ------------------------------------------------------------------ data
 @dataclass
 class PointData:
-    """One study point: D, w [d], n_orifices, mu, seed and its avalanche sizes [grains]."""
+    """One study point: D, w [d], n_orifices, mu, seed and its avalanche sizes [grains];
+    grains: the hopper's contents (None where the point's config is not at hand)."""
 
     key: str
     D: float
@@ -82,6 +83,7 @@ class PointData:
     sizes: np.ndarray
     series: str = ""
     open_size: int = 0  #: exits of the avalanche unfinished at the last commit [grains]
+    grains: int | None = None  #: grains in the hopper (its fill) [grains]
 
 
 def load_points(study_dir) -> list[PointData]:
@@ -109,8 +111,22 @@ def load_points(study_dir) -> list[PointData]:
             raise AnalysisError(f"{pj.parent / 'results.sqlite'}: not a results database "
                                 f"({e})") from None
         sizes = np.asarray(st["sizes"], dtype=float)
-        out.append(PointData(*meta, sizes, m.get("series", ""), int(st.get("open_size", 0))))
+        out.append(PointData(*meta, sizes, m.get("series", ""), int(st.get("open_size", 0)),
+                             _contents(pj.parent / "config.toml")))
     return out
+
+
+def _contents(cfg_path: Path):
+    """The grains of the hopper of a point's config.toml, or None (no file, or one that
+    does not parse: the analysis goes on without it)."""
+    if not cfg_path.is_file():
+        return None
+    from ..config import loads_config
+
+    try:
+        return loads_config(cfg_path.read_text(), path=cfg_path).fill_grains()
+    except (ValueError, OSError):
+        return None
 
 
 def mean_with_error(s) -> tuple[float, float]:
@@ -141,7 +157,8 @@ class AvalancheStats(_Computed):
     <s>, the budget has censored a long avalanche and <s> is biased low), and
     mean_s_cens = (sum of the sizes + the unfinished exits) / n, the maximum-likelihood
     mean of exponentially distributed sizes with the unfinished avalanches taken as
-    right-censored (for reference; the figures and fits use <s>). Sizes in grains."""
+    right-censored (for reference; the figures and fits use <s>), and grains: the
+    hopper's contents (None where unknown). Sizes in grains."""
 
     def __init__(self, pool_seeds: bool = True, min_avalanches: int = 1):
         self.pool_seeds = pool_seeds
@@ -165,6 +182,7 @@ class AvalancheStats(_Computed):
                              s_m=mean / n_or, se_s_m=se / n_or,
                              rse=se / mean if mean > 0 else math.nan,
                              open_s=int(max(p.open_size for p in ps)),
+                             grains=min((p.grains for p in ps if p.grains), default=None),
                              mean_s_cens=(float(s.sum()) + sum(p.open_size for p in ps))
                              / s.size if s.size else math.nan))
         self._rows = rows
