@@ -224,6 +224,13 @@ def test_local_pool_run_resume_extend(tmp_path, capsys):
     (row,) = study_status(out)["points"]
     assert (row["state"], row["n"], row["expected"]) == ("partial", 1, 2)
     assert 0.0 < row["t_used"] < 6.0 and row["max_time"] == 6.0
+    assert 0.0 <= row["age_s"] < 600.0  # its database was written during this test
+    from hopperjam import cli
+
+    capsys.readouterr()
+    assert cli.main(["study", "status", str(out)]) == 0
+    line = capsys.readouterr().out.splitlines()[2]
+    assert line.startswith(key) and " partial (written " in line and line.endswith(" ago)")
     capsys.readouterr()
     more = Study.from_file(spec, out).run(workers=1, progress=True)
     assert more[key]["reason"] == "budget"  # the second avalanche did not end by 6 tau
@@ -407,7 +414,7 @@ def test_study_status_states(tmp_path, capsys):
     assert [r["state"] for r in st["points"]] == ["not started"] * 2
     assert st["totals"]["not started"] == 2 and st["totals"]["avalanches"] == 0
     assert all(r["n"] == 0 and math.isnan(r["mean"]) and r["t_used"] is None
-               for r in st["points"])
+               and r["age_s"] is None for r in st["points"])
     k0, k1 = (p.key for p in study.points)
     study._write_index({k0: {"key": k0, "error": "fill failed: boom"}})
     rows = {r["key"]: r for r in study_status(out)["points"]}

@@ -637,7 +637,8 @@ def study_status(out) -> dict:
     expected (the stop rule's expected number), t_used [tau] (simulated discharge time at
     the last checkpoint, None before one), max_time [tau], mean, se [grains] (NaN for
     fewer than 1 / 2 avalanches), open (exits of the unfinished avalanche), state, why,
-    error}], "totals": {state: count, "avalanches": n, "fills": f, "fills_made": k}}
+    error, age_s (seconds since its results database was last written, None without
+    one: a running point writes at each checkpoint, an interrupted one not)}], "totals": {state: count, "avalanches": n, "fills": f, "fills_made": k}}
     (fills: the distinct fills the points need; made: those whose checkpoint exists).
     state: "done" (why: "stop rule"
     met, "max avalanches" or "max time" spent), "failed" (the last ``study run`` reported an error for it
@@ -695,11 +696,15 @@ def study_status(out) -> dict:
             state = "partial"
         else:
             state = "not started"
+        mtimes = [f.stat().st_mtime for f in (pdir / RESULTS, pdir / f"{RESULTS}-wal")
+                  if f.is_file()]
+        age = max(0.0, time.time() - max(mtimes)) if mtimes else None
         rows.append(dict(key=m["key"], series=m.get("series"), D=m["D"], w=m["w"],
                          n_orifices=m["n_orifices"], seed=m["seed"], n=n,
                          expected=stop.expected(), t_used=used, max_time=stop.max_time,
                          mean=mean, se=se, open=int(st.get("open_size", 0)), state=state,
-                         why=why, error=errors.get(m["key"]) if state == "failed" else None))
+                         why=why, error=errors.get(m["key"]) if state == "failed" else None,
+                         age_s=age))
     totals = {s: sum(r["state"] == s for r in rows) for s in STATES}
     totals["avalanches"] = sum(r["n"] for r in rows)
     fills = {m.get("fill_key") for m in idx["points"]} - {None}

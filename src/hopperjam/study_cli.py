@@ -117,6 +117,17 @@ def cmd_study(args) -> int:
     raise UserError(f"study {args.study_cmd}: unknown")
 
 
+def _ago(seconds) -> str:
+    """A duration in round words: 40 s, 12 min, 3.5 h, 2.0 days."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 2 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
+
+
 def _status(out, as_json) -> int:
     """Print :func:`~hopperjam.studies.study_status` as a table (or JSON)."""
     import json
@@ -142,6 +153,8 @@ def _status(out, as_json) -> int:
         s = "-" if math.isnan(r["mean"]) else (
             f"{r['mean']:.1f}" + ("" if math.isnan(r["se"]) else f" +- {r['se']:.1f}"))
         state = r["state"] + (f" ({r['why']})" if r["why"] else "")
+        if r["state"] == "partial" and r["age_s"] is not None:
+            state += f" (written {_ago(r['age_s'])} ago)"
         if r["error"]:
             state += f": {r['error']}"
         print(f"{r['key']:<28} {r['n']:>5} {r['expected']:>6} {t:>15} {s:>18} "
