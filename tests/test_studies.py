@@ -448,7 +448,7 @@ def test_study_status_states(tmp_path, capsys):
     bad.mkdir()
     for text, why in [("[1]", "study.json is not the index that study run writes"),
                       ('{"points": [{"key": "x"}]}', "study.json point 0 is not one that "
-                                                      "study run writes (no 'stop')"),
+                                                      "study run writes (no 'D')"),
                       ("{", "study.json is not JSON")]:
         (bad / "study.json").write_text(text)
         assert cli.main(["study", "status", str(bad)]) == 2

@@ -633,18 +633,18 @@ STATES = ("done", "partial", "failed", "not started")
 def study_status(out) -> dict:
     """The state of a study folder ``out``, read only (safe beside a running study): its
     points as ``study run`` last wrote them (``out/study.json``) and what each has
-    stored. Returns {"points": [{key, series, D, w, n_orifices, seed, n (avalanches),
-    expected (the stop rule's expected number), t_used [tau] (simulated discharge time at
-    the last checkpoint, None before one), max_time [tau], mean, se [grains] (NaN for
+    stored. Returns {"points": [row, ...], "totals": {state: count, "avalanches": n,
+    "fills": f, "fills_made": k}} (fills: the distinct fills the points need; made: those
+    whose checkpoint exists). A row: key, series, D, w, n_orifices, seed, n (avalanches),
+    expected (the stop rule's expected number), t_used [tau] (simulated discharge time
+    at the last checkpoint, None before one), max_time [tau], mean, se [grains] (NaN for
     fewer than 1 / 2 avalanches), open (exits of the unfinished avalanche), state, why,
     error, age_s (seconds since its results database was last written, None without
-    one: a running point writes at each checkpoint, an interrupted one not)}], "totals": {state: count, "avalanches": n, "fills": f, "fills_made": k}}
-    (fills: the distinct fills the points need; made: those whose checkpoint exists).
-    state: "done" (why: "stop rule"
-    met, "max avalanches" or "max time" spent), "failed" (the last ``study run`` reported an error for it
-    and it is not done), "partial" (avalanches or a checkpoint stored, not finished:
-    running now, or interrupted), "not started". A folder without study.json is a
-    :class:`StudyError`."""
+    one: a running point writes at each checkpoint, an interrupted one not). state:
+    "done" (why: its "stop rule" met, "max avalanches" or "max time" spent), "failed"
+    (the last ``study run`` reported an error for it and it is not done), "partial"
+    (avalanches or a checkpoint stored, not finished: running now, or interrupted),
+    "not started". A folder without a readable study.json is a :class:`StudyError`."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise StudyError(f"study status {out}: not a folder (give the study's --out folder)")
@@ -664,9 +664,11 @@ def study_status(out) -> dict:
     rows = []
     for i, m in enumerate(idx["points"]):
         try:
+            for k in ("key", "D", "w", "n_orifices", "seed", "stop"):
+                if k not in m:
+                    raise KeyError(k)
             pdir = out / "points" / m["key"]
             stop = Stop(**m["stop"])
-            {m[k] for k in ("D", "w", "n_orifices", "seed")}
         except (KeyError, TypeError, ValidationError) as e:
             why = f"no {e}" if isinstance(e, KeyError) else (
                 "stop." + "; ".join(_one(err)[1] for err in e.errors())
