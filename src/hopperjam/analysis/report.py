@@ -70,15 +70,17 @@ def analyze(study) -> Results:
         res.notes.append("censored by the budget (D/w/n_orifices; an unfinished avalanche "
                          "larger than the mean, left out of <s>, which is then biased low): "
                          + ", ".join(cens))
-    # an avalanche larger than the hopper's contents on average: the hopper may be too
-    # small for this D (docs/validation.md, the wider hoppers at D = 4 d)
+    # an avalanche larger than the hopper's contents on average: its grains pass the
+    # orifice more than once per avalanche (docs/validation.md, the wider hoppers at D = 4 d)
     big = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (<s> = {r['mean_s']:.0f} > "
            f"{r['grains']} grains)" for r in stats.rows
            if r["grains"] and r["n"] >= 2 and r["mean_s"] > r["grains"]]
     if big:
         res.notes.append("mean avalanche larger than the hopper's contents (D/w/n_orifices; "
-                         "the hopper may be too small for this D and set the sizes: "
-                         "docs/validation.md, the wider hoppers at D = 4 d): " + ", ".join(big))
+                         "its grains pass the orifice more than once per avalanche; a wider "
+                         "hopper tells whether its size matters: at D = 4 d, hoppers 20-40 d "
+                         "wide did not differ beyond the spread between fills, "
+                         "docs/validation.md): " + ", ".join(big))
     empty = [p.key for p in pts if p.sizes.size == 0]
     if empty:
         res.notes.append(f"{len(empty)} point(s) without a complete avalanche yet (left out): "
