@@ -645,6 +645,8 @@ def study_status(out) -> dict:
     (the last ``study run`` reported an error for it and it is not done), "partial"
     (avalanches or a checkpoint stored, not finished: running now, or interrupted),
     "not started". A folder without a readable study.json is a :class:`StudyError`."""
+    from .analysis.core import mean_with_error
+
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise StudyError(f"study status {out}: not a folder (give the study's --out folder)")
@@ -682,9 +684,7 @@ def study_status(out) -> dict:
             st, used = {"sizes": [], "status": None}, None
         sizes = st["sizes"]
         n = len(sizes)
-        mean = sum(sizes) / n if n else math.nan
-        se = (math.sqrt(sum((x - mean) ** 2 for x in sizes) / (n - 1) / n) if n >= 2
-              else math.nan)
+        mean, se = mean_with_error(sizes)
         # (Study.finished's rule)
         dec = stop.decide(sizes)[0]
         why = {"done": "stop rule", "budget": "max avalanches"}.get(dec)
