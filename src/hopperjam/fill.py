@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .engine import ContactParams, Engine
-from .geometry import GeometryError, Hopper, build_walls, mean_grain_area, n_grains_for  # noqa: F401
+from .geometry import GeometryError, Hopper, build_walls, n_grains_for
 from .state import GRAIN, WALL, State, mass_and_inertia
 
 #: the target fill height must stay this far [d] below the wall top

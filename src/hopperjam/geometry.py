@@ -64,7 +64,6 @@ def _fmt(v):
     return f"{v:g}" if isinstance(v, (int, float, np.floating, np.integer)) else repr(v)
 
 
-
 def mean_grain_area(p):
     """<pi d^2 / 4> for d uniform in [1-p, 1+p] [d^2]."""
     return 0.25 * math.pi * (1.0 + p * p / 3.0)
@@ -75,6 +74,7 @@ def n_grains_for(width, fill_height, p, packing_fraction=0.82):
     diameters uniform in [1-p, 1+p] d: packing_fraction * width * H / mean grain area,
     rounded (what :func:`hopperjam.fill.fill` inserts)."""
     return int(round(packing_fraction * width * fill_height / mean_grain_area(p)))
+
 
 @dataclass(frozen=True)
 class Hopper:
