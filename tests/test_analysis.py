@@ -247,31 +247,39 @@ def test_damaged_point_folder_is_one_line(tmp_path, capsys, point_json, db, why)
         assert err.startswith(f"hopperjam: error: {pdir}/{why}") and err.count("\n") == 1
 
 
-def test_report_notes_avalanches_larger_than_the_hopper(tmp_path):
-    """A point whose mean avalanche exceeds its hopper's contents (the fill's grains,
-    from the point's config.toml) gets a note in the analysis: the hopper may be too
-    small for its D. The points table carries the contents."""
+def _study_point(root, sizes, seed=0):
+    """A point folder of a study at D = 2.5 d, one orifice, in the tiny hopper, with
+    ``sizes`` stored as its avalanches; returns (its folder, its config text)."""
     import json
 
-    from hopperjam.analysis.report import analyze
-    from hopperjam.config import loads_config
     from hopperjam.store import Store
     from tiny import tiny_hopper
 
-    pdir = tmp_path / "points" / "D2.5_n1_w0_mu0.5_s0"
+    pdir = root / "points" / f"D2.5_n1_w0_mu0.5_s{seed}"
     pdir.mkdir(parents=True)
     cfg = tiny_hopper()
     (pdir / "config.toml").write_text(cfg)
     (pdir / "point.json").write_text(json.dumps(dict(key=pdir.name, D=2.5, w=0.0, n_orifices=1,
-                                                     mu=0.5, seed=0)))
+                                                     mu=0.5, seed=seed)))
+    with Store(pdir / "results.sqlite") as st:
+        rid = st.new_run("discharge", cfg, seed, "test")
+        st.commit(rid, avalanches=[dict(idx=i, size=int(s), size_per_orifice=[int(s)],
+                                        unjams_per_orifice=[0], start_time=0.0, end_time=1.0,
+                                        duration=1.0, steps=1) for i, s in enumerate(sizes)])
+    return pdir, cfg
+
+
+def test_report_notes_avalanches_larger_than_the_hopper(tmp_path):
+    """A point whose mean avalanche exceeds its hopper's contents (the fill's grains,
+    from the point's config.toml) gets a note in the analysis: the hopper may be too
+    small for its D. The points table carries the contents."""
+    from hopperjam.analysis.report import analyze
+    from hopperjam.config import loads_config
+    from hopperjam.store import Store
+
+    pdir, cfg = _study_point(tmp_path, [200, 300, 400])
     grains = loads_config(cfg).fill_grains()
     assert 100 < grains < 140  # the tiny hopper: about 120 grains
-    with Store(pdir / "results.sqlite") as st:
-        rid = st.new_run("discharge", cfg, 0, "test")
-        st.commit(rid, avalanches=[dict(idx=i, size=s, size_per_orifice=[s],
-                                        unjams_per_orifice=[0], start_time=0.0, end_time=1.0,
-                                        duration=1.0, steps=1) for i, s in
-                                   enumerate([200, 300, 400])])
     r = analyze(tmp_path)
     assert r.stats.rows[0]["grains"] == grains
     (note,) = [n for n in r.notes if n.startswith("mean avalanche larger")]
@@ -281,3 +289,60 @@ def test_report_notes_avalanches_larger_than_the_hopper(tmp_path):
         st.db.execute("UPDATE avalanches SET size = 10")
         st.db.commit()
     assert not [n for n in analyze(tmp_path).notes if n.startswith("mean avalanche larger")]
+
+
+def test_fill_spread_counts_fills():
+    """<s>'s standard error counted over fills (seeds) rather than avalanches, and the
+    test of the fills agreeing, on draws with known structure."""
+    from hopperjam.analysis.core import fill_spread, mean_with_error
+
+    rng = np.random.default_rng(RNG_SEED)
+    # fills of equal n: the pooled mean's error over fills is std(fill means) / sqrt(F)
+    gs = [rng.exponential(100.0, 20) for _ in range(5)]
+    r = fill_spread(gs + [np.zeros(0)])  # a fill without sizes does not count
+    assert r["fills"] == 5
+    assert r["se"] == pytest.approx(np.std([g.mean() for g in gs], ddof=1) / math.sqrt(5),
+                                    rel=1e-12)
+    # independent exponential sizes in 60 fills of 10-39: both errors estimate the same
+    # thing, and the fills agree (over 2000 such sets the ratio was 0.99 +- 0.09, about
+    # 1/sqrt(2 * 59), and p < 0.05 in 3.8 % of them)
+    gs = [rng.exponential(100.0, int(k)) for k in rng.integers(10, 40, 60)]
+    r = fill_spread(gs)
+    se = mean_with_error(np.concatenate(gs))[1]
+    assert 0.8 < r["se"] / se < 1.2 and r["p"] > 0.05
+    # fills with their own means, 300 and 700: over avalanches the error is about
+    # 574 / sqrt(200) = 41, over fills about std(300, 700, 300, 700) / 2 = 115
+    gs = [rng.exponential(m, 50) for m in (300.0, 700.0, 300.0, 700.0)]
+    r = fill_spread(gs)
+    se = mean_with_error(np.concatenate(gs))[1]
+    assert r["p"] < 1e-3 and r["se"] > 1.5 * se
+    # one fill, or sizes all equal: nothing to say
+    one = fill_spread([gs[0], []])
+    assert one["fills"] == 1 and math.isnan(one["se"]) and math.isnan(one["p"])
+    assert math.isnan(fill_spread([[5.0, 5.0], [5.0]])["p"])
+
+
+def test_stats_and_report_note_fills_that_disagree(tmp_path):
+    """AvalancheStats carries se_fills and p_fills where seeds are pooled, and the
+    analysis notes a point whose fills differ beyond sampling."""
+    from hopperjam.analysis.report import analyze
+
+    p0 = _point(3.0, 0.0, 1, [10, 20, 30], seed=0)
+    (r,) = AvalancheStats().compute([p0]).rows
+    assert math.isnan(r["se_fills"]) and math.isnan(r["p_fills"])
+    _study_point(tmp_path, range(10, 20), seed=0)
+    _study_point(tmp_path, range(100, 110), seed=1)
+    res = analyze(tmp_path)
+    (r,) = res.stats.rows
+    assert r["seeds"] == 2 and r["n"] == 20 and r["p_fills"] < 1e-3
+    # two fills of 10: std(14.5, 104.5) / sqrt(2) = 45
+    assert r["se_fills"] == pytest.approx(45.0)
+    (note,) = [n for n in res.notes if n.startswith("fills differ")]
+    assert note.endswith(f"2.5/0/1 (2 fills, p = {r['p_fills']:.2g}; se {r['se_s']:.3g} over "
+                         "avalanches, 45 over fills)")
+    assert "se_fills" in (tmp_path / "analysis" / "points.csv").read_text().splitlines()[0]
+    # fills that agree: no note
+    other = tmp_path / "b"
+    _study_point(other, range(10, 20), seed=0)
+    _study_point(other, range(11, 21), seed=1)
+    assert not [n for n in analyze(other).notes if n.startswith("fills differ")]

@@ -138,6 +138,37 @@ def mean_with_error(s) -> tuple[float, float]:
     return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
 
 
+def fill_spread(groups) -> dict:
+    """How the fills (seeds) of one point agree: ``groups`` holds one array of sizes per
+    fill (fills without sizes are skipped).
+
+    Returns dict(fills, se, p):
+
+    * ``se``: the standard error of the pooled mean sum(s) / n counted over fills, not
+      avalanches (the cluster-robust, or "sandwich", error of a ratio estimator:
+      se^2 = F/(F-1) sum_f (S_f - <s> n_f)^2 / n^2, with S_f and n_f the sum and number
+      of fill f's sizes; for fills of equal n it is std(fill means)/sqrt(F)). Avalanches
+      of one fill are correlated when a fill keeps its own mean (docs/validation.md, D =
+      4 d), and then this is the honest error; it is nan for fewer than two fills.
+    * ``p``: the Kruskal-Wallis p-value against "every fill draws its sizes from one
+      distribution" (scipy.stats.kruskal; nan for fewer than two fills, or all sizes
+      equal). A small p says the fills differ by more than sampling allows.
+    """
+    gs = [np.asarray(g, float) for g in groups]
+    gs = [g for g in gs if g.size]
+    F = len(gs)
+    if F < 2:
+        return dict(fills=F, se=math.nan, p=math.nan)
+    n = np.array([g.size for g in gs], float)
+    S = np.array([g.sum() for g in gs])
+    mean = S.sum() / n.sum()
+    se = math.sqrt(F / (F - 1) * float(np.sum((S - mean * n) ** 2))) / n.sum()
+    from scipy.stats import kruskal
+
+    p = math.nan if np.ptp(np.concatenate(gs)) == 0 else float(kruskal(*gs).pvalue)
+    return dict(fills=F, se=se, p=p)
+
+
 def ratio_with_error(a, se_a, b, se_b) -> tuple[float, float]:
     """(a / b, its standard error): the relative standard errors of a and b combined in
     quadrature (first-order propagation, a and b independent); nan where b is 0 or nan,
@@ -157,8 +188,11 @@ class AvalancheStats(_Computed):
     <s>, the budget has censored a long avalanche and <s> is biased low), and
     mean_s_cens = (sum of the sizes + the unfinished exits) / n, the maximum-likelihood
     mean of exponentially distributed sizes with the unfinished avalanches taken as
-    right-censored (for reference; the figures and fits use <s>), and grains: the
-    hopper's contents (None where unknown). Sizes in grains."""
+    right-censored (for reference; the figures and fits use <s>), grains: the
+    hopper's contents (None where unknown), and, where two seeds (fills) or more are
+    pooled, se_fills and p_fills: <s>'s standard error counted over fills and the
+    p-value of the fills agreeing (:func:`fill_spread`; nan otherwise). Sizes in
+    grains."""
 
     def __init__(self, pool_seeds: bool = True, min_avalanches: int = 1):
         self.pool_seeds = pool_seeds
@@ -177,6 +211,7 @@ class AvalancheStats(_Computed):
                 continue
             n_or = ps[0].n_orifices
             mean, se = mean_with_error(s)
+            spread = fill_spread([p.sizes for p in ps])
             rows.append(dict(D=k[0], w=k[1], n_orifices=n_or, mu=k[3],
                              seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
                              s_m=mean / n_or, se_s_m=se / n_or,
@@ -184,7 +219,8 @@ class AvalancheStats(_Computed):
                              open_s=int(max(p.open_size for p in ps)),
                              grains=min((p.grains for p in ps if p.grains), default=None),
                              mean_s_cens=(float(s.sum()) + sum(p.open_size for p in ps))
-                             / s.size if s.size else math.nan))
+                             / s.size if s.size else math.nan,
+                             se_fills=spread["se"], p_fills=spread["p"]))
         self._rows = rows
         self._sizes = {}
         for k, ps in groups.items():

@@ -81,6 +81,16 @@ def analyze(study) -> Results:
                          "hopper tells whether its size matters: at D = 4 d, hoppers 20-40 d "
                          "wide did not differ beyond the spread between fills, "
                          "docs/validation.md): " + ", ".join(big))
+    # fills (seeds) of one point that disagree: its avalanches are not independent, and
+    # the standard error counted over avalanches understates <s>'s uncertainty
+    split = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} ({r['seeds']} fills, p = "
+             f"{r['p_fills']:.2g}; se {r['se_s']:.3g} over avalanches, {r['se_fills']:.3g} "
+             f"over fills)" for r in stats.rows if r["p_fills"] < 0.05]
+    if split:
+        res.notes.append("fills differ by more than sampling allows (D/w/n_orifices; "
+                         "Kruskal-Wallis across seeds; <s>'s se and the fits count "
+                         "avalanches, so they understate the uncertainty; se_fills in "
+                         "points.csv counts fills): " + ", ".join(split))
     empty = [p.key for p in pts if p.sizes.size == 0]
     if empty:
         res.notes.append(f"{len(empty)} point(s) without a complete avalanche yet (left out): "
