@@ -153,14 +153,16 @@ def _uv(row) -> str:
 def tables_text(res: Results) -> str:
     """The tables as plain text (what ``hopperjam analyze`` prints)."""
     L = [f"study {res.study}", "",
-         "points (sizes in grains; se = standard error; open = exits of an avalanche left "
+         "points (sizes in grains; se = standard error; se_f = <s>'s se counted over fills "
+         "(seeds), where there are two or more; open = exits of an avalanche left "
          "unfinished at the end, not counted; <s>c = (sum s + open) / n, the exponential "
          "MLE with it censored):",
-         f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'n':>5} {'<s>':>9} {'se':>8} "
+         f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'n':>5} {'<s>':>9} {'se':>8} {'se_f':>8} "
          f"{'s_m':>9} {'se':>8} {'rse':>6} {'open':>6} {'<s>c':>7}"]
     for r in res.stats.rows:
         L.append(f"{r['D']:>5g} {r['w']:>6g} {r['n_orifices']:>4d} {r['mu']:>5g} {r['n']:>5d} "
                  f"{_f(r['mean_s'], '.1f'):>9} {_f(r['se_s'], '.1f'):>8} "
+                 f"{_f(r['se_fills'], '.1f'):>8} "
                  f"{_f(r['s_m'], '.1f'):>9} {_f(r['se_s_m'], '.1f'):>8} {_f(r['rse'], '.2f'):>6} "
                  f"{r['open_s']:>6d} {_f(r['mean_s_cens'], '.1f'):>7}")
     if res.s0 is not None:
