@@ -101,6 +101,21 @@ def test_dt_bound_matches_engine():
     assert dt_bound_for(c.contact, c.grains) == pytest.approx(dt_bound(c.contact_params(), st))
 
 
+def test_config_layer_does_not_load_the_kernels():
+    """Building and checking a config loads neither numba nor the engine (the config
+    layer never reaches the kernels; it takes the parameters from hopperjam.params)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from hopperjam.config import load_config; "
+            f"c = load_config({str(ROOT / 'configs' / 'quick.toml')!r}); c.contact_params(); "
+            "c.fill_grains(); print(sorted(m for m in sys.modules "
+            "if m.split('.')[0] == 'numba' or m in ('hopperjam.engine', 'hopperjam.kernels')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
+
+
 def test_overdamped_rejected():
     err, msg = _error(_with("contact", "gamma_n = 1e5"))
     assert err.field == "contact.gamma_n" and "overdamped" in msg

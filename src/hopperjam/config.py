@@ -27,15 +27,11 @@ else:  # pragma: no cover
 
 from .state import MASS_CONVENTIONS, mass_and_inertia, unit_mean_mass_density
 
-from .engine import ContactParams
+from .geometry import FILL_TOP_CLEARANCE
+from .params import ContactParams
 
 #: the engine's defaults (the paper's parameters) are the config's defaults
 _CP = ContactParams()
-
-try:
-    from .fill import FILL_TOP_CLEARANCE
-except ImportError:  # the fill module not available: its documented value
-    FILL_TOP_CLEARANCE = 2.0
 
 
 class ConfigError(ValueError):
@@ -399,9 +395,7 @@ class Config(BaseModel):
 
     # ------------------------------------------------------------ builders
     def contact_params(self):
-        """The engine's :class:`~hopperjam.engine.ContactParams`."""
-        from .engine import ContactParams
-
+        """The engine's :class:`~hopperjam.params.ContactParams`."""
         c = self.contact
         return ContactParams(kn=c.kn, kt=c.kt, gamma_n=c.gamma_n, gamma_t=c.gamma_t, mu=c.mu,
                              dt=c.dt, skin=c.skin, overlap_max=c.overlap_max)
@@ -476,14 +470,10 @@ def dt_bound_for(contact: Contact, grains: Grains) -> float:
     """Largest allowed dt [tau] for these grains: the engine's rule
     (:func:`hopperjam.engine.dt_bound`) applied to the lightest possible grain,
     of diameter (1-p) d: 1/10 of t_c = pi / sqrt(kn/m_eff - gamma_n^2/4),
-    m_eff = half its mass. 0 when overdamped."""
-    from .engine import DT_FRACTION_OF_CONTACT_TIME
+    m_eff = half its mass (:func:`hopperjam.params.dt_limit`). 0 when overdamped."""
+    from .params import dt_limit
 
-    meff = 0.5 * grains.lightest_mass()
-    w2 = contact.kn / meff - 0.25 * contact.gamma_n ** 2
-    if w2 <= 0.0:
-        return 0.0
-    return DT_FRACTION_OF_CONTACT_TIME * math.pi / math.sqrt(w2)
+    return dt_limit(contact.kn, contact.gamma_n, 0.5 * grains.lightest_mass())
 
 
 # ------------------------------------------------------------------ errors

@@ -6,54 +6,21 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
 
 import numba
 import numpy as np
 
 from .kernels import neighbors as nb
 from .kernels import step as ks
-from .kernels.contact import contact_time
+from .params import DT_FRACTION_OF_CONTACT_TIME, ContactParams, dt_limit
 from .state import GRAIN, Contacts, State
+
+__all__ = ["ContactParams", "DT_FRACTION_OF_CONTACT_TIME", "Engine", "SimulationError",
+           "check_params", "dt_bound", "numba_threads"]
 
 
 class SimulationError(RuntimeError):
     """A run stopped on a numerical failure (NaN, a grain outside the box, an overlap)."""
-
-
-@dataclass(frozen=True)
-class ContactParams:
-    """Contact-law and integration parameters (defaults: the paper / Rycroft et al. 2009).
-
-    kn [mg/d], kt [mg/d] (None: 2/7 kn), gamma_n [1/tau], gamma_t [1/tau]
-    (None: gamma_n / 2), mu [-], dt [tau], skin [d] (Verlet-list skin), g [d/tau^2],
-    overlap_max [d] (largest overlap tolerated before the run stops).
-    """
-
-    kn: float = 2.0e6
-    kt: float | None = None
-    gamma_n: float = 50.0
-    gamma_t: float | None = None
-    mu: float = 0.5
-    dt: float = 2.5e-5
-    skin: float = 0.1
-    g: float = 1.0
-    overlap_max: float = 0.05
-
-    @property
-    def kt_(self):
-        return 2.0 / 7.0 * self.kn if self.kt is None else self.kt
-
-    @property
-    def gamma_t_(self):
-        return 0.5 * self.gamma_n if self.gamma_t is None else self.gamma_t
-
-    def as_dict(self):
-        return asdict(self)
-
-
-#: the dt stability bound is this fraction of the shortest binary contact time
-DT_FRACTION_OF_CONTACT_TIME = 0.1
 
 
 def dt_bound(params: ContactParams, state: State):
@@ -63,12 +30,7 @@ def dt_bound(params: ContactParams, state: State):
     g = state.mobile
     if not np.any(g):
         return math.inf
-    mmin = float(state.mass[g].min())
-    meff = 0.5 * mmin
-    tc = contact_time(params.kn, params.gamma_n, meff)
-    if tc == 0.0:
-        return 0.0
-    return DT_FRACTION_OF_CONTACT_TIME * tc
+    return dt_limit(params.kn, params.gamma_n, 0.5 * float(state.mass[g].min()))
 
 
 def check_params(params: ContactParams, state: State):

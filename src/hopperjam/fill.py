@@ -31,11 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .engine import ContactParams, Engine
-from .geometry import GeometryError, Hopper, build_walls, n_grains_for
+from .geometry import FILL_TOP_CLEARANCE, GeometryError, Hopper, build_walls, n_grains_for
 from .state import GRAIN, WALL, State, mass_and_inertia
 
-#: the target fill height must stay this far [d] below the wall top
-FILL_TOP_CLEARANCE = 2.0
 #: free space [d] above the extended walls in the fill box
 FILL_BOX_MARGIN = 3.0
 

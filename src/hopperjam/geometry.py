@@ -43,6 +43,9 @@ PAPER_WIDTH_OVER_MAX_W = 2.0
 BOX_MARGIN_X = 2.0
 #: default space [d] above the wall top in the box (``Hopper.top`` overrides)
 BOX_MARGIN_TOP = 5.0
+#: a fill's target height must stay this far [d] below the wall top
+#: (:mod:`hopperjam.fill`; the config checks it)
+FILL_TOP_CLEARANCE = 2.0
 #: plug particles are spaced at this fraction of their diameter (slight overlap)
 PLUG_SPACING_FRACTION = 0.98
 #: tolerance used when counting how many bottom particles fill a segment

@@ -9,7 +9,6 @@ on i by j [mg], both particles get half of the pair's virial product:
 per-atom virial of a pair style (``Pair::ev_tally_xyz`` with newton on: half to each
 atom); ``compute stress/atom`` reports -W [mg d].
 """
-import numpy as np
 from numba import njit
 
 
