@@ -459,27 +459,47 @@ RESULTS = "results.sqlite"
 
 
 def read_point(pdir) -> dict:
-    """{'sizes': [...], 'status': str | None, 'open_size': int} of a point folder (no run
-    yet: [] / None / 0); open_size: exits of the unfinished avalanche so far."""
+    """{'sizes': [...], 'status': str | None, 'open_size': int, 't_used': float | None}
+    of a point folder (no run yet: [] / None / 0 / None), read from its results
+    database in one connection; open_size: exits of the unfinished avalanche so far;
+    t_used: the simulated discharge time [tau] at the last checkpoint (the checkpoint's
+    time less the fill's, ``fill.ckpt.npz``), None before one."""
+    empty = {"sizes": [], "status": None, "open_size": 0, "t_used": None}
     db = Path(pdir) / RESULTS
     if not db.exists():
-        return {"sizes": [], "status": None}
+        return empty
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
     try:
-        if not con.execute("SELECT name FROM sqlite_master WHERE name='runs'").fetchone():
-            return {"sizes": [], "status": None}
+        tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master")}
+        if "runs" not in tables:
+            return empty
         row = con.execute("SELECT run_id, status FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
         if row is None:
-            return {"sizes": [], "status": None}
+            return empty
         sizes = [r[0] for r in con.execute(
             "SELECT size FROM avalanches WHERE run_id = ? ORDER BY idx", (row[0],))]
         # exits of the avalanche still in progress at the last commit (a lower bound of
         # its size: a budget that ends a point inside a long avalanche censors it)
         open_size = con.execute("SELECT COUNT(*) FROM exits WHERE run_id = ? AND avalanche = ?",
                                 (row[0], len(sizes))).fetchone()[0]
-        return {"sizes": sizes, "status": row[1], "open_size": int(open_size)}
+        ck = con.execute("SELECT time FROM checkpoints ORDER BY run_id DESC LIMIT 1"
+                         ).fetchone() if "checkpoints" in tables else None
     finally:
         con.close()
+    return {"sizes": sizes, "status": row[1], "open_size": int(open_size),
+            "t_used": _time_since_fill(pdir, ck[0]) if ck else None}
+
+
+def _time_since_fill(pdir, t_checkpoint: float):
+    """``t_checkpoint`` [tau] less the time of the point's fill (``fill.ckpt.npz``), or
+    None without that checkpoint."""
+    import numpy as np
+
+    ck = Path(pdir) / "fill.ckpt.npz"
+    if not ck.is_file():
+        return None
+    with np.load(ck, allow_pickle=False) as f:
+        return float(t_checkpoint) - float(f["time"])
 
 
 def _call_cli(argv, log: Path) -> int:
@@ -567,7 +587,7 @@ def point_task(pdir: str, stop: dict) -> dict:
         if decision != "more":
             reason = decision
             break
-        if st["status"] == "done" and _max_time_reached(pdir, rule):
+        if st["status"] == "done" and _budget_spent(st["t_used"], rule):
             reason = "budget"
             break
         text = cfg_path.read_text()
@@ -594,31 +614,6 @@ def point_result(key, sizes, reason, wall_s) -> dict:
     n = len(sizes)
     return {"key": key, "n": n, "mean": (sum(sizes) / n) if n else math.nan,
             "rse": rel_std_error(sizes), "reason": reason, "wall_s": wall_s}
-
-
-def _time_used(pdir: Path):
-    """Simulated discharge time [tau] of a point's run at its last checkpoint, or None."""
-    import numpy as np
-
-    db, ck = Path(pdir) / RESULTS, Path(pdir) / "fill.ckpt.npz"
-    if not db.exists() or not ck.is_file():
-        return None
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
-    try:
-        has = con.execute("SELECT name FROM sqlite_master WHERE name='checkpoints'").fetchone()
-        row = con.execute("SELECT time FROM checkpoints ORDER BY run_id DESC LIMIT 1"
-                          ).fetchone() if has else None
-    finally:
-        con.close()
-    if row is None:
-        return None
-    with np.load(ck, allow_pickle=False) as f:
-        return float(row[0]) - float(f["time"])
-
-
-def _max_time_reached(pdir: Path, rule: Stop) -> bool:
-    """Whether the stored run has used its run.max_time (from its last checkpoint)."""
-    return rule.max_time is not None and _budget_spent(_time_used(pdir), rule)
 
 
 def _budget_spent(used, rule: Stop) -> bool:
@@ -679,9 +674,9 @@ def study_status(out) -> dict:
                              f"study run writes ({why})") from None
         try:
             st = read_point(pdir)
-            used = _time_used(pdir)
         except sqlite3.Error:  # (a database a worker is creating just now)
-            st, used = {"sizes": [], "status": None}, None
+            st = {"sizes": [], "status": None, "t_used": None}
+        used = st["t_used"]
         sizes = st["sizes"]
         n = len(sizes)
         mean, se = mean_with_error(sizes)
@@ -991,7 +986,7 @@ class Study:
         dec, _ = p.stop.decide(st["sizes"])
         if dec != "more":
             return True
-        return st["status"] == "done" and _max_time_reached(self.pdir(p), p.stop)
+        return st["status"] == "done" and _budget_spent(st["t_used"], p.stop)
 
     # ------------------------------------------------------------- estimate
     def estimate(self, grain_steps_per_s: float, workers: int) -> dict:
@@ -1007,11 +1002,11 @@ class Study:
             s0 = _S0_PRIOR[0] * math.exp(_S0_PRIOR[1] * p.D ** 2)
             s = s0 if p.n_orifices == 1 else 3.0 * s0 * p.n_orifices
             rate = _RATE_PRIOR * (1 if p.n_orifices == 1 else 1.5)
-            have = len(read_point(self.pdir(p))["sizes"]) if (self.pdir(p) / RESULTS).exists() \
-                else 0
+            st = read_point(self.pdir(p))
+            have = len(st["sizes"])
             n_left = max(0, p.stop.expected() - have)
             t_av = s / rate + 1.5 * c.protocol.t_quiet + 0.5
-            used = _time_used(self.pdir(p))
+            used = st["t_used"]
             if have >= 2 and used:  # a resumed point: its own pace so far
                 t_av = used / have
             t = n_left * t_av
@@ -1061,7 +1056,7 @@ class Study:
 
         def used(p):
             try:
-                return _time_used(self.pdir(p))
+                return read_point(self.pdir(p))["t_used"]
             except sqlite3.Error:  # (a database a worker is creating just now)
                 return None
 
