@@ -346,3 +346,11 @@ def test_stats_and_report_note_fills_that_disagree(tmp_path):
     _study_point(other, range(10, 20), seed=0)
     _study_point(other, range(11, 21), seed=1)
     assert not [n for n in analyze(other).notes if n.startswith("fills differ")]
+
+
+def test_format_mean():
+    from hopperjam.analysis.core import format_mean
+
+    assert format_mean(12.345, 1.5) == "12.3 +- 1.5"
+    assert format_mean(12.345, float("nan"), ".2f") == "12.35"  # one value: no error
+    assert format_mean(float("nan"), float("nan")) == "-"  # none

@@ -815,11 +815,11 @@ def cmd_show(args) -> int:
 
 
 def _mean_se(sizes) -> str:
-    """'<s> +- se' of a list of sizes (``analysis.core.mean_with_error``; n/a for one)."""
-    from .analysis.core import mean_with_error
+    """'<s> +- se' of a list of sizes (``analysis.core.mean_with_error``; <s> alone for
+    one)."""
+    from .analysis.core import format_mean, mean_with_error
 
-    m, e = mean_with_error(sizes)
-    return f"{m:.2f} +- {e:.2f}" if e == e else f"{m:.2f} +- n/a"
+    return format_mean(*mean_with_error(sizes), ".2f")
 
 
 def _print_run(store, run_id):

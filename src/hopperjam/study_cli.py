@@ -133,6 +133,7 @@ def _status(out, as_json) -> int:
     import json
     import math
 
+    from .analysis.core import format_mean
     from .studies import STATES, study_status
 
     st = study_status(out)
@@ -150,8 +151,7 @@ def _status(out, as_json) -> int:
     for r in st["points"]:
         t = "-" if r["t_used"] is None else f"{r['t_used']:.0f}"
         t += "" if r["max_time"] is None else f"/{r['max_time']:g}"
-        s = "-" if math.isnan(r["mean"]) else (
-            f"{r['mean']:.1f}" + ("" if math.isnan(r["se"]) else f" +- {r['se']:.1f}"))
+        s = format_mean(r["mean"], r["se"])
         state = r["state"] + (f" ({r['why']})" if r["why"] else "")
         if r["state"] == "partial" and r["age_s"] is not None:
             state += f" (written {_ago(r['age_s'])} ago)"

@@ -169,6 +169,14 @@ def fill_spread(groups) -> dict:
     return dict(fills=F, se=se, p=p)
 
 
+def format_mean(mean, se, fmt: str = ".1f") -> str:
+    """A mean and its standard error as text, "m +- se" in the format ``fmt``: "m" alone
+    where se is nan (one value), "-" where the mean is nan (none)."""
+    if mean != mean:
+        return "-"
+    return format(mean, fmt) + ("" if se != se else f" +- {format(se, fmt)}")
+
+
 def ratio_with_error(a, se_a, b, se_b) -> tuple[float, float]:
     """(a / b, its standard error): the relative standard errors of a and b combined in
     quadrature (first-order propagation, a and b independent); nan where b is 0 or nan,
