@@ -12,15 +12,10 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from hopperjam.validate import compare_sizes, enhancement, mean_with_error, plot_avalanche_check
+from hopperjam.validate import (compare_sizes, enhancement, mean_with_error, plot_avalanche_check,
+                                pooled_sizes)
 
 HERE = Path(__file__).resolve().parent
-
-
-def pooled(point):
-    return np.concatenate([np.asarray(r["sizes"], np.int64) for r in point["runs"]])
 
 
 def ratios(data):
@@ -29,14 +24,14 @@ def ratios(data):
     ("wide": one centred orifice in a hopper wider than the single point's, its mean
     size and its ratio to s0 with the two-sided rank test's p)."""
     pts = json.loads(Path(data).read_text())["points"]
-    s0 = pooled(pts["single"])
+    s0 = pooled_sizes(pts["single"])
     m, e = mean_with_error(s0)
     res = {"single": [dict(D=pts["single"]["D"], n=int(s0.size), mean=m, err=e,
                            sizes=s0.tolist())], "double": [], "control": [], "wide": []}
     for key, p in sorted(pts.items(), key=lambda kv: kv[1].get("w", 0.0)):
         if key == "single":
             continue
-        s = pooled(p)
+        s = pooled_sizes(p)
         if p["n_orifices"] == 1:
             # one centred orifice in a wider hopper: that of the two-orifice point whose
             # width 2 D + w + 12 d it has (validate --avalanches' rule)

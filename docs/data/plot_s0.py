@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hopperjam.validate import exponential_tail, mean_with_error, plot_avalanche_check, s0_fit
+from hopperjam.validate import (exponential_tail, mean_with_error, plot_avalanche_check,
+                                pooled_sizes, s0_fit)
 
 HERE = Path(__file__).resolve().parent
 
@@ -24,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 def _summary(p):
     """A single-orifice point of a data file, every seed pooled: {D, n, mean, err,
     sizes, seeds, width}."""
-    s = np.concatenate([np.asarray(r["sizes"], np.int64) for r in p["runs"]])
+    s = pooled_sizes(p)
     m, e = mean_with_error(s)
     return dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
                 seeds=[r["seed"] for r in p["runs"]], width=p["width"])

@@ -725,6 +725,12 @@ def _batch(todo, points, hoppers, starts, store, settings, n_avalanches, wall_bu
                                      starts[r][1], st.time, wall, int(np.sum(st.kind == GRAIN)))
 
 
+def pooled_sizes(point) -> np.ndarray:
+    """The avalanche sizes [grains] of a point of a docs/data/avalanches_D*.json file
+    (``{"runs": [{"seed", "sizes", ...}, ...]}``, one run per fill), every fill pooled."""
+    return np.concatenate([np.asarray(r["sizes"], np.int64) for r in point["runs"]])
+
+
 def compare_sizes(a, b, alternative="greater"):
     """Ratio of the mean sizes ``<a> / <b>`` with its error, and a rank test.
 
