@@ -1,0 +1,144 @@
+"""Do the fills of one point agree? The single-orifice D = 4 d avalanches of
+docs/data/avalanches_D4.json (every "single*" point: hoppers 20, 30 and 40 d wide, one
+run per fill), fill by fill. Prints the table and the tests of docs/validation.md
+("Fills at D = 4 d"):
+
+* the dispersion of the fill means, T = sum_f n_f (m_f - m)^2 / m^2 (m: the pooled
+  mean; for exponential sizes with one common mean each term is about chi^2_1), and its
+  p-value by simulation: exponential sizes with the fills' n, ``N_SIM`` sets;
+* the same p-value with the pooled sizes shuffled among the fills instead (no assumption
+  on the sizes' distribution);
+* the Kruskal-Wallis test across fills and <s>'s standard error counted over fills
+  (:func:`hopperjam.analysis.core.fill_spread`);
+* order within a fill: the mean autocorrelation of the sizes at lags 1-10 about the
+  fill's own mean, against ``N_PERM`` shuffles within each fill (a fill whose mean
+  drifts gives a positive one; a fill with a constant mean of its own does not);
+* a trend within each fill: Spearman's rank correlation of size with avalanche index.
+
+Sizes in grains, widths in d.
+
+    python docs/data/fills.py
+"""
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from hopperjam.analysis.core import fill_spread, mean_with_error
+
+HERE = Path(__file__).resolve().parent
+N_SIM = 20000
+N_PERM = 2000
+LAGS = 10
+SEED = 2026
+
+
+def fills(folder=HERE):
+    """[{width, seed, sizes}]: every fill of the single-orifice D = 4 d points, in the
+    order of the data file (width, then seed)."""
+    pts = json.loads((Path(folder) / "avalanches_D4.json").read_text())["points"]
+    out = []
+    for key, p in pts.items():
+        if key.startswith("single") and p.get("n_orifices", 1) == 1:
+            out += [dict(width=float(p["width"]), seed=int(r["seed"]),
+                         sizes=np.asarray(r["sizes"], float)) for r in p["runs"]]
+    return sorted(out, key=lambda f: (f["width"], f["seed"]))
+
+
+def dispersion(groups) -> float:
+    """T = sum_f n_f (m_f - m)^2 / m^2 of the size arrays ``groups``."""
+    n = np.array([g.size for g in groups], float)
+    m_f = np.array([g.mean() for g in groups])
+    m = float(np.sum(n * m_f) / n.sum())
+    return float(np.sum(n * (m_f - m) ** 2) / m ** 2)
+
+
+def dispersion_p(groups, n_sim=N_SIM, seed=SEED) -> float:
+    """P(T >= T observed) for exponential sizes with one common mean and the fills' n
+    (T does not depend on that mean), by ``n_sim`` simulated sets."""
+    rng = np.random.default_rng(seed)
+    t_obs = dispersion(groups)
+    sizes = [g.size for g in groups]
+    hits = sum(dispersion([rng.exponential(1.0, k) for k in sizes]) >= t_obs
+               for _ in range(n_sim))
+    return hits / n_sim
+
+
+def dispersion_perm_p(groups, n_perm=N_SIM, seed=SEED) -> float:
+    """P(T >= T observed) when the pooled sizes are dealt out to the fills at random
+    (``n_perm`` shuffles; no assumption on the sizes' distribution)."""
+    rng = np.random.default_rng(seed)
+    t_obs = dispersion(groups)
+    pooled = np.concatenate(groups)
+    cuts = np.cumsum([g.size for g in groups])[:-1]
+    hits = sum(dispersion(np.split(rng.permutation(pooled), cuts)) >= t_obs
+               for _ in range(n_perm))
+    return hits / n_perm
+
+
+def order_acf(groups, lags=LAGS) -> float:
+    """The mean over lags 1..``lags`` of the sizes' autocorrelation about each fill's own
+    mean, the fills pooled (lagged products summed over fills, over the pooled variance)."""
+    num, cnt, var, nv = np.zeros(lags), np.zeros(lags), 0.0, 0
+    for g in groups:
+        x = g - g.mean()
+        var, nv = var + float(x @ x), nv + x.size
+        for k in range(1, min(lags, x.size - 1) + 1):
+            num[k - 1] += float(x[:-k] @ x[k:])
+            cnt[k - 1] += x.size - k
+    ok = cnt > 0
+    return float(np.mean(num[ok] / cnt[ok]) / (var / nv))
+
+
+def order_p(groups, n_perm=N_PERM, seed=SEED) -> tuple[float, float]:
+    """(observed :func:`order_acf`, the fraction of ``n_perm`` shuffles within each fill
+    whose value is at least as large)."""
+    rng = np.random.default_rng(seed)
+    obs = order_acf(groups)
+    hits = sum(order_acf([rng.permutation(g) for g in groups]) >= obs for _ in range(n_perm))
+    return obs, hits / n_perm
+
+
+def summary(folder=HERE) -> dict:
+    """Everything the script prints: {fills: [{width, seed, n, mean, se, rho, rho_p}],
+    n, mean, se (over avalanches), se_fills, kw_p, T, T_p (exponential sizes), T_perm_p
+    (shuffled sizes), cv (std / mean of the pooled sizes; 1 for exponential ones), acf,
+    acf_p}."""
+    fs = fills(folder)
+    groups = [f["sizes"] for f in fs]
+    rows = []
+    for f in fs:
+        m, e = mean_with_error(f["sizes"])
+        rho, rho_p = stats.spearmanr(np.arange(f["sizes"].size), f["sizes"])
+        rows.append(dict(width=f["width"], seed=f["seed"], n=int(f["sizes"].size), mean=m,
+                         se=e, rho=float(rho), rho_p=float(rho_p)))
+    pooled = np.concatenate(groups)
+    m, e = mean_with_error(pooled)
+    spread = fill_spread(groups)
+    acf, acf_p = order_p(groups)
+    return dict(fills=rows, n=int(pooled.size), mean=m, se=e, se_fills=spread["se"],
+                kw_p=spread["p"], T=dispersion(groups), T_p=dispersion_p(groups),
+                T_perm_p=dispersion_perm_p(groups), cv=float(pooled.std(ddof=1) / m), acf=acf,
+                acf_p=acf_p)
+
+
+def main():
+    s = summary()
+    print("| hopper width [d] | seed | n | <s> +- se [grains] | trend: Spearman rho (p) |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in s["fills"]:
+        print(f"| {r['width']:g} | {r['seed']} | {r['n']} | {r['mean']:.0f} +- {r['se']:.0f} | "
+              f"{r['rho']:+.2f} ({r['rho_p']:.2f}) |")
+    print(f"\n{len(s['fills'])} fills, n = {s['n']}: <s> = {s['mean']:.1f}, se {s['se']:.1f} over "
+          f"avalanches, {s['se_fills']:.1f} over fills")
+    print(f"dispersion of the fill means T = {s['T']:.1f} ({len(s['fills']) - 1} dof), "
+          f"p = {s['T_p']:.3f} for exponential sizes ({N_SIM} simulated sets), "
+          f"{s['T_perm_p']:.3f} with the sizes shuffled among the fills ({N_SIM} shuffles; "
+          f"std/mean of the sizes {s['cv']:.2f}); Kruskal-Wallis p = {s['kw_p']:.3f}")
+    print(f"order within fills: mean autocorrelation at lags 1-{LAGS} = {s['acf']:+.3f}, "
+          f"p = {s['acf_p']:.2f} ({N_PERM} shuffles within fills)")
+
+
+if __name__ == "__main__":
+    main()
