@@ -13,7 +13,8 @@ run per fill), fill by fill. Prints the table and the tests of docs/validation.m
 * order within a fill: the mean autocorrelation of the sizes at lags 1-10 about the
   fill's own mean, against ``N_PERM`` shuffles within each fill (a fill whose mean
   drifts gives a positive one; a fill with a constant mean of its own does not);
-* a trend within each fill: Spearman's rank correlation of size with avalanche index.
+* a trend within each fill: Spearman's rank correlation of size with avalanche index;
+* the fit <s> = A exp(C D^2) with D = 4 d as every fill pooled, its error over fills.
 
 Sizes in grains, widths in d.
 
@@ -100,11 +101,29 @@ def order_p(groups, n_perm=N_PERM, seed=SEED) -> tuple[float, float]:
     return obs, hits / n_perm
 
 
+def fit_with_fills(folder=HERE, D4=None) -> dict:
+    """<s> = A exp(C D^2) (:func:`hopperjam.validate.s0_fit`) through the single points
+    of D = 3 and 3.5 d (20 d hoppers; their fills agree, so their errors count
+    avalanches) and D = 4 d with every fill of :func:`fills` pooled, its error counted
+    over fills (``D4``: (mean, se), made here when None). Returns the fit's dict."""
+    from hopperjam.validate import pooled_sizes, s0_fit
+
+    D, s, ds = [], [], []
+    for name, d in (("avalanches_D3.json", 3.0), ("avalanches_D35.json", 3.5)):
+        p = json.loads((Path(folder) / name).read_text())["points"]["single"]
+        m, e = mean_with_error(pooled_sizes(p))
+        D, s, ds = D + [d], s + [m], ds + [e]
+    if D4 is None:
+        groups = [f["sizes"] for f in fills(folder)]
+        D4 = (mean_with_error(np.concatenate(groups))[0], fill_spread(groups)["se"])
+    return s0_fit(D + [4.0], s + [D4[0]], ds + [D4[1]])
+
+
 def summary(folder=HERE) -> dict:
     """Everything the script prints: {fills: [{width, seed, n, mean, se, rho, rho_p}],
     n, mean, se (over avalanches), se_fills, kw_p, T, T_p (exponential sizes), T_perm_p
     (shuffled sizes), cv (std / mean of the pooled sizes; 1 for exponential ones), acf,
-    acf_p}."""
+    acf_p, fit (:func:`fit_with_fills`)}."""
     fs = fills(folder)
     groups = [f["sizes"] for f in fs]
     rows = []
@@ -117,7 +136,8 @@ def summary(folder=HERE) -> dict:
     m, e = mean_with_error(pooled)
     spread = fill_spread(groups)
     acf, acf_p = order_p(groups)
-    return dict(fills=rows, n=int(pooled.size), mean=m, se=e, se_fills=spread["se"],
+    fit = fit_with_fills(folder, (m, spread["se"]))
+    return dict(fit=fit, fills=rows, n=int(pooled.size), mean=m, se=e, se_fills=spread["se"],
                 kw_p=spread["p"], T=dispersion(groups), T_p=dispersion_p(groups),
                 T_perm_p=dispersion_perm_p(groups), cv=float(pooled.std(ddof=1) / m), acf=acf,
                 acf_p=acf_p)
@@ -138,6 +158,10 @@ def main():
           f"std/mean of the sizes {s['cv']:.2f}); Kruskal-Wallis p = {s['kw_p']:.3f}")
     print(f"order within fills: mean autocorrelation at lags 1-{LAGS} = {s['acf']:+.3f}, "
           f"p = {s['acf_p']:.2f} ({N_PERM} shuffles within fills)")
+    f = s["fit"]
+    print(f"<s> = A exp(C D^2) with D = 4 d as all fills pooled, se over fills: C = {f['C']:.3f} "
+          f"+- {f['dC']:.3f}, A = {f['A']:.2f} +- {f['dA']:.2f}, chi2/dof = {f['chi2']:.2f}/"
+          f"{f['dof']}")
 
 
 if __name__ == "__main__":
