@@ -247,19 +247,20 @@ def test_damaged_point_folder_is_one_line(tmp_path, capsys, point_json, db, why)
         assert err.startswith(f"hopperjam: error: {pdir}/{why}") and err.count("\n") == 1
 
 
-def _study_point(root, sizes, seed=0):
-    """A point folder of a study at D = 2.5 d, one orifice, in the tiny hopper, with
-    ``sizes`` stored as its avalanches; returns (its folder, its config text)."""
+def _study_point(root, sizes, seed=0, D=2.5):
+    """A point folder of a study at D (point.json; 2.5 d), one orifice, in the tiny
+    hopper, with ``sizes`` stored as its avalanches; returns (its folder, its config
+    text)."""
     import json
 
     from hopperjam.store import Store
     from tiny import tiny_hopper
 
-    pdir = root / "points" / f"D2.5_n1_w0_mu0.5_s{seed}"
+    pdir = root / "points" / f"D{D:g}_n1_w0_mu0.5_s{seed}"
     pdir.mkdir(parents=True)
     cfg = tiny_hopper()
     (pdir / "config.toml").write_text(cfg)
-    (pdir / "point.json").write_text(json.dumps(dict(key=pdir.name, D=2.5, w=0.0, n_orifices=1,
+    (pdir / "point.json").write_text(json.dumps(dict(key=pdir.name, D=D, w=0.0, n_orifices=1,
                                                      mu=0.5, seed=seed)))
     with Store(pdir / "results.sqlite") as st:
         rid = st.new_run("discharge", cfg, seed, "test")
@@ -354,3 +355,32 @@ def test_format_mean():
     assert format_mean(12.345, 1.5) == "12.3 +- 1.5"
     assert format_mean(12.345, float("nan"), ".2f") == "12.35"  # one value: no error
     assert format_mean(float("nan"), float("nan")) == "-"  # none
+
+
+def test_s0_fit_with_errors_over_fills(tmp_path):
+    """S0Fit(errors="fills") takes, at a point whose fills disagree, the larger of the
+    two standard errors; the report gives that fit beside the usual one."""
+    from hopperjam.analysis.report import analyze, comparison, tables_text
+
+    rng = np.random.default_rng(RNG_SEED)
+    for D, means in ((3.0, (20.0, 20.0)), (3.5, (60.0, 60.0)), (4.0, (150.0, 450.0))):
+        for seed, m in enumerate(means):
+            _study_point(tmp_path, np.maximum(1, rng.exponential(m, 40).round()), seed, D)
+    res = analyze(tmp_path)
+    rows = {r["D"]: r for r in res.stats.rows}
+    assert rows[4.0]["p_fills"] < 0.05 and rows[3.0]["p_fills"] > 0.05
+    assert rows[4.0]["se_fills"] > rows[4.0]["se_s"]
+    alt = {r["D"]: r["se_s0"] for r in res.s0_fills._rows}
+    assert alt[4.0] == rows[4.0]["se_fills"] and alt[3.0] == rows[3.0]["se_s"]
+    assert res.s0_fills.fit["dC"] > res.s0.fit["dC"]
+    g = res.s0_fills.fit
+    assert f"C = {g['C']:.3f} +- {g['dC']:.3f} 1/d^2" in tables_text(res)
+    assert "with the errors counted over fills" in comparison(res)[0][1]
+    # fills that agree everywhere: no second fit
+    other = tmp_path / "agree"
+    for D in (3.0, 4.0):
+        for seed in (0, 1):
+            _study_point(other, range(int(10 * D), int(10 * D) + 10), seed, D)
+    assert analyze(other).s0_fills is None
+    with pytest.raises(AnalysisError, match="errors = 'seeds'"):
+        S0Fit(errors="seeds")

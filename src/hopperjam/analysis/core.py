@@ -297,19 +297,31 @@ class S0Fit(_Computed):
     """The single-orifice mean avalanche size s0(D) (the paper's Fig. 3b) and the fit
     s0 = A exp(C D^2) (the paper: "exponential-squared dependence ... e^{0.26 D^2}",
     after To et al. / Janda et al. 2008), weighted by the standard errors of <s>
-    (:func:`exp_fit` in D^2). ``mu``: only points with this friction (None: all)."""
+    (:func:`exp_fit` in D^2). ``mu``: only points with this friction (None: all).
+    ``errors``: "avalanches" (std(s)/sqrt(n), the default) or "fills": at points whose
+    fills disagree (p_fills < ``FILLS_ALPHA``, :func:`fill_spread`) the larger of that
+    and the error over fills, since their avalanches are not independent."""
 
     PAPER_C = 0.26
+    FILLS_ALPHA = 0.05
 
-    def __init__(self, mu=None):
+    def __init__(self, mu=None, errors: str = "avalanches"):
+        if errors not in ("avalanches", "fills"):
+            raise AnalysisError(f"S0Fit errors = {errors!r}: must be 'avalanches' or 'fills'")
         self.mu = mu
+        self.errors = errors
+
+    def _se(self, r) -> float:
+        if self.errors == "fills" and r["p_fills"] < self.FILLS_ALPHA:
+            return max(r["se_s"], r["se_fills"])
+        return r["se_s"]
 
     def compute(self, stats: AvalancheStats):
         rows = [r for r in stats.rows if r["n_orifices"] == 1
                 and (self.mu is None or abs(r["mu"] - self.mu) < 1e-12)]
         if not rows:
             raise AnalysisError("no single-orifice points (n_orifices = 1): no s0(D)")
-        self._rows = [dict(D=r["D"], mu=r["mu"], n=r["n"], s0=r["mean_s"], se_s0=r["se_s"])
+        self._rows = [dict(D=r["D"], mu=r["mu"], n=r["n"], s0=r["mean_s"], se_s0=self._se(r))
                       for r in sorted(rows, key=lambda r: r["D"])]
         D = np.array([r["D"] for r in self._rows])
         s = np.array([r["s0"] for r in self._rows])

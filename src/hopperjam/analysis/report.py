@@ -38,6 +38,9 @@ class Results:
     profiles: FlowProfiles | None = None
     flow: FlowCorrelation | None = None
     notes: list = field(default_factory=list)
+    #: the s0 fit with the errors of points whose fills disagree counted over fills
+    #: (S0Fit(errors="fills")); None where no single-orifice point's fills disagree
+    s0_fills: S0Fit | None = None
 
 
 def _settings(study: Path) -> dict:
@@ -99,6 +102,9 @@ def analyze(study) -> Results:
         res.s0 = S0Fit().compute(stats)
     except AnalysisError as e:
         res.notes.append(f"s0: {e}")
+    if res.s0 is not None and res.s0.fit is not None and any(
+            r["n_orifices"] == 1 and r["p_fills"] < S0Fit.FILLS_ALPHA for r in stats.rows):
+        res.s0_fills = S0Fit(errors="fills").compute(stats)
     try:
         res.sizes = SizeDistribution(x_min=st["tail_x_min"]).compute(stats)
     except AnalysisError as e:
@@ -170,6 +176,10 @@ def tables_text(res: Results) -> str:
         L += ["", "s0(D) = A exp(C D^2):" + (
             f" A = {f['A']:.3g} +- {f['dA']:.2g} grains, C = {f['C']:.3f} +- {f['dC']:.3f} "
             f"1/d^2 (paper: C = 0.26)" if f else " one D only, no fit")]
+        if res.s0_fills is not None:
+            g = res.s0_fills.fit
+            L.append(f"  with the errors over fills where the fills differ: A = {g['A']:.3g} "
+                     f"+- {g['dA']:.2g} grains, C = {g['C']:.3f} +- {g['dC']:.3f} 1/d^2")
     if res.sizes is not None:
         p = res.sizes.pooled
         L += ["", f"s/<s> tail (x > {res.sizes.x_min:g}): P ~ exp(-x/lam), lam = "
@@ -324,9 +334,14 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
             verdict = "inconclusive (standard error of C above half the paper's value)"
         else:
             verdict = "agrees (within 2 se)" if ok else "differs (more than 2 se)"
+        alt = ""
+        if res.s0_fills is not None:
+            g = res.s0_fills.fit
+            alt = (f"; C = {g['C']:.3f} +- {g['dC']:.3f} with the errors counted over fills "
+                   f"where the fills differ")
         rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)",
                      f"s0 = {f['A']:.3g} exp(({f['C']:.3f} +- {f['dC']:.3f}) D^2) from "
-                     f"{f['n']} D values", verdict))
+                     f"{f['n']} D values" + alt, verdict))
     else:
         rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)", "no fit (fewer than 2 single-orifice D)",
                      "n/a"))
