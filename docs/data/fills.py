@@ -18,9 +18,12 @@ run per fill), fill by fill. Prints the table and the tests of docs/validation.m
 
 Sizes in grains, widths in d.
 
-    python docs/data/fills.py
+    python docs/data/fills.py [OUT.png]
+
+OUT (the figure, :func:`plot`) defaults to docs/figures/fills_D4.png.
 """
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -143,8 +146,41 @@ def summary(folder=HERE) -> dict:
                 acf_p=acf_p)
 
 
+def plot(s, path):
+    """The figure: each fill's <s> with its standard error, by hopper width, against the
+    pooled mean with its error over avalanches (dark band) and over fills (light band).
+    ``s``: :func:`summary`'s dict. Writes ``path`` and returns the Figure."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
+    rows = s["fills"]
+    x = np.arange(len(rows))
+    ax.axhspan(s["mean"] - s["se_fills"], s["mean"] + s["se_fills"], color="0.9",
+               label=f"pooled <s> +- se over fills ({s['se_fills']:.0f})")
+    ax.axhspan(s["mean"] - s["se"], s["mean"] + s["se"], color="0.75",
+               label=f"+- se over avalanches ({s['se']:.0f})")
+    ax.axhline(s["mean"], color="k", lw=0.8)
+    colors = {w: f"C{i}" for i, w in enumerate(sorted({r["width"] for r in rows}))}
+    for w, c in colors.items():
+        k = [i for i, r in enumerate(rows) if r["width"] == w]
+        ax.errorbar(x[k], [rows[i]["mean"] for i in k], [rows[i]["se"] for i in k], fmt="o",
+                    color=c, capsize=3, label=f"hopper {w:g} d wide")
+    ax.set_xticks(x, [f"seed {r['seed']}\nn = {r['n']}" for r in rows], fontsize=8)
+    ax.set_ylabel("<s> of the fill [grains]")
+    ax.set_title(f"one orifice, D = 4 d: {len(rows)} fills (spread p = {s['T_perm_p']:.3f})",
+                 fontsize=10)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.savefig(path, dpi=120)
+    return fig
+
+
 def main():
     s = summary()
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE.parent / "figures" / "fills_D4.png"
+    plot(s, out)
     print("| hopper width [d] | seed | n | <s> +- se [grains] | trend: Spearman rho (p) |")
     print("| --- | --- | --- | --- | --- |")
     for r in s["fills"]:
