@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 
@@ -160,6 +162,10 @@ def test_validate_avalanches_pools_seeds(monkeypatch, capsys, tmp_path):
     assert one["n"] == 12 and one["mean"] == pytest.approx(60 / 12)
     assert one["t"] == 30.0
     assert two["n"] == 12 and two["sm"] == pytest.approx(one["mean"])  # <s>/2, sizes doubled
+    # the seeds (fills) against each other: se over fills of sums 10, 20, 30 of 4 sizes
+    # each, mean 5: sqrt(3/2 * (10^2 + 0 + 10^2)) / 12
+    assert one["se_fills"] == pytest.approx(math.sqrt(1.5 * 200.0) / 12)
+    assert 0 < one["p_fills"] < 1 and f"p = {one['p_fills']:.2g}, se over fills 1.4" in out
 
 
 def test_avalanche_point_continues_its_stored_run(tmp_path):

@@ -402,6 +402,16 @@ def _validate_avalanches(args) -> int:
               f"{t['lam_over_mean']:>10.2f} {t['ks_p']:>6.2f} {r['t_discharge']:>8.0f} "
               f"{r['wall']:>8.0f}", flush=True)
         ok &= bool(t["ks_p"] > 0.01)
+    if len(seeds) > 1:  # the fills (seeds) against each other (analysis.core.fill_spread)
+        from .analysis.core import fill_spread
+
+        print("fills: Kruskal-Wallis p of the seeds agreeing; <s>'s se over fills "
+              "(small p: the se over avalanches above understates the uncertainty)")
+        for p in out["single"]:
+            f = fill_spread(p["sizes_by_seed"])
+            p.update(se_fills=f["se"], p_fills=f["p"])
+            print(f"{p['D']:>6g}  p = {f['p']:.2g}, se over fills {f['se']:.1f} (over "
+                  f"avalanches {p['err']:.1f})")
     good = [p for p in out["single"] if p["n"] >= 2 and p["err"] > 0]
     if len(good) >= 2:
         f = s0_fit([p["D"] for p in good], [p["mean"] for p in good], [p["err"] for p in good])
