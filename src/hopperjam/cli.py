@@ -30,6 +30,7 @@ one line on stderr, ``hopperjam: error: ...``, and exit status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -135,9 +136,12 @@ def cmd_fill(args) -> int:
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
     out = _out_dir(args.out)
-    _say_if_busy(threads, "fill", args.quiet)
-    print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
-    res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
+    from .lock import folder_lock
+
+    with folder_lock(out, f"fill --out {out}"):
+        _say_if_busy(threads, "fill", args.quiet)
+        print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
+        res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
     return 0 if res.settled else EXIT_NOT_SETTLED
 
 
@@ -508,11 +512,13 @@ def cmd_run(args) -> int:
     (:func:`_run_worker`), writing nothing. An error on rank 0 aborts the whole job."""
     world = _run_world()
     if world.size == 1:
-        return _cmd_run(args, world)
+        with contextlib.ExitStack() as locks:
+            return _cmd_run(args, world, locks)
     if not world.root:
         return _run_worker(world)
     try:
-        return _cmd_run(args, world)
+        with contextlib.ExitStack() as locks:
+            return _cmd_run(args, world, locks)
     except BaseException as e:  # the other ranks wait in a collective call: end them all
         if not isinstance(e, SystemExit):
             _err(e if isinstance(e, (UserError, ValueError, RuntimeError)) else repr(e))
@@ -521,10 +527,12 @@ def cmd_run(args) -> int:
         os._exit(EXIT_USER_ERROR)
 
 
-def _cmd_run(args, world) -> int:
+def _cmd_run(args, world, locks) -> int:
+    """``locks``: the ExitStack that holds the run folder's lock until the command ends."""
     import numpy as np
 
     from .config import load_config, loads_config
+    from .lock import folder_lock
     from .protocol.run import DischargeRun
     from .state import PLUG
 
@@ -546,6 +554,7 @@ def _cmd_run(args, world) -> int:
         out = Path(out_arg)
         if not out.is_dir():
             raise UserError(f"--resume {out}: no such directory")
+        locks.enter_context(folder_lock(out, f"run --resume {out}"))
         run_id = _existing_run(out)
         if run_id is None:
             raise UserError(f"--resume {out}: no run in {out / RESULTS} to resume "
@@ -555,11 +564,12 @@ def _cmd_run(args, world) -> int:
     else:
         cfg_path = Path(cfg_arg)
         cfg = load_config(cfg_path)  # before anything is created
-        if Path(out_arg).is_dir() and _existing_run(Path(out_arg)) is not None:
-            raise UserError(f"--out {out_arg}: {Path(out_arg) / RESULTS} already holds a run; "
+        out = _out_dir(out_arg)
+        locks.enter_context(folder_lock(out, f"run --out {out}"))
+        if _existing_run(out) is not None:
+            raise UserError(f"--out {out_arg}: {out / RESULTS} already holds a run; "
                             f"resume it with hopperjam run --resume {out_arg}, or choose "
                             f"another --out")
-        out = _out_dir(out_arg)
     kind = _engine_kind(args, cfg, world)
     hopper = cfg.hopper()
     settings = cfg.protocol.discharge_settings()
@@ -1019,7 +1029,7 @@ def cmd_config_docs(args) -> int:
 # ------------------------------------------------------------------- profile
 def cmd_profile(args) -> int:
     from .config import load_config
-    from .measure.profile import FlowProfile, _check_single, profile_report, run_profile
+    from .measure.profile import _check_single
 
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
@@ -1030,6 +1040,15 @@ def cmd_profile(args) -> int:
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
     out = _out_dir(args.out)
+    from .lock import folder_lock
+
+    with folder_lock(out, f"profile --out {out}"):
+        return _profile_into(args, cfg, cfg_path, out, threads)
+
+
+def _profile_into(args, cfg, cfg_path, out, threads) -> int:
+    from .measure.profile import FlowProfile, profile_report, run_profile
+
     _say_if_busy(threads, "profile", args.quiet)
     tmp = _tmp_name(out / "config.toml")
     try:
@@ -1214,6 +1233,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from .lock import FolderInUse
+
     try:
         from .engine import SimulationError
     except ImportError:  # pragma: no cover
@@ -1222,7 +1243,7 @@ def main(argv=None) -> int:
         rc = args.func(args)
         sys.stdout.flush()  # (inside the try: a closed pipe is caught below)
         return rc
-    except (UserError, SimulationError, ValueError) as e:
+    except (UserError, SimulationError, ValueError, FolderInUse) as e:
         # ConfigError, GeometryError and DataFileError are ValueErrors
         return _err(e)
     except BrokenPipeError:  # (output piped into head, say): stop quietly

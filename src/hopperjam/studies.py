@@ -1028,7 +1028,17 @@ class Study:
         ``scheduler``: a dask.distributed address (or ``client``: a Client); else a local
         process pool of ``workers`` (default: the spec's, else all cores). ``estimate``:
         this study's :meth:`estimate`, made just before (the progress bar's work; made
-        here when None). Returns {key: result or {'error': message}}."""
+        here when None). Returns {key: result or {'error': message}}. Holds the study
+        folder's lock (:mod:`hopperjam.lock`) while it runs: another ``study run`` on the
+        same folder meanwhile stops at once with :class:`~hopperjam.lock.FolderInUse`."""
+        from .lock import folder_lock
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        with folder_lock(self.out, f"study run --out {self.out}"):
+            return self._run(workers=workers, scheduler=scheduler, client=client,
+                             progress=progress, log=log, estimate=estimate)
+
+    def _run(self, *, workers, scheduler, client, progress, log, estimate) -> dict:
         from tqdm import tqdm
 
         self.prepare()
@@ -1216,7 +1226,17 @@ def profile_task(pdir: str, config_text: str) -> dict:
 def run_profiles(spec: StudySpec, spec_path, out, *, workers=None, scheduler=None, client=None,
                  log=print) -> dict:
     """Measure the spec's profiles into ``out/profiles/D<D>/`` (all at once on the pool
-    or cluster); {D: csv path or {'error': ...}}. Requires :func:`profiles_available`."""
+    or cluster); {D: csv path or {'error': ...}}. Requires :func:`profiles_available`.
+    Holds the study folder's lock while it runs (as :meth:`Study.run`)."""
+    from .lock import folder_lock
+
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with folder_lock(out, f"study profiles --out {out}"):
+        return _run_profiles(spec, spec_path, out, workers=workers, scheduler=scheduler,
+                             client=client, log=log)
+
+
+def _run_profiles(spec, spec_path, out, *, workers, scheduler, client, log) -> dict:
     cfgs = profile_configs(spec, spec_path)
     if not cfgs:
         return {}

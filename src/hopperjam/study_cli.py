@@ -50,10 +50,8 @@ def _estimate(study, workers, log):
 
 def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True,
               engine="cpu"):
-    import os
-
     from .cli import UserError, _check_cuda, _out_dir
-    from .studies import Study, _DaskExec
+    from .studies import Study
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     if engine == "cuda":
@@ -63,6 +61,17 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
         _check_cuda()
     study = Study.from_file(spec_path, out)
     _out_dir(out)  # before the speed measurement: a bad --out is one line, at once
+    from .lock import folder_lock
+
+    with folder_lock(out, f"study run --out {out}"):  # (a study already running: at once)
+        return _run_study(study, out, workers, scheduler, quiet, estimate, engine, log)
+
+
+def _run_study(study, out, workers, scheduler, quiet, estimate, engine, log):
+    import os
+
+    from .studies import _DaskExec
+
     if engine == "cuda":
         from .study_cuda import run_study_cuda
 
@@ -195,14 +204,23 @@ def cmd_figures(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .analysis.report import analyze, make_figures, write_report
-    from .studies import load_study, profiles_available, run_profiles
+    from .studies import load_study
 
     from .cli import _out_dir
 
     spec_path = Path(args.spec) if args.spec else preset_path(args.preset)
     spec, p = load_study(spec_path)  # a bad spec or --out: one line, before anything else
     out = _out_dir(args.out)
+    from .lock import folder_lock
+
+    with folder_lock(out, f"reproduce --out {out}"):
+        return _reproduce(args, spec_path, spec, p, out)
+
+
+def _reproduce(args, spec_path, spec, p, out) -> int:
+    from .analysis.report import analyze, make_figures, write_report
+    from .studies import profiles_available, run_profiles
+
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     t0 = time.perf_counter()
     log(f"hopperjam reproduce: {spec_path} -> {out}/")

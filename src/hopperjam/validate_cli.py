@@ -191,11 +191,13 @@ def _pool_runs(runs):
                 by_seed=[r["sizes"].tolist() for r in runs])
 
 
-def _avalanche_store(path) -> Path:
+def _avalanche_store(path, locks) -> Path:
     """The results database of ``validate --avalanches``: created (with its folder) when
-    missing; a file that is not one is a UserError."""
+    missing; a file that is not one is a UserError. Its lock (``FILE.lock``,
+    :func:`hopperjam.lock.file_lock`) is taken into the ExitStack ``locks`` first."""
     import sqlite3
 
+    from .lock import file_lock
     from .store import Store
 
     path = Path(path)
@@ -204,6 +206,7 @@ def _avalanche_store(path) -> Path:
                         f"{path / 'validate-avalanches.sqlite'})")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        locks.enter_context(file_lock(path, f"validate --store {path}"))
         Store(path).close()
     except sqlite3.DatabaseError as e:
         raise UserError(f"validate --store {path}: not a results database ({e})") from None
@@ -292,7 +295,15 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
 def _validate_avalanches(args) -> int:
     """Clogging statistics: s0(D), its exponential tail and exp(C D^2) growth; unjamming
     with two orifices (and the one-orifice control). Every point runs once per seed
-    (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine."""
+    (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine. The results
+    database (``--store``) is locked while the command runs (:mod:`hopperjam.lock`)."""
+    import contextlib
+
+    with contextlib.ExitStack() as locks:
+        return _validate_avalanches_locked(args, locks)
+
+
+def _validate_avalanches_locked(args, locks) -> int:
     import json
 
     import numba
@@ -351,7 +362,7 @@ def _validate_avalanches(args) -> int:
         _check_hopper_flags(avalanche_hopper(kw["D"], kw.get("n_orifices", 1), kw.get("w", 0.0),
                                              kw["width"]),
                             flags, f" (point {tag}, hopper {kw['width']:g} d wide)", args.height)
-    store_path = None if args.no_store else _avalanche_store(args.store)
+    store_path = None if args.no_store else _avalanche_store(args.store, locks)
     runs = {}  # (key, seed) -> result
 
     def label(tag, sd):

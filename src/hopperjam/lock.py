@@ -1,0 +1,112 @@
+"""One writer at a time: an exclusive lock on a run, fill or study folder (or a results
+file), so that a second ``hopperjam run --resume DIR`` or ``study run`` started on the
+same folder while the first still runs stops at once with one line, instead of both
+continuing the same run and writing over each other's checkpoints.
+
+The lock is the kernel's advisory ``flock`` on a small file beside the data
+(``DIR/.hopperjam.lock``, or ``FILE.lock``). The kernel releases it when its holder ends
+in any way, kill -9 included, so a stale lock never blocks a later run. The file holds
+who took it (pid, host, start time, command) for the error message, and is removed when
+the lock is released. Within one process a held lock may be taken again (a ``reproduce``
+that runs its study's steps one after another). Where ``fcntl`` is missing (not POSIX)
+the lock does nothing. ``flock`` over NFS works only where the server supports it; on a
+cluster, give each job its own folder.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover -- not POSIX
+    fcntl = None
+
+LOCK_NAME = ".hopperjam.lock"
+
+_held: dict[str, list] = {}  # lock file (resolved) -> [fd, depth], in this process
+
+
+class FolderInUse(RuntimeError):
+    """Another process holds the lock: its message names the holder."""
+
+
+def _holder(path: Path) -> str:
+    try:
+        h = json.loads(path.read_text())
+        return (f"pid {h['pid']} on {h['host']}, since {h['since']}: "
+                f"{' '.join(map(str, h['argv']))}")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "another process"
+
+
+def _acquire(path: Path, what: str) -> int:
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise FolderInUse(f"{what}: in use by another hopperjam ({_holder(path)}); wait for "
+                              f"it to end, or stop it, and try again") from None
+        # the file may have been removed (and its lock released) between our open and our
+        # flock by a holder that just ended: then the lock we hold is on a file nobody else
+        # can see, and we try again on the path's new file
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def path_lock(lock_file, what: str):
+    """Hold the exclusive lock of ``lock_file`` while the block runs; ``what`` (e.g.
+    "run --resume runs/x") starts the :class:`FolderInUse` message when another process
+    holds it."""
+    if fcntl is None:  # pragma: no cover
+        yield
+        return
+    path = Path(lock_file)
+    key = str(path.resolve())
+    if key in _held:  # this process holds it already
+        _held[key][1] += 1
+        try:
+            yield
+        finally:
+            _held[key][1] -= 1
+        return
+    fd = _acquire(path, what)
+    try:
+        info = dict(pid=os.getpid(), host=socket.gethostname(),
+                    since=time.strftime("%Y-%m-%d %H:%M:%S"), argv=["hopperjam"] + sys.argv[1:])
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps(info).encode())
+    except OSError:
+        pass  # (the lock holds without the note)
+    _held[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _held[key]
+        with contextlib.suppress(OSError):
+            os.unlink(path)  # before the unlock: a waiting process then sees a new file
+        os.close(fd)
+
+
+def folder_lock(folder, what: str):
+    """:func:`path_lock` on ``folder/.hopperjam.lock`` (the folder must exist)."""
+    return path_lock(Path(folder) / LOCK_NAME, what)
+
+
+def file_lock(file, what: str):
+    """:func:`path_lock` on ``FILE.lock`` beside ``file`` (a results database)."""
+    file = Path(file)
+    return path_lock(file.with_name(file.name + ".lock"), what)
