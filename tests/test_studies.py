@@ -7,6 +7,7 @@ import os
 import sqlite3
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -394,6 +395,56 @@ def test_study_killed_and_rerun_keeps_avalanches(tmp_path):
     assert (row["state"], row["why"], row["n"]) == ("done", "stop rule", 4)
     assert row["mean"] == pytest.approx(np.mean(after))
     assert row["se"] == pytest.approx(np.std(after, ddof=1) / 2.0)
+
+
+def _children(pid):
+    """The pids of the processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for st in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = st.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(st.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl PDEATHSIG: Linux")
+def test_workers_end_with_a_killed_study(tmp_path):
+    """kill -9 of the study process alone (not its group): its pool workers end too
+    (the kernel signals them), so none goes on writing a point that a rerun would then
+    find locked."""
+    import signal
+    import time
+
+    spec = _spec(tmp_path, n=50, max_time=500.0)
+    cmd = [sys.executable, "-m", "hopperjam.cli", "study", "run", str(spec), "--out",
+           str(tmp_path / "k"), "--workers", "1", "--quiet", "--no-estimate"]
+    p = subprocess.Popen(cmd, env=dict(os.environ, NUMBA_NUM_THREADS="1"),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    try:
+        t0 = time.monotonic()
+        workers = []
+        while not workers and time.monotonic() - t0 < 120 and p.poll() is None:
+            time.sleep(0.5)  # the pool's worker: a spawned python (not the resource tracker)
+            workers = [c for c in _children(p.pid) if "spawn_main" in
+                       Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+        assert workers, "no worker started"
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 20 and any(Path(f"/proc/{w}").exists() for w in workers):
+            time.sleep(0.2)
+        left = [w for w in workers if Path(f"/proc/{w}").exists()
+                and "Z" not in Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0]]
+        assert not left, f"workers {left} outlived the study process"
+    finally:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
 
 def test_study_status_states(tmp_path, capsys):

@@ -719,7 +719,7 @@ class _LocalExec:
         from concurrent.futures import ProcessPoolExecutor
 
         self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                        initializer=_worker_init)
+                                        initializer=_worker_init, initargs=(os.getpid(),))
         self.workers = workers
 
     def submit(self, fn, *a):
@@ -767,9 +767,30 @@ def _interrupt_children(grace=15.0):
             c.join(5.0)
 
 
-def _worker_init():
+def _die_with_parent(parent: int):
+    """Linux: have the kernel send this worker SIGTERM when the study process ``parent``
+    ends (prctl PR_SET_PDEATHSIG), so a study killed with -9 leaves no orphan worker
+    that goes on writing its point (a rerun would find the point's folder locked,
+    :mod:`hopperjam.lock`). Elsewhere nothing is done."""
+    import ctypes
     import signal
 
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it ended before the prctl took effect
+        os._exit(1)
+
+
+def _worker_init(parent: int | None = None):
+    import signal
+
+    if parent is not None:
+        _die_with_parent(parent)
     os.environ["NUMBA_NUM_THREADS"] = "1"
     # numba may be imported already (unpickling this initializer imports hopperjam) and
     # have read the machine's default; reload its config now, before any thread is

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -270,7 +271,7 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
         from .studies import _interrupt_children, _worker_init, avalanche_point_task
 
         pool = ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_worker_init)
+                                   initializer=_worker_init, initargs=(os.getpid(),))
         try:
             futs = {(key, sd): pool.submit(avalanche_point_task, dict(
                 **kw, seed=sd, threads=1, store_path=store_path,
