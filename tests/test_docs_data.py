@@ -173,3 +173,18 @@ def test_study_estimate_prior_is_the_measured_law():
     widest = max((q for q in s0.wider() if q["D"] == 4.0), key=lambda q: q["width"])
     f = s0.fit_in_place(s0.singles(), widest)
     assert _S0_PRIOR == (round(f["A"], 2), round(f["C"], 3))
+
+
+def test_fills_paragraph_matches_the_data():
+    """validation.md's table of the D = 4 d fills and its sentences on them (the tests
+    across fills, the fit with the error over fills) are what docs/data/fills.py
+    computes from the data."""
+    fl = _script("fills")
+    s = fl.summary()
+    rows = table("| hopper width [d] | seed | n | <s> +- se [grains] |")
+    assert len(rows) == len(s["fills"]), "a row for every fill"
+    for cells, r in zip(rows, s["fills"]):
+        assert (float(cells[0]), int(cells[1]), int(cells[2])) == (r["width"], r["seed"], r["n"])
+        assert_quoted(cells[3], r["mean"], r["se"], f"fill {r['width']:g} d, seed {r['seed']}")
+        assert cells[4] == f"{r['rho']:+.2f} ({r['rho_p']:.2f})"
+    assert fl.sentences(s) in " ".join(DOC.split())

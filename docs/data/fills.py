@@ -177,6 +177,24 @@ def plot(s, path):
     return fig
 
 
+def sentences(s) -> str:
+    """docs/validation.md's sentences on the fills, from :func:`summary`'s dict (the
+    test of the docs reads them back)."""
+    f = s["fit"]
+    return (f"Over the {len(s['fills'])} fills (n = {s['n']}): <s> = {s['mean']:.1f} grains, "
+            f"se {s['se']:.1f} over avalanches and {s['se_fills']:.1f} over fills. The "
+            f"dispersion of the fill means is T = {s['T']:.1f} ({len(s['fills']) - 1} dof): "
+            f"p = {s['T_p']:.3f} for exponential sizes ({N_SIM} simulated sets), "
+            f"{s['T_perm_p']:.3f} with the sizes shuffled among the fills (std/mean of the "
+            f"sizes {s['cv']:.2f}); Kruskal-Wallis p = {s['kw_p']:.3f}. Within a fill the "
+            f"sizes {'keep no order' if s['acf_p'] >= 0.05 else 'drift'}: their mean "
+            f"autocorrelation at lags 1-{LAGS} is "
+            f"{s['acf']:+.3f}, p = {s['acf_p']:.2f} ({N_PERM} shuffles within fills). With "
+            f"D = 4 d as every fill pooled and its error over fills, the fit gives "
+            f"C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.2f} +- {f['dA']:.2f}, "
+            f"chi2/dof = {f['chi2']:.2f}/{f['dof']}.")
+
+
 def main():
     s = summary()
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE.parent / "figures" / "fills_D4.png"
@@ -186,18 +204,8 @@ def main():
     for r in s["fills"]:
         print(f"| {r['width']:g} | {r['seed']} | {r['n']} | {r['mean']:.0f} +- {r['se']:.0f} | "
               f"{r['rho']:+.2f} ({r['rho_p']:.2f}) |")
-    print(f"\n{len(s['fills'])} fills, n = {s['n']}: <s> = {s['mean']:.1f}, se {s['se']:.1f} over "
-          f"avalanches, {s['se_fills']:.1f} over fills")
-    print(f"dispersion of the fill means T = {s['T']:.1f} ({len(s['fills']) - 1} dof), "
-          f"p = {s['T_p']:.3f} for exponential sizes ({N_SIM} simulated sets), "
-          f"{s['T_perm_p']:.3f} with the sizes shuffled among the fills ({N_SIM} shuffles; "
-          f"std/mean of the sizes {s['cv']:.2f}); Kruskal-Wallis p = {s['kw_p']:.3f}")
-    print(f"order within fills: mean autocorrelation at lags 1-{LAGS} = {s['acf']:+.3f}, "
-          f"p = {s['acf_p']:.2f} ({N_PERM} shuffles within fills)")
-    f = s["fit"]
-    print(f"<s> = A exp(C D^2) with D = 4 d as all fills pooled, se over fills: C = {f['C']:.3f} "
-          f"+- {f['dC']:.3f}, A = {f['A']:.2f} +- {f['dA']:.2f}, chi2/dof = {f['chi2']:.2f}/"
-          f"{f['dof']}")
+    print()
+    print(sentences(s))
 
 
 if __name__ == "__main__":
