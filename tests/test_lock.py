@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from hopperjam import cli
-from hopperjam.lock import LOCK_NAME, FolderInUse, file_lock, folder_lock
+from hopperjam.lock import LOCK_NAME, FolderInUse, file_lock, folder_lock, holder
 from tiny import tiny_hopper
 
 HOLD = ("import sys, time; from hopperjam.lock import path_lock\n"
@@ -50,15 +50,19 @@ def test_second_holder_is_refused_and_named(held):
 
 def test_killed_holder_leaves_no_lock(held):
     d, p = held
+    h = holder(d)
+    assert h["pid"] == p.pid and h["argv"][0] == "hopperjam"
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     assert (d / LOCK_NAME).exists()  # the file stays; the kernel dropped its lock
+    assert holder(d) is None
     with folder_lock(d, "next"):
         assert (d / LOCK_NAME).exists()
     assert not (d / LOCK_NAME).exists()  # removed on release
 
 
 def test_lock_is_reentrant_in_one_process(tmp_path):
+    assert holder(tmp_path) is None and not (tmp_path / LOCK_NAME).exists()  # reads only
     with folder_lock(tmp_path, "outer"):
         with folder_lock(tmp_path, "inner"):  # (reproduce, then its study run)
             pass

@@ -480,7 +480,27 @@ def test_study_status_states(tmp_path, capsys):
     assert cli.main(["study", "status", str(out), "--json"]) == 0
     js = json.loads(capsys.readouterr().out)
     assert [r["state"] for r in js["points"]] == ["failed", "not started"]
-    assert js["points"][0]["mean"] is None
+    assert js["points"][0]["mean"] is None and js["points"][0]["running"] is None
+    # a point whose folder another process holds (its `hopperjam run`) is running: the
+    # failed one is being run again, so it is partial, with who runs it
+    hold = subprocess.Popen([sys.executable, "-c",
+                             "import sys, time; from hopperjam.lock import folder_lock\n"
+                             "with folder_lock(sys.argv[1], 'run'):\n"
+                             "    print('held', flush=True); time.sleep(60)\n",
+                             str(study.pdir(study.points[0]))], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        assert hold.stdout.readline().strip() == "held"
+        rows = {r["key"]: r for r in study_status(out)["points"]}
+        assert rows[k0]["state"] == "partial" and rows[k0]["running"]["pid"] == hold.pid
+        assert rows[k1]["running"] is None
+        assert cli.main(["study", "status", str(out)]) == 0
+        line = capsys.readouterr().out.splitlines()[2]
+        assert line.startswith(k0) and f"partial (running: pid {hold.pid} on " in line
+    finally:
+        hold.kill()
+        hold.wait()
+    assert study_status(out)["points"][0]["state"] == "failed"  # nobody runs it now
     assert cli.main(["show", str(out)]) == 2  # a study folder is not a run folder
     assert capsys.readouterr().err == (
         f"hopperjam: error: {out}: a study folder, not a run folder ('hopperjam study status "

@@ -36,24 +36,42 @@ class FolderInUse(RuntimeError):
     """Another process holds the lock: its message names the holder."""
 
 
-def _holder(path: Path) -> str:
+def _info(path: Path) -> dict:
+    """The holder's note in the lock file: {pid, host, since, argv}, {} when unreadable."""
     try:
         h = json.loads(path.read_text())
-        return (f"pid {h['pid']} on {h['host']}, since {h['since']}: "
-                f"{' '.join(map(str, h['argv']))}")
-    except (OSError, ValueError, KeyError, TypeError):
+        return h if isinstance(h, dict) and {"pid", "host", "since", "argv"} <= set(h) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _holder(path: Path) -> str:
+    h = _info(path)
+    if not h:
         return "another process"
+    return f"pid {h['pid']} on {h['host']}, since {h['since']}: {' '.join(map(str, h['argv']))}"
+
+
+def _flock(fd, tries=5, wait=0.05) -> bool:
+    """An exclusive flock on ``fd`` without blocking, tried ``tries`` times ``wait`` s
+    apart (so that a reader's momentary probe, :func:`holder`, never turns a run away)."""
+    for k in range(tries):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            if k + 1 < tries:
+                time.sleep(wait)
+    return False
 
 
 def _acquire(path: Path, what: str) -> int:
     while True:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        if not _flock(fd):
             os.close(fd)
             raise FolderInUse(f"{what}: in use by another hopperjam ({_holder(path)}); wait for "
-                              f"it to end, or stop it, and try again") from None
+                              f"it to end, or stop it, and try again")
         # the file may have been removed (and its lock released) between our open and our
         # flock by a holder that just ended: then the lock we hold is on a file nobody else
         # can see, and we try again on the path's new file
@@ -99,6 +117,27 @@ def path_lock(lock_file, what: str):
         with contextlib.suppress(OSError):
             os.unlink(path)  # before the unlock: a waiting process then sees a new file
         os.close(fd)
+
+
+def holder(folder) -> dict | None:
+    """Who holds ``folder``'s lock now: {pid, host, since, argv} ({} when its note is
+    unreadable), or None (nobody: no lock file, or one that a process that ended left).
+    Read only: it creates nothing, and its momentary shared lock never turns a starting
+    run away."""
+    if fcntl is None:  # pragma: no cover
+        return None
+    path = Path(folder) / LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return _info(path)
+    finally:
+        os.close(fd)  # (and with it the probe's lock)
+    return None
 
 
 def folder_lock(folder, what: str):

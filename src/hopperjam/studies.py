@@ -635,12 +635,16 @@ def study_status(out) -> dict:
     at the last checkpoint, None before one), max_time [tau], mean, se [grains] (NaN for
     fewer than 1 / 2 avalanches), open (exits of the unfinished avalanche), state, why,
     error, age_s (seconds since its results database was last written, None without
-    one: a running point writes at each checkpoint, an interrupted one not). state:
-    "done" (why: its "stop rule" met, "max avalanches" or "max time" spent), "failed"
-    (the last ``study run`` reported an error for it and it is not done), "partial"
-    (avalanches or a checkpoint stored, not finished: running now, or interrupted),
-    "not started". A folder without a readable study.json is a :class:`StudyError`."""
+    one: a running point writes at each checkpoint, an interrupted one not), running
+    (who runs it now, {pid, host, since, argv}, from its folder's lock,
+    :func:`hopperjam.lock.holder`; None when nobody does). state: "done" (why: its
+    "stop rule" met, "max avalanches" or "max time" spent), "failed" (the last
+    ``study run`` reported an error for it, it is not done and nobody runs it now),
+    "partial" (avalanches or a checkpoint stored, or running now, not finished:
+    running, or interrupted), "not started". A folder without a readable study.json
+    is a :class:`StudyError`."""
     from .analysis.core import mean_with_error
+    from .lock import holder
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -685,11 +689,12 @@ def study_status(out) -> dict:
         why = {"done": "stop rule", "budget": "max avalanches"}.get(dec)
         if why is None and st["status"] == "done" and _budget_spent(used, stop):
             why = "max time"
+        running = holder(pdir) if why is None else None
         if why is not None:
             state = "done"
-        elif m["key"] in errors:
+        elif m["key"] in errors and running is None:
             state = "failed"
-        elif n or used is not None or st["status"] is not None:
+        elif n or used is not None or st["status"] is not None or running is not None:
             state = "partial"
         else:
             state = "not started"
@@ -701,7 +706,7 @@ def study_status(out) -> dict:
                          expected=stop.expected(), t_used=used, max_time=stop.max_time,
                          mean=mean, se=se, open=int(st.get("open_size", 0)), state=state,
                          why=why, error=errors.get(m["key"]) if state == "failed" else None,
-                         age_s=age))
+                         age_s=age, running=running))
     totals = {s: sum(r["state"] == s for r in rows) for s in STATES}
     totals["avalanches"] = sum(r["n"] for r in rows)
     fills = {m.get("fill_key") for m in idx["points"]} - {None}

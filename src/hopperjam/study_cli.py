@@ -162,7 +162,11 @@ def _status(out, as_json) -> int:
         t += "" if r["max_time"] is None else f"/{r['max_time']:g}"
         s = format_mean(r["mean"], r["se"])
         state = r["state"] + (f" ({r['why']})" if r["why"] else "")
-        if r["state"] == "partial" and r["age_s"] is not None:
+        if r["running"] is not None:
+            h = r["running"]
+            state += (f" (running: pid {h['pid']} on {h['host']} since {h['since']})" if h
+                      else " (running)")
+        elif r["state"] == "partial" and r["age_s"] is not None:
             state += f" (written {_ago(r['age_s'])} ago)"
         if r["error"]:
             state += f": {r['error']}"
