@@ -113,3 +113,16 @@ def test_validate_store_in_use_is_one_line(tmp_path, capsys):
     assert err[-1].startswith(f"hopperjam: error: validate --store {db}: in use by another "
                               f"hopperjam (pid {p.pid} on "), err
     assert not db.exists()
+
+
+def test_show_names_who_runs_a_folder(held, capsys):
+    """hopperjam show of a run folder that a process holds: the last line names it."""
+    from hopperjam.store import Store
+    from tiny import tiny_hopper
+
+    d, p = held
+    with Store(d / "results.sqlite") as st:
+        st.new_run("discharge", tiny_hopper(), 0, "test")
+    assert cli.main(["show", str(d)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith(f"running now: pid {p.pid} on ") and " since 20" in last

@@ -109,6 +109,7 @@ def test_run_fills_then_records_consistent_results(tmp_path):
     r3 = hj("show", out)
     assert r3.returncode == 0, r3.stderr
     assert "2 avalanches, mean s" in r3.stdout
+    assert "running now" not in r3.stdout  # (a finished run: no line on who runs it)
 
 
 def _checkpoint_step(db):
@@ -161,6 +162,11 @@ def test_kill9_and_resume_gives_the_uninterrupted_results(fill_dir, tmp_path):
     assert query(db, "SELECT status FROM runs") == [("running",)]
     got_partial = results(db)
     assert len(got_partial["avalanches"]) < 6  # killed before the end
+    # show says the run was interrupted (its status is still "running"; nobody holds it)
+    r = hj("show", cut_dir)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == (
+        f"not running now: interrupted after its last checkpoint; hopperjam run --resume "
+        f"{cut_dir} continues it")
     r = hj("run", "--resume", cut_dir, "--quiet")
     assert r.returncode == 0, r.stderr
     assert "6 avalanches recorded" in r.stdout

@@ -816,11 +816,20 @@ def cmd_show(args) -> int:
         raise UserError(f"{out}: {why}")
     if args.run is not None and args.run != run_id:
         raise UserError(f"show --run {args.run}: {out / RESULTS} holds run {run_id}")
+    from .lock import holder
+
     store = _open_store(out)
     try:
         _print_run(store, run_id)
+        status = store.run_info(run_id)["status"]
     finally:
         store.close()
+    h = holder(out)
+    if h is not None:
+        print("running now" + (f": pid {h['pid']} on {h['host']} since {h['since']}" if h else ""))
+    elif status == "running":  # (its process ended without closing the run: killed)
+        print(f"not running now: interrupted after its last checkpoint; "
+              f"hopperjam run --resume {out} continues it")
     return 0
 
 
