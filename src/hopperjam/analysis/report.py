@@ -88,7 +88,7 @@ def analyze(study) -> Results:
     # the standard error counted over avalanches understates <s>'s uncertainty
     split = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} ({r['seeds']} fills, p = "
              f"{r['p_fills']:.2g}; se {r['se_s']:.3g} over avalanches, {r['se_fills']:.3g} "
-             f"over fills)" for r in stats.rows if r["p_fills"] < 0.05]
+             f"over fills)" for r in stats.rows if r["p_fills"] < S0Fit.FILLS_ALPHA]
     if split:
         res.notes.append("fills differ by more than sampling allows (D/w/n_orifices; "
                          "Kruskal-Wallis across seeds; <s>'s se and the fits count "
