@@ -81,9 +81,9 @@ def analyze(study) -> Results:
     if big:
         res.notes.append("mean avalanche larger than the hopper's contents (D/w/n_orifices; "
                          "its grains pass the orifice more than once per avalanche; a wider "
-                         "hopper tells whether its size matters: at D = 4 d, hoppers 20-40 d "
-                         "wide did not differ beyond the spread between fills, "
-                         "docs/validation.md): " + ", ".join(big))
+                         "hopper tells whether its size matters: at D = 4 d, hoppers 20 and "
+                         "40 d wide gave the same <s> and one 30 d wide less, not a trend "
+                         "with width, docs/validation.md): " + ", ".join(big))
     # fills (seeds) of one point that disagree: its avalanches are not independent, and
     # the standard error counted over avalanches understates <s>'s uncertainty
     split = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} ({r['seeds']} fills, p = "
