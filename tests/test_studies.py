@@ -796,3 +796,38 @@ def test_study_cuda_loop_equals_the_cpu_study(tmp_path, monkeypatch):
     again = run_study_cuda(Study.from_file(spec, tmp_path / "gpu"), progress=False,
                            log=lambda m: None)
     assert all(r.get("skipped") for r in again.values()) and len(made) == 1
+
+
+def test_worker_sigint_inside_a_finalizer_is_sent_again(monkeypatch):
+    """A worker's SIGINT that lands inside a __del__ (numba frees LLVM objects in
+    finalizers while it compiles; an exception raised there is printed and lost) is
+    sent again 50 ms later instead of raised; elsewhere it raises KeyboardInterrupt
+    once and ignores the rest."""
+    import signal
+    import time
+
+    from hopperjam import studies
+
+    frames = []
+
+    class Finalized:
+        def __del__(self):
+            frames.append(sys._getframe())
+
+    Finalized()  # (its __del__ runs at once)
+    (fin,) = frames
+    assert studies._in_finalizer(fin) and not studies._in_finalizer(sys._getframe())
+    sent = []
+    monkeypatch.setattr(studies.os, "kill", lambda pid, sig: sent.append((pid, sig)))
+    monkeypatch.setitem(studies._WORKER, "busy", True)
+    monkeypatch.setitem(studies._WORKER, "stop", False)
+    old = signal.getsignal(signal.SIGINT)
+    try:
+        studies._worker_sigint(signal.SIGINT, fin)  # deferred: no exception
+        time.sleep(0.3)
+        assert sent == [(os.getpid(), signal.SIGINT)] and not studies._WORKER["stop"]
+        with pytest.raises(KeyboardInterrupt):
+            studies._worker_sigint(signal.SIGINT, sys._getframe())
+        assert studies._WORKER["stop"] and signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)

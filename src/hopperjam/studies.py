@@ -814,13 +814,35 @@ def _worker_init(parent: int | None = None):
     # idle worker (waiting for a task) only notes it: raising there printed a
     # traceback from the pool's loop; it refuses the tasks still queued for it and
     # leaves when the pool shuts down
-    def once(signum, frame):
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        _WORKER["stop"] = True
-        if _WORKER["busy"]:
-            raise KeyboardInterrupt
+    signal.signal(signal.SIGINT, _worker_sigint)
 
-    signal.signal(signal.SIGINT, once)
+
+def _in_finalizer(frame) -> bool:
+    """Whether ``frame`` (where a signal handler was entered) runs inside a finalizer
+    (a ``__del__``) or llvmlite's bindings, where an exception raised by the handler is
+    not delivered but printed ("Exception ignored in ...", with a traceback) and lost."""
+    while frame is not None:
+        if frame.f_code.co_name == "__del__" or "llvmlite" in frame.f_code.co_filename:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _worker_sigint(signum, frame):
+    """A worker's SIGINT handler (:func:`_worker_init`): the first SIGINT stops its task
+    with KeyboardInterrupt, later ones are ignored. A SIGINT that arrives inside a
+    finalizer (numba frees LLVM objects in ``__del__`` while it compiles) is sent again
+    50 ms later instead, so the interrupt is neither lost nor printed as a traceback."""
+    import signal
+    import threading
+
+    if _WORKER["busy"] and _in_finalizer(frame):
+        threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT)).start()
+        return
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _WORKER["stop"] = True
+    if _WORKER["busy"]:
+        raise KeyboardInterrupt
 
 
 class _DaskExec:
