@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -264,14 +263,10 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
                 progress=lambda k, row: logs[k](row))
             runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
     elif args.workers > 1:
-        # one point and seed per process, one numba thread each
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        # one point and seed per process, one numba thread each (the study's pool)
+        from .studies import _LocalExec, avalanche_point_task
 
-        from .studies import _interrupt_children, _worker_init, avalanche_point_task
-
-        pool = ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_worker_init, initargs=(os.getpid(),))
+        pool = _LocalExec(args.workers)
         try:
             futs = {(key, sd): pool.submit(avalanche_point_task, dict(
                 **kw, seed=sd, threads=1, store_path=store_path,
@@ -281,10 +276,9 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
         except BaseException:
             # Ctrl-C, or a point failed: no queued point starts, and the running ones
             # stop at their last checkpoint
-            pool.shutdown(wait=False, cancel_futures=True)
-            _interrupt_children()
+            pool.close(cancel=True)
             raise
-        pool.shutdown(wait=True)
+        pool.close()
     else:
         for key, tag, kw in points:
             for sd in seeds:
