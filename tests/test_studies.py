@@ -225,6 +225,7 @@ def test_local_pool_run_resume_extend(tmp_path, capsys):
     (row,) = study_status(out)["points"]
     assert (row["state"], row["n"], row["expected"]) == ("partial", 1, 2)
     assert 0.0 < row["t_used"] < 6.0 and row["max_time"] == 6.0
+    assert Study.from_file(spec, out).tallies() == {key: (1, row["t_used"])}
     assert 0.0 <= row["age_s"] < 600.0  # its database was written during this test
     from hopperjam import cli
 

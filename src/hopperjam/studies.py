@@ -1021,12 +1021,19 @@ class Study:
     # ------------------------------------------------------------- progress
     def counts(self) -> dict:
         """{key: avalanches recorded} for every point."""
+        return {k: n for k, (n, _) in self.tallies().items()}
+
+    def tallies(self) -> dict:
+        """{key: (avalanches recorded, t_used [tau] or None)} for every point, each point's
+        database read once (``t_used``: as :func:`read_point`; None, and 0 avalanches,
+        for a database a worker is creating just now)."""
         out = {}
         for p in self.points:
             try:
-                out[p.key] = len(read_point(self.pdir(p))["sizes"])
+                st = read_point(self.pdir(p))
+                out[p.key] = (len(st["sizes"]), st["t_used"])
             except sqlite3.Error:
-                out[p.key] = 0
+                out[p.key] = (0, None)
         return out
 
     def finished(self, p: Point) -> bool:
@@ -1112,23 +1119,21 @@ class Study:
         est = estimate if estimate is not None else self.estimate(1.0, 1)
         rows = {r["key"]: r for r in est["rows"] if r["key"] in todo_keys}
 
-        def used(p):
-            try:
-                return read_point(self.pdir(p))["t_used"]
-            except sqlite3.Error:  # (a database a worker is creating just now)
-                return None
-
-        def fractions(c):
-            return {p.key: point_fraction(c[p.key], used(p), target[p.key], p.stop.max_time,
-                                          p.key in results)
+        def fractions(t):  # t: self.tallies()
+            return {p.key: point_fraction(t[p.key][0], t[p.key][1], target[p.key],
+                                          p.stop.max_time, p.key in results)
                     for p in todo}
+
+        def n_of(t):
+            return {k: n for k, (n, _) in t.items()}
 
         def filled():  # (a point that ended, or failed, has no fill work left either)
             return {p.key: p.key in results or (self.fdir(p) / "fill.ckpt.npz").is_file()
                     for p in todo}
 
-        c0 = self.counts()
-        frac0 = fractions(c0)
+        t0 = self.tallies()
+        c0 = n_of(t0)
+        frac0 = fractions(t0)
         done0, work = work_tally(rows, frac0, frac0, filled())
         work = max(work, 1.0)
         def postfix(c):  # a point that stopped early no longer needs its target
@@ -1179,9 +1184,9 @@ class Study:
                 now = time.monotonic()
                 if progress and (done or now - last_refresh >=
                                  (5.0 if sys.stderr.isatty() else 60.0)):
-                    c = self.counts()
-                    bar.n = work_tally(rows, frac0, fractions(c), filled())[0] / 1e9
-                    bar.set_postfix_str(postfix(c), refresh=False)
+                    t = self.tallies()
+                    bar.n = work_tally(rows, frac0, fractions(t), filled())[0] / 1e9
+                    bar.set_postfix_str(postfix(n_of(t)), refresh=False)
                     bar.refresh()
                     last_refresh = now
         except KeyboardInterrupt:
