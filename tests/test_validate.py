@@ -514,6 +514,22 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
         "hopper 20 d wide", "hopper 39 d wide"]
     (bars,) = [c for c in b.containers if c.get_label() == "hopper 39 d wide"]
     assert bars.lines[0].get_xydata().tolist() == [[3.5, 60.0]]
+    assert a.get_xlabel() == "avalanche size s [grains]"
+    # means over a factor of 10 apart (docs/data/plot_s0.py with D = 4.5 d): (a) draws
+    # s/<s>, each against its own mean, with exp(-x); a second fit through the widest
+    # hoppers is drawn dash-dotted in (b)
+    res["single_wide"].append(dict(D=4.5, n=2, mean=1250.0, err=750.0, sizes=[500, 2000],
+                                   width=40.0))
+    res["fit_wide"] = dict(A=1.3, C=0.38, dC=0.02)
+    a, b, _ = V.plot_avalanche_check(res, tmp_path / "scaled.png").axes
+    assert a.get_xlabel().startswith("avalanche size over its mean")
+    lines = {ln.get_label(): ln for ln in a.get_lines()}
+    assert r"$e^{-x}$ (exponential)" in lines
+    x45 = lines["one orifice, D = 4.5, 40 d wide (n = 2)"].get_xdata()
+    assert list(x45[:2]) == pytest.approx([0.4, 1.6])
+    (fw,) = [ln for ln in b.get_lines() if ln.get_label().startswith("widest hoppers")]
+    assert fw.get_xdata()[-1] == 4.5 and fw.get_ydata()[-1] == pytest.approx(
+        1.3 * np.exp(0.38 * 4.5 ** 2))
 
 
 def test_validate_avalanches_says_when_a_point_is_stored_by_another_version(monkeypatch,

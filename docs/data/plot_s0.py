@@ -3,8 +3,8 @@ point "single" of each, every seed pooled), their exponential tails and the fit
 <s> = A exp(C D^2) (the paper's Fig. 3b: C = 0.26), drawn with the figure of
 ``hopperjam validate --avalanches --plot``: (a) P(S > s) at each D, (b) <s> against D
 with the fit; with them, as open markers and dash-dotted lines, the other single-orifice
-points (one centred orifice in a wider hopper). Sizes in grains, lengths in d. Prints
-the table of docs/validation.md.
+points (one centred orifice in a wider hopper) and the fit through the widest hopper's
+point at each D. Sizes in grains, lengths in d. Prints the table of docs/validation.md.
 
     python docs/data/plot_s0.py [OUT.png]
 
@@ -47,17 +47,43 @@ def singles(folder=HERE):
 
 def wider(folder=HERE):
     """[{D, n, mean, err, sizes, seeds, width, key}]: the other single-orifice points of
-    the data files (one centred orifice in a hopper wider than the "single" point's),
-    sorted by D and width."""
+    the data files (one centred orifice in a hopper wider than the "single" point's; in
+    a file with no "single" point, such as D = 4.5 d's, wider than the narrowest
+    "single" point of the other files), sorted by D and width."""
+    files = [json.loads(f.read_text())["points"]
+             for f in sorted(Path(folder).glob("avalanches_D*.json"))]
+    narrowest = min((pts["single"]["width"] for pts in files if "single" in pts),
+                    default=0.0)
     out = []
-    for f in sorted(folder.glob("avalanches_D*.json")):
-        pts = json.loads(f.read_text())["points"]
+    for pts in files:
+        ref = pts["single"]["width"] if "single" in pts else narrowest
         for key, p in pts.items():
-            if (key == "single" or p["n_orifices"] != 1 or "single" not in pts
-                    or p["width"] <= pts["single"]["width"]):
+            if key == "single" or p["n_orifices"] != 1 or p["width"] <= ref:
                 continue
             out.append(dict(_summary(p), key=key))
     return sorted(out, key=lambda r: (r["D"], r["width"]))
+
+
+def widest(folder=HERE):
+    """The widest hopper's single-orifice point at each D, of :func:`singles` and
+    :func:`wider`, sorted by D: the series with the least of the hopper's walls in it."""
+    best = {}
+    for p in singles(folder) + wider(folder):
+        if p["D"] not in best or p["width"] > best[p["D"]]["width"]:
+            best[p["D"]] = p
+    return [best[D] for D in sorted(best)]
+
+
+def local_slopes(points):
+    """[(D1, D2, slope, err)]: ln(<s>2/<s>1)/(D2^2 - D1^2) between neighbouring points
+    (C of the fit, between two D only), its error propagated from the two standard
+    errors."""
+    out = []
+    for a, b in zip(points, points[1:]):
+        dd = b["D"] ** 2 - a["D"] ** 2
+        out.append((a["D"], b["D"], float(np.log(b["mean"] / a["mean"]) / dd),
+                    float(np.hypot(a["err"] / a["mean"], b["err"] / b["mean"]) / dd)))
+    return out
 
 
 def fit(single):
@@ -80,7 +106,11 @@ def main(out):
                          "the fit needs two D or more")
     f = fit(single)
     wide = wider()
-    plot_avalanche_check({"single": single, "fit": f, "single_wide": wide}, out)
+    far = widest()
+    g_far = (fit(far) if [(p["D"], p["width"]) for p in far]
+             != [(p["D"], p["width"]) for p in single] else None)
+    plot_avalanche_check({"single": single, "fit": f, "single_wide": wide,
+                          "fit_wide": g_far}, out)
     print("| D [d] | seeds | n | <s> +- se [grains] | tail scale / <s> | KS p |")
     for p in single:
         t = p["tail"]
@@ -93,9 +123,20 @@ def main(out):
               f"{', '.join(map(str, p['seeds']))}: n = {p['n']}, <s> = {p['mean']:.1f} +- "
               f"{p['err']:.1f}")
         g = fit_in_place(single, p)
+        if p["D"] not in {q["D"] for q in single}:
+            continue
+        g = fit_in_place(single, p)
         print(f"  with it in place of the {single[0]['width']:g} d point: C = {g['C']:.3f} +- "
               f"{g['dC']:.3f}, A = {g['A']:.2f} +- {g['dA']:.2f}, chi2/dof = "
               f"{g['chi2']:.2f}/{g['dof']}")
+    print("local slopes ln(s2/s1)/(D2^2 - D1^2): "
+          + "; ".join(f"{a:g}-{b:g} d {c:.2f} +- {e:.2f}" for a, b, c, e in local_slopes(single)))
+    if g_far is not None:
+        print("the widest hopper at each D ("
+              + ", ".join(f"{p['D']:g} d: {p['width']:g} d wide" for p in far)
+              + f"): C = {g_far['C']:.3f} +- {g_far['dC']:.3f}, A = {g_far['A']:.2f} +- "
+              f"{g_far['dA']:.2f}, chi2/dof = {g_far['chi2']:.2f}/{g_far['dof']}; local slopes "
+              + "; ".join(f"{a:g}-{b:g} d {c:.2f} +- {e:.2f}" for a, b, c, e in local_slopes(far)))
 
 
 if __name__ == "__main__":

@@ -822,6 +822,10 @@ def plot_avalanche_check(res, path):
     ``width``), drawn in (a) and, as s/s0 (``ratio_s0``, ``ratio_s0_err``), in (c).
     ``single_wide`` (optional): one orifice in hoppers wider than the single points'
     (D, n, mean, err, sizes, width), drawn in (a) and, as open markers, in (b).
+    Where the mean sizes of (a) span more than a factor of 10, (a) draws each against
+    its own mean, s/<s>, with exp(-x).
+    ``fit_wide`` (optional): a second fit (A, C, dC), through the widest hopper's point
+    at each D, drawn in (b) dash-dotted over the D of ``single`` and ``single_wide``.
     Sizes in grains, lengths in d. Writes ``path`` (any format matplotlib knows, by its
     suffix) and returns the Figure."""
     import matplotlib
@@ -840,8 +844,16 @@ def plot_avalanche_check(res, path):
     ax = axs.pop(0)
     letters = iter("abc")
 
+    # sizes whose means span more than a factor of 10 (several D) are drawn as s/<s>,
+    # each against its own mean, where exponential tails fall on one line, exp(-x)
+    means = [np.mean(p["sizes"]) for p in single + control + wide + single_wide]
+    means += [np.mean(p["sizes"]) / 2.0 for p in double]
+    scaled = bool(means) and max(means) > 10.0 * min(means)
+
     def ccdf(sizes, **kw):
         s = np.sort(np.asarray(sizes, float))
+        if scaled:
+            s = s / s.mean()
         ax.step(s, 1.0 - np.arange(s.size) / s.size, where="post", **kw)
 
     for p in single:
@@ -858,7 +870,12 @@ def plot_avalanche_check(res, path):
         ccdf(p["sizes"], ls="-.", label=f"one orifice, D = {p['D']:g}, {p['width']:g} d wide "
                                          f"(n = {p['n']})")
     ax.set_yscale("log")
-    ax.set_xlabel("avalanche size s [grains]")
+    if scaled:
+        x = np.linspace(0.0, ax.get_xlim()[1], 50)
+        ax.plot(x, np.exp(-x), color="0.5", lw=0.8, label=r"$e^{-x}$ (exponential)")
+        ax.set_xlabel(r"avalanche size over its mean, $x = s/\langle s\rangle$")
+    else:
+        ax.set_xlabel("avalanche size s [grains]")
     ax.set_ylabel("P(S > s)")
     ax.set_title(f"({next(letters)}) size distributions", fontsize=9)
     ax.legend(fontsize=6)
@@ -881,6 +898,12 @@ def plot_avalanche_check(res, path):
             dd = np.linspace(D.min(), D.max(), 50)
             ax.plot(dd, f["A"] * np.exp(f["C"] * dd ** 2), "r--",
                     label=rf"$A\,e^{{C D^2}}$, C = {f['C']:.3f} $\pm$ {f['dC']:.3f}")
+        g = res.get("fit_wide")
+        if g:
+            Dw = np.concatenate([D, [p["D"] for p in single_wide]])
+            dd = np.linspace(Dw.min(), Dw.max(), 50)
+            ax.plot(dd, g["A"] * np.exp(g["C"] * dd ** 2), color="tab:blue", ls="-.",
+                    label=rf"widest hoppers: C = {g['C']:.3f} $\pm$ {g['dC']:.3f}")
         ax.set_yscale("log")
         ax.set_xlabel("D [d]")
         ax.set_ylabel(r"$\langle s\rangle$ [grains]")
