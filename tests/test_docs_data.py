@@ -54,7 +54,8 @@ def assert_quoted(cell, value, err, what):
 
 def test_data_files_are_consistent():
     """Every run's sizes are positive integers; per-orifice sizes, where kept, add up
-    to them; unjam counts, where kept, have one column per orifice."""
+    to them; unjam counts, where kept, have one column per orifice; the unfinished
+    avalanche's exits, where kept, are a count."""
     files = sorted(DATA.glob("avalanches_D*.json"))
     assert files
     for f in files:
@@ -68,6 +69,8 @@ def test_data_files_are_consistent():
                     assert (po.sum(axis=1) == s).all(), (f.name, key)
                 if r.get("unjams") is not None:
                     assert np.asarray(r["unjams"]).shape == (s.size, p["n_orifices"])
+                if "open" in r:  # the unfinished last avalanche's exits so far
+                    assert isinstance(r["open"], int) and r["open"] >= 0, (f.name, key)
 
 
 def test_single_orifice_table_and_fit_match_the_data():

@@ -197,9 +197,28 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
     assert more["t_discharge"] == straight["t_discharge"]
     assert more["wall"] > first["wall"]  # summed over the calls
     assert len(more["events"]) == len(straight["events"])
+    assert first["open"] == more["open"] == 0  # each has its avalanches: none unfinished
     # another seed is another point
     assert point_name(2.0, width=8.0, height=4.0, seed=2) != point_name(2.0, width=8.0,
                                                                         height=4.0, seed=1)
+
+
+def test_avalanche_point_stopped_by_its_budget_keeps_the_unfinished_avalanche(tmp_path):
+    """A run whose wall budget ends before its avalanches (a D = 5 d orifice in a hopper
+    10 d wide, which flows for long) returns ``open``, the exits of the avalanche it
+    was in: with the finished avalanches' sizes, every exit the store recorded."""
+    from hopperjam.store import Store
+    from hopperjam.validate import avalanche_sizes_for
+
+    db = tmp_path / "av.sqlite"
+    r = avalanche_sizes_for(5.0, n_avalanches=50, width=10.0, height=6.0, wall_budget=4,
+                            seed=1, threads=1, store_path=db)
+    with Store(db) as st:
+        (rid,) = [q[0] for q in st.db.execute("SELECT run_id FROM runs")]
+        assert st.run_info(rid)["status"] == "stopped"
+        assert r["open"] + int(r["sizes"].sum()) == len(st.exits(rid))
+        assert st.exit_count(rid, len(r["sizes"])) == r["open"]
+    assert r["t_discharge"] < 2.0 or r["open"] > 0  # (2 tau: grains are leaving by then)
 
 
 def test_avalanche_point_advanced_by_another_process_is_one_error(tmp_path):

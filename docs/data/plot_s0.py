@@ -24,11 +24,17 @@ HERE = Path(__file__).resolve().parent
 
 def _summary(p):
     """A single-orifice point of a data file, every seed pooled: {D, n, mean, err,
-    sizes, seeds, width}."""
+    sizes, seeds, width, open, mean_c}; open: the exits of the runs' unfinished last
+    avalanches [grains], where every run kept them (else None), and mean_c = (sum of
+    sizes + open)/n, the maximum-likelihood mean of exponential sizes with those
+    avalanches right-censored (docs/conventions.md; None without open)."""
     s = pooled_sizes(p)
     m, e = mean_with_error(s)
+    opens = [r.get("open") for r in p["runs"]]
+    o = None if None in opens else int(sum(opens))
     return dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
-                seeds=[r["seed"] for r in p["runs"]], width=p["width"])
+                seeds=[r["seed"] for r in p["runs"]], width=p["width"], open=o,
+                mean_c=None if o is None else (float(s.sum()) + o) / s.size)
 
 
 def singles(folder=HERE):
@@ -116,12 +122,18 @@ def main(out):
         t = p["tail"]
         print(f"| {p['D']:g} | {', '.join(map(str, p['seeds']))} | {p['n']} | "
               f"{p['mean']:.1f} +- {p['err']:.1f} | {t['lam_over_mean']:.2f} | {t['ks_p']:.2f} |")
+    for p in single:
+        if p["open"] is not None:
+            print(f"  D = {p['D']:g}: unfinished at the end {p['open']}, <s>c = "
+                  f"{p['mean_c']:.1f} ({p['mean_c'] / p['mean']:.3f} <s>)")
     print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.2f} +- "
           f"{f['dA']:.2f}, chi2/dof = {f['chi2']:.2f}/{f['dof']}  (the paper: C = 0.26)")
     for p in wide:
         print(f"wider hopper: D = {p['D']:g}, {p['width']:g} d wide, seeds "
               f"{', '.join(map(str, p['seeds']))}: n = {p['n']}, <s> = {p['mean']:.1f} +- "
-              f"{p['err']:.1f}")
+              f"{p['err']:.1f}" + ("" if p["open"] is None else
+                                   f"; unfinished at the end {p['open']}, <s>c = "
+                                   f"{p['mean_c']:.1f} ({p['mean_c'] / p['mean']:.3f} <s>)"))
         g = fit_in_place(single, p)
         if p["D"] not in {q["D"] for q in single}:
             continue

@@ -134,6 +134,12 @@ class Store:
         return self.db.execute("SELECT avalanche, orifice, time FROM exits WHERE run_id = ? "
                                "ORDER BY rowid", (run_id,)).fetchall()
 
+    def exit_count(self, run_id, avalanche):
+        """The exits [grains] recorded in avalanche ``avalanche`` of the run: for the
+        avalanche after the last recorded one, those of the unfinished one so far."""
+        return int(self.db.execute("SELECT COUNT(*) FROM exits WHERE run_id = ? AND "
+                                   "avalanche = ?", (run_id, avalanche)).fetchone()[0])
+
     def events(self, run_id):
         return self.db.execute("SELECT avalanche, orifice, kind, time FROM events "
                                "WHERE run_id = ? ORDER BY rowid", (run_id,)).fetchall()

@@ -510,11 +510,14 @@ def _point_result(store, rid, n_avalanches, n_orifices, t0, t_end, wall, n_grain
     if len(av) == n_avalanches and n_avalanches > 0:
         t_end = min(t_end, av[-1]["end_time"])  # a longer stored run: up to the n-th end
     events = [e for e in store.events(rid) if e[0] < n_avalanches]
+    # a run stopped short of n_avalanches (its budget) ends inside an avalanche
+    open_ = store.exit_count(rid, len(av)) if len(av) < n_avalanches else 0
     return dict(sizes=np.array([a["size"] for a in av], np.int64),
                 per_orifice=np.array([a["size_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
                 unjams=np.array([a["unjams_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
                 durations=np.array([a["duration"] for a in av], float),
-                events=events, t_discharge=t_end - t0, wall=wall, n_grains=n_grains)
+                events=events, t_discharge=t_end - t0, wall=wall, n_grains=n_grains,
+                open=open_)
 
 
 def _run_t0(store, rid):
@@ -599,7 +602,10 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
 
     Returns dict(sizes (n,), per_orifice (n, n_orifices), unjams (n, n_orifices),
     durations (n,) [tau], events (list of (avalanche, orifice, kind, time)),
-    t_discharge [tau], wall [s] (over all calls), n_grains).
+    t_discharge [tau], wall [s] (over all calls), n_grains, open: the exits [grains] of
+    the avalanche left unfinished when the budget ended, 0 when the run has its
+    ``n_avalanches``; (sum of sizes + open)/n is the exponential sizes' mean with it
+    right-censored, docs/conventions.md).
     """
     import sqlite3
     import tempfile
