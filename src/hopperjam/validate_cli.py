@@ -180,7 +180,8 @@ class _AvalancheLog:
 
 def _pool_runs(runs):
     """One point's results over several seeds: sizes, per-orifice sizes and unjams
-    concatenated, discharge and wall times summed, sizes per seed kept."""
+    concatenated, discharge and wall times and the unfinished avalanches' exits
+    (``open``) summed, sizes per seed kept."""
     import numpy as np
 
     return dict(sizes=np.concatenate([r["sizes"] for r in runs]),
@@ -188,6 +189,7 @@ def _pool_runs(runs):
                 unjams=np.concatenate([r["unjams"] for r in runs]),
                 t_discharge=float(sum(r["t_discharge"] for r in runs)),
                 wall=float(sum(r["wall"] for r in runs)),
+                open=int(sum(r.get("open", 0) for r in runs)),
                 by_seed=[r["sizes"].tolist() for r in runs])
 
 
@@ -395,19 +397,30 @@ def _validate_avalanches_locked(args, locks) -> int:
           f"in grains; seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
           f"{' pooled' if len(seeds) > 1 else ''}")
     print(f"{'D [d]':>6} {'n':>4} {'<s>':>9} {'+-':>7} {'tail lambda':>12} {'lambda/<s>':>10} "
-          f"{'KS p':>6} {'t [tau]':>8} {'wall [s]':>8}")
+          f"{'KS p':>6} {'open':>6} {'t [tau]':>8} {'wall [s]':>8}")
     ok = True
+    cut = []
     for D in Ds:
         r = res[("D", D)]
+        n = int(r["sizes"].size)
         m, e = mean_with_error(r["sizes"])
         t = exponential_tail(r["sizes"]) if r["sizes"].size >= 6 else exponential_tail([0])
-        out["single"].append(dict(D=D, n=int(r["sizes"].size), mean=m, err=e, tail=t,
+        mean_c = (float(r["sizes"].sum()) + r["open"]) / n if n else math.nan
+        out["single"].append(dict(D=D, n=n, mean=m, err=e, tail=t,
                                   sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
-                                  t=r["t_discharge"], wall=r["wall"]))
-        print(f"{D:>6g} {r['sizes'].size:>4d} {m:>9.1f} {e:>7.1f} {t['lam']:>12.1f} "
-              f"{t['lam_over_mean']:>10.2f} {t['ks_p']:>6.2f} {r['t_discharge']:>8.0f} "
-              f"{r['wall']:>8.0f}", flush=True)
+                                  t=r["t_discharge"], wall=r["wall"], open=r["open"],
+                                  mean_c=mean_c))
+        print(f"{D:>6g} {n:>4d} {m:>9.1f} {e:>7.1f} {t['lam']:>12.1f} "
+              f"{t['lam_over_mean']:>10.2f} {t['ks_p']:>6.2f} {r['open']:>6d} "
+              f"{r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
         ok &= bool(t["ks_p"] > 0.01)
+        if n and r["open"] > m:
+            cut.append(f"D = {D:g}: {r['open']} grains, <s>c = {mean_c:.1f}")
+    print("open: exits of the avalanches that the budget cut off (not in <s>)")
+    if cut:  # long avalanches are the ones cut off: <s> is then biased low
+        print("budget cut off more than <s>, so <s> is biased low; <s>c = (sum of s + open)/n "
+              "counts the cut avalanches as right-censored (docs/conventions.md): "
+              + "; ".join(cut))
     if len(seeds) > 1:  # the fills (seeds) against each other (analysis.core.fill_spread)
         from .analysis.core import fill_spread
 
