@@ -222,6 +222,41 @@ def test_unfinished_avalanche_columns():
     assert r["open_s"] == 140 and r["mean_s"] == 20.0
     # exponential sizes, one right-censored at 140: MLE mean = (sum + 140) / n_complete
     assert r["mean_s_cens"] == pytest.approx((60.0 + 140.0) / 3)
+    assert r["open_matters"]  # 140/3 over the se 5.8: <s> and <s>c differ beyond it
+
+
+def test_open_matters():
+    from hopperjam.analysis.core import open_matters
+
+    assert open_matters(200, 21.0, 8000) and not open_matters(200, 21.0, 4000)
+    assert not open_matters(5, 3.0, 0) and not open_matters(1, math.nan, 0)
+    assert open_matters(1, math.nan, 10)  # one finished avalanche: no se to compare
+
+
+def test_budget_bias_against_simulated_fills():
+    """Exponential sizes, one avalanche after another, in fills whose budget is lam mean
+    sizes of exits (20000 fills, those with a finished avalanche kept): <s> of the
+    finished ones averages budget_bias(lam) (analytic: 1 - lam e^-lam/(1 - e^-lam)),
+    and (sum + open)/n (censored_mean) lies above the mean, so the two bracket it;
+    the figures docs/conventions.md quotes."""
+    from hopperjam.analysis.core import budget_bias, censored_mean
+
+    assert (round(budget_bias(3), 2), round(budget_bias(5), 3)) == (0.84, 0.966)
+    assert 1 - budget_bias(10) < 1e-3
+    rng = np.random.default_rng(5)
+    for lam in (3.0, 10.0):
+        s = rng.exponential(1.0, (20000, int(3 * lam) + 30))
+        ends = np.cumsum(s, axis=1)
+        assert (ends[:, -1] > lam).all()  # every fill's budget ends inside the draws
+        done = ends <= lam
+        n = done.sum(axis=1)
+        keep = n >= 1
+        total = np.where(done, s, 0.0).sum(axis=1)[keep]
+        plain = total / n[keep]
+        assert abs(plain.mean() - budget_bias(lam)) < 4 * plain.std() / np.sqrt(plain.size)
+        cens = np.array([censored_mean(np.where(d, x, 0.0)[d], lam - t)
+                         for d, x, t in zip(done[keep][:2000], s[keep][:2000], total[:2000])])
+        assert cens.mean() > 1.05 and plain.mean() < 1.01
 
 
 @pytest.mark.parametrize("point_json, db, why", [

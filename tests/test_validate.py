@@ -76,7 +76,7 @@ def test_validate_avalanches_table_and_json(monkeypatch, capsys, tmp_path):
         s = rng.exponential(means[(n_orifices, D)], n_avalanches).astype(np.int64) + 1
         return dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_orifices), int),
                     durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
-                    n_grains=100, open=5000 if D == 4.0 else 7)  # (D = 4: a long one cut)
+                    n_grains=100, open=8000 if D == 4.0 else 7)  # (D = 4: a long one cut)
 
     monkeypatch.setattr(V, "avalanche_sizes_for", fake)
     monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches.sqlite
@@ -88,11 +88,12 @@ def test_validate_avalanches_table_and_json(monkeypatch, capsys, tmp_path):
     assert [p["n"] for p in res["single"]] == [200, 200, 200]
     assert res["fit"]["C"] > 0
     # the avalanches cut off by the budget: a column, and a note where one is over <s>
-    assert [p["open"] for p in res["single"]] == [7, 7, 5000]
+    assert [p["open"] for p in res["single"]] == [7, 7, 8000]
     d4 = res["single"][2]
-    assert d4["mean_c"] == pytest.approx(d4["mean"] + 5000 / 200)
-    (note,) = [ln for ln in out.splitlines() if ln.startswith("budget cut off")]
-    assert note.endswith(f"D = 4: 5000 grains, <s>c = {d4['mean_c']:.1f}")
+    assert d4["mean_c"] == pytest.approx(d4["mean"] + 8000 / 200)
+    # (8000/200 = 40 grains over the se of about 21; 7/200 is under the others')
+    (note,) = [ln for ln in out.splitlines() if ln.startswith("the budget's unfinished")]
+    assert note.endswith(f"a longer --budget narrows it: D = 4: <s>c = {d4['mean_c']:.1f}")
     (two,) = res["double"]
     assert two["width"] == 23.0  # widened so that the gap fits: 2 D + w + 12
     assert calls[-1] == (3.0, 2, 5.0, 23.0, 15.0, 200)

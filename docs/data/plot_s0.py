@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hopperjam.validate import (exponential_tail, mean_with_error, plot_avalanche_check,
-                                pooled_sizes, s0_fit)
+from hopperjam.validate import (censored_mean, exponential_tail, mean_with_error,
+                                plot_avalanche_check, pooled_sizes, s0_fit)
 
 HERE = Path(__file__).resolve().parent
 
@@ -34,7 +34,7 @@ def _summary(p):
     o = None if None in opens else int(sum(opens))
     return dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
                 seeds=[r["seed"] for r in p["runs"]], width=p["width"], open=o,
-                mean_c=None if o is None else (float(s.sum()) + o) / s.size)
+                mean_c=None if o is None else censored_mean(s, o))
 
 
 def singles(folder=HERE):

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from .analysis.core import mean_with_error  # noqa: F401  (part of this module's API)
+from .analysis.core import censored_mean, mean_with_error  # noqa: F401  (this module's API)
 from .engine import ContactParams, Engine
 from .kernels.contact import contact_time, restitution
 from .kernels.neighbors import brute_force_pairs

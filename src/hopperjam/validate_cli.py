@@ -307,7 +307,9 @@ def _validate_avalanches_locked(args, locks) -> int:
 
     import numpy as np
 
-    from .validate import compare_sizes, enhancement, exponential_tail, mean_with_error, s0_fit
+    from .analysis.core import open_matters
+    from .validate import (censored_mean, compare_sizes, enhancement, exponential_tail,
+                           mean_with_error, s0_fit)
 
     for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
                     ("--height", args.height), ("--workers", args.workers)):
@@ -405,7 +407,7 @@ def _validate_avalanches_locked(args, locks) -> int:
         n = int(r["sizes"].size)
         m, e = mean_with_error(r["sizes"])
         t = exponential_tail(r["sizes"]) if r["sizes"].size >= 6 else exponential_tail([0])
-        mean_c = (float(r["sizes"].sum()) + r["open"]) / n if n else math.nan
+        mean_c = censored_mean(r["sizes"], r["open"])
         out["single"].append(dict(D=D, n=n, mean=m, err=e, tail=t,
                                   sizes=r["sizes"].tolist(), sizes_by_seed=r["by_seed"],
                                   t=r["t_discharge"], wall=r["wall"], open=r["open"],
@@ -414,13 +416,13 @@ def _validate_avalanches_locked(args, locks) -> int:
               f"{t['lam_over_mean']:>10.2f} {t['ks_p']:>6.2f} {r['open']:>6d} "
               f"{r['t_discharge']:>8.0f} {r['wall']:>8.0f}", flush=True)
         ok &= bool(t["ks_p"] > 0.01)
-        if n and r["open"] > m:
-            cut.append(f"D = {D:g}: {r['open']} grains, <s>c = {mean_c:.1f}")
+        if open_matters(n, e, r["open"]):
+            cut.append(f"D = {D:g}: <s>c = {mean_c:.1f}")
     print("open: exits of the avalanches that the budget cut off (not in <s>)")
-    if cut:  # long avalanches are the ones cut off: <s> is then biased low
-        print("budget cut off more than <s>, so <s> is biased low; <s>c = (sum of s + open)/n "
-              "counts the cut avalanches as right-censored (docs/conventions.md): "
-              + "; ".join(cut))
+    if cut:
+        print("the budget's unfinished avalanches move <s> by more than its error: <s> and "
+              "<s>c = (sum of s + open)/n, with them counted as censored, bracket the mean "
+              "(docs/conventions.md); a longer --budget narrows it: " + "; ".join(cut))
     if len(seeds) > 1:  # the fills (seeds) against each other (analysis.core.fill_spread)
         from .analysis.core import fill_spread
 

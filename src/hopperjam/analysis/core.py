@@ -138,6 +138,39 @@ def mean_with_error(s) -> tuple[float, float]:
     return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
 
 
+def censored_mean(s, open_) -> float:
+    """(sum of the sizes ``s`` + ``open_``)/n: the maximum-likelihood mean of exponential
+    sizes when avalanches of which ``open_`` exits [grains] in all were seen are cut off
+    by the budget (right-censored), docs/conventions.md; nan for no sizes. It is biased
+    high by about 1/n, as <s> of the finished avalanches is biased low only for a fill
+    of few avalanches (:func:`budget_bias`): the two bracket the mean."""
+    s = np.asarray(s, float)
+    return (float(s.sum()) + float(open_)) / s.size if s.size else math.nan
+
+
+def budget_bias(lam) -> float:
+    """E[<s>]/mu for one fill with a budget of ``lam`` mean avalanches (its exits budget
+    over the mean size mu), exponential sizes, <s> the mean of the finished avalanches
+    and a fill counted only with one at least: 1 - lam e^-lam / (1 - e^-lam). Exact for
+    avalanches that follow one another without a pause (a Poisson process of ends in
+    the exits: given n ends, <s> = S_n/n with E[S_n] = T n/(n+1)); -16 % at lam = 3,
+    -3.4 % at 5, -0.05 % at 10. docs/conventions.md."""
+    lam = float(lam)
+    return 1.0 - lam * math.exp(-lam) / -math.expm1(-lam)
+
+
+def open_matters(n, se, open_) -> bool:
+    """Whether the budget's unfinished avalanches (``open_`` exits in all) move the mean
+    of ``n`` finished ones by more than its standard error ``se``: <s>c - <s> =
+    open/n > se (for n < 2, where se is nan: any open exits). Then <s> and <s>c, which
+    bracket the mean, differ beyond the error, and the point wants a longer budget."""
+    if open_ <= 0:
+        return False
+    if n < 2 or se != se:
+        return True
+    return open_ / n > se
+
+
 def fill_spread(groups) -> dict:
     """How the fills (seeds) of one point agree: ``groups`` holds one array of sizes per
     fill (fills without sizes are skipped).
@@ -192,11 +225,13 @@ class AvalancheStats(_Computed):
     <s> and its standard error std(s)/sqrt(n), the mean size per orifice
     s_m = <s>/n_orifices (the paper's s_m = <s>/2 for two orifices) and its standard
     error, the relative standard error of <s>, and open_s: the largest number of exits
-    of an avalanche left unfinished when a point stopped (not in <s>; when it exceeds
-    <s>, the budget has censored a long avalanche and <s> is biased low), and
+    of an avalanche left unfinished when a point stopped (not in <s>),
     mean_s_cens = (sum of the sizes + the unfinished exits) / n, the maximum-likelihood
     mean of exponentially distributed sizes with the unfinished avalanches taken as
-    right-censored (for reference; the figures and fits use <s>), grains: the
+    right-censored (:func:`censored_mean`; biased high by about 1/n, as <s> is biased
+    low only for fills of few avalanches, :func:`budget_bias`; the figures and fits use
+    <s>), open_matters: whether the two differ by more than <s>'s standard error
+    (:func:`open_matters`: the point wants a longer budget), grains: the
     hopper's contents (None where unknown), and, where two seeds (fills) or more are
     pooled, se_fills and p_fills: <s>'s standard error counted over fills and the
     p-value of the fills agreeing (:func:`fill_spread`; nan otherwise). Sizes in
@@ -226,8 +261,9 @@ class AvalancheStats(_Computed):
                              rse=se / mean if mean > 0 else math.nan,
                              open_s=int(max(p.open_size for p in ps)),
                              grains=min((p.grains for p in ps if p.grains), default=None),
-                             mean_s_cens=(float(s.sum()) + sum(p.open_size for p in ps))
-                             / s.size if s.size else math.nan,
+                             mean_s_cens=censored_mean(s, sum(p.open_size for p in ps)),
+                             open_matters=open_matters(s.size, se,
+                                                       sum(p.open_size for p in ps)),
                              se_fills=spread["se"], p_fills=spread["p"]))
         self._rows = rows
         self._sizes = {}

@@ -67,11 +67,14 @@ def analyze(study) -> Results:
     if not stats.rows:
         raise AnalysisError(f"{study}: no point has avalanches yet")
     res = Results(study, st, stats)
-    cens = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (open {r['open_s']} > <s> = "
-            f"{r['mean_s']:.0f})" for r in stats.rows if r["open_s"] > r["mean_s"]]
+    cens = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (<s> = {r['mean_s']:.0f}, <s>c = "
+            f"{r['mean_s_cens']:.0f}, se {r['se_s']:.0f})" for r in stats.rows
+            if r["open_matters"]]
     if cens:
-        res.notes.append("censored by the budget (D/w/n_orifices; an unfinished avalanche "
-                         "larger than the mean, left out of <s>, which is then biased low): "
+        res.notes.append("censored by the budget (D/w/n_orifices): the avalanches left "
+                         "unfinished move the mean by more than its standard error; <s> "
+                         "(finished avalanches) and <s>c (the unfinished counted as "
+                         "censored) bracket it, so a longer budget would narrow it: "
                          + ", ".join(cens))
     # an avalanche larger than the hopper's contents on average: its grains pass the
     # orifice more than once per avalanche (docs/validation.md, the wider hoppers at D = 4 d)
@@ -355,7 +358,7 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
         for r in res.stats.rows:
             if (r["D"], r["w"], r["n_orifices"]) == (best["D"], best["w"], best["n_orifices"]) \
                     and r["open_s"] > 0 and best["s0"] == best["s0"]:
-                censored = r["open_s"] > r["mean_s"]
+                censored = r["open_matters"]
                 cens = (f"; counting the unfinished avalanche ({r['open_s']} exits so far) as "
                         f"censored: s_m/s0 = "
                         f"{r['mean_s_cens'] / r['n_orifices'] / best['s0']:.2f}")
@@ -363,7 +366,8 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                      f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
                      f"{wmin:g} d (D = {best['D']:g} d){cens}; largest over all w: "
                      f"{max(r['ratio'] for r in g):.2f}",
-                     "inconclusive: the budget cut off a long avalanche (see <s>c)" if censored
+                     "inconclusive: the avalanche the budget cut off moves it beyond its "
+                     "error (see <s>c)" if censored
                      else "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
                      else "reduced (by more than 2 se)" if best["ratio"] + 2 * best["se_ratio"] < 1
                      else "not significantly different from 1"))
