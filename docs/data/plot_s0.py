@@ -105,6 +105,11 @@ def fit_in_place(single, wide):
                 for q in single])
 
 
+def _censored(p):
+    return (f"unfinished at the end {p['open']}, <s>c = {p['mean_c']:.1f} "
+            f"({p['mean_c'] / p['mean']:.3f} <s>)")
+
+
 def main(out):
     single = singles()
     if len(single) < 2:
@@ -124,17 +129,13 @@ def main(out):
               f"{p['mean']:.1f} +- {p['err']:.1f} | {t['lam_over_mean']:.2f} | {t['ks_p']:.2f} |")
     for p in single:
         if p["open"] is not None:
-            print(f"  D = {p['D']:g}: unfinished at the end {p['open']}, <s>c = "
-                  f"{p['mean_c']:.1f} ({p['mean_c'] / p['mean']:.3f} <s>)")
+            print(f"  D = {p['D']:g}: {_censored(p)}")
     print(f"<s> = A exp(C D^2): C = {f['C']:.3f} +- {f['dC']:.3f}, A = {f['A']:.2f} +- "
           f"{f['dA']:.2f}, chi2/dof = {f['chi2']:.2f}/{f['dof']}  (the paper: C = 0.26)")
     for p in wide:
         print(f"wider hopper: D = {p['D']:g}, {p['width']:g} d wide, seeds "
               f"{', '.join(map(str, p['seeds']))}: n = {p['n']}, <s> = {p['mean']:.1f} +- "
-              f"{p['err']:.1f}" + ("" if p["open"] is None else
-                                   f"; unfinished at the end {p['open']}, <s>c = "
-                                   f"{p['mean_c']:.1f} ({p['mean_c'] / p['mean']:.3f} <s>)"))
-        g = fit_in_place(single, p)
+              f"{p['err']:.1f}" + ("" if p["open"] is None else f"; {_censored(p)}"))
         if p["D"] not in {q["D"] for q in single}:
             continue
         g = fit_in_place(single, p)
