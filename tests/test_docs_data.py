@@ -95,6 +95,20 @@ def test_single_orifice_table_and_fit_match_the_data():
     assert float(m[5]) == pytest.approx(round(f["chi2"], 2)) and int(m[6]) == f["dof"]
 
 
+def test_local_slopes_of_the_single_series_match_the_data():
+    """The local slopes ln(s2/s1)/(D2^2 - D1^2) of the 20 d series that validation.md
+    quotes beside the fit."""
+    s0 = _script("plot_s0")
+    (a, b, c, e), (a2, b2, c2, e2) = s0.local_slopes(s0.singles())
+    assert (a, b, a2, b2) == (3.0, 3.5, 3.5, 4.0)
+    m = re.search(r"the local slope ln\(s2/s1\)/\(D2\^2 - D1\^2\) being ([\d.]+ \+- [\d.]+) "
+                  r"from D = 3 to 3\.5 d and ([\d.]+ \+- [\d.]+) from 3\.5 to 4 d",
+                  " ".join(DOC.split()))
+    assert m, "the sentence on the local slopes"
+    assert_quoted(m[1], c, e, "slope 3-3.5 d")
+    assert_quoted(m[2], c2, e2, "slope 3.5-4 d")
+
+
 def test_two_orifice_tables_match_the_data():
     av = _script("plot_avalanches")
     d3 = av.ratios(DATA / "avalanches_D3.json")
@@ -166,15 +180,63 @@ def test_wider_hopper_sentence_matches_the_data():
     assert fitted == set(wide), "the fit with each wider D = 4 d hopper's point"
 
 
+def test_widest_hopper_series_matches_the_data():
+    """validation.md on the widest hopper at each D (plot_s0.widest()): the point of a D
+    measured in a wide hopper only (4.5 d) with its n, <s> and censored <s>c, the local
+    slopes between neighbouring D, and the fit through them, as the data give them."""
+    import hopperjam.validate as V
+
+    s0 = _script("plot_s0")
+    text = " ".join(DOC.split())
+    far = s0.widest()
+    single_D = {p["D"] for p in s0.singles()}
+    only = [p for p in far if p["D"] not in single_D]
+    assert only, "a D measured in a wide hopper only"
+    for p in only:
+        m = re.search(rf"At D = {p['D']:g} d, one centred orifice in a hopper "
+                      rf"{p['width']:g} d wide [^:]*: n = (\d+), <s> = ([\d.]+ \+- [\d.]+) "
+                      rf"grains", text)
+        assert m, f"the sentence on D = {p['D']:g} d"
+        assert int(m[1]) == p["n"]
+        assert_quoted(m[2], p["mean"], p["err"], f"D = {p['D']:g} d: <s>")
+        m = re.search(rf"D = {p['D']:g} d [^.]*?(\d+) exits in all: <s>c = (\d+) grains", text)
+        assert m and int(m[1]) == p["open"], f"D = {p['D']:g} d: the unfinished exits"
+        assert int(m[2]) == round(p["mean_c"]), f"D = {p['D']:g} d: <s>c"
+        # against the same hopper's point at the D before it
+        prev = far[far.index(p) - 1]
+        c = V.compare_sizes(np.asarray(p["sizes"]), np.asarray(prev["sizes"]), "two-sided")
+        m = re.search(rf"That is ([\d.]+ \+- [\d.]+) times the same hopper's <s> at D = "
+                      rf"{prev['D']:g} d \(two-sided p = ([\d.e-]+)\)", text)
+        assert m and prev["width"] == p["width"], f"D = {p['D']:g} d against {prev['D']:g} d"
+        assert_quoted(m[1], c["ratio"], c["err"], f"D = {p['D']:g} d / {prev['D']:g} d")
+        assert float(m[2]) == pytest.approx(float(f"{c['p']:.1g}"))
+    slopes = {(a, b): (c, e) for a, b, c, e in s0.local_slopes(far)}
+    said = set()
+    sentence = re.search(r"The widest hoppers' local slope (.*?): ", text)
+    assert sentence, "the sentence on the widest hoppers' local slopes"
+    for m in re.finditer(r"from ([\d.]+) to ([\d.]+) d is ([\d.]+ \+- [\d.]+)", sentence[1]):
+        key = (float(m[1]), float(m[2]))
+        said.add(key)
+        assert_quoted(m[3], *slopes[key], f"slope {m[1]}-{m[2]} d")
+    assert said == set(slopes), "every local slope of the widest hoppers"
+    m = re.search(r"Through the widest hopper's point at each D \([^)]*\): C = ([\d.]+ \+- [\d.]+), "
+                  r"A = ([\d.]+ \+- [\d.]+), chi2/dof = ([\d.]+)/(\d+)", text)
+    assert m, "the widest hoppers' fit"
+    f = s0.fit(far)
+    assert_quoted(m[1], f["C"], f["dC"], "C (widest)")
+    assert_quoted(m[2], f["A"], f["dA"], "A (widest)")
+    assert float(m[3]) == pytest.approx(round(f["chi2"], 2)) and int(m[4]) == f["dof"]
+
+
 def test_study_estimate_prior_is_the_measured_law():
     """The s0 prior of the study estimate (studies._S0_PRIOR = (A, C), s0 = A exp(C D^2))
-    is validation.md's fit with the widest hopper's D = 4 d point in place of the 20 d
-    one, rounded: data added to docs/data without the prior fails here."""
+    is validation.md's fit through the widest hopper's point at each D (3 to 4.5 d, the
+    paper preset's range), rounded: data added to docs/data without the prior fails
+    here."""
     from hopperjam.studies import _S0_PRIOR
 
     s0 = _script("plot_s0")
-    widest = max((q for q in s0.wider() if q["D"] == 4.0), key=lambda q: q["width"])
-    f = s0.fit_in_place(s0.singles(), widest)
+    f = s0.fit(s0.widest())
     assert _S0_PRIOR == (round(f["A"], 2), round(f["C"], 3))
 
 

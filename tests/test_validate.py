@@ -549,6 +549,7 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
     res["fit_wide"] = dict(A=1.3, C=0.38, dC=0.02)
     a, b, _ = V.plot_avalanche_check(res, tmp_path / "scaled.png").axes
     assert a.get_xlabel().startswith("avalanche size over its mean")
+    assert a.get_ylabel() == r"P(S/$\langle s\rangle$ > x)"
     lines = {ln.get_label(): ln for ln in a.get_lines()}
     assert r"$e^{-x}$ (exponential)" in lines
     x45 = lines["one orifice, D = 4.5, 40 d wide (n = 2)"].get_xdata()

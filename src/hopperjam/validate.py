@@ -882,7 +882,7 @@ def plot_avalanche_check(res, path):
         ax.set_xlabel(r"avalanche size over its mean, $x = s/\langle s\rangle$")
     else:
         ax.set_xlabel("avalanche size s [grains]")
-    ax.set_ylabel("P(S > s)")
+    ax.set_ylabel(r"P(S/$\langle s\rangle$ > x)" if scaled else "P(S > s)")
     ax.set_title(f"({next(letters)}) size distributions", fontsize=9)
     ax.legend(fontsize=6)
     if len(single) >= 2:
