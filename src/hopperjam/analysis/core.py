@@ -255,15 +255,15 @@ class AvalancheStats(_Computed):
             n_or = ps[0].n_orifices
             mean, se = mean_with_error(s)
             spread = fill_spread([p.sizes for p in ps])
+            opened = sum(p.open_size for p in ps)
             rows.append(dict(D=k[0], w=k[1], n_orifices=n_or, mu=k[3],
                              seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
                              s_m=mean / n_or, se_s_m=se / n_or,
                              rse=se / mean if mean > 0 else math.nan,
                              open_s=int(max(p.open_size for p in ps)),
                              grains=min((p.grains for p in ps if p.grains), default=None),
-                             mean_s_cens=censored_mean(s, sum(p.open_size for p in ps)),
-                             open_matters=open_matters(s.size, se,
-                                                       sum(p.open_size for p in ps)),
+                             mean_s_cens=censored_mean(s, opened),
+                             open_matters=open_matters(s.size, se, opened),
                              se_fills=spread["se"], p_fills=spread["p"]))
         self._rows = rows
         self._sizes = {}
