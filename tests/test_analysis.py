@@ -223,6 +223,12 @@ def test_unfinished_avalanche_columns():
     # exponential sizes, one right-censored at 140: MLE mean = (sum + 140) / n_complete
     assert r["mean_s_cens"] == pytest.approx((60.0 + 140.0) / 3)
     assert r["open_matters"]  # 140/3 over the se 5.8: <s> and <s>c differ beyond it
+    # two fills of one point: open_s is what both left unfinished, the sum that <s>c uses
+    q = _point(3.0, 2.5, 2, [40.0], seed=1)
+    q.open_size = 60
+    (r,) = AvalancheStats().compute([p, q]).rows
+    assert r["open_s"] == 200 and r["n"] == 4
+    assert r["mean_s_cens"] == pytest.approx((100.0 + 200.0) / 4)
 
 
 def test_open_matters():

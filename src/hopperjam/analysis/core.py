@@ -224,9 +224,9 @@ class AvalancheStats(_Computed):
     """Per point (seeds pooled when ``pool_seeds``): number of avalanches n, mean size
     <s> and its standard error std(s)/sqrt(n), the mean size per orifice
     s_m = <s>/n_orifices (the paper's s_m = <s>/2 for two orifices) and its standard
-    error, the relative standard error of <s>, and open_s: the largest number of exits
-    of an avalanche left unfinished when a point stopped (not in <s>),
-    mean_s_cens = (sum of the sizes + the unfinished exits) / n, the maximum-likelihood
+    error, the relative standard error of <s>, and open_s: the exits of the avalanches
+    left unfinished when the point's fills stopped, summed over the fills (not in <s>),
+    mean_s_cens = (sum of the sizes + open_s) / n, the maximum-likelihood
     mean of exponentially distributed sizes with the unfinished avalanches taken as
     right-censored (:func:`censored_mean`; biased high by about 1/n, as <s> is biased
     low only for fills of few avalanches, :func:`budget_bias`; the figures and fits use
@@ -260,7 +260,7 @@ class AvalancheStats(_Computed):
                              seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
                              s_m=mean / n_or, se_s_m=se / n_or,
                              rse=se / mean if mean > 0 else math.nan,
-                             open_s=int(max(p.open_size for p in ps)),
+                             open_s=int(opened),
                              grains=min((p.grains for p in ps if p.grains), default=None),
                              mean_s_cens=censored_mean(s, opened),
                              open_matters=open_matters(s.size, se, opened),

@@ -163,9 +163,9 @@ def tables_text(res: Results) -> str:
     """The tables as plain text (what ``hopperjam analyze`` prints)."""
     L = [f"study {res.study}", "",
          "points (sizes in grains; se = standard error; se_f = <s>'s se counted over fills "
-         "(seeds), where there are two or more; open = exits of an avalanche left "
-         "unfinished at the end, not counted; <s>c = (sum s + open) / n, the exponential "
-         "MLE with it censored):",
+         "(seeds), where there are two or more; open = exits of the avalanches left "
+         "unfinished at the end, summed over fills, not counted; <s>c = (sum s + open) / n, "
+         "the exponential MLE with them censored):",
          f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'n':>5} {'<s>':>9} {'se':>8} {'se_f':>8} "
          f"{'s_m':>9} {'se':>8} {'rse':>6} {'open':>6} {'<s>c':>7}"]
     for r in res.stats.rows:
@@ -359,8 +359,8 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
             if (r["D"], r["w"], r["n_orifices"]) == (best["D"], best["w"], best["n_orifices"]) \
                     and r["open_s"] > 0 and best["s0"] == best["s0"]:
                 censored = r["open_matters"]
-                cens = (f"; counting the unfinished avalanche ({r['open_s']} exits so far) as "
-                        f"censored: s_m/s0 = "
+                cens = (f"; counting the unfinished avalanches ({r['open_s']} exits so far) "
+                        f"as censored: s_m/s0 = "
                         f"{r['mean_s_cens'] / r['n_orifices'] / best['s0']:.2f}")
         rows.append(("s_m larger than s0 by up to about an order of magnitude at small w (Fig. 2)",
                      f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
