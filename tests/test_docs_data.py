@@ -130,6 +130,32 @@ def test_two_orifice_tables_match_the_data():
         assert_quoted(r[4], s0["mean"], s0["err"], f"D = {r[0]}: s0")
 
 
+def test_fig2_rows_match_the_tables():
+    """plot_fig2.py (the paper's Fig. 2 from every data file) gives each two-orifice
+    point's s_m/s0 as plot_avalanches.py does, and the s_m/s_c that the control tables
+    quote."""
+    f2, av = _script("plot_fig2"), _script("plot_avalanches")
+    rows = f2.rows()
+    by = {(r["D"], r["w"]): r for r in rows}
+    for f in sorted(DATA.glob("avalanches_D*.json")):
+        if "single" not in json.loads(f.read_text())["points"]:
+            continue  # D = 4.5 d: one centred orifice in a 40 d hopper only
+        res = av.ratios(f)
+        for p in res["double"]:
+            r = by.pop((res["single"][0]["D"], p["w"]))
+            assert (r["n"], r["ratio"], r["ratio_err"]) == (p["n"], p["ratio"], p["ratio_err"])
+            assert r["s_m"] == pytest.approx(np.mean(p["sizes"]) / 2.0)
+    assert not by, "a two-orifice point without its file's single-orifice point"
+    by = {(r["D"], r["w"]): r for r in rows}
+    quoted = [(3.0, r[0], r[6]) for r in table("| control, w [d] | hopper width [d] |")]
+    quoted += [(float(r[0]), r[1], r[7]) for r in table("| D [d] | w [d] | hopper [d] | n | s_c")
+               if not r[1].startswith("one centred")]
+    assert len(quoted) == sum("ratio_c" in r for r in rows) == 5
+    for D, w, cell in quoted:
+        r = by[(D, float(w))]
+        assert_quoted(cell, r["ratio_c"], r["ratio_c_err"], f"D = {D:g}, w = {w}: s_m/s_c")
+
+
 def test_control_tables_match_the_data():
     av = _script("plot_avalanches")
     for name, header in [("avalanches_D3.json", "| control, w [d] | hopper width [d] |"),

@@ -1,0 +1,119 @@
+"""The paper's Fig. 2 from the validation runs: every docs/data/avalanches_D*.json with
+two-orifice points, (a) the mean avalanche size per orifice s_m = <s>/2 against the
+edge-to-edge gap w, one colour per D, with that D's single-orifice s0 (the point
+"single", the 20 d hopper) dashed; (b) s_m/s0 against w, and, as open markers, s_m/s_c,
+over the control of the same hopper and fill with one orifice open (where it was run).
+Sizes in grains, lengths in d; errors are standard errors, the ratios' propagated from
+both (hopperjam.validate.compare_sizes). Prints the rows docs/validation.md quotes.
+
+    python docs/data/plot_fig2.py [OUT.png]
+
+OUT defaults to docs/figures/fig2_validation.png.
+"""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from hopperjam.validate import compare_sizes, enhancement, mean_with_error, pooled_sizes
+
+HERE = Path(__file__).resolve().parent
+
+
+def rows(folder=HERE):
+    """One dict per two-orifice point of every data file in ``folder``, sorted by (D, w):
+    D, w, width [d], n, s_m, s_m_err [grains], s0, s0_err (the file's "single" point),
+    ratio, ratio_err, p (one-sided rank test of s/2 against s0), and, where the file has
+    the point's control (one orifice open, same hopper and fill), s_c, s_c_err, ratio_c,
+    ratio_c_err (s_m/s_c) and p_c; seeds (fills) pooled."""
+    out = []
+    for f in sorted(Path(folder).glob("avalanches_D*.json")):
+        pts = json.loads(f.read_text())["points"]
+        if "single" not in pts:
+            continue
+        s0 = pooled_sizes(pts["single"])
+        m0, e0 = mean_with_error(s0)
+        for key, p in pts.items():
+            if p["n_orifices"] != 2 or p.get("open_orifices") is not None:
+                continue
+            s = pooled_sizes(p)
+            sm, esm = mean_with_error(s / 2.0)
+            en = enhancement(s, s0)
+            r = dict(D=float(p["D"]), w=float(p["w"]), width=float(p["width"]),
+                     n=int(s.size), s_m=sm, s_m_err=esm, s0=m0, s0_err=e0,
+                     ratio=en["ratio"], ratio_err=en["err"], p=en["p"],
+                     seeds=[run["seed"] for run in p["runs"]])
+            ctrl = next((c for c in pts.values() if c.get("open_orifices") is not None
+                         and c["n_orifices"] == 2 and c["w"] == p["w"]
+                         and c["width"] == p["width"]), None)
+            if ctrl is not None:
+                sc = pooled_sizes(ctrl)
+                mc, ec = mean_with_error(sc)
+                cc = compare_sizes(s / 2.0, sc, "greater")
+                r.update(s_c=mc, s_c_err=ec, ratio_c=cc["ratio"], ratio_c_err=cc["err"],
+                         p_c=cc["p"])
+            out.append(r)
+    return sorted(out, key=lambda r: (r["D"], r["w"]))
+
+
+def _minor_label(v, _pos):
+    """Log-axis minor ticks: label 2, 3 and 5 times a power of ten only."""
+    m = v / 10.0 ** np.floor(np.log10(v))
+    return f"{v:g}" if round(m) in (2, 3, 5) and abs(m - round(m)) < 1e-6 else ""
+
+
+def plot(rr, out):
+    """Draw (a) and (b) of ``rows()`` into ``out``; returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for i, D in enumerate(sorted({r["D"] for r in rr})):
+        g = [r for r in rr if r["D"] == D]
+        col = f"C{i}"
+        w = np.array([r["w"] for r in g])
+        a.errorbar(w, [r["s_m"] for r in g], yerr=[r["s_m_err"] for r in g], marker="o",
+                   color=col, capsize=2, label=f"D = {D:g} d (n = {sum(r['n'] for r in g)})")
+        a.axhline(g[0]["s0"], color=col, ls="--", lw=1)
+        b.errorbar(w, [r["ratio"] for r in g], yerr=[r["ratio_err"] for r in g], marker="o",
+                   color=col, capsize=2, label=f"D = {D:g} d: s_m/s0")
+        c = [r for r in g if "ratio_c" in r]
+        if c:
+            b.errorbar([r["w"] + 0.3 for r in c], [r["ratio_c"] for r in c],
+                       yerr=[r["ratio_c_err"] for r in c], marker="s", mfc="none", ls=":",
+                       color=col, capsize=2, label=f"D = {D:g} d: s_m/s_c (control)")
+    a.set_ylabel(r"$s_m = \langle s\rangle / 2$ [grains] (dashed: $s_0$)")
+    b.axhline(1.0, color="k", ls="--", lw=1)
+    b.set_ylabel(r"$s_m / s_0$, $s_m / s_c$")
+    for ax, t in zip((a, b), "ab"):
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(FuncFormatter(_minor_label))
+        ax.set_xlabel("w [d] (edge-to-edge gap)")
+        ax.set_title(f"({t})", loc="left", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
+def main(out):
+    rr = rows()
+    plot(rr, out)
+    for r in rr:
+        c = (f", s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (p = {r['p_c']:.1g})"
+             if "ratio_c" in r else "")
+        print(f"D = {r['D']:g}, w = {r['w']:g} ({r['width']:g} d wide, seeds "
+              f"{', '.join(map(str, r['seeds']))}): n = {r['n']}, s_m = {r['s_m']:.1f} +- "
+              f"{r['s_m_err']:.1f}, s0 = {r['s0']:.1f} +- {r['s0_err']:.1f}, s_m/s0 = "
+              f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} (p = {r['p']:.1g}){c}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else HERE.parent / "figures" / "fig2_validation.png")
