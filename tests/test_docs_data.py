@@ -109,25 +109,53 @@ def test_local_slopes_of_the_single_series_match_the_data():
     assert_quoted(m[2], c2, e2, "slope 3.5-4 d")
 
 
+def _assert_unjams(points, w, n, events, with_unjam, what):
+    """A table's "unjam events" and "avalanches with an unjam" cells against the
+    two-orifice point at gap ``w`` of a data file's ``points``, over the runs that kept
+    their unjams ("k of m" where some runs did not)."""
+    (key,) = [k for k, q in points.items() if q["n_orifices"] == 2 and q["w"] == w
+              and q.get("open_orifices") is None]
+    un = [np.asarray(run["unjams"]) for run in points[key]["runs"]
+          if run.get("unjams") is not None]
+    assert int(events) == sum(int(u.sum()) for u in un), f"{what}: unjam events"
+    k = sum(int((u.sum(axis=1) > 0).sum()) for u in un)
+    m = sum(len(u) for u in un)
+    assert with_unjam in {f"{k} of {m}"} | ({str(k)} if m == n else set()), \
+        f"{what}: avalanches with an unjam"
+
+
 def test_two_orifice_tables_match_the_data():
     av = _script("plot_avalanches")
     d3 = av.ratios(DATA / "avalanches_D3.json")
     by_w = {r["w"]: r for r in d3["double"]}
     rows = table("| w [d] | seeds | n | s_m +- se | s_m / s0 |")
     assert sorted(float(r[0]) for r in rows) == sorted(by_w)
+    pts3 = json.loads((DATA / "avalanches_D3.json").read_text())["points"]
     for r in rows:
         p = by_w[float(r[0])]
         assert int(r[2]) == p["n"], f"D = 3, w = {r[0]}: n"
         assert_quoted(r[4], p["ratio"], p["ratio_err"], f"D = 3, w = {r[0]}: s_m/s0")
-    d35 = av.ratios(DATA / "avalanches_D35.json")
-    by_dw = {(3.0, r["w"]): r for r in d3["double"]}
-    by_dw.update({(3.5, r["w"]): r for r in d35["double"]})
-    for r in table("| D [d] | w [d] | n | s_m +- se | s0 +- se | s_m / s0 |"):
-        p = by_dw[(float(r[0]), float(r[1]))]
+        _assert_unjams(pts3, float(r[0]), p["n"], r[6], r[7], f"D = 3, w = {r[0]}")
+    by_d = {3.0: d3, 3.5: av.ratios(DATA / "avalanches_D35.json"),
+            4.0: av.ratios(DATA / "avalanches_D4.json")}
+    by_dw = {(D, r["w"]): r for D, res in by_d.items() for r in res["double"]}
+    pts = {D: json.loads((DATA / f"avalanches_D{n}.json").read_text())["points"]
+           for D, n in ((3.0, "3"), (3.5, "35"), (4.0, "4"))}
+    rows = table("| D [d] | w [d] | n | s_m +- se | s0 +- se | s_m / s0 |")
+    have = {(float(r[0]), float(r[1])) for r in rows}
+    assert have <= set(by_dw) and {k for k in by_dw if k[0] > 3.0} <= have, \
+        "a row for every point above D = 3 d (D = 3 d: the table before)"
+    for r in rows:
+        D, w = float(r[0]), float(r[1])
+        p = by_dw[(D, w)]
         assert int(r[2]) == p["n"], f"D = {r[0]}, w = {r[1]}: n"
+        assert_quoted(r[3], p["ratio"] * by_d[D]["single"][0]["mean"],
+                      float(np.std(np.asarray(p["sizes"]) / 2.0, ddof=1) / np.sqrt(p["n"])),
+                      f"D = {r[0]}, w = {r[1]}: s_m")
         assert_quoted(r[5], p["ratio"], p["ratio_err"], f"D = {r[0]}, w = {r[1]}: s_m/s0")
-        s0 = (d3 if r[0] == "3" else d35)["single"][0]
+        s0 = by_d[D]["single"][0]
         assert_quoted(r[4], s0["mean"], s0["err"], f"D = {r[0]}: s0")
+        _assert_unjams(pts[D], w, p["n"], r[7], r[8], f"D = {r[0]}, w = {r[1]}")
 
 
 def test_fig2_rows_match_the_tables():
