@@ -228,6 +228,9 @@ def test_unfinished_avalanche_columns():
     q.open_size = 60
     (r,) = AvalancheStats().compute([p, q]).rows
     assert r["open_s"] == 200 and r["n"] == 4
+    from hopperjam.analysis.core import censored_interval
+    assert (r["ci_lo"], r["ci_hi"]) == censored_interval([10.0, 20.0, 30.0, 40.0], 200)
+    assert r["ci_lo"] < r["mean_s_cens"] < r["ci_hi"]
     assert r["mean_s_cens"] == pytest.approx((100.0 + 200.0) / 4)
 
 
@@ -263,6 +266,45 @@ def test_budget_bias_against_simulated_fills():
         cens = np.array([censored_mean(np.where(d, x, 0.0)[d], lam - t)
                          for d, x, t in zip(done[keep][:2000], s[keep][:2000], total[:2000])])
         assert cens.mean() > 1.05 and plain.mean() < 1.01
+
+
+def test_censored_interval_covers_the_mean():
+    """Exponential sizes of mean 1, one avalanche after another, fills whose budget is
+    lam mean sizes of exits: censored_interval of the finished sizes and the open
+    exits covers the mean in as many of 20000 fills as the Poisson count of ends says
+    (Garwood's interval: at least 95 %, below 99 %); for one avalanche seen and one
+    unfinished, the chi-square values by hand."""
+    from scipy.stats import chi2, poisson
+
+    from hopperjam.analysis.core import censored_interval
+
+    rng = np.random.default_rng(7)
+    for lam in (2.0, 6.0, 25.0):
+        s = rng.exponential(1.0, (20000, int(3 * lam) + 30))
+        ends = np.cumsum(s, axis=1)
+        assert (ends[:, -1] > lam).all()
+        done = ends <= lam
+        n = done.sum(axis=1)
+        # each fill's budget is lam exits, so its interval depends on its n alone:
+        # computed once per n, from the first fill with that n
+        first = {int(k): i for i, k in reversed(list(enumerate(n)))}
+        ok = {k: (lambda lo, hi: lo <= 1.0 <= hi)(
+            *censored_interval(s[i][done[i]], lam - s[i][done[i]].sum()))
+            for k, i in first.items()}
+        cover = np.mean([ok[int(k)] for k in n])
+        # the exact coverage: the Poisson(lam) probability of the counts it covers
+        ks = np.arange(int(lam * 4) + 40)
+        exact = sum(poisson.pmf(k, lam) for k in ks
+                    if (lambda lo, hi: lo <= 1.0 <= hi)(*censored_interval(
+                        np.full(k, lam / (k + 1)), lam / (k + 1))))
+        assert exact >= 0.95 and exact < 0.99, (lam, exact)
+        assert abs(cover - exact) < 4 * math.sqrt(exact * (1 - exact) / n.size), (lam, cover)
+    lo, hi = censored_interval([30.0], 10.0)
+    assert lo == pytest.approx(80.0 / chi2.ppf(0.975, 4))
+    assert hi == pytest.approx(80.0 / chi2.ppf(0.025, 2))
+    assert censored_interval([], 50.0)[1] == math.inf
+    with pytest.raises(ValueError, match="conf = 1.5"):
+        censored_interval([1.0], 0.0, conf=1.5)
 
 
 @pytest.mark.parametrize("point_json, db, why", [

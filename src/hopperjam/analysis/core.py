@@ -148,6 +148,28 @@ def censored_mean(s, open_) -> float:
     return (float(s.sum()) + float(open_)) / s.size if s.size else math.nan
 
 
+def censored_interval(s, open_, conf: float = 0.95) -> tuple[float, float]:
+    """Confidence interval [grains] of the mean of exponential sizes from the finished
+    avalanches ``s`` and the ``open_`` exits of those the budget cut off: with the
+    avalanches following one another, their ends are a Poisson process in the exits,
+    and a budget of T = sum s + open exits holding n ends gives Garwood's interval
+    [2T / chi2_(1+conf)/2(2n + 2), 2T / chi2_(1-conf)/2(2n)] (the time-truncated
+    exponential test; at least ``conf`` coverage, exact for a fixed T; the upper end is
+    inf for n = 0). Pools fills by adding their T and n. For points of few avalanches,
+    where std(s)/sqrt(n) is itself uncertain and the mean is skewed."""
+    from scipy.stats import chi2
+
+    s = np.asarray(s, float)
+    if not 0.0 < conf < 1.0:
+        raise ValueError(f"conf = {conf}: must be in (0, 1)")
+    t, n, a = float(s.sum()) + float(open_), int(s.size), 1.0 - conf
+    if t <= 0.0:
+        return math.nan, math.nan
+    lo = 2.0 * t / chi2.ppf(1.0 - a / 2.0, 2 * n + 2)
+    hi = 2.0 * t / chi2.ppf(a / 2.0, 2 * n) if n > 0 else math.inf
+    return float(lo), float(hi)
+
+
 def budget_bias(lam) -> float:
     """E[<s>]/mu for one fill with a budget of ``lam`` mean avalanches (its exits budget
     over the mean size mu), exponential sizes, <s> the mean of the finished avalanches
@@ -231,7 +253,9 @@ class AvalancheStats(_Computed):
     right-censored (:func:`censored_mean`; biased high by about 1/n, as <s> is biased
     low only for fills of few avalanches, :func:`budget_bias`; the figures and fits use
     <s>), open_matters: whether the two differ by more than <s>'s standard error
-    (:func:`open_matters`: the point wants a longer budget), grains: the
+    (:func:`open_matters`: the point wants a longer budget), ci_lo and ci_hi: the 95 %
+    confidence interval of the mean counting the unfinished exits
+    (:func:`censored_interval`, for points of few avalanches), grains: the
     hopper's contents (None where unknown), and, where two seeds (fills) or more are
     pooled, se_fills and p_fills: <s>'s standard error counted over fills and the
     p-value of the fills agreeing (:func:`fill_spread`; nan otherwise). Sizes in
@@ -256,6 +280,7 @@ class AvalancheStats(_Computed):
             mean, se = mean_with_error(s)
             spread = fill_spread([p.sizes for p in ps])
             opened = sum(p.open_size for p in ps)
+            ci = censored_interval(s, opened)
             rows.append(dict(D=k[0], w=k[1], n_orifices=n_or, mu=k[3],
                              seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
                              s_m=mean / n_or, se_s_m=se / n_or,
@@ -264,6 +289,7 @@ class AvalancheStats(_Computed):
                              grains=min((p.grains for p in ps if p.grains), default=None),
                              mean_s_cens=censored_mean(s, opened),
                              open_matters=open_matters(s.size, se, opened),
+                             ci_lo=ci[0], ci_hi=ci[1],
                              se_fills=spread["se"], p_fills=spread["p"]))
         self._rows = rows
         self._sizes = {}
