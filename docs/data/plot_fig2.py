@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hopperjam.analysis.core import censored_interval
 from hopperjam.validate import compare_sizes, enhancement, mean_with_error, pooled_sizes
 
 HERE = Path(__file__).resolve().parent
@@ -24,7 +25,10 @@ HERE = Path(__file__).resolve().parent
 def rows(folder=HERE):
     """One dict per two-orifice point of every data file in ``folder``, sorted by (D, w):
     D, w, width [d], n, s_m, s_m_err [grains], s0, s0_err (the file's "single" point),
-    ratio, ratio_err, p (one-sided rank test of s/2 against s0), and, where the file has
+    ratio, ratio_err, p (one-sided rank test of s/2 against s0), open (the exits of the
+    avalanches the budgets cut off, where every run kept them, else None) and s_m_ci
+    (the 95 % interval of s_m counting them, analysis.core.censored_interval; with open
+    taken as 0 where not kept), and, where the file has
     the point's control (one orifice open, same hopper and fill), s_c, s_c_err, ratio_c,
     ratio_c_err (s_m/s_c) and p_c; seeds (fills) pooled."""
     out = []
@@ -40,9 +44,13 @@ def rows(folder=HERE):
             s = pooled_sizes(p)
             sm, esm = mean_with_error(s / 2.0)
             en = enhancement(s, s0)
+            opens = [run.get("open") for run in p["runs"]]
+            o = None if None in opens else int(sum(opens))
+            lo, hi = censored_interval(s, o or 0)
             r = dict(D=float(p["D"]), w=float(p["w"]), width=float(p["width"]),
                      n=int(s.size), s_m=sm, s_m_err=esm, s0=m0, s0_err=e0,
-                     ratio=en["ratio"], ratio_err=en["err"], p=en["p"],
+                     ratio=en["ratio"], ratio_err=en["err"], p=en["p"], open=o,
+                     s_m_ci=(lo / 2.0, hi / 2.0),
                      seeds=[run["seed"] for run in p["runs"]])
             ctrl = next((c for c in pts.values() if c.get("open_orifices") is not None
                          and c["n_orifices"] == 2 and c["w"] == p["w"]
@@ -109,6 +117,10 @@ def main(out):
     for r in rr:
         c = (f", s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (p = {r['p_c']:.1g})"
              if "ratio_c" in r else "")
+        if r["open"] is not None:  # the runs kept their unfinished avalanches' exits
+            lo, hi = r["s_m_ci"]
+            c += (f"; open = {r['open']}, s_m 95 % interval {lo:.0f}-{hi:.0f}, over s0 "
+                  f"{lo / r['s0']:.1f}-{hi / r['s0']:.1f}")
         print(f"D = {r['D']:g}, w = {r['w']:g} ({r['width']:g} d wide, seeds "
               f"{', '.join(map(str, r['seeds']))}): n = {r['n']}, s_m = {r['s_m']:.1f} +- "
               f"{r['s_m_err']:.1f}, s0 = {r['s0']:.1f} +- {r['s0_err']:.1f}, s_m/s0 = "
