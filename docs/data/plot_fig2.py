@@ -2,8 +2,10 @@
 two-orifice points, (a) the mean avalanche size per orifice s_m = <s>/2 against the
 edge-to-edge gap w, one colour per D, with that D's single-orifice s0 (the point
 "single", the 20 d hopper) dashed; (b) s_m/s0 against w, and, as open markers, s_m/s_c,
-over the control of the same hopper and fill with one orifice open (where it was run).
-Sizes in grains, lengths in d; errors are standard errors, the ratios' propagated from
+over the control of the same hopper and fill with one orifice open (where it was run);
+beside a point whose runs kept the exits of the avalanches their budgets cut off, a pale
+bar: the 95 % interval of s_m counting them, with <s>c/2 as an open diamond (s0's error
+aside in (b)). Sizes in grains, lengths in d; errors are standard errors, the ratios' propagated from
 both (hopperjam.validate.compare_sizes). Prints the rows docs/validation.md quotes.
 
     python docs/data/plot_fig2.py [OUT.png]
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hopperjam.analysis.core import censored_interval
+from hopperjam.analysis.core import censored_interval, censored_mean
 from hopperjam.validate import compare_sizes, enhancement, mean_with_error, pooled_sizes
 
 HERE = Path(__file__).resolve().parent
@@ -27,8 +29,9 @@ def rows(folder=HERE):
     D, w, width [d], n, s_m, s_m_err [grains], s0, s0_err (the file's "single" point),
     ratio, ratio_err, p (one-sided rank test of s/2 against s0), open (the exits of the
     avalanches the budgets cut off, where every run kept them, else None) and s_m_ci
-    (the 95 % interval of s_m counting them, analysis.core.censored_interval; with open
-    taken as 0 where not kept), and, where the file has
+    (the 95 % interval of s_m counting them, analysis.core.censored_interval) and s_m_c
+    (<s>c/2, the censored mean; both with open taken as 0 where not kept), and, where
+    the file has
     the point's control (one orifice open, same hopper and fill), s_c, s_c_err, ratio_c,
     ratio_c_err (s_m/s_c) and p_c; seeds (fills) pooled."""
     out = []
@@ -50,7 +53,7 @@ def rows(folder=HERE):
             r = dict(D=float(p["D"]), w=float(p["w"]), width=float(p["width"]),
                      n=int(s.size), s_m=sm, s_m_err=esm, s0=m0, s0_err=e0,
                      ratio=en["ratio"], ratio_err=en["err"], p=en["p"], open=o,
-                     s_m_ci=(lo / 2.0, hi / 2.0),
+                     s_m_ci=(lo / 2.0, hi / 2.0), s_m_c=censored_mean(s, o or 0) / 2.0,
                      seeds=[run["seed"] for run in p["runs"]])
             ctrl = next((c for c in pts.values() if c.get("open_orifices") is not None
                          and c["n_orifices"] == 2 and c["w"] == p["w"]
@@ -89,6 +92,20 @@ def plot(rr, out):
         a.axhline(g[0]["s0"], color=col, ls="--", lw=1)
         b.errorbar(w, [r["ratio"] for r in g], yerr=[r["ratio_err"] for r in g], marker="o",
                    color=col, capsize=2, label=f"D = {D:g} d: s_m/s0")
+        k = [r for r in g if r["open"] is not None]
+        if k:  # the 95 % interval counting the unfinished avalanches (s0's error aside)
+            # the bar's top is cut at 10 <s>c/2 (an arrow head where it goes on)
+            top = [min(r["s_m_ci"][1], 10.0 * r["s_m_c"]) for r in k]
+            cut = [r["w"] - 0.3 for r, t in zip(k, top) if t < r["s_m_ci"][1]]
+            for ax, div, lab in ((a, 1.0, "95 % interval and <s>c/2, unfinished counted"),
+                                 (b, g[0]["s0"], None)):
+                ax.vlines([r["w"] - 0.3 for r in k], [r["s_m_ci"][0] / div for r in k],
+                          [t / div for t in top], color=col, lw=4, alpha=0.3,
+                          label=f"D = {D:g} d: {lab}" if lab else None)
+                ax.plot([r["w"] - 0.3 for r in k], [r["s_m_c"] / div for r in k], "D",
+                        mfc="none", color=col, ms=5)
+                ax.plot(cut, [t / div for r, t in zip(k, top) if t < r["s_m_ci"][1]], "^",
+                        color=col, alpha=0.5, ms=6)
         c = [r for r in g if "ratio_c" in r]
         if c:
             b.errorbar([r["w"] + 0.3 for r in c], [r["ratio_c"] for r in c],
