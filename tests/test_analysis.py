@@ -268,6 +268,22 @@ def test_budget_bias_against_simulated_fills():
         assert cens.mean() > 1.05 and plain.mean() < 1.01
 
 
+def test_jam_split():
+    """s_m = g k exactly; one orifice (no unjams): g = <s>, k = 1; a hand example:
+    avalanches of 30 and 10 grains through two orifices with 3 and 1 unjams hold
+    (2 + 3) + (2 + 1) = 8 jams: g = 40/8, k = 8/4."""
+    from hopperjam.analysis.core import jam_split
+
+    j = jam_split([30, 10], [[2, 1], [0, 1]], 2)
+    assert (j["g"], j["k"], j["jams"], j["u_frac"]) == (5.0, 2.0, 8, 0.5)
+    assert j["g_err"] == pytest.approx(5.0 / math.sqrt(8))
+    assert j["g"] * j["k"] == pytest.approx(np.mean([30, 10]) / 2)
+    one = jam_split([4, 6, 11], np.zeros((3, 1)), 1)
+    assert (one["g"], one["k"]) == (7.0, 1.0)
+    with pytest.raises(ValueError, match="0 avalanches"):
+        jam_split([], np.zeros((0, 2)), 2)
+
+
 def test_censored_interval_covers_the_mean():
     """Exponential sizes of mean 1, one avalanche after another, fills whose budget is
     lam mean sizes of exits: censored_interval of the finished sizes and the open

@@ -174,6 +174,9 @@ def test_fig2_rows_match_the_tables():
             assert (r["n"], r["ratio"], r["ratio_err"]) == (p["n"], p["ratio"], p["ratio_err"])
             assert r["s_m"] == pytest.approx(np.mean(p["sizes"]) / 2.0)
     assert not by, "a two-orifice point without its file's single-orifice point"
+    for r in rows:  # s_m = g k where every run kept its unjams
+        if r["split"] is not None and r["split"]["n_split"] == r["n"]:
+            assert r["split"]["g"] * r["split"]["k"] == pytest.approx(r["s_m"])
     by = {(r["D"], r["w"]): r for r in rows}
     quoted = [(3.0, r[0], r[6]) for r in table("| control, w [d] | hopper width [d] |")]
     quoted += [(float(r[0]), r[1], r[7]) for r in table("| D [d] | w [d] | hopper [d] | n | s_c")

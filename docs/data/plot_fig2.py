@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hopperjam.analysis.core import censored_interval, censored_mean
+from hopperjam.analysis.core import censored_interval, censored_mean, jam_split, ratio_with_error
 from hopperjam.validate import compare_sizes, enhancement, mean_with_error, pooled_sizes
 
 HERE = Path(__file__).resolve().parent
@@ -30,10 +30,13 @@ def rows(folder=HERE):
     ratio, ratio_err, p (one-sided rank test of s/2 against s0), open (the exits of the
     avalanches the budgets cut off, where every run kept them, else None) and s_m_ci
     (the 95 % interval of s_m counting them, analysis.core.censored_interval) and s_m_c
-    (<s>c/2, the censored mean; both with open taken as 0 where not kept), and, where
-    the file has
-    the point's control (one orifice open, same hopper and fill), s_c, s_c_err, ratio_c,
-    ratio_c_err (s_m/s_c) and p_c; seeds (fills) pooled."""
+    (<s>c/2, the censored mean; both with open taken as 0 where not kept), split: where
+    runs kept their unjams, :func:`hopperjam.analysis.core.jam_split` over those runs
+    (g, the grains per jam of an orifice, with g_err, k, the jams per orifice per
+    avalanche, n_split, the avalanches it counts, and g_ratio = g/s0 with g_ratio_err;
+    else None), and,
+    where the file has the point's control (one orifice open, same hopper and fill),
+    s_c, s_c_err, ratio_c, ratio_c_err (s_m/s_c) and p_c; seeds (fills) pooled."""
     out = []
     for f in sorted(Path(folder).glob("avalanches_D*.json")):
         pts = json.loads(f.read_text())["points"]
@@ -54,7 +57,14 @@ def rows(folder=HERE):
                      n=int(s.size), s_m=sm, s_m_err=esm, s0=m0, s0_err=e0,
                      ratio=en["ratio"], ratio_err=en["err"], p=en["p"], open=o,
                      s_m_ci=(lo / 2.0, hi / 2.0), s_m_c=censored_mean(s, o or 0) / 2.0,
-                     seeds=[run["seed"] for run in p["runs"]])
+                     seeds=[run["seed"] for run in p["runs"]], split=None)
+            kept = [run for run in p["runs"] if run.get("unjams") is not None]
+            if kept:
+                j = jam_split(np.concatenate([run["sizes"] for run in kept]),
+                              np.concatenate([run["unjams"] for run in kept]), 2)
+                gr, egr = ratio_with_error(j["g"], j["g_err"], m0, e0)
+                r["split"] = dict(j, n_split=sum(len(run["sizes"]) for run in kept),
+                                  g_ratio=gr, g_ratio_err=egr)
             ctrl = next((c for c in pts.values() if c.get("open_orifices") is not None
                          and c["n_orifices"] == 2 and c["w"] == p["w"]
                          and c["width"] == p["width"]), None)
@@ -134,6 +144,11 @@ def main(out):
     for r in rr:
         c = (f", s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (p = {r['p_c']:.1g})"
              if "ratio_c" in r else "")
+        if r["split"] is not None:
+            j = r["split"]
+            c += (f"; over {j['n_split']} avalanches: g = {j['g']:.1f} +- {j['g_err']:.1f} "
+                  f"grains per orifice jam, g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}, k = {j['k']:.2f} jams "
+                  f"per orifice per avalanche")
         if r["open"] is not None:  # the runs kept their unfinished avalanches' exits
             lo, hi = r["s_m_ci"]
             c += (f"; open = {r['open']}, s_m 95 % interval {lo:.0f}-{hi:.0f}, over s0 "

@@ -170,6 +170,28 @@ def censored_interval(s, open_, conf: float = 0.95) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def jam_split(sizes, unjams, n_open: int) -> dict:
+    """Where a multi-orifice hopper's larger avalanches come from. Every orifice ends an
+    avalanche jammed and each unjam follows a jam, so an avalanche of size s with u
+    unjams in all holds n_open + u orifice jams. Over avalanches ``sizes`` (n,) [grains]
+    with ``unjams`` (n, n_orifices) (events per orifice) and ``n_open`` open orifices:
+    g = sum s / J, the grains that pass an orifice per jam of it (J = all jams; g = <s>
+    for one orifice), g_err = g / sqrt(J) (exponential flowing spells), k = J / (n
+    n_open), the jams per orifice per avalanche (1 without unjams), and u_frac, the
+    share of jams that were reopened. s_m = <s>/n_open = g k exactly: g/s0 > 1 says an
+    orifice clogs less often while the other flows, k > 1 that a clogged one is
+    reopened by its neighbour's flow."""
+    s = np.asarray(sizes, float)
+    if s.size == 0 or n_open < 1:
+        raise ValueError(f"jam_split: {s.size} avalanches, n_open = {n_open}")
+    u = np.asarray(unjams, float).reshape(s.size, -1)
+    total_u = float(u.sum())
+    jams = s.size * n_open + total_u
+    g = float(s.sum()) / jams
+    return dict(g=g, g_err=g / math.sqrt(jams), k=jams / (s.size * n_open),
+                u_frac=total_u / jams, jams=int(jams))
+
+
 def budget_bias(lam) -> float:
     """E[<s>]/mu for one fill with a budget of ``lam`` mean avalanches (its exits budget
     over the mean size mu), exponential sizes, <s> the mean of the finished avalanches
