@@ -310,3 +310,41 @@ def test_fills_paragraph_matches_the_data():
         assert_quoted(cells[3], r["mean"], r["se"], f"fill {r['width']:g} d, seed {r['seed']}")
         assert cells[4] == f"{r['rho']:+.2f} ({r['rho_p']:.2f})"
     assert fl.sentences(s) in " ".join(DOC.split())
+
+
+def test_jam_split_table_matches_the_data():
+    """validation.md's "Where the enhancement comes from": g, g/s0 and k of every
+    two-orifice point (plot_fig2.rows(), analysis.core.jam_split), and s_m/s0."""
+    f2 = _script("plot_fig2")
+    by = {(r["D"], r["w"]): r for r in f2.rows() if r["split"] is not None}
+    rows = table("| D [d] | w [d] | avalanches | g +- se [grains] | g / s0 | k |")
+    assert {(float(r[0]), float(r[1])) for r in rows} == set(by), "a row for every point"
+    for r in rows:
+        p = by[(float(r[0]), float(r[1]))]
+        j, what = p["split"], f"D = {r[0]}, w = {r[1]}"
+        assert int(r[2]) == j["n_split"], f"{what}: avalanches"
+        assert_quoted(r[3], j["g"], j["g_err"], f"{what}: g")
+        assert_quoted(r[4], j["g_ratio"], j["g_ratio_err"], f"{what}: g/s0")
+        assert float(r[5]) == pytest.approx(round(j["k"], 2)), f"{what}: k"
+        assert_quoted(r[6], p["ratio"], p["ratio_err"], f"{what}: s_m/s0")
+
+
+def test_two_orifices_D4_sentence_matches_the_data():
+    """The D = 4 d two-orifice paragraph: the sizes, the unfinished exits, <s>c/2 and
+    its ratio to s0, the exits T and the 95 % interval of s_m and over s0."""
+    f2 = _script("plot_fig2")
+    (r,) = [q for q in f2.rows() if q["D"] == 4.0 and q["w"] == 5.0]
+    runs = json.loads((DATA / "avalanches_D4.json").read_text())["points"]["w5"]["runs"]
+    text = " ".join(DOC.split())
+    i = text.index("**Two orifices of D = 4 d**")
+    par = text[i:text.index("**Where the enhancement comes from**")]
+    sizes = ", ".join(map(str, runs[1]["sizes"][:-1])) + f" and {runs[1]['sizes'][-1]}"
+    assert f"of {runs[0]['sizes'][0]} grains (seed 11) and {sizes} (seed 23)" in par
+    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    assert f"<s>c/2 = {r['s_m_c']:.0f} grains, {r['s_m_c'] / r['s0']:.1f} times s0" in par
+    t = sum(sum(q["sizes"]) for q in runs) + r["open"]
+    assert f"the T = {t} exits that hold the {r['n']} ends" in par
+    lo, hi = r["s_m_ci"]
+    assert f"is {lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to {hi / r['s0']:.0f} times s0" \
+        in par
+    assert f"up to {max(max(q['sizes']) for q in runs) // 389} times the hopper's" in par
