@@ -366,7 +366,7 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                      f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
                      f"{wmin:g} d (D = {best['D']:g} d){cens}; largest over all w: "
                      f"{max(r['ratio'] for r in g):.2f}",
-                     "inconclusive: the avalanche the budget cut off moves it beyond its "
+                     "inconclusive: the avalanches the budget cut off move it beyond its "
                      "error (see <s>c)" if censored
                      else "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
                      else "reduced (by more than 2 se)" if best["ratio"] + 2 * best["se_ratio"] < 1
