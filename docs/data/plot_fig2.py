@@ -106,7 +106,7 @@ def plot(rr, out):
         if k:  # the 95 % interval counting the unfinished avalanches (s0's error aside)
             # the bar's top is cut at 10 <s>c/2 (an arrow head where it goes on)
             top = [min(r["s_m_ci"][1], 10.0 * r["s_m_c"]) for r in k]
-            cut = [r["w"] - 0.3 for r, t in zip(k, top) if t < r["s_m_ci"][1]]
+            cut = [(r["w"] - 0.3, t) for r, t in zip(k, top) if t < r["s_m_ci"][1]]
             for ax, div, lab in ((a, 1.0, "95 % interval and <s>c/2, unfinished counted"),
                                  (b, g[0]["s0"], None)):
                 ax.vlines([r["w"] - 0.3 for r in k], [r["s_m_ci"][0] / div for r in k],
@@ -114,8 +114,8 @@ def plot(rr, out):
                           label=f"D = {D:g} d: {lab}" if lab else None)
                 ax.plot([r["w"] - 0.3 for r in k], [r["s_m_c"] / div for r in k], "D",
                         mfc="none", color=col, ms=5)
-                ax.plot(cut, [t / div for r, t in zip(k, top) if t < r["s_m_ci"][1]], "^",
-                        color=col, alpha=0.5, ms=6)
+                ax.plot([x for x, _ in cut], [t / div for _, t in cut], "^", color=col,
+                        alpha=0.5, ms=6)
         c = [r for r in g if "ratio_c" in r]
         if c:
             b.errorbar([r["w"] + 0.3 for r in c], [r["ratio_c"] for r in c],
