@@ -294,6 +294,10 @@ def test_censored_interval_covers_the_mean():
 
     from hopperjam.analysis.core import censored_interval
 
+    def covers(sizes, open_):
+        lo, hi = censored_interval(sizes, open_)
+        return lo <= 1.0 <= hi
+
     rng = np.random.default_rng(7)
     for lam in (2.0, 6.0, 25.0):
         s = rng.exponential(1.0, (20000, int(3 * lam) + 30))
@@ -304,15 +308,12 @@ def test_censored_interval_covers_the_mean():
         # each fill's budget is lam exits, so its interval depends on its n alone:
         # computed once per n, from the first fill with that n
         first = {int(k): i for i, k in reversed(list(enumerate(n)))}
-        ok = {k: (lambda lo, hi: lo <= 1.0 <= hi)(
-            *censored_interval(s[i][done[i]], lam - s[i][done[i]].sum()))
-            for k, i in first.items()}
+        ok = {k: covers(s[i][done[i]], lam - s[i][done[i]].sum()) for k, i in first.items()}
         cover = np.mean([ok[int(k)] for k in n])
         # the exact coverage: the Poisson(lam) probability of the counts it covers
         ks = np.arange(int(lam * 4) + 40)
         exact = sum(poisson.pmf(k, lam) for k in ks
-                    if (lambda lo, hi: lo <= 1.0 <= hi)(*censored_interval(
-                        np.full(k, lam / (k + 1)), lam / (k + 1))))
+                    if covers(np.full(k, lam / (k + 1)), lam / (k + 1)))
         assert exact >= 0.95 and exact < 0.99, (lam, exact)
         assert abs(cover - exact) < 4 * math.sqrt(exact * (1 - exact) / n.size), (lam, cover)
     lo, hi = censored_interval([30.0], 10.0)

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hopperjam.validate import mean_with_error
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "docs" / "data"
 DOC = (ROOT / "docs" / "validation.md").read_text()
@@ -149,8 +151,7 @@ def test_two_orifice_tables_match_the_data():
         D, w = float(r[0]), float(r[1])
         p = by_dw[(D, w)]
         assert int(r[2]) == p["n"], f"D = {r[0]}, w = {r[1]}: n"
-        assert_quoted(r[3], p["ratio"] * by_d[D]["single"][0]["mean"],
-                      float(np.std(np.asarray(p["sizes"]) / 2.0, ddof=1) / np.sqrt(p["n"])),
+        assert_quoted(r[3], *mean_with_error(np.asarray(p["sizes"]) / 2.0),
                       f"D = {r[0]}, w = {r[1]}: s_m")
         assert_quoted(r[5], p["ratio"], p["ratio_err"], f"D = {r[0]}, w = {r[1]}: s_m/s0")
         s0 = by_d[D]["single"][0]
@@ -179,7 +180,8 @@ def test_fig2_rows_match_the_tables():
             assert r["split"]["g"] * r["split"]["k"] == pytest.approx(r["s_m"])
     by = {(r["D"], r["w"]): r for r in rows}
     quoted = [(3.0, r[0], r[6]) for r in table("| control, w [d] | hopper width [d] |")]
-    quoted += [(float(r[0]), r[1], r[7]) for r in table("| D [d] | w [d] | hopper [d] | n | s_c")
+    quoted += [(float(r[0]), r[1], r[7])
+               for r in table("| D [d] | w [d] | hopper [d] | n | s_c")
                if not r[1].startswith("one centred")]
     assert len(quoted) == sum("ratio_c" in r for r in rows) == 5
     for D, w, cell in quoted:

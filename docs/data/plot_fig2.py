@@ -5,8 +5,8 @@ edge-to-edge gap w, one colour per D, with that D's single-orifice s0 (the point
 over the control of the same hopper and fill with one orifice open (where it was run);
 beside a point whose runs kept the exits of the avalanches their budgets cut off, a pale
 bar: the 95 % interval of s_m counting them, with <s>c/2 as an open diamond (s0's error
-aside in (b)). Sizes in grains, lengths in d; errors are standard errors, the ratios' propagated from
-both (hopperjam.validate.compare_sizes). Prints the rows docs/validation.md quotes.
+aside in (b)). Sizes in grains, lengths in d; errors are standard errors, the ratios'
+propagated from both (hopperjam.validate.compare_sizes). Prints the rows docs/validation.md quotes.
 
     python docs/data/plot_fig2.py [OUT.png]
 
@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from hopperjam.analysis.core import censored_interval, censored_mean, jam_split, ratio_with_error
-from hopperjam.validate import compare_sizes, enhancement, mean_with_error, pooled_sizes
+from hopperjam.validate import (compare_sizes, enhancement, mean_with_error, pooled_open,
+                                pooled_sizes)
 
 HERE = Path(__file__).resolve().parent
 
@@ -34,9 +35,9 @@ def rows(folder=HERE):
     runs kept their unjams, :func:`hopperjam.analysis.core.jam_split` over those runs
     (g, the grains per jam of an orifice, with g_err, k, the jams per orifice per
     avalanche, n_split, the avalanches it counts, and g_ratio = g/s0 with g_ratio_err;
-    else None), and,
-    where the file has the point's control (one orifice open, same hopper and fill),
-    s_c, s_c_err, ratio_c, ratio_c_err (s_m/s_c) and p_c; seeds (fills) pooled."""
+    else None), and, where the file has the point's control (one orifice open, same
+    hopper and fill), s_c, s_c_err, ratio_c, ratio_c_err (s_m/s_c) and p_c; seeds
+    (fills) pooled."""
     out = []
     for f in sorted(Path(folder).glob("avalanches_D*.json")):
         pts = json.loads(f.read_text())["points"]
@@ -50,8 +51,7 @@ def rows(folder=HERE):
             s = pooled_sizes(p)
             sm, esm = mean_with_error(s / 2.0)
             en = enhancement(s, s0)
-            opens = [run.get("open") for run in p["runs"]]
-            o = None if None in opens else int(sum(opens))
+            o = pooled_open(p)
             lo, hi = censored_interval(s, o or 0)
             r = dict(D=float(p["D"]), w=float(p["w"]), width=float(p["width"]),
                      n=int(s.size), s_m=sm, s_m_err=esm, s0=m0, s0_err=e0,
@@ -147,8 +147,8 @@ def main(out):
         if r["split"] is not None:
             j = r["split"]
             c += (f"; over {j['n_split']} avalanches: g = {j['g']:.1f} +- {j['g_err']:.1f} "
-                  f"grains per orifice jam, g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}, k = {j['k']:.2f} jams "
-                  f"per orifice per avalanche")
+                  f"grains per orifice jam, g/s0 = {j['g_ratio']:.2f} +- "
+                  f"{j['g_ratio_err']:.2f}, k = {j['k']:.2f} jams per orifice per avalanche")
         if r["open"] is not None:  # the runs kept their unfinished avalanches' exits
             lo, hi = r["s_m_ci"]
             c += (f"; open = {r['open']}, s_m 95 % interval {lo:.0f}-{hi:.0f}, over s0 "

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hopperjam.validate import (censored_mean, exponential_tail, mean_with_error,
-                                plot_avalanche_check, pooled_sizes, s0_fit)
+                                plot_avalanche_check, pooled_open, pooled_sizes, s0_fit)
 
 HERE = Path(__file__).resolve().parent
 
@@ -30,8 +30,7 @@ def _summary(p):
     avalanches right-censored (docs/conventions.md; None without open)."""
     s = pooled_sizes(p)
     m, e = mean_with_error(s)
-    opens = [r.get("open") for r in p["runs"]]
-    o = None if None in opens else int(sum(opens))
+    o = pooled_open(p)
     return dict(D=float(p["D"]), n=int(s.size), mean=m, err=e, sizes=s.tolist(),
                 seeds=[r["seed"] for r in p["runs"]], width=p["width"], open=o,
                 mean_c=None if o is None else censored_mean(s, o))

@@ -737,6 +737,14 @@ def pooled_sizes(point) -> np.ndarray:
     return np.concatenate([np.asarray(r["sizes"], np.int64) for r in point["runs"]])
 
 
+def pooled_open(point) -> int | None:
+    """The exits [grains] of the avalanches that the budgets of a data-file point's runs
+    left unfinished (each run's ``open``), summed over the fills; None where a run did
+    not keep them."""
+    opens = [r.get("open") for r in point["runs"]]
+    return None if None in opens else int(sum(opens))
+
+
 def compare_sizes(a, b, alternative="greater"):
     """Ratio of the mean sizes ``<a> / <b>`` with its error, and a rank test.
 
