@@ -2,7 +2,8 @@
 (numba reads that variable once, when numba.cuda is first imported, so the simulator
 cannot be switched on inside a pytest process that may already have imported it).
 
-``python tests/cuda_sim_cases.py`` prints one JSON object: for each case the measured
+``python tests/cuda_sim_cases.py [--group k | CASE...]`` prints one JSON object (of
+every case, those of GROUPS[k], or those named): for each case the measured
 differences between the replica engine (:mod:`hopperjam.cuda_engine`, kernels in the
 CUDA simulator) and the CPU engine on the same state, or ``{"skip": reason}`` when
 numba.cuda cannot be imported. Tiny systems only: the simulator runs each GPU thread
@@ -352,10 +353,11 @@ def case_protocol_replicas(steps=40, start=(0, 0)):
     return out
 
 
-def case_study_batch(steps=20):
+def case_study_batch(steps=8):
     """validate.avalanche_sizes_batch: two study points (D = 3 and 3.5 in an 8 d wide
     hopper filled to 3 d, filled on the CPU; settled to 1e-3 m g d per grain, so the
     fills end at different steps) as replicas of one engine, a few steps."""
+    import shutil
     import sqlite3
     import tempfile
     from hopperjam.validate import avalanche_sizes_batch, avalanche_sizes_for
@@ -370,9 +372,17 @@ def case_study_batch(steps=20):
         back = avalanche_sizes_batch(pts, n_avalanches=0, store_path=db, **kw)
         with sqlite3.connect(db) as c:
             stored = c.execute("SELECT status, config FROM runs ORDER BY run_id").fetchall()
-        # the same 20 steps as two calls of 10 (an interrupted batch, run again): the
-        # second continues both points from their checkpoints
-        db2 = f"{tmp}/split.sqlite"
+        # both points filled and stored by the CPU engine (asked for 0 avalanches:
+        # filled, checkpointed, not run), the fills made once and copied
+        filled = f"{tmp}/cpu_fills.sqlite"
+        for pt in pts:
+            avalanche_sizes_for(pt["D"], n_avalanches=0, store_path=filled,
+                                **{k: v for k, v in kw.items() if k != "max_steps"})
+        db2, db3 = f"{tmp}/split.sqlite", f"{tmp}/cpu.sqlite"
+        shutil.copy(filled, db2)
+        shutil.copy(filled, db3)
+        # the same steps as two calls of half as many (an interrupted batch, run again):
+        # the second continues both points from their checkpoints
         kw2 = dict(kw, max_steps=steps // 2)
         avalanche_sizes_batch(pts, n_avalanches=1, store_path=db2, **kw2)
         split = avalanche_sizes_batch(pts, n_avalanches=1, store_path=db2, **kw2)
@@ -387,11 +397,8 @@ def case_study_batch(steps=20):
                     xs.append(np.concatenate([f["state.x"], f["state.z"], f["state.vx"]]))
             return n_runs, xs
 
-        # a point the CPU engine filled and stored (asked for 0 avalanches: filled,
-        # checkpointed, not run) continues on the GPU engine as if the batch had filled it
-        db3 = f"{tmp}/cpu.sqlite"
-        avalanche_sizes_for(3.0, n_avalanches=0, store_path=db3,
-                            **{k: v for k, v in kw.items() if k != "max_steps"})
+        # the points the CPU engine filled continue on the GPU engine as if the batch
+        # had filled them
         avalanche_sizes_batch(pts, n_avalanches=1, store_path=db3, **kw)
         (n1, x1), (n2, x2), (n3, x3) = final(db), final(db2), final(db3)
     return {"t_discharge": [r["t_discharge"] for r in res], "n_grains": [r["n_grains"] for r in res],
@@ -560,6 +567,14 @@ CASES = {
     "scan_traffic": case_scan_traffic,
 }
 
+#: two halves of CASES of about equal time in the simulator (``--group 0`` and ``--group
+#: 1``: tests/test_cuda_sim.py runs them in two subprocesses at once)
+GROUPS = (["study_batch", "protocol_replicas", "head_on", "oblique", "packing_forces",
+           "protocol", "protocol_jams", "packing_trajectory", "remove"],
+          ["scan_traffic", "replace_and_checkpoint", "protocol_replicas_offset", "scan",
+           "exits", "replicas"])
+assert sorted(sum(GROUPS, [])) == sorted(CASES)
+
 
 def main(names):
     try:
@@ -575,4 +590,5 @@ def main(names):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    args = sys.argv[1:]
+    main(GROUPS[int(args[1])] if args[:1] == ["--group"] else args)

@@ -1,8 +1,10 @@
 """The replica (GPU) engine against the CPU engine, kernels run in numba's CUDA simulator.
 
 numba reads NUMBA_ENABLE_CUDASIM when numba.cuda is first imported, so the cases run
-in one subprocess (tests/cuda_sim_cases.py) with the variable set; each test checks
-its part of the JSON it prints. Tiny systems (2 to 45 particles, 20 to 80 steps).
+in subprocesses (tests/cuda_sim_cases.py) with the variable set, two at once (its
+GROUPS: the simulator's threads take turns on one core, so two halves take half the
+time on two); each test checks its part of the JSON they print. Tiny systems (2 to 45
+particles, 8 to 80 steps).
 
 Tolerance ("round-off"): the replica engine evaluates every pair with the same law on
 the same numbers, so pair forces agree exactly; only the order of each particle's
@@ -37,15 +39,35 @@ def results():
     if CASES_FILE:
         text = Path(CASES_FILE).read_text()
     else:
-        env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
-        p = subprocess.run([sys.executable, str(HERE / "cuda_sim_cases.py")], env=env,
-                           capture_output=True, text=True, timeout=600)
-        if p.returncode != 0:
-            raise AssertionError(f"cuda_sim_cases.py failed:\n{p.stderr[-4000:]}")
-        text = p.stdout
+        return _run_cases()
     out = json.loads(text.strip().splitlines()[-1])
     if "skip" in out:
         pytest.skip(out["skip"])
+    return out
+
+
+def _run_cases():
+    """Every case of cuda_sim_cases.py, its two GROUPS in concurrent subprocesses, merged
+    (not imported here: it sets NUMBA_ENABLE_CUDASIM in the process that imports it)."""
+    env = dict(os.environ, NUMBA_ENABLE_CUDASIM="0" if REAL else "1", NUMBA_NUM_THREADS="1")
+    procs = [subprocess.Popen([sys.executable, str(HERE / "cuda_sim_cases.py"), "--group",
+                               str(k)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for k in range(2)]
+    out = {}
+    try:
+        for p in procs:
+            stdout, stderr = p.communicate(timeout=600)
+            if p.returncode != 0:
+                raise AssertionError(f"cuda_sim_cases.py failed:\n{stderr[-4000:]}")
+            part = json.loads(stdout.strip().splitlines()[-1])
+            if "skip" in part:
+                pytest.skip(part["skip"])
+            out.update(part)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
     return out
 
 
@@ -234,25 +256,26 @@ def test_protocol_on_replicas_at_different_steps(results):
 
 def test_study_points_as_replicas_run_end_to_end(results):
     """validate.avalanche_sizes_batch (hopperjam validate --avalanches --engine cuda):
-    CPU fills, both points stepped together for 20 steps, results in the CPU format,
+    CPU fills, both points stepped together for 8 steps, results in the CPU format,
     kept in the store."""
     r = results["study_batch"]
     assert r["t0"][0] != r["t0"][1]  # the fills settled at different times
     for t in r["t_discharge"]:
         assert abs(t - r["steps"] * r["dt"]) < 1e-12
     assert all(n > 0 for n in r["n_grains"])
-    assert r["n_avalanches"] == [0, 0]  # 20 steps: no avalanche can end yet
+    assert r["n_avalanches"] == [0, 0]  # 8 steps: no avalanche can end yet
     # kept in the store when the batch ends, read back without running again
     assert r["stored"] == ["stopped", "stopped"]
     assert r["back_t_discharge"] == r["t_discharge"]
     assert r["back_n_grains"] == r["n_grains"]
-    # interrupted after 10 steps and run again: each point continued from its
-    # checkpoint (no new fill, no new run) and ends where the 20 straight steps do
+    # fills made by the CPU engine, then interrupted after 4 steps and run again: each
+    # point continued from its checkpoint (no new fill, no new run) and ends where the
+    # batch's own fills and 8 straight steps do
     assert r["runs"] == [2, 2]
     assert r["split_t_discharge"] == r["t_discharge"]
     assert r["split_max_abs_diff"] == [0.0, 0.0]
-    # point 0 filled and stored by the CPU engine, continued by the batch: its run, not
-    # a new one, and the batch's states (the CPU fill is the batch's fill)
+    # both points filled and stored by the CPU engine, continued by the batch: their
+    # runs, not new ones, and the batch's states (the CPU fill is the batch's fill)
     assert r["cpu_runs"] == 2
     assert r["cpu_max_abs_diff"] == [0.0, 0.0]
 

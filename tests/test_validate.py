@@ -188,8 +188,8 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
     with Store(db) as st:  # killed before its first checkpoint: no results, no checkpoint
         orphan = st.new_run(point_name(2.0, width=8.0, height=4.0, seed=1), "{}", 1, "old")
     kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1)
-    first = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
-    again = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
+    first = avalanche_sizes_for(2.0, n_avalanches=1, store_path=db, **kw)
+    again = avalanche_sizes_for(2.0, n_avalanches=1, store_path=db, **kw)
     assert again["sizes"].tolist() == first["sizes"].tolist()
     assert again["t_discharge"] == first["t_discharge"]
     with Store(db) as st:
@@ -197,10 +197,11 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
         assert rid == orphan and st.run_info(rid)["code_version"] != "old"
         assert st.run_info(rid)["name"] == point_name(2.0, width=8.0, height=4.0, seed=1)
         assert st.run_info(rid)["status"] == "done"
-    more = avalanche_sizes_for(2.0, n_avalanches=3, store_path=db, **kw)
-    straight = avalanche_sizes_for(2.0, n_avalanches=3, **kw)
+    more = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
+    straight = avalanche_sizes_for(2.0, n_avalanches=2, **kw)
     assert more["sizes"].tolist() == straight["sizes"].tolist()
-    assert more["sizes"].tolist()[:2] == first["sizes"].tolist()
+    assert more["sizes"].tolist()[:1] == first["sizes"].tolist()
+    assert more["sizes"][1] > 10  # (seed 1: 34 grains, 35 tau of flow after the resume)
     assert more["t_discharge"] == straight["t_discharge"]
     assert more["wall"] > first["wall"]  # summed over the calls
     assert len(more["events"]) == len(straight["events"])
@@ -236,8 +237,8 @@ def test_avalanche_point_advanced_by_another_process_is_one_error(tmp_path):
 
     from hopperjam.validate import avalanche_sizes_for
 
-    db = tmp_path / "av.sqlite"
-    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1, store_path=db)
+    db = tmp_path / "av.sqlite"  # (seed 4: avalanches of 1 grain, each over in 3 tau)
+    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=4, threads=1, store_path=db)
     avalanche_sizes_for(2.0, n_avalanches=1, **kw)
     with sqlite3.connect(db) as c:
         old = c.execute("SELECT step, time, blob FROM checkpoints").fetchone()
