@@ -88,6 +88,32 @@ def test_gap_dependence_ratio_and_errors():
     assert "s_0" in ax.get_ylabel()
 
 
+def test_stats_and_gap_split_s_m_into_grains_per_jam_and_jams():
+    """AvalancheStats' g, k (analysis.core.jam_split) over the pooled fills, by hand: fill
+    0 has avalanches of 100 and 140 grains with 1 and 0 unjams, fill 1 one of 60 with
+    2 (on orifices 0 and 1): J = 3 x 2 + 3 = 9 jams, g = 300/9, k = 9/6, and s_m = g k;
+    gap.csv's g/s0 times k is s_m/s0. Without the unjams of a fill: nan, the rest kept;
+    one orifice: g = <s>, k = 1."""
+    s0pts = [_point(3.0, 0.0, 1, [10.0, 30.0])]
+    s0pts[0].unjams = np.zeros((2, 1))
+    a, b = _point(3.0, 5.0, 2, [100.0, 140.0], seed=0), _point(3.0, 5.0, 2, [60.0], seed=1)
+    a.unjams, b.unjams = np.array([[1.0, 0.0], [0.0, 0.0]]), np.array([[1.0, 1.0]])
+    st = AvalancheStats().compute(s0pts + [a, b])
+    one, two = st.rows
+    assert one["g"] == 20.0 and one["k"] == 1.0 and one["u_frac"] == 0.0
+    assert two["g"] == pytest.approx(300.0 / 9.0) and two["k"] == pytest.approx(1.5)
+    assert two["g_err"] == pytest.approx(300.0 / 9.0 / 3.0) and two["u_frac"] == pytest.approx(3 / 9)
+    assert two["g"] * two["k"] == pytest.approx(two["s_m"])
+    (gr,) = GapDependence().compute(st, S0Fit().compute(st)).rows
+    assert gr["g_ratio"] == pytest.approx(300.0 / 9.0 / 20.0) and gr["k"] == two["k"]
+    assert gr["g_ratio"] * gr["k"] == pytest.approx(gr["ratio"])
+    rel = math.hypot(1.0 / 3.0, 10.0 / 20.0)  # g_err/g = 1/sqrt(J); se(s0)/s0
+    assert gr["se_g_ratio"] == pytest.approx(gr["g_ratio"] * rel)
+    b.unjams = None
+    (_, two) = AvalancheStats().compute(s0pts + [a, b]).rows
+    assert math.isnan(two["g"]) and math.isnan(two["k"]) and two["s_m"] == 50.0
+
+
 def _write_profile(path, D, u0=2.0, lu=20.0, T0=50.0, lT=15.0, v0=3.0, lv=3.0, xmax=40,
                    v_err_rel=0.01):
     x = np.arange(0.0, xmax + 0.5, 1.0)
@@ -347,27 +373,55 @@ def test_damaged_point_folder_is_one_line(tmp_path, capsys, point_json, db, why)
         assert err.startswith(f"hopperjam: error: {pdir}/{why}") and err.count("\n") == 1
 
 
-def _study_point(root, sizes, seed=0, D=2.5):
-    """A point folder of a study at D (point.json; 2.5 d), one orifice, in the tiny
-    hopper, with ``sizes`` stored as its avalanches; returns (its folder, its config
-    text)."""
+def _study_point(root, sizes, seed=0, D=2.5, w=0.0, unjams=None):
+    """A point folder of a study at D (point.json; 2.5 d), one orifice (two with
+    ``unjams``, each avalanche's unjams per orifice), in the tiny hopper, with ``sizes``
+    stored as its avalanches; returns (its folder, its config text)."""
     import json
 
     from hopperjam.store import Store
     from tiny import tiny_hopper
 
-    pdir = root / "points" / f"D{D:g}_n1_w0_mu0.5_s{seed}"
+    n_or = 1 if unjams is None else len(unjams[0])
+    unjams = [[0]] * len(sizes) if unjams is None else unjams
+    pdir = root / "points" / f"D{D:g}_n{n_or}_w{w:g}_mu0.5_s{seed}"
     pdir.mkdir(parents=True)
     cfg = tiny_hopper()
     (pdir / "config.toml").write_text(cfg)
-    (pdir / "point.json").write_text(json.dumps(dict(key=pdir.name, D=D, w=0.0, n_orifices=1,
+    (pdir / "point.json").write_text(json.dumps(dict(key=pdir.name, D=D, w=w, n_orifices=n_or,
                                                      mu=0.5, seed=seed)))
     with Store(pdir / "results.sqlite") as st:
         rid = st.new_run("discharge", cfg, seed, "test")
-        st.commit(rid, avalanches=[dict(idx=i, size=int(s), size_per_orifice=[int(s)],
-                                        unjams_per_orifice=[0], start_time=0.0, end_time=1.0,
-                                        duration=1.0, steps=1) for i, s in enumerate(sizes)])
+        st.commit(rid, avalanches=[dict(idx=i, size=int(s), size_per_orifice=[int(s)] * n_or,
+                                        unjams_per_orifice=u, start_time=0.0, end_time=1.0,
+                                        duration=1.0, steps=1)
+                                   for i, (s, u) in enumerate(zip(sizes, unjams))])
     return pdir, cfg
+
+
+def test_analysis_reads_the_unjams_from_the_store(tmp_path):
+    """The study analysis reads each avalanche's unjams from the points' results
+    databases: points.csv and gap.csv carry the jam split, the tables print g/s0 and k
+    (one orifice: 10, 20, 30 grains, s0 = 20; two: 100 and 140 grains with 1 and 2
+    unjams, J = 7, g = 240/7, k = 7/4)."""
+    import csv
+
+    from hopperjam.analysis.report import analyze, tables_text
+
+    _study_point(tmp_path, [10, 20, 30], seed=0)
+    _study_point(tmp_path, [100, 140], seed=0, w=5.0, unjams=[[1, 0], [1, 1]])
+    res = analyze(tmp_path)
+    rows = {int(r["n_orifices"]): r for r in
+            csv.DictReader(open(tmp_path / "analysis" / "points.csv"))}
+    assert float(rows[1]["g"]) == 20.0 and float(rows[1]["k"]) == 1.0
+    assert float(rows[2]["g"]) == pytest.approx(240 / 7) and float(rows[2]["k"]) == 1.75
+    (gap,) = csv.DictReader(open(tmp_path / "analysis" / "gap.csv"))
+    assert float(gap["g_ratio"]) == pytest.approx(240 / 7 / 20) and float(gap["k"]) == 1.75
+    text = tables_text(res)
+    (line,) = [ln for ln in text.splitlines()  # the s_m(w) table's row (10 columns)
+               if ln.split()[:2] == ["2.5", "5"] and len(ln.split()) == 10]
+    assert line.split()[-3:] == [f"{240 / 7 / 20:.2f}", f"{res.gap.rows[0]['se_g_ratio']:.2f}",
+                                 "1.75"]
 
 
 def test_report_notes_avalanches_larger_than_the_hopper(tmp_path):

@@ -459,12 +459,13 @@ RESULTS = "results.sqlite"
 
 
 def read_point(pdir) -> dict:
-    """{'sizes': [...], 'status': str | None, 'open_size': int, 't_used': float | None}
-    of a point folder (no run yet: [] / None / 0 / None), read from its results
-    database in one connection; open_size: exits of the unfinished avalanche so far;
+    """{'sizes': [...], 'unjams': [[...], ...], 'status': str | None, 'open_size': int,
+    't_used': float | None} of a point folder (no run yet: [] / [] / None / 0 / None),
+    read from its results database in one connection; unjams: each avalanche's unjam
+    events per orifice; open_size: exits of the unfinished avalanche so far;
     t_used: the simulated discharge time [tau] at the last checkpoint (the checkpoint's
     time less the fill's, ``fill.ckpt.npz``), None before one."""
-    empty = {"sizes": [], "status": None, "open_size": 0, "t_used": None}
+    empty = {"sizes": [], "unjams": [], "status": None, "open_size": 0, "t_used": None}
     db = Path(pdir) / RESULTS
     if not db.exists():
         return empty
@@ -476,8 +477,10 @@ def read_point(pdir) -> dict:
         row = con.execute("SELECT run_id, status FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
         if row is None:
             return empty
-        sizes = [r[0] for r in con.execute(
-            "SELECT size FROM avalanches WHERE run_id = ? ORDER BY idx", (row[0],))]
+        rows = con.execute("SELECT size, unjams_per_orifice FROM avalanches WHERE run_id = ? "
+                           "ORDER BY idx", (row[0],)).fetchall()
+        sizes = [r[0] for r in rows]
+        unjams = [json.loads(r[1]) for r in rows]
         # exits of the avalanche still in progress at the last commit (a lower bound of
         # its size: a budget that ends a point inside a long avalanche censors it)
         open_size = con.execute("SELECT COUNT(*) FROM exits WHERE run_id = ? AND avalanche = ?",
@@ -486,7 +489,7 @@ def read_point(pdir) -> dict:
                          ).fetchone() if "checkpoints" in tables else None
     finally:
         con.close()
-    return {"sizes": sizes, "status": row[1], "open_size": int(open_size),
+    return {"sizes": sizes, "unjams": unjams, "status": row[1], "open_size": int(open_size),
             "t_used": _time_since_fill(pdir, ck[0]) if ck else None}
 
 

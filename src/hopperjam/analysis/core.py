@@ -72,7 +72,9 @@ class _Computed:
 @dataclass
 class PointData:
     """One study point: D, w [d], n_orifices, mu, seed and its avalanche sizes [grains];
-    grains: the hopper's contents (None where the point's config is not at hand)."""
+    grains: the hopper's contents (None where the point's config is not at hand);
+    unjams: (n, n_orifices) each avalanche's unjam events per orifice (None where not
+    known: :class:`AvalancheStats` then gives no :func:`jam_split`)."""
 
     key: str
     D: float
@@ -84,6 +86,7 @@ class PointData:
     series: str = ""
     open_size: int = 0  #: exits of the avalanche unfinished at the last commit [grains]
     grains: int | None = None  #: grains in the hopper (its fill) [grains]
+    unjams: np.ndarray | None = None  #: (n, n_orifices) unjam events per avalanche
 
 
 def load_points(study_dir) -> list[PointData]:
@@ -111,8 +114,12 @@ def load_points(study_dir) -> list[PointData]:
             raise AnalysisError(f"{pj.parent / 'results.sqlite'}: not a results database "
                                 f"({e})") from None
         sizes = np.asarray(st["sizes"], dtype=float)
+        unjams = np.asarray(st["unjams"], dtype=float)
+        # one count per orifice and avalanche, or not this point's: kept out
+        unjams = (unjams.reshape(sizes.size, meta[3]) if unjams.size == sizes.size * meta[3]
+                  else None)
         out.append(PointData(*meta, sizes, m.get("series", ""), int(st.get("open_size", 0)),
-                             _contents(pj.parent / "config.toml")))
+                             _contents(pj.parent / "config.toml"), unjams))
     return out
 
 
@@ -280,8 +287,10 @@ class AvalancheStats(_Computed):
     (:func:`censored_interval`, for points of few avalanches), grains: the
     hopper's contents (None where unknown), and, where two seeds (fills) or more are
     pooled, se_fills and p_fills: <s>'s standard error counted over fills and the
-    p-value of the fills agreeing (:func:`fill_spread`; nan otherwise). Sizes in
-    grains."""
+    p-value of the fills agreeing (:func:`fill_spread`; nan otherwise); g, g_err, k and
+    u_frac: :func:`jam_split` of the pooled avalanches (s_m = g k; g, the grains through
+    an orifice per jam of it, is <s> for one orifice; nan where a fill's unjams are not
+    known). Sizes in grains."""
 
     def __init__(self, pool_seeds: bool = True, min_avalanches: int = 1):
         self.pool_seeds = pool_seeds
@@ -303,6 +312,10 @@ class AvalancheStats(_Computed):
             spread = fill_spread([p.sizes for p in ps])
             opened = sum(p.open_size for p in ps)
             ci = censored_interval(s, opened)
+            split = dict(g=math.nan, g_err=math.nan, k=math.nan, u_frac=math.nan)
+            if all(p.unjams is not None for p in ps) and s.size:
+                u = np.concatenate([p.unjams for p in ps])
+                split = {q: v for q, v in jam_split(s, u, n_or).items() if q in split}
             rows.append(dict(D=k[0], w=k[1], n_orifices=n_or, mu=k[3],
                              seeds=len(ps), n=int(s.size), mean_s=mean, se_s=se,
                              s_m=mean / n_or, se_s_m=se / n_or,
@@ -312,7 +325,7 @@ class AvalancheStats(_Computed):
                              mean_s_cens=censored_mean(s, opened),
                              open_matters=open_matters(s.size, se, opened),
                              ci_lo=ci[0], ci_hi=ci[1],
-                             se_fills=spread["se"], p_fills=spread["p"]))
+                             se_fills=spread["se"], p_fills=spread["p"], **split))
         self._rows = rows
         self._sizes = {}
         for k, ps in groups.items():
@@ -528,7 +541,10 @@ class SizeDistribution(_Computed):
 class GapDependence(_Computed):
     """s_m(w) for each D (multi-orifice points) and s_m/s0 with s0(D) from
     :class:`S0Fit` (the paper's Fig. 2a, b). The error of the ratio combines the
-    relative standard errors of s_m and s0 in quadrature."""
+    relative standard errors of s_m and s0 in quadrature. With the points'
+    :func:`jam_split`, s_m/s0 = (g/s0) k: g_ratio = g/s0 (its error likewise) says how
+    much less often an orifice clogs while its neighbour flows, k how often a clogged
+    one is reopened (nan where the unjams are not known)."""
 
     def __init__(self, n_orifices: int | None = None):
         self.n_orifices = n_orifices
@@ -542,9 +558,11 @@ class GapDependence(_Computed):
         for r in sorted(rows, key=lambda r: (r["D"], r["w"])):
             s0v, s0e = s0.s0(r["D"]) if s0 is not None else (math.nan, math.nan)
             ratio, se_ratio = ratio_with_error(r["s_m"], r["se_s_m"], s0v, s0e)
+            g_ratio, se_g_ratio = ratio_with_error(r["g"], r["g_err"], s0v, s0e)
             out.append(dict(D=r["D"], w=r["w"], n_orifices=r["n_orifices"], mu=r["mu"],
                             n=r["n"], s_m=r["s_m"], se_s_m=r["se_s_m"], s0=s0v, se_s0=s0e,
-                            ratio=ratio, se_ratio=se_ratio))
+                            ratio=ratio, se_ratio=se_ratio, g_ratio=g_ratio,
+                            se_g_ratio=se_g_ratio, k=r["k"]))
         self._rows = out
         self._s0 = s0
         return self._finish()

@@ -189,12 +189,16 @@ def tables_text(res: Results) -> str:
                   f"{_f(p['lam'], '.2f')} +- {_f(p['d_lam'], '.2f')} ({p['n_tail']} of {p['n']} "
                   f"avalanches; exponential sizes: lam = 1)"]
     if res.gap is not None:
-        L += ["", "s_m(w) and s_m/s0:",
-              f"{'D':>5} {'w':>6} {'s_m':>9} {'se':>8} {'s0':>8} {'s_m/s0':>8} {'se':>7}"]
+        L += ["", "s_m(w) and s_m/s0 = (g/s0) k (g = grains through an orifice per jam of "
+                  "it, k = jams per orifice per avalanche: docs/conventions.md):",
+              f"{'D':>5} {'w':>6} {'s_m':>9} {'se':>8} {'s0':>8} {'s_m/s0':>8} {'se':>7} "
+              f"{'g/s0':>7} {'se':>6} {'k':>5}"]
         for r in res.gap.rows:
             L.append(f"{r['D']:>5g} {r['w']:>6g} {_f(r['s_m'], '.1f'):>9} "
                      f"{_f(r['se_s_m'], '.1f'):>8} {_f(r['s0'], '.1f'):>8} "
-                     f"{_f(r['ratio'], '.2f'):>8} {_f(r['se_ratio'], '.2f'):>7}")
+                     f"{_f(r['ratio'], '.2f'):>8} {_f(r['se_ratio'], '.2f'):>7} "
+                     f"{_f(r['g_ratio'], '.2f'):>7} {_f(r['se_g_ratio'], '.2f'):>6} "
+                     f"{_f(r['k'], '.2f'):>5}")
     if res.profiles is not None:
         L += ["", "profiles (at the orifice centre; u/v at x_ratio):"]
         for r in res.profiles.table():
