@@ -373,10 +373,11 @@ def test_damaged_point_folder_is_one_line(tmp_path, capsys, point_json, db, why)
         assert err.startswith(f"hopperjam: error: {pdir}/{why}") and err.count("\n") == 1
 
 
-def _study_point(root, sizes, seed=0, D=2.5, w=0.0, unjams=None):
+def _study_point(root, sizes, seed=0, D=2.5, w=0.0, unjams=None, open_exits=0):
     """A point folder of a study at D (point.json; 2.5 d), one orifice (two with
     ``unjams``, each avalanche's unjams per orifice), in the tiny hopper, with ``sizes``
-    stored as its avalanches; returns (its folder, its config text)."""
+    stored as its avalanches and ``open_exits`` exits of an unfinished one after them;
+    returns (its folder, its config text)."""
     import json
 
     from hopperjam.store import Store
@@ -395,7 +396,8 @@ def _study_point(root, sizes, seed=0, D=2.5, w=0.0, unjams=None):
         st.commit(rid, avalanches=[dict(idx=i, size=int(s), size_per_orifice=[int(s)] * n_or,
                                         unjams_per_orifice=u, start_time=0.0, end_time=1.0,
                                         duration=1.0, steps=1)
-                                   for i, (s, u) in enumerate(zip(sizes, unjams))])
+                                   for i, (s, u) in enumerate(zip(sizes, unjams))],
+                  exits=[(len(sizes), 0, 2.0)] * open_exits)
     return pdir, cfg
 
 
@@ -403,18 +405,20 @@ def test_analysis_reads_the_unjams_from_the_store(tmp_path):
     """The study analysis reads each avalanche's unjams from the points' results
     databases: points.csv and gap.csv carry the jam split, the tables print g/s0 and k
     (one orifice: 10, 20, 30 grains, s0 = 20; two: 100 and 140 grains with 1 and 2
-    unjams, J = 7, g = 240/7, k = 7/4)."""
+    unjams, J = 7, g = 240/7, k = 7/4), and the exits of the avalanche left unfinished
+    (studies.read_point: 9 after the two-orifice point's last) are its open_s."""
     import csv
 
     from hopperjam.analysis.report import analyze, tables_text
 
     _study_point(tmp_path, [10, 20, 30], seed=0)
-    _study_point(tmp_path, [100, 140], seed=0, w=5.0, unjams=[[1, 0], [1, 1]])
+    _study_point(tmp_path, [100, 140], seed=0, w=5.0, unjams=[[1, 0], [1, 1]], open_exits=9)
     res = analyze(tmp_path)
     rows = {int(r["n_orifices"]): r for r in
             csv.DictReader(open(tmp_path / "analysis" / "points.csv"))}
     assert float(rows[1]["g"]) == 20.0 and float(rows[1]["k"]) == 1.0
     assert float(rows[2]["g"]) == pytest.approx(240 / 7) and float(rows[2]["k"]) == 1.75
+    assert (rows[1]["open_s"], rows[2]["open_s"]) == ("0", "9")
     (gap,) = csv.DictReader(open(tmp_path / "analysis" / "gap.csv"))
     assert float(gap["g_ratio"]) == pytest.approx(240 / 7 / 20) and float(gap["k"]) == 1.75
     text = tables_text(res)

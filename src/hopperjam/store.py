@@ -37,6 +37,14 @@ CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
 """
 
 
+def exit_count(con, run_id, avalanche) -> int:
+    """The exits [grains] recorded in avalanche ``avalanche`` of run ``run_id``, on the
+    sqlite3 connection ``con``: for the avalanche after the last recorded one, those of
+    the unfinished one so far (a lower bound of its size)."""
+    return int(con.execute("SELECT COUNT(*) FROM exits WHERE run_id = ? AND avalanche = ?",
+                           (run_id, avalanche)).fetchone()[0])
+
+
 class Store:
     """A results database. ``path``: the SQLite file (created if missing)."""
 
@@ -135,10 +143,8 @@ class Store:
                                "ORDER BY rowid", (run_id,)).fetchall()
 
     def exit_count(self, run_id, avalanche):
-        """The exits [grains] recorded in avalanche ``avalanche`` of the run: for the
-        avalanche after the last recorded one, those of the unfinished one so far."""
-        return int(self.db.execute("SELECT COUNT(*) FROM exits WHERE run_id = ? AND "
-                                   "avalanche = ?", (run_id, avalanche)).fetchone()[0])
+        """:func:`exit_count` on this database."""
+        return exit_count(self.db, run_id, avalanche)
 
     def events(self, run_id):
         return self.db.execute("SELECT avalanche, orifice, kind, time FROM events "

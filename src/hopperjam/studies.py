@@ -66,6 +66,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pydantic_core import PydanticCustomError
 
 from .config import ConfigError, _from_validation_error, _one, parse_config
+from .store import exit_count
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -481,10 +482,9 @@ def read_point(pdir) -> dict:
                            "ORDER BY idx", (row[0],)).fetchall()
         sizes = [r[0] for r in rows]
         unjams = [json.loads(r[1]) for r in rows]
-        # exits of the avalanche still in progress at the last commit (a lower bound of
-        # its size: a budget that ends a point inside a long avalanche censors it)
-        open_size = con.execute("SELECT COUNT(*) FROM exits WHERE run_id = ? AND avalanche = ?",
-                                (row[0], len(sizes))).fetchone()[0]
+        # exits of the avalanche still in progress at the last commit (a budget that
+        # ends a point inside a long avalanche censors it)
+        open_size = exit_count(con, row[0], len(sizes))
         ck = con.execute("SELECT time FROM checkpoints ORDER BY run_id DESC LIMIT 1"
                          ).fetchone() if "checkpoints" in tables else None
     finally:
