@@ -406,10 +406,11 @@ def test_analysis_reads_the_unjams_from_the_store(tmp_path):
     databases: points.csv and gap.csv carry the jam split, the tables print g/s0 and k
     (one orifice: 10, 20, 30 grains, s0 = 20; two: 100 and 140 grains with 1 and 2
     unjams, J = 7, g = 240/7, k = 7/4), and the exits of the avalanche left unfinished
-    (studies.read_point: 9 after the two-orifice point's last) are its open_s."""
+    (studies.read_point: 9 after the two-orifice point's last) are its open_s. The
+    report's comparison gives the paper's mechanism a row: 3 of the 7 jams reopened."""
     import csv
 
-    from hopperjam.analysis.report import analyze, tables_text
+    from hopperjam.analysis.report import analyze, comparison, tables_text
 
     _study_point(tmp_path, [10, 20, 30], seed=0)
     _study_point(tmp_path, [100, 140], seed=0, w=5.0, unjams=[[1, 0], [1, 1]], open_exits=9)
@@ -426,6 +427,15 @@ def test_analysis_reads_the_unjams_from_the_store(tmp_path):
                if ln.split()[:2] == ["2.5", "5"] and len(ln.split()) == 10]
     assert line.split()[-3:] == [f"{240 / 7 / 20:.2f}", f"{res.gap.rows[0]['se_g_ratio']:.2f}",
                                  "1.75"]
+    (row,) = [r for r in comparison(res) if r[0].startswith("a jammed orifice unjams")]
+    assert row[1] == (f"at w = 5 d, s_m/s0 = (g/s0) k: D = 2.5 d: 43 % of orifice jams "
+                      f"reopened, k = 1.75 jams per orifice per avalanche, g/s0 = 1.71 +- "
+                      f"{res.gap.rows[0]['se_g_ratio']:.2f}") and row[2] == "unjams seen (k > 1)"
+    other = tmp_path / "none"  # no unjam at all
+    _study_point(other, [10, 20, 30], seed=0)
+    _study_point(other, [40, 60], seed=0, w=5.0, unjams=[[0, 0], [0, 0]])
+    (row,) = [r for r in comparison(analyze(other)) if r[0].startswith("a jammed orifice")]
+    assert "0 % of orifice jams reopened, k = 1.00" in row[1] and row[2] == "no unjam recorded"
 
 
 def test_report_notes_avalanches_larger_than_the_hopper(tmp_path):

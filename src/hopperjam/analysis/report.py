@@ -330,6 +330,24 @@ def make_figures(res: Results, out=None) -> list[Path]:
 
 
 # ---------------------------------------------------------------- report
+def _unjam_row(res: Results, small: list[dict], wmin: float) -> tuple[str, str, str]:
+    """The comparison row of the paper's mechanism, at the smallest gap ``wmin`` (its
+    GapDependence rows ``small``): the share of orifice jams reopened while the other
+    orifice flowed and s_m/s0 = (g/s0) k (:func:`~hopperjam.analysis.core.jam_split`)."""
+    u = {(r["D"], r["w"], r["n_orifices"]): r["u_frac"] for r in res.stats.rows}
+    known = [(r, u[(r["D"], r["w"], r["n_orifices"])]) for r in small if r["k"] == r["k"]]
+    say = ("a jammed orifice unjams spontaneously while the other flows, so the flow lasts "
+           "longer than through one orifice (p. 1)")
+    if not known:
+        return say, "unjams not recorded", "n/a"
+    txt = "; ".join(f"D = {r['D']:g} d: {100 * uf:.0f} % of orifice jams reopened, k = "
+                    f"{r['k']:.2f} jams per orifice per avalanche, g/s0 = {_f(r['g_ratio'], '.2f')}"
+                    f" +- {_f(r['se_g_ratio'], '.2f')}" for r, uf in known)
+    seen = any(uf > 0 for _, uf in known)
+    return (say, f"at w = {wmin:g} d, s_m/s0 = (g/s0) k: {txt}",
+            "unjams seen (k > 1)" if seen else "no unjam recorded")
+
+
 def comparison(res: Results) -> list[tuple[str, str, str]]:
     """(paper says, we get, verdict) rows."""
     rows = []
@@ -375,6 +393,7 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                      else "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
                      else "reduced (by more than 2 se)" if best["ratio"] + 2 * best["se_ratio"] < 1
                      else "not significantly different from 1"))
+        rows.append(_unjam_row(res, small, wmin))
         wmax = max(r["w"] for r in g)
         big = [r for r in g if r["w"] == wmax]
         txt = "; ".join(f"D = {r['D']:g}: {r['ratio']:.2f} +- {r['se_ratio']:.2f}" for r in big)
