@@ -100,6 +100,21 @@ def test_bad_point_is_one_line(tmp_path):
         expand_points(spec, tmp_path / "s.toml")
 
 
+def test_study_point_with_a_plugged_orifice_is_one_line(tmp_path):
+    """protocol.open_orifices in a study's overrides: refused, naming the field and the
+    value (the analysis takes every orifice of a point as open)."""
+    (tmp_path / "tiny.toml").write_text(TINY)
+    spec = parse_study({"base": "tiny.toml", "stop": {"n_avalanches": 5},
+                        "series": [{"name": "c", "D": [2.5], "w": [3.0], "n_orifices": [2],
+                                    "overrides": {"hopper": {"width": 16.0},
+                                                  "protocol": {"open_orifices": [0]}}}]})
+    with pytest.raises(StudyError) as e:
+        expand_points(spec, tmp_path / "s.toml")
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("study error: series[0] (c) point D = 2.5, w = 3")
+    assert "protocol.open_orifices = [0]: a study opens every orifice" in msg
+
+
 def test_cli_bad_spec_one_line(tmp_path):
     p = tmp_path / "bad.toml"
     (tmp_path / "tiny.toml").write_text(TINY)

@@ -412,6 +412,14 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                                 c.hopper()
                             except ConfigError as e:
                                 raise StudyError(f"study error: {where}: {e}") from None
+                            if c.protocol.open_orifices is not None:
+                                # the analysis pools points by (D, w, n_orifices, mu) and
+                                # takes every orifice as open (s_m = <s>/n_orifices)
+                                raise StudyError(
+                                    f"study error: {where}: protocol.open_orifices = "
+                                    f"{c.protocol.open_orifices}: a study opens every orifice "
+                                    f"(for the control of one open orifice use hopperjam "
+                                    f"validate --avalanches --control)")
                             mu_v = c.contact.mu
                             key = (f"D{_num(D)}_n{n}_w{_num(w)}_mu{_num(mu_v)}_s{seed}")
                             if key in seen:
