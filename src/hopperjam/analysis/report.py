@@ -334,8 +334,9 @@ def _unjam_row(res: Results, small: list[dict], wmin: float) -> tuple[str, str, 
     """The comparison row of the paper's mechanism, at the smallest gap ``wmin`` (its
     GapDependence rows ``small``): the share of orifice jams reopened while the other
     orifice flowed and s_m/s0 = (g/s0) k (:func:`~hopperjam.analysis.core.jam_split`)."""
-    u = {(r["D"], r["w"], r["n_orifices"]): r["u_frac"] for r in res.stats.rows}
-    known = [(r, u[(r["D"], r["w"], r["n_orifices"])]) for r in small if r["k"] == r["k"]]
+    key = ("D", "w", "n_orifices", "mu")
+    u = {tuple(r[q] for q in key): r["u_frac"] for r in res.stats.rows}
+    known = [(r, u[tuple(r[q] for q in key)]) for r in small if r["k"] == r["k"]]
     say = ("a jammed orifice unjams spontaneously while the other flows, so the flow lasts "
            "longer than through one orifice (p. 1)")
     if not known:
