@@ -340,8 +340,15 @@ def test_two_orifices_D4_sentence_matches_the_data():
     text = " ".join(DOC.split())
     i = text.index("**Two orifices of D = 4 d**")
     par = text[i:text.index("**Where the enhancement comes from**")]
-    sizes = ", ".join(map(str, runs[1]["sizes"][:-1])) + f" and {runs[1]['sizes'][-1]}"
-    assert f"of {runs[0]['sizes'][0]} grains (seed 11) and {sizes} (seed 23)" in par
+    def listed(q):  # "a, b and c"
+        return ", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}"
+    assert f"of {listed(runs[0])} grains (seed 11) and {listed(runs[1])} (seed 23)" in par
+    n = [len(q["sizes"]) for q in runs]
+    assert f"{['four', 'five', 'six', 'seven', 'eight'][sum(n) - 4]} finished in the" in par
+    big = max(range(n[0]), key=lambda i: runs[0]["sizes"][i])
+    assert f"with {sum(runs[0]['unjams'][big])} unjams)" in par
+    assert f"the {runs[0]['sizes'][big]}-grain one" in par
+    assert f"{sum(sum(map(sum, q['unjams'])) for q in runs)} in all" in par
     assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
     assert f"<s>c/2 = {r['s_m_c']:.0f} grains, {r['s_m_c'] / r['s0']:.1f} times s0" in par
     t = sum(sum(q["sizes"]) for q in runs) + r["open"]
