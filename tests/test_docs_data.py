@@ -357,3 +357,35 @@ def test_two_orifices_D4_sentence_matches_the_data():
     assert f"is {lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to {hi / r['s0']:.0f} times s0" \
         in par
     assert f"up to {max(max(q['sizes']) for q in runs) // 389} times the hopper's" in par
+
+
+def test_two_orifices_D4_w20_sentence_matches_the_data():
+    """The D = 4 d, w = 20 d paragraph: each fill's sizes, the unjams, s_m and its ratio
+    to s0 (the 20 d hopper) and to the centred orifice of the same 40 d hopper (point
+    single40), with the one-sided rank test's p, and the jam split's g/s0 and k."""
+    from hopperjam.validate import enhancement
+    f2 = _script("plot_fig2")
+    (r,) = [q for q in f2.rows() if q["D"] == 4.0 and q["w"] == 20.0]
+    pts = json.loads((DATA / "avalanches_D4.json").read_text())["points"]
+    runs = pts["w20"]["runs"]
+    assert pts["w20"]["width"] == pts["single40"]["width"] == 40.0
+    text = " ".join(DOC.split())
+    i = text.index("**D = 4 d, w = 20 d**")
+    par = text[i:text.index("**Where the enhancement comes from**")]
+    def listed(q):  # "a, b and c"
+        return ", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}"
+    assert f"of {listed(runs[0])} grains (seed 11) and {listed(runs[1])} (seed 23)" in par
+    un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
+    assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
+    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains" in par
+    assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {r['p']:.0e})" \
+        .replace("e-0", "e-") in par
+    s = np.concatenate([q["sizes"] for q in runs]).astype(float)
+    s40 = np.concatenate([q["sizes"] for q in pts["single40"]["runs"]]).astype(float)
+    e = enhancement(s, s40)
+    assert f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's" in par
+    assert f"grains; p = {e['p']:.0e};".replace("e-0", "e-") in par
+    j = r["split"]
+    assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}" in par
+    assert f"k = {j['k']:.2f}" in par
