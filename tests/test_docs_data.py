@@ -331,18 +331,29 @@ def test_jam_split_table_matches_the_data():
         assert_quoted(r[6], p["ratio"], p["ratio_err"], f"{what}: s_m/s0")
 
 
+def _D4_two_orifice_point(key, start, end):
+    """plot_fig2.rows()'s row of the D = 4 d two-orifice point ``key`` of the data,
+    the data file's points, and validation.md's text from ``start`` to ``end``."""
+    pts = json.loads((DATA / "avalanches_D4.json").read_text())["points"]
+    (r,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == pts[key]["w"]]
+    text = " ".join(DOC.split())
+    i = text.index(start)
+    return r, pts, text[i:text.index(end, i)]
+
+
+def _sizes_by_fill(runs):
+    """'of a, b and c grains (seed 11) and d and e (seed 23)' of two runs' sizes."""
+    listed = [", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}" for q in runs]
+    return f"of {listed[0]} grains (seed 11) and {listed[1]} (seed 23)"
+
+
 def test_two_orifices_D4_sentence_matches_the_data():
     """The D = 4 d two-orifice paragraph: the sizes, the unfinished exits, <s>c/2 and
     its ratio to s0, the exits T and the 95 % interval of s_m and over s0."""
-    f2 = _script("plot_fig2")
-    (r,) = [q for q in f2.rows() if q["D"] == 4.0 and q["w"] == 5.0]
-    runs = json.loads((DATA / "avalanches_D4.json").read_text())["points"]["w5"]["runs"]
-    text = " ".join(DOC.split())
-    i = text.index("**Two orifices of D = 4 d**")
-    par = text[i:text.index("**Where the enhancement comes from**")]
-    def listed(q):  # "a, b and c"
-        return ", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}"
-    assert f"of {listed(runs[0])} grains (seed 11) and {listed(runs[1])} (seed 23)" in par
+    r, pts, par = _D4_two_orifice_point("w5", "**Two orifices of D = 4 d**",
+                                        "**D = 4 d, w = 20 d**")
+    runs = pts["w5"]["runs"]
+    assert _sizes_by_fill(runs) in par
     n = [len(q["sizes"]) for q in runs]
     assert f"{['four', 'five', 'six', 'seven', 'eight'][sum(n) - 4]} finished in the" in par
     big = max(range(n[0]), key=lambda i: runs[0]["sizes"][i])
@@ -364,17 +375,11 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
     to s0 (the 20 d hopper) and to the centred orifice of the same 40 d hopper (point
     single40), with the one-sided rank test's p, and the jam split's g/s0 and k."""
     from hopperjam.validate import enhancement
-    f2 = _script("plot_fig2")
-    (r,) = [q for q in f2.rows() if q["D"] == 4.0 and q["w"] == 20.0]
-    pts = json.loads((DATA / "avalanches_D4.json").read_text())["points"]
+    r, pts, par = _D4_two_orifice_point("w20", "**D = 4 d, w = 20 d**",
+                                        "**Where the enhancement comes from**")
     runs = pts["w20"]["runs"]
     assert pts["w20"]["width"] == pts["single40"]["width"] == 40.0
-    text = " ".join(DOC.split())
-    i = text.index("**D = 4 d, w = 20 d**")
-    par = text[i:text.index("**Where the enhancement comes from**")]
-    def listed(q):  # "a, b and c"
-        return ", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}"
-    assert f"of {listed(runs[0])} grains (seed 11) and {listed(runs[1])} (seed 23)" in par
+    assert _sizes_by_fill(runs) in par
     un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
     assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
     assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
