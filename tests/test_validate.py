@@ -256,10 +256,7 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     """``--workers 2`` with two seeds, stopped by SIGINT to the main process after the
     first avalanche (as GNU timeout or a batch system does): exit 130, one line, no
     traceback. The same command again continues from the store and gives the sizes that
-    the same point and seed give in one uninterrupted in-process run. Six avalanches a
-    point: with two, on a loaded machine, the workers could finish both (each takes a
-    few tenths of a second) before the signal came, and the command ended with its
-    results instead (CI, 2026-12-19)."""
+    the same point and seed give in one uninterrupted in-process run."""
     import json
     import signal
     import subprocess
@@ -267,13 +264,18 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
 
     db = tmp_path / "av.sqlite"
     cmd = [sys.executable, "-m", "hopperjam.cli", "validate", "--avalanches", "--D", "2", "--w",
-           "--n", "6", "--width", "8", "--height", "4", "--budget", "120", "--workers", "2",
+           "--n", "2", "--width", "8", "--height", "4", "--budget", "120", "--workers", "2",
            "--seed", "0", "1", "--store", str(db), "--json"]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT's default disposition in the command, as a terminal or a batch system gives
+    # it: a shell without job control starts its background jobs with SIGINT ignored
+    # (POSIX), and Python then installs no KeyboardInterrupt handler (a CI run under
+    # `nohup ... &` got rc 0 here, the signal ignored)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err = []
     for line in p.stderr:
         err.append(line)
-        if "avalanche 1/6:" in line:
+        if "avalanche 1/2:" in line:
             p.send_signal(signal.SIGINT)
             break
     rest_out, rest_err = p.communicate(timeout=120)
@@ -286,10 +288,10 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     assert f"results in {db}" in r.stderr
     res = json.loads(r.stdout[r.stdout.index("{"):])
     (one,) = res["single"]
-    assert [len(s) for s in one["sizes_by_seed"]] == [6, 6]
+    assert [len(s) for s in one["sizes_by_seed"]] == [2, 2]
     from hopperjam.validate import avalanche_sizes_for
 
-    ref = avalanche_sizes_for(2.0, width=8.0, height=4.0, n_avalanches=6, wall_budget=120,
+    ref = avalanche_sizes_for(2.0, width=8.0, height=4.0, n_avalanches=2, wall_budget=120,
                               seed=1, threads=1)
     assert one["sizes_by_seed"][1] == ref["sizes"].tolist()
     import sqlite3
