@@ -374,7 +374,7 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
     """The D = 4 d, w = 20 d paragraph: each fill's sizes, the unjams, s_m and its ratio
     to s0 (the 20 d hopper) and to the centred orifice of the same 40 d hopper (point
     single40), with the one-sided rank test's p, and the jam split's g/s0 and k."""
-    from hopperjam.validate import enhancement
+    from hopperjam.validate import enhancement, pooled_sizes
     r, pts, par = _D4_two_orifice_point("w20", "**D = 4 d, w = 20 d**",
                                         "**Where the enhancement comes from**")
     runs = pts["w20"]["runs"]
@@ -384,13 +384,12 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
     assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
     assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
     assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains" in par
-    assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {r['p']:.0e})" \
-        .replace("e-0", "e-") in par
-    s = np.concatenate([q["sizes"] for q in runs]).astype(float)
-    s40 = np.concatenate([q["sizes"] for q in pts["single40"]["runs"]]).astype(float)
-    e = enhancement(s, s40)
+    def p1(x):  # a p-value as quoted: 9e-6
+        return f"{x:.0e}".replace("e-0", "e-")
+    assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])})" in par
+    e = enhancement(pooled_sizes(pts["w20"]), pooled_sizes(pts["single40"]))
     assert f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's" in par
-    assert f"grains; p = {e['p']:.0e};".replace("e-0", "e-") in par
+    assert f"grains; p = {p1(e['p'])};" in par
     j = r["split"]
     assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}" in par
     assert f"k = {j['k']:.2f}" in par

@@ -269,7 +269,7 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     # SIGINT's default disposition in the command, as a terminal or a batch system gives
     # it: a shell without job control starts its background jobs with SIGINT ignored
     # (POSIX), and Python then installs no KeyboardInterrupt handler (a CI run under
-    # `nohup ... &` got rc 0 here, the signal ignored)
+    # `nohup ... &` got rc 1 here, the command's results, not 130)
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err = []
