@@ -120,9 +120,9 @@ def _checkpoint_step(db):
     return rows[0][0] if rows else None
 
 
-def _kill_after_progress(proc, db, min_wall):
-    """SIGKILL ``proc`` once it has run ``min_wall`` s and committed a checkpoint later
-    than the one it started from; returns the step of the last checkpoint."""
+def _wait_for_progress(proc, db, min_wall):
+    """Return once ``proc`` has run ``min_wall`` s and committed a checkpoint later than
+    the one it started from, and 0.2 s more (somewhere between two checkpoints)."""
     t0 = time.monotonic()
     first = None
     while True:
@@ -135,6 +135,12 @@ def _kill_after_progress(proc, db, min_wall):
         assert time.monotonic() - t0 < 60, "no checkpoint progress"
         time.sleep(0.05)
     time.sleep(0.2)  # somewhere between two checkpoints
+
+
+def _kill_after_progress(proc, db, min_wall):
+    """SIGKILL ``proc`` once it has run ``min_wall`` s and committed a checkpoint later
+    than the one it started from; returns the step of the last checkpoint."""
+    _wait_for_progress(proc, db, min_wall)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
@@ -180,6 +186,32 @@ def test_kill9_and_resume_gives_the_uninterrupted_results(fill_dir, tmp_path):
     r = hj("run", "--resume", cut_dir, "--quiet")
     assert r.returncode == 0 and "already done" in r.stdout
     assert results(db) == ref
+
+
+def test_sigterm_stops_a_run_as_ctrl_c_does_and_it_resumes(fill_dir, tmp_path):
+    """SIGTERM (kill, GNU timeout, a batch system's time limit) ends hopperjam run as
+    Ctrl-C does: one line saying where the results are and how to continue, no
+    traceback, status 143 (128 + 15); then --resume runs it to its end."""
+    extra = f'fill_checkpoint = "{fill_dir / "fill.ckpt.npz"}"'
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny(n=4, max_time=200.0, ck=0.5, extra=extra))
+    out = tmp_path / "out"
+    db = out / "results.sqlite"
+    proc = hj_start("run", cfg, "--out", out, "--threads", 1, "--quiet")
+    _wait_for_progress(proc, db, 1.0)
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1] == (
+        f"hopperjam: interrupted; {db} holds the results up to the last checkpoint: "
+        f"continue with hopperjam run --resume {out}")
+    step = _checkpoint_step(db)
+    assert step is not None and step > 0
+    r = hj("run", "--resume", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "4 avalanches recorded" in r.stdout
+    assert query(db, "SELECT status FROM runs") == [("done",)]
 
 
 @pytest.mark.parametrize("extra, needle", [

@@ -593,14 +593,23 @@ def test_point_fraction_and_work_tally():
     assert work_tally(rows, f0, {"a": 1.0, "b": 1.0}, {"a": True, "b": True}) == (16.0, 16.0)
 
 
-def test_study_interrupt_of_main_process_alone(tmp_path):
-    """SIGINT sent to the study's main process only (as ``kill -INT``, ``timeout`` or a
-    batch system do; a terminal's Ctrl-C reaches the whole process group), and again a
+@pytest.mark.parametrize("sig, group, rc", [("SIGINT", False, 130), ("SIGTERM", False, 143),
+                                            ("SIGTERM", True, 143)],
+                         ids=["int-main", "term-main", "term-group"])
+def test_study_interrupt_of_main_process_alone(tmp_path, sig, group, rc):
+    """SIGINT or SIGTERM sent to the study's main process only (as ``kill -INT`` or
+    ``kill`` do; a terminal's Ctrl-C reaches the whole process group), and again a
     second later, stops its workers too, within the grace time, and leaves no process
-    behind; running the
-    same command again resumes the point from its checkpoint and keeps what it had."""
+    behind; so does SIGTERM to the whole process group, twice (GNU timeout signals the
+    command and then its group; SLURM signals every process of the job). The status is
+    130 after SIGINT, 143 after SIGTERM (as a shell reports a command that SIGTERM
+    ended). Running the same command again resumes the point from its checkpoint and
+    keeps what it had."""
     import signal
     import time
+
+    signum = getattr(signal, sig)
+    send = os.killpg if group else os.kill
 
     # a point far too long to end by itself during the test (5000 tau: minutes)
     spec = _spec(tmp_path, n=10 ** 6, max_time=5000.0)
@@ -631,23 +640,23 @@ def test_study_interrupt_of_main_process_alone(tmp_path):
             time.sleep(0.5)
         assert db is not None, "the point never wrote a checkpoint"
         assert proc.poll() is None, "the study ended before it could be interrupted"
-        os.kill(proc.pid, signal.SIGINT)
+        send(proc.pid, signum)
         t_int = time.monotonic()
-        # a second SIGINT during the clean-up (Ctrl-C twice; GNU timeout signals the
+        # a second signal during the clean-up (Ctrl-C twice; GNU timeout signals the
         # command and then its process group) must not cut it short
         time.sleep(1.0)
         if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGINT)
+            send(proc.pid, signum)
         text, _ = proc.communicate(timeout=120.0)
-        # the workers got SIGINT at once (SIGTERM after 15 s): the study does not wait
+        # the workers got SIGINT at once (SIGKILL after 15 s): the study does not wait
         # for its running point to end
         assert time.monotonic() - t_int < 60.0
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130, text
-    assert "interrupted" in text
+    assert proc.returncode == rc, text
+    assert "interrupted" in text and "Traceback" not in text, text
     # no live process left in the session (a dead worker not yet reaped by init, state
     # Z, is not running)
     ps = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(proc.pid)],
@@ -837,13 +846,16 @@ def test_worker_sigint_inside_a_finalizer_is_sent_again(monkeypatch):
     monkeypatch.setattr(studies.os, "kill", lambda pid, sig: sent.append((pid, sig)))
     monkeypatch.setitem(studies._WORKER, "busy", True)
     monkeypatch.setitem(studies._WORKER, "stop", False)
-    old = signal.getsignal(signal.SIGINT)
+    old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
-        studies._worker_sigint(signal.SIGINT, fin)  # deferred: no exception
+        studies._worker_sigint(signal.SIGTERM, fin)  # deferred: no exception
         time.sleep(0.3)
-        assert sent == [(os.getpid(), signal.SIGINT)] and not studies._WORKER["stop"]
+        assert sent == [(os.getpid(), signal.SIGTERM)] and not studies._WORKER["stop"]
         with pytest.raises(KeyboardInterrupt):
             studies._worker_sigint(signal.SIGINT, sys._getframe())
+        # both ignored from now on (SIGKILL ends the worker, _interrupt_children)
         assert studies._WORKER["stop"] and signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
     finally:
-        signal.signal(signal.SIGINT, old)
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])

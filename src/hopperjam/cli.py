@@ -1241,7 +1241,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """The ``hopperjam`` command; returns its exit status (0; 2 for a user error, one
+    line on stderr; 130 after SIGINT and 143 after SIGTERM, each of which stops the
+    command as Ctrl-C does, :mod:`hopperjam.stopsignals`)."""
+    from . import stopsignals
+
     args = build_parser().parse_args(argv)
+    previous = stopsignals.install_sigterm()
+    try:
+        rc = _run_command(args)
+    finally:
+        stopsignals.restore_sigterm(previous)
+    if rc == 130 and stopsignals.terminated():
+        return stopsignals.EXIT_TERMINATED
+    return rc
+
+
+def _run_command(args) -> int:
     from .lock import FolderInUse
 
     try:

@@ -66,6 +66,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pydantic_core import PydanticCustomError
 
 from .config import ConfigError, _from_validation_error, _one, parse_config
+from .stopsignals import in_finalizer as _in_finalizer
+from .stopsignals import resend_later
 from .store import exit_count
 
 if sys.version_info >= (3, 11):
@@ -763,9 +765,10 @@ class _LocalExec:
 def _interrupt_children(grace=15.0):
     """Stop the worker processes of an interrupted study: SIGINT first (a worker's
     ``hopperjam run`` stops as on Ctrl-C; its results are those of its last
-    checkpoint, the database is never left half-written), then SIGTERM after ``grace``
-    seconds. A Ctrl-C in a terminal reaches the workers by itself; a signal sent to the
-    main process alone (``kill -INT``, ``timeout``, a batch system) does not."""
+    checkpoint, the database is never left half-written), then SIGKILL after ``grace``
+    seconds (a worker ignores signals after its first, :func:`_worker_sigint`). A
+    Ctrl-C in a terminal reaches the workers by itself; a signal sent to the main
+    process alone (``kill -INT``, ``kill``) does not."""
     import multiprocessing as mp
     import signal
 
@@ -779,13 +782,14 @@ def _interrupt_children(grace=15.0):
     for c in children:
         c.join(max(0.0, end - time.monotonic()))
         if c.is_alive():
-            c.terminate()
+            c.kill()
             c.join(5.0)
 
 
 def _die_with_parent(parent: int):
-    """Linux: have the kernel send this worker SIGTERM when the study process ``parent``
-    ends (prctl PR_SET_PDEATHSIG), so a study killed with -9 leaves no orphan worker
+    """Linux: have the kernel send this worker SIGKILL when the study process ``parent``
+    ends (prctl PR_SET_PDEATHSIG; not SIGTERM, which a worker may ignore,
+    :func:`_worker_sigint`), so a study killed with -9 leaves no orphan worker
     that goes on writing its point (a rerun would find the point's folder locked,
     :mod:`hopperjam.lock`). Elsewhere nothing is done."""
     import ctypes
@@ -795,7 +799,7 @@ def _die_with_parent(parent: int):
         return
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):
         return
     if os.getppid() != parent:  # it ended before the prctl took effect
@@ -818,39 +822,30 @@ def _worker_init(parent: int | None = None):
 
     numba.core.config.reload_config()
     numba.set_num_threads(1)
-    # the first SIGINT stops the worker's run as Ctrl-C does (hopperjam run keeps its
-    # last checkpoint); later ones (the study forwards SIGINT, and a terminal or GNU
-    # timeout may signal the worker too) are ignored, so they cannot break the pool's
-    # bookkeeping with a traceback; SIGTERM after the grace time ends the worker. An
-    # idle worker (waiting for a task) only notes it: raising there printed a
-    # traceback from the pool's loop; it refuses the tasks still queued for it and
-    # leaves when the pool shuts down
+    # the first SIGINT or SIGTERM stops the worker's run as Ctrl-C does (hopperjam run
+    # keeps its last checkpoint); later ones (the study forwards SIGINT, and a
+    # terminal, GNU timeout or a batch system's SIGTERM to the whole job may signal
+    # the worker too) are ignored, so they cannot break the pool's bookkeeping with a
+    # traceback; SIGKILL after the grace time ends the worker. An idle worker (waiting
+    # for a task) only notes it: raising there printed a traceback from the pool's
+    # loop; it refuses the tasks still queued for it and leaves when the pool shuts down
     signal.signal(signal.SIGINT, _worker_sigint)
-
-
-def _in_finalizer(frame) -> bool:
-    """Whether ``frame`` (where a signal handler was entered) runs inside a finalizer
-    (a ``__del__``) or llvmlite's bindings, where an exception raised by the handler is
-    not delivered but printed ("Exception ignored in ...", with a traceback) and lost."""
-    while frame is not None:
-        if frame.f_code.co_name == "__del__" or "llvmlite" in frame.f_code.co_filename:
-            return True
-        frame = frame.f_back
-    return False
+    signal.signal(signal.SIGTERM, _worker_sigint)
 
 
 def _worker_sigint(signum, frame):
-    """A worker's SIGINT handler (:func:`_worker_init`): the first SIGINT stops its task
-    with KeyboardInterrupt, later ones are ignored. A SIGINT that arrives inside a
-    finalizer (numba frees LLVM objects in ``__del__`` while it compiles) is sent again
-    50 ms later instead, so the interrupt is neither lost nor printed as a traceback."""
+    """A worker's SIGINT and SIGTERM handler (:func:`_worker_init`): the first of either
+    stops its task with KeyboardInterrupt, later ones of both are ignored. One that
+    arrives inside a finalizer (numba frees LLVM objects in ``__del__`` while it
+    compiles) is sent again 50 ms later instead, so the interrupt is neither lost nor
+    printed as a traceback."""
     import signal
-    import threading
 
     if _WORKER["busy"] and _in_finalizer(frame):
-        threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT)).start()
+        resend_later(signum)
         return
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _WORKER["stop"] = True
     if _WORKER["busy"]:
         raise KeyboardInterrupt
