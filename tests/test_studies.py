@@ -593,22 +593,23 @@ def test_point_fraction_and_work_tally():
     assert work_tally(rows, f0, {"a": 1.0, "b": 1.0}, {"a": True, "b": True}) == (16.0, 16.0)
 
 
-@pytest.mark.parametrize("sig, group, rc", [("SIGINT", False, 130), ("SIGTERM", False, 143),
-                                            ("SIGTERM", True, 143)],
-                         ids=["int-main", "term-main", "term-group"])
-def test_study_interrupt_of_main_process_alone(tmp_path, sig, group, rc):
+@pytest.mark.parametrize("sig, again, group, rc", [
+    ("SIGINT", "SIGINT", False, 130), ("SIGTERM", "SIGTERM", False, 143),
+    ("SIGTERM", "SIGTERM", True, 143), ("SIGINT", "SIGTERM", False, 130)],
+    ids=["int-main", "term-main", "term-group", "int-then-term"])
+def test_study_interrupt_of_main_process_alone(tmp_path, sig, again, group, rc):
     """SIGINT or SIGTERM sent to the study's main process only (as ``kill -INT`` or
     ``kill`` do; a terminal's Ctrl-C reaches the whole process group), and again a
     second later, stops its workers too, within the grace time, and leaves no process
     behind; so does SIGTERM to the whole process group, twice (GNU timeout signals the
-    command and then its group; SLURM signals every process of the job). The status is
-    130 after SIGINT, 143 after SIGTERM (as a shell reports a command that SIGTERM
-    ended). Running the same command again resumes the point from its checkpoint and
+    command and then its group; SLURM signals every process of the job), and a SIGTERM
+    during the clean-up of a SIGINT. The status is 130 after SIGINT, 143 after SIGTERM
+    (as a shell reports a command that SIGTERM ended): the first signal's. Running the same command again resumes the point from its checkpoint and
     keeps what it had."""
     import signal
     import time
 
-    signum = getattr(signal, sig)
+    signum, signum2 = getattr(signal, sig), getattr(signal, again)
     send = os.killpg if group else os.kill
 
     # a point far too long to end by itself during the test (5000 tau: minutes)
@@ -643,10 +644,11 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, group, rc):
         send(proc.pid, signum)
         t_int = time.monotonic()
         # a second signal during the clean-up (Ctrl-C twice; GNU timeout signals the
-        # command and then its process group) must not cut it short
-        time.sleep(1.0)
+        # command and then its process group) must not cut it short (the clean-up takes
+        # about a second here: the second signal comes well inside it)
+        time.sleep(0.1)
         if proc.poll() is None:
-            send(proc.pid, signum)
+            send(proc.pid, signum2)
         text, _ = proc.communicate(timeout=120.0)
         # the workers got SIGINT at once (SIGKILL after 15 s): the study does not wait
         # for its running point to end
@@ -658,10 +660,17 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, group, rc):
     assert proc.returncode == rc, text
     assert "interrupted" in text and "Traceback" not in text, text
     # no live process left in the session (a dead worker not yet reaped by init, state
-    # Z, is not running)
-    ps = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(proc.pid)],
-                        capture_output=True, text=True).stdout.splitlines()
-    live = [ln for ln in ps if ln.split()[1][0] != "Z"]
+    # Z, is not running) within a few seconds: multiprocessing's resource tracker
+    # ignores SIGINT and SIGTERM and ends only once the study process has, a moment
+    # later (seen as "R [python3]" right after the study's exit)
+    end = time.monotonic() + 10.0
+    while True:
+        ps = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(proc.pid)],
+                            capture_output=True, text=True).stdout.splitlines()
+        live = [ln for ln in ps if ln.split()[1][0] != "Z"]
+        if not live or time.monotonic() > end:
+            break
+        time.sleep(0.2)
     assert live == [], live
     before = _sizes(db.parent)
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)

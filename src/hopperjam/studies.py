@@ -1199,15 +1199,17 @@ class Study:
         except KeyboardInterrupt:
             import signal
 
-            # a second SIGINT (Ctrl-C twice; GNU timeout signals the command and then its
-            # whole process group) must not cut the clean-up short: that left the workers
-            # running queued points, and the exit waiting for them
-            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            # a second SIGINT or SIGTERM (Ctrl-C twice; GNU timeout signals the command
+            # and then its whole process group; a SIGTERM after a Ctrl-C) must not cut
+            # the clean-up short: that left the workers running queued points, and the
+            # exit waiting for them
+            old = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
             try:
                 ex.close(cancel=True)
                 bar.close()
             finally:
-                signal.signal(signal.SIGINT, old)
+                for s, h in old.items():
+                    signal.signal(s, h)
             raise
         bar.close()
         ex.close()
