@@ -183,7 +183,7 @@ def test_fig2_rows_match_the_tables():
     quoted += [(float(r[0]), r[1], r[7])
                for r in table("| D [d] | w [d] | hopper [d] | n | s_c")
                if not r[1].startswith("one centred")]
-    assert len(quoted) == sum("ratio_c" in r for r in rows) == 5
+    assert len(quoted) == sum("ratio_c" in r for r in rows) == 6
     for D, w, cell in quoted:
         r = by[(D, float(w))]
         assert_quoted(cell, r["ratio_c"], r["ratio_c_err"], f"D = {D:g}, w = {w}: s_m/s_c")
@@ -191,14 +191,15 @@ def test_fig2_rows_match_the_tables():
 
 def test_control_tables_match_the_data():
     av = _script("plot_avalanches")
+    files = {"3.5": "avalanches_D35.json", "4": "avalanches_D4.json"}  # by the D column
     for name, header in [("avalanches_D3.json", "| control, w [d] | hopper width [d] |"),
-                         ("avalanches_D35.json", "| D [d] | w [d] | hopper [d] | n | s_c")]:
-        res = av.ratios(DATA / name)
-        ctrl = {r["w"]: r for r in res["control"]}
-        wide = {r["width"]: r for r in res["wide"]}
+                         (None, "| D [d] | w [d] | hopper [d] | n | s_c")]:
         rows = table(header)
         assert rows
         for r in rows:
+            res = av.ratios(DATA / (name or files[r[0]]))
+            ctrl = {q["w"]: q for q in res["control"]}
+            wide = {q["width"]: q for q in res["wide"]}
             cells = r[1:] if header.startswith("| D") else r
             w, width, n, _, ratio = cells[:5]
             p = wide[float(width)] if w.startswith("one centred") else ctrl[float(w)]
@@ -376,7 +377,7 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
     single40), with the one-sided rank test's p, and the jam split's g/s0 and k."""
     from hopperjam.validate import enhancement, pooled_sizes
     r, pts, par = _D4_two_orifice_point("w20", "**D = 4 d, w = 20 d**",
-                                        "**Where the enhancement comes from**")
+                                        "**D = 4 d, w = 10 d, and the control of w = 20 d**")
     runs = pts["w20"]["runs"]
     assert pts["w20"]["width"] == pts["single40"]["width"] == 40.0
     assert _sizes_by_fill(runs) in par
@@ -393,3 +394,49 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
     j = r["split"]
     assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}" in par
     assert f"k = {j['k']:.2f}" in par
+
+
+def test_D4_w10_and_control_sentence_matches_the_data():
+    """The D = 4 d, w = 10 d paragraph and the w = 20 d control's: the sizes, unjams and
+    unfinished exits, s_m and its ratios to s0 and to the 30 d hopper's centred orifice
+    (point single30), the censored interval, and the control's s_c, its ratios to s0 and
+    to the 40 d hopper's centred orifice, and s_m/s_c (plot_fig2's)."""
+    from hopperjam.analysis.core import mean_with_error as mwe
+    from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
+    r, pts, par = _D4_two_orifice_point("w10", "**D = 4 d, w = 10 d, and the control",
+                                        "**Where the enhancement comes from**")
+    (run,) = pts["w10"]["runs"]
+    assert pts["w10"]["width"] == pts["single30"]["width"] == 30.0
+    sizes = run["sizes"]
+    assert f"of {', '.join(map(str, sizes[:-1]))} and {sizes[-1]} grains" in par
+    un = np.asarray(run["unjams"])
+    big = int(np.argmax(sizes))
+    assert (f"with {int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the "
+            f"{r['n']} (the largest, {sizes[big]} grains, had {int(un[big].sum())})") in par
+    assert f"({run['open']} exits so far)" in par
+    assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains, {r['ratio']:.2f} +- " \
+           f"{r['ratio_err']:.2f} times s0 (one-sided p = {r['p']:.1g})" in par
+    e = enhancement(pooled_sizes(pts["w10"]), pooled_sizes(pts["single30"]))
+    m30, e30 = mwe(pooled_sizes(pts["single30"]))
+    assert (f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's of a hopper of "
+            f"the same 30 d width (point single30, {m30:.1f} +- {e30:.1f} grains; "
+            f"p = {e['p']:.1g})") in par
+    lo, hi = r["s_m_ci"]
+    assert f"<s>c/2 = {r['s_m_c']:.0f} grains" in par
+    assert (f"{lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to {hi / r['s0']:.1f} times "
+            f"s0") in par
+    j = r["split"]
+    assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}, k = {j['k']:.2f}" in par
+    c = pts["control_w20"]
+    assert (c["open_orifices"], c["width"], c["w"]) == ([0], 40.0, 20.0)
+    assert c["runs"][0]["seed"] == pts["w20"]["runs"][0]["seed"] == 11  # the same fill
+    sc = pooled_sizes(c)
+    mc, ec = mwe(sc)
+    c0 = compare_sizes(sc, pooled_sizes(pts["single"]), "two-sided")
+    c40 = compare_sizes(sc, pooled_sizes(pts["single40"]), "two-sided")
+    assert (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
+            f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f}) and {c40['ratio']:.2f} +- "
+            f"{c40['err']:.2f} of the same hopper's centred orifice (p = {c40['p']:.2f})") in par
+    (r20,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 20.0]
+    assert (f"s_m/s_c = {r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} (one-sided "
+            f"p = {r20['p_c']:.0e};").replace("e-0", "e-") in par
