@@ -342,6 +342,11 @@ def _D4_two_orifice_point(key, start, end):
     return r, pts, text[i:text.index(end, i)]
 
 
+def p1(x):
+    """A small p-value as validation.md quotes it: 9e-6."""
+    return f"{x:.0e}".replace("e-0", "e-")
+
+
 def _sizes_by_fill(runs):
     """'of a, b and c grains (seed 11) and d and e (seed 23)' of two runs' sizes."""
     listed = [", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}" for q in runs]
@@ -385,8 +390,6 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
     assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
     assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
     assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains" in par
-    def p1(x):  # a p-value as quoted: 9e-6
-        return f"{x:.0e}".replace("e-0", "e-")
     assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])})" in par
     e = enhancement(pooled_sizes(pts["w20"]), pooled_sizes(pts["single40"]))
     assert f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's" in par
@@ -439,4 +442,4 @@ def test_D4_w10_and_control_sentence_matches_the_data():
             f"{c40['err']:.2f} of the same hopper's centred orifice (p = {c40['p']:.2f})") in par
     (r20,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 20.0]
     assert (f"s_m/s_c = {r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} (one-sided "
-            f"p = {r20['p_c']:.0e};").replace("e-0", "e-") in par
+            f"p = {p1(r20['p_c'])};") in par
