@@ -353,6 +353,62 @@ def case_protocol_replicas(steps=40, start=(0, 0)):
     return out
 
 
+def case_replicas_signal(steps=40, start=(0, 1003)):
+    """Two replicas of the small hopper run by run_replicas, checks every 10 steps at
+    different launches (replica 1 starts at step 1003); replica 0's check at its step 20
+    sends this process SIGINT: each replica stops at its next check (replica 0 at that
+    same check, replica 1 at its next, step 1030), commits its rows and a checkpoint there,
+    and run_replicas then raises KeyboardInterrupt."""
+    import signal
+    import tempfile
+    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.protocol.discharge import DischargeSettings
+    from hopperjam.protocol.replicas import run_replicas
+    from hopperjam.protocol.run import DischargeRun
+    from hopperjam.store import Store
+    p = ContactParams()
+    settings = DischargeSettings(check_every=10, remove_depth=0.02)
+    out = {}
+
+    def ask(sim):
+        if sim.step == 20:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sts = []
+    for r in (0, 1):
+        st = small_hopper()[1]
+        st.step, st.time = int(start[r]), start[r] * p.dt
+        sts.append(st)
+    eng = ReplicaEngine(sts, p, block=BLOCK)
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = []
+        for r in (0, 1):
+            h, _ = small_hopper()
+            store = Store(os.path.join(tmp, f"r{r}.sqlite"))
+            rid = store.new_run("t", "", 5 + r, "test")
+            v = eng.view(r)
+            runs.append(DischargeRun(v, h.orifice_edges(), h.width, settings, store, rid,
+                                     np.random.default_rng(5 + r), n_avalanches=1,
+                                     max_time=v.state.time + steps * p.dt,
+                                     checkpoint_every_s=1e9,
+                                     on_check=ask if r == 0 else None))
+        try:
+            run_replicas(eng, runs)
+            out["raised"] = False
+        except KeyboardInterrupt:
+            out["raised"] = True
+        out["interrupted"] = [run.interrupted for run in runs]
+        out["steps"] = [run.engine.state.step for run in runs]
+        out["checkpoint_steps"] = [run.store.checkpoint(run.run_id)[0] for run in runs]
+        out["stored_exits"] = [len(run.store.exits(run.run_id)) for run in runs]
+        out["exits_so_far"] = [run.ds.total_exits for run in runs]
+        out["pending_rows"] = [len(run.ds.rows_exits) for run in runs]
+        out["sigint_handler_back"] = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        for run in runs:
+            run.store.close()
+    return out
+
+
 def case_study_batch(steps=8):
     """validate.avalanche_sizes_batch: two study points (D = 3 and 3.5 in an 8 d wide
     hopper filled to 3 d, filled on the CPU; settled to 1e-3 m g d per grain, so the
@@ -562,6 +618,7 @@ CASES = {
     "protocol_replicas": case_protocol_replicas,
     "protocol_replicas_offset": lambda: case_protocol_replicas(start=(0, 1003)),
     "study_batch": case_study_batch,
+    "replicas_signal": case_replicas_signal,
     "replace_and_checkpoint": case_replace_and_checkpoint,
     "scan": case_scan,
     "scan_traffic": case_scan_traffic,
@@ -572,7 +629,7 @@ CASES = {
 GROUPS = (["study_batch", "protocol_replicas", "head_on", "oblique", "packing_forces",
            "protocol", "protocol_jams", "packing_trajectory", "remove"],
           ["scan_traffic", "replace_and_checkpoint", "protocol_replicas_offset", "scan",
-           "exits", "replicas"])
+           "exits", "replicas", "replicas_signal"])
 assert sorted(sum(GROUPS, [])) == sorted(CASES)
 
 

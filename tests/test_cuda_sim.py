@@ -254,6 +254,18 @@ def test_protocol_on_replicas_at_different_steps(results):
         assert r[k]["max_abs_diff"] == 0.0
 
 
+def test_a_signal_stops_every_replica_at_its_next_check_with_its_rows_committed(results):
+    """SIGINT during run_replicas (sent by replica 0's check at its step 20 of 40):
+    replica 0 stops at that check, replica 1 (checks between replica 0's) at its next
+    one; each has committed its rows and a checkpoint at its own step, and then
+    KeyboardInterrupt is raised, with Python's SIGINT handler back in place."""
+    r = results["replicas_signal"]
+    assert r["raised"] and r["interrupted"] == [True, True]
+    assert r["steps"] == r["checkpoint_steps"] == [20, 1030]
+    assert r["stored_exits"] == r["exits_so_far"] == [2, 2] and r["pending_rows"] == [0, 0]
+    assert r["sigint_handler_back"]
+
+
 def test_study_points_as_replicas_run_end_to_end(results):
     """validate.avalanche_sizes_batch (hopperjam validate --avalanches --engine cuda):
     CPU fills, both points stepped together for 8 steps, results in the CPU format,

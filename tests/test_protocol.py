@@ -1,4 +1,7 @@
 """The discharge protocol on a small hopper (soft, fast contacts)."""
+import os
+import signal
+
 import numba
 import numpy as np
 import pytest
@@ -206,6 +209,57 @@ def test_resume_from_checkpoint_gives_the_same_sequence(filled, tmp_path):
         store = Store(path)
         run = DischargeRun.resume(store, rid, DischargeSettings(), h.width, n_avalanches=2,
                                   max_time=t_end)
+    run.run()
+    assert [a["size"] for a in store.avalanches(rid)] == [a["size"] for a in sref.avalanches(rref)]
+    assert store.exits(rid) == sref.exits(rref)
+    assert store.events(rid) == sref.events(rref)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_run_at_its_next_check_with_everything_committed(
+        filled, tmp_path, signum):
+    """A SIGINT (or SIGTERM, under hopperjam's handler) in the middle of a run: the run
+    stops at that check, commits its rows and a checkpoint there (none was due: the
+    periodic one is every 1e9 s), raises KeyboardInterrupt; resumed, it gives the
+    uninterrupted run's sequence."""
+    from hopperjam import stopsignals
+
+    t_end = filled[1].state.time + 60
+    ref, sref, rref = run_protocol(filled, 2, tmp_path / "ref.sqlite", max_time=t_end)
+    n_ref = len(sref.avalanches(rref))
+    h, eng = fresh(filled)
+    path = tmp_path / "cut.sqlite"
+    store = Store(path)
+    rid = store.new_run("t", "", 3, "test")
+    seen = {}
+
+    def on_check(sim):  # signal once the first avalanche has ended, mid-way to the second
+        if "step" not in seen and run.ds.avalanche == 1 and sim.step % 5000 == 0:
+            seen["step"] = sim.step
+            os.kill(os.getpid(), signum)
+
+    run = DischargeRun(eng, h.orifice_edges(), h.width, DischargeSettings(), store, rid,
+                       np.random.default_rng(3), n_avalanches=2, max_time=t_end,
+                       checkpoint_every_s=1e9, on_check=on_check)
+    run.commit()
+    old = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    prev = stopsignals.install_sigterm()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run.run()
+    finally:
+        stopsignals.restore_sigterm(prev)
+        signal.signal(signal.SIGTERM, old)
+    assert run.interrupted and run.stop_request is None
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # stopped and committed at the signal's own check: the first avalanche is stored
+    ck = store.checkpoint(rid)
+    assert ck[0] == seen["step"] == run.engine.state.step
+    assert len(store.avalanches(rid)) == 1 < n_ref
+    store.close()
+    store = Store(path)
+    run = DischargeRun.resume(store, rid, DischargeSettings(), h.width, n_avalanches=2,
+                              max_time=t_end)
     run.run()
     assert [a["size"] for a in store.avalanches(rid)] == [a["size"] for a in sref.avalanches(rref)]
     assert store.exits(rid) == sref.exits(rref)

@@ -187,26 +187,49 @@ def test_kill9_and_resume_gives_the_uninterrupted_results(fill_dir, tmp_path):
     assert results(db) == ref
 
 
-def test_sigterm_stops_a_run_as_ctrl_c_does_and_it_resumes(fill_dir, tmp_path):
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # a background job's shell ignores it
+
+
+@pytest.mark.parametrize("signum, rc", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_stops_a_run_with_every_result_kept_and_it_resumes(fill_dir, tmp_path,
+                                                                     signum, rc):
     """SIGTERM (kill, GNU timeout, a batch system's time limit) ends hopperjam run as
     Ctrl-C does: one line saying where the results are and how to continue, no
-    traceback, status 143 (128 + 15); then --resume runs it to its end."""
+    traceback, status 143 (128 + 15; 130 for SIGINT). The run first stops at its next
+    check and commits there, so the store holds everything up to the signal, though
+    no periodic checkpoint was due (every 1e6 s); then --resume runs it to its end."""
+    import re
+
     extra = f'fill_checkpoint = "{fill_dir / "fill.ckpt.npz"}"'
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(tiny(n=4, max_time=200.0, ck=0.5, extra=extra))
+    cfg.write_text(tiny(n=4, max_time=200.0, ck=1e6, extra=extra))
     out = tmp_path / "out"
     db = out / "results.sqlite"
-    proc = hj_start("run", cfg, "--out", out, "--threads", 1, "--quiet")
-    _wait_for_progress(proc, db, 1.0)
-    os.kill(proc.pid, signal.SIGTERM)
+    proc = subprocess.Popen([sys.executable, "-m", "hopperjam.cli", "run", str(cfg), "--out",
+                             str(out), "--threads", "1", "--quiet"], env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
+    t0 = time.monotonic()
+    while _checkpoint_step(db) is None:  # the opening checkpoint
+        assert proc.poll() is None and time.monotonic() - t0 < 60, proc.stderr.read()
+        time.sleep(0.05)
+    (first, t_first), = query(db, "SELECT step, time FROM checkpoints WHERE run_id = 1")
+    time.sleep(2.0)
+    os.kill(proc.pid, signum)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143, err
+    assert proc.returncode == rc, err
     assert "Traceback" not in err
-    assert err.strip().splitlines()[-1] == (
-        f"hopperjam: interrupted; {db} holds the results up to the last checkpoint: "
-        f"continue with hopperjam run --resume {out}")
-    step = _checkpoint_step(db)
-    assert step is not None and step > 0
+    last = err.strip().splitlines()[-1]
+    m = re.fullmatch(rf"hopperjam: interrupted; {re.escape(str(db))} holds every result up "
+                     rf"to the interrupt \(t = ([0-9.]+) tau, (\d+) avalanches\): continue "
+                     rf"with hopperjam run --resume {re.escape(str(out))}", last)
+    assert m, last
+    (step, t), = query(db, "SELECT step, time FROM checkpoints WHERE run_id = 1")
+    assert step > first and step % 100 == 0  # committed at a check (check_every = 100)
+    assert t - t_first == pytest.approx(float(m[1]), abs=1e-3)  # the time the line gives
+    assert len(query(db, "SELECT idx FROM avalanches WHERE run_id = 1")) == int(m[2])
+    assert max((e for e, in query(db, "SELECT time FROM exits WHERE run_id = 1")), default=t) <= t
     r = hj("run", "--resume", out, "--quiet")
     assert r.returncode == 0, r.stderr
     assert "4 avalanches recorded" in r.stdout

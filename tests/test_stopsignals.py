@@ -72,3 +72,94 @@ def test_cli_main_status_143_after_sigterm_and_handler_restored(sigterm_default,
     # without a SIGTERM, 130 (Ctrl-C) stays 130
     monkeypatch.setattr(cli, "_run_command", lambda args: 130)
     assert cli.main(["show", "nowhere"]) == 130
+
+
+def _signal_self(signum):
+    os.kill(os.getpid(), signum)
+    time.sleep(0.05)  # a Python handler runs at the next bytecode
+
+
+def test_deferred_stop_replays_to_the_handler_it_displaced(sigterm_default):
+    got = []
+
+    def own(signum, frame):
+        got.append(signum)
+
+    old = signal.signal(signal.SIGINT, own)
+    try:
+        with stopsignals.DeferredStop() as req:
+            _signal_self(signal.SIGINT)
+            _signal_self(signal.SIGINT)  # later ones, of either signal, are ignored
+            _signal_self(signal.SIGTERM)  # (its default action would end the process)
+            assert got == [] and req.signum == signal.SIGINT
+        assert got == [signal.SIGINT]  # once, at the end of the context
+        assert signal.getsignal(signal.SIGINT) is own
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def test_deferred_stop_gives_python_and_install_sigterm_their_keyboardinterrupt(sigterm_default):
+    with pytest.raises(KeyboardInterrupt):
+        with stopsignals.DeferredStop():
+            _signal_self(signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    prev = stopsignals.install_sigterm()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with stopsignals.DeferredStop():
+                _signal_self(signal.SIGTERM)
+                assert not stopsignals.terminated()
+        assert stopsignals.terminated()  # so cli.main ends with 143
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN  # later ones ignored
+    finally:
+        stopsignals.restore_sigterm(prev)
+
+
+def test_deferred_stop_without_a_signal_or_with_an_exception_delivers_nothing(sigterm_default):
+    with stopsignals.DeferredStop() as req:
+        pass
+    assert not req.requested
+    with pytest.raises(ValueError):
+        with stopsignals.DeferredStop() as req:
+            _signal_self(signal.SIGINT)
+            raise ValueError("the run failed")
+    assert req.requested  # held, and not raised over the run's own error
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_deferred_stop_leaves_ignored_signals_and_other_threads_alone(sigterm_default):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with stopsignals.DeferredStop() as req:
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+        _signal_self(signal.SIGTERM)
+    assert not req.requested
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    seen = []
+
+    def in_thread():
+        with stopsignals.DeferredStop():
+            seen.append(signal.getsignal(signal.SIGINT))
+
+    t = threading.Thread(target=in_thread)
+    t.start()
+    t.join()
+    assert seen == [signal.default_int_handler]
+
+
+def test_deferred_stop_under_sigterms_default_action_ends_the_process_at_the_end():
+    """SIG_DFL: the process ends with SIGTERM when the context ends, not before."""
+    import subprocess
+    import sys
+
+    code = ("import os, signal, sys, time\n"
+            "from hopperjam.stopsignals import DeferredStop\n"
+            "signal.signal(signal.SIGTERM, signal.SIG_DFL)\n"
+            "with DeferredStop():\n"
+            "    os.kill(os.getpid(), signal.SIGTERM); time.sleep(0.05)\n"
+            "    print('held', flush=True)\n"
+            "print('not reached', flush=True)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == -signal.SIGTERM
+    assert p.stdout == "held\n"

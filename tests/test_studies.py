@@ -604,8 +604,10 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, again, group, rc):
     behind; so does SIGTERM to the whole process group, twice (GNU timeout signals the
     command and then its group; SLURM signals every process of the job), and a SIGTERM
     during the clean-up of a SIGINT. The status is 130 after SIGINT, 143 after SIGTERM
-    (as a shell reports a command that SIGTERM ended): the first signal's. Running the same command again resumes the point from its checkpoint and
-    keeps what it had."""
+    (as a shell reports a command that SIGTERM ended): the first signal's. The
+    point's worker commits its run at the interrupt (there is no periodic checkpoint
+    after the opening one). Running the same command again resumes the point from
+    that checkpoint and keeps what it had."""
     import signal
     import time
 
@@ -614,8 +616,10 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, again, group, rc):
 
     # a point far too long to end by itself during the test (5000 tau: minutes)
     spec = _spec(tmp_path, n=10 ** 6, max_time=5000.0)
+    # no periodic checkpoint after the opening one: what the point ran before the signal
+    # is kept only because its worker's run commits at the interrupt
     spec.write_text(spec.read_text().replace("checkpoint_every = 5.0",
-                                             "checkpoint_every = 0.5"))
+                                             "checkpoint_every = 1e6"))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "hopperjam.cli", "study", "run", str(spec), "--out", str(out),
            "--workers", "1", "--quiet", "--no-estimate"]
@@ -640,6 +644,10 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, again, group, rc):
                     break
             time.sleep(0.5)
         assert db is not None, "the point never wrote a checkpoint"
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        t_open = con.execute("SELECT time FROM checkpoints").fetchone()[0]
+        con.close()
+        time.sleep(1.0)  # the point's run steps
         assert proc.poll() is None, "the study ended before it could be interrupted"
         send(proc.pid, signum)
         t_int = time.monotonic()
@@ -676,6 +684,7 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, again, group, rc):
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     t_stop = con.execute("SELECT MAX(time) FROM checkpoints").fetchone()[0]
     con.close()
+    assert t_stop > t_open  # committed at the interrupt
     with np.load(db.parent / "fill.ckpt.npz") as f:
         t_fill = float(f["time"])
     # the same command continues the point (to a budget 5 tau past where it stopped)

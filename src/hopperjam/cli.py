@@ -724,8 +724,11 @@ def _cmd_run(args, world, locks) -> int:
         run.run()
     except KeyboardInterrupt:
         bar.close()
-        print(f"hopperjam: interrupted; {out / RESULTS} holds the results up to the last "
-              f"checkpoint: continue with hopperjam run --resume {out}", file=sys.stderr)
+        upto = (f"every result up to the interrupt (t = {run.engine.state.time - t0:.3f} tau, "
+                f"{run.ds.avalanche} avalanches)" if run.interrupted else
+                "the results up to the last checkpoint")
+        print(f"hopperjam: interrupted; {out / RESULTS} holds {upto}: continue with "
+              f"hopperjam run --resume {out}", file=sys.stderr)
         return 130
     except RuntimeError as e:
         store.set_status(run_id, "failed")

@@ -4,11 +4,16 @@ A batch system ends a job with SIGTERM (SLURM at its time limit or on ``scancel`
 every process of the job step, then SIGKILL after its ``KillWait``; PBS likewise), as do
 ``kill`` and GNU ``timeout`` (to the command, then to its process group). A ``hopperjam``
 command (:func:`install_sigterm`, from :func:`hopperjam.cli.main`) takes the first SIGTERM
-as KeyboardInterrupt, so the clean-up of a Ctrl-C runs (a run keeps the results of its
-last checkpoint and says how to resume; a study stops its workers and leaves no process
-behind) and the command ends with status 143 (128 + 15) instead of dying at once. Later
+as KeyboardInterrupt, so the clean-up of a Ctrl-C runs (a run says how to resume; a study
+stops its workers and leaves no process behind) and the command ends with status 143 (128 + 15) instead of dying at once. Later
 SIGTERMs are ignored, so they cannot cut that clean-up short. A disposition inherited as
 ignored (SIG_IGN) is kept, as Python keeps an ignored SIGINT.
+
+While a discharge run steps (:class:`DeferredStop`), either signal is held until the run
+reaches its next check (every ``check_every`` = 100 steps), which then stops there and
+commits a checkpoint with every result so far; only then does the signal go on to the
+handler above. So an interrupted run loses nothing it finished, not even the work since
+its last periodic checkpoint.
 
 This module imports only the standard library: the handlers run inside any frame, and
 must not import.
@@ -74,3 +79,61 @@ def restore_sigterm(previous):
 def terminated() -> bool:
     """Whether a SIGTERM arrived since :func:`install_sigterm`."""
     return _STATE["terminated"]
+
+
+class DeferredStop:
+    """A context in which the first SIGINT or SIGTERM only asks a run to stop, at a point
+    of its own choosing, and is delivered when the context ends.
+
+    A discharge run (:meth:`hopperjam.protocol.run.DischargeRun.run`) looks at
+    :attr:`requested` at its checks (every ``check_every`` steps); when it is set, the
+    run stops at that step, after the step's operations, and commits its results and a
+    checkpoint, so nothing finished since the last periodic checkpoint is lost. At the
+    end of the context the signal is then handed to the handler it was meant for (the
+    one set before the context: Python's KeyboardInterrupt for SIGINT,
+    :func:`install_sigterm`'s for SIGTERM, a study worker's own), called as if the signal
+    had arrived there, so the caller's clean-up runs as before; under SIGTERM's default
+    action the process ends then, with that signal. Signals after the first, while the
+    run finishes its step (at most ``check_every`` steps and one commit), are ignored:
+    a terminal, a study and a batch system may all signal the same process.
+
+    Only in the main thread (elsewhere signals go to the main thread anyway, and nothing
+    is changed); a signal whose disposition is SIG_IGN (or was not set from Python) is
+    left alone. When the context ends with an exception, the handlers are restored and
+    the signal is not delivered: the run has stopped, and the exception says why.
+    """
+
+    def __init__(self):
+        self.signum = None
+        self._prev = {}
+
+    @property
+    def requested(self) -> bool:
+        """Whether a SIGINT or SIGTERM arrived inside the context."""
+        return self.signum is not None
+
+    def _on_signal(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                prev = signal.getsignal(s)
+                if prev is None or prev == signal.SIG_IGN:
+                    continue
+                self._prev[s] = prev
+                signal.signal(s, self._on_signal)
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        prev, self._prev = self._prev, {}
+        for s, handler in prev.items():
+            signal.signal(s, handler)
+        if exc_type is None and self.signum in prev:
+            handler = prev[self.signum]
+            if callable(handler):
+                handler(self.signum, None)  # raises, as a rule (KeyboardInterrupt)
+            else:  # SIG_DFL: the default action (for SIGINT and SIGTERM, the end)
+                os.kill(os.getpid(), self.signum)
+        return False

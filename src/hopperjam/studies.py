@@ -243,7 +243,8 @@ class StudySpec(_S):
     workers: Optional[int] = Field(None, ge=1, json_schema_extra={"default_text": "all cores"},
                                    description="Worker processes (each with 1 numba thread) [-].")
     checkpoint_every: float = Field(20.0, gt=0.0, description=(
-        "run.checkpoint_every of every point [s] (bounds the work an interruption loses)."))
+        "run.checkpoint_every of every point [s] (bounds the work that a kill without "
+        "warning loses; Ctrl-C and SIGTERM lose none)."))
     overrides: dict[str, dict[str, Any]] = Field(default_factory=dict, description=(
         "Config overrides for every point (tables by section, e.g. hopper.width)."))
     stop: Stop = Field(description="Default stopping rule.")
@@ -822,8 +823,9 @@ def _worker_init(parent: int | None = None):
 
     numba.core.config.reload_config()
     numba.set_num_threads(1)
-    # the first SIGINT or SIGTERM stops the worker's run as Ctrl-C does (hopperjam run
-    # keeps its last checkpoint); later ones (the study forwards SIGINT, and a
+    # the first SIGINT or SIGTERM stops the worker's run as Ctrl-C does (the run's
+    # DeferredStop holds it until the run's next check, where it commits, and then
+    # hands it to this handler); later ones (the study forwards SIGINT, and a
     # terminal, GNU timeout or a batch system's SIGTERM to the whole job may signal
     # the worker too) are ignored, so they cannot break the pool's bookkeeping with a
     # traceback; SIGKILL after the grace time ends the worker. An idle worker (waiting

@@ -17,6 +17,8 @@ counts for the surface (counted on the device).
 """
 from __future__ import annotations
 
+from ..stopsignals import DeferredStop
+
 
 def run_replicas(engine, runs, max_steps=None, replicas=None):
     """Run ``runs`` (one DischargeRun per replica, ``runs[r].engine`` a view of replica
@@ -29,12 +31,33 @@ def run_replicas(engine, runs, max_steps=None, replicas=None):
     by the same number of steps, so each keeps its offset, and each replica's operations
     act at its own steps, as in its run alone. Replicas whose steps agree modulo the
     operations' periods (fills and checkpoints end on check steps) share their host
-    checks; others add checks of their own."""
-    sims = [run.sim for run in runs]
+    checks; others add checks of their own.
+
+    A SIGINT or SIGTERM stops every active replica at its next check, where each commits
+    its results and a checkpoint (as :meth:`DischargeRun.run` does for one run); then
+    KeyboardInterrupt is raised (:class:`~hopperjam.stopsignals.DeferredStop`)."""
     for r, run in enumerate(runs):
         if getattr(run.engine, "engine", None) is not engine or run.engine.r != r:
             raise ValueError(f"runs[{r}] is not on view {r} of this engine")
     active = list(range(len(runs))) if replicas is None else sorted({int(r) for r in replicas})
+    interrupted = False
+    with DeferredStop() as req:
+        for r in active:
+            runs[r].interrupted = False
+            runs[r].stop_request = req
+        try:
+            _step_replicas(engine, runs, active, max_steps)
+        finally:
+            for r in active:
+                runs[r].stop_request = None
+        interrupted = any(runs[r].interrupted for r in active)
+    if interrupted:
+        raise KeyboardInterrupt
+    return runs
+
+
+def _step_replicas(engine, runs, active, max_steps):
+    sims = [run.sim for run in runs]
     for r in active:
         sims[r]._stop = False
     base = [sim.step for sim in sims]  # replica r is at step base[r] + a
@@ -53,4 +76,3 @@ def run_replicas(engine, runs, max_steps=None, replicas=None):
         active = [r for r in active if not sims[r]._stop]
         if max_steps is not None and a >= int(max_steps):
             break
-    return runs

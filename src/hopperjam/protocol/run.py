@@ -10,6 +10,7 @@ import time as _time
 import numpy as np
 
 from ..checkpoint import load_checkpoint, save_checkpoint
+from ..stopsignals import DeferredStop
 from ..store import Store
 from .discharge import Discharge, DischargeSettings, DischargeState, Open
 from .schedule import Operation, Periodic, Simulation, engine_step
@@ -64,8 +65,17 @@ class Stopper(Operation):
             sim.stop()
         elif r.max_time is not None and sim.time >= r.max_time:
             sim.stop()
-        elif r.sync(r.wall_budget is not None and _time.monotonic() - r.t_start >= r.wall_budget):
-            sim.stop()
+        else:
+            # a SIGINT / SIGTERM held by the run's DeferredStop, decided with the wall
+            # budget by rank 0's view under MPI (sync): every rank stops at the same step
+            req = r.stop_request is not None and r.stop_request.requested
+            over = r.wall_budget is not None and _time.monotonic() - r.t_start >= r.wall_budget
+            interrupted, over = r.sync((req, over))
+            if interrupted:
+                r.interrupted = True
+                sim.stop()
+            elif over:
+                sim.stop()
 
 
 class DischargeRun:
@@ -78,7 +88,19 @@ class DischargeRun:
     ``wall_before`` [s]: wall time the run used before this invocation (a resumed run's
     is read from its checkpoint); :meth:`wall_used` adds this invocation's, and every
     checkpoint keeps it. ``wall_budget`` counts this invocation only.
+
+    A SIGINT or SIGTERM during :meth:`run` stops the run at its next check (at most
+    ``settings.check_every`` steps on), where it commits everything so far with a
+    checkpoint (:attr:`interrupted` becomes True); :meth:`run` then raises
+    KeyboardInterrupt (through the signal's own handler,
+    :class:`~hopperjam.stopsignals.DeferredStop`).
     """
+
+    #: a :class:`~hopperjam.stopsignals.DeferredStop` whose request stops the run (set by
+    #: :meth:`run`, or by whoever steps the run's simulation, e.g. ``run_replicas``)
+    stop_request = None
+    #: whether the run stopped at a held SIGINT / SIGTERM (results and checkpoint committed)
+    interrupted = False
 
     def __init__(self, engine, edges, width, settings: DischargeSettings, store: Store, run_id,
                  rng, n_avalanches=100, wall_budget=None, max_time=None, checkpoint_every_s=60.0,
@@ -120,7 +142,17 @@ class DischargeRun:
                           checkpoint=(st.step, st.time, blob))
 
     def run(self):
-        self.sim.run()
+        """Step until the run stops (the class text). Raises KeyboardInterrupt after an
+        interrupt, once its results are committed."""
+        self.interrupted = False
+        with DeferredStop() as req:
+            self.stop_request = req
+            try:
+                self.sim.run()
+            finally:
+                self.stop_request = None
+        if self.interrupted:  # a rank of an MPI run that the signal did not reach itself
+            raise KeyboardInterrupt
         return self
 
     @classmethod
