@@ -188,6 +188,21 @@ def test_same_seed_same_avalanches(filled, tmp_path):
     assert sa.exits(ra) == sb.exits(rb)
 
 
+def reopen(store, path, rid, h, t_end):
+    """Close ``store``, open the database at ``path`` again and resume run ``rid`` from
+    its checkpoint (2 avalanches, until ``t_end``): (store, run)."""
+    store.close()
+    store = Store(path)
+    return store, DischargeRun.resume(store, rid, DischargeSettings(), h.width,
+                                      n_avalanches=2, max_time=t_end)
+
+
+def assert_same_results(store, rid, sref, rref):
+    assert [a["size"] for a in store.avalanches(rid)] == [a["size"] for a in sref.avalanches(rref)]
+    assert store.exits(rid) == sref.exits(rref)
+    assert store.events(rid) == sref.events(rref)
+
+
 def test_resume_from_checkpoint_gives_the_same_sequence(filled, tmp_path):
     """Stop a run after a few hundred steps at arbitrary points (results and
     checkpoint committed together), resume from the database, and compare with
@@ -205,14 +220,9 @@ def test_resume_from_checkpoint_gives_the_same_sequence(filled, tmp_path):
         run.sim.run(max_steps=cut)
         run.commit()
         # "kill": forget everything in memory, reopen the database, resume
-        store.close()
-        store = Store(path)
-        run = DischargeRun.resume(store, rid, DischargeSettings(), h.width, n_avalanches=2,
-                                  max_time=t_end)
+        store, run = reopen(store, path, rid, h, t_end)
     run.run()
-    assert [a["size"] for a in store.avalanches(rid)] == [a["size"] for a in sref.avalanches(rref)]
-    assert store.exits(rid) == sref.exits(rref)
-    assert store.events(rid) == sref.events(rref)
+    assert_same_results(store, rid, sref, rref)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
@@ -256,14 +266,9 @@ def test_a_signal_stops_the_run_at_its_next_check_with_everything_committed(
     ck = store.checkpoint(rid)
     assert ck[0] == seen["step"] == run.engine.state.step
     assert len(store.avalanches(rid)) == 1 < n_ref
-    store.close()
-    store = Store(path)
-    run = DischargeRun.resume(store, rid, DischargeSettings(), h.width, n_avalanches=2,
-                              max_time=t_end)
+    store, run = reopen(store, path, rid, h, t_end)
     run.run()
-    assert [a["size"] for a in store.avalanches(rid)] == [a["size"] for a in sref.avalanches(rref)]
-    assert store.exits(rid) == sref.exits(rref)
-    assert store.events(rid) == sref.events(rref)
+    assert_same_results(store, rid, sref, rref)
 
 
 def test_one_orifice_open_in_a_two_orifice_hopper(tmp_path):
