@@ -374,6 +374,9 @@ def case_replicas_signal(steps=40, start=(0, 1003)):
         if sim.step == 20:
             os.kill(os.getpid(), signal.SIGINT)
 
+    # Python's own SIGINT handler, even if this process was started with SIGINT ignored
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
     sts = []
     for r in (0, 1):
         st = small_hopper()[1]

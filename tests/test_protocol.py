@@ -253,15 +253,17 @@ def test_a_signal_stops_the_run_at_its_next_check_with_everything_committed(
                        checkpoint_every_s=1e9, on_check=on_check)
     run.commit()
     old = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)  # even if inherited ignored
     prev = stopsignals.install_sigterm()
     try:
         with pytest.raises(KeyboardInterrupt):
             run.run()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     finally:
         stopsignals.restore_sigterm(prev)
         signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGINT, old_int)
     assert run.interrupted and run.stop_request is None
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     # stopped and committed at the signal's own check: the first avalanche is stored
     ck = store.checkpoint(rid)
     assert ck[0] == seen["step"] == run.engine.state.step

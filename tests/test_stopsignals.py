@@ -12,9 +12,13 @@ from hopperjam import cli, stopsignals
 
 @pytest.fixture
 def sigterm_default():
+    """SIGTERM's default action and Python's SIGINT handler, as an interactive or batch
+    start gives them (a test runner started as a background job has SIGINT ignored)."""
     old = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     yield
     signal.signal(signal.SIGTERM, old)
+    signal.signal(signal.SIGINT, old_int)
 
 
 def test_first_sigterm_raises_then_ignored(sigterm_default):

@@ -624,8 +624,11 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, again, group, rc):
     cmd = [sys.executable, "-m", "hopperjam.cli", "study", "run", str(spec), "--out", str(out),
            "--workers", "1", "--quiet", "--no-estimate"]
     env = dict(os.environ, NUMBA_NUM_THREADS="1")
-    # a session of its own: the signal below goes to the main process and nowhere else
+    # a session of its own: the signal below goes to the main process and nowhere else;
+    # SIGINT's default disposition, as a terminal or a batch system gives it (a runner
+    # whose shell started this test as a background job would pass it on ignored)
     proc = subprocess.Popen(cmd, env=env, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 240.0
