@@ -400,6 +400,68 @@ def test_mpirun_two_ranks_matches_one(cli_fill, tmp_path):
     con.close()
 
 
+@pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
+@pytest.mark.parametrize("signum, rc", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_path, signum, rc):
+    """SIGTERM (a batch system's time limit) or SIGINT to mpiexec, which passes it to
+    both ranks: they stop at the same check (rank 0's view decides), rank 0 commits
+    there, though no periodic checkpoint was due, and says so in one line; no process
+    is left; the run resumes on two ranks."""
+    import signal
+    import time
+
+    try:
+        import mpi4py  # noqa: F401
+    except ImportError:
+        pytest.skip("mpi4py not installed (pip install hopperjam[lammps])")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(TINY.format(max_time=200.0, fill=cli_fill).replace(
+        "checkpoint_every = 60.0", "checkpoint_every = 1e6"))
+    out = tmp_path / "out"
+    db = out / "results.sqlite"
+    hj = [_mpiexec(), "-np", "2", sys.executable, "-m", "hopperjam.cli"]
+    proc = subprocess.Popen([*hj, "run", str(cfg), "--out", str(out), "--engine", "lammps",
+                             "--quiet"], env=_env(), start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        t0 = time.monotonic()
+        first = None
+        while first is None:
+            assert proc.poll() is None and time.monotonic() - t0 < 240, proc.stdout.read()
+            try:
+                con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+                first = con.execute("SELECT step, time FROM checkpoints").fetchone()
+                con.close()
+            except sqlite3.OperationalError:  # not created yet
+                pass
+            time.sleep(0.1)
+        time.sleep(2.0)
+        os.kill(proc.pid, getattr(signal, signum))
+        text, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == rc, text
+    assert "Traceback" not in text
+    lines = [ln for ln in text.splitlines() if ln.startswith("hopperjam:")]
+    assert len(lines) == 1 and "holds every result up to the interrupt" in lines[0], text
+    con = sqlite3.connect(db)
+    (step, t), = con.execute("SELECT step, time FROM checkpoints").fetchall()
+    n_exits = con.execute("SELECT COUNT(*) FROM exits").fetchone()[0]
+    con.close()
+    assert step > first[0] and step % 100 == 0
+    ps = subprocess.run(["ps", "-o", "stat=", "-g", str(proc.pid)], capture_output=True,
+                        text=True).stdout.split()
+    assert [s for s in ps if not s.startswith("Z")] == []
+    cfg.write_text(TINY.format(max_time=t - first[1] + 0.3, fill=cli_fill))
+    r = subprocess.run([*hj, "run", "--resume", str(out), str(cfg), "--quiet", "--engine",
+                        "lammps"], env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert len(_exits(db)) >= n_exits
+
+
 # ------------------------------------------------------------- engine choice, validate
 def _args(engine):
     import argparse

@@ -494,7 +494,10 @@ def _run_worker(world) -> int:
             return 0
     if plan["fresh"]:
         run.commit()
-    run.run()
+    try:
+        run.run()
+    except KeyboardInterrupt:  # stopped with rank 0 at the same check; rank 0 says so
+        return 130
     return 0
 
 
