@@ -71,25 +71,79 @@ def test_outputs_and_target(first):
     assert np.all(p.T > 0) and np.all(p.u > 0)
 
 
-def test_resume_equals_uninterrupted(first, tmp_path):
-    d, _ = first
-    # continue the 1-tau run to 2 tau, in the same folder
-    run_profile(loads_config(tiny(2.0)), d, threads=1, progress=False)
-    a = FlowProfile.from_csv(d / "profile.csv")
-    # the same to 2 tau at once, from the same fill
-    fill = d / "fill.ckpt.npz"
-    b_csv = run_profile(loads_config(tiny(2.0, extra_run=f'fill_checkpoint = "{fill}"')),
-                        tmp_path / "b", threads=1, progress=False)
-    b = FlowProfile.from_csv(b_csv)
+@pytest.fixture(scope="module")
+def straight(first, tmp_path_factory):
+    """The profile to 2 tau of flow at once, from the fill of ``first``."""
+    fill = first[0] / "fill.ckpt.npz"
+    csv = run_profile(loads_config(tiny(2.0, extra_run=f'fill_checkpoint = "{fill}"')),
+                      tmp_path_factory.mktemp("prof") / "b", threads=1, progress=False)
+    return FlowProfile.from_csv(csv)
+
+
+def assert_same_profile(a, b):
     assert a.flowing_time == pytest.approx(2.0) and b.flowing_time == pytest.approx(2.0)
     assert a.meta["exits"] == b.meta["exits"] and a.meta["restarts"] == b.meta["restarts"]
     np.testing.assert_array_equal(a.n, b.n)
     for q in ("v", "u", "T"):  # same samples; sums grouped in other blocks: round-off
         np.testing.assert_allclose(getattr(a, q), getattr(b, q), rtol=1e-12)
+
+
+def test_resume_equals_uninterrupted(first, straight, tmp_path):
+    d, _ = first
+    # continue the 1-tau run to 2 tau, in the same folder
+    run_profile(loads_config(tiny(2.0)), d, threads=1, progress=False)
+    assert_same_profile(FlowProfile.from_csv(d / "profile.csv"), straight)
     # a changed setting is refused
     with pytest.raises(Exception, match="profile.bin_width"):
         cfg = loads_config(tiny(3.0).replace("n_blocks = 4", "n_blocks = 4\nbin_width = 2.0"))
         run_profile(cfg, d, threads=1, progress=False)
+
+
+def test_sigterm_mid_profile_keeps_every_sample_and_resumes_to_the_same_profile(
+        first, straight, tmp_path, monkeypatch, capsys):
+    """hopperjam profile stopped by SIGTERM (sent at the check where 1 of 2 tau of flow
+    are sampled; no periodic checkpoint is due): status 143, one line on how to
+    continue, the checkpoint at that very check; run again, the profile is the one of
+    the uninterrupted run."""
+    import os
+    import signal
+
+    from hopperjam import cli
+    from hopperjam.checkpoint import blob_summary
+    from hopperjam.measure import profile as P
+    from hopperjam.store import Store
+
+    fill = first[0] / "fill.ckpt.npz"
+    cfg = tmp_path / "p.toml"
+    cfg.write_text(tiny(2.0, extra_run=f'fill_checkpoint = "{fill}"').replace(
+        "checkpoint_every = 60", "checkpoint_every = 1e6"))
+    out = tmp_path / "p"
+    sent = {}
+    on_check = P._Bar.on_check
+
+    def signal_once(self, sim):
+        on_check(self, sim)
+        if not sent and self.sampler is not None and self.sampler.flowing_time >= 1.0:
+            sent["step"] = sim.step
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(P._Bar, "on_check", signal_once)
+    old = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # cli.main's handler goes over it
+    try:
+        assert cli.main(["profile", str(cfg), "--out", str(out), "--threads", "1",
+                         "--quiet"]) == 143
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"hopperjam profile: interrupted; {out / 'results.sqlite'} keeps the "
+                       f"flow sampled so far: run the same command again to continue")
+    store = Store(out / "results.sqlite")
+    step, _, blob = store.checkpoint(store.find_run(P.PROFILE_RUN))
+    store.close()
+    assert step == sent["step"] and "profile" in blob_summary(blob)["extra"]
+    monkeypatch.undo()
+    assert cli.main(["profile", str(cfg), "--out", str(out), "--threads", "1", "--quiet"]) == 0
+    assert_same_profile(FlowProfile.from_csv(out / "profile.csv"), straight)
 
 
 def _hj(*args):

@@ -1075,7 +1075,13 @@ def _profile_into(args, cfg, cfg_path, out, threads) -> int:
     print(f"hopperjam profile: {cfg_path} -> {out}/ (threads {threads}, "
           f"t_flow {cfg.profile.t_flow:g} tau)", file=sys.stderr)
     wall0 = time.perf_counter()
-    csv = run_profile(cfg, out, threads=threads, progress=not args.quiet, config_path=cfg_path)
+    try:
+        csv = run_profile(cfg, out, threads=threads, progress=not args.quiet,
+                          config_path=cfg_path)
+    except KeyboardInterrupt:  # the sampling run committed where it stopped
+        print(f"hopperjam profile: interrupted; {out / 'results.sqlite'} keeps the flow "
+              f"sampled so far: run the same command again to continue", file=sys.stderr)
+        return 130
     prof = FlowProfile.from_csv(csv)
     m = prof.meta
     print(f"flowing time  {prof.flowing_time:.3f} tau of {cfg.profile.t_flow:g} "

@@ -522,11 +522,13 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
             run.commit()
         wall0 = time.monotonic()
         if not sampler.reached(pc.t_flow):
+            # the run commits where it stops (its target, its budget, or a Ctrl-C /
+            # SIGTERM held to its next check); after an error inside a step it does not,
+            # and the last checkpoint, taken between steps, stays the one to resume from
             try:
                 run.run()
             finally:
                 bar.close()
-                run.commit()
         else:
             bar.close()
         done = sampler.reached(pc.t_flow)
