@@ -669,7 +669,11 @@ def test_study_interrupt_of_main_process_alone(tmp_path, sig, again, group, rc):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert proc.returncode == rc, text
-    assert "interrupted" in text and "Traceback" not in text, text
+    assert "Traceback" not in text, text
+    said = [ln for ln in text.splitlines() if "interrupted" in ln]
+    assert said == [f"hopperjam study: interrupted; {out}/ keeps the finished points and each "
+                    f"stopped point's results up to where it stopped: run the same command "
+                    f"again to continue"], text
     # no live process left in the session (a dead worker not yet reaped by init, state
     # Z, is not running) within a few seconds: multiprocessing's resource tracker
     # ignores SIGINT and SIGTERM and ends only once the study process has, a moment

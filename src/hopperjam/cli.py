@@ -47,6 +47,11 @@ class UserError(Exception):
     """An error to report on one line (exit status 2)."""
 
 
+class Interrupted(KeyboardInterrupt):
+    """A Ctrl-C or SIGTERM whose command has already said what it keeps and how to
+    continue (:func:`main` then adds nothing; status 130, or 143 after SIGTERM)."""
+
+
 def _err(msg) -> int:
     text = " ".join(str(msg).split())  # one line
     print(f"hopperjam: error: {text}", file=sys.stderr)
@@ -1292,6 +1297,8 @@ def _run_command(args) -> int:
     except OSError as e:
         name = f"{e.filename}: " if getattr(e, "filename", None) else ""
         return _err(f"{name}{e.strerror or e}")
+    except Interrupted:
+        return 130
     except KeyboardInterrupt:
         print("hopperjam: interrupted", file=sys.stderr)
         return 130

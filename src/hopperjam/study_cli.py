@@ -50,7 +50,7 @@ def _estimate(study, workers, log):
 
 def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True,
               engine="cpu"):
-    from .cli import UserError, _check_cuda, _out_dir
+    from .cli import Interrupted, UserError, _check_cuda, _out_dir
     from .studies import Study
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
@@ -64,7 +64,13 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
     from .lock import folder_lock
 
     with folder_lock(out, f"study run --out {out}"):  # (a study already running: at once)
-        return _run_study(study, out, workers, scheduler, quiet, estimate, engine, log)
+        try:
+            return _run_study(study, out, workers, scheduler, quiet, estimate, engine, log)
+        except KeyboardInterrupt:
+            log(f"hopperjam study: interrupted; {out}/ keeps the finished points and each "
+                f"stopped point's results up to where it stopped: run the same command "
+                f"again to continue")
+            raise Interrupted from None
 
 
 def _run_study(study, out, workers, scheduler, quiet, estimate, engine, log):
