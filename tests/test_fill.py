@@ -99,3 +99,79 @@ def test_measure_fill_height_lattice():
     st = State.from_arrays(x, z, d, np.zeros(x.size, np.int8), density=1.0)
     top = z.max() + 0.575
     assert abs(measure_fill_height(st, 20.0) - top) < 1.0
+
+
+SMALL = dict(params=FAST, seed=1, ke_threshold=1e-5, t_max=40, check_every=1000, threads=1,
+             hold=2)
+
+
+def _by_pid(st):
+    o = np.argsort(st.pid)
+    return {k: getattr(st, k)[o] for k in ("x", "z", "vx", "vz", "omega", "radius", "kind")}
+
+
+@pytest.fixture(scope="module")
+def small_fill():
+    """The fill of test_fill_settles_small_hopper, uninterrupted (one thread)."""
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    h = Hopper(width=20, wall_height=20, D=3, n_orifices=1)
+    checks = []
+    r = fill(h, 15, progress=lambda t, k: checks.append(t), **SMALL)
+    numba.set_num_threads(old)
+    return h, r, checks
+
+
+@pytest.mark.parametrize("at", ["mid", "last"])
+def test_an_interrupted_fill_continues_from_its_partial_file_bit_for_bit(
+        small_fill, tmp_path, one_thread, at):
+    """A SIGINT during the fill (at its 5th check, or at the check where it settles): the
+    fill stops at that check, writes its partial file (no periodic one was due) and
+    raises KeyboardInterrupt; called again with the same file it ends with the very
+    state, time and KE of the uninterrupted fill."""
+    import os
+    import signal
+
+    from hopperjam.checkpoint import blob_summary
+
+    h, ref, checks = small_fill
+    k = 5 if at == "mid" else len(checks)
+    part = tmp_path / "fill.partial.npz"
+    seen = []
+
+    def interrupt_at_k(t, ke):
+        seen.append(t)
+        if len(seen) == k:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            fill(h, 15, progress=interrupt_at_k, partial=part, partial_every_s=1e9, **SMALL)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert len(seen) == k
+    summary = blob_summary(part.read_bytes())
+    assert summary["step"] == k * SMALL["check_every"]
+    assert summary["extra"]["partial_fill"]["done"] == (at == "last")
+    r = fill(h, 15, partial=part, **SMALL)
+    assert (r.settled, r.time, r.ke_per_grain, r.n_grains) == (
+        ref.settled, ref.time, ref.ke_per_grain, ref.n_grains)
+    a, b = _by_pid(r.state), _by_pid(ref.state)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert r.state.box == ref.state.box and r.state.step == ref.state.step
+
+
+def test_a_partial_fill_of_other_settings_is_refused(small_fill, tmp_path, one_thread):
+    h, _, _ = small_fill
+    part = tmp_path / "fill.partial.npz"
+    # written after every check (partial_every_s = 0), stopped early by t_max
+    short = dict(SMALL, t_max=0.5)
+    fill(h, 15, partial=part, partial_every_s=0.0, **short)
+    assert part.is_file()
+    with pytest.raises(ValueError, match=r"fill.seed = 1 there, 2 now\); delete it"):
+        fill(h, 15, partial=part, **dict(short, seed=2))
+    part.write_bytes(b"not an npz")
+    with pytest.raises(ValueError, match="not a readable partial fill"):
+        fill(h, 15, partial=part, **short)

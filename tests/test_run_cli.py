@@ -256,3 +256,66 @@ def test_resume_without_a_run_is_one_line_exit_2(tmp_path):
     r = hj("run", "--resume", tmp_path)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "no run" in r.stderr
+
+
+def _fill_state(path):
+    import numpy as np
+
+    with np.load(path) as f:
+        o = np.argsort(f["state.pid"])
+        return {k: f[f"state.{k}"][o] for k in ("pid", "x", "z", "vx", "vz", "omega")}, \
+            int(f["step"])
+
+
+@pytest.mark.parametrize("command", ["fill", "run"])
+def test_sigterm_during_the_fill_keeps_it_and_the_same_command_continues_it(
+        fill_dir, tmp_path, monkeypatch, capsys, command):
+    """SIGTERM at the fill's 3rd check (hopperjam fill, or the fill that hopperjam run
+    makes first): status 143 and one line naming DIR/fill.partial.npz; the same command
+    again continues the fill from there (one line says so), ends with the fill of an
+    uninterrupted one bit for bit, and removes the partial file."""
+    import numpy as np
+
+    from hopperjam import cli
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny(n=1, max_time=30.0))
+    out = tmp_path / "out"
+    calls = []
+    progress = cli._FillProgress.__call__
+
+    def signal_third(self, t, ke):
+        progress(self, t, ke)
+        calls.append(t)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(cli._FillProgress, "__call__", signal_third)
+    argv = [command, str(cfg), "--out", str(out), "--threads", "1", "--quiet"]
+    old = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # cli.main's handler goes over it
+    try:
+        assert cli.main(argv) == 143
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    err = capsys.readouterr().err.strip().splitlines()
+    part = out / "fill.partial.npz"
+    assert err[-1].startswith(f"hopperjam: interrupted during the fill; {part} keeps it (t = ")
+    assert err[-1].endswith(" tau): run the same command again to continue")
+    assert "Traceback" not in "\n".join(err)
+    assert part.is_file() and not (out / "fill.ckpt.npz").exists()
+    _, step = _fill_state(part)
+    assert step == 3 * 2000  # fill.check_every
+    assert cli.main(["show", str(out)]) == 2  # no run yet, and a line on the fill
+    shown = capsys.readouterr().err.strip()
+    assert shown.startswith(f"hopperjam: error: {out}: no ") and shown.endswith(
+        f"; its fill was interrupted at t = {err[-1].split('(t = ')[1].split(' tau')[0]} tau "
+        f"({part}): run the command that made it again to continue")
+    monkeypatch.undo()
+    assert cli.main(argv) == 0
+    assert "hopperjam: continuing the interrupted fill in " in capsys.readouterr().err
+    assert not part.exists()
+    a, sa = _fill_state(out / "fill.ckpt.npz")
+    b, sb = _fill_state(fill_dir / "fill.ckpt.npz")
+    assert sa == sb
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)

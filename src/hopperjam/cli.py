@@ -163,22 +163,57 @@ def _out_dir(path) -> Path:
     return out
 
 
-def fill_from_config(cfg, hopper, threads, quiet=False):
+#: the unfinished fill of a folder (``fill(partial=...)``): an interrupted fill continues
+PARTIAL_FILL = "fill.partial.npz"
+
+
+def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
     """The sedimentation fill of ``hopper`` with the settings of ``cfg`` (its [fill],
     [contact] and [grains] sections), with a progress bar unless ``quiet``; returns
-    the :class:`~hopperjam.fill.FillResult` (settled or not)."""
+    the :class:`~hopperjam.fill.FillResult` (settled or not).
+
+    ``out``: the folder whose ``fill.partial.npz`` keeps the unfinished fill (every
+    ``run.checkpoint_every`` s, and at Ctrl-C / SIGTERM, which then ends the command
+    with one line saying so): a fill there continues from it. The caller removes it
+    (:func:`_drop_partial`) once the fill is saved."""
+    from .checkpoint import blob_summary
     from .fill import fill
 
     f = cfg.fill
+    partial = None if out is None else Path(out) / PARTIAL_FILL
+    if partial is not None and partial.is_file():
+        print(f"hopperjam: continuing the interrupted fill in {partial} (t = "
+              f"{blob_summary(partial.read_bytes())['time']:.2f} tau)", file=sys.stderr)
     bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(quiet))
     try:
         return fill(hopper, f.height, params=cfg.contact_params(), seed=f.seed,
                     convention=cfg.grains.mass_convention, density=cfg.density,
                     ke_threshold=f.ke_threshold, t_max=f.t_max,
                     packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
-                    threads=threads, check_every=f.check_every, hold=f.hold, progress=bar)
+                    threads=threads, check_every=f.check_every, hold=f.hold, progress=bar,
+                    partial=partial, partial_every_s=cfg.run.checkpoint_every)
+    except ValueError as e:
+        if partial is not None and str(e).startswith(str(partial)):
+            raise UserError(str(e)) from None
+        raise
+    except KeyboardInterrupt:
+        bar.close()
+        if partial is None or not partial.is_file():
+            raise
+        print(f"hopperjam: interrupted during the fill; {partial} keeps it (t = "
+              f"{blob_summary(partial.read_bytes())['time']:.2f} tau): run the same command "
+              f"again to continue", file=sys.stderr)
+        raise Interrupted from None
     finally:
         bar.close()
+
+
+def _drop_partial(out):
+    """Remove ``out``'s partial fill (its fill is saved now)."""
+    try:
+        (Path(out) / PARTIAL_FILL).unlink()
+    except FileNotFoundError:
+        pass
 
 
 def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
@@ -190,9 +225,10 @@ def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
 
     f = cfg.fill
     wall0 = time.perf_counter()
-    res = fill_from_config(cfg, hopper, threads, quiet=quiet)
+    res = fill_from_config(cfg, hopper, threads, quiet=quiet, out=out)
     wall = time.perf_counter() - wall0
     _write_fill_outputs(out, cfg_path, res, cfg, wall)
+    _drop_partial(out)
 
     st = res.state
     status = "settled" if res.settled else f"NOT settled (KE/grain above {f.ke_threshold:g} mgd at t_max)"
@@ -824,6 +860,13 @@ def cmd_show(args) -> int:
     if run_id is None:
         why = "no such folder" if not out.exists() else (
             f"no run in {out / RESULTS}" if (out / RESULTS).is_file() else f"no {RESULTS} there")
+        part = out / PARTIAL_FILL
+        if part.is_file():
+            from .checkpoint import blob_summary
+
+            why += (f"; its fill was interrupted at t = "
+                    f"{blob_summary(part.read_bytes())['time']:.2f} tau ({part}): run the "
+                    f"command that made it again to continue")
         raise UserError(f"{out}: {why}")
     if args.run is not None and args.run != run_id:
         raise UserError(f"show --run {args.run}: {out / RESULTS} holds run {run_id}")
@@ -1083,6 +1126,8 @@ def _profile_into(args, cfg, cfg_path, out, threads) -> int:
     try:
         csv = run_profile(cfg, out, threads=threads, progress=not args.quiet,
                           config_path=cfg_path)
+    except Interrupted:  # (during the fill: said so)
+        raise
     except KeyboardInterrupt:  # the sampling run committed where it stopped
         print(f"hopperjam profile: interrupted; {out / 'results.sqlite'} keeps the flow "
               f"sampled so far: run the same command again to continue", file=sys.stderr)

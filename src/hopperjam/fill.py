@@ -168,10 +168,63 @@ def initial_state(hopper: Hopper, n_grains: int, *, seed=0, convention="disc", d
     return st, ext_pids
 
 
+def _partial_key(hopper, H, params, seed, convention, density, ke_threshold, t_max,
+                 packing_fraction, dilute_spacing, check_every, hold) -> dict:
+    """Every setting that shapes a fill's trajectory, as JSON-able values (a partial
+    fill continues only under the same ones)."""
+    import dataclasses
+
+    return {"hopper": {k: (list(v) if isinstance(v, tuple) else v)
+                       for k, v in dataclasses.asdict(hopper).items()},
+            "fill.height": float(H), "contact": params.as_dict(), "fill.seed": int(seed),
+            "grains.mass_convention": str(convention),
+            "grains.density": None if density is None else float(density),
+            "fill.ke_threshold": float(ke_threshold), "fill.t_max": float(t_max),
+            "fill.packing_fraction": float(packing_fraction),
+            "fill.dilute_spacing": float(dilute_spacing),
+            "fill.check_every": int(check_every), "fill.hold": int(hold)}
+
+
+def _load_partial(path, key, threads):
+    """(engine, its loop state: a dict) of the partial fill at ``path``, which must have
+    been made with the settings ``key``."""
+    import json
+    import warnings
+
+    from .checkpoint import load_checkpoint
+
+    try:
+        with warnings.catch_warnings():  # another thread count: continues, not bit for bit
+            warnings.simplefilter("ignore", RuntimeWarning)
+            eng, _, extra = load_checkpoint(path, threads=threads)
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path}: not a readable partial fill ({e}); delete it to start "
+                         f"the fill again") from None
+    pf = extra.get("partial_fill")
+    if pf is None:
+        raise ValueError(f"{path}: not a partial fill; delete it to start the fill again")
+    old = json.loads(json.dumps(pf["key"]))
+    new = json.loads(json.dumps(key))
+    for k in new:
+        if old.get(k) != new[k]:
+            raise ValueError(f"{path}: a partial fill made with other settings ({k} = "
+                             f"{old.get(k)!r} there, {new[k]!r} now); delete it to start a "
+                             f"new fill")
+    return eng, pf
+
+
+def _save_partial(path, eng, key, quiet, n_extension, done, settled, ke):
+    from .checkpoint import save_checkpoint
+
+    save_checkpoint(path, eng, rng=None, extra={"partial_fill": {
+        "key": key, "quiet": int(quiet), "n_extension": int(n_extension), "done": bool(done),
+        "settled": bool(settled), "ke": float(ke)}})
+
+
 def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
          seed: int = 0, convention="disc", density=None, ke_threshold=1e-8, t_max=200.0,
          packing_fraction=0.82, dilute_spacing=1.25, threads=None, check_every=2000,
-         hold=1, progress=None) -> FillResult:
+         hold=1, progress=None, partial=None, partial_every_s=60.0) -> FillResult:
     """Fill ``hopper`` (plugs closed) to about ``fill_height`` [d] by sedimentation.
 
     N = packing_fraction * width * H / mean grain area grains start at rest on a
@@ -184,7 +237,23 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     the first impact, so ``hold`` > 1 asks for a quieter pile.) Raises :class:`GeometryError` if the fill
     height does not fit the hopper, and the engine's SimulationError if the run
     fails.
+
+    ``partial``: a file (``.npz``) that keeps the unfinished fill, so that an interrupted
+    one continues instead of starting again. It is written (atomically, a full engine
+    checkpoint, :mod:`hopperjam.checkpoint`) after a check every ``partial_every_s``
+    seconds of wall time, and at a Ctrl-C or SIGTERM, which the fill holds to its next
+    check (:class:`~hopperjam.stopsignals.DeferredStop`; then KeyboardInterrupt is
+    raised). When the file exists at the start, the fill continues from it -- provided
+    it was made with the same settings (else ValueError, naming the first that differs)
+    -- and with the same thread count the continuation is the uninterrupted fill bit for
+    bit. The file is left in place at the end (the caller removes it once the fill is
+    saved; left there, it is a state of this very fill and does no harm).
     """
+    import os
+    import time as _time
+
+    from .stopsignals import DeferredStop
+
     hopper.validate()
     H = float(fill_height)
     if not (math.isfinite(H) and H > 0):
@@ -205,29 +274,44 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     if n < 1:
         raise GeometryError(f"fill.height = {H:g}: gives no grains")
 
-    st, ext_pids = initial_state(hopper, n, seed=seed, convention=convention, density=density,
-                                 dilute_spacing=dilute_spacing)
-    nw = st.meta["n_hopper_particles"]
-    ne = ext_pids.size
+    key = _partial_key(hopper, H, params, seed, convention, density, ke_threshold, t_max,
+                       packing_fraction, dilute_spacing, check_every, hold)
     zhi = hopper.box[3]
-    st.meta["fill"] = {"seed": int(seed), "target_height": H, "packing_fraction": packing_fraction,
-                       "ke_threshold": ke_threshold}
-
-    eng = Engine(st, params, threads=threads)
-    ke = 0.0
-    settled = False
-    quiet = 0
-    while True:
-        eng.run(int(check_every))
-        ke = st.kinetic_energy() / n
-        if progress is not None:
-            progress(st.time, ke)
-        quiet = quiet + 1 if ke < ke_threshold else 0
-        if quiet >= int(hold):
-            settled = True
-            break
-        if st.time >= t_max:
-            break
+    quiet, done, settled, ke = 0, False, False, 0.0
+    if partial is not None and os.path.exists(partial):
+        eng, pf = _load_partial(partial, key, threads)
+        quiet, ne, done = int(pf["quiet"]), int(pf["n_extension"]), bool(pf["done"])
+        settled, ke = bool(pf["settled"]), float(pf["ke"])
+        st = eng.state
+        nw = st.meta["n_hopper_particles"]
+        ext_pids = np.arange(nw, nw + ne, dtype=np.int64)
+    else:
+        st, ext_pids = initial_state(hopper, n, seed=seed, convention=convention,
+                                     density=density, dilute_spacing=dilute_spacing)
+        nw = st.meta["n_hopper_particles"]
+        ne = ext_pids.size
+        st.meta["fill"] = {"seed": int(seed), "target_height": H,
+                           "packing_fraction": packing_fraction, "ke_threshold": ke_threshold}
+        eng = Engine(st, params, threads=threads)
+    last = _time.monotonic()
+    with DeferredStop() as stop:
+        while not done:
+            eng.run(int(check_every))
+            ke = st.kinetic_energy() / n
+            if progress is not None:
+                progress(st.time, ke)
+            quiet = quiet + 1 if ke < ke_threshold else 0
+            if quiet >= int(hold):
+                settled = done = True
+            elif st.time >= t_max:
+                done = True
+            # a fill that has just ended is saved by the caller, unless a signal waits
+            if partial is not None and (stop.requested or (
+                    not done and _time.monotonic() - last >= partial_every_s)):
+                _save_partial(partial, eng, key, quiet, ne, done, settled, ke)
+                last = _time.monotonic()
+            if stop.requested:
+                break
 
     if ne:
         eng.remove(np.isin(st.pid, ext_pids))

@@ -378,7 +378,8 @@ def _start_engine(cfg, out, threads, progress, config_path):
     """The filled hopper: run.fill_checkpoint, else DIR/fill.ckpt.npz of an earlier
     start, else a fresh fill (saved to DIR/fill.ckpt.npz)."""
     from ..checkpoint import save_checkpoint
-    from ..cli import UserError, _compare_configs, _load_engine, _tmp_name, fill_from_config
+    from ..cli import (UserError, _compare_configs, _drop_partial, _load_engine, _tmp_name,
+                       fill_from_config)
     from ..config import loads_config, parse_config
     from ..state import PLUG
 
@@ -402,7 +403,7 @@ def _start_engine(cfg, out, threads, progress, config_path):
             raise UserError(f"{path}: no plug particles (not a fill, or already opened)")
         return eng
     f = cfg.fill
-    res = fill_from_config(cfg, cfg.hopper(), threads, quiet=not progress)
+    res = fill_from_config(cfg, cfg.hopper(), threads, quiet=not progress, out=out)
     if not res.settled:
         raise UserError(f"the fill did not settle within fill.t_max = {f.t_max:g} tau (raise "
                         f"fill.t_max or fill.ke_threshold)")
@@ -414,6 +415,7 @@ def _start_engine(cfg, out, threads, progress, config_path):
     finally:
         if tmp.exists():
             tmp.unlink()
+    _drop_partial(out)
     return res.engine
 
 
