@@ -493,6 +493,15 @@ def test_study_status_states(tmp_path, capsys):
                         f"0 avalanches; fills 0/2 made")
     assert lines[2].startswith(k0) and lines[2].endswith("failed: fill failed: boom")
     assert lines[3].startswith(k1) and lines[3].endswith("not started") and len(lines) == 4
+    # an interrupted fill (its partial file, not yet its checkpoint) is counted apart
+    part = out / "fills" / study.points[0].fill_key / "fill.partial.npz"
+    part.parent.mkdir(parents=True, exist_ok=True)
+    part.write_bytes(b"")
+    assert study_status(out)["totals"]["fills_partial"] == 1
+    assert cli.main(["study", "status", str(out)]) == 0
+    assert capsys.readouterr().out.splitlines()[0].endswith(
+        "fills 0/2 made (1 interrupted, to be continued)")
+    part.unlink()
     assert cli.main(["study", "status", str(out), "--json"]) == 0
     js = json.loads(capsys.readouterr().out)
     assert [r["state"] for r in js["points"]] == ["failed", "not started"]

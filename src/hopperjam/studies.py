@@ -643,8 +643,9 @@ def study_status(out) -> dict:
     """The state of a study folder ``out``, read only (safe beside a running study): its
     points as ``study run`` last wrote them (``out/study.json``) and what each has
     stored. Returns {"points": [row, ...], "totals": {state: count, "avalanches": n,
-    "fills": f, "fills_made": k}} (fills: the distinct fills the points need; made: those
-    whose checkpoint exists). A row: key, series, D, w, n_orifices, seed, n (avalanches),
+    "fills": f, "fills_made": k, "fills_partial": j}} (fills: the distinct fills the points
+    need; made: those whose checkpoint exists; partial: those not made whose interrupted
+    fill is kept, ``fill.partial.npz``, to be continued). A row: key, series, D, w, n_orifices, seed, n (avalanches),
     expected (the stop rule's expected number), t_used [tau] (simulated discharge time
     at the last checkpoint, None before one), max_time [tau], mean, se [grains] (NaN for
     fewer than 1 / 2 avalanches), open (exits of the unfinished avalanche), state, why,
@@ -726,6 +727,9 @@ def study_status(out) -> dict:
     fills = {m.get("fill_key") for m in idx["points"]} - {None}
     totals["fills"] = len(fills)
     totals["fills_made"] = sum((out / "fills" / k / "fill.ckpt.npz").is_file() for k in fills)
+    totals["fills_partial"] = sum(not (out / "fills" / k / "fill.ckpt.npz").is_file() and
+                                  (out / "fills" / k / "fill.partial.npz").is_file()
+                                  for k in fills)
     return {"points": rows, "totals": totals}
 
 

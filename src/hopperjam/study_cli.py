@@ -160,7 +160,9 @@ def _status(out, as_json) -> int:
     tot = st["totals"]
     print(f"study {out}: {len(st['points'])} points: "
           + ", ".join(f"{tot[s]} {s}" for s in STATES) + f"; {tot['avalanches']} avalanches; "
-          f"fills {tot['fills_made']}/{tot['fills']} made")
+          f"fills {tot['fills_made']}/{tot['fills']} made"
+          + (f" ({tot['fills_partial']} interrupted, to be continued)"
+             if tot.get("fills_partial") else ""))
     print(f"{'point':<28} {'n':>5} {'expect':>6} {'t [tau]':>15} {'<s> [grains]':>18} "
           f"{'open':>5}  state")
     for r in st["points"]:
