@@ -167,3 +167,32 @@ def test_deferred_stop_under_sigterms_default_action_ends_the_process_at_the_end
                        timeout=60)
     assert p.returncode == -signal.SIGTERM
     assert p.stdout == "held\n"
+
+
+def test_deferred_stop_a_second_ctrl_c_a_second_later_is_delivered_at_once(sigterm_default):
+    """Ctrl-C pressed again (1 s or more after the first) is not held: KeyboardInterrupt
+    at once, inside the context (the run's commit is skipped), handlers restored and
+    nothing delivered again at the end; a repeat within the second is held (above)."""
+    with pytest.raises(KeyboardInterrupt):
+        with stopsignals.DeferredStop() as req:
+            _signal_self(signal.SIGINT)
+            time.sleep(stopsignals.FORCE_AFTER_S + 0.1)  # held: no exception yet
+            assert req.requested and not req.forced
+            _signal_self(signal.SIGINT)
+            time.sleep(1.0)
+            raise AssertionError("not delivered")  # pragma: no cover
+    assert req.forced and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # after a SIGTERM too (the run waits for its check; Ctrl-C then forces it)
+    prev = stopsignals.install_sigterm()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with stopsignals.DeferredStop() as req:
+                _signal_self(signal.SIGTERM)
+                _signal_self(signal.SIGTERM)  # ignored
+                time.sleep(stopsignals.FORCE_AFTER_S + 0.1)
+                _signal_self(signal.SIGINT)
+                time.sleep(1.0)
+        assert req.forced and req.signum == signal.SIGTERM
+        assert stopsignals.terminated()  # the first signal's delivery: status 143
+    finally:
+        stopsignals.restore_sigterm(prev)

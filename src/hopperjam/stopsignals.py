@@ -23,6 +23,11 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
+
+#: a second SIGINT this long [s] or more after the first is delivered at once
+#: (:class:`DeferredStop`): Ctrl-C pressed again
+FORCE_AFTER_S = 1.0
 
 EXIT_TERMINATED = 128 + signal.SIGTERM  # 143, a shell's status of a command ended by SIGTERM
 
@@ -95,7 +100,11 @@ class DeferredStop:
     had arrived there, so the caller's clean-up runs as before; under SIGTERM's default
     action the process ends then, with that signal. Signals after the first, while the
     run finishes its step (at most ``check_every`` steps and one commit), are ignored:
-    a terminal, a study and a batch system may all signal the same process.
+    a terminal, a study and a batch system may all signal the same process -- except a
+    SIGINT that comes :data:`FORCE_AFTER_S` or more after the first (Ctrl-C pressed again,
+    say while the first steps compile, which can take half a minute on a machine
+    without numba's cache): then the first signal is delivered at once (:attr:`forced`),
+    without the run's commit, and the run keeps its last periodic checkpoint.
 
     Only in the main thread (elsewhere signals go to the main thread anyway, and nothing
     is changed); a signal whose disposition is SIG_IGN (or was not set from Python) is
@@ -105,7 +114,9 @@ class DeferredStop:
 
     def __init__(self):
         self.signum = None
+        self.forced = False
         self._prev = {}
+        self._t = 0.0
 
     @property
     def requested(self) -> bool:
@@ -114,7 +125,32 @@ class DeferredStop:
 
     def _on_signal(self, signum, frame):
         if self.signum is None:
-            self.signum = signum
+            self.signum, self._t = signum, time.monotonic()
+            return
+        if signum != signal.SIGINT or signum not in self._prev or self.forced:
+            return
+        if time.monotonic() - self._t < FORCE_AFTER_S:
+            return  # the same interrupt, sent twice (terminal and study, say)
+        if in_finalizer(frame):
+            resend_later(signum)
+            return
+        self.forced = True
+        # the first signal is the one delivered (it decides the exit status)
+        self._deliver(self.signum, self._restore(), frame)
+
+    def _restore(self):
+        prev, self._prev = self._prev, {}
+        for s, handler in prev.items():
+            signal.signal(s, handler)
+        return prev
+
+    @staticmethod
+    def _deliver(signum, prev, frame):
+        handler = prev[signum]
+        if callable(handler):
+            handler(signum, frame)  # raises, as a rule (KeyboardInterrupt)
+        else:  # SIG_DFL: the default action (for SIGINT and SIGTERM, the end)
+            os.kill(os.getpid(), signum)
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
@@ -127,13 +163,7 @@ class DeferredStop:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        prev, self._prev = self._prev, {}
-        for s, handler in prev.items():
-            signal.signal(s, handler)
-        if exc_type is None and self.signum in prev:
-            handler = prev[self.signum]
-            if callable(handler):
-                handler(self.signum, None)  # raises, as a rule (KeyboardInterrupt)
-            else:  # SIG_DFL: the default action (for SIGINT and SIGTERM, the end)
-                os.kill(os.getpid(), self.signum)
+        prev = self._restore()
+        if exc_type is None and self.signum in prev and not self.forced:
+            self._deliver(self.signum, prev, None)
         return False
