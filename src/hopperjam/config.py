@@ -234,7 +234,8 @@ class RunSection(_Section):
     checkpoint_every: float = Field(60.0, gt=0.0, description=(
         "Wall time between checkpoints [s]; the results are written to the database with "
         "each checkpoint (a killed run resumes from the last one; Ctrl-C and SIGTERM "
-        "commit one where the run stops)."))
+        "commit one where the run stops). A fill in progress keeps its state as often, in "
+        "DIR/fill.partial.npz."))
     fill_checkpoint: Optional[str] = Field(None, json_schema_extra=_opt("fill first"),
                                            description=(
         "A `fill.ckpt.npz` written by `hopperjam fill` to start from (a relative path is "
