@@ -769,7 +769,7 @@ def _cmd_run(args, world, locks) -> int:
     except KeyboardInterrupt:
         bar.close()
         upto = (f"every result up to the interrupt (t = {run.engine.state.time - t0:.3f} tau, "
-                f"{run.ds.avalanche} avalanches)" if run.interrupted else
+                f"{run.ds.avalanche} avalanches)" if run.interrupted and run.kept_all() else
                 "the results up to the last checkpoint")
         print(f"hopperjam: interrupted; {out / RESULTS} holds {upto}: continue with "
               f"hopperjam run --resume {out}", file=sys.stderr)

@@ -600,6 +600,7 @@ class _ProfileRun(DischargeRun):
         st = self.engine.state
         self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev,
                           checkpoint=(st.step, st.time, blob))
+        self.committed_step = st.step
 
     @classmethod
     def resume(cls, store, run_id, settings, width, threads=None, **kw):

@@ -101,6 +101,8 @@ class DischargeRun:
     stop_request = None
     #: whether the run stopped at a held SIGINT / SIGTERM (results and checkpoint committed)
     interrupted = False
+    #: the step of the last commit (None before one)
+    committed_step = None
 
     def __init__(self, engine, edges, width, settings: DischargeSettings, store: Store, run_id,
                  rng, n_avalanches=100, wall_budget=None, max_time=None, checkpoint_every_s=60.0,
@@ -140,6 +142,12 @@ class DischargeRun:
         st = self.engine.state
         self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev,
                           checkpoint=(st.step, st.time, blob))
+        self.committed_step = st.step
+
+    def kept_all(self) -> bool:
+        """Whether the store holds everything up to the engine's current step (a run that
+        stopped at an interrupt and committed there)."""
+        return self.committed_step == engine_step(self.engine)
 
     def run(self):
         """Step until the run stops (the class text). Raises KeyboardInterrupt after an
