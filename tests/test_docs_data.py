@@ -183,7 +183,7 @@ def test_fig2_rows_match_the_tables():
     quoted += [(float(r[0]), r[1], r[7])
                for r in table("| D [d] | w [d] | hopper [d] | n | s_c")
                if not r[1].startswith("one centred")]
-    assert len(quoted) == sum("ratio_c" in r for r in rows) == 6
+    assert len(quoted) == sum("ratio_c" in r for r in rows) == 7
     for D, w, cell in quoted:
         r = by[(D, float(w))]
         assert_quoted(cell, r["ratio_c"], r["ratio_c_err"], f"D = {D:g}, w = {w}: s_m/s_c")
@@ -400,34 +400,41 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
 
 
 def test_D4_w10_and_control_sentence_matches_the_data():
-    """The D = 4 d, w = 10 d paragraph and the w = 20 d control's: the sizes, unjams and
-    unfinished exits, s_m and its ratios to s0 and to the 30 d hopper's centred orifice
-    (point single30), the censored interval, and the control's s_c, its ratios to s0 and
-    to the 40 d hopper's centred orifice, and s_m/s_c (plot_fig2's)."""
+    """The D = 4 d, w = 10 d paragraph and the w = 20 d control's: each fill's sizes, the
+    unjams and unfinished exits, s_m and its ratios to s0 and to the 30 d hopper's
+    centred orifice (point single30), by fill too, the censored interval, and the
+    control's s_c, its ratios to s0 and to the 40 d hopper's centred orifice, and s_m/s_c
+    (plot_fig2's)."""
     from hopperjam.analysis.core import mean_with_error as mwe
     from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
     r, pts, par = _D4_two_orifice_point("w10", "**D = 4 d, w = 10 d, and the control",
-                                        "**Where the enhancement comes from**")
-    (run,) = pts["w10"]["runs"]
+                                        "**The control of D = 4 d, w = 5 d**")
+    runs = pts["w10"]["runs"]
     assert pts["w10"]["width"] == pts["single30"]["width"] == 30.0
-    sizes = run["sizes"]
-    assert f"of {', '.join(map(str, sizes[:-1]))} and {sizes[-1]} grains" in par
-    un = np.asarray(run["unjams"])
+    assert _sizes_by_fill(runs) in par
+    un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
+    sizes = np.concatenate([q["sizes"] for q in runs])
     big = int(np.argmax(sizes))
     assert (f"with {int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the "
             f"{r['n']} (the largest, {sizes[big]} grains, had {int(un[big].sum())})") in par
-    assert f"({run['open']} exits so far)" in par
+    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
     assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains, {r['ratio']:.2f} +- " \
-           f"{r['ratio_err']:.2f} times s0 (one-sided p = {r['p']:.1g})" in par
+           f"{r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])})" in par
     e = enhancement(pooled_sizes(pts["w10"]), pooled_sizes(pts["single30"]))
     m30, e30 = mwe(pooled_sizes(pts["single30"]))
     assert (f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's of a hopper of "
             f"the same 30 d width (point single30, {m30:.1f} +- {e30:.1f} grains; "
-            f"p = {e['p']:.1g})") in par
+            f"p = {p1(e['p'])})") in par
+    for q in runs:  # by fill
+        eq = enhancement(np.asarray(q["sizes"], float), pooled_sizes(pts["single"]))
+        assert (f"seed {q['seed']}, n = {len(q['sizes'])}: {eq['ratio']:.2f} +- "
+                f"{eq['err']:.2f}") in par
     lo, hi = r["s_m_ci"]
     assert f"<s>c/2 = {r['s_m_c']:.0f} grains" in par
     assert (f"{lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to {hi / r['s0']:.1f} times "
             f"s0") in par
+    assert f"Two fills and {r['n']} avalanches fix it to about " \
+           f"{round(100 * r['s_m_err'] / r['s_m'])} %" in par
     j = r["split"]
     assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}, k = {j['k']:.2f}" in par
     c = pts["control_w20"]
@@ -443,3 +450,28 @@ def test_D4_w10_and_control_sentence_matches_the_data():
     (r20,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 20.0]
     assert (f"s_m/s_c = {r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} (one-sided "
             f"p = {p1(r20['p_c'])};") in par
+
+
+def test_D4_w5_control_sentence_matches_the_data():
+    """The control of D = 4 d, w = 5 d: the same 25 d hopper and seed 11 fill as the w = 5 d
+    point's first run with one orifice open; its n, s_c and ratio to s0, the unfinished
+    exits, and s_m/s_c pooled and for the control's own fill alone."""
+    from hopperjam.analysis.core import mean_with_error as mwe
+    from hopperjam.validate import compare_sizes, pooled_sizes
+    r, pts, par = _D4_two_orifice_point("w5", "**The control of D = 4 d, w = 5 d**",
+                                        "**Where the enhancement comes from**")
+    c = pts["control_w5"]
+    assert (c["open_orifices"], c["width"], c["w"]) == ([0], pts["w5"]["width"], 5.0)
+    assert c["runs"][0]["seed"] == pts["w5"]["runs"][0]["seed"] == 11  # the same fill
+    sc = pooled_sizes(c)
+    mc, ec = mwe(sc)
+    c0 = compare_sizes(sc, pooled_sizes(pts["single"]), "two-sided")
+    assert (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
+            f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f})") in par
+    assert f"({c['runs'][0]['open']} exits so far)" in par
+    assert (f"s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (one-sided "
+            f"p = {p1(r['p_c'])};") in par
+    s11 = np.asarray(pts["w5"]["runs"][0]["sizes"], float)
+    a = compare_sizes(s11 / 2.0, sc, "greater")
+    assert (f"fill and {['no', 'one', 'two', 'three'][s11.size]} avalanches, "
+            f"{a['ratio']:.1f} +- {a['err']:.1f}, p = {p1(a['p'])})") in par
