@@ -353,6 +353,21 @@ def _sizes_by_fill(runs):
     return f"of {listed[0]} grains (seed 11) and {listed[1]} (seed 23)"
 
 
+def _two_fill_point(key, ref, width, start, end):
+    """The D = 4 d two-fill point ``key`` and its paragraph (``_D4_two_orifice_point``),
+    after the checks both such paragraphs share: the point and the centred-orifice point
+    ``ref`` are ``width`` d wide, each fill's sizes, the unjams in how many avalanches,
+    and each run's unfinished exits. Returns (row, points, paragraph, runs, unjams)."""
+    r, pts, par = _D4_two_orifice_point(key, start, end)
+    runs = pts[key]["runs"]
+    assert pts[key]["width"] == pts[ref]["width"] == width
+    assert _sizes_by_fill(runs) in par
+    un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
+    assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
+    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    return r, pts, par, runs, un
+
+
 def test_two_orifices_D4_sentence_matches_the_data():
     """The D = 4 d two-orifice paragraph: the sizes, the unfinished exits, <s>c/2 and
     its ratio to s0, the exits T and the 95 % interval of s_m and over s0."""
@@ -381,14 +396,9 @@ def test_two_orifices_D4_w20_sentence_matches_the_data():
     to s0 (the 20 d hopper) and to the centred orifice of the same 40 d hopper (point
     single40), with the one-sided rank test's p, and the jam split's g/s0 and k."""
     from hopperjam.validate import enhancement, pooled_sizes
-    r, pts, par = _D4_two_orifice_point("w20", "**D = 4 d, w = 20 d**",
-                                        "**D = 4 d, w = 10 d, and the control of w = 20 d**")
-    runs = pts["w20"]["runs"]
-    assert pts["w20"]["width"] == pts["single40"]["width"] == 40.0
-    assert _sizes_by_fill(runs) in par
-    un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
-    assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
-    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    r, pts, par, runs, un = _two_fill_point(
+        "w20", "single40", 40.0, "**D = 4 d, w = 20 d**",
+        "**D = 4 d, w = 10 d, and the control of w = 20 d**")
     assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains" in par
     assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])})" in par
     e = enhancement(pooled_sizes(pts["w20"]), pooled_sizes(pts["single40"]))
@@ -407,17 +417,13 @@ def test_D4_w10_and_control_sentence_matches_the_data():
     (plot_fig2's)."""
     from hopperjam.analysis.core import mean_with_error as mwe
     from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
-    r, pts, par = _D4_two_orifice_point("w10", "**D = 4 d, w = 10 d, and the control",
-                                        "**The control of D = 4 d, w = 5 d**")
-    runs = pts["w10"]["runs"]
-    assert pts["w10"]["width"] == pts["single30"]["width"] == 30.0
-    assert _sizes_by_fill(runs) in par
-    un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
+    r, pts, par, runs, un = _two_fill_point(
+        "w10", "single30", 30.0, "**D = 4 d, w = 10 d, and the control",
+        "**The control of D = 4 d, w = 5 d**")
     sizes = np.concatenate([q["sizes"] for q in runs])
     big = int(np.argmax(sizes))
-    assert (f"with {int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the "
-            f"{r['n']} (the largest, {sizes[big]} grains, had {int(un[big].sum())})") in par
-    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    assert (f"of the {r['n']} (the largest, {sizes[big]} grains, had "
+            f"{int(un[big].sum())})") in par
     assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains, {r['ratio']:.2f} +- " \
            f"{r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])})" in par
     e = enhancement(pooled_sizes(pts["w10"]), pooled_sizes(pts["single30"]))
