@@ -176,14 +176,13 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
     ``run.checkpoint_every`` s, and at Ctrl-C / SIGTERM, which then ends the command
     with one line saying so): a fill there continues from it. The caller removes it
     (:func:`_drop_partial`) once the fill is saved."""
-    from .checkpoint import blob_summary
     from .fill import fill
 
     f = cfg.fill
     partial = None if out is None else Path(out) / PARTIAL_FILL
     if partial is not None and partial.is_file():
         print(f"hopperjam: continuing the interrupted fill in {partial} (t = "
-              f"{blob_summary(partial.read_bytes())['time']:.2f} tau)", file=sys.stderr)
+              f"{_partial_time(partial):.2f} tau)", file=sys.stderr)
     bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(quiet))
     try:
         return fill(hopper, f.height, params=cfg.contact_params(), seed=f.seed,
@@ -201,11 +200,18 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
         if partial is None or not partial.is_file():
             raise
         print(f"hopperjam: interrupted during the fill; {partial} keeps it (t = "
-              f"{blob_summary(partial.read_bytes())['time']:.2f} tau): run the same command "
-              f"again to continue", file=sys.stderr)
+              f"{_partial_time(partial):.2f} tau): run the same command again to continue",
+              file=sys.stderr)
         raise Interrupted from None
     finally:
         bar.close()
+
+
+def _partial_time(path) -> float:
+    """The simulated time [tau] a partial fill (``fill.partial.npz``) has reached."""
+    from .checkpoint import blob_summary
+
+    return blob_summary(Path(path).read_bytes())["time"]
 
 
 def _drop_partial(out):
@@ -862,11 +868,8 @@ def cmd_show(args) -> int:
             f"no run in {out / RESULTS}" if (out / RESULTS).is_file() else f"no {RESULTS} there")
         part = out / PARTIAL_FILL
         if part.is_file():
-            from .checkpoint import blob_summary
-
-            why += (f"; its fill was interrupted at t = "
-                    f"{blob_summary(part.read_bytes())['time']:.2f} tau ({part}): run the "
-                    f"command that made it again to continue")
+            why += (f"; its fill was interrupted at t = {_partial_time(part):.2f} tau "
+                    f"({part}): run the command that made it again to continue")
         raise UserError(f"{out}: {why}")
     if args.run is not None and args.run != run_id:
         raise UserError(f"show --run {args.run}: {out / RESULTS} holds run {run_id}")

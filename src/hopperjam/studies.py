@@ -726,10 +726,12 @@ def study_status(out) -> dict:
     totals["avalanches"] = sum(r["n"] for r in rows)
     fills = {m.get("fill_key") for m in idx["points"]} - {None}
     totals["fills"] = len(fills)
-    totals["fills_made"] = sum((out / "fills" / k / "fill.ckpt.npz").is_file() for k in fills)
-    totals["fills_partial"] = sum(not (out / "fills" / k / "fill.ckpt.npz").is_file() and
-                                  (out / "fills" / k / "fill.partial.npz").is_file()
-                                  for k in fills)
+    from .cli import PARTIAL_FILL
+
+    made = {k for k in fills if (out / "fills" / k / "fill.ckpt.npz").is_file()}
+    totals["fills_made"] = len(made)
+    totals["fills_partial"] = sum((out / "fills" / k / PARTIAL_FILL).is_file()
+                                  for k in fills - made)
     return {"points": rows, "totals": totals}
 
 

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..protocol.discharge import Discharge, DischargeState
-from ..protocol.run import DischargeRun, engine_from_bytes, engine_to_bytes
+from ..protocol.run import DischargeRun, engine_from_bytes
 from ..protocol.schedule import Operation, Periodic
 from .sampler import QUANTITIES, FlowSampler, ProfileAccumulator
 
@@ -591,16 +591,11 @@ class _ProfileRun(DischargeRun):
         ops.insert(len(ops) - 1, _FlowStop(sampler, target))
         self.sampler = sampler
 
-    def commit(self):
-        av, ex, ev = self.ds.take_rows()
+    def checkpoint_extra(self):
         extra = {"discharge": self.ds.to_json()}
         if self.sampler is not None:
             extra["profile"] = self.sampler.to_json()
-        blob = engine_to_bytes(self.engine, self.rng, extra)
-        st = self.engine.state
-        self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev,
-                          checkpoint=(st.step, st.time, blob))
-        self.committed_step = st.step
+        return extra
 
     @classmethod
     def resume(cls, store, run_id, settings, width, threads=None, **kw):

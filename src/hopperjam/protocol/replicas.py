@@ -40,7 +40,6 @@ def run_replicas(engine, runs, max_steps=None, replicas=None):
         if getattr(run.engine, "engine", None) is not engine or run.engine.r != r:
             raise ValueError(f"runs[{r}] is not on view {r} of this engine")
     active = list(range(len(runs))) if replicas is None else sorted({int(r) for r in replicas})
-    interrupted = False
     with DeferredStop() as req:
         for r in active:
             runs[r].interrupted = False

@@ -134,11 +134,14 @@ class DischargeRun:
         """Wall time [s] the run has used, over all its invocations."""
         return self.wall_before + (_time.monotonic() - self.t_start)
 
+    def checkpoint_extra(self) -> dict:
+        """What a checkpoint keeps beside the engine and the random generator."""
+        return {"discharge": self.ds.to_json(), "wall_used": self.wall_used()}
+
     def commit(self):
         """Write pending rows and a checkpoint in one transaction."""
         av, ex, ev = self.ds.take_rows()
-        blob = engine_to_bytes(self.engine, self.rng, {"discharge": self.ds.to_json(),
-                                                       "wall_used": self.wall_used()})
+        blob = engine_to_bytes(self.engine, self.rng, self.checkpoint_extra())
         st = self.engine.state
         self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev,
                           checkpoint=(st.step, st.time, blob))
