@@ -128,9 +128,10 @@ def test_an_interrupted_fill_continues_from_its_partial_file_bit_for_bit(
     """A SIGINT during the fill (at its 5th check, or at the check where it settles): the
     fill stops at that check, writes its partial file (no periodic one was due) and
     raises KeyboardInterrupt; called again with the same file it ends with the very
-    state, time and KE of the uninterrupted fill."""
+    state, time and KE of the uninterrupted fill, and its wall time adds both calls'."""
     import os
     import signal
+    import time
 
     from hopperjam.checkpoint import blob_summary
 
@@ -154,7 +155,12 @@ def test_an_interrupted_fill_continues_from_its_partial_file_bit_for_bit(
     summary = blob_summary(part.read_bytes())
     assert summary["step"] == k * SMALL["check_every"]
     assert summary["extra"]["partial_fill"]["done"] == (at == "last")
+    before = summary["extra"]["partial_fill"]["wall_s"]  # the first call's, to the signal
+    assert before > 0
+    t0 = time.monotonic()
     r = fill(h, 15, partial=part, **SMALL)
+    # the fill's wall time counts both calls: the first call's and all of this one's
+    assert before < r.wall_s <= before + (time.monotonic() - t0)
     assert (r.settled, r.time, r.ke_per_grain, r.n_grains) == (
         ref.settled, ref.time, ref.ke_per_grain, ref.n_grains)
     a, b = _by_pid(r.state), _by_pid(ref.state)

@@ -310,10 +310,16 @@ def test_sigterm_during_the_fill_keeps_it_and_the_same_command_continues_it(
     assert shown.startswith(f"hopperjam: error: {out}: no ") and shown.endswith(
         f"; its fill was interrupted at t = {err[-1].split('(t = ')[1].split(' tau')[0]} tau "
         f"({part}): run the command that made it again to continue")
+    from hopperjam.checkpoint import blob_summary
+
+    wall_first = blob_summary(part.read_bytes())["extra"]["partial_fill"]["wall_s"]
     monkeypatch.undo()
     assert cli.main(argv) == 0
     assert "hopperjam: continuing the interrupted fill in " in capsys.readouterr().err
     assert not part.exists()
+    # the fill's recorded wall time counts the interrupted call's too
+    wall = blob_summary((out / "fill.ckpt.npz").read_bytes())["extra"]["wall_s"]
+    assert 0 < wall_first < wall
     a, sa = _fill_state(out / "fill.ckpt.npz")
     b, sb = _fill_state(fill_dir / "fill.ckpt.npz")
     assert sa == sb

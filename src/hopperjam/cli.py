@@ -230,9 +230,8 @@ def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
     from .io import gsd_writer, lammps_data  # noqa: F401
 
     f = cfg.fill
-    wall0 = time.perf_counter()
     res = fill_from_config(cfg, hopper, threads, quiet=quiet, out=out)
-    wall = time.perf_counter() - wall0
+    wall = res.wall_s  # every call's, when an interrupted fill was continued
     _write_fill_outputs(out, cfg_path, res, cfg, wall)
     _drop_partial(out)
 

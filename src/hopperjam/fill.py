@@ -43,7 +43,9 @@ class FillResult:
     """``state`` (the same object as ``engine.state``), ``engine``, ``settled``
     (KE per grain below the threshold), ``time`` [tau] of settling,
     ``ke_per_grain`` [m g d] at the end, measured ``fill_height`` [d],
-    ``n_grains``."""
+    ``n_grains``, ``wall_s`` [s]: the wall time of the fill (set-up included), summed over
+    every call that worked on it (an interrupted fill continued from its partial file
+    counts the earlier calls too)."""
 
     state: State
     engine: Engine
@@ -52,6 +54,7 @@ class FillResult:
     ke_per_grain: float
     fill_height: float
     n_grains: int
+    wall_s: float = 0.0
 
 
 def n_grains_for_height(hopper: Hopper, fill_height, packing_fraction=0.82):
@@ -213,12 +216,12 @@ def _load_partial(path, key, threads):
     return eng, pf
 
 
-def _save_partial(path, eng, key, quiet, n_extension, done, settled, ke):
+def _save_partial(path, eng, key, quiet, n_extension, done, settled, ke, wall_s):
     from .checkpoint import save_checkpoint
 
     save_checkpoint(path, eng, rng=None, extra={"partial_fill": {
         "key": key, "quiet": int(quiet), "n_extension": int(n_extension), "done": bool(done),
-        "settled": bool(settled), "ke": float(ke)}})
+        "settled": bool(settled), "ke": float(ke), "wall_s": float(wall_s)}})
 
 
 def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
@@ -274,14 +277,16 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     if n < 1:
         raise GeometryError(f"fill.height = {H:g}: gives no grains")
 
+    start = _time.monotonic()  # the fill's wall time counts from here (set-up, compile)
     key = _partial_key(hopper, H, params, seed, convention, density, ke_threshold, t_max,
                        packing_fraction, dilute_spacing, check_every, hold)
     zhi = hopper.box[3]
-    quiet, done, settled, ke = 0, False, False, 0.0
+    quiet, done, settled, ke, wall_before = 0, False, False, 0.0, 0.0
     if partial is not None and os.path.exists(partial):
         eng, pf = _load_partial(partial, key, threads)
         quiet, ne, done = int(pf["quiet"]), int(pf["n_extension"]), bool(pf["done"])
         settled, ke = bool(pf["settled"]), float(pf["ke"])
+        wall_before = float(pf.get("wall_s", 0.0))  # files of before 2026-12-20 lack it
         st = eng.state
         nw = st.meta["n_hopper_particles"]
         ext_pids = np.arange(nw, nw + ne, dtype=np.int64)
@@ -308,10 +313,12 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
             # a fill that has just ended is saved by the caller, unless a signal waits
             if partial is not None and (stop.requested or (
                     not done and _time.monotonic() - last >= partial_every_s)):
-                _save_partial(partial, eng, key, quiet, ne, done, settled, ke)
+                _save_partial(partial, eng, key, quiet, ne, done, settled, ke,
+                              wall_before + _time.monotonic() - start)
                 last = _time.monotonic()
             if stop.requested:
                 break
+    wall_s = wall_before + _time.monotonic() - start
 
     if ne:
         eng.remove(np.isin(st.pid, ext_pids))
@@ -327,4 +334,4 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     st.meta["fill"].update(settled=settled, time=float(st.time), ke_per_grain=float(ke),
                            fill_height=h)
     return FillResult(state=st, engine=eng, settled=settled, time=float(st.time),
-                      ke_per_grain=float(ke), fill_height=h, n_grains=n)
+                      ke_per_grain=float(ke), fill_height=h, n_grains=n, wall_s=wall_s)
