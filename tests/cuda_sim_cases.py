@@ -425,7 +425,9 @@ def case_study_batch(steps=8):
               max_steps=steps)
     with tempfile.TemporaryDirectory() as tmp:
         db = f"{tmp}/av.sqlite"
-        res = avalanche_sizes_batch(pts, n_avalanches=1, store_path=db, **kw)
+        # checkpoint_every_s = 0: each fill writes its partial file at every check
+        res = avalanche_sizes_batch(pts, n_avalanches=1, store_path=db, checkpoint_every_s=0.0,
+                                    **kw)
         # the store now holds both points' runs (0 avalanches each): asked for 0, the
         # batch reads them back and runs nothing
         back = avalanche_sizes_batch(pts, n_avalanches=0, store_path=db, **kw)
@@ -460,6 +462,8 @@ def case_study_batch(steps=8):
         # had filled them
         avalanche_sizes_batch(pts, n_avalanches=1, store_path=db3, **kw)
         (n1, x1), (n2, x2), (n3, x3) = final(db), final(db2), final(db3)
+        import glob
+        partials = len(glob.glob(f"{tmp}/*.partial.npz"))  # gone once the fill is stored
     return {"t_discharge": [r["t_discharge"] for r in res], "n_grains": [r["n_grains"] for r in res],
             "n_avalanches": [int(r["sizes"].size) for r in res], "steps": steps,
             "dt": ContactParams().dt, "stored": [s[0] for s in stored],
@@ -468,7 +472,7 @@ def case_study_batch(steps=8):
             "back_n_grains": [r["n_grains"] for r in back],
             "split_t_discharge": [r["t_discharge"] for r in split], "runs": [n1, n2],
             "split_max_abs_diff": [float(np.max(np.abs(a - b))) for a, b in zip(x1, x2)],
-            "cpu_runs": n3, "cpu_max_abs_diff": [float(np.max(np.abs(a - b)))
+            "cpu_runs": n3, "partials_left": partials, "cpu_max_abs_diff": [float(np.max(np.abs(a - b)))
                                                  for a, b in zip(x1, x3)]}
 
 

@@ -290,6 +290,7 @@ def test_study_points_as_replicas_run_end_to_end(results):
     # runs, not new ones, and the batch's states (the CPU fill is the batch's fill)
     assert r["cpu_runs"] == 2
     assert r["cpu_max_abs_diff"] == [0.0, 0.0]
+    assert r["partials_left"] == 0  # each fill's partial file removed once it is stored
 
 
 def test_replace_and_checkpoint_round_trip(results):

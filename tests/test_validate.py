@@ -211,6 +211,57 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
                                                                         height=4.0, seed=1)
 
 
+def test_avalanche_point_interrupted_during_its_fill_continues_the_fill(tmp_path, monkeypatch):
+    """A SIGINT at the fill's 3rd check of a point with a store: the fill stops there,
+    keeps its state beside the store (validate.fill_partial_path) and KeyboardInterrupt
+    is raised, nothing stored yet; called again, the point continues
+    that fill and gives exactly the avalanches of an uninterrupted call, and the partial
+    file is gone once the filled hopper is committed."""
+    import os
+    import signal
+
+    from hopperjam.engine import Engine
+    from hopperjam.store import Store
+    from hopperjam.validate import avalanche_sizes_for, fill_partial_path, point_name
+
+    db = tmp_path / "av.sqlite"
+    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1, n_avalanches=1)
+    part = fill_partial_path(db, point_name(2.0, width=8.0, height=4.0, seed=1))
+    calls = []
+    run = Engine.run
+
+    def signal_third(self, n_steps, *a, **k):
+        out = run(self, n_steps, *a, **k)
+        calls.append(n_steps)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(Engine, "run", signal_third)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            avalanche_sizes_for(2.0, store_path=db, **kw)
+    finally:
+        signal.signal(signal.SIGINT, old)
+        monkeypatch.undo()
+    assert len(calls) == 3 and part.is_file()
+    with Store(db) as st:
+        assert st.db.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 0
+    from hopperjam import fill as fill_mod
+
+    loaded = []
+    load = fill_mod._load_partial
+    monkeypatch.setattr(fill_mod, "_load_partial",
+                        lambda *a: loaded.append(a[0]) or load(*a))
+    got = avalanche_sizes_for(2.0, store_path=db, **kw)
+    monkeypatch.undo()
+    assert loaded == [part] and not part.exists()  # continued from it, then removed
+    ref = avalanche_sizes_for(2.0, **kw)
+    assert got["sizes"].tolist() == ref["sizes"].tolist()
+    assert got["t_discharge"] == ref["t_discharge"] and len(got["events"]) == len(ref["events"])
+
+
 def test_avalanche_point_stopped_by_its_budget_keeps_the_unfinished_avalanche(tmp_path):
     """A run whose wall budget ends before its avalanches (a D = 5 d orifice in a hopper
     10 d wide, which flows for long) returns ``open``, the exits of the avalanche it

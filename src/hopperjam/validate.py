@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -553,11 +554,32 @@ def _finished_result(store, name, n_avalanches, n_orifices):
                          float(c["extra"].get("wall_used", 0.0)), int(np.sum(c["kind"] == GRAIN)))
 
 
-def _start_point(store, name, hopper, height, params, seed, ke_fill, threads):
+def fill_partial_path(store_path, name) -> Path:
+    """The file beside a results database that keeps the unfinished fill of the point
+    ``name`` (:func:`point_name`), so that a call interrupted during the fill continues
+    it (``fill(partial=...)``): ``STORE.fill-<12 hex digits of the name's SHA-1>.partial.npz``.
+    Removed once the filled hopper is committed to the store."""
+    import hashlib
+
+    digest = hashlib.sha1(name.encode()).hexdigest()[:12]
+    return Path(f"{store_path}.fill-{digest}.partial.npz")
+
+
+def _drop_fill_partial(store, run_id):
+    """Remove the partial fill of ``run_id``'s point (its filled hopper is committed)."""
+    fill_partial_path(store.path, store.run_info(run_id)["name"]).unlink(missing_ok=True)
+
+
+def _start_point(store, name, hopper, height, params, seed, ke_fill, threads,
+                 partial_every_s=60.0):
     """Where a point's discharge run starts: the last checkpoint of its stored run, or
     (none yet, or killed before its first checkpoint) a fresh fill. A run row killed
     before its first checkpoint holds no results (they are written only with a
     checkpoint), so the fresh fill goes under that run again rather than a new one.
+    The fill keeps its unfinished state in :func:`fill_partial_path` every
+    ``partial_every_s`` seconds and at a Ctrl-C / SIGTERM (then KeyboardInterrupt), and
+    continues from it when called again; the caller removes it once the filled hopper is
+    committed (:func:`_drop_fill_partial`).
     Returns (run_id, t0 [tau], engine (CPU), rng, DischargeState or None (new: not yet
     opened, nothing committed), wall time [s] used before)."""
     import json
@@ -571,7 +593,8 @@ def _start_point(store, name, hopper, height, params, seed, ke_fill, threads):
         engine, rng, ds, wall_before = load_run(store, rid, threads)
         return rid, _run_t0(store, rid), engine, rng, ds, wall_before
     r = fill(hopper, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
-             threads=threads)
+             threads=threads, partial=fill_partial_path(store.path, name),
+             partial_every_s=partial_every_s)
     t0 = r.engine.state.time
     if rid is None:
         rid = store.new_run(name, json.dumps({"t0": t0}), seed, code_version())
@@ -598,7 +621,9 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
     run under :func:`point_name`, with a checkpoint every ``checkpoint_every_s`` seconds:
     a call for a point already there continues its run (nothing to do when it has its
     avalanches), so an interrupted call loses at most the time since the last
-    checkpoint. None: a temporary database, gone after the call.
+    checkpoint; a call interrupted during the fill keeps the unfinished fill beside the
+    database (:func:`fill_partial_path`) and continues it. None: a temporary database,
+    gone after the call.
 
     Returns dict(sizes (n,), per_orifice (n, n_orifices), unjams (n, n_orifices),
     durations (n,) [tau], events (list of (avalanche, orifice, kind, time)),
@@ -624,13 +649,14 @@ def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avala
             if done is not None:
                 return done
             rid, t0, engine, rng, ds, wall_before = _start_point(
-                store, name, h, height, params, seed, ke_fill, threads)
+                store, name, h, height, params, seed, ke_fill, threads, checkpoint_every_s)
             run = DischargeRun(engine, h.orifice_edges(), h.width, settings, store, rid, rng,
                                n_avalanches=n_avalanches, wall_budget=wall_budget,
                                checkpoint_every_s=checkpoint_every_s, ds=ds,
                                on_avalanche=progress, wall_before=wall_before)
             if ds is None:
                 run.commit()  # the filled hopper: from now on an interrupted call resumes
+                _drop_fill_partial(store, rid)
             try:
                 if run.ds.avalanche < n_avalanches:
                     run.run()
@@ -690,7 +716,7 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
                     todo.append(k)
                     hoppers.append(h)
                     starts.append(_start_point(store, name, h, height, params, seed, ke_fill,
-                                               threads))
+                                               threads, checkpoint_every_s))
             if todo:
                 _batch(todo, points, hoppers, starts, store, settings, n_avalanches,
                        wall_budget, progress, max_steps, out, checkpoint_every_s)
@@ -721,6 +747,7 @@ def _batch(todo, points, hoppers, starts, store, settings, n_avalanches, wall_bu
                                  on_avalanche=cb, wall_before=wall_before))
         if ds is None:
             runs[-1].commit()  # the filled hopper: an interrupted batch resumes from here
+            _drop_fill_partial(store, rid)
     run_replicas(eng, runs, max_steps=max_steps)
     wall = time.perf_counter() - wall0
     for r, run in enumerate(runs):

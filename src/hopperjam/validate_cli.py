@@ -388,8 +388,8 @@ def _validate_avalanches_locked(args, locks) -> int:
     try:
         _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label)
     except KeyboardInterrupt:
-        where = (f"{store_path} keeps each point's avalanches up to where it stopped: "
-                 f"run the same command again to continue" if store_path is not None else
+        where = (f"{store_path} keeps each point's avalanches up to where it stopped (and "
+                 f"an unfinished fill beside it): run the same command again to continue" if store_path is not None else
                  "nothing was kept (--no-store)")
         print(f"validate: interrupted; {where}", file=sys.stderr)
         return 130
