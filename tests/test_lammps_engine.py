@@ -400,13 +400,43 @@ def test_mpirun_two_ranks_matches_one(cli_fill, tmp_path):
     con.close()
 
 
+def _descendants(pid):
+    """{pid: its environment (bytes entries)} of every live process below ``pid`` (mpiexec's
+    hydra proxy and the ranks, each in a session of its own)."""
+    procs = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                procs[int(d.name)] = (ppid, (d / "environ").read_bytes().split(b"\0"))
+            except (OSError, IndexError, ValueError):
+                pass
+    out, todo = {}, [pid]
+    while todo:
+        p = todo.pop()
+        for q, (pp, env) in procs.items():
+            if pp == p and q not in out:
+                out[q] = env
+                todo.append(q)
+    return out
+
+
+def _alive(pid):
+    try:
+        return not Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return False
+
+
 @pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
-@pytest.mark.parametrize("signum, rc", [("SIGTERM", 143), ("SIGINT", 130)])
-def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_path, signum, rc):
+@pytest.mark.parametrize("signum, rc, to", [("SIGTERM", 143, "mpiexec"), ("SIGINT", 130, "mpiexec"),
+                                            ("SIGTERM", None, "rank 1")])
+def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_path, signum, rc,
+                                                                to):
     """SIGTERM (a batch system's time limit) or SIGINT to mpiexec, which passes it to
-    both ranks: they stop at the same check (rank 0's view decides), rank 0 commits
-    there, though no periodic checkpoint was due, and says so in one line; no process
-    is left; the run resumes on two ranks."""
+    both ranks, or SIGTERM to rank 1 alone: both ranks stop at the same check (a signal
+    on any rank stops them all), rank 0 commits there, though no periodic checkpoint was
+    due, and says so in one line; no process is left; the run resumes on two ranks."""
     import signal
     import time
 
@@ -437,13 +467,21 @@ def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_pa
                 pass
             time.sleep(0.1)
         time.sleep(2.0)
-        os.kill(proc.pid, getattr(signal, signum))
+        below = _descendants(proc.pid)
+        ranks = [q for q, env in below.items() if any(e.startswith(b"PMI_RANK=") for e in env)]
+        assert len(ranks) == 2, below
+        target = proc.pid if to == "mpiexec" else next(
+            q for q in ranks if b"PMI_RANK=1" in below[q])
+        os.kill(target, getattr(signal, signum))
         text, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == rc, text
+    if rc is None:  # (mpiexec's status then is the first nonzero rank's)
+        assert proc.returncode in (130, 143), text
+    else:
+        assert proc.returncode == rc, text
     assert "Traceback" not in text
     lines = [ln for ln in text.splitlines() if ln.startswith("hopperjam:")]
     assert len(lines) == 1 and "holds every result up to the interrupt" in lines[0], text
@@ -452,9 +490,7 @@ def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_pa
     n_exits = con.execute("SELECT COUNT(*) FROM exits").fetchone()[0]
     con.close()
     assert step > first[0] and step % 100 == 0
-    ps = subprocess.run(["ps", "-o", "stat=", "-g", str(proc.pid)], capture_output=True,
-                        text=True).stdout.split()
-    assert [s for s in ps if not s.startswith("Z")] == []
+    assert [q for q in below if _alive(q)] == []  # the proxy and both ranks have ended
     cfg.write_text(TINY.format(max_time=t - first[1] + 0.3, fill=cli_fill))
     r = subprocess.run([*hj, "run", "--resume", str(out), str(cfg), "--quiet", "--engine",
                         "lammps"], env=_env(), capture_output=True, text=True, timeout=300)

@@ -524,7 +524,7 @@ def _run_worker(world) -> int:
 
     world.wait_for_root()  # sleeps (does not spin) while rank 0 fills
     plan = world.bcast(None)
-    kw = dict(plan["kw"], sync=world.agree)
+    kw = dict(plan["kw"], sync=world.agree, sync_stop=world.agree_stop)
     if plan["fresh"]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -709,7 +709,7 @@ def _cmd_run(args, world, locks) -> int:
                 seed=rc.seed, kw=dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget,
                                       max_time=max_time, checkpoint_every_s=rc.checkpoint_every))
     if world.size > 1:
-        kw["sync"] = world.agree
+        kw.update(sync=world.agree, sync_stop=world.agree_stop)
     if started_fresh:
         _share_plan(world, fresh=True, blob=fill_ck.read_bytes() if world.size > 1 else None,
                     **plan)

@@ -3,7 +3,8 @@
 Every rank runs the same hopperjam code on the same gathered data (same seeds), so
 every decision is the same on every rank, except those taken on wall-clock time
 (checkpoints, the wall budget): those go through :meth:`World.agree`, which takes
-rank 0's decision. Only rank 0 writes files. mpi4py (``pip install hopperjam[lammps]``)
+rank 0's decision, and a held signal, which stops every rank if any rank has it
+(:meth:`World.agree_stop`). Only rank 0 writes files. mpi4py (``pip install hopperjam[lammps]``)
 is imported only when the job has more than one rank.
 
 The rank and size are read from the launcher's environment (MPICH/Hydra: PMI_RANK,
@@ -44,6 +45,15 @@ class World:
     def agree(self, flag):
         """Rank 0's ``flag`` on every rank (a decision taken on wall-clock time)."""
         return flag if self.comm is None else self.comm.bcast(flag, root=0)
+
+    def agree_stop(self, requested, over):
+        """Whether to stop a run, the same on every rank: (``requested`` on any rank -- a
+        SIGINT / SIGTERM that reached only some ranks stops them all --, rank 0's
+        ``over``: a wall-budget decision). One collective."""
+        if self.comm is None:
+            return bool(requested), bool(over)
+        views = self.comm.allgather((bool(requested), bool(over)))
+        return any(r for r, _ in views), views[0][1]
 
     def bcast(self, obj):
         return obj if self.comm is None else self.comm.bcast(obj, root=0)

@@ -66,11 +66,12 @@ class Stopper(Operation):
         elif r.max_time is not None and sim.time >= r.max_time:
             sim.stop()
         else:
-            # a SIGINT / SIGTERM held by the run's DeferredStop, decided with the wall
-            # budget by rank 0's view under MPI (sync): every rank stops at the same step
+            # a SIGINT / SIGTERM held by the run's DeferredStop (on any rank under MPI),
+            # and the wall budget by rank 0's view (sync_stop): every rank stops at the
+            # same step
             req = r.stop_request is not None and r.stop_request.requested
             over = r.wall_budget is not None and _time.monotonic() - r.t_start >= r.wall_budget
-            interrupted, over = r.sync((req, over))
+            interrupted, over = r.sync_stop(req, over)
             if interrupted:
                 r.interrupted = True
                 sim.stop()
@@ -88,6 +89,10 @@ class DischargeRun:
     ``wall_before`` [s]: wall time the run used before this invocation (a resumed run's
     is read from its checkpoint); :meth:`wall_used` adds this invocation's, and every
     checkpoint keeps it. ``wall_budget`` counts this invocation only.
+    ``sync(flag)``, ``sync_stop(requested, over)``: under MPI every rank's decisions made
+    the same (:meth:`~hopperjam.engines.mpi.World.agree`: rank 0's view of a wall-clock
+    decision; :meth:`~hopperjam.engines.mpi.World.agree_stop`: a held signal on any
+    rank, the wall budget by rank 0); by default each rank's own.
 
     A SIGINT or SIGTERM during :meth:`run` stops the run at its next check (at most
     ``settings.check_every`` steps on), where it commits everything so far with a
@@ -107,10 +112,11 @@ class DischargeRun:
     def __init__(self, engine, edges, width, settings: DischargeSettings, store: Store, run_id,
                  rng, n_avalanches=100, wall_budget=None, max_time=None, checkpoint_every_s=60.0,
                  ds: DischargeState | None = None, on_avalanche=None, on_check=None, sync=None,
-                 wall_before=0.0):
+                 sync_stop=None, wall_before=0.0):
         self.engine = engine
         self.wall_before = float(wall_before)
         self.sync = sync if sync is not None else (lambda flag: flag)
+        self.sync_stop = sync_stop if sync_stop is not None else (lambda req, over: (req, over))
         self.settings = settings
         self.store = store
         self.run_id = run_id
