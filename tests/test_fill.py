@@ -169,6 +169,31 @@ def test_an_interrupted_fill_continues_from_its_partial_file_bit_for_bit(
     assert r.state.box == ref.state.box and r.state.step == ref.state.step
 
 
+def test_a_remote_stop_stops_the_fill_as_a_signal_does(small_fill, tmp_path, one_thread):
+    """``remote_stop`` (another MPI rank's signal, World.stop_asked) True at the 3rd check:
+    the fill stops there, writes its partial file and raises KeyboardInterrupt, with no
+    signal of its own; continued, it is the uninterrupted fill."""
+    from hopperjam.checkpoint import blob_summary
+
+    h, ref, _ = small_fill
+    part = tmp_path / "fill.partial.npz"
+    asked = []
+
+    def third():
+        asked.append(1)
+        return len(asked) >= 3
+
+    with pytest.raises(KeyboardInterrupt):
+        fill(h, 15, partial=part, partial_every_s=1e9, remote_stop=third, **SMALL)
+    assert len(asked) == 3
+    assert blob_summary(part.read_bytes())["step"] == 3 * SMALL["check_every"]
+    r = fill(h, 15, partial=part, remote_stop=lambda: False, **SMALL)
+    assert (r.settled, r.time, r.ke_per_grain) == (ref.settled, ref.time, ref.ke_per_grain)
+    a, b = _by_pid(r.state), _by_pid(ref.state)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
 def test_a_partial_fill_of_other_settings_is_refused(small_fill, tmp_path, one_thread):
     h, _, _ = small_fill
     part = tmp_path / "fill.partial.npz"

@@ -498,6 +498,95 @@ def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_pa
     assert len(_exits(db)) >= n_exits
 
 
+def _wait_for(cond, proc, what, limit=240.0):
+    import time
+
+    t0 = time.monotonic()
+    while not cond():
+        assert proc.poll() is None, f"ended before {what}: {proc.stdout.read()}"
+        assert time.monotonic() - t0 < limit, f"no {what} within {limit:g} s"
+        time.sleep(0.05)
+
+
+@pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
+@pytest.mark.parametrize("to", ["mpiexec", "rank 1"])
+def test_mpirun_interrupted_during_the_fill_keeps_it_and_continues_it(tmp_path, to):
+    """SIGTERM during the fill that rank 0 makes while rank 1 waits, to mpiexec (both
+    ranks) or to rank 1 alone (passed on to rank 0): rank 0's fill stops at its next
+    check and keeps its partial file, rank 1 is released; status 143, one line, no
+    MPI abort, no process left. Run again, the fill continues from that file (and,
+    stopped again, keeps a later state). (Before: rank 0 said "error: Interrupted()" and
+    aborted the job with status 2; a signal to rank 1 alone left the job hanging.)"""
+    import signal
+
+    from hopperjam.checkpoint import blob_summary
+
+    try:
+        import mpi4py  # noqa: F401
+    except ImportError:
+        pytest.skip("mpi4py not installed (pip install hopperjam[lammps])")
+    cfg = tmp_path / "f.toml"  # never settles before t_max = 200 tau: a long fill
+    cfg.write_text(tiny_hopper(ke_threshold=1e-14).replace("t_max = 40.0", "t_max = 200.0")
+                   + "[run]\nn_avalanches = 3\nseed = 3\ncheckpoint_every = 0.2\n")
+    out = tmp_path / "out"
+    part = out / "fill.partial.npz"
+    hj = [_mpiexec(), "-np", "2", sys.executable, "-m", "hopperjam.cli", "run", str(cfg),
+          "--out", str(out), "--engine", "lammps", "--quiet"]
+    times = []
+    for call in range(2):
+        proc = subprocess.Popen(hj, env=_env(), start_new_session=True, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        try:
+            if call == 0:  # the fill has written its partial file: it is filling
+                _wait_for(part.is_file, proc, "partial fill")
+            else:  # ... and continued from it, written again later
+                _wait_for(lambda: blob_summary(part.read_bytes())["time"] > times[0], proc,
+                          "continued fill")
+            below = _descendants(proc.pid)
+            ranks = {next(e for e in env if e.startswith(b"PMI_RANK=")): q
+                     for q, env in below.items() if any(e.startswith(b"PMI_RANK=") for e in env)}
+            assert len(ranks) == 2, below
+            os.kill(proc.pid if to == "mpiexec" else ranks[b"PMI_RANK=1"], signal.SIGTERM)
+            text, _ = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        assert proc.returncode == 143, text
+        assert "Traceback" not in text and "Abort" not in text, text
+        lines = [ln for ln in text.splitlines() if ln.startswith("hopperjam:")]
+        times.append(blob_summary(part.read_bytes())["time"])
+        said = (f"hopperjam: interrupted during the fill; {part} keeps it "
+                f"(t = {times[-1]:.2f} tau): run the same command again to continue")
+        if call == 0:
+            assert lines == [said], text
+        else:
+            assert lines == [f"hopperjam: continuing the interrupted fill in {part} "
+                             f"(t = {times[0]:.2f} tau)", said], text
+        assert [q for q in below if _alive(q)] == []
+        assert not (out / "fill.ckpt.npz").exists()
+    assert times[1] > times[0]
+
+
+@pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
+def test_mpirun_error_before_the_run_is_one_line(cli_fill, tmp_path):
+    """An error on rank 0 before the run (here: the cpu engine asked for on two ranks)
+    ends both ranks with status 2 and the one line, without MPI's abort message."""
+    try:
+        import mpi4py  # noqa: F401
+    except ImportError:
+        pytest.skip("mpi4py not installed (pip install hopperjam[lammps])")
+    cfg = tmp_path / "e.toml"
+    cfg.write_text(TINY.format(max_time=1.0, fill=cli_fill))
+    r = subprocess.run([_mpiexec(), "-np", "2", sys.executable, "-m", "hopperjam.cli", "run",
+                        str(cfg), "--out", str(tmp_path / "o"), "--engine", "cpu", "--quiet"],
+                       env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2
+    assert r.stdout == "" and r.stderr.splitlines() == [
+        "hopperjam: error: mpirun with 2 ranks: only the LAMMPS engine runs on several ranks "
+        "(use --engine lammps or engine.kind = \"lammps\")"], r.stderr
+
+
 # ------------------------------------------------------------- engine choice, validate
 def _args(engine):
     import argparse

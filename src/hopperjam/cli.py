@@ -167,7 +167,7 @@ def _out_dir(path) -> Path:
 PARTIAL_FILL = "fill.partial.npz"
 
 
-def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
+def fill_from_config(cfg, hopper, threads, quiet=False, out=None, remote_stop=None):
     """The sedimentation fill of ``hopper`` with the settings of ``cfg`` (its [fill],
     [contact] and [grains] sections), with a progress bar unless ``quiet``; returns
     the :class:`~hopperjam.fill.FillResult` (settled or not).
@@ -175,7 +175,8 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
     ``out``: the folder whose ``fill.partial.npz`` keeps the unfinished fill (every
     ``run.checkpoint_every`` s, and at Ctrl-C / SIGTERM, which then ends the command
     with one line saying so): a fill there continues from it. The caller removes it
-    (:func:`_drop_partial`) once the fill is saved."""
+    (:func:`_drop_partial`) once the fill is saved. ``remote_stop``: as in
+    :func:`~hopperjam.fill.fill` (another MPI rank's signal)."""
     from .fill import fill
 
     f = cfg.fill
@@ -190,7 +191,8 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
                     ke_threshold=f.ke_threshold, t_max=f.t_max,
                     packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
                     threads=threads, check_every=f.check_every, hold=f.hold, progress=bar,
-                    partial=partial, partial_every_s=cfg.run.checkpoint_every)
+                    partial=partial, partial_every_s=cfg.run.checkpoint_every,
+                    remote_stop=remote_stop)
     except ValueError as e:
         if partial is not None and str(e).startswith(str(partial)):
             raise UserError(str(e)) from None
@@ -222,7 +224,7 @@ def _drop_partial(out):
         pass
 
 
-def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
+def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False, remote_stop=None):
     """Fill the hopper by sedimentation, write DIR/fill.ckpt.npz, fill.data, fill.gsd,
     config.toml and print the summary (a warning when it did not settle); returns the
     :class:`~hopperjam.fill.FillResult`."""
@@ -230,7 +232,7 @@ def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
     from .io import gsd_writer, lammps_data  # noqa: F401
 
     f = cfg.fill
-    res = fill_from_config(cfg, hopper, threads, quiet=quiet, out=out)
+    res = fill_from_config(cfg, hopper, threads, quiet=quiet, out=out, remote_stop=remote_stop)
     wall = res.wall_s  # every call's, when an interrupted fill was continued
     _write_fill_outputs(out, cfg_path, res, cfg, wall)
     _drop_partial(out)
@@ -514,7 +516,25 @@ def _lammps_threads(args, cfg):
 
 def _run_worker(world) -> int:
     """MPI ranks > 0 of ``hopperjam run``: the same protocol on the same (gathered)
-    data as rank 0, from the plan rank 0 broadcasts; nothing is written."""
+    data as rank 0, from the plan rank 0 broadcasts; nothing is written.
+
+    A SIGINT / SIGTERM here is held from the start: while rank 0 fills, it is passed on
+    to rank 0, whose fill stops as at its own signal and which then releases this rank;
+    in the run, it stops every rank at the next check (``World.agree_stop``). The status
+    is then 128 + the signal (130 when the signal reached only other ranks), and rank 0
+    alone says what was kept."""
+    from .stopsignals import DeferredStop
+
+    held = DeferredStop()
+    try:
+        with held:
+            rc = _run_worker_held(world, held)
+    except KeyboardInterrupt:
+        rc = 130
+    return 128 + held.signum if held.signum is not None else rc
+
+
+def _run_worker_held(world, held) -> int:
     import warnings
 
     import numpy as np
@@ -522,8 +542,10 @@ def _run_worker(world) -> int:
     from .engines import convert_engine
     from .protocol.run import DischargeRun, engine_from_bytes
 
-    world.wait_for_root()  # sleeps (does not spin) while rank 0 fills
+    world.wait_for_root(held=held)  # sleeps (does not spin) while rank 0 fills
     plan = world.bcast(None)
+    if "stop" in plan:  # rank 0 ended before the run (an interrupt, an error: it says so)
+        return plan["stop"]
     kw = dict(plan["kw"], sync=world.agree, sync_stop=world.agree_stop)
     if plan["fresh"]:
         with warnings.catch_warnings():
@@ -541,7 +563,7 @@ def _run_worker(world) -> int:
     if plan["fresh"]:
         run.commit()
     try:
-        run.run()
+        run.run(stop_request=held)
     except KeyboardInterrupt:  # stopped with rank 0 at the same check; rank 0 says so
         return 130
     return 0
@@ -552,13 +574,16 @@ def _share_plan(world, **plan):
     if world.size > 1:
         world.wait_for_root()
         world.bcast(plan)
+        world.plan_shared = True
 
 
 def cmd_run(args) -> int:
     """``hopperjam run``. Under mpirun (LAMMPS engine) rank 0 does everything the
     one-process run does; the other ranks wait (sleeping) for its plan -- the starting
     engine's bytes, the protocol settings -- and then run the same protocol with it
-    (:func:`_run_worker`), writing nothing. An error on rank 0 aborts the whole job."""
+    (:func:`_run_worker`), writing nothing. An error or interrupt on rank 0 before it
+    has shared the plan (in the fill, say) ends the other ranks quietly
+    (:meth:`~hopperjam.engines.mpi.World.release`); one after aborts the whole job."""
     world = _run_world()
     if world.size == 1:
         with contextlib.ExitStack() as locks:
@@ -568,7 +593,11 @@ def cmd_run(args) -> int:
     try:
         with contextlib.ExitStack() as locks:
             return _cmd_run(args, world, locks)
-    except BaseException as e:  # the other ranks wait in a collective call: end them all
+    except BaseException as e:
+        if not world.plan_shared:  # the others wait for the plan: they end with this status
+            world.release(130 if isinstance(e, KeyboardInterrupt) else EXIT_USER_ERROR)
+            raise  # (said and mapped to the status by main, as on one rank)
+        # the other ranks wait in a collective call of the run: end them all
         if not isinstance(e, SystemExit):
             _err(e if isinstance(e, (UserError, ValueError, RuntimeError)) else repr(e))
         sys.stderr.flush()
@@ -678,7 +707,8 @@ def _cmd_run(args, world, locks) -> int:
         else:
             print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
                   file=sys.stderr)
-            res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
+            res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet),
+                             remote_stop=world.stop_asked if world.size > 1 else None)
             if not res.settled:
                 raise UserError(f"the fill did not settle within fill.t_max = {cfg.fill.t_max:g} "
                                 f"tau (raise fill.t_max or fill.ke_threshold, or set "

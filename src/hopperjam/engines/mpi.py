@@ -30,13 +30,23 @@ def launcher_size() -> int:
     return 1
 
 
+#: the tag of a rank's message to rank 0 that a signal arrived there while it waited
+STOP_TAG = 20816
+
+
 class World:
-    """rank, size and the few collective operations hopperjam needs."""
+    """rank, size and the few collective operations hopperjam needs.
+
+    ``plan_shared``: whether rank 0 has sent the other ranks, waiting in
+    :meth:`wait_for_root`, what to do (:meth:`bcast` of the run's plan, or
+    :meth:`release`)."""
 
     def __init__(self, comm=None):
         self.comm = comm
         self.rank = 0 if comm is None else comm.Get_rank()
         self.size = 1 if comm is None else comm.Get_size()
+        self.plan_shared = False
+        self._asked = False
 
     @property
     def root(self) -> bool:
@@ -67,14 +77,47 @@ class World:
         parts = self.comm.allgather(a)
         return np.concatenate(parts, axis=0) if parts else a
 
-    def wait_for_root(self, poll_s=0.05):
+    def wait_for_root(self, poll_s=0.05, held=None):
         """A barrier that sleeps while it waits (MPI barriers spin and would steal a
-        core from rank 0 during a long fill)."""
+        core from rank 0 during a long fill). ``held``: a rank > 0's
+        :class:`~hopperjam.stopsignals.DeferredStop`; once it holds a signal, rank 0 is
+        told (:meth:`ask_root_to_stop`), so that its fill stops as at a signal of its own
+        (:meth:`stop_asked`) and it releases the ranks."""
         if self.comm is None:
             return
         req = self.comm.Ibarrier()
         while not req.Test():
+            if held is not None and held.requested:
+                self.ask_root_to_stop()
             time.sleep(poll_s)
+
+    def ask_root_to_stop(self):
+        """Rank > 0: tell rank 0, once, that a SIGINT / SIGTERM arrived here."""
+        if self.comm is None or self.root or self._asked:
+            return
+        self._asked = True
+        self.comm.send(True, dest=0, tag=STOP_TAG)  # a few bytes: sent eagerly, no wait
+
+    def stop_asked(self) -> bool:
+        """Rank 0: whether a rank > 0 has asked to stop (:meth:`ask_root_to_stop`); once
+        True, stays True."""
+        if self.comm is not None and self.root and not self._asked:
+            from mpi4py import MPI  # noqa: PLC0415  (imported by the comm's maker)
+
+            while self.comm.iprobe(source=MPI.ANY_SOURCE, tag=STOP_TAG):
+                self.comm.recv(source=MPI.ANY_SOURCE, tag=STOP_TAG)
+                self._asked = True
+        return self._asked
+
+    def release(self, rc):
+        """Rank 0, ending before it has shared the run's plan (an error, an interrupt):
+        the ranks waiting in :meth:`wait_for_root` end too, with status ``rc``, quietly
+        (rank 0 says why)."""
+        if self.comm is None or self.plan_shared:
+            return
+        self.wait_for_root()
+        self.bcast({"stop": int(rc)})
+        self.plan_shared = True
 
 
 _world = None

@@ -158,11 +158,17 @@ class DischargeRun:
         stopped at an interrupt and committed there)."""
         return self.committed_step == engine_step(self.engine)
 
-    def run(self):
+    def run(self, stop_request=None):
         """Step until the run stops (the class text). Raises KeyboardInterrupt after an
-        interrupt, once its results are committed."""
+        interrupt, once its results are committed. ``stop_request``: a
+        :class:`~hopperjam.stopsignals.DeferredStop` already entered by the caller, which
+        holds the signals for the run (and may hold one already: the run then stops at
+        its first check) and delivers them itself; default: the run's own."""
+        import contextlib
+
         self.interrupted = False
-        with DeferredStop() as req:
+        with (contextlib.nullcontext(stop_request) if stop_request is not None
+              else DeferredStop()) as req:
             self.stop_request = req
             try:
                 self.sim.run()
