@@ -633,3 +633,48 @@ def test_validate_two_grain_rows_and_table():
                  tol=float("nan"), ok=True, unit="tau", note="must exceed 0.025 tau")]
     text = format_table(rows)
     assert "yes [1]" in text and "[1] must exceed 0.025 tau" in text
+
+
+def test_release_aborts_when_a_rank_never_arrives(monkeypatch):
+    """World.release (rank 0 ending before the run): a rank that has ended meanwhile never
+    reaches the barrier; after RELEASE_WAIT_S the job is aborted with the status, not
+    left hanging. With every rank there, the "stop" plan is broadcast instead."""
+    from hopperjam.engines import mpi
+
+    class Comm:
+        def __init__(self, arrives):
+            self.arrives, self.aborted, self.sent = arrives, None, []
+
+        def Get_rank(self):
+            return 0
+
+        def Get_size(self):
+            return 2
+
+        def Ibarrier(self):
+            comm = self
+
+            class Req:
+                def Test(self):
+                    return comm.arrives
+
+            return Req()
+
+        def Abort(self, rc):
+            self.aborted = rc
+            raise SystemExit(rc)  # (MPI_Abort does not return)
+
+        def bcast(self, obj, root=0):
+            self.sent.append(obj)
+            return obj
+
+    monkeypatch.setattr(mpi, "RELEASE_WAIT_S", 0.2)
+    gone = mpi.World(Comm(arrives=False))
+    with pytest.raises(SystemExit):
+        gone.release(130)
+    assert gone.comm.aborted == 130 and gone.comm.sent == []
+    there = mpi.World(Comm(arrives=True))
+    there.release(2)
+    assert there.comm.sent == [{"stop": 2}] and there.plan_shared
+    there.release(2)  # once only
+    assert there.comm.sent == [{"stop": 2}]

@@ -32,6 +32,8 @@ def launcher_size() -> int:
 
 #: the tag of a rank's message to rank 0 that a signal arrived there while it waited
 STOP_TAG = 20816
+#: how long [s] rank 0 waits for the other ranks to take its "stop" (:meth:`World.release`)
+RELEASE_WAIT_S = 60.0
 
 
 class World:
@@ -77,19 +79,24 @@ class World:
         parts = self.comm.allgather(a)
         return np.concatenate(parts, axis=0) if parts else a
 
-    def wait_for_root(self, poll_s=0.05, held=None):
+    def wait_for_root(self, poll_s=0.05, held=None, timeout_s=None):
         """A barrier that sleeps while it waits (MPI barriers spin and would steal a
         core from rank 0 during a long fill). ``held``: a rank > 0's
         :class:`~hopperjam.stopsignals.DeferredStop`; once it holds a signal, rank 0 is
         told (:meth:`ask_root_to_stop`), so that its fill stops as at a signal of its own
-        (:meth:`stop_asked`) and it releases the ranks."""
+        (:meth:`stop_asked`) and it releases the ranks. ``timeout_s``: give up after
+        that long; returns whether every rank arrived."""
         if self.comm is None:
-            return
+            return True
         req = self.comm.Ibarrier()
+        t0 = time.monotonic()
         while not req.Test():
             if held is not None and held.requested:
                 self.ask_root_to_stop()
+            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+                return False
             time.sleep(poll_s)
+        return True
 
     def ask_root_to_stop(self):
         """Rank > 0: tell rank 0, once, that a SIGINT / SIGTERM arrived here."""
@@ -112,10 +119,16 @@ class World:
     def release(self, rc):
         """Rank 0, ending before it has shared the run's plan (an error, an interrupt):
         the ranks waiting in :meth:`wait_for_root` end too, with status ``rc``, quietly
-        (rank 0 says why)."""
+        (rank 0 says why). A rank that has ended meanwhile (a second Ctrl-C a second
+        after the first ends a rank at once) never arrives: after ``RELEASE_WAIT_S`` the
+        job is aborted instead."""
         if self.comm is None or self.plan_shared:
             return
-        self.wait_for_root()
+        if not self.wait_for_root(timeout_s=RELEASE_WAIT_S):
+            import sys
+
+            sys.stderr.flush()
+            self.comm.Abort(int(rc))
         self.bcast({"stop": int(rc)})
         self.plan_shared = True
 
