@@ -291,6 +291,106 @@ def test_dask_local_cluster(tmp_path):
     assert len(_sizes(out / "points" / key)) == 1
 
 
+def test_dask_study_interrupted_stops_its_running_point_which_commits(tmp_path, monkeypatch):
+    """A study on a Dask cluster interrupted (KeyboardInterrupt in the client's wait, as
+    Ctrl-C or SIGTERM give) while its point runs on a worker, where no signal reaches it:
+    the client sets its stop event, the point's run stops at its next check and commits
+    there (no periodic checkpoint was due after the opening one) and the task ends; only
+    then does run() raise. The point's folder is free: the same study again continues
+    the point from that checkpoint and keeps what it had. (Before, the task ran on to
+    its stopping rule, holding the point's folder.)"""
+    import time
+
+    distributed = pytest.importorskip("distributed")
+    from hopperjam import studies
+
+    spec = _spec(tmp_path, n=10 ** 6, max_time=5000.0)  # far too long to end by itself
+    spec.write_text(spec.read_text().replace("checkpoint_every = 5.0", "checkpoint_every = 1e6"))
+    out = tmp_path / "dint"
+    monkeypatch.setattr(studies, "STOP_POLL_S", 0.2)
+
+    def checkpoints():
+        dbs = list(out.glob("points/*/results.sqlite"))
+        if not dbs:
+            return []
+        con = sqlite3.connect(f"file:{dbs[0]}?mode=ro", uri=True)
+        try:
+            return con.execute("SELECT step, time FROM checkpoints").fetchall()
+        except sqlite3.OperationalError:
+            return []
+        finally:
+            con.close()
+
+    seen = {}
+    wait = studies._DaskExec.wait
+
+    def interrupt_once_running(self, futs, timeout):
+        done = wait(self, futs, min(timeout, 0.2))
+        ck = checkpoints()
+        if ck and "open" not in seen:
+            seen["open"] = (ck[0], time.monotonic())
+        if "open" in seen and time.monotonic() - seen["open"][1] > 1.0:
+            raise KeyboardInterrupt  # the point has stepped a second past its opening
+        return done
+
+    monkeypatch.setattr(studies._DaskExec, "wait", interrupt_once_running)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol="tcp", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        with pytest.raises(KeyboardInterrupt):
+            Study.from_file(spec, out).run(scheduler=cluster.scheduler_address, progress=False)
+        (stopped,) = checkpoints()
+        assert stopped[0] > seen["open"][0][0]  # committed at the stop, past the opening
+        time.sleep(1.0)
+        assert checkpoints() == [stopped]  # the task has ended: nothing runs the point
+        (pdir,) = (out / "points").iterdir()
+        before = _sizes(pdir)
+        assert "holds every result up to the interrupt" in (pdir / "log.txt").read_text()
+        monkeypatch.undo()
+        used = studies.read_point(pdir)["t_used"]  # [tau] of discharge at the stop
+        spec.write_text(spec.read_text().replace("max_time = 5000.0",
+                                                 f"max_time = {used + 0.5!r}"))
+        res = Study.from_file(spec, out).run(scheduler=cluster.scheduler_address,
+                                             progress=False)
+    (key,) = res
+    assert "error" not in res[key] and res[key]["reason"] == "budget", res[key]
+    assert studies.read_point(pdir)["t_used"] >= used + 0.5 - 1e-9  # resumed and ran on
+    assert _sizes(pdir)[:len(before)] == before
+
+
+def test_a_fill_task_told_to_stop_keeps_its_partial_fill(tmp_path):
+    """A study's fill task whose thread is told to stop (set_external_stop, as a Dask
+    worker's task is by the study's stop event) stops at its first check, keeps
+    fill.partial.npz and returns "interrupted" (not an error); told nothing, the same
+    task continues that fill and makes it. The stop request is this thread's only."""
+    import threading
+
+    from hopperjam import studies
+    from hopperjam.stopsignals import external_stop, set_external_stop
+
+    spec = _spec(tmp_path)
+    study = Study.from_file(spec, tmp_path / "f")
+    study.prepare()
+    (p,) = study.points
+    fdir = study.fdir(p)
+    prev = set_external_stop(lambda: True)
+    try:
+        other = []
+        t = threading.Thread(target=lambda: other.append(external_stop()))
+        t.start()
+        t.join()
+        assert other == [False] and external_stop()
+        r = studies.fill_task(str(fdir), study.fill_config_text(p))
+    finally:
+        set_external_stop(prev)
+    assert r["interrupted"] and (fdir / "fill.partial.npz").is_file()
+    assert not (fdir / "fill.ckpt.npz").exists()
+    r = studies.fill_task(str(fdir), study.fill_config_text(p))
+    assert not r.get("interrupted") and (fdir / "fill.ckpt.npz").is_file()
+    assert not (fdir / "fill.partial.npz").exists()
+    assert "continuing the interrupted fill" in (fdir / "log.txt").read_text()
+
+
 def test_study_docs_current():
     from pathlib import Path
 

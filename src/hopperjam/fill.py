@@ -254,12 +254,13 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     saved; left there, it is a state of this very fill and does no harm).
     ``remote_stop``: a callable asked at each check; True stops the fill there as a
     signal would (the partial file written, then KeyboardInterrupt): another MPI rank's
-    signal (:meth:`hopperjam.engines.mpi.World.stop_asked`).
+    signal (:meth:`hopperjam.engines.mpi.World.stop_asked`); this thread's
+    :func:`~hopperjam.stopsignals.set_external_stop` is asked too.
     """
     import os
     import time as _time
 
-    from .stopsignals import DeferredStop
+    from .stopsignals import DeferredStop, external_stop
 
     hopper.validate()
     H = float(fill_height)
@@ -315,7 +316,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
                 settled = done = True
             elif st.time >= t_max:
                 done = True
-            remote = remote or (remote_stop is not None and remote_stop())
+            remote = remote or (remote_stop is not None and remote_stop()) or external_stop()
             # a fill that has just ended is saved by the caller, unless a signal waits
             if partial is not None and (stop.requested or remote or (
                     not done and _time.monotonic() - last >= partial_every_s)):

@@ -81,6 +81,28 @@ def restore_sigterm(previous):
         signal.signal(signal.SIGTERM, previous)
 
 
+_EXTERNAL = threading.local()
+
+
+def set_external_stop(fn):
+    """Make ``fn()`` -- True: stop -- a stop request for the discharge runs and fills of
+    this thread, beside the signals, which reach only a process's main thread: how a
+    study tells its tasks on a Dask cluster to stop (:mod:`hopperjam.studies`). They
+    stop at their next check, commit or keep what they have, and end as after a signal
+    (the run's KeyboardInterrupt, status 130). ``fn`` is called at every check, so it
+    must be cheap (rate-limit a remote lookup). None removes it; returns the previous
+    one."""
+    prev = getattr(_EXTERNAL, "fn", None)
+    _EXTERNAL.fn = fn
+    return prev
+
+
+def external_stop() -> bool:
+    """Whether this thread's :func:`set_external_stop` function asks to stop."""
+    fn = getattr(_EXTERNAL, "fn", None)
+    return bool(fn is not None and fn())
+
+
 def terminated() -> bool:
     """Whether a SIGTERM arrived since :func:`install_sigterm`."""
     return _STATE["terminated"]

@@ -66,6 +66,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pydantic_core import PydanticCustomError
 
 from .config import ConfigError, _from_validation_error, _one, parse_config
+from .stopsignals import external_stop, set_external_stop
 from .stopsignals import in_finalizer as _in_finalizer
 from .stopsignals import resend_later
 from .store import exit_count
@@ -576,6 +577,8 @@ def fill_task(fdir: str, config_text: str) -> dict:
     write_atomic(cfg, config_text)
     t0 = time.perf_counter()
     rc = _call_cli(["fill", cfg, "--out", fdir, "--threads", 1, "--quiet"], fdir / "log.txt")
+    if rc == 130 and external_stop():  # told to stop (a Dask task): the fill kept its state
+        return {"fill": str(fdir), "skipped": False, "interrupted": True}
     if rc == 1:  # not settled: the run refuses it; fail the dependent points clearly
         raise RuntimeError(f"fill {fdir}: did not settle within fill.t_max (see {fdir}/log.txt)")
     if rc != 0 or not ck.is_file():
@@ -612,6 +615,9 @@ def point_task(pdir: str, stop: dict) -> dict:
         else:
             argv = ["run", "--resume", pdir, "--threads", 1, "--quiet"]
         rc = _call_cli(argv, log)
+        if rc == 130 and external_stop():  # told to stop (a Dask task): committed there
+            reason = "interrupted"
+            break
         if rc != 0:
             raise RuntimeError(f"point {pdir.name}: {_last_error(log)}")
         after = read_point(pdir)
@@ -760,7 +766,7 @@ class _LocalExec:
     def result(f):
         return f.result()
 
-    def close(self, cancel=False):
+    def close(self, cancel=False, pending=()):
         if cancel:
             # no new point starts (queued ones are cancelled), then the running ones stop
             self.pool.shutdown(wait=False, cancel_futures=True)
@@ -859,9 +865,51 @@ def _worker_sigint(signum, frame):
         raise KeyboardInterrupt
 
 
+#: how often [s] a study's task on a Dask worker looks whether it is told to stop
+STOP_POLL_S = 2.0
+#: how long [s] an interrupted study waits for its Dask tasks to stop and commit
+STOP_WAIT_S = 60.0
+
+
+def _stoppable(event_name, fn, *a):
+    """``fn(*a)`` as a study's task on a Dask worker, where no signal reaches it: it is
+    told to stop by the study's ``distributed.Event`` ``event_name`` (looked at every
+    :data:`STOP_POLL_S` s at the run's or fill's checks,
+    :func:`~hopperjam.stopsignals.set_external_stop`); a task that starts after it is set
+    does nothing."""
+    from distributed import Event
+
+    ev = Event(event_name)
+    seen = {"t": -math.inf, "set": False}
+
+    def asked():
+        if not seen["set"] and time.monotonic() - seen["t"] >= STOP_POLL_S:
+            seen["t"] = time.monotonic()
+            try:
+                seen["set"] = bool(ev.is_set())
+            except Exception:  # noqa: BLE001 -- the scheduler unreachable: go on
+                pass
+        return seen["set"]
+
+    if asked():
+        return {"skipped": True, "interrupted": True}
+    prev = set_external_stop(asked)
+    try:
+        return fn(*a)
+    except KeyboardInterrupt:  # (a profile run ends so when stopped): not a task error
+        if not seen["set"]:
+            raise
+        return {"interrupted": True}
+    finally:
+        set_external_stop(prev)
+
+
 class _DaskExec:
     """A dask.distributed cluster (``Client(address)``); the workers must see the
-    study folder (a shared file system) and have hopperjam installed."""
+    study folder (a shared file system) and have hopperjam installed. Its tasks run
+    under :func:`_stoppable`: an interrupted study (:meth:`close` with ``cancel``) sets
+    its stop event, so the running points stop at their next check and commit, and then
+    waits for them (at most :data:`STOP_WAIT_S`)."""
 
     def __init__(self, address, client=None, local_workers=None):
         try:
@@ -884,9 +932,12 @@ class _DaskExec:
             raise StudyError(f"--scheduler {address}: cannot connect ({e})") from None
         info = self.client.scheduler_info()
         self.workers = max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
+        import uuid
+
+        self.stop_event = f"hopperjam-stop-{uuid.uuid4().hex}"
 
     def submit(self, fn, *a):
-        return self.client.submit(fn, *a, pure=False)
+        return self.client.submit(_stoppable, self.stop_event, fn, *a, pure=False)
 
     def wait(self, futs, timeout):
         from distributed import wait
@@ -902,7 +953,18 @@ class _DaskExec:
     def result(f):
         return f.result()
 
-    def close(self, cancel=False):
+    def close(self, cancel=False, pending=()):
+        """``cancel``: the study was interrupted; its ``pending`` futures are told to stop
+        and waited for (they commit where they stop), then the rest are cancelled."""
+        if cancel and pending:
+            from distributed import Event, wait
+
+            try:
+                Event(self.stop_event, client=self.client).set()
+                wait(list(pending), timeout=STOP_WAIT_S)
+            except Exception:  # noqa: BLE001 -- a timeout, a lost scheduler: close anyway
+                pass
+            self.client.cancel(list(pending))
         if self.own:
             self.client.close()
         if self.cluster is not None:
@@ -1213,7 +1275,7 @@ class Study:
             # exit waiting for them
             old = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
             try:
-                ex.close(cancel=True)
+                ex.close(cancel=True, pending=list(pend))
                 bar.close()
             finally:
                 for s, h in old.items():
@@ -1320,8 +1382,9 @@ def _run_profiles(spec, spec_path, out, *, workers, scheduler, client, log) -> d
     for D, cfg in cfgs:
         futs[ex.submit(profile_task, str(root / f"D{_num(D)}"), dumps_toml(cfg))] = D
     res = {}
+    pend = set(futs)
+    stopped = False
     try:
-        pend = set(futs)
         while pend:
             for f in ex.wait(list(pend), timeout=5.0):
                 pend.discard(f)
@@ -1331,8 +1394,13 @@ def _run_profiles(spec, spec_path, out, *, workers, scheduler, client, log) -> d
                 except Exception as e:  # noqa: BLE001
                     res[futs[f]] = {"error": " ".join(str(e).split())}
                     log(f"hopperjam study: profile D = {futs[f]:g} d failed: {res[futs[f]]}")
+    except KeyboardInterrupt:  # the running profiles stop (on a cluster: told to) and commit
+        stopped = True
+        ex.close(cancel=True, pending=list(pend))
+        raise
     finally:
-        ex.close()
+        if not stopped:
+            ex.close()
     return res
 
 

@@ -10,7 +10,7 @@ import time as _time
 import numpy as np
 
 from ..checkpoint import load_checkpoint, save_checkpoint
-from ..stopsignals import DeferredStop
+from ..stopsignals import DeferredStop, external_stop
 from ..store import Store
 from .discharge import Discharge, DischargeSettings, DischargeState, Open
 from .schedule import Operation, Periodic, Simulation, engine_step
@@ -66,10 +66,11 @@ class Stopper(Operation):
         elif r.max_time is not None and sim.time >= r.max_time:
             sim.stop()
         else:
-            # a SIGINT / SIGTERM held by the run's DeferredStop (on any rank under MPI),
+            # a SIGINT / SIGTERM held by the run's DeferredStop (on any rank under MPI) or
+            # this thread's external stop (a study's task on a Dask worker),
             # and the wall budget by rank 0's view (sync_stop): every rank stops at the
             # same step
-            req = r.stop_request is not None and r.stop_request.requested
+            req = (r.stop_request is not None and r.stop_request.requested) or external_stop()
             over = r.wall_budget is not None and _time.monotonic() - r.t_start >= r.wall_budget
             interrupted, over = r.sync_stop(req, over)
             if interrupted:
