@@ -143,6 +143,45 @@ def test_render_snapshots_and_movies(run_dir, tmp_path):
         render_movie(run_dir, tmp_path / "m.avi")
 
 
+def test_mp4_frames_go_to_ffmpeg_as_they_are_drawn(run_dir, tmp_path, monkeypatch):
+    """An MP4 is streamed: each frame is handed to the writer before the next is drawn
+    (after one probe frame that checks ffmpeg), so a long movie needs the memory of one
+    frame; the file has every --every-th frame. hopperjam render --movie shows a bar
+    over the frames (none with --quiet)."""
+    import imageio.v2 as iio2
+
+    from hopperjam import render
+
+    events = []
+    rgb = render._rgb
+    monkeypatch.setattr(render, "_rgb", lambda fig, size=None: events.append("draw") or
+                        rgb(fig, size))
+    get_writer = iio2.get_writer
+
+    def logging_writer(*a, **kw):
+        w = get_writer(*a, **kw)
+        append = w.append_data
+        w.append_data = lambda im, *b, **k: events.append("append") or append(im, *b, **k)
+        return w
+
+    monkeypatch.setattr(iio2, "get_writer", logging_writer)
+    n = len(RunFrames(run_dir))
+    mp4, note = render_movie(run_dir, tmp_path / "s.mp4", fps=4, every=2)
+    assert note is None and mp4.suffix == ".mp4", note
+    k = len(range(0, n, 2))
+    assert events == ["append"] + ["draw", "append"] * k
+    monkeypatch.undo()
+    with iio2.get_reader(mp4) as r:
+        assert r.count_frames() == k
+    assert not list(tmp_path.glob(".*"))  # no probe or temporary file left
+    r = hj("render", run_dir, "--movie", tmp_path / "c.mp4", "--every", "3")
+    assert r.returncode == 0, r.stderr
+    assert "render: 100%" in r.stderr and f" {len(range(0, n, 3))}/{len(range(0, n, 3))} " \
+        in r.stderr
+    r = hj("render", run_dir, "--movie", tmp_path / "q.mp4", "--every", "3", "--quiet")
+    assert r.returncode == 0 and "render:" not in r.stderr, r.stderr
+
+
 def test_states_from_events_table(tmp_path):
     """Without orifice states in the frames, render takes them from results.sqlite."""
     db = tmp_path / "results.sqlite"

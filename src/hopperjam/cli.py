@@ -1191,7 +1191,7 @@ def cmd_render(args) -> int:
             print(f"wrote {p}")
     if args.movie is not None:
         path, note = render_movie(d, Path(args.movie), fps=args.fps, vmax=args.vmax,
-                                  every=args.every)
+                                  every=args.every, progress=not args.quiet)
         if note:
             print(f"hopperjam render: {note}", file=sys.stderr)
         print(f"wrote {path}")
@@ -1322,6 +1322,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "of the grain speeds drawn)")
     rd.add_argument("--out", default=None, metavar="ODIR",
                     help="folder for the PNGs (default: DIR)")
+    rd.add_argument("--quiet", action="store_true",
+                    help="no progress bar over the movie's frames")
     rd.set_defaults(func=cmd_render)
 
     c = sub.add_parser("config-docs", help="print the configuration reference (Markdown)")

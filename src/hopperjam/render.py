@@ -294,50 +294,84 @@ def _rgb(fig, size=None):
     return np.ascontiguousarray(a)
 
 
-def render_movie(run_dir, path, fps=10.0, vmax=None, every=1):
+def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
     """A movie of every ``every``-th frame of a run folder: MP4 (imageio-ffmpeg) or
     GIF, by the suffix of ``path``. Returns (the path written, a note or None); when
     MP4 cannot be written a GIF with the same stem is written instead and the note
-    says why."""
+    says why. An MP4's frames go to ffmpeg as they are drawn (memory stays that of one
+    frame, whatever the length); a GIF's are kept until the end (1-4 MB each:
+    use MP4 for long movies). ``progress``: a bar over the frames, with an ETA, on
+    stderr. Written under a temporary name, then renamed: an interrupted render leaves
+    no partial movie."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import imageio.v3 as iio
-    import matplotlib.pyplot as plt
 
     check_options(vmax=vmax, movie=path, fps=fps, every=every)
     path = Path(path)
-    suffix = path.suffix.lower()
-    frames = RunFrames(run_dir)
-    try:
-        idx = list(range(0, len(frames), int(every)))
-        vm = vmax if vmax is not None else _vmax_for(frames, idx)
-        imgs, size = [], None
-        f0 = frames.frame(idx[0])
-        fig = _figure_for(f0)
-        for k in idx:
-            fig.clear()
-            draw_frame(frames.frame(k), fig.add_subplot(), vmax=vm, t0=frames.t0)
-            img = _rgb(fig, size)
-            size = size or img.shape[:2]
-            imgs.append(img)
-        plt.close(fig)
-    finally:
-        frames.close()
     note = None
-    if suffix == ".mp4":
+    if path.suffix.lower() == ".mp4":
         try:
+            import imageio.v2 as iio2
             import imageio_ffmpeg  # noqa: F401
-            return _write_atomic(path, lambda p: iio.imwrite(p, np.stack(imgs), fps=fps,
-                                                             codec="libx264",
-                                                             extension=".mp4",
-                                                             plugin="FFMPEG")), None
+
+            def open_mp4(p):
+                return iio2.get_writer(p, format="FFMPEG", fps=fps, codec="libx264",
+                                       macro_block_size=16, ffmpeg_log_level="error")
+
+            # can an MP4 be written at all (ffmpeg, the codec)? one tiny frame, thrown away
+            probe = path.with_name(f".{path.stem}.probe-{os.getpid()}.mp4")
+            try:
+                w = open_mp4(probe)
+                w.append_data(np.zeros((16, 16, 3), np.uint8))
+                w.close()
+            finally:
+                probe.unlink(missing_ok=True)
         except Exception as e:  # no ffmpeg: fall back to GIF
             note = (f"could not write MP4 ({type(e).__name__}: {' '.join(str(e).split())[:120]}; "
                     f"pip install imageio-ffmpeg); wrote a GIF instead")
             path = path.with_suffix(".gif")
+        else:
+            def write(p):
+                w = open_mp4(p)
+                try:
+                    for img in _movie_frames(run_dir, vmax, every, progress):
+                        w.append_data(img)
+                finally:
+                    w.close()
+            return _write_atomic(path, write), None
+    imgs = list(_movie_frames(run_dir, vmax, every, progress))
     return _write_atomic(path, lambda p: iio.imwrite(p, np.stack(imgs), duration=1000.0 / fps,
                                                      loop=0, extension=".gif")), note
+
+
+def _movie_frames(run_dir, vmax, every, progress):
+    """The RGB images (uint8, (h, w, 3), all the same size, multiples of 16 pixels) of
+    every ``every``-th frame of a run folder, drawn one at a time."""
+    import sys
+
+    import matplotlib.pyplot as plt
+    from tqdm import tqdm
+
+    frames = RunFrames(run_dir)
+    try:
+        idx = list(range(0, len(frames), int(every)))
+        vm = vmax if vmax is not None else _vmax_for(frames, idx)
+        size = None
+        fig = _figure_for(frames.frame(idx[0]))
+        try:
+            for k in tqdm(idx, desc="render", unit="frame", disable=not progress,
+                          file=sys.stderr, dynamic_ncols=True):
+                fig.clear()
+                draw_frame(frames.frame(k), fig.add_subplot(), vmax=vm, t0=frames.t0)
+                img = _rgb(fig, size)
+                size = size or img.shape[:2]
+                yield img
+        finally:
+            plt.close(fig)
+    finally:
+        frames.close()
 
 
 def _write_atomic(final, write):
