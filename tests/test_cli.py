@@ -219,3 +219,33 @@ def test_output_into_a_closed_pipe_stops_quietly(tmp_path):
     p.stdout.close()
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 1 and err == ""
+
+
+@pytest.mark.parametrize("env, rank0", [({"PMI_SIZE": "2", "PMI_RANK": "0"}, True),
+                                        ({"PMI_SIZE": "2", "PMI_RANK": "1"}, False),
+                                        ({"OMPI_COMM_WORLD_SIZE": "4",
+                                          "OMPI_COMM_WORLD_RANK": "0"}, True)])
+def test_commands_other_than_run_refuse_several_mpi_ranks(tmp_path, monkeypatch, capsys, env,
+                                                          rank0):
+    """Under mpirun with several ranks (the launcher's environment) a command other than
+    run would run once per rank on the same folder: it stops before anything is made,
+    status 2, one line from rank 0 only. A Slurm batch script given several tasks (its
+    SLURM_NTASKS) is one process, and is not refused."""
+    from hopperjam import cli
+
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    out = tmp_path / "f"
+    assert cli.main(["fill", str(ROOT / "configs" / "quick.toml"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    n = int(next(v for k, v in env.items() if k.endswith("SIZE")))
+    assert err == ([f"hopperjam: error: mpirun with {n} ranks: only 'hopperjam run' (engine "
+                    f"lammps) runs on several ranks; run 'hopperjam fill' without mpirun"]
+                   if rank0 else [])
+    assert not out.exists()
+    for k in env:
+        monkeypatch.delenv(k)
+    monkeypatch.setenv("SLURM_NTASKS", "4")
+    monkeypatch.setenv("SLURM_PROCID", "0")
+    assert cli.main(["config-docs", "--out", str(tmp_path / "c.md")]) == 0
+    assert (tmp_path / "c.md").is_file()

@@ -587,6 +587,22 @@ def test_mpirun_error_before_the_run_is_one_line(cli_fill, tmp_path):
         "(use --engine lammps or engine.kind = \"lammps\")"], r.stderr
 
 
+@pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
+def test_mpirun_of_another_command_is_one_line(tmp_path):
+    """mpiexec -np 2 hopperjam fill: both ranks would fill the same folder (one won its
+    lock, the other failed on it); now status 2, one line from rank 0, nothing made."""
+    cfg = tmp_path / "f.toml"
+    cfg.write_text(tiny_hopper())
+    r = subprocess.run([_mpiexec(), "-np", "2", sys.executable, "-m", "hopperjam.cli", "fill",
+                        str(cfg), "--out", str(tmp_path / "o"), "--quiet"], env=_env(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.splitlines() == [
+        "hopperjam: error: mpirun with 2 ranks: only 'hopperjam run' (engine lammps) runs on "
+        "several ranks; run 'hopperjam fill' without mpirun"], r.stderr
+    assert not (tmp_path / "o").exists()
+
+
 # ------------------------------------------------------------- engine choice, validate
 def _args(engine):
     import argparse

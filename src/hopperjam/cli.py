@@ -1343,6 +1343,16 @@ def main(argv=None) -> int:
     from . import stopsignals
 
     args = build_parser().parse_args(argv)
+    from .engines.mpi import launcher_rank, launcher_size
+
+    ranks = launcher_size(slurm=False)
+    if ranks > 1 and args.func is not cmd_run:
+        # every rank would run the same command on the same folder: one line, from rank 0
+        if launcher_rank() == 0:
+            _err(UserError(f"mpirun with {ranks} ranks: only 'hopperjam run' (engine lammps) "
+                           f"runs on several ranks; run 'hopperjam {args.command}' without "
+                           f"mpirun"))
+        return EXIT_USER_ERROR
     previous = stopsignals.install_sigterm()
     try:
         rc = _run_command(args)

@@ -19,15 +19,29 @@ _ENV = (("PMI_RANK", "PMI_SIZE"), ("OMPI_COMM_WORLD_RANK", "OMPI_COMM_WORLD_SIZE
         ("PMIX_RANK", "OMPI_COMM_WORLD_SIZE"), ("SLURM_PROCID", "SLURM_NTASKS"))
 
 
-def launcher_size() -> int:
-    """Number of ranks the MPI launcher started (1 when not under mpirun)."""
-    for r, s in _ENV:
+def launcher_size(slurm=True) -> int:
+    """Number of ranks the MPI launcher started (1 when not under mpirun). ``slurm``:
+    count Slurm's SLURM_PROCID / SLURM_NTASKS too, which a batch script that was given
+    several tasks also has, though it runs as one process (an MPI world then has one
+    rank: :func:`world` goes by the world's own size)."""
+    for r, s in _ENV if slurm else _ENV[:-1]:
         if s in os.environ and r in os.environ:
             try:
                 return max(1, int(os.environ[s]))
             except ValueError:
                 pass
     return 1
+
+
+def launcher_rank() -> int:
+    """This process's rank as the launcher says (0 when not under mpirun)."""
+    for r, s in _ENV:
+        if s in os.environ and r in os.environ:
+            try:
+                return max(0, int(os.environ[r]))
+            except ValueError:
+                pass
+    return 0
 
 
 #: the tag of a rank's message to rank 0 that a signal arrived there while it waited
@@ -152,4 +166,4 @@ def world() -> World:
     return _world
 
 
-__all__ = ["World", "world", "launcher_size"]
+__all__ = ["World", "world", "launcher_size", "launcher_rank"]
