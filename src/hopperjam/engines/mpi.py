@@ -19,29 +19,30 @@ _ENV = (("PMI_RANK", "PMI_SIZE"), ("OMPI_COMM_WORLD_RANK", "OMPI_COMM_WORLD_SIZE
         ("PMIX_RANK", "OMPI_COMM_WORLD_SIZE"), ("SLURM_PROCID", "SLURM_NTASKS"))
 
 
+def _launcher(slurm=True):
+    """(rank, size) from the first launcher whose variables are set, or None."""
+    for r, s in _ENV if slurm else _ENV[:-1]:
+        if s in os.environ and r in os.environ:
+            try:
+                return max(0, int(os.environ[r])), max(1, int(os.environ[s]))
+            except ValueError:
+                pass
+    return None
+
+
 def launcher_size(slurm=True) -> int:
     """Number of ranks the MPI launcher started (1 when not under mpirun). ``slurm``:
     count Slurm's SLURM_PROCID / SLURM_NTASKS too, which a batch script that was given
     several tasks also has, though it runs as one process (an MPI world then has one
     rank: :func:`world` goes by the world's own size)."""
-    for r, s in _ENV if slurm else _ENV[:-1]:
-        if s in os.environ and r in os.environ:
-            try:
-                return max(1, int(os.environ[s]))
-            except ValueError:
-                pass
-    return 1
+    got = _launcher(slurm)
+    return 1 if got is None else got[1]
 
 
 def launcher_rank() -> int:
     """This process's rank as the launcher says (0 when not under mpirun)."""
-    for r, s in _ENV:
-        if s in os.environ and r in os.environ:
-            try:
-                return max(0, int(os.environ[r]))
-            except ValueError:
-                pass
-    return 0
+    got = _launcher()
+    return 0 if got is None else got[0]
 
 
 #: the tag of a rank's message to rank 0 that a signal arrived there while it waited
