@@ -358,6 +358,68 @@ def test_dask_study_interrupted_stops_its_running_point_which_commits(tmp_path, 
     assert _sizes(pdir)[:len(before)] == before
 
 
+def test_a_dask_task_whose_study_stopped_beating_stops_and_commits(tmp_path, monkeypatch):
+    """A study killed without warning (kill -9 of the client) cannot set its stop event;
+    its tasks stop by themselves once its alive-counter (a distributed.Variable it moves
+    every BEAT_S) has not moved for ORPHAN_S. Here the counter never moves: a fill stops
+    and keeps its partial file, which a live study then continues; a point's run stops
+    (ORPHAN_S = 1.5 s) and commits past where it was, and the task returns reason
+    "interrupted". The study, itself not interrupted, says so in one line for the point
+    and leaves it to be continued."""
+    distributed = pytest.importorskip("distributed")
+    from hopperjam import studies
+
+    logged = []
+    spec = _spec(tmp_path, n=10 ** 6, max_time=0.5)
+    spec.write_text(spec.read_text().replace("checkpoint_every = 5.0", "checkpoint_every = 1e6"))
+    out = tmp_path / "orph"
+    monkeypatch.setattr(studies, "STOP_POLL_S", 0.2)
+    monkeypatch.setattr(studies, "BEAT_S", 0.2)
+
+    def step():
+        con = sqlite3.connect(f"file:{pdir}/results.sqlite?mode=ro", uri=True)
+        try:
+            return con.execute("SELECT step FROM checkpoints").fetchone()[0]
+        finally:
+            con.close()
+
+    beat = studies._DaskExec.beat
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol="tcp", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        addr = cluster.scheduler_address
+        # a study that never beats: the fill stops itself (ORPHAN_S = 0.3 s) and keeps
+        # its partial file; the point waiting for it is reported, not run
+        monkeypatch.setattr(studies._DaskExec, "beat", lambda self: None)
+        monkeypatch.setattr(studies, "ORPHAN_S", 0.3)
+        (key,) = res = Study.from_file(spec, out).run(scheduler=addr, progress=False,
+                                                      log=logged.append)
+        assert res[key] == {"key": key, "reason": "interrupted"}
+        assert logged == [f"hopperjam study: point {key}: its fill stopped before the end; "
+                          f"run the study again to continue"]
+        (part,) = (out / "fills").glob("*/fill.partial.npz")
+        # the fill continued and 0.5 tau of the point, with a live study
+        monkeypatch.setattr(studies._DaskExec, "beat", beat)
+        monkeypatch.setattr(studies, "ORPHAN_S", 600.0)
+        Study.from_file(spec, out).run(scheduler=addr, progress=False)
+        assert not part.exists() and (part.parent / "fill.ckpt.npz").is_file()
+        pdir = out / "points" / key
+        before = step()
+        # then the point continued far (5000 tau) by a study that never beats
+        logged.clear()
+        spec.write_text(spec.read_text().replace("max_time = 0.5", "max_time = 5000.0"))
+        monkeypatch.setattr(studies, "ORPHAN_S", 1.5)
+        monkeypatch.setattr(studies._DaskExec, "beat", lambda self: None)  # a dead study
+        res = Study.from_file(spec, out).run(scheduler=addr, progress=False,
+                                             log=logged.append)
+    assert res[key]["reason"] == "interrupted", res[key]
+    assert step() > before  # it ran on, then committed where it stopped
+    assert logged == [f"hopperjam study: point {key} stopped before its rule was met; run "
+                      f"the study again to continue"]
+    assert "holds every result up to the interrupt" in (pdir / "log.txt").read_text()
+    assert study_status(out)["points"][0]["state"] == "partial"
+
+
 def test_a_fill_task_told_to_stop_keeps_its_partial_fill(tmp_path):
     """A study's fill task whose thread is told to stop (set_external_stop, as a Dask
     worker's task is by the study's stop event) stops at its first check, keeps

@@ -869,26 +869,44 @@ def _worker_sigint(signum, frame):
 STOP_POLL_S = 2.0
 #: how long [s] an interrupted study waits for its Dask tasks to stop and commit
 STOP_WAIT_S = 60.0
+#: how often [s] a study on Dask tells its tasks it is alive (a counter it increments)
+BEAT_S = 10.0
+#: a study's Dask task stops (and commits) when the study's counter has not moved for
+#: this long [s]: the study was killed without the chance to tell it (kill -9, a lost
+#: login node), and the task would go on alone, holding its point's folder
+ORPHAN_S = 600.0
 
 
-def _stoppable(event_name, fn, *a):
+def _stoppable(event_name, beat_name, fn, *a):
     """``fn(*a)`` as a study's task on a Dask worker, where no signal reaches it: it is
     told to stop by the study's ``distributed.Event`` ``event_name`` (looked at every
     :data:`STOP_POLL_S` s at the run's or fill's checks,
-    :func:`~hopperjam.stopsignals.set_external_stop`); a task that starts after it is set
-    does nothing."""
-    from distributed import Event
+    :func:`~hopperjam.stopsignals.set_external_stop`), and stops by itself when the
+    study's ``distributed.Variable`` ``beat_name`` has not changed for :data:`ORPHAN_S`
+    s (by this worker's clock: the hosts' clocks need not agree). A task that starts
+    after the event is set does nothing."""
+    from distributed import Event, Variable
 
-    ev = Event(event_name)
-    seen = {"t": -math.inf, "set": False}
+    ev, beat = Event(event_name), Variable(beat_name)
+    now = time.monotonic()
+    seen = {"t": -math.inf, "set": False, "beat": None, "moved": now, "looked": now}
 
     def asked():
-        if not seen["set"] and time.monotonic() - seen["t"] >= STOP_POLL_S:
-            seen["t"] = time.monotonic()
-            try:
-                seen["set"] = bool(ev.is_set())
-            except Exception:  # noqa: BLE001 -- the scheduler unreachable: go on
-                pass
+        t = time.monotonic()
+        if seen["set"] or t - seen["t"] < STOP_POLL_S:
+            return seen["set"]
+        seen["t"] = t
+        try:
+            seen["set"] = bool(ev.is_set())
+            if not seen["set"] and t - seen["looked"] >= min(BEAT_S, ORPHAN_S / 4):
+                seen["looked"] = t
+                b = beat.get(timeout=max(STOP_POLL_S, 1.0))
+                if b != seen["beat"]:
+                    seen["beat"], seen["moved"] = b, t
+        except Exception:  # noqa: BLE001 -- the scheduler unreachable: go on
+            pass
+        if t - seen["moved"] >= ORPHAN_S:
+            seen["set"] = True  # the study is gone
         return seen["set"]
 
     if asked():
@@ -909,7 +927,8 @@ class _DaskExec:
     study folder (a shared file system) and have hopperjam installed. Its tasks run
     under :func:`_stoppable`: an interrupted study (:meth:`close` with ``cancel``) sets
     its stop event, so the running points stop at their next check and commit, and then
-    waits for them (at most :data:`STOP_WAIT_S`)."""
+    waits for them (at most :data:`STOP_WAIT_S`); its alive-counter (:meth:`beat`) lets
+    the tasks of a study killed without warning stop by themselves."""
 
     def __init__(self, address, client=None, local_workers=None):
         try:
@@ -934,15 +953,30 @@ class _DaskExec:
         self.workers = max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
         import uuid
 
-        self.stop_event = f"hopperjam-stop-{uuid.uuid4().hex}"
+        from distributed import Variable
+
+        tag = uuid.uuid4().hex
+        self.stop_event, self.beat_name = f"hopperjam-stop-{tag}", f"hopperjam-alive-{tag}"
+        self._beat = Variable(self.beat_name, client=self.client)
+        self._beats, self._beat_t = 0, -math.inf
+        self.beat()
+
+    def beat(self):
+        """Tell the tasks the study is alive (every :data:`BEAT_S` s; from :meth:`wait`)."""
+        if time.monotonic() - self._beat_t >= BEAT_S:
+            self._beats += 1
+            self._beat.set(self._beats)
+            self._beat_t = time.monotonic()
 
     def submit(self, fn, *a):
-        return self.client.submit(_stoppable, self.stop_event, fn, *a, pure=False)
+        return self.client.submit(_stoppable, self.stop_event, self.beat_name, fn, *a,
+                                  pure=False)
 
     def wait(self, futs, timeout):
         from distributed import wait
         from distributed.client import TimeoutError as DTimeout
 
+        self.beat()
         try:
             done, _ = wait(list(futs), timeout=timeout, return_when="FIRST_COMPLETED")
         except (DTimeout, TimeoutError):
@@ -1246,18 +1280,30 @@ class Study:
                         err = None
                     except Exception as e:  # noqa: BLE001 -- reported per point
                         r, err = None, " ".join(str(e).split())
+                    # a Dask task that stopped by itself (_stoppable: the study seemed gone)
+                    stopped = err is None and bool(r and (r.get("interrupted") or
+                                                          r.get("reason") == "interrupted"))
                     if kind == "fill":
                         for p in waiting.pop(obj, []):
-                            if err is None:
+                            if stopped:  # its fill is kept (fill.partial.npz) for a rerun
+                                results[p.key] = {"key": p.key, "reason": "interrupted"}
+                                log(f"hopperjam study: point {p.key}: its fill stopped "
+                                    f"before the end; run the study again to continue")
+                            elif err is None:
                                 g = ex.submit(point_task, str(self.pdir(p)), p.stop.model_dump())
                                 pend[g] = ("point", p)
                             else:
                                 results[p.key] = {"key": p.key, "error": err}
                                 log(f"hopperjam study: point {p.key} failed: {err}")
                     else:
-                        results[obj.key] = r if err is None else {"key": obj.key, "error": err}
+                        results[obj.key] = (r if err is None and "key" in r else
+                                            {"key": obj.key, "reason": "interrupted"}
+                                            if stopped else {"key": obj.key, "error": err})
                         if err is not None:
                             log(f"hopperjam study: point {obj.key} failed: {err}")
+                        elif stopped:
+                            log(f"hopperjam study: point {obj.key} stopped before its rule "
+                                f"was met; run the study again to continue")
                 now = time.monotonic()
                 if progress and (done or now - last_refresh >=
                                  (5.0 if sys.stderr.isatty() else 60.0)):
