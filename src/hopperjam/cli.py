@@ -592,7 +592,9 @@ def cmd_run(args) -> int:
         return _run_worker(world)
     try:
         with contextlib.ExitStack() as locks:
-            return _cmd_run(args, world, locks)
+            rc = _cmd_run(args, world, locks)
+        world.release(rc)  # (a return before the plan was shared: the ranks still wait)
+        return rc
     except BaseException as e:
         if not world.plan_shared:  # the others wait for the plan: they end with this status
             world.release(130 if isinstance(e, KeyboardInterrupt) else EXIT_USER_ERROR)
