@@ -348,8 +348,10 @@ def p1(x):
 
 
 def _sizes_by_fill(runs):
-    """'of a, b and c grains (seed 11) and d and e (seed 23)' of two runs' sizes."""
-    listed = [", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}" for q in runs]
+    """'of a, b and c grains (seed 11) and d and e (seed 23)' of two runs' sizes (a run
+    of one avalanche: its size alone)."""
+    listed = [", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}"
+              if len(q["sizes"]) > 1 else str(q["sizes"][0]) for q in runs]
     return f"of {listed[0]} grains (seed 11) and {listed[1]} (seed 23)"
 
 
@@ -465,7 +467,7 @@ def test_D4_w5_control_sentence_matches_the_data():
     from hopperjam.analysis.core import mean_with_error as mwe
     from hopperjam.validate import compare_sizes, pooled_sizes
     r, pts, par = _D4_two_orifice_point("w5", "**The control of D = 4 d, w = 5 d**",
-                                        "**Where the enhancement comes from**")
+                                        "**D = 4 d, w = 30 d**")
     c = pts["control_w5"]
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], pts["w5"]["width"], 5.0)
     assert c["runs"][0]["seed"] == pts["w5"]["runs"][0]["seed"] == 11  # the same fill
@@ -481,3 +483,32 @@ def test_D4_w5_control_sentence_matches_the_data():
     a = compare_sizes(s11 / 2.0, sc, "greater")
     assert (f"fill and {['no', 'one', 'two', 'three'][s11.size]} avalanches, "
             f"{a['ratio']:.1f} +- {a['err']:.1f}, p = {p1(a['p'])})") in par
+
+
+def test_D4_w30_sentence_matches_the_data():
+    """The D = 4 d, w = 30 d paragraph: each fill's sizes, the unjams, the unfinished
+    exits, s_m and its ratios to s0 and to the widest (40 d) hopper's centred orifice
+    with the one-sided rank tests' p, the censored <s>c/2 and 95 % interval of s_m, and
+    the jam split's g/s0 and k (plot_fig2's)."""
+    from hopperjam.validate import enhancement, pooled_sizes
+    r, pts, par = _D4_two_orifice_point("w30", "**D = 4 d, w = 30 d**",
+                                        "**Where the enhancement comes from**")
+    p = pts["w30"]
+    runs = p["runs"]
+    assert (p["width"], p["w"], p["n_orifices"]) == (50.0, 30.0, 2)
+    assert _sizes_by_fill(runs) in par
+    un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
+    assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
+    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains" in par
+    assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])})" in par
+    e = enhancement(pooled_sizes(p), pooled_sizes(pts["single40"]))
+    assert (f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's of the 40 d "
+            f"hopper") in par
+    assert f"p = {p1(e['p'])})" in par
+    lo, hi = r["s_m_ci"]
+    assert f"<s>c/2 = {r['s_m_c']:.0f} grains" in par
+    assert (f"{lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to {hi / r['s0']:.1f} times "
+            f"s0") in par
+    j = r["split"]
+    assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}, k = {j['k']:.2f}" in par

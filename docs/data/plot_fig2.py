@@ -92,7 +92,7 @@ def plot(rr, out):
     import matplotlib.pyplot as plt
     from matplotlib.ticker import FuncFormatter
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4.6))
     for i, D in enumerate(sorted({r["D"] for r in rr})):
         g = [r for r in rr if r["D"] == D]
         col = f"C{i}"
@@ -130,7 +130,8 @@ def plot(rr, out):
         ax.yaxis.set_minor_formatter(FuncFormatter(_minor_label))
         ax.set_xlabel("w [d] (edge-to-edge gap)")
         ax.set_title(f"({t})", loc="left", fontsize=9)
-        ax.legend(fontsize=7)
+        # below the axes: the data reach every corner of them (w = 30 d at the right)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out, dpi=130)
