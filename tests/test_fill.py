@@ -169,11 +169,13 @@ def test_an_interrupted_fill_continues_from_its_partial_file_bit_for_bit(
     assert r.state.box == ref.state.box and r.state.step == ref.state.step
 
 
-def test_a_remote_stop_stops_the_fill_as_a_signal_does(small_fill, tmp_path, one_thread):
-    """``remote_stop`` (another MPI rank's signal, World.stop_asked) True at the 3rd check:
-    the fill stops there, writes its partial file and raises KeyboardInterrupt, with no
-    signal of its own; continued, it is the uninterrupted fill."""
+def test_an_external_stop_stops_the_fill_as_a_signal_does(small_fill, tmp_path, one_thread):
+    """This thread's external stop (stopsignals.set_external_stop: another MPI rank's
+    signal, World.stop_asked; a Dask task's stop event) True at the 3rd check: the fill
+    stops there, writes its partial file and raises KeyboardInterrupt, with no signal of
+    its own; continued, it is the uninterrupted fill."""
     from hopperjam.checkpoint import blob_summary
+    from hopperjam.stopsignals import set_external_stop
 
     h, ref, _ = small_fill
     part = tmp_path / "fill.partial.npz"
@@ -183,11 +185,15 @@ def test_a_remote_stop_stops_the_fill_as_a_signal_does(small_fill, tmp_path, one
         asked.append(1)
         return len(asked) >= 3
 
-    with pytest.raises(KeyboardInterrupt):
-        fill(h, 15, partial=part, partial_every_s=1e9, remote_stop=third, **SMALL)
+    prev = set_external_stop(third)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            fill(h, 15, partial=part, partial_every_s=1e9, **SMALL)
+    finally:
+        set_external_stop(prev)
     assert len(asked) == 3
     assert blob_summary(part.read_bytes())["step"] == 3 * SMALL["check_every"]
-    r = fill(h, 15, partial=part, remote_stop=lambda: False, **SMALL)
+    r = fill(h, 15, partial=part, **SMALL)
     assert (r.settled, r.time, r.ke_per_grain) == (ref.settled, ref.time, ref.ke_per_grain)
     a, b = _by_pid(r.state), _by_pid(ref.state)
     for key in a:

@@ -167,7 +167,7 @@ def _out_dir(path) -> Path:
 PARTIAL_FILL = "fill.partial.npz"
 
 
-def fill_from_config(cfg, hopper, threads, quiet=False, out=None, remote_stop=None):
+def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
     """The sedimentation fill of ``hopper`` with the settings of ``cfg`` (its [fill],
     [contact] and [grains] sections), with a progress bar unless ``quiet``; returns
     the :class:`~hopperjam.fill.FillResult` (settled or not).
@@ -175,8 +175,7 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None, remote_stop=No
     ``out``: the folder whose ``fill.partial.npz`` keeps the unfinished fill (every
     ``run.checkpoint_every`` s, and at Ctrl-C / SIGTERM, which then ends the command
     with one line saying so): a fill there continues from it. The caller removes it
-    (:func:`_drop_partial`) once the fill is saved. ``remote_stop``: as in
-    :func:`~hopperjam.fill.fill` (another MPI rank's signal)."""
+    (:func:`_drop_partial`) once the fill is saved."""
     from .fill import fill
 
     f = cfg.fill
@@ -191,8 +190,7 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None, remote_stop=No
                     ke_threshold=f.ke_threshold, t_max=f.t_max,
                     packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
                     threads=threads, check_every=f.check_every, hold=f.hold, progress=bar,
-                    partial=partial, partial_every_s=cfg.run.checkpoint_every,
-                    remote_stop=remote_stop)
+                    partial=partial, partial_every_s=cfg.run.checkpoint_every)
     except ValueError as e:
         if partial is not None and str(e).startswith(str(partial)):
             raise UserError(str(e)) from None
@@ -224,7 +222,7 @@ def _drop_partial(out):
         pass
 
 
-def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False, remote_stop=None):
+def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
     """Fill the hopper by sedimentation, write DIR/fill.ckpt.npz, fill.data, fill.gsd,
     config.toml and print the summary (a warning when it did not settle); returns the
     :class:`~hopperjam.fill.FillResult`."""
@@ -232,7 +230,7 @@ def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False, rem
     from .io import gsd_writer, lammps_data  # noqa: F401
 
     f = cfg.fill
-    res = fill_from_config(cfg, hopper, threads, quiet=quiet, out=out, remote_stop=remote_stop)
+    res = fill_from_config(cfg, hopper, threads, quiet=quiet, out=out)
     wall = res.wall_s  # every call's, when an interrupted fill was continued
     _write_fill_outputs(out, cfg_path, res, cfg, wall)
     _drop_partial(out)
@@ -590,6 +588,11 @@ def cmd_run(args) -> int:
             return _cmd_run(args, world, locks)
     if not world.root:
         return _run_worker(world)
+    from .stopsignals import set_external_stop
+
+    # another rank's held signal (World.ask_root_to_stop) stops rank 0's fill and run at
+    # their next check as a signal of its own would
+    prev = set_external_stop(world.stop_asked)
     try:
         with contextlib.ExitStack() as locks:
             rc = _cmd_run(args, world, locks)
@@ -605,6 +608,8 @@ def cmd_run(args) -> int:
         sys.stderr.flush()
         world.comm.Abort(EXIT_USER_ERROR)
         os._exit(EXIT_USER_ERROR)
+    finally:
+        set_external_stop(prev)
 
 
 def _cmd_run(args, world, locks) -> int:
@@ -709,8 +714,7 @@ def _cmd_run(args, world, locks) -> int:
         else:
             print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
                   file=sys.stderr)
-            res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet),
-                             remote_stop=world.stop_asked if world.size > 1 else None)
+            res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
             if not res.settled:
                 raise UserError(f"the fill did not settle within fill.t_max = {cfg.fill.t_max:g} "
                                 f"tau (raise fill.t_max or fill.ke_threshold, or set "

@@ -227,8 +227,7 @@ def _save_partial(path, eng, key, quiet, n_extension, done, settled, ke, wall_s)
 def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
          seed: int = 0, convention="disc", density=None, ke_threshold=1e-8, t_max=200.0,
          packing_fraction=0.82, dilute_spacing=1.25, threads=None, check_every=2000,
-         hold=1, progress=None, partial=None, partial_every_s=60.0,
-         remote_stop=None) -> FillResult:
+         hold=1, progress=None, partial=None, partial_every_s=60.0) -> FillResult:
     """Fill ``hopper`` (plugs closed) to about ``fill_height`` [d] by sedimentation.
 
     N = packing_fraction * width * H / mean grain area grains start at rest on a
@@ -252,10 +251,10 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     -- and with the same thread count the continuation is the uninterrupted fill bit for
     bit. The file is left in place at the end (the caller removes it once the fill is
     saved; left there, it is a state of this very fill and does no harm).
-    ``remote_stop``: a callable asked at each check; True stops the fill there as a
-    signal would (the partial file written, then KeyboardInterrupt): another MPI rank's
-    signal (:meth:`hopperjam.engines.mpi.World.stop_asked`); this thread's
-    :func:`~hopperjam.stopsignals.set_external_stop` is asked too.
+    This thread's :func:`~hopperjam.stopsignals.set_external_stop` is asked at each check
+    too: True stops the fill there as a signal would (the partial file written, then
+    KeyboardInterrupt): a Dask task's stop event, another MPI rank's signal
+    (:meth:`hopperjam.engines.mpi.World.stop_asked`).
     """
     import os
     import time as _time
@@ -316,7 +315,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
                 settled = done = True
             elif st.time >= t_max:
                 done = True
-            remote = remote or (remote_stop is not None and remote_stop()) or external_stop()
+            remote = remote or external_stop()
             # a fill that has just ended is saved by the caller, unless a signal waits
             if partial is not None and (stop.requested or remote or (
                     not done and _time.monotonic() - last >= partial_every_s)):

@@ -87,7 +87,8 @@ _EXTERNAL = threading.local()
 def set_external_stop(fn):
     """Make ``fn()`` -- True: stop -- a stop request for the discharge runs and fills of
     this thread, beside the signals, which reach only a process's main thread: how a
-    study tells its tasks on a Dask cluster to stop (:mod:`hopperjam.studies`). They
+    study tells its tasks on a Dask cluster to stop (:mod:`hopperjam.studies`), and how
+    MPI rank 0 hears of another rank's signal (``hopperjam run`` under mpirun). They
     stop at their next check, commit or keep what they have, and end as after a signal
     (the run's KeyboardInterrupt, status 130). ``fn`` is called at every check, so it
     must be cheap (rate-limit a remote lookup). None removes it; returns the previous
