@@ -303,7 +303,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
                            "packing_fraction": packing_fraction, "ke_threshold": ke_threshold}
         eng = Engine(st, params, threads=threads)
     last = _time.monotonic()
-    remote = False
+    told = False  # an external stop (set_external_stop), not a signal
     with DeferredStop() as stop:
         while not done:
             eng.run(int(check_every))
@@ -315,16 +315,16 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
                 settled = done = True
             elif st.time >= t_max:
                 done = True
-            remote = remote or external_stop()
+            told = told or external_stop()
             # a fill that has just ended is saved by the caller, unless a signal waits
-            if partial is not None and (stop.requested or remote or (
+            if partial is not None and (stop.requested or told or (
                     not done and _time.monotonic() - last >= partial_every_s)):
                 _save_partial(partial, eng, key, quiet, ne, done, settled, ke,
                               wall_before + _time.monotonic() - start)
                 last = _time.monotonic()
-            if stop.requested or remote:
+            if stop.requested or told:
                 break
-    if remote:  # (a signal here was delivered as the context ended: KeyboardInterrupt)
+    if told:  # (a signal here was delivered as the context ended: KeyboardInterrupt)
         raise KeyboardInterrupt
     wall_s = wall_before + _time.monotonic() - start
 

@@ -1296,12 +1296,14 @@ class Study:
                                 results[p.key] = {"key": p.key, "error": err}
                                 log(f"hopperjam study: point {p.key} failed: {err}")
                     else:
-                        results[obj.key] = (r if err is None and "key" in r else
-                                            {"key": obj.key, "reason": "interrupted"}
-                                            if stopped else {"key": obj.key, "error": err})
                         if err is not None:
+                            results[obj.key] = {"key": obj.key, "error": err}
                             log(f"hopperjam study: point {obj.key} failed: {err}")
-                        elif stopped:
+                            continue
+                        # (a task stopped before it began returns no point result)
+                        results[obj.key] = r if "key" in r else {"key": obj.key,
+                                                                 "reason": "interrupted"}
+                        if stopped:
                             log(f"hopperjam study: point {obj.key} stopped before its rule "
                                 f"was met; run the study again to continue")
                 now = time.monotonic()
