@@ -19,6 +19,7 @@ from hopperjam.checkpoint import load_checkpoint, save_checkpoint
 from hopperjam.engine import ContactParams, Engine
 from hopperjam.engines import EngineInterface, convert_engine, make_engine
 from hopperjam.state import GRAIN, PLUG, State
+import procs
 from tiny import tiny_hopper
 
 SKIP_REASON = f"LAMMPS Python module not importable; install it with: {L.INSTALL_HINT}"
@@ -400,32 +401,14 @@ def test_mpirun_two_ranks_matches_one(cli_fill, tmp_path):
     con.close()
 
 
-def _descendants(pid):
-    """{pid: its environment (bytes entries)} of every live process below ``pid`` (mpiexec's
-    hydra proxy and the ranks, each in a session of its own)."""
-    procs = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-                procs[int(d.name)] = (ppid, (d / "environ").read_bytes().split(b"\0"))
-            except (OSError, IndexError, ValueError):
-                pass
-    out, todo = {}, [pid]
-    while todo:
-        p = todo.pop()
-        for q, (pp, env) in procs.items():
-            if pp == p and q not in out:
-                out[q] = env
-                todo.append(q)
+def _ranks(below):
+    """{rank: pid} of the MPI ranks among the pids ``below`` (their PMI_RANK)."""
+    out = {}
+    for q in below:
+        for e in procs.environ(q):
+            if e.startswith(b"PMI_RANK="):
+                out[int(e.split(b"=", 1)[1])] = q
     return out
-
-
-def _alive(pid):
-    try:
-        return not Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return False
 
 
 @pytest.mark.skipif(_mpiexec() is None, reason="mpiexec not found (the mpich wheel ships it)")
@@ -467,11 +450,10 @@ def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_pa
                 pass
             time.sleep(0.1)
         time.sleep(2.0)
-        below = _descendants(proc.pid)
-        ranks = [q for q, env in below.items() if any(e.startswith(b"PMI_RANK=") for e in env)]
-        assert len(ranks) == 2, below
-        target = proc.pid if to == "mpiexec" else next(
-            q for q in ranks if b"PMI_RANK=1" in below[q])
+        below = procs.descendants(proc.pid)
+        ranks = _ranks(below)
+        assert sorted(ranks) == [0, 1], below
+        target = proc.pid if to == "mpiexec" else ranks[1]
         os.kill(target, getattr(signal, signum))
         text, _ = proc.communicate(timeout=120)
     finally:
@@ -490,7 +472,7 @@ def test_mpirun_two_ranks_stopped_by_a_signal_commit_and_resume(cli_fill, tmp_pa
     n_exits = con.execute("SELECT COUNT(*) FROM exits").fetchone()[0]
     con.close()
     assert step > first[0] and step % 100 == 0
-    assert [q for q in below if _alive(q)] == []  # the proxy and both ranks have ended
+    assert [q for q in below if procs.alive(q)] == []  # the proxy and both ranks have ended
     cfg.write_text(TINY.format(max_time=t - first[1] + 0.3, fill=cli_fill))
     r = subprocess.run([*hj, "run", "--resume", str(out), str(cfg), "--quiet", "--engine",
                         "lammps"], env=_env(), capture_output=True, text=True, timeout=300)
@@ -542,11 +524,10 @@ def test_mpirun_interrupted_during_the_fill_keeps_it_and_continues_it(tmp_path, 
             else:  # ... and continued from it, written again later
                 _wait_for(lambda: blob_summary(part.read_bytes())["time"] > times[0], proc,
                           "continued fill")
-            below = _descendants(proc.pid)
-            ranks = {next(e for e in env if e.startswith(b"PMI_RANK=")): q
-                     for q, env in below.items() if any(e.startswith(b"PMI_RANK=") for e in env)}
-            assert len(ranks) == 2, below
-            os.kill(proc.pid if to == "mpiexec" else ranks[b"PMI_RANK=1"], signal.SIGTERM)
+            below = procs.descendants(proc.pid)
+            ranks = _ranks(below)
+            assert sorted(ranks) == [0, 1], below
+            os.kill(proc.pid if to == "mpiexec" else ranks[1], signal.SIGTERM)
             text, _ = proc.communicate(timeout=120)
         finally:
             if proc.poll() is None:
@@ -563,7 +544,7 @@ def test_mpirun_interrupted_during_the_fill_keeps_it_and_continues_it(tmp_path, 
         else:
             assert lines == [f"hopperjam: continuing the interrupted fill in {part} "
                              f"(t = {times[0]:.2f} tau)", said], text
-        assert [q for q in below if _alive(q)] == []
+        assert [q for q in below if procs.alive(q)] == []
         assert not (out / "fill.ckpt.npz").exists()
     assert times[1] > times[0]
 

@@ -16,6 +16,7 @@ from hopperjam.cuda_engine import ReplicaEngine
 from hopperjam.state import GRAIN
 from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
                                parse_study, rel_std_error, study_status)
+import procs
 from tiny import tiny_hopper
 
 # the tiny hopper (tests/tiny.py), settled only to 1e-4 mgd per grain (fast); the study
@@ -575,19 +576,6 @@ def test_study_killed_and_rerun_keeps_avalanches(tmp_path):
     assert row["se"] == pytest.approx(np.std(after, ddof=1) / 2.0)
 
 
-def _children(pid):
-    """The pids of the processes whose parent is ``pid`` (Linux /proc)."""
-    out = []
-    for st in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = st.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(st.parent.name))
-    return out
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl PDEATHSIG: Linux")
 def test_workers_end_with_a_killed_study(tmp_path):
     """kill -9 of the study process alone (not its group): its pool workers end too
@@ -607,7 +595,7 @@ def test_workers_end_with_a_killed_study(tmp_path):
         workers = []
         while not workers and time.monotonic() - t0 < 120 and p.poll() is None:
             time.sleep(0.5)  # the pool's worker: a spawned python (not the resource tracker)
-            workers = [c for c in _children(p.pid) if "spawn_main" in
+            workers = [c for c in procs.children(p.pid) if "spawn_main" in
                        Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
         assert workers, "no worker started"
         os.kill(p.pid, signal.SIGKILL)
