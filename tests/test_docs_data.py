@@ -183,7 +183,7 @@ def test_fig2_rows_match_the_tables():
     quoted += [(float(r[0]), r[1], r[7])
                for r in table("| D [d] | w [d] | hopper [d] | n | s_c")
                if not r[1].startswith("one centred")]
-    assert len(quoted) == sum("ratio_c" in r for r in rows) == 7
+    assert len(quoted) == sum("ratio_c" in r for r in rows) == 8
     for D, w, cell in quoted:
         r = by[(D, float(w))]
         assert_quoted(cell, r["ratio_c"], r["ratio_c_err"], f"D = {D:g}, w = {w}: s_m/s_c")
@@ -347,12 +347,23 @@ def p1(x):
     return f"{x:.0e}".replace("e-0", "e-")
 
 
+def _listed(items):
+    """'a', 'a and b', 'a, b and c'."""
+    items = [str(x) for x in items]
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + f" and {items[-1]}"
+
+
 def _sizes_by_fill(runs):
-    """'of a, b and c grains (seed 11) and d and e (seed 23)' of two runs' sizes (a run
-    of one avalanche: its size alone)."""
-    listed = [", ".join(map(str, q["sizes"][:-1])) + f" and {q['sizes'][-1]}"
-              if len(q["sizes"]) > 1 else str(q["sizes"][0]) for q in runs]
-    return f"of {listed[0]} grains (seed 11) and {listed[1]} (seed 23)"
+    """'of a, b and c grains (seed 11) and d and e (seed 23)' of the runs' sizes (a run
+    of one avalanche: its size alone; three runs: '..., ... (seed 23) and ... (seed 37)')."""
+    listed = [_listed(q["sizes"]) + (" grains" if k == 0 else "") + f" (seed {q['seed']})"
+              for k, q in enumerate(runs)]
+    return "of " + _listed(listed)
+
+
+def _open_by_fill(runs):
+    """'(a and b exits so far)' of the runs' unfinished exits."""
+    return f"({_listed(q['open'] for q in runs)} exits so far)"
 
 
 def _two_fill_point(key, ref, width, start, end):
@@ -366,7 +377,7 @@ def _two_fill_point(key, ref, width, start, end):
     assert _sizes_by_fill(runs) in par
     un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
     assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
-    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    assert _open_by_fill(runs) in par
     return r, pts, par, runs, un
 
 
@@ -383,7 +394,7 @@ def test_two_orifices_D4_sentence_matches_the_data():
     assert f"with {sum(runs[0]['unjams'][big])} unjams)" in par
     assert f"the {runs[0]['sizes'][big]}-grain one" in par
     assert f"{sum(sum(map(sum, q['unjams'])) for q in runs)} in all" in par
-    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    assert _open_by_fill(runs) in par
     assert f"<s>c/2 = {r['s_m_c']:.0f} grains, {r['s_m_c'] / r['s0']:.1f} times s0" in par
     t = sum(sum(q["sizes"]) for q in runs) + r["open"]
     assert f"the T = {t} exits that hold the {r['n']} ends" in par
@@ -467,7 +478,7 @@ def test_D4_w5_control_sentence_matches_the_data():
     from hopperjam.analysis.core import mean_with_error as mwe
     from hopperjam.validate import compare_sizes, pooled_sizes
     r, pts, par = _D4_two_orifice_point("w5", "**The control of D = 4 d, w = 5 d**",
-                                        "**D = 4 d, w = 30 d**")
+                                        "**D = 4 d, w = 30 d, and its control**")
     c = pts["control_w5"]
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], pts["w5"]["width"], 5.0)
     assert c["runs"][0]["seed"] == pts["w5"]["runs"][0]["seed"] == 11  # the same fill
@@ -485,30 +496,66 @@ def test_D4_w5_control_sentence_matches_the_data():
             f"{a['ratio']:.1f} +- {a['err']:.1f}, p = {p1(a['p'])})") in par
 
 
-def test_D4_w30_sentence_matches_the_data():
+def test_D4_w30_and_control_sentence_matches_the_data():
     """The D = 4 d, w = 30 d paragraph: each fill's sizes, the unjams, the unfinished
-    exits, s_m and its ratios to s0 and to the widest (40 d) hopper's centred orifice
-    with the one-sided rank tests' p, the censored <s>c/2 and 95 % interval of s_m, and
-    the jam split's g/s0 and k (plot_fig2's)."""
-    from hopperjam.validate import enhancement, pooled_sizes
-    r, pts, par = _D4_two_orifice_point("w30", "**D = 4 d, w = 30 d**",
+    exits, s_m and its ratios to s0 (pooled and by fill) and to the widest (40 d)
+    hopper's centred orifice with the one-sided rank tests' p, the censored <s>c/2 and
+    95 % interval of s_m, the jam split's g/s0 and k (plot_fig2's); its control (the same
+    hopper and first fill, one orifice open): n, s_c and its ratios to s0 and to the 40 d
+    hopper's centred orifice, the unfinished exits, s_m/s_c pooled and for the control's
+    own fill; and the 30 d sizes against 20 d's."""
+    from hopperjam.analysis.core import mean_with_error as mwe
+    from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
+    r, pts, par = _D4_two_orifice_point("w30", "**D = 4 d, w = 30 d, and its control**",
                                         "**Where the enhancement comes from**")
     p = pts["w30"]
     runs = p["runs"]
     assert (p["width"], p["w"], p["n_orifices"]) == (50.0, 30.0, 2)
+    assert [q["seed"] for q in runs] == [11, 23, 37]
     assert _sizes_by_fill(runs) in par
     un = np.concatenate([np.asarray(q["unjams"]) for q in runs])
     assert f"{int(un.sum())} unjams in {int((un.sum(axis=1) > 0).sum())} of the {r['n']}" in par
-    assert f"({runs[0]['open']} and {runs[1]['open']} exits so far)" in par
+    assert _open_by_fill(runs) in par
     assert f"s_m = {r['s_m']:.0f} +- {r['s_m_err']:.0f} grains" in par
-    assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])})" in par
+    assert f"{r['ratio']:.2f} +- {r['ratio_err']:.2f} times s0 (one-sided p = {p1(r['p'])};" in par
+    s0 = pooled_sizes(pts["single"])
+    for q in runs:
+        if len(q["sizes"]) > 1:  # (a fill of one avalanche has no error of its own)
+            e = enhancement(np.asarray(q["sizes"], float), s0)
+            assert (f"seed {q['seed']}, n = {len(q['sizes'])}: {e['ratio']:.2f} +- "
+                    f"{e['err']:.2f}") in par
     e = enhancement(pooled_sizes(p), pooled_sizes(pts["single40"]))
     assert (f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's of the 40 d "
             f"hopper") in par
-    assert f"p = {p1(e['p'])})" in par
+    assert f"(point single40; p = {p1(e['p'])})" in par
     lo, hi = r["s_m_ci"]
     assert f"<s>c/2 = {r['s_m_c']:.0f} grains" in par
     assert (f"{lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to {hi / r['s0']:.1f} times "
             f"s0") in par
+    assert f"fix s_m to about {round(100 * r['s_m_err'] / r['s_m'])} %" in par
     j = r["split"]
     assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}, k = {j['k']:.2f}" in par
+    c = pts["control_w30"]
+    assert (c["open_orifices"], c["width"], c["w"]) == ([0], 50.0, 30.0)
+    assert c["runs"][0]["seed"] == runs[0]["seed"] == 11  # the same fill
+    sc = pooled_sizes(c)
+    mc, ec = mwe(sc)
+    c0 = compare_sizes(sc, s0, "two-sided")
+    c40 = compare_sizes(sc, pooled_sizes(pts["single40"]), "two-sided")
+    assert (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
+            f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f}) and {c40['ratio']:.2f} +- "
+            f"{c40['err']:.2f} of the 40 d hopper's centred orifice (p = {c40['p']:.2f})") in par
+    assert f"({c['runs'][0]['open']} exits so far)" in par
+    assert (f"s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (one-sided "
+            f"p = {r['p_c']:.2f};") in par
+    s11 = np.asarray(runs[0]["sizes"], float)
+    a = compare_sizes(s11 / 2.0, sc, "greater")
+    assert f"own fill, {a['ratio']:.2f} +- {a['err']:.2f}, p = {a['p']:.2f})" in par
+    (r20,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 20.0]
+    (r5,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 5.0]
+    assert (f"{r5['ratio_c']:.1f} +- {r5['ratio_c_err']:.1f} at w = 5 d, "
+            f"{r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} at 20 d and "
+            f"{r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} at 30 d") in par
+    w = compare_sizes(pooled_sizes(p), pooled_sizes(pts["w20"]), "two-sided")
+    assert (f"the sizes of 30 d against 20 d: {w['ratio']:.2f} +- {w['err']:.2f}, two-sided "
+            f"p = {w['p']:.2f}") in par
