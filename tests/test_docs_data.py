@@ -366,6 +366,24 @@ def _open_by_fill(runs):
     return f"({_listed(q['open'] for q in runs)} exits so far)"
 
 
+def _control_sentence(pts, key, centred=None):
+    """'n = .., s_c = .. +- .. grains, .. +- .. of s0 (two-sided p = ..)' of the control
+    point ``key``, and with ``centred`` (how the text names the 40 d hopper) ' and .. +- ..
+    of CENTRED centred orifice (p = ..)'. Returns (the sentence, the control's sizes)."""
+    from hopperjam.analysis.core import mean_with_error
+    from hopperjam.validate import compare_sizes, pooled_sizes
+    sc = pooled_sizes(pts[key])
+    mc, ec = mean_with_error(sc)
+    c0 = compare_sizes(sc, pooled_sizes(pts["single"]), "two-sided")
+    out = (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
+           f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f})")
+    if centred is not None:
+        c40 = compare_sizes(sc, pooled_sizes(pts["single40"]), "two-sided")
+        out += (f" and {c40['ratio']:.2f} +- {c40['err']:.2f} of {centred} centred orifice "
+                f"(p = {c40['p']:.2f})")
+    return out, sc
+
+
 def _two_fill_point(key, ref, width, start, end):
     """The D = 4 d two-fill point ``key`` and its paragraph (``_D4_two_orifice_point``),
     after the checks both such paragraphs share: the point and the centred-orifice point
@@ -429,7 +447,7 @@ def test_D4_w10_and_control_sentence_matches_the_data():
     control's s_c, its ratios to s0 and to the 40 d hopper's centred orifice, and s_m/s_c
     (plot_fig2's)."""
     from hopperjam.analysis.core import mean_with_error as mwe
-    from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
+    from hopperjam.validate import enhancement, pooled_sizes
     r, pts, par, runs, un = _two_fill_point(
         "w10", "single30", 30.0, "**D = 4 d, w = 10 d, and the control",
         "**The control of D = 4 d, w = 5 d**")
@@ -459,13 +477,7 @@ def test_D4_w10_and_control_sentence_matches_the_data():
     c = pts["control_w20"]
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], 40.0, 20.0)
     assert c["runs"][0]["seed"] == pts["w20"]["runs"][0]["seed"] == 11  # the same fill
-    sc = pooled_sizes(c)
-    mc, ec = mwe(sc)
-    c0 = compare_sizes(sc, pooled_sizes(pts["single"]), "two-sided")
-    c40 = compare_sizes(sc, pooled_sizes(pts["single40"]), "two-sided")
-    assert (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
-            f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f}) and {c40['ratio']:.2f} +- "
-            f"{c40['err']:.2f} of the same hopper's centred orifice (p = {c40['p']:.2f})") in par
+    assert _control_sentence(pts, "control_w20", "the same hopper's")[0] in par
     (r20,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 20.0]
     assert (f"s_m/s_c = {r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} (one-sided "
             f"p = {p1(r20['p_c'])};") in par
@@ -475,18 +487,14 @@ def test_D4_w5_control_sentence_matches_the_data():
     """The control of D = 4 d, w = 5 d: the same 25 d hopper and seed 11 fill as the w = 5 d
     point's first run with one orifice open; its n, s_c and ratio to s0, the unfinished
     exits, and s_m/s_c pooled and for the control's own fill alone."""
-    from hopperjam.analysis.core import mean_with_error as mwe
-    from hopperjam.validate import compare_sizes, pooled_sizes
+    from hopperjam.validate import compare_sizes
     r, pts, par = _D4_two_orifice_point("w5", "**The control of D = 4 d, w = 5 d**",
                                         "**D = 4 d, w = 30 d, and its control**")
     c = pts["control_w5"]
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], pts["w5"]["width"], 5.0)
     assert c["runs"][0]["seed"] == pts["w5"]["runs"][0]["seed"] == 11  # the same fill
-    sc = pooled_sizes(c)
-    mc, ec = mwe(sc)
-    c0 = compare_sizes(sc, pooled_sizes(pts["single"]), "two-sided")
-    assert (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
-            f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f})") in par
+    said, sc = _control_sentence(pts, "control_w5")
+    assert said in par
     assert f"({c['runs'][0]['open']} exits so far)" in par
     assert (f"s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (one-sided "
             f"p = {p1(r['p_c'])};") in par
@@ -504,7 +512,6 @@ def test_D4_w30_and_control_sentence_matches_the_data():
     hopper and first fill, one orifice open): n, s_c and its ratios to s0 and to the 40 d
     hopper's centred orifice, the unfinished exits, s_m/s_c pooled and for the control's
     own fill; and the 30 d sizes against 20 d's."""
-    from hopperjam.analysis.core import mean_with_error as mwe
     from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
     r, pts, par = _D4_two_orifice_point("w30", "**D = 4 d, w = 30 d, and its control**",
                                         "**Where the enhancement comes from**")
@@ -538,13 +545,8 @@ def test_D4_w30_and_control_sentence_matches_the_data():
     c = pts["control_w30"]
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], 50.0, 30.0)
     assert c["runs"][0]["seed"] == runs[0]["seed"] == 11  # the same fill
-    sc = pooled_sizes(c)
-    mc, ec = mwe(sc)
-    c0 = compare_sizes(sc, s0, "two-sided")
-    c40 = compare_sizes(sc, pooled_sizes(pts["single40"]), "two-sided")
-    assert (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
-            f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f}) and {c40['ratio']:.2f} +- "
-            f"{c40['err']:.2f} of the 40 d hopper's centred orifice (p = {c40['p']:.2f})") in par
+    said, sc = _control_sentence(pts, "control_w30", "the 40 d hopper's")
+    assert said in par
     assert f"({c['runs'][0]['open']} exits so far)" in par
     assert (f"s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (one-sided "
             f"p = {r['p_c']:.2f};") in par
