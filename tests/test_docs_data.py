@@ -6,6 +6,7 @@ beside the data (plot_s0.py, plot_avalanches.py) and the package's statistics, s
 table edited by hand, or data added without the table, fails here. Each quoted
 number must match to the digits it is quoted with.
 """
+import functools
 import importlib.util
 import json
 import re
@@ -332,11 +333,23 @@ def test_jam_split_table_matches_the_data():
         assert_quoted(r[6], p["ratio"], p["ratio_err"], f"{what}: s_m/s0")
 
 
+@functools.cache
+def _fig2_rows():
+    """plot_fig2.rows(), computed once for the tests (which only read them)."""
+    return _script("plot_fig2").rows()
+
+
+def _D4_row(w):
+    """plot_fig2.rows()'s row of the D = 4 d two-orifice point at gap ``w`` [d]."""
+    (r,) = [q for q in _fig2_rows() if q["D"] == 4.0 and q["w"] == w]
+    return r
+
+
 def _D4_two_orifice_point(key, start, end):
     """plot_fig2.rows()'s row of the D = 4 d two-orifice point ``key`` of the data,
     the data file's points, and validation.md's text from ``start`` to ``end``."""
     pts = json.loads((DATA / "avalanches_D4.json").read_text())["points"]
-    (r,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == pts[key]["w"]]
+    r = _D4_row(pts[key]["w"])
     text = " ".join(DOC.split())
     i = text.index(start)
     return r, pts, text[i:text.index(end, i)]
@@ -478,7 +491,7 @@ def test_D4_w10_and_control_sentence_matches_the_data():
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], 40.0, 20.0)
     assert c["runs"][0]["seed"] == pts["w20"]["runs"][0]["seed"] == 11  # the same fill
     assert _control_sentence(pts, "control_w20", "the same hopper's")[0] in par
-    (r20,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 20.0]
+    r20 = _D4_row(20.0)
     assert (f"s_m/s_c = {r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} (one-sided "
             f"p = {p1(r20['p_c'])};") in par
 
@@ -553,8 +566,7 @@ def test_D4_w30_and_control_sentence_matches_the_data():
     s11 = np.asarray(runs[0]["sizes"], float)
     a = compare_sizes(s11 / 2.0, sc, "greater")
     assert f"own fill, {a['ratio']:.2f} +- {a['err']:.2f}, p = {a['p']:.2f})" in par
-    (r20,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 20.0]
-    (r5,) = [q for q in _script("plot_fig2").rows() if q["D"] == 4.0 and q["w"] == 5.0]
+    r5, r20 = _D4_row(5.0), _D4_row(20.0)
     assert (f"{r5['ratio_c']:.1f} +- {r5['ratio_c_err']:.1f} at w = 5 d, "
             f"{r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} at 20 d and "
             f"{r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} at 30 d") in par
