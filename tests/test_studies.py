@@ -683,6 +683,9 @@ def test_study_status_states(tmp_path, capsys):
         f"avalanches)\n")
     assert cli.main(["show", str(tmp_path / "nope")]) == 2
     assert capsys.readouterr().err == f"hopperjam: error: {tmp_path / 'nope'}: no such folder\n"
+    assert cli.main(["show", str(tmp_path / "nope.sqlite")]) == 2  # a database's path
+    assert capsys.readouterr().err == (f"hopperjam: error: {tmp_path / 'nope.sqlite'}: "
+                                       f"no such file\n")
     assert cli.main(["show", str(tmp_path)]) == 2
     assert capsys.readouterr().err == f"hopperjam: error: {tmp_path}: no results.sqlite there\n"
     assert cli.main(["study", "status", str(tmp_path)]) == 2

@@ -899,7 +899,9 @@ def cmd_show(args) -> int:
                         f"{out}' shows its points; 'hopperjam show {out}/points/<key>' one "
                         f"point's avalanches)")
     if run_id is None:
-        why = "no such folder" if not out.exists() else (
+        # show takes a run folder or a results database: name the one the path looks like
+        gone = "no such file" if out.suffix in (".sqlite", ".db") else "no such folder"
+        why = gone if not out.exists() else (
             f"no run in {out / RESULTS}" if (out / RESULTS).is_file() else f"no {RESULTS} there")
         part = out / PARTIAL_FILL
         if part.is_file():
