@@ -132,6 +132,21 @@ def test_errors_name_field(kw, field):
     assert isinstance(e.value, ValueError)
 
 
+def test_orifices_too_wide_for_the_hopper_say_the_width_they_need():
+    """Orifices laid out from D and w that run into a wall: the error names the width and
+    says the width they need (the value the user changed may be D or w)."""
+    with pytest.raises(GeometryError) as e:
+        build_walls(Hopper(width=30, wall_height=36, D=4.0, n_orifices=2, w=40.0))
+    assert str(e.value) == (
+        "hopper.width = 30: orifice 0's left edge x = -9 d is closer than 1 d to the left "
+        "wall (the orifices span 2 D + w = 48 d: the width must be at least 50 d, or D or w "
+        "smaller)")
+    with pytest.raises(GeometryError, match=r"span 3 D \+ 2 w = 40 d: the width must be at "
+                                            r"least 42 d, or D or w smaller\)$"):
+        build_walls(Hopper(width=40, wall_height=48, D=4.0, n_orifices=3, w=14.0))
+    build_walls(Hopper(width=50, wall_height=60, D=4.0, n_orifices=2, w=40.0))  # 1 d each side
+
+
 def test_gap_exactly_one_bottom_particle():
     h = Hopper(width=20, wall_height=10, D=3.0, n_orifices=2, w=0.85)
     widths, _, _ = clear_widths(build_walls(h))

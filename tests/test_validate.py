@@ -383,13 +383,15 @@ def test_validate_avalanches_bad_store(tmp_path, capsys, kind):
     (["--avalanches", "--D", "3", "--seed", "0", "-1"], "validate --seed = -1: must be >= 0"),
     (["--avalanches", "--D", "3", "30", "--width", "20"],
      "validate --width = 20 (point D=30, hopper 20 d wide): orifice 0's left edge x = -5 d is "
-     "closer than 1 d to the left wall"),
+     "closer than 1 d to the left wall (the orifices span D = 30 d: the width must be at "
+     "least 32 d, or D smaller)"),
     (["--avalanches", "--D", "3", "--width", "20", "--height", "29"],
      "validate --height = 29 (point D=3, hopper 20 d wide): must be <= 28 d (the hopper's "
      "walls are 30 d high)"),
     (["--beverloo", "--D", "8", "39"],
      "validate --D = 39 (the hopper 40 d wide): orifice 0's left edge x = 0.5 d is closer "
-     "than 1 d to the left wall"),
+     "than 1 d to the left wall (the orifices span D = 39 d: the width must be at least "
+     "41 d, or D smaller)"),
     (["--beverloo", "--t-flow", "1"],
      "validate --t-flow = 1: must be > 3 tau (the first 3 tau of the flow are skipped)"),
 ])

@@ -158,15 +158,23 @@ class Hopper:
             if gap < dmin - _EPS:
                 bad(field, val, f"gap {gap:g} d between orifices {i} and {i + 1} cannot hold "
                                 f"one bottom particle (diameter {dmin:g} d)")
+        # orifices laid out from D and w (centred): say what width they need, since the
+        # value changed may have been D or w rather than the width
+        span = edges[-1, 1] - edges[0, 0]
+        n = len(edges)
+        laid = "D" if n == 1 else f"{n} D + " + ("w" if n == 2 else f"{n - 1} w")
+        need = "" if self.centers is not None else (
+            f" (the orifices span {laid} = {span:g} d: the width must be at least "
+            f"{_fmt(span + 2.0)} d, or {'D' if n == 1 else 'D or w'} smaller)")
+        what = "centers" if self.centers is not None else "width"
         if edges[0, 0] < 1.0 - _EPS:
-            what = "centers" if self.centers is not None else "width"
             bad(what, getattr(self, what),
-                f"orifice 0's left edge x = {edges[0, 0]:g} d is closer than 1 d to the left wall")
+                f"orifice 0's left edge x = {edges[0, 0]:g} d is closer than 1 d to the left "
+                f"wall{need}")
         if edges[-1, 1] > self.width - 1.0 + _EPS:
-            what = "centers" if self.centers is not None else "width"
             bad(what, getattr(self, what),
                 f"orifice {len(edges) - 1}'s right edge x = {edges[-1, 1]:g} d is closer than "
-                f"1 d to the right wall (x = {_fmt(self.width)})")
+                f"1 d to the right wall (x = {_fmt(self.width)}){need}")
 
     # ---------------------------------------------------------- orifices
     def _centers(self):
