@@ -97,7 +97,14 @@ def test_bad_point_is_one_line(tmp_path):
     (tmp_path / "tiny.toml").write_text(TINY)
     spec = parse_study({"base": "tiny.toml", "stop": {"n_avalanches": 5},
                         "series": [{"name": "x", "D": [2.5], "w": [30.0], "n_orifices": [2]}]})
-    with pytest.raises(StudyError, match=r"series\[0\] \(x\) point D = 2.5, w = 30.*hopper"):
+    with pytest.raises(StudyError, match=r"series\[0\] \(x\) point D = 2.5, w = 30, "
+                                         r"n_orifices = 2, seed = 0: config error: hopper"):
+        expand_points(spec, tmp_path / "s.toml")
+    spec = parse_study({"base": "tiny.toml", "stop": {"n_avalanches": 5},  # mu listed:
+                        "series": [{"name": "x", "D": [2.5], "w": [30.0], "n_orifices": [2],
+                                    "mu": [0.4]}]})                        # named in the point
+    with pytest.raises(StudyError, match=r"point D = 2.5, w = 30, n_orifices = 2, mu = 0.4, "
+                                         r"seed = 0: config error: hopper"):
         expand_points(spec, tmp_path / "s.toml")
 
 

@@ -410,7 +410,9 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                             if stop.max_time is not None:
                                 cfg["run"]["max_time"] = float(stop.max_time)
                             where = (f"series[{si}] ({s.name}) point D = {D:g}, w = {w:g}, "
-                                     f"n_orifices = {n}, mu = {mu}, seed = {seed}")
+                                     f"n_orifices = {n}, "
+                                     + ("" if mu is None else f"mu = {mu:g}, ")
+                                     + f"seed = {seed}")
                             try:
                                 c = parse_config(cfg)
                                 c.hopper()
