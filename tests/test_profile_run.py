@@ -171,6 +171,20 @@ def test_validate_profiles_cli(first):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 
 
+def test_validate_profiles_bad_paths_are_one_line(tmp_path, capsys):
+    """validate --profiles: a path that is not there, a folder without profile.csv and a
+    CSV that is not a profile's: one line each naming it, exit 2."""
+    from hopperjam import cli
+    (tmp_path / "x.csv").write_text("a,b\n")
+    for arg, msg in [(tmp_path / "nope", "no such file or folder"),
+                     (tmp_path, "no profile.csv there (not a hopperjam profile output folder)")]:
+        assert cli.main(["validate", "--profiles", str(arg)]) == 2
+        assert capsys.readouterr().err == f"hopperjam: error: --profiles {arg}: {msg}\n"
+    assert cli.main(["validate", "--profiles", str(tmp_path / "x.csv")]) == 2
+    assert capsys.readouterr().err == (f"hopperjam: error: {tmp_path / 'x.csv'}: header "
+                                       f"'a,b' is not 'x,n,v,v_err,u,u_err,T,T_err'\n")
+
+
 def test_profile_needs_one_orifice(tmp_path):
     cfg = tmp_path / "two.toml"
     cfg.write_text(tiny(1.0, D=2.5, extra_hopper="n_orifices = 2\nw = 4.0"))

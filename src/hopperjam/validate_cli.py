@@ -506,8 +506,11 @@ def _validate_profiles(dirs) -> int:
     for d in dirs:
         p = Path(d)
         csv = p / "profile.csv" if p.is_dir() else p
+        if not p.exists():
+            raise UserError(f"--profiles {d}: no such file or folder")
         if not csv.is_file():
-            raise UserError(f"--profiles {d}: no {csv}")
+            raise UserError(f"--profiles {d}: no profile.csv there (not a hopperjam profile "
+                            f"output folder)")
         profs.append(FlowProfile.from_csv(csv))
         names.append(str(d))
     text, ok = profile_report(profs, names)
