@@ -143,6 +143,23 @@ def test_render_snapshots_and_movies(run_dir, tmp_path):
         render_movie(run_dir, tmp_path / "m.avi")
 
 
+def test_snapshot_times_outside_the_trajectory_draw_its_ends_and_say_so(run_dir, tmp_path):
+    """--times before the first frame or after the last: the first or last frame is drawn
+    (the file names its time) and the note says so; a time inside says nothing."""
+    from hopperjam.render import render_snapshots
+
+    t = np.array([f["time"] for f in read_frames(run_dir / "trajectory.gsd")])
+    span = t.max() - t[0]
+    notes = []
+    paths = render_snapshots(run_dir, [-1.0, 0.5 * span, 1e9], tmp_path, note=notes.append)
+    assert [p.name for p in paths][::2] == ["snapshot_t0.00.png", f"snapshot_t{span:.2f}.png"]
+    assert notes == [
+        f"--times -1: before the first frame (the frames run from t = 0 to {span:.2f} tau): "
+        f"drew the first",
+        f"--times 1e+09: after the last frame (the frames run from t = 0 to {span:.2f} tau): "
+        f"drew the last"]
+
+
 def test_mp4_frames_go_to_ffmpeg_as_they_are_drawn(run_dir, tmp_path, monkeypatch):
     """An MP4 is streamed: each frame is handed to the writer before the next is drawn
     (after one probe frame that checks ffmpeg), so a long movie needs the memory of one

@@ -1194,7 +1194,9 @@ def cmd_render(args) -> int:
     check_options(args.times, args.vmax, args.movie, args.fps, args.every)
     out = _out_dir(args.out) if args.out else d
     if args.movie is None or args.times:
-        paths = render_snapshots(d, args.times, out, vmax=args.vmax)
+        paths = render_snapshots(d, args.times, out, vmax=args.vmax,
+                                 note=lambda m: print(f"hopperjam: warning: {m}",
+                                                      file=sys.stderr))
         for p in paths:
             print(f"wrote {p}")
     if args.movie is not None:
@@ -1319,7 +1321,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "--movie, an MP4 (imageio-ffmpeg) or GIF.")
     rd.add_argument("dir", metavar="DIR")
     rd.add_argument("--times", type=float, nargs="+", default=None, metavar="T",
-                    help="simulated times [tau] of the snapshots (the nearest frames)")
+                    help="simulated times [tau] of the snapshots (the nearest frames; one "
+                         "outside the trajectory draws its first or last frame, with a "
+                         "warning)")
     rd.add_argument("--movie", default=None, metavar="OUT.mp4|OUT.gif",
                     help="also write a movie of every --every-th frame")
     rd.add_argument("--fps", type=float, default=10.0, help="movie frames per second (default 10)")

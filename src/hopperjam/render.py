@@ -240,11 +240,13 @@ def check_options(times=None, vmax=None, movie=None, fps=10.0, every=1):
         raise ValueError(f"--every {every}: must be >= 1")
 
 
-def render_snapshots(run_dir, times=None, out_dir=None, vmax=None):
+def render_snapshots(run_dir, times=None, out_dir=None, vmax=None, note=None):
     """PNG snapshots of a run folder at ``times`` [tau] after its first frame (for
     ``hopperjam run``: the opening; the nearest frames; default: the last frame),
     written as OUT/snapshot_t{time}.png with that time (each to a temporary name,
-    then renamed). Returns the paths."""
+    then renamed). ``note(text)``, if given, is told of a time before the first frame
+    or after the last (the nearest frame, the first or the last, is drawn for it).
+    Returns the paths."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -255,6 +257,14 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None):
     out_dir = Path(out_dir) if out_dir is not None else Path(run_dir)
     try:
         idx = [len(frames) - 1] if not times else [frames.nearest(t) for t in times]
+        known = np.asarray(frames.times, float)
+        known = known[np.isfinite(known)]
+        span = float(known.max()) - frames.t0 if known.size else math.nan
+        for t in times or []:
+            if note is not None and span == span and not 0.0 <= t <= span:
+                note(f"--times {t:g}: {'before the first' if t < 0 else 'after the last'} "
+                     f"frame (the frames run from t = 0 to {span:.2f} tau): drew the "
+                     f"{'first' if t < 0 else 'last'}")
         vm = vmax if vmax is not None else _vmax_for(frames, idx)
         paths = []
         for k in idx:
