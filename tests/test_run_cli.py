@@ -258,6 +258,75 @@ def test_resume_without_a_run_is_one_line_exit_2(tmp_path):
     assert "no run" in r.stderr
 
 
+def test_run_fill_and_study_folders_are_not_mixed(tmp_path, capsys):
+    """fill into a folder holding a run would replace the run's fill and config.toml (the
+    run could no longer resume): refused, the folder untouched. A study (study run,
+    reproduce) into a run folder, a run, fill or profile into a study folder, a profile
+    into a run folder (it would overwrite config.toml and add its run to the database)
+    and a run or --resume on a profile folder: refused too. One line each, exit 2,
+    in-process."""
+    from pathlib import Path
+
+    from hopperjam import cli
+    from hopperjam.store import Store
+
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(tiny())
+    run = tmp_path / "run"
+    run.mkdir()
+    st = Store(run / "results.sqlite")
+    st.new_run("r", "", 0, "x")
+    st.close()
+    (run / "config.toml").write_text("the run's own")
+    def files():  # (a reader of a WAL database leaves its -shm and -wal beside it)
+        return sorted(p.name for p in run.iterdir() if not p.name.endswith(("-shm", "-wal")))
+
+    before = files()
+    assert cli.main(["fill", str(cfg), "--out", str(run), "--quiet"]) == 2
+    assert capsys.readouterr().err == (
+        f"hopperjam: error: --out {run}: {run / 'results.sqlite'} holds a run started from "
+        f"the fill there, which a new fill would replace (with its config.toml): choose "
+        f"another --out\n")
+    spec = Path(__file__).parents[1] / "configs" / "studies" / "quick.toml"
+    for argv in (["study", "run", str(spec)], ["reproduce", "--spec", str(spec)]):
+        assert cli.main([*argv, "--out", str(run)]) == 2
+        assert capsys.readouterr().err == (
+            f"hopperjam: error: --out {run}: a run folder ({run / 'results.sqlite'} holds a "
+            f"run of hopperjam run), not a study folder: choose another --out\n")
+    assert files() == before
+    assert (run / "config.toml").read_text() == "the run's own"
+    study = tmp_path / "study"
+    study.mkdir()
+    (study / "study.json").write_text("{}")
+    for cmd in ("fill", "run"):
+        assert cli.main([cmd, str(cfg), "--out", str(study), "--quiet"]) == 2
+        assert capsys.readouterr().err == (
+            f"hopperjam: error: --out {study}: a study folder ({study / 'study.json'}), not a "
+            f"{cmd} folder: choose another --out\n")
+    assert [p.name for p in study.iterdir()] == ["study.json"]
+    assert cli.main(["profile", str(cfg), "--out", str(study), "--quiet"]) == 2
+    assert capsys.readouterr().err.endswith("not a profile folder: choose another --out\n")
+    # a profile's folder (its database holds the run "profile") and a run's
+    assert cli.main(["profile", str(cfg), "--out", str(run), "--quiet"]) == 2
+    assert capsys.readouterr().err == (
+        f"hopperjam: error: --out {run}: {run / 'results.sqlite'} holds a discharge run "
+        f"(hopperjam run), not a profile's: choose another --out\n")
+    assert (run / "config.toml").read_text() == "the run's own"
+    prof = tmp_path / "prof"
+    prof.mkdir()
+    st = Store(prof / "results.sqlite")
+    st.new_run("profile", "{}", 0, "x")
+    st.close()
+    for argv, then in ((["run", str(cfg), "--out", str(prof)], "choose another --out"),
+                       (["run", "--resume", str(prof)],
+                        "the same hopperjam profile command continues it")):
+        assert cli.main(argv) == 2
+        flag = "--resume" if "--resume" in argv else "--out"
+        assert capsys.readouterr().err == (
+            f"hopperjam: error: {flag} {prof}: a profile folder ({prof / 'results.sqlite'} "
+            f"holds the run of hopperjam profile), not a run folder: {then}\n")
+
+
 def _fill_state(path):
     import numpy as np
 

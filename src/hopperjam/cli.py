@@ -144,10 +144,43 @@ def cmd_fill(args) -> int:
     from .lock import folder_lock
 
     with folder_lock(out, f"fill --out {out}"):
+        _not_a_study(out, args.out, "fill")
+        if _existing_run(out) is not None:  # its fill and config.toml are the run's
+            raise UserError(f"--out {args.out}: {out / RESULTS} holds a run started from "
+                            f"the fill there, which a new fill would replace (with its "
+                            f"config.toml): choose another --out")
         _say_if_busy(threads, "fill", args.quiet)
         print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
         res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
     return 0 if res.settled else EXIT_NOT_SETTLED
+
+
+def _not_a_study(out: Path, arg, what: str):
+    """A run's or a fill's --out must not be a study's folder (study.json): its files
+    would land beside the study's index and points."""
+    if (out / "study.json").is_file():
+        raise UserError(f"--out {arg}: a study folder ({out / 'study.json'}), not a {what} "
+                        f"folder: choose another --out")
+
+
+def _not_a_profile(out: Path, what: str):
+    """hopperjam run must not take a profile's folder (its results.sqlite holds the
+    profile run, not a discharge run)."""
+    from .measure.profile import PROFILE_RUN
+
+    if any(name == PROFILE_RUN for _, name in _stored_runs(out)):
+        then = ("the same hopperjam profile command continues it" if what.startswith("--resume")
+                else "choose another --out")
+        raise UserError(f"{what}: a profile folder ({out / RESULTS} holds the run of "
+                        f"hopperjam profile), not a run folder: {then}")
+
+
+def _refuse_run_folder(out: Path, arg):
+    """A study's --out must not be a run's folder (DIR/results.sqlite holding a run of
+    hopperjam run): the study's points and fills would land beside it."""
+    if _existing_run(out) is not None:
+        raise UserError(f"--out {arg}: a run folder ({out / RESULTS} holds a run of "
+                        f"hopperjam run), not a study folder: choose another --out")
 
 
 def _out_dir(path) -> Path:
@@ -436,26 +469,33 @@ def _open_store(out: Path):
     return Store(out / RESULTS)
 
 
-def _existing_run(out: Path):
-    """run_id of the discharge run stored in DIR/results.sqlite, or None (no file, no run)."""
+def _stored_runs(out: Path) -> list:
+    """(run_id, name) of every run stored in DIR/results.sqlite, by run_id; [] for no
+    file or no run (read only)."""
     import sqlite3
 
     db = out / RESULTS
     if not db.exists():
-        return None
+        return []
     try:
         con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
         try:
             has = con.execute("SELECT name FROM sqlite_master WHERE type='table' AND name='runs'"
                               ).fetchone()
             if not has:
-                return None
-            row = con.execute("SELECT run_id FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
+                return []
+            rows = con.execute("SELECT run_id, name FROM runs ORDER BY run_id").fetchall()
         finally:
             con.close()
     except sqlite3.DatabaseError as e:
         raise UserError(f"{db}: not a results database ({e})") from None
-    return None if row is None else int(row[0])
+    return [(int(r), n) for r, n in rows]
+
+
+def _existing_run(out: Path):
+    """run_id of the discharge run stored in DIR/results.sqlite, or None (no file, no run)."""
+    runs = _stored_runs(out)
+    return runs[-1][0] if runs else None
 
 
 class _NoStore:
@@ -640,6 +680,7 @@ def _cmd_run(args, world, locks) -> int:
         if not out.is_dir():
             raise UserError(f"--resume {out}: no such directory")
         locks.enter_context(folder_lock(out, f"run --resume {out}"))
+        _not_a_profile(out, f"--resume {out_arg}")
         run_id = _existing_run(out)
         if run_id is None:
             raise UserError(f"--resume {out}: no run in {out / RESULTS} to resume "
@@ -651,6 +692,8 @@ def _cmd_run(args, world, locks) -> int:
         cfg = load_config(cfg_path)  # before anything is created
         out = _out_dir(out_arg)
         locks.enter_context(folder_lock(out, f"run --out {out}"))
+        _not_a_study(out, out_arg, "run")
+        _not_a_profile(out, f"--out {out_arg}")
         if _existing_run(out) is not None:
             raise UserError(f"--out {out_arg}: {out / RESULTS} already holds a run; "
                             f"resume it with hopperjam run --resume {out_arg}, or choose "
@@ -1146,6 +1189,13 @@ def cmd_profile(args) -> int:
     from .lock import folder_lock
 
     with folder_lock(out, f"profile --out {out}"):
+        from .measure.profile import PROFILE_RUN
+
+        _not_a_study(out, args.out, "profile")
+        if any(name != PROFILE_RUN for _, name in _stored_runs(out)):
+            # the profile would overwrite its config.toml and add its run to the database
+            raise UserError(f"--out {args.out}: {out / RESULTS} holds a discharge run "
+                            f"(hopperjam run), not a profile's: choose another --out")
         return _profile_into(args, cfg, cfg_path, out, threads)
 
 

@@ -50,7 +50,7 @@ def _estimate(study, workers, log):
 
 def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True,
               engine="cpu"):
-    from .cli import Interrupted, UserError, _check_cuda, _out_dir
+    from .cli import Interrupted, UserError, _check_cuda, _out_dir, _refuse_run_folder
     from .studies import Study
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
@@ -61,6 +61,7 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
         _check_cuda()
     study = Study.from_file(spec_path, out)
     _out_dir(out)  # before the speed measurement: a bad --out is one line, at once
+    _refuse_run_folder(Path(out), out)
     from .lock import folder_lock
 
     with folder_lock(out, f"study run --out {out}"):  # (a study already running: at once)
@@ -218,11 +219,12 @@ def cmd_figures(args) -> int:
 def cmd_reproduce(args) -> int:
     from .studies import load_study
 
-    from .cli import _out_dir
+    from .cli import _out_dir, _refuse_run_folder
 
     spec_path = Path(args.spec) if args.spec else preset_path(args.preset)
     spec, p = load_study(spec_path)  # a bad spec or --out: one line, before anything else
     out = _out_dir(args.out)
+    _refuse_run_folder(out, args.out)
     from .lock import folder_lock
 
     with folder_lock(out, f"reproduce --out {out}"):
