@@ -354,22 +354,36 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     assert "(2 of 2 point runs finished there before)" in r.stderr, r.stderr
 
 
-@pytest.mark.parametrize("kind", ["not a database", "folder"])
+@pytest.mark.parametrize("kind", ["not a database", "folder", "a run's database"])
 def test_validate_avalanches_bad_store(tmp_path, capsys, kind):
-    """A --store that is not a results database: one line naming the option and the
-    file, exit 2, the file left as it was."""
+    """A --store that is not a results database, or one that holds a hopperjam run (whose
+    folder's commands would take the points' last run as theirs): one line naming the
+    option and the file, exit 2, the file left as it was (the run's alone in it)."""
+    import sqlite3
+
     from hopperjam import cli
+    from hopperjam.store import Store
 
     path = tmp_path / "x.sqlite"
     if kind == "folder":
         path.mkdir()
+    elif kind == "a run's database":
+        path = tmp_path / "run" / "results.sqlite"
+        path.parent.mkdir()
+        with Store(path) as st:
+            st.new_run("r", "", 0, "x")
     else:
         path.write_text("my notes, not a database\n" * 100)
     rc = cli.main(["validate", "--avalanches", "--D", "3", "--w", "--store", str(path)])
     err = capsys.readouterr().err
     assert rc == 2
     assert err.count("\n") == 1 and f"--store {path}" in err, err
-    if kind != "folder":
+    if kind == "a run's database":
+        assert err.endswith("holds runs that are not validate points (a hopperjam run's or "
+                            "profile's database): give another file\n")
+        with sqlite3.connect(path) as c:
+            assert c.execute("SELECT name FROM runs").fetchall() == [("r",)]
+    elif kind != "folder":
         assert path.read_text() == "my notes, not a database\n" * 100
 
 

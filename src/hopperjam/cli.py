@@ -472,9 +472,14 @@ def _open_store(out: Path):
 def _stored_runs(out: Path) -> list:
     """(run_id, name) of every run stored in DIR/results.sqlite, by run_id; [] for no
     file or no run (read only)."""
+    return _runs_in(out / RESULTS)
+
+
+def _runs_in(db: Path) -> list:
+    """(run_id, name) of every run in the results database ``db``, by run_id; [] for no
+    file or no run (read only); a file that is not one is a UserError."""
     import sqlite3
 
-    db = out / RESULTS
     if not db.exists():
         return []
     try:

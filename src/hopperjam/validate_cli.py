@@ -206,12 +206,20 @@ def _avalanche_store(path, locks) -> Path:
     if path.is_dir():
         raise UserError(f"validate --store {path}: is a folder (give a file, e.g. "
                         f"{path / 'validate-avalanches.sqlite'})")
+    from .cli import _runs_in
+    from .validate import POINT_PREFIX
+
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         locks.enter_context(file_lock(path, f"validate --store {path}"))
         Store(path).close()
     except sqlite3.DatabaseError as e:
         raise UserError(f"validate --store {path}: not a results database ({e})") from None
+    # a run's or a profile's database (DIR/results.sqlite): its folder's commands take
+    # the last run there as theirs, so the points' runs must not land in it
+    if any(not name.startswith(POINT_PREFIX) for _, name in _runs_in(path)):
+        raise UserError(f"validate --store {path}: holds runs that are not validate points "
+                        f"(a hopperjam run's or profile's database): give another file")
     return path
 
 
