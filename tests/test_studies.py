@@ -93,6 +93,39 @@ def test_spec_errors_name_the_field(patch, field):
     assert "\n" not in msg and msg.startswith("study error: ") and field in msg
 
 
+@pytest.mark.parametrize("D, said", [
+    ({"start": 3.0, "stop": 2.0, "step": 0.5}, "series[0].D.stop = 2: must be >= start = 3.0"),
+    ({"start": 3.0, "stop": 4.0}, "series[0].D.step: required key missing"),
+    ({"start": 3.0, "stop": 4.0, "step": -1}, "series[0].D.step = -1: must be > 0"),
+    ([3.0, "x"], "series[0].D[1] = 'x': must be a number"),
+    ("abc", "series[0].D = 'abc': must be a list of numbers or a {start, stop, step} table"),
+])
+def test_a_list_or_range_value_names_only_what_it_was_meant_as(D, said):
+    """A list-or-range value (FloatList) that fits neither: the error speaks of the form
+    it was written in (a table: the range's keys; a list: its items), without pydantic's
+    error for the other form or its branch names in the field."""
+    data = {"base": "tiny.toml", "stop": {"n_avalanches": 5},
+            "series": [{"name": "a", "D": D, "n_orifices": [1]}]}
+    with pytest.raises(StudyError) as e:
+        parse_study(data)
+    assert str(e.value) == f"study error: {said}"
+
+
+@pytest.mark.parametrize("series, n", [({}, "[2] (the default)"), ({"n_orifices": [1, 2]}, "[2]"),
+                                       ({"n_orifices": [3]}, "[3]")])
+def test_a_series_of_several_orifices_needs_its_gap(series, n):
+    """w's default [0] is for one orifice (two at w = 0 overlap): a series with 2 or more
+    orifices and no w says that w is missing, rather than failing at a point's hopper."""
+    data = {"base": "tiny.toml", "stop": {"n_avalanches": 5},
+            "series": [dict({"name": "a", "D": [2.5]}, **series)]}
+    with pytest.raises(StudyError) as e:
+        parse_study(data)
+    assert str(e.value) == (f"study error: series[0].w: required: n_orifices = {n} needs the "
+                            f"gaps between the orifices (w's default, [0], is for one orifice)")
+    parse_study(dict(data, series=[dict(data["series"][0], w=[4.0])]))
+    parse_study(dict(data, series=[{"name": "a", "D": [2.5], "n_orifices": [1]}]))
+
+
 def test_bad_point_is_one_line(tmp_path):
     (tmp_path / "tiny.toml").write_text(TINY)
     spec = parse_study({"base": "tiny.toml", "stop": {"n_avalanches": 5},

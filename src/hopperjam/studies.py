@@ -199,7 +199,8 @@ class Series(_S):
     name: str = Field(description="Name of the series (e.g. `s0`, `sweep`) [-].")
     D: FloatList = Field(description="Orifice widths D [d] (clear opening, edge to edge).")
     w: FloatList = Field(default_factory=lambda: [0.0], description=(
-        "Edge-to-edge gaps w between neighbouring orifices [d]; ignored (0) with one orifice."))
+        "Edge-to-edge gaps w between neighbouring orifices [d]; required where n_orifices "
+        "lists 2 or more, ignored (0) with one orifice."))
     n_orifices: list[int] = Field(default_factory=lambda: [2], description=(
         "Numbers of orifices [-]; 1 gives the single-orifice reference s0(D)."))
     mu: Optional[FloatList] = Field(None, json_schema_extra={"default_text": "the base config's"},
@@ -211,6 +212,18 @@ class Series(_S):
         "study's."))
     stop: Optional[Stop] = Field(None, json_schema_extra={"default_text": "the study's [stop]"},
                                  description="Stopping rule for this series.")
+
+    @model_validator(mode="after")
+    def _gap_given(self):
+        # w's default [0] is for one orifice: two at w = 0 overlap, so say what is missing
+        many = sorted({n for n in self.n_orifices if n > 1})
+        if many and "w" not in self.model_fields_set:
+            raise PydanticCustomError(
+                "config_check", "required: n_orifices = {n} needs the gaps between the "
+                "orifices (w's default, [0], is for one orifice)",
+                {"path": "w", "n": many if "n_orifices" in self.model_fields_set
+                 else f"{many} (the default)", "relative": True})
+        return self
 
 
 class Profiles(_S):
@@ -255,14 +268,55 @@ class StudySpec(_S):
 
 
 # ---------------------------------------------------------------- loading
+def _branch(part) -> str | None:
+    """Which branch of FloatList (a list, or a Range table) a location part names."""
+    if part == "list[float]":
+        return "list"
+    if isinstance(part, str) and (part.startswith("function-after[") or part == "Range"):
+        return "range"
+    return None
+
+
+def _union_errors(errs) -> list:
+    """pydantic reports a FloatList value that fits neither branch with an error per
+    branch ('D.list[float]: must be a list; D.function-after[...].stop: ...'): keep the
+    branch that the value was meant for (a table: the Range's errors; a list: its
+    items'), one error where it is neither, and locations without the branch names."""
+    kept, by_loc = [], {}
+    for err in errs:
+        loc = tuple(err["loc"])
+        k = next((i for i, q in enumerate(loc) if _branch(q)), None)
+        if k is None:
+            kept.append(err)
+            continue
+        err = dict(err, loc=loc[:k] + loc[k + 1:])
+        by_loc.setdefault(loc[:k], []).append((_branch(loc[k]), err))
+    for where, group in by_loc.items():
+        wrong = {"list": "list_type", "range": "model_type"}  # "not this branch's type"
+        real = [(b, e) for b, e in group if not (e["type"] == wrong[b] and
+                                                 len(e["loc"]) == len(where))]
+        if real:
+            kept += [e for _, e in real]
+        else:
+            name = _loc_text(where)
+            kept.append(dict(type="config_check", loc=where, input=group[0][1].get("input"),
+                             msg="must be a list of numbers or a {start, stop, step} table",
+                             ctx={"path": name, "value": group[0][1].get("input")}))
+    return kept
+
+
+def _loc_text(loc) -> str:
+    out = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc)
+    return out.replace(".[", "[")
+
+
 def _spec_error(e: ValidationError, path) -> StudyError:
     # config's formatter, with relative config_check paths completed from the location
-    errs = e.errors()
+    errs = _union_errors(e.errors())
     for err in errs:
         ctx = err.get("ctx") or {}
         if err["type"] == "config_check" and ctx.get("relative"):
-            loc = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in err["loc"])
-            loc = loc.replace(".[", "[")
+            loc = _loc_text(err["loc"])
             ctx["path"] = f"{loc}.{ctx['path']}" if loc else ctx["path"]
     ce = _from_validation_error(_Errs(errs), path)
     return StudyError(str(ce).replace("config error:", "study error:", 1), field=ce.field,
