@@ -522,9 +522,11 @@ def test_D4_w30_and_control_sentence_matches_the_data():
     exits, s_m and its ratios to s0 (pooled and by fill) and to the widest (40 d)
     hopper's centred orifice with the one-sided rank tests' p, the censored <s>c/2 and
     95 % interval of s_m, the jam split's g/s0 and k (plot_fig2's); its control (the same
-    hopper and first fill, one orifice open): n, s_c and its ratios to s0 and to the 40 d
-    hopper's centred orifice, the unfinished exits, s_m/s_c pooled and for the control's
-    own fill; and the 30 d sizes against 20 d's."""
+    hopper and the three runs' fills, one orifice open): its sizes and unfinished exits
+    by fill, the fills' rank test, n, s_c and its ratios to s0 and to the 40 d hopper's
+    centred orifice, its censored mean and 95 % interval, s_m/s_c pooled and fill by
+    fill, the 50 d control against the 40 d one; and the 30 d sizes against 20 d's."""
+    from hopperjam.analysis.core import censored_interval, censored_mean, fill_spread
     from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
     r, pts, par = _D4_two_orifice_point("w30", "**D = 4 d, w = 30 d, and its control**",
                                         "**Where the enhancement comes from**")
@@ -557,15 +559,34 @@ def test_D4_w30_and_control_sentence_matches_the_data():
     assert f"g/s0 = {j['g_ratio']:.2f} +- {j['g_ratio_err']:.2f}, k = {j['k']:.2f}" in par
     c = pts["control_w30"]
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], 50.0, 30.0)
-    assert c["runs"][0]["seed"] == runs[0]["seed"] == 11  # the same fill
+    # the same fills as the two-orifice runs, one control run per fill
+    assert [q["seed"] for q in c["runs"]] == [q["seed"] for q in runs] == [11, 23, 37]
     said, sc = _control_sentence(pts, "control_w30", "the 40 d hopper's")
     assert said in par
-    assert f"({c['runs'][0]['open']} exits so far)" in par
+    assert "15 avalanches finished, " + _sizes_by_fill(c["runs"]) in par
+    assert _open_by_fill(c["runs"]) in par
+    kw = fill_spread([q["sizes"] for q in c["runs"]])
+    assert f"the three fills agree (Kruskal-Wallis p = {kw['p']:.2f})" in par
+    oc = sum(q["open"] for q in c["runs"])
+    lo, hi = censored_interval(sc, oc)
+    assert (f"<s>c = {censored_mean(sc, oc):.0f} grains and the 95 % interval of the "
+            f"control's mean is {lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to "
+            f"{hi / r['s0']:.1f} times s0") in par
     assert (f"s_m/s_c = {r['ratio_c']:.2f} +- {r['ratio_c_err']:.2f} (one-sided "
             f"p = {r['p_c']:.2f};") in par
-    s11 = np.asarray(runs[0]["sizes"], float)
-    a = compare_sizes(s11 / 2.0, sc, "greater")
-    assert f"own fill, {a['ratio']:.2f} +- {a['err']:.2f}, p = {a['p']:.2f})" in par
+    for q, qc in zip(runs, c["runs"]):  # each fill against its own control
+        s = np.asarray(q["sizes"], float)
+        a = compare_sizes(s / 2.0, np.asarray(qc["sizes"], float), "greater")
+        if s.size > 1:
+            assert (f"seed {q['seed']}, {a['ratio']:.2f} +- {a['err']:.2f}, "
+                    f"p = {a['p']:.2f}") in par
+        else:
+            assert f"seed {q['seed']}'s one avalanche, {a['ratio']:.1f} times" in par
+    a = compare_sizes(sc, pooled_sizes(pts["control_w20"]), "two-sided")
+    assert (f"(the two controls against each other: {a['ratio']:.2f} +- {a['err']:.2f}, "
+            f"two-sided p = {a['p']:.2f})") in par
+    c0 = compare_sizes(sc, s0, "two-sided")
+    assert f"gives avalanches {c0['ratio']:.1f} times s0 (three fills, p = {c0['p']:.2f})" in par
     r5, r20 = _D4_row(5.0), _D4_row(20.0)
     assert (f"{r5['ratio_c']:.1f} +- {r5['ratio_c_err']:.1f} at w = 5 d, "
             f"{r20['ratio_c']:.2f} +- {r20['ratio_c_err']:.2f} at 20 d and "
