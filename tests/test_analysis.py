@@ -373,6 +373,20 @@ def test_damaged_point_folder_is_one_line(tmp_path, capsys, point_json, db, why)
         assert err.startswith(f"hopperjam: error: {pdir}/{why}") and err.count("\n") == 1
 
 
+def test_analyze_a_missing_or_plain_folder_is_one_line(tmp_path, capsys):
+    """`hopperjam analyze` / `figures` of a path that does not exist says so, and of a
+    folder without points/ that it is not a study folder: one line, exit 2."""
+    from hopperjam import cli
+
+    for path, why in ((tmp_path / "nope", "no such folder"),
+                      (tmp_path, "not a study folder (no points/)")):
+        for cmd in ("analyze", "figures"):
+            assert cli.main([cmd, str(path)]) == 2
+            err = capsys.readouterr().err
+            assert err == f"hopperjam: error: {path}: {why}\n"
+    assert not (tmp_path / "nope").exists()
+
+
 def _study_point(root, sizes, seed=0, D=2.5, w=0.0, unjams=None, open_exits=0):
     """A point folder of a study at D (point.json; 2.5 d), one orifice (two with
     ``unjams``, each avalanche's unjams per orifice), in the tiny hopper, with ``sizes``

@@ -95,6 +95,8 @@ def load_points(study_dir) -> list[PointData]:
     from ..studies import read_point
 
     root = Path(study_dir) / "points"
+    if not Path(study_dir).is_dir():
+        raise AnalysisError(f"{study_dir}: no such folder")
     if not root.is_dir():
         raise AnalysisError(f"{study_dir}: not a study folder (no points/)")
     import sqlite3
