@@ -249,3 +249,42 @@ def test_render_bad_option_is_one_line_before_any_picture(run_dir, tmp_path, cap
     assert rc == 2 and o == ""
     assert err == f"hopperjam: error: {fill_in(msg)}\n"
     assert not out.exists()
+
+
+def test_show_plot_draws_the_run_timeline(run_dir, tmp_path, capsys):
+    """`hopperjam show DIR --plot FILE` draws the run's timeline (analysis.timeline) from
+    its results.sqlite: every exit on its orifice's curve and in an avalanche's bar or
+    the unfinished one; a bad FILE, a run without exits and a database of several runs
+    without --run are one line each, exit 2, nothing written."""
+    from hopperjam import cli
+    from hopperjam.analysis.timeline import RunTimeline
+    from hopperjam.store import Store
+
+    out = tmp_path / "timeline.png"
+    assert cli.main(["show", str(run_dir), "--plot", str(out)]) == 0
+    assert capsys.readouterr().out.endswith(f"wrote {out}\n") and out.stat().st_size > 0
+    with Store(run_dir / "results.sqlite") as st:
+        tl = RunTimeline.from_store(st, 1)
+        n_exits = len(st.exits(1))
+        sizes = [a["size"] for a in st.avalanches(1)]
+    assert tl.n_orifices == 1 and tl.exit_times(0).size == n_exits > 0
+    assert tl.sizes_per_orifice[:, 0].tolist() == sizes
+    assert sum(sizes) + int(tl.open_exits.sum()) == n_exits
+    # bad input: one line, nothing printed or written
+    db = tmp_path / "two.sqlite"
+    with Store(db) as st:
+        st.new_run("a", "", 0, "v")
+        st.new_run("b", "", 0, "v")
+    for args, why in ((["show", str(run_dir), "--plot", str(tmp_path / "t.xyz")],
+                       f"show --plot {tmp_path / 't.xyz'}: unknown figure format 'xyz'"),
+                      (["show", str(db), "--plot", str(tmp_path / "t.png")],
+                       f"show --plot {tmp_path / 't.png'}: {db} holds 2 runs: choose one "
+                       f"with --run N"),
+                      (["show", str(db), "--run", "2", "--plot", str(tmp_path / "t.png")],
+                       f"show --plot {tmp_path / 't.png'}: run 2: the run has no exits yet")):
+        assert cli.main(args) == 2
+        cap = capsys.readouterr()
+        assert cap.out == "" and cap.err.startswith(f"hopperjam: error: {why}")
+        assert cap.err.count("\n") == 1
+    left = {p.name for p in tmp_path.iterdir()} - {"two.sqlite-wal", "two.sqlite-shm"}
+    assert left == {"timeline.png", "two.sqlite"}

@@ -937,10 +937,26 @@ def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
 
 
 # ---------------------------------------------------------------------- show
+def check_figure_path(option: str, path) -> None:
+    """A UserError, one line naming ``option`` and ``path``, unless matplotlib can write
+    a figure there: a format it knows by the suffix, in a folder that exists."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    suffix = Path(path).suffix.lstrip(".").lower()
+    if suffix not in kinds:
+        raise UserError(f"{option} {path}: unknown figure format "
+                        f"{suffix or '(no suffix)'!r} (one of {', '.join(sorted(kinds))})")
+    if not Path(path).parent.is_dir():
+        raise UserError(f"{option} {path}: no folder {Path(path).parent}")
+
+
 def cmd_show(args) -> int:
     out = Path(args.dir)
+    if args.plot is not None:
+        check_figure_path("show --plot", args.plot)
     if out.is_file():
-        return _show_store(out, args.run)
+        return _show_store(out, args.run, args.plot)
     run_id = _existing_run(out) if out.is_dir() else None
     if run_id is None and (out / "study.json").is_file():
         raise UserError(f"{out}: a study folder, not a run folder ('hopperjam study status "
@@ -962,8 +978,11 @@ def cmd_show(args) -> int:
 
     store = _open_store(out)
     try:
+        draw = _run_plot(store, run_id, args.plot) if args.plot is not None else None
         _print_run(store, run_id)
         status = store.run_info(run_id)["status"]
+        if draw is not None:
+            draw()
     finally:
         store.close()
     h = holder(out)
@@ -973,6 +992,37 @@ def cmd_show(args) -> int:
         print(f"not running now: interrupted after its last checkpoint; "
               f"hopperjam run --resume {out} continues it")
     return 0
+
+
+def _run_plot(store, run_id, path):
+    """``show --plot``: reads the run's timeline and returns the function that draws its
+    figure (:func:`hopperjam.analysis.timeline.timeline_figure`) to a temporary name,
+    renames it to ``path`` and says so; a run with no exits yet is a UserError here,
+    before anything is printed or written."""
+    import matplotlib.pyplot as plt
+
+    from .analysis.core import AnalysisError
+    from .analysis.timeline import RunTimeline, timeline_figure
+    from .render import _write_atomic
+
+    try:
+        tl = RunTimeline.from_store(store, run_id)
+    except AnalysisError as e:
+        raise UserError(f"show --plot {path}: run {run_id}: {e}") from None
+    av = tl.sizes_per_orifice.sum(axis=1)
+    info = store.run_info(run_id)
+    title = (f"run {run_id} ({_run_label(info['name'])}), {tl.n_orifices} orifice"
+             f"{'s' if tl.n_orifices > 1 else ''}: {av.size} avalanches"
+             + (f", <s> = {_mean_se(av.tolist())} grains" if av.size else ""))
+
+    def write(p):
+        plt.close(timeline_figure(tl, p, title))
+
+    def draw():
+        _write_atomic(Path(path), write)
+        print(f"wrote {path}")
+
+    return draw
 
 
 def _mean_se(sizes) -> str:
@@ -1021,7 +1071,7 @@ def _run_label(name) -> str:
         return name
 
 
-def _show_store(path, run=None) -> int:
+def _show_store(path, run=None, plot=None) -> int:
     """``hopperjam show FILE``: the runs of a results database (e.g. the
     ``validate --avalanches`` store), one line each; ``--run N``: that run's table."""
     import sqlite3
@@ -1039,8 +1089,16 @@ def _show_store(path, run=None) -> int:
             raise UserError(f"show --run {run}: no such run in {path} (runs "
                             f"{', '.join(str(r[0]) for r in rows) or 'none'})")
         with Store(path) as st:
+            draw = _run_plot(st, run, plot) if plot is not None else None
             _print_run(st, run)
+            if draw is not None:
+                draw()
         return 0
+    if plot is not None and len(rows) == 1:
+        return _show_store(path, rows[0][0], plot)
+    if plot is not None:
+        raise UserError(f"show --plot {plot}: {path} holds {len(rows)} runs: choose one "
+                        f"with --run N")
     print(f"{path}: {len(rows)} run{'s' if len(rows) != 1 else ''} (sizes in grains; "
           f"hopperjam show {path} --run N for one run's avalanches)")
     print(f"{'run':>4} {'status':>8} {'n':>5} {'<s> +- se':>16}  point")
@@ -1346,6 +1404,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "the validate --avalanches store: one line per run")
     sh.add_argument("--run", type=int, default=None, metavar="N",
                     help="the avalanche table of run N")
+    sh.add_argument("--plot", default=None, metavar="FILE",
+                    help="also draw the run's timeline (.png, .pdf, .svg, ...): each "
+                         "orifice's cumulative exits [grains] against t [tau] since the "
+                         "opening with its jams and unjams, and each avalanche's size over "
+                         "its span (of a results database: with --run N)")
     sh.set_defaults(func=cmd_show)
 
     from .validate_cli import add_parser as _validate_parser

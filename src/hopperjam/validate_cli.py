@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from .cli import UserError, _check_cuda, _hms, _set_threads
+from .cli import UserError, _check_cuda, _hms, _set_threads, check_figure_path
 
 def cmd_validate(args) -> int:
     import json
@@ -324,15 +324,7 @@ def _validate_avalanches_locked(args, locks) -> int:
         if not v > 0:
             raise UserError(f"validate {name} = {v:g}: must be > 0")
     if args.plot is not None:
-        from matplotlib.backend_bases import FigureCanvasBase
-
-        kinds = FigureCanvasBase.get_supported_filetypes()
-        suffix = Path(args.plot).suffix.lstrip(".").lower()
-        if suffix not in kinds:
-            raise UserError(f"validate --plot {args.plot}: unknown figure format "
-                            f"{suffix or '(no suffix)'!r} (one of {', '.join(sorted(kinds))})")
-        if not Path(args.plot).parent.is_dir():
-            raise UserError(f"validate --plot {args.plot}: no folder {Path(args.plot).parent}")
+        check_figure_path("validate --plot", args.plot)
     if args.workers > 1 and args.engine == "cuda":
         raise UserError(f"validate --workers {args.workers}: the cuda engine runs every point "
                         f"in one process (leave --workers out)")

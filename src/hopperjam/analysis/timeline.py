@@ -1,0 +1,192 @@
+"""One run's discharge against time: which orifice flows when, where each jams and is
+reopened by its neighbour's flow (the paper's jamming-unjamming sequence, "flipping from
+one orifice to the other"), and the avalanches this makes.
+
+:class:`RunTimeline` reads a run's ``exits``, ``events`` and ``avalanches`` (the results
+database of :mod:`hopperjam.store`) and gives, per orifice, the cumulative exits
+[grains] against discharge time t [tau] since the opening, its jam and unjam events,
+and each avalanche's span and size per orifice. ``hopperjam show DIR --plot OUT``
+draws it (:func:`timeline_figure`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .core import AnalysisError, _Computed
+
+#: a gap between an orifice's exits longer than this [tau] is kept whole in the thinned
+#: curve (the protocol's jam test needs t_q = 0.5 tau without an exit)
+GAP_KEEP = 0.25
+
+
+class RunTimeline(_Computed):
+    """The discharge of one stored run against time.
+
+    ``max_points``: the most points drawn per orifice curve; a longer run's curve is
+    thinned evenly in exits, keeping both ends of every pause longer than
+    :data:`GAP_KEEP` so that a jammed stretch stays flat (the counts themselves are
+    exact).
+
+    ``compute(exits, events, avalanches, n_orifices=None)`` takes the rows of
+    :meth:`hopperjam.store.Store.exits` ((avalanche, orifice, time) each), ``events``
+    ((avalanche, orifice, kind, time), kind 'jam' or 'unjam') and ``avalanches``
+    (dicts with idx, size, size_per_orifice, start_time, end_time); times are the
+    simulation's [tau] and the results count from the opening, ``t_open``: the first
+    avalanche's start (else the first exit). Results (after ``compute``):
+
+    * ``n_orifices``, ``t_open`` [tau];
+    * ``exit_times(k)``: orifice k's exit times since the opening [tau], shape (n_k,),
+      sorted; its cumulative exits at the i-th is i + 1;
+    * ``event_times(k, kind)``: its 'jam' or 'unjam' times since the opening [tau];
+    * ``spans``: (n, 2) start and end of each recorded avalanche since the opening [tau];
+      ``sizes_per_orifice``: (n, n_orifices) [grains];
+    * ``open_exits``: per orifice, the exits of the avalanche after the last recorded one
+      (unfinished when the run stopped) [grains].
+    """
+
+    def __init__(self, max_points: int = 20000):
+        if int(max_points) < 10:
+            raise ValueError(f"max_points = {max_points}: must be >= 10")
+        self.max_points = int(max_points)
+
+    @classmethod
+    def from_store(cls, store, run_id: int, **kw) -> "RunTimeline":
+        """:meth:`compute` on run ``run_id`` of a :class:`~hopperjam.store.Store`, with
+        its n_orifices from the run's config where it has one (else from its rows)."""
+        n = None
+        try:
+            import tomllib
+
+            hopper = tomllib.loads(store.run_info(run_id)["config"] or "").get("hopper", {})
+            n = len(hopper["centers"]) if hopper.get("centers") else int(
+                hopper.get("n_orifices", 1))
+        except (ValueError, TypeError, KeyError):
+            n = None
+        return cls(**kw).compute(store.exits(run_id), store.events(run_id),
+                                 store.avalanches(run_id), n_orifices=n)
+
+    def compute(self, exits, events, avalanches, n_orifices: int | None = None):
+        ex = np.asarray(list(exits), dtype=float).reshape(-1, 3)
+        ev = list(events)
+        av = sorted(avalanches, key=lambda a: a["idx"])
+        seen = [int(ex[:, 1].max()) + 1 if ex.size else 0]
+        seen += [int(e[1]) + 1 for e in ev] + [len(a["size_per_orifice"]) for a in av]
+        n = max(seen + [1]) if n_orifices is None else int(n_orifices)
+        if max(seen) > n:
+            raise AnalysisError(f"n_orifices = {n}: the run's rows name orifice {max(seen) - 1}")
+        if av:
+            t_open = float(av[0]["start_time"])
+        elif ex.size:
+            t_open = float(ex[:, 2].min())
+        else:
+            raise AnalysisError("the run has no exits yet: nothing to draw")
+        self.n_orifices, self.t_open = n, t_open
+        self._exits = [np.sort(ex[ex[:, 1] == k, 2]) - t_open for k in range(n)]
+        self._events = {(k, kind): np.array(sorted(float(e[3]) - t_open for e in ev
+                                                   if int(e[1]) == k and e[2] == kind))
+                        for k in range(n) for kind in ("jam", "unjam")}
+        self.spans = np.array([[a["start_time"] - t_open, a["end_time"] - t_open] for a in av],
+                              float).reshape(-1, 2)
+        self.sizes_per_orifice = np.array([a["size_per_orifice"] for a in av],
+                                          np.int64).reshape(-1, n)
+        last = max((int(a["idx"]) for a in av), default=-1)
+        after = ex[ex[:, 0] > last] if ex.size else ex
+        self.open_exits = np.array([int(np.sum(after[:, 1] == k)) for k in range(n)], np.int64)
+        return self._finish()
+
+    def exit_times(self, k: int) -> np.ndarray:
+        self._need()
+        return self._exits[k]
+
+    def event_times(self, k: int, kind: str) -> np.ndarray:
+        self._need()
+        if kind not in ("jam", "unjam"):
+            raise ValueError(f"kind = {kind!r}: 'jam' or 'unjam'")
+        return self._events[(k, kind)]
+
+    def cumulative_at(self, k: int, t) -> np.ndarray:
+        """Orifice k's exits up to time(s) ``t`` since the opening [tau], inclusive."""
+        return np.searchsorted(self.exit_times(k), np.asarray(t, float), side="right")
+
+    def thinned(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(t, cumulative exits) of orifice k, at most about ``max_points`` points (and
+        both ends of each pause longer than :data:`GAP_KEEP`), starting at (0, 0)."""
+        t = self.exit_times(k)
+        if t.size == 0:
+            return np.zeros(1), np.zeros(1)
+        keep = np.zeros(t.size, bool)
+        keep[::max(1, t.size // self.max_points)] = True
+        keep[-1] = True
+        gap = np.flatnonzero(np.diff(t) > GAP_KEEP)
+        keep[gap] = keep[gap + 1] = True
+        i = np.flatnonzero(keep)
+        return np.concatenate([[0.0], t[i]]), np.concatenate([[0.0], i + 1.0])
+
+    def plot(self, ax=None):
+        """Each orifice's cumulative exits [grains] against t [tau], jams as crosses and
+        unjams as open circles on its curve, recorded avalanches shaded in turn."""
+        ax = self._axes(ax)
+        for j, (a, b) in enumerate(self.spans):
+            if j % 2 == 0:
+                ax.axvspan(a, b, color="0.93", lw=0)
+        for k in range(self.n_orifices):
+            t, c = self.thinned(k)
+            color = f"C{k}"
+            ax.plot(t, c, color=color, lw=1.0, drawstyle="steps-post",
+                    label=f"orifice {k}: {self.exit_times(k).size} exits")
+            for kind, mk in (("jam", dict(marker="x", ms=5, color=color)),
+                             ("unjam", dict(marker="o", ms=5, mfc="none", color=color))):
+                te = self.event_times(k, kind)
+                if te.size:
+                    ax.plot(te, self.cumulative_at(k, te), ls="none", **mk)
+        ax.plot([], [], "kx", ms=5, label="jam")
+        ax.plot([], [], "ko", ms=5, mfc="none", label="unjam (reopened)")
+        ax.set_ylabel("exits [grains]")
+        ax.set_xlabel("t since the opening [tau]")
+        ax.legend(fontsize=7, loc="upper left")
+        return ax
+
+    def plot_sizes(self, ax=None):
+        """Each recorded avalanche as a bar over its span, its height the size [grains]
+        stacked by orifice; the unfinished one, if any, hatched from its start."""
+        ax = self._axes(ax)
+        bottom = np.zeros(len(self.spans))
+        width = self.spans[:, 1] - self.spans[:, 0]
+        for k in range(self.n_orifices):
+            h = self.sizes_per_orifice[:, k]
+            ax.bar(self.spans[:, 0], h, width=width, bottom=bottom, align="edge",
+                   color=f"C{k}", alpha=0.7, lw=0,
+                   label=f"orifice {k}" if self.n_orifices > 1 and len(h) else None)
+            bottom = bottom + h
+        if self.open_exits.sum():
+            t0 = self.spans[-1, 1] if len(self.spans) else 0.0
+            t1 = max(float(self.exit_times(k)[-1]) for k in range(self.n_orifices)
+                     if self.exit_times(k).size)
+            ax.bar(t0, int(self.open_exits.sum()), width=max(t1 - t0, 1e-9), align="edge",
+                   color="none", edgecolor="0.4", hatch="//", lw=0.5,
+                   label=f"unfinished (>= {int(self.open_exits.sum())})")
+        ax.set_ylabel("avalanche size s [grains]")
+        ax.set_xlabel("t since the opening [tau]")
+        if (self.n_orifices > 1 and len(self.spans)) or self.open_exits.sum():
+            ax.legend(fontsize=7, loc="upper left")
+        return ax
+
+
+def timeline_figure(tl: RunTimeline, path, title: str = ""):
+    """Both panels of a computed :class:`RunTimeline` (cumulative exits with events
+    above, avalanche sizes below, one time axis), saved to ``path`` (any format
+    matplotlib writes, by its suffix). Returns the Figure."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7.5, 5.5), sharex=True,
+                               gridspec_kw=dict(height_ratios=(2, 1)), constrained_layout=True)
+    tl.plot(a)
+    a.set_xlabel("")
+    tl.plot_sizes(b)
+    if title:
+        a.set_title(title, fontsize=9)
+    fig.savefig(path, dpi=120)
+    return fig
