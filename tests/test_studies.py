@@ -252,6 +252,43 @@ def test_stop_rules():
     assert math.isinf(rel_std_error([4.0]))
 
 
+def test_estimate_wall_is_the_shared_work_or_the_longest_point(tmp_path):
+    """The estimate's wall time [s] at a speed [grain-steps/s]: the work shared out
+    evenly over the workers, but never less than the longest point alone (it runs on
+    one worker): on the quick preset's 7 points."""
+    spec = Path(__file__).resolve().parents[1] / "configs" / "studies" / "quick.toml"
+    study = Study.from_file(spec, tmp_path / "q")
+    rows = study.estimate(1.0e7, 1)["rows"]
+    total, longest = sum(r["grain_steps"] for r in rows), max(r["grain_steps"] for r in rows)
+    assert len(rows) == 7 and total > 2 * longest  # two workers can share it evenly
+    for workers, wall in ((1, total), (2, total / 2), (7, longest), (100, longest)):
+        assert study.estimate(1.0e7, workers)["wall_s"] == pytest.approx(wall / 1.0e7)
+
+
+def test_speed_packing_is_a_settled_hopper():
+    """measure_speed's packing (src/hopperjam/data/speed_packing.npz, made by
+    benchmarks/make_speed_packing.py): the quick preset's single-orifice hopper, 448
+    grains at rest between frozen walls, in contact (more touching pairs than
+    particles) and overlapping by no more than the weight above them allows: about
+    20 grains of column, 20 mg, over kn = 2e6 mg/d is 1e-5 d (with arching a few times
+    that); timing it gives a speed."""
+    from hopperjam.state import PLUG, WALL
+    from hopperjam.studies import measure_speed
+
+    path = Path(__file__).resolve().parents[1] / "src" / "hopperjam" / "data" / "speed_packing.npz"
+    with np.load(path) as a:
+        kind, x, z, d = a["kind"], a["x"], a["z"], a["diameter"]
+        assert a["box"][1] - a["box"][0] > 24.0
+    assert np.sum(kind == GRAIN) == 448 and np.any(kind == WALL) and np.any(kind == PLUG)
+    g = kind == GRAIN
+    assert 0.0 < x[g].min() and x[g].max() < 24.0 and 0.0 < z[g].min() and z[g].max() < 20.0
+    i, j = np.triu_indices(x.size, 1)  # every pair with a grain in it
+    i, j = i[g[i] | g[j]], j[g[i] | g[j]]
+    overlap = (d[i] + d[j]) / 2.0 - np.hypot(x[i] - x[j], z[i] - z[j])
+    assert 0.0 < overlap.max() < 1e-4 and np.sum(overlap > 0) > x.size
+    assert np.isfinite(measure_speed(0.05)) and measure_speed(0.05) > 0.0
+
+
 # ------------------------------------------------------------- execution
 def test_local_pool_run_resume_extend(tmp_path, capsys):
     """Run 1 avalanche; running again does nothing; raising the target to 2 continues

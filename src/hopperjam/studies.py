@@ -1216,7 +1216,8 @@ class Study:
         priors (s0 = A exp(C D^2) with ``_S0_PRIOR``; an exit rate of ``_RATE_PRIOR``
         = 4 grains/tau through one orifice, 1.5 times that through two; two orifices:
         s_m ~ 3 s0 as a middle guess), and the wall time at the given speed on
-        ``workers`` workers. Returns totals and per-point rows."""
+        ``workers`` workers: the work shared out evenly, or the longest point's alone if
+        that is longer. Returns totals and per-point rows."""
         rows = []
         for p in self.points:
             c = parse_config(p.config)
@@ -1239,7 +1240,11 @@ class Study:
             rows.append(dict(key=p.key, grains=int(grains), tau=t, grain_steps=grains * steps,
                              fill_grain_steps=grains * fill_t / c.contact.dt))
         total = sum(r["grain_steps"] for r in rows)
-        wall = total / max(grain_steps_per_s, 1.0) / max(1, min(workers, len(rows) or 1))
+        # the work shared out evenly, but never less than the longest point alone (it
+        # runs on one worker)
+        longest = max((r["grain_steps"] for r in rows), default=0.0)
+        wall = max(total / max(1, min(workers, len(rows) or 1)), longest) / max(
+            grain_steps_per_s, 1.0)
         return {"rows": rows, "grain_steps": total, "wall_s": wall,
                 "speed": grain_steps_per_s, "workers": workers}
 
@@ -1393,27 +1398,34 @@ class Study:
 
 # ------------------------------------------------------- engine speed
 def measure_speed(seconds=2.0) -> float:
-    """A quick measurement of this machine's engine speed [grain-steps/s, one thread]:
-    the sedimentation start of a small hopper (24 d wide, 450 grains on a lattice of
-    spacing 1 largest diameter, i.e. nearly touching; the plug closed), 1000 untimed
-    warm-up steps (JIT, list build), then about ``seconds`` of steps. It is measured
-    at the moment it runs: on a machine shared with other jobs the study runs slower."""
+    """A quick measurement of this machine's engine speed [grain-steps/s, one thread],
+    on a packing like a discharge's: the settled hopper of ``data/speed_packing.npz``
+    (the quick preset's single-orifice hopper, 24 d wide, D = 3 d, filled to 18 d; 448
+    grains; made by benchmarks/make_speed_packing.py), its orifice opened (the plug
+    removed), 1000 untimed warm-up steps (JIT, list build), then about ``seconds`` of
+    steps, with the default contact law. (It timed the grains on the lattice a fill
+    starts from before, which are not yet in contact: 2.71e7 at the start of the quick
+    preset on this idle 2-core machine, whose points then ran at 1.46-1.82e7 per
+    worker, so the estimate was 1.6 times too short.) It is measured at the moment it
+    runs: on a machine shared with other jobs the study runs slower."""
     import numba
+    import numpy as np
 
     from .engine import ContactParams, Engine
-    from .fill import initial_state
-    from .geometry import Hopper
+    from .state import PLUG, State
 
     numba.set_num_threads(1)
-    hop = Hopper(width=24.0, wall_height=24.0, D=3.0, n_orifices=1, w=0.0)
-    st, _ = initial_state(hop, 450, seed=0, dilute_spacing=1.0)
+    with np.load(Path(__file__).resolve().parent / "data" / "speed_packing.npz") as a:
+        st = State.from_arrays(a["x"], a["z"], a["diameter"], a["kind"], a["mass"],
+                               a["inertia"], box=tuple(a["box"]))
     eng = Engine(st, ContactParams(), threads=1)
+    eng.remove(st.kind == PLUG)
     eng.run(1000)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         eng.run(500)
         n += 500
-    return st.n_grains * n / (time.perf_counter() - t0)
+    return eng.state.n_grains * n / (time.perf_counter() - t0)
 
 
 __all__ = ["StudySpec", "Stop", "Series", "Range", "StudyError", "Study", "Point", "load_study",
