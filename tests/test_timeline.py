@@ -48,6 +48,21 @@ def test_counts_events_and_spans_are_the_rows():
     assert tl.sizes_per_orifice.sum() + tl.open_exits.sum() == len(_rows()[0])
 
 
+def test_jammed_stretches_run_from_a_jam_to_the_reopening():
+    """An orifice stands jammed from each jam to its next unjam in the same avalanche,
+    else to the next avalanche's start (the unfinished one's: its first exit, 6.5 tau);
+    a plugged orifice (no exit) throughout."""
+    tl = RunTimeline().compute(*_rows())
+    np.testing.assert_allclose(tl.jammed_intervals(0), [[1.2, 2.0], [4.0, 5.0], [5.0, 6.5]])
+    np.testing.assert_allclose(tl.jammed_intervals(1), [[3.5, 5.0], [6.0, 6.5]])
+    exits, events, avalanches = _rows()
+    only0 = [e for e in exits if e[1] == 0]
+    plugged = RunTimeline().compute(only0, [e for e in events if e[1] == 0], [
+        dict(a, size_per_orifice=[a["size_per_orifice"][0], 0]) for a in avalanches],
+        n_orifices=2)
+    np.testing.assert_allclose(plugged.jammed_intervals(1), [[0.0, 6.9]])
+
+
 def test_thinning_keeps_the_pauses_flat():
     """A long curve is cut to about max_points, but an exit before and after each pause
     longer than GAP_KEEP stays, so a jammed stretch is drawn flat at its true count."""
@@ -77,10 +92,10 @@ def test_guards_and_bad_rows():
         RunTimeline().compute(*_rows()).event_times(0, "clog")
 
 
-def test_figure_has_both_panels(tmp_path):
+def test_figure_has_its_three_panels(tmp_path):
     tl = RunTimeline().compute(*_rows())
     fig = timeline_figure(tl, tmp_path / "t.png", "title")
-    a, b = fig.axes
+    a, strips, b = fig.axes
     assert (tmp_path / "t.png").stat().st_size > 0
     # a curve per orifice (steps from (0, 0) to its last exit) and the events on them
     curves = [ln for ln in a.get_lines() if ln.get_label().startswith("orifice")]
@@ -93,5 +108,8 @@ def test_figure_has_both_panels(tmp_path):
     # the bars: 2 avalanches x 2 orifices, then the unfinished one (3 exits so far)
     heights = [p.get_height() for p in b.patches]
     assert heights == [5, 0, 4, 2, 3]
+    # the strips: per orifice its whole span, then its jammed stretches over it
+    bars = [c.get_paths() for c in strips.collections]
+    assert [len(p) for p in bars] == [1, 3, 1, 2]
     import matplotlib.pyplot as plt
     plt.close(fig)

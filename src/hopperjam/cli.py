@@ -1011,8 +1011,8 @@ def _run_plot(store, run_id, path):
         raise UserError(f"show --plot {path}: run {run_id}: {e}") from None
     av = tl.sizes_per_orifice.sum(axis=1)
     info = store.run_info(run_id)
-    title = (f"run {run_id} ({_run_label(info['name'])}), {tl.n_orifices} orifice"
-             f"{'s' if tl.n_orifices > 1 else ''}: {av.size} avalanches"
+    title = (f"run {run_id} ({_run_label(info['name'])})\n{tl.n_orifices} orifice"
+             f"{'s' if tl.n_orifices > 1 else ''}, {av.size} avalanches"
              + (f", <s> = {_mean_se(av.tolist())} grains" if av.size else ""))
 
     def write(p):

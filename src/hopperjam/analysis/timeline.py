@@ -4,8 +4,9 @@ one orifice to the other"), and the avalanches this makes.
 
 :class:`RunTimeline` reads a run's ``exits``, ``events`` and ``avalanches`` (the results
 database of :mod:`hopperjam.store`) and gives, per orifice, the cumulative exits
-[grains] against discharge time t [tau] since the opening, its jam and unjam events,
-and each avalanche's span and size per orifice. ``hopperjam show DIR --plot OUT``
+[grains] against discharge time t [tau] since the opening, its jam and unjam events
+and the stretches in which it stood jammed, and each avalanche's span and size per
+orifice. ``hopperjam show DIR --plot OUT``
 draws it (:func:`timeline_figure`).
 """
 from __future__ import annotations
@@ -92,6 +93,7 @@ class RunTimeline(_Computed):
         last = max((int(a["idx"]) for a in av), default=-1)
         after = ex[ex[:, 0] > last] if ex.size else ex
         self.open_exits = np.array([int(np.sum(after[:, 1] == k)) for k in range(n)], np.int64)
+        self._tail_exits = after[:, 2] - t_open if after.size else np.zeros(0)
         return self._finish()
 
     def exit_times(self, k: int) -> np.ndarray:
@@ -103,6 +105,30 @@ class RunTimeline(_Computed):
         if kind not in ("jam", "unjam"):
             raise ValueError(f"kind = {kind!r}: 'jam' or 'unjam'")
         return self._events[(k, kind)]
+
+    def jammed_intervals(self, k: int) -> np.ndarray:
+        """(m, 2): the stretches [tau, since the opening] in which orifice k stood jammed:
+        from each of its jams to its next unjam in the same avalanche, else to the start
+        of the next avalanche (after the arch breaking; for the unfinished one, its first
+        exit), else to the last exit of the run. An orifice without a single exit (kept
+        plugged) is jammed throughout."""
+        self._need()
+        t_end = max((float(t[-1]) for t in self._exits if t.size), default=0.0)
+        if self._exits[k].size == 0:
+            return np.array([[0.0, t_end]])
+        starts = list(self.spans[1:, 0])
+        if len(self.spans) and np.any(self._tail_exits > self.spans[-1, 1]):
+            starts.append(float(self._tail_exits[self._tail_exits > self.spans[-1, 1]].min()))
+        ends = list(self.spans[:, 1])
+        jams, unjams = self.event_times(k, "jam"), self.event_times(k, "unjam")
+        out = []
+        for t in jams:
+            # the avalanche this jam belongs to ends at the first avalanche end >= t
+            j = next((i for i, e in enumerate(ends) if t <= e + 1e-9), None)
+            stop = t_end if j is None or j >= len(starts) else starts[j]
+            later = unjams[(unjams > t) & (unjams <= stop)]
+            out.append((t, float(later[0]) if later.size else stop))
+        return np.array(out, float).reshape(-1, 2)
 
     def cumulative_at(self, k: int, t) -> np.ndarray:
         """Orifice k's exits up to time(s) ``t`` since the opening [tau], inclusive."""
@@ -146,6 +172,23 @@ class RunTimeline(_Computed):
         ax.legend(fontsize=7, loc="upper left")
         return ax
 
+    def plot_states(self, ax=None):
+        """A strip per orifice: its colour while it flows, dark grey while it stands
+        jammed (:meth:`jammed_intervals`), over t [tau] since the opening."""
+        ax = self._axes(ax)
+        t_end = max((float(self.exit_times(k)[-1]) for k in range(self.n_orifices)
+                     if self.exit_times(k).size), default=0.0)
+        for k in range(self.n_orifices):
+            ax.broken_barh([(0.0, t_end)], (k - 0.35, 0.7), color=f"C{k}", alpha=0.8, lw=0)
+            jam = self.jammed_intervals(k)
+            ax.broken_barh([(a, b - a) for a, b in jam], (k - 0.35, 0.7), color="0.25", lw=0)
+        ax.set_yticks(range(self.n_orifices), [f"orifice {k}" for k in range(self.n_orifices)],
+                      fontsize=8)
+        ax.set_ylim(self.n_orifices - 0.5, -0.5)
+        ax.set_xlabel("t since the opening [tau]")
+        ax.set_title("flowing (colour) / jammed (grey)", fontsize=8, loc="left")
+        return ax
+
     def plot_sizes(self, ax=None):
         """Each recorded avalanche as a bar over its span, its height the size [grains]
         stacked by orifice; the unfinished one, if any, hatched from its start."""
@@ -173,20 +216,25 @@ class RunTimeline(_Computed):
 
 
 def timeline_figure(tl: RunTimeline, path, title: str = ""):
-    """Both panels of a computed :class:`RunTimeline` (cumulative exits with events
-    above, avalanche sizes below, one time axis), saved to ``path`` (any format
-    matplotlib writes, by its suffix). Returns the Figure."""
+    """The panels of a computed :class:`RunTimeline` on one time axis: cumulative exits
+    with the events, the orifices' flowing / jammed strips, and the avalanche sizes;
+    saved to ``path`` (any format matplotlib writes, by its suffix). Returns the
+    Figure."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(2, 1, figsize=(7.5, 5.5), sharex=True,
-                               gridspec_kw=dict(height_ratios=(2, 1)), constrained_layout=True)
+    fig, (a, s, b) = plt.subplots(3, 1, figsize=(7.5, 6.5), sharex=True,
+                                  gridspec_kw=dict(height_ratios=(2, 0.25 + 0.2 * tl.n_orifices,
+                                                                  1)),
+                                  constrained_layout=True)
     tl.plot(a)
-    a.set_xlabel("")
+    tl.plot_states(s)
     tl.plot_sizes(b)
+    for ax in (a, s):
+        ax.set_xlabel("")
     if title:
-        a.set_title(title, fontsize=9)
+        fig.suptitle(title, fontsize=9)
     fig.savefig(path, dpi=120)
     return fig
