@@ -263,12 +263,13 @@ def test_widest_hopper_series_matches_the_data():
         m = re.search(rf"D = {p['D']:g} d [^.]*?(\d+) exits in all: <s>c = (\d+) grains", text)
         assert m and int(m[1]) == p["open"], f"D = {p['D']:g} d: the unfinished exits"
         assert int(m[2]) == round(p["mean_c"]), f"D = {p['D']:g} d: <s>c"
-        # against the same hopper's point at the D before it
-        prev = far[far.index(p) - 1]
+        # against the point of a hopper as wide at the D before it
+        (prev,) = [q for q in s0.singles() + s0.wider()
+                   if q["D"] == far[far.index(p) - 1]["D"] and q["width"] == p["width"]]
         c = V.compare_sizes(np.asarray(p["sizes"]), np.asarray(prev["sizes"]), "two-sided")
         m = re.search(rf"That is ([\d.]+ \+- [\d.]+) times the same hopper's <s> at D = "
                       rf"{prev['D']:g} d \(two-sided p = ([\d.e-]+)\)", text)
-        assert m and prev["width"] == p["width"], f"D = {p['D']:g} d against {prev['D']:g} d"
+        assert m, f"D = {p['D']:g} d against {prev['D']:g} d"
         assert_quoted(m[1], c["ratio"], c["err"], f"D = {p['D']:g} d / {prev['D']:g} d")
         assert float(m[2]) == pytest.approx(float(f"{c['p']:.1g}"))
     slopes = {(a, b): (c, e) for a, b, c, e in s0.local_slopes(far)}

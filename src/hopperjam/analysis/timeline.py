@@ -119,16 +119,14 @@ class RunTimeline(_Computed):
         starts = list(self.spans[1:, 0])
         if len(self.spans) and np.any(self._tail_exits > self.spans[-1, 1]):
             starts.append(float(self._tail_exits[self._tail_exits > self.spans[-1, 1]].min()))
-        ends = list(self.spans[:, 1])
         jams, unjams = self.event_times(k, "jam"), self.event_times(k, "unjam")
-        out = []
-        for t in jams:
-            # the avalanche this jam belongs to ends at the first avalanche end >= t
-            j = next((i for i, e in enumerate(ends) if t <= e + 1e-9), None)
-            stop = t_end if j is None or j >= len(starts) else starts[j]
-            later = unjams[(unjams > t) & (unjams <= stop)]
-            out.append((t, float(later[0]) if later.size else stop))
-        return np.array(out, float).reshape(-1, 2)
+        # the avalanche of each jam: the first whose end is not before it
+        j = np.searchsorted(self.spans[:, 1] + 1e-9, jams, side="left")
+        starts = np.asarray(starts + [t_end], float)
+        stop = starts[np.minimum(j, starts.size - 1)]
+        # the first unjam after each jam (inf: none)
+        un = np.append(unjams, np.inf)[np.searchsorted(unjams, jams, side="right")]
+        return np.stack([jams, np.where(un <= stop, un, stop)], axis=1).reshape(-1, 2)
 
     def cumulative_at(self, k: int, t) -> np.ndarray:
         """Orifice k's exits up to time(s) ``t`` since the opening [tau], inclusive."""
