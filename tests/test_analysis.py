@@ -415,6 +415,26 @@ def _study_point(root, sizes, seed=0, D=2.5, w=0.0, unjams=None, open_exits=0):
     return pdir, cfg
 
 
+def test_study_figures_draw_the_point_with_the_most_unjams(tmp_path):
+    """`hopperjam figures` adds timeline.{png,pdf}: the run of the two-orifice point at
+    the smallest D with the most unjams per avalanche (analysis.timeline), read from
+    its results database without writing to it."""
+    from hopperjam.analysis.report import analyze, make_figures
+    from hopperjam.analysis.timeline import study_timeline_point
+
+    _study_point(tmp_path, [10, 20, 30], seed=0)
+    _study_point(tmp_path, [100, 140], seed=0, w=5.0, unjams=[[1, 0], [0, 0]], open_exits=3)
+    best, _ = _study_point(tmp_path, [100, 140], seed=0, w=10.0, unjams=[[1, 0], [1, 1]],
+                           open_exits=4)
+    _study_point(tmp_path, [100, 140], seed=0, D=3.0, w=5.0, unjams=[[2, 2], [2, 2]])
+    assert study_timeline_point(tmp_path) == best  # the smallest D first, then unjams
+    before = (best / "results.sqlite").stat().st_mtime_ns
+    figs = make_figures(analyze(tmp_path))
+    assert {p.name for p in figs} >= {"timeline.png", "timeline.pdf"}
+    assert (best / "results.sqlite").stat().st_mtime_ns == before
+    assert study_timeline_point(tmp_path / "points") is None  # not a study folder
+
+
 def test_analysis_reads_the_unjams_from_the_store(tmp_path):
     """The study analysis reads each avalanche's unjams from the points' results
     databases: points.csv and gap.csv carry the jam split, the tables print g/s0 and k

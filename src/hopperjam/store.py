@@ -46,10 +46,15 @@ def exit_count(con, run_id, avalanche) -> int:
 
 
 class Store:
-    """A results database. ``path``: the SQLite file (created if missing)."""
+    """A results database. ``path``: the SQLite file (created if missing).
+    ``read_only``: open an existing file for reading only (safe beside the process that
+    writes it; the writing methods then raise sqlite3.OperationalError)."""
 
-    def __init__(self, path):
+    def __init__(self, path, read_only: bool = False):
         self.path = str(path)
+        if read_only:
+            self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=60.0)
+            return
         self.db = sqlite3.connect(self.path, timeout=60.0)
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")

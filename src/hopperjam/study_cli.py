@@ -7,7 +7,7 @@
 * ``hopperjam study profiles SPEC.toml --out DIR``: the spec's flow-field profiles.
 * ``hopperjam study status DIR [--json]``: where a study stands, per point (read only).
 * ``hopperjam analyze DIR``: the tables (and DIR/analysis/*.csv).
-* ``hopperjam figures DIR``: DIR/figures/fig2, fig3, fig4, sizes (.png, .pdf).
+* ``hopperjam figures DIR``: DIR/figures/fig2, fig3, fig4, sizes, timeline (.png, .pdf).
 * ``hopperjam reproduce --preset quick|paper --out DIR``: all of it and DIR/report.md.
 """
 from __future__ import annotations

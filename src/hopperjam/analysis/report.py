@@ -5,7 +5,9 @@
 * :func:`make_figures`: ``STUDY/figures/fig2.{png,pdf}`` (a: s_m(w), b: s_m/s0),
   ``fig3.{png,pdf}`` (a: schematic, b: s0(D), c-e: v, u, T profiles),
   ``fig4.{png,pdf}`` (a-d: s_m against u(w), T(w) and the collapse),
-  ``sizes.{png,pdf}`` (distribution of s/<s>).
+  ``sizes.{png,pdf}`` (distribution of s/<s>), ``timeline.{png,pdf}`` (one two-orifice
+  point's run against time: each orifice's exits, jams and unjams, and its avalanches;
+  :mod:`hopperjam.analysis.timeline`).
 * :func:`write_report`: ``STUDY/report.md`` with the figures and the table
   "paper says / we get".
 
@@ -326,6 +328,32 @@ def make_figures(res: Results, out=None) -> list[Path]:
         fig.tight_layout()
         paths += _save(fig, out, "sizes")
         plt.close(fig)
+    # one two-orifice run against time: the jamming-unjamming sequence (Fig. 1's story)
+    paths += _timeline(res, out)
+    return paths
+
+
+def _timeline(res: Results, out: Path) -> list[Path]:
+    """``timeline.{png,pdf}``: :func:`~hopperjam.analysis.timeline.timeline_figure` of the
+    run of :func:`~hopperjam.analysis.timeline.study_timeline_point` ([] without one)."""
+    import matplotlib.pyplot as plt
+
+    from ..store import Store
+    from .timeline import RunTimeline, study_timeline_point, timeline_figure
+
+    pdir = study_timeline_point(res.study)
+    if pdir is None:
+        return []
+    with Store(pdir / "results.sqlite", read_only=True) as st:
+        (run_id,) = st.db.execute("SELECT MAX(run_id) FROM runs").fetchone()
+        try:
+            tl = RunTimeline.from_store(st, run_id)
+        except AnalysisError:
+            return []
+    n = len(tl.spans)
+    fig = timeline_figure(tl, title=f"point {pdir.name}: {n} avalanche{'s' if n != 1 else ''}")
+    paths = _save(fig, out, "timeline")
+    plt.close(fig)
     return paths
 
 

@@ -11,6 +11,8 @@ draws it (:func:`timeline_figure`).
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from .core import AnalysisError, _Computed
@@ -28,12 +30,14 @@ class RunTimeline(_Computed):
     :data:`GAP_KEEP` so that a jammed stretch stays flat (the counts themselves are
     exact).
 
-    ``compute(exits, events, avalanches, n_orifices=None)`` takes the rows of
-    :meth:`hopperjam.store.Store.exits` ((avalanche, orifice, time) each), ``events``
-    ((avalanche, orifice, kind, time), kind 'jam' or 'unjam') and ``avalanches``
-    (dicts with idx, size, size_per_orifice, start_time, end_time); times are the
-    simulation's [tau] and the results count from the opening, ``t_open``: the first
-    avalanche's start (else the first exit). Results (after ``compute``):
+    ``compute(exits, events, avalanches, n_orifices=None, min_orifices=1)`` takes the
+    rows of :meth:`hopperjam.store.Store.exits` ((avalanche, orifice, time) each),
+    ``events`` ((avalanche, orifice, kind, time), kind 'jam' or 'unjam') and
+    ``avalanches`` (dicts with idx, size, size_per_orifice, start_time, end_time), and
+    the orifice count (``n_orifices``; None: as many as the rows name, at least
+    ``min_orifices``); times are the simulation's [tau] and the results count from the
+    opening, ``t_open``: the first avalanche's start (else the first exit). Results
+    (after ``compute``):
 
     * ``n_orifices``, ``t_open`` [tau];
     * ``exit_times(k)``: orifice k's exit times since the opening [tau], shape (n_k,),
@@ -53,7 +57,8 @@ class RunTimeline(_Computed):
     @classmethod
     def from_store(cls, store, run_id: int, **kw) -> "RunTimeline":
         """:meth:`compute` on run ``run_id`` of a :class:`~hopperjam.store.Store`, with
-        its n_orifices from the run's config where it has one (else from its rows)."""
+        the orifices those of the run's config where it has one (a plugged orifice has
+        no rows), or more if its rows name more."""
         n = None
         try:
             import tomllib
@@ -64,15 +69,16 @@ class RunTimeline(_Computed):
         except (ValueError, TypeError, KeyError):
             n = None
         return cls(**kw).compute(store.exits(run_id), store.events(run_id),
-                                 store.avalanches(run_id), n_orifices=n)
+                                 store.avalanches(run_id), min_orifices=n or 1)
 
-    def compute(self, exits, events, avalanches, n_orifices: int | None = None):
+    def compute(self, exits, events, avalanches, n_orifices: int | None = None,
+                min_orifices: int = 1):
         ex = np.asarray(list(exits), dtype=float).reshape(-1, 3)
         ev = list(events)
         av = sorted(avalanches, key=lambda a: a["idx"])
         seen = [int(ex[:, 1].max()) + 1 if ex.size else 0]
         seen += [int(e[1]) + 1 for e in ev] + [len(a["size_per_orifice"]) for a in av]
-        n = max(seen + [1]) if n_orifices is None else int(n_orifices)
+        n = max(seen + [int(min_orifices)]) if n_orifices is None else int(n_orifices)
         if max(seen) > n:
             raise AnalysisError(f"n_orifices = {n}: the run's rows name orifice {max(seen) - 1}")
         if av:
@@ -213,11 +219,11 @@ class RunTimeline(_Computed):
         return ax
 
 
-def timeline_figure(tl: RunTimeline, path, title: str = ""):
+def timeline_figure(tl: RunTimeline, path=None, title: str = ""):
     """The panels of a computed :class:`RunTimeline` on one time axis: cumulative exits
     with the events, the orifices' flowing / jammed strips, and the avalanche sizes;
-    saved to ``path`` (any format matplotlib writes, by its suffix). Returns the
-    Figure."""
+    saved to ``path`` if given (any format matplotlib writes, by its suffix). Returns
+    the Figure."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -234,5 +240,29 @@ def timeline_figure(tl: RunTimeline, path, title: str = ""):
         ax.set_xlabel("")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.savefig(path, dpi=120)
+    if path is not None:
+        fig.savefig(path, dpi=120)
     return fig
+
+
+def study_timeline_point(study_dir):
+    """The point folder of a study whose run :func:`hopperjam.analysis.report.make_figures`
+    draws as ``timeline``: of the points with two orifices or more and an avalanche
+    recorded, the one with the most unjams per avalanche at the smallest D (the
+    neighbour's reopening is the paper's subject); None without such a point (or
+    without points/)."""
+    from .core import load_points
+
+    best = None
+    try:
+        points = load_points(study_dir)
+    except AnalysisError:
+        return None
+    for p in points:
+        if p.n_orifices < 2 or p.sizes.size == 0:
+            continue
+        u = float(np.sum(p.unjams)) / p.sizes.size if p.unjams is not None else 0.0
+        rank = (p.D, -u, p.w, p.seed)
+        if best is None or rank < best[0]:
+            best = (rank, p.key)
+    return None if best is None else Path(study_dir) / "points" / best[1]
