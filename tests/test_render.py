@@ -266,6 +266,7 @@ def test_show_plot_draws_the_run_timeline(run_dir, tmp_path, capsys):
     with Store(run_dir / "results.sqlite") as st:
         tl = RunTimeline.from_store(st, 1)
         n_exits = len(st.exits(1))
+        np.testing.assert_array_equal(st.exits_array(1, chunk=7), np.array(st.exits(1), float))
         sizes = [a["size"] for a in st.avalanches(1)]
     assert tl.n_orifices == 1 and tl.exit_times(0).size == n_exits > 0
     assert tl.sizes_per_orifice[:, 0].tolist() == sizes

@@ -105,9 +105,14 @@ def test_figure_has_its_three_panels(tmp_path):
              for ln in a.get_lines() if ln.get_xdata().size and ln.get_linestyle() == "None"]
     assert ("o", [2.0], [3]) in marks  # the unjam, at orifice 0's count then
     assert any(m == "x" and y == [3, 5, 5] for m, _, y in marks)
-    # the bars: 2 avalanches x 2 orifices, then the unfinished one (3 exits so far)
-    heights = [p.get_height() for p in b.patches]
-    assert heights == [5, 0, 4, 2, 3]
+    # the bars: a step curve per orifice over the 2 avalanches (and the gap between
+    # them), stacked, then the unfinished one (3 exits so far)
+    (s0, s1), hatched = b.patches[:2], b.patches[2:]
+    for step, top, base in ((s0, [5, 0, 0], [0, 0, 0]), (s1, [9, 0, 2], [5, 0, 0])):
+        values, edges, baseline = step.get_data()
+        assert values.tolist() == top and baseline.tolist() == base
+        assert edges.tolist() == [0.0, 4.0, 5.0, 6.0]
+    assert [p.get_height() for p in hatched] == [3]
     # the strips: per orifice its whole span, then its jammed stretches over it
     bars = [c.get_paths() for c in strips.collections]
     assert [len(p) for p in bars] == [1, 3, 1, 2]

@@ -20,6 +20,8 @@ import json
 import sqlite3
 import time
 
+import numpy as np
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
     run_id INTEGER PRIMARY KEY, name TEXT, config TEXT, seed INTEGER,
@@ -146,6 +148,16 @@ class Store:
     def exits(self, run_id):
         return self.db.execute("SELECT avalanche, orifice, time FROM exits WHERE run_id = ? "
                                "ORDER BY rowid", (run_id,)).fetchall()
+
+    def exits_array(self, run_id, chunk=200000):
+        """:meth:`exits` as an (n, 3) float array (avalanche, orifice, time [tau]), read in
+        chunks: a long run's millions of rows without a Python tuple each."""
+        cur = self.db.execute("SELECT avalanche, orifice, time FROM exits WHERE run_id = ? "
+                              "ORDER BY rowid", (run_id,))
+        parts = []
+        while rows := cur.fetchmany(chunk):
+            parts.append(np.array(rows, float))
+        return np.concatenate(parts) if parts else np.zeros((0, 3))
 
     def exit_count(self, run_id, avalanche):
         """:func:`exit_count` on this database."""

@@ -68,12 +68,13 @@ class RunTimeline(_Computed):
                 hopper.get("n_orifices", 1))
         except (ValueError, TypeError, KeyError):
             n = None
-        return cls(**kw).compute(store.exits(run_id), store.events(run_id),
+        return cls(**kw).compute(store.exits_array(run_id), store.events(run_id),
                                  store.avalanches(run_id), min_orifices=n or 1)
 
     def compute(self, exits, events, avalanches, n_orifices: int | None = None,
                 min_orifices: int = 1):
-        ex = np.asarray(list(exits), dtype=float).reshape(-1, 3)
+        ex = np.asarray(exits if isinstance(exits, np.ndarray) else list(exits),
+                        dtype=float).reshape(-1, 3)
         ev = list(events)
         av = sorted(avalanches, key=lambda a: a["idx"])
         seen = [int(ex[:, 1].max()) + 1 if ex.size else 0]
@@ -156,9 +157,9 @@ class RunTimeline(_Computed):
         """Each orifice's cumulative exits [grains] against t [tau], jams as crosses and
         unjams as open circles on its curve, recorded avalanches shaded in turn."""
         ax = self._axes(ax)
-        for j, (a, b) in enumerate(self.spans):
-            if j % 2 == 0:
-                ax.axvspan(a, b, color="0.93", lw=0)
+        # one artist for every shaded span (thousands in a long run)
+        ax.broken_barh([(a, b - a) for a, b in self.spans[::2]], (0.0, 1.0), color="0.93",
+                       lw=0, transform=ax.get_xaxis_transform())
         for k in range(self.n_orifices):
             t, c = self.thinned(k)
             color = f"C{k}"
@@ -195,15 +196,21 @@ class RunTimeline(_Computed):
 
     def plot_sizes(self, ax=None):
         """Each recorded avalanche as a bar over its span, its height the size [grains]
-        stacked by orifice; the unfinished one, if any, hatched from its start."""
+        stacked by orifice (a filled step curve per orifice); the unfinished one, if
+        any, hatched from its start."""
         ax = self._axes(ax)
-        bottom = np.zeros(len(self.spans))
-        width = self.spans[:, 1] - self.spans[:, 0]
+        # one filled step curve per orifice (an artist each, not a bar per avalanche):
+        # edges start, end of each avalanche in turn, the gaps between them at height 0
+        edges = self.spans.ravel()
+        n = len(self.spans)
+        bottom = np.zeros(max(2 * n - 1, 0))
         for k in range(self.n_orifices):
-            h = self.sizes_per_orifice[:, k]
-            ax.bar(self.spans[:, 0], h, width=width, bottom=bottom, align="edge",
-                   color=f"C{k}", alpha=0.7, lw=0,
-                   label=f"orifice {k}" if self.n_orifices > 1 and len(h) else None)
+            h = np.zeros_like(bottom)
+            h[::2] = self.sizes_per_orifice[:, k]
+            if n:
+                ax.stairs(bottom + h, edges, baseline=bottom, fill=True, color=f"C{k}",
+                          alpha=0.7, lw=0,
+                          label=f"orifice {k}" if self.n_orifices > 1 else None)
             bottom = bottom + h
         if self.open_exits.sum():
             t0 = self.spans[-1, 1] if len(self.spans) else 0.0
