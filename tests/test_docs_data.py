@@ -380,10 +380,11 @@ def _open_by_fill(runs):
     return f"({_listed(q['open'] for q in runs)} exits so far)"
 
 
-def _control_sentence(pts, key, centred=None):
+def _control_sentence(pts, key, centred=None, ref="single40"):
     """'n = .., s_c = .. +- .. grains, .. +- .. of s0 (two-sided p = ..)' of the control
-    point ``key``, and with ``centred`` (how the text names the 40 d hopper) ' and .. +- ..
-    of CENTRED centred orifice (p = ..)'. Returns (the sentence, the control's sizes)."""
+    point ``key``, and with ``centred`` (how the text names the hopper of the centred
+    orifice point ``ref``) ' and .. +- .. of CENTRED centred orifice (p = ..)'. Returns
+    (the sentence, the control's sizes)."""
     from hopperjam.analysis.core import mean_with_error
     from hopperjam.validate import compare_sizes, pooled_sizes
     sc = pooled_sizes(pts[key])
@@ -392,7 +393,7 @@ def _control_sentence(pts, key, centred=None):
     out = (f"n = {sc.size}, s_c = {mc:.1f} +- {ec:.1f} grains, {c0['ratio']:.2f} +- "
            f"{c0['err']:.2f} of s0 (two-sided p = {c0['p']:.2f})")
     if centred is not None:
-        c40 = compare_sizes(sc, pooled_sizes(pts["single40"]), "two-sided")
+        c40 = compare_sizes(sc, pooled_sizes(pts[ref]), "two-sided")
         out += (f" and {c40['ratio']:.2f} +- {c40['err']:.2f} of {centred} centred orifice "
                 f"(p = {c40['p']:.2f})")
     return out, sc
@@ -520,12 +521,12 @@ def test_D4_w5_control_sentence_matches_the_data():
 
 def test_D4_w30_and_control_sentence_matches_the_data():
     """The D = 4 d, w = 30 d paragraph: each fill's sizes, the unjams, the unfinished
-    exits, s_m and its ratios to s0 (pooled and by fill) and to the widest (40 d)
+    exits, s_m and its ratios to s0 (pooled and by fill) and to the same (50 d)
     hopper's centred orifice with the one-sided rank tests' p, the censored <s>c/2 and
     95 % interval of s_m, the jam split's g/s0 and k (plot_fig2's); its control (the same
     hopper and the three runs' fills, one orifice open): its sizes and unfinished exits
-    by fill, the fills' rank test, n, s_c and its ratios to s0 and to the 40 d hopper's
-    centred orifice, its censored mean and 95 % interval, s_m/s_c pooled and fill by
+    by fill, the fills' rank test, n, s_c and its ratios to s0 and to the same hopper's
+    centred orifice (point single50, whose own ratio to s0 the text gives too), its censored mean and 95 % interval, s_m/s_c pooled and fill by
     fill, the 50 d control against the 40 d one; and the 30 d sizes against 20 d's."""
     from hopperjam.analysis.core import censored_interval, censored_mean, fill_spread
     from hopperjam.validate import compare_sizes, enhancement, pooled_sizes
@@ -547,10 +548,10 @@ def test_D4_w30_and_control_sentence_matches_the_data():
             e = enhancement(np.asarray(q["sizes"], float), s0)
             assert (f"seed {q['seed']}, n = {len(q['sizes'])}: {e['ratio']:.2f} +- "
                     f"{e['err']:.2f}") in par
-    e = enhancement(pooled_sizes(p), pooled_sizes(pts["single40"]))
-    assert (f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's of the 40 d "
-            f"hopper") in par
-    assert f"(point single40; p = {p1(e['p'])})" in par
+    assert pts["single50"]["width"] == p["width"] and pts["single50"]["n_orifices"] == 1
+    e = enhancement(pooled_sizes(p), pooled_sizes(pts["single50"]))
+    assert (f"{e['ratio']:.2f} +- {e['err']:.2f} times the centred orifice's of the same "
+            f"50 d hopper (point single50; p = {p1(e['p'])})") in par
     lo, hi = r["s_m_ci"]
     assert f"<s>c/2 = {r['s_m_c']:.0f} grains" in par
     assert (f"{lo:.0f} to {hi:.0f} grains, {lo / r['s0']:.1f} to {hi / r['s0']:.1f} times "
@@ -562,8 +563,14 @@ def test_D4_w30_and_control_sentence_matches_the_data():
     assert (c["open_orifices"], c["width"], c["w"]) == ([0], 50.0, 30.0)
     # the same fills as the two-orifice runs, one control run per fill
     assert [q["seed"] for q in c["runs"]] == [q["seed"] for q in runs] == [11, 23, 37]
-    said, sc = _control_sentence(pts, "control_w30", "the 40 d hopper's")
+    said, sc = _control_sentence(pts, "control_w30", "the same hopper's", ref="single50")
     assert said in par
+    s50 = pooled_sizes(pts["single50"])
+    c50 = compare_sizes(s50, s0, "two-sided")
+    x = compare_sizes(sc, s50, "two-sided")
+    assert (f"gives {c50['ratio']:.2f} +- {c50['err']:.2f} of s0 ({s50.size} avalanches, "
+            f"p = {c50['p']:.1g}), and the control's orifice, 17 d off the centre line, "
+            f"{x['ratio']:.2f} +- {x['err']:.2f} times that (p = {x['p']:.2f};") in par
     assert "15 avalanches finished, " + _sizes_by_fill(c["runs"]) in par
     assert _open_by_fill(c["runs"]) in par
     kw = fill_spread([q["sizes"] for q in c["runs"]])

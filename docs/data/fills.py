@@ -1,5 +1,5 @@
 """Do the fills of one point agree? The single-orifice D = 4 d avalanches of
-docs/data/avalanches_D4.json (every "single*" point: hoppers 20, 30 and 40 d wide, one
+docs/data/avalanches_D4.json (every "single*" point: hoppers 20, 30, 40 and 50 d wide, one
 run per fill), fill by fill. Prints the table and the tests of docs/validation.md
 ("Fills at D = 4 d"):
 
