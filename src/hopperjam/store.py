@@ -145,15 +145,15 @@ class Store:
                             duration=r[6], steps=r[7], arch=json.loads(r[8]) if r[8] else None))
         return out
 
+    _EXITS = "SELECT avalanche, orifice, time FROM exits WHERE run_id = ? ORDER BY rowid"
+
     def exits(self, run_id):
-        return self.db.execute("SELECT avalanche, orifice, time FROM exits WHERE run_id = ? "
-                               "ORDER BY rowid", (run_id,)).fetchall()
+        return self.db.execute(self._EXITS, (run_id,)).fetchall()
 
     def exits_array(self, run_id, chunk=200000):
         """:meth:`exits` as an (n, 3) float array (avalanche, orifice, time [tau]), read in
         chunks: a long run's millions of rows without a Python tuple each."""
-        cur = self.db.execute("SELECT avalanche, orifice, time FROM exits WHERE run_id = ? "
-                              "ORDER BY rowid", (run_id,))
+        cur = self.db.execute(self._EXITS, (run_id,))
         parts = []
         while rows := cur.fetchmany(chunk):
             parts.append(np.array(rows, float))

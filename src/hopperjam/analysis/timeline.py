@@ -39,7 +39,7 @@ class RunTimeline(_Computed):
     opening, ``t_open``: the first avalanche's start (else the first exit). Results
     (after ``compute``):
 
-    * ``n_orifices``, ``t_open`` [tau];
+    * ``n_orifices``, ``t_open`` [tau]; ``t_end``: the last exit since the opening [tau];
     * ``exit_times(k)``: orifice k's exit times since the opening [tau], shape (n_k,),
       sorted; its cumulative exits at the i-th is i + 1;
     * ``event_times(k, kind)``: its 'jam' or 'unjam' times since the opening [tau];
@@ -59,17 +59,14 @@ class RunTimeline(_Computed):
         """:meth:`compute` on run ``run_id`` of a :class:`~hopperjam.store.Store`, with
         the orifices those of the run's config where it has one (a plugged orifice has
         no rows), or more if its rows name more."""
-        n = None
-        try:
-            import tomllib
+        from ..config import loads_config
 
-            hopper = tomllib.loads(store.run_info(run_id)["config"] or "").get("hopper", {})
-            n = len(hopper["centers"]) if hopper.get("centers") else int(
-                hopper.get("n_orifices", 1))
-        except (ValueError, TypeError, KeyError):
-            n = None
+        try:  # the config's rule (explicit centers count too), as the run was built
+            n = loads_config(store.run_info(run_id)["config"] or "").hopper_obj().n_orifices
+        except ValueError:  # not a run config (a validate point keeps its own record)
+            n = 1
         return cls(**kw).compute(store.exits_array(run_id), store.events(run_id),
-                                 store.avalanches(run_id), min_orifices=n or 1)
+                                 store.avalanches(run_id), min_orifices=n)
 
     def compute(self, exits, events, avalanches, n_orifices: int | None = None,
                 min_orifices: int = 1):
@@ -100,7 +97,9 @@ class RunTimeline(_Computed):
         last = max((int(a["idx"]) for a in av), default=-1)
         after = ex[ex[:, 0] > last] if ex.size else ex
         self.open_exits = np.array([int(np.sum(after[:, 1] == k)) for k in range(n)], np.int64)
-        self._tail_exits = after[:, 2] - t_open if after.size else np.zeros(0)
+        # the unfinished avalanche's first exit (None: no such avalanche), the last exit
+        self._tail_start = float(after[:, 2].min()) - t_open if after.size else None
+        self.t_end = float(ex[:, 2].max()) - t_open if ex.size else 0.0
         return self._finish()
 
     def exit_times(self, k: int) -> np.ndarray:
@@ -120,16 +119,15 @@ class RunTimeline(_Computed):
         exit), else to the last exit of the run. An orifice without a single exit (kept
         plugged) is jammed throughout."""
         self._need()
-        t_end = max((float(t[-1]) for t in self._exits if t.size), default=0.0)
         if self._exits[k].size == 0:
-            return np.array([[0.0, t_end]])
+            return np.array([[0.0, self.t_end]])
         starts = list(self.spans[1:, 0])
-        if len(self.spans) and np.any(self._tail_exits > self.spans[-1, 1]):
-            starts.append(float(self._tail_exits[self._tail_exits > self.spans[-1, 1]].min()))
+        if len(self.spans) and self._tail_start is not None:
+            starts.append(self._tail_start)
         jams, unjams = self.event_times(k, "jam"), self.event_times(k, "unjam")
         # the avalanche of each jam: the first whose end is not before it
         j = np.searchsorted(self.spans[:, 1] + 1e-9, jams, side="left")
-        starts = np.asarray(starts + [t_end], float)
+        starts = np.asarray(starts + [self.t_end], float)
         stop = starts[np.minimum(j, starts.size - 1)]
         # the first unjam after each jam (inf: none)
         un = np.append(unjams, np.inf)[np.searchsorted(unjams, jams, side="right")]
@@ -181,10 +179,8 @@ class RunTimeline(_Computed):
         """A strip per orifice: its colour while it flows, dark grey while it stands
         jammed (:meth:`jammed_intervals`), over t [tau] since the opening."""
         ax = self._axes(ax)
-        t_end = max((float(self.exit_times(k)[-1]) for k in range(self.n_orifices)
-                     if self.exit_times(k).size), default=0.0)
         for k in range(self.n_orifices):
-            ax.broken_barh([(0.0, t_end)], (k - 0.35, 0.7), color=f"C{k}", alpha=0.8, lw=0)
+            ax.broken_barh([(0.0, self.t_end)], (k - 0.35, 0.7), color=f"C{k}", alpha=0.8, lw=0)
             jam = self.jammed_intervals(k)
             ax.broken_barh([(a, b - a) for a, b in jam], (k - 0.35, 0.7), color="0.25", lw=0)
         ax.set_yticks(range(self.n_orifices), [f"orifice {k}" for k in range(self.n_orifices)],
@@ -214,9 +210,8 @@ class RunTimeline(_Computed):
             bottom = bottom + h
         if self.open_exits.sum():
             t0 = self.spans[-1, 1] if len(self.spans) else 0.0
-            t1 = max(float(self.exit_times(k)[-1]) for k in range(self.n_orifices)
-                     if self.exit_times(k).size)
-            ax.bar(t0, int(self.open_exits.sum()), width=max(t1 - t0, 1e-9), align="edge",
+            ax.bar(t0, int(self.open_exits.sum()), width=max(self.t_end - t0, 1e-9),
+                   align="edge",
                    color="none", edgecolor="0.4", hatch="//", lw=0.5,
                    label=f"unfinished (>= {int(self.open_exits.sum())})")
         ax.set_ylabel("avalanche size s [grains]")
