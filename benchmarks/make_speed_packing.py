@@ -22,33 +22,18 @@ from pathlib import Path
 import numpy as np
 
 OUT = Path(__file__).resolve().parents[1] / "src" / "hopperjam" / "data" / "speed_packing.npz"
-CONFIG = """\
-[grains]
-p = 0.15
-mass_convention = "disc"
+PRESET = Path(__file__).resolve().parents[1] / "configs" / "studies" / "quick.toml"
 
-[contact]
-kn = 2000000.0
-gamma_n = 50.0
-mu = 0.5
-dt = 2.5e-05
-skin = 0.1
 
-[hopper]
-width = 24.0
-wall_height = 22.0
-D = 3.0
-n_orifices = 1
+def point_config() -> str:
+    """The TOML of the quick preset's single-orifice D = 3 d point, from the preset itself
+    (so the packing follows it), fill on one thread."""
+    from hopperjam.studies import Study, dumps_toml
 
-[fill]
-height = 18.0
-seed = 0
-ke_threshold = 1e-06
-t_max = 60.0
-
-[engine]
-threads = 1
-"""
+    (p,) = [q for q in Study.from_file(PRESET, Path(tempfile.mkdtemp()) / "q").points
+            if q.n_orifices == 1 and q.D == 3.0]
+    cfg = dict(p.config, engine=dict(p.config.get("engine", {}), threads=1))
+    return dumps_toml(cfg)
 
 
 def main():
@@ -60,7 +45,7 @@ def main():
         from hopperjam import cli
 
         tmp = Path(tempfile.mkdtemp())
-        (tmp / "speed.toml").write_text(CONFIG)
+        (tmp / "speed.toml").write_text(point_config())
         assert cli.main(["fill", str(tmp / "speed.toml"), "--out", str(tmp / "fill")]) == 0
         ckpt = tmp / "fill" / "fill.ckpt.npz"
     eng, _, _ = load_checkpoint(ckpt, threads=1)

@@ -286,7 +286,8 @@ def test_speed_packing_is_a_settled_hopper():
     i, j = i[g[i] | g[j]], j[g[i] | g[j]]
     overlap = (d[i] + d[j]) / 2.0 - np.hypot(x[i] - x[j], z[i] - z[j])
     assert 0.0 < overlap.max() < 1e-4 and np.sum(overlap > 0) > x.size
-    assert np.isfinite(measure_speed(0.05)) and measure_speed(0.05) > 0.0
+    speed = measure_speed(0.05)
+    assert np.isfinite(speed) and speed > 0.0
 
 
 # ------------------------------------------------------------- execution
