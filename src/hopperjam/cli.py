@@ -978,11 +978,8 @@ def cmd_show(args) -> int:
 
     store = _open_store(out)
     try:
-        draw = _run_plot(store, run_id, args.plot) if args.plot is not None else None
-        _print_run(store, run_id)
+        _print_run(store, run_id, args.plot)
         status = store.run_info(run_id)["status"]
-        if draw is not None:
-            draw()
     finally:
         store.close()
     h = holder(out)
@@ -1033,8 +1030,10 @@ def _mean_se(sizes) -> str:
     return format_mean(*mean_with_error(sizes), ".2f")
 
 
-def _print_run(store, run_id):
-    """One run's avalanche table (times in tau, sizes in grains)."""
+def _print_run(store, run_id, plot=None):
+    """One run's avalanche table (times in tau, sizes in grains); with ``plot`` (a figure
+    path), then its timeline there (:func:`_run_plot`, whose errors come first)."""
+    draw = _run_plot(store, run_id, plot) if plot is not None else None
     info = store.run_info(run_id)
     av = store.avalanches(run_id)
     ck = store.checkpoint(run_id)
@@ -1050,6 +1049,8 @@ def _print_run(store, run_id):
     if av:
         print(f"{len(av)} avalanches, mean s = {_mean_se([a['size'] for a in av])} "
               f"(standard error)")
+    if draw is not None:
+        draw()
 
 
 def _run_label(name) -> str:
@@ -1089,10 +1090,7 @@ def _show_store(path, run=None, plot=None) -> int:
             raise UserError(f"show --run {run}: no such run in {path} (runs "
                             f"{', '.join(str(r[0]) for r in rows) or 'none'})")
         with Store(path) as st:
-            draw = _run_plot(st, run, plot) if plot is not None else None
-            _print_run(st, run)
-            if draw is not None:
-                draw()
+            _print_run(st, run, plot)
         return 0
     if plot is not None and len(rows) == 1:
         return _show_store(path, rows[0][0], plot)
