@@ -480,10 +480,12 @@ def _runs_in(db: Path) -> list:
     file or no run (read only); a file that is not one is a UserError."""
     import sqlite3
 
+    from .store import connect_read
+
     if not db.exists():
         return []
     try:
-        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
+        con = connect_read(db)
         try:
             has = con.execute("SELECT name FROM sqlite_master WHERE type='table' AND name='runs'"
                               ).fetchone()
@@ -975,8 +977,9 @@ def cmd_show(args) -> int:
     if args.run is not None and args.run != run_id:
         raise UserError(f"show --run {args.run}: {out / RESULTS} holds run {run_id}")
     from .lock import holder
+    from .store import Store
 
-    store = _open_store(out)
+    store = Store(out / RESULTS, read_only=True)
     try:
         _print_run(store, run_id, args.plot)
         status = store.run_info(run_id)["status"]
@@ -1077,10 +1080,10 @@ def _show_store(path, run=None, plot=None) -> int:
     ``validate --avalanches`` store), one line each; ``--run N``: that run's table."""
     import sqlite3
 
-    from .store import Store
+    from .store import Store, connect_read
 
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        con = connect_read(path)
         rows = con.execute("SELECT run_id, name, status FROM runs ORDER BY run_id").fetchall()
         con.close()
     except sqlite3.DatabaseError as e:
@@ -1089,7 +1092,7 @@ def _show_store(path, run=None, plot=None) -> int:
         if run not in [r[0] for r in rows]:
             raise UserError(f"show --run {run}: no such run in {path} (runs "
                             f"{', '.join(str(r[0]) for r in rows) or 'none'})")
-        with Store(path) as st:
+        with Store(path, read_only=True) as st:
             _print_run(st, run, plot)
         return 0
     if plot is not None and len(rows) == 1:
@@ -1100,7 +1103,7 @@ def _show_store(path, run=None, plot=None) -> int:
     print(f"{path}: {len(rows)} run{'s' if len(rows) != 1 else ''} (sizes in grains; "
           f"hopperjam show {path} --run N for one run's avalanches)")
     print(f"{'run':>4} {'status':>8} {'n':>5} {'<s> +- se':>16}  point")
-    with Store(path) as st:
+    with Store(path, read_only=True) as st:
         for rid, name, status in rows:
             sizes = [a["size"] for a in st.avalanches(rid)]
             ms = _mean_se(sizes) if sizes else "-"

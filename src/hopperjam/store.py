@@ -17,8 +17,10 @@ nothing counted twice.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -39,6 +41,26 @@ CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
 """
 
 
+def connect_read(path, timeout: float = 60.0) -> sqlite3.Connection:
+    """A connection that reads the SQLite file ``path`` and cannot write to it (safe
+    beside the process that writes it: the writer keeps it in WAL mode).
+
+    Where the file and its folder are writable it is opened read-write with
+    ``PRAGMA query_only``: a write then raises sqlite3.OperationalError, and closing the
+    file's last connection checkpoints and removes the ``-wal`` and ``-shm`` files, as
+    SQLite does for a writer (a read-only URI, ``mode=ro``, leaves them behind).
+    Elsewhere (a read-only folder or file) it is opened with ``mode=ro``. A missing
+    file raises sqlite3.OperationalError; nothing is created."""
+    p = Path(path).absolute()
+    writable = os.access(p, os.W_OK) and os.access(p.parent, os.W_OK)
+    # as_uri: a name with '?', '#' or '%' in it stays one path
+    con = sqlite3.connect(f"{p.as_uri()}?mode={'rw' if writable else 'ro'}", uri=True,
+                          timeout=timeout)
+    if writable:
+        con.execute("PRAGMA query_only = ON")
+    return con
+
+
 def exit_count(con, run_id, avalanche) -> int:
     """The exits [grains] recorded in avalanche ``avalanche`` of run ``run_id``, on the
     sqlite3 connection ``con``: for the avalanche after the last recorded one, those of
@@ -55,7 +77,7 @@ class Store:
     def __init__(self, path, read_only: bool = False):
         self.path = str(path)
         if read_only:
-            self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=60.0)
+            self.db = connect_read(self.path)
             return
         self.db = sqlite3.connect(self.path, timeout=60.0)
         self.db.execute("PRAGMA journal_mode=WAL")

@@ -69,7 +69,7 @@ from .config import ConfigError, _from_validation_error, _one, parse_config
 from .stopsignals import external_stop, set_external_stop
 from .stopsignals import in_finalizer as _in_finalizer
 from .stopsignals import resend_later
-from .store import exit_count
+from .store import connect_read, exit_count
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -538,7 +538,7 @@ def read_point(pdir) -> dict:
     db = Path(pdir) / RESULTS
     if not db.exists():
         return empty
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=60.0)
+    con = connect_read(db)
     try:
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master")}
         if "runs" not in tables:
