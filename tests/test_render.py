@@ -1,7 +1,6 @@
 """Trajectory output of hopperjam run (DIR/trajectory.gsd with orifice states) and
 hopperjam render (PNG snapshots, GIF / MP4 movies)."""
 import os
-import sqlite3
 import subprocess
 import sys
 
@@ -16,6 +15,7 @@ from hopperjam.io.gsd_writer import GSDWriter, read_frames
 from hopperjam.io.trajectory import CLOSED, FLOWING, JAMMED, truncate_after
 from hopperjam.render import FROZEN_COLOR, RunFrames, draw_frame, render_movie
 from hopperjam.state import GRAIN, PLUG, WALL, State
+from hopperjam.store import Store
 from tiny import tiny_hopper
 
 TINY = tiny_hopper(ke_threshold=1e-4) + """\
@@ -200,22 +200,36 @@ def test_mp4_frames_go_to_ffmpeg_as_they_are_drawn(run_dir, tmp_path, monkeypatc
 
 
 def test_states_from_events_table(tmp_path):
-    """Without orifice states in the frames, render takes them from results.sqlite."""
-    db = tmp_path / "results.sqlite"
-    con = sqlite3.connect(db)
-    con.execute("CREATE TABLE events (run_id, avalanche, orifice, kind, time)")
-    con.executemany("INSERT INTO events VALUES (1, 0, ?, ?, ?)",
-                    [(1, "jam", 2.0), (1, "unjam", 5.0), (0, "jam", 6.0)])
-    con.commit()
-    con.close()
+    """Without orifice states in the frames, render takes them from results.sqlite: an
+    orifice is jammed from its jam to its unjam, or to the arch breaking that starts the
+    next avalanche (after which both flow again), and the run's last jam lasts."""
     st = State.from_arrays([1.0], [1.0], [1.0], [GRAIN], density=1.0)
     with GSDWriter(tmp_path / "fill.gsd", "w") as w:
         w.write(st)
     fr = RunFrames(tmp_path)
-    assert fr.states_from_events(1.0, 2, True).tolist() == [FLOWING, FLOWING]
-    assert fr.states_from_events(3.0, 2, True).tolist() == [FLOWING, JAMMED]
-    assert fr.states_from_events(5.5, 2, True).tolist() == [FLOWING, FLOWING]
-    assert fr.states_from_events(7.0, 2, True).tolist() == [JAMMED, FLOWING]
+    assert fr.states_from_events(1.0, 2, True) is None  # no results database
+    fr.close()
+    with Store(tmp_path / "results.sqlite") as db:
+        rid = db.new_run("r", "", 1, "test")
+        fr = RunFrames(tmp_path)
+        assert fr.states_from_events(1.0, 2, True).tolist() == [FLOWING, FLOWING]  # no exits
+        fr.close()
+        # avalanche 0 opens at t = 0.5: orifice 1 jams at 2 and is reopened at 5, then
+        # orifice 0 jams at 6 and orifice 1 at 6.5; the arch breaking at 7 starts
+        # avalanche 1 (first exit 7.2), in which orifice 0 jams at 9 for good
+        exits = [(0, 0, t) for t in (1.0, 3.0, 6.0)] + [(0, 1, t) for t in (1.5, 2.0, 5.2, 6.5)]
+        exits += [(1, 0, 7.5), (1, 0, 9.0), (1, 1, 7.2), (1, 1, 9.5)]
+        av = dict(idx=0, size=7, size_per_orifice=[3, 4], unjams_per_orifice=[0, 1],
+                  start_time=0.5, end_time=6.5, duration=6.0, steps=1, arch=[])
+        db.commit(rid, avalanches=[av], exits=exits,
+                  events=[(0, 1, "jam", 2.0), (0, 1, "unjam", 5.0), (0, 0, "jam", 6.0),
+                          (0, 1, "jam", 6.5), (1, 0, "jam", 9.0)])
+    fr = RunFrames(tmp_path)
+    want = {1.0: [FLOWING, FLOWING], 3.0: [FLOWING, JAMMED], 5.5: [FLOWING, FLOWING],
+            6.2: [JAMMED, FLOWING], 6.8: [JAMMED, JAMMED], 7.1: [JAMMED, JAMMED],
+            8.0: [FLOWING, FLOWING], 9.2: [JAMMED, FLOWING], 20.0: [JAMMED, FLOWING]}
+    for t, states in want.items():
+        assert fr.states_from_events(t, 2, True).tolist() == states, t
     assert fr.states_from_events(7.0, 2, False).tolist() == [CLOSED, CLOSED]
     fr.close()
 

@@ -52,7 +52,7 @@ class RunFrames:
         self.times = np.array([float(f.log["hopperjam/time"][0]) if "hopperjam/time" in f.log
                                else np.nan for f in self._f])
         self._edges = None
-        self._events = None
+        self._tl = None
 
     def __len__(self):
         return len(self.steps)
@@ -79,35 +79,49 @@ class RunFrames:
                 self._edges = np.asarray(load_config(cfg).hopper().orifice_edges(), float)
         return self._edges
 
-    def _event_table(self):
-        """(orifice, kind, time) rows of DIR/results.sqlite's events, or None."""
-        if self._events is None:
-            import sqlite3
-
+    def _timeline(self):
+        """The :class:`~hopperjam.analysis.timeline.RunTimeline` of DIR/results.sqlite's
+        run (False: no database; None: no run or no exits in it yet), read once."""
+        if self._tl is None:
+            self._tl = False
             db = self.dir / "results.sqlite"
-            self._events = []
             if db.is_file():
-                con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
+                import sqlite3
+
+                from .analysis.core import AnalysisError
+                from .analysis.timeline import RunTimeline
+                from .store import Store
+
+                self._tl = None
                 try:
-                    self._events = con.execute(
-                        "SELECT orifice, kind, time FROM events ORDER BY time, rowid").fetchall()
-                except sqlite3.DatabaseError:
-                    self._events = []
-                finally:
-                    con.close()
-        return self._events
+                    with Store(db, read_only=True) as st:
+                        rid = st.db.execute("SELECT MAX(run_id) FROM runs").fetchone()[0]
+                        if rid is not None:
+                            self._tl = RunTimeline.from_store(st, int(rid))
+                except (sqlite3.DatabaseError, AnalysisError):
+                    pass
+        return self._tl
 
     def states_from_events(self, t, n, opened):
-        """Orifice states at time ``t`` from the events table (None without one)."""
+        """Orifice states at time ``t`` [tau] from DIR/results.sqlite (None without one):
+        JAMMED in each stretch from a jam to its unjam, or to the next avalanche's start
+        (the arch breaking reopens every orifice), as the run timeline counts them
+        (:meth:`~hopperjam.analysis.timeline.RunTimeline.jammed_intervals`); the last
+        stretch of the run lasts to its end."""
         if not opened:
             return np.full(n, CLOSED, np.int8)
-        ev = self._event_table()
-        if not ev and not (self.dir / "results.sqlite").is_file():
+        tl = self._timeline()
+        if tl is False:
             return None
         st = np.full(n, FLOWING, np.int8)
-        for o, kind, te in ev:
-            if te <= t and 0 <= o < n:
-                st[o] = JAMMED if kind == "jam" else FLOWING
+        if tl is None:
+            return st
+        ts = t - tl.t_open
+        for k in range(min(n, tl.n_orifices)):
+            iv = tl.jammed_intervals(k)
+            end = np.where(iv[:, 1] >= tl.t_end, np.inf, iv[:, 1])
+            if np.any((iv[:, 0] <= ts) & (ts < end)):
+                st[k] = JAMMED
         return st
 
     def frame(self, k):
