@@ -249,3 +249,56 @@ def test_commands_other_than_run_refuse_several_mpi_ranks(tmp_path, monkeypatch,
     monkeypatch.setenv("SLURM_PROCID", "0")
     assert cli.main(["config-docs", "--out", str(tmp_path / "c.md")]) == 0
     assert (tmp_path / "c.md").is_file()
+
+
+def _readme_commands() -> dict:
+    """{'study run': {'--out', ...}, ...}: the flags of each command in the README's
+    Commands block (a line that starts with a space continues the command above)."""
+    import re
+
+    flag = r"--[A-Za-z][A-Za-z0-9-]*"
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = text.split("## Commands", 1)[1].split("```", 2)[1]
+    cmds, cur = {}, None
+    for line in filter(str.strip, block.splitlines()):
+        if line.startswith(" "):
+            cmds[cur] |= set(re.findall(flag, line))
+            continue
+        m = re.search(r"hopperjam((?: [a-z][a-z-]*)*)", line)
+        cur = " ".join(m.group(1).split())
+        cmds.setdefault(cur, set()).update(re.findall(flag, line[m.end():]))
+    return cmds
+
+
+def _parser_commands() -> dict:
+    """The same from the argparse parser, for every command that takes options (the
+    top level's own: --version) or that has no subcommands."""
+    import argparse
+
+    from hopperjam.cli import build_parser
+
+    out = {}
+
+    def walk(p, name):
+        subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+        flags = {o for a in p._actions for o in a.option_strings
+                 if o.startswith("--") and o != "--help"}
+        if flags or not subs:
+            out[name] = flags
+        for a in subs:
+            for sub, sp in a.choices.items():
+                walk(sp, f"{name} {sub}".strip())
+
+    walk(build_parser(), "")
+    return out
+
+
+def test_readme_commands_block_lists_every_flag_of_the_parser():
+    """The README's Commands block and the argparse definitions name the same commands
+    and, per command, the same flags (a flag added to the parser without the README, or
+    a documented one that is gone, fails here)."""
+    doc, code = _readme_commands(), _parser_commands()
+    assert sorted(doc) == sorted(code)
+    diff = {k: (sorted(doc[k] - code[k]), sorted(code[k] - doc[k])) for k in code
+            if doc[k] != code[k]}
+    assert diff == {}, "command: (in the README only, in the parser only)"
