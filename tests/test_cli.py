@@ -175,8 +175,8 @@ def test_bench_says_when_the_machine_is_busy(monkeypatch, load, cores, threads, 
 
 def test_run_with_threads_on_a_busy_machine_says_so(tmp_path, monkeypatch, capsys):
     """`hopperjam run --threads K` (K > 1) on a machine whose cores others keep busy: one
-    note line before the work (here the run then stops on a missing fill checkpoint, so
-    that nothing runs); with --threads 1, or --quiet, no note."""
+    note line before the work (here the run then stops on a fill checkpoint that is an
+    empty .npz archive, so that nothing runs); with --threads 1, or --quiet, no note."""
     import numba
 
     from hopperjam import cli
@@ -188,13 +188,14 @@ def test_run_with_threads_on_a_busy_machine_says_so(tmp_path, monkeypatch, capsy
     monkeypatch.setattr(cli.os, "getloadavg", lambda: (k + 1.0, 0.0, 0.0))
     monkeypatch.setattr(cli.os, "cpu_count", lambda: k)
     cfg = tmp_path / "c.toml"
-    cfg.write_text(tiny_hopper(threads=None) + '[run]\nfill_checkpoint = "missing.npz"\n')
+    np.savez(tmp_path / "empty.npz")
+    cfg.write_text(tiny_hopper(threads=None) + '[run]\nfill_checkpoint = "empty.npz"\n')
     for i, (extra, said) in enumerate([([], True), (["--quiet"], False), ([], False)]):
         threads = "2" if i < 2 else "1"
         rc = cli.main(["run", str(cfg), "--out", str(tmp_path / f"o{i}"), "--threads",
                        threads, *extra])
         err = capsys.readouterr().err.splitlines()
-        assert rc == 2 and err[-1].startswith("hopperjam: error: run.fill_checkpoint")
+        assert rc == 2 and "empty.npz: not a readable hopperjam checkpoint" in err[-1], err
         assert len(err) == (2 if said else 1)
         if said:
             assert err[0].startswith(f"hopperjam run: note: the load average is {k + 1:.1f}")

@@ -184,7 +184,7 @@ def test_cli_bad_out_one_line_before_the_speed_measurement(tmp_path, monkeypatch
     f = tmp_path / "notes.txt"
     f.write_text("keep me\n")
     out = f if kind == "file" else f / "sub"
-    why = "exists and is not a directory" if kind == "file" else "cannot be made (Not a directory)"
+    why = "exists and is not a directory" if kind == "file" else f"{f}: is a file, not a folder"
     rc = cli.main([str(spec) if a == "SPEC" else a for a in cmd] + ["--out", str(out)])
     o, err = capsys.readouterr()
     assert rc == 2 and o == ""

@@ -422,7 +422,8 @@ def test_validate_bad_point_stops_before_any_run(monkeypatch, tmp_path, capsys, 
     monkeypatch.setattr(V, "avalanche_sizes_for", no_run)
     monkeypatch.setattr(V, "discharge_rate", no_run)
     db = tmp_path / "sub" / "av.sqlite"
-    rc = cli.main(["validate", *argv, "--store", str(db)])
+    store = ["--store", str(db)] if "--avalanches" in argv else []  # (its flag only)
+    rc = cli.main(["validate", *argv, *store])
     out, err = capsys.readouterr()
     assert rc == 2 and out == ""
     assert err == f"hopperjam: error: {msg}\n"

@@ -39,6 +39,8 @@ import sys
 import time
 from pathlib import Path
 
+from .outpaths import check_output_file, check_output_folder
+
 EXIT_USER_ERROR = 2
 EXIT_NOT_SETTLED = 1
 
@@ -176,24 +178,61 @@ def _not_a_profile(out: Path, what: str):
 
 
 def _refuse_run_folder(out: Path, arg):
-    """A study's --out must not be a run's folder (DIR/results.sqlite holding a run of
-    hopperjam run): the study's points and fills would land beside it."""
-    if _existing_run(out) is not None:
-        raise UserError(f"--out {arg}: a run folder ({out / RESULTS} holds a run of "
-                        f"hopperjam run), not a study folder: choose another --out")
+    """A study's --out must not be a run's or a profile's folder (DIR/results.sqlite
+    holding a run): the study's points and fills would land beside it; nor hold a
+    study.json that is not a study's index (the study would overwrite it)."""
+    runs = _stored_runs(out)
+    if runs:
+        what = ("a profile folder", "hopperjam profile") if runs[-1][1] == "profile" else (
+            "a run folder", "hopperjam run")
+        raise UserError(f"--out {arg}: {what[0]} ({out / RESULTS} holds a run of "
+                        f"{what[1]}), not a study folder: choose another --out")
+    idx = out / "study.json"
+    if idx.exists() or idx.is_symlink():  # rewritten by the study: it must be its own
+        try:
+            data = json.loads(idx.read_text())
+            ok = isinstance(data, dict) and isinstance(data.get("points"), list)
+        except (OSError, ValueError):  # (UnicodeDecodeError is a ValueError)
+            ok = False
+        if not ok:
+            raise UserError(f"--out {arg}: {idx} is not the index that study run writes, "
+                            f"so this is not a study folder: choose another --out (or "
+                            f"remove that file)")
+
+
+#: the --out folders this command made (deepest last), removed again where the command
+#: fails while they are still empty (:func:`_drop_empty_made`)
+_MADE_DIRS: list = []
 
 
 def _out_dir(path) -> Path:
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a directory")
+    """The ``--out`` folder ``path``, made if missing (its parents too): UserError, one
+    line, for an empty name, a file there, or a place that takes no new file."""
+    try:
+        out = check_output_folder("--out", path)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    missing = []
+    q = out
+    while not q.exists():
+        missing.append(q)
+        q = q.parent
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"--out {out}: cannot be made ({e.strerror or e})") from None
-    if not os.access(out, os.W_OK):
-        raise UserError(f"--out {out}: not writable")
+    _MADE_DIRS.extend(reversed(missing))
     return out
+
+
+def _drop_empty_made():
+    """Remove the folders :func:`_out_dir` made that are still empty, deepest first (a
+    command that failed before writing anything leaves no empty --out behind)."""
+    while _MADE_DIRS:
+        try:
+            _MADE_DIRS.pop().rmdir()
+        except OSError:  # (not empty, or gone)
+            pass
 
 
 #: the unfinished fill of a folder (``fill(partial=...)``): an interrupted fill continues
@@ -244,7 +283,11 @@ def _partial_time(path) -> float:
     """The simulated time [tau] a partial fill (``fill.partial.npz``) has reached."""
     from .checkpoint import blob_summary
 
-    return blob_summary(Path(path).read_bytes())["time"]
+    try:
+        return blob_summary(Path(path).read_bytes())["time"]
+    except (ValueError, KeyError, EOFError) as e:  # (numpy: a file that is not an .npz)
+        raise UserError(f"{path}: not a readable partial fill ({' '.join(str(e).split())}); "
+                        f"delete it to start the fill again") from None
 
 
 def _drop_partial(out):
@@ -385,6 +428,22 @@ def _load_engine(path, threads, *, quiet_threads):
         for w in caught:
             print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
     return eng, rng, extra
+
+
+def _check_fill_source(cfg, cfg_path):
+    """UserError, one line, unless ``run.fill_checkpoint`` (if set) names a checkpoint
+    file (an .npz archive): checked before the --out folder is made or written."""
+    import zipfile
+
+    src = cfg.run.fill_checkpoint_path(cfg_path)
+    if src is None:
+        return
+    src = Path(src)
+    what = f"run.fill_checkpoint = {cfg.run.fill_checkpoint!r}"
+    if not src.is_file():
+        raise UserError(f"{what}: {'is a folder' if src.is_dir() else 'no such file'} ({src})")
+    if not zipfile.is_zipfile(src):
+        raise UserError(f"{what}: not a hopperjam checkpoint (not an .npz archive; {src})")
 
 
 def _check_cuda():
@@ -697,6 +756,7 @@ def _cmd_run(args, world, locks) -> int:
     else:
         cfg_path = Path(cfg_arg)
         cfg = load_config(cfg_path)  # before anything is created
+        _check_fill_source(cfg, cfg_path)
         out = _out_dir(out_arg)
         locks.enter_context(folder_lock(out, f"run --out {out}"))
         _not_a_study(out, out_arg, "run")
@@ -949,8 +1009,10 @@ def check_figure_path(option: str, path) -> None:
     if suffix not in kinds:
         raise UserError(f"{option} {path}: unknown figure format "
                         f"{suffix or '(no suffix)'!r} (one of {', '.join(sorted(kinds))})")
-    if not Path(path).parent.is_dir():
-        raise UserError(f"{option} {path}: no folder {Path(path).parent}")
+    try:
+        check_output_file(option, path)
+    except ValueError as e:
+        raise UserError(str(e)) from None
 
 
 def cmd_show(args) -> int:
@@ -1149,7 +1211,7 @@ def cmd_bench(args) -> int:
         raise UserError(f"--warmup {args.warmup}: must be >= 0")
     data = Path(args.data)
     if not data.is_file():
-        raise UserError(f"--data {data}: no such file")
+        raise UserError(f"--data {data}: {'is a folder' if data.is_dir() else 'no such file'}")
     if args.vs is not None:
         return _bench_vs(args, data)
 
@@ -1228,10 +1290,10 @@ def cmd_config_docs(args) -> int:
     if args.out is None:
         sys.stdout.write(text)
         return 0
-    out = Path(args.out)
-    tmp = _tmp_name(out)
-    tmp.write_text(text)
-    os.replace(tmp, out)
+    from .studies import write_atomic
+
+    out = check_output_file("config-docs --out", args.out)
+    write_atomic(out, text)
     print(f"wrote {out}", file=sys.stderr)
     return 0
 
@@ -1249,6 +1311,7 @@ def cmd_profile(args) -> int:
                         f"cpu engine only (set engine.kind = \"cpu\")")
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
+    _check_fill_source(cfg, cfg_path)
     out = _out_dir(args.out)
     from .lock import folder_lock
 
@@ -1305,6 +1368,10 @@ def cmd_render(args) -> int:
     if not d.is_dir():
         raise UserError(f"render: {d}: no such directory")
     # all of them before the first picture is written
+    if args.movie is None:
+        for flag, v, default in (("--fps", args.fps, 10.0), ("--every", args.every, 1)):
+            if v != default:
+                raise UserError(f"render {flag} {v:g}: only with --movie")
     check_options(args.times, args.vmax, args.movie, args.fps, args.every)
     out = _out_dir(args.out) if args.out else d
     if args.movie is None or args.times:
@@ -1495,6 +1562,14 @@ def main(argv=None) -> int:
 
 
 def _run_command(args) -> int:
+    _MADE_DIRS.clear()  # (main called again in one process: this command's folders only)
+    rc = _dispatch(args)
+    if rc != 0:
+        _drop_empty_made()
+    return rc
+
+
+def _dispatch(args) -> int:
     from .lock import FolderInUse
 
     try:

@@ -47,10 +47,15 @@ class RunFrames:
         self.path = traj if traj.is_file() else self.dir / "fill.gsd"
         if not self.path.is_file():
             raise FileNotFoundError(2, "no trajectory.gsd or fill.gsd", str(traj))
-        self._f = gsd.hoomd.open(name=os.fspath(self.path), mode="r")
-        self.steps = np.array([int(f.configuration.step) for f in self._f], np.int64)
-        self.times = np.array([float(f.log["hopperjam/time"][0]) if "hopperjam/time" in f.log
-                               else np.nan for f in self._f])
+        try:
+            self._f = gsd.hoomd.open(name=os.fspath(self.path), mode="r")
+            self.steps = np.array([int(f.configuration.step) for f in self._f], np.int64)
+            self.times = np.array([float(f.log["hopperjam/time"][0])
+                                   if "hopperjam/time" in f.log else np.nan for f in self._f])
+        except RuntimeError as e:  # gsd: "Not a GSD file", "Corrupt GSD file", ...
+            raise ValueError(f"{self.path}: not a readable GSD file ({e})") from None
+        if not len(self.steps):
+            raise ValueError(f"{self.path}: no frames")
         self._edges = None
         self._tl = None
 
@@ -67,7 +72,12 @@ class RunFrames:
 
     def nearest(self, t):
         """Index of the frame nearest to ``t`` tau after the first frame."""
-        return int(np.nanargmin(np.abs(self.times - self.t0 - t)))
+        rel = self.times - self.t0
+        if not np.any(np.isfinite(rel)):  # frames without a time: the last one
+            return len(rel) - 1
+        # (clipped to the frames' span first: 1e20 - t rounds to 1e20 for every frame)
+        t = min(max(float(t), float(np.nanmin(rel))), float(np.nanmax(rel)))
+        return int(np.nanargmin(np.abs(rel - t)))
 
     def _config_edges(self):
         if self._edges is None:
@@ -246,8 +256,9 @@ def check_options(times=None, vmax=None, movie=None, fps=10.0, every=1):
     path = Path(movie)
     if path.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"--movie {path}: the name must end in .mp4 or .gif")
-    if not path.parent.is_dir():
-        raise ValueError(f"--movie {path}: no folder {path.parent}")
+    from .outpaths import check_output_file
+
+    check_output_file("--movie", movie)
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"--fps {fps:g}: must be > 0")
     if every < 1:

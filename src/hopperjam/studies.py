@@ -83,6 +83,11 @@ class StudyError(ConfigError):
     """A study-spec problem; ``str()`` is one line naming the field and value."""
 
 
+class BadResults(StudyError):
+    """A point's results database that is not one (another file in its place, or a
+    damaged one); ``str()`` names the file."""
+
+
 class _S(BaseModel):
     model_config = _MODEL
 
@@ -342,14 +347,20 @@ def load_study(path) -> tuple[StudySpec, Path]:
     """(spec, its path) from a study TOML file; raises :class:`StudyError`."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise StudyError(f"study error: cannot read {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise StudyError(f"study error: {path}: not UTF-8 text ({e.reason} at byte "
+                         f"{e.start})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"study error: {path}: TOML syntax: {' '.join(str(e).split())}") from None
-    return parse_study(data, path), path
+    spec = parse_study(data, path)
+    if spec.profiles.D:  # the profile runs too are checked before anything runs
+        profile_configs(spec, path)
+    return spec, path
 
 
 # ------------------------------------------------------------------ points
@@ -404,10 +415,13 @@ def _read_base(spec: StudySpec, spec_path) -> dict:
     if not base.is_absolute() and spec_path is not None:
         base = Path(spec_path).resolve().parent / base
     try:
-        return tomllib.loads(base.read_text())
+        return tomllib.loads(base.read_text(encoding="utf-8"))
     except OSError as e:
         raise StudyError(f"study error: base = {spec.base!r}: cannot read {base}: "
                          f"{e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise StudyError(f"study error: base = {spec.base!r}: {base}: not UTF-8 text "
+                         f"({e.reason} at byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"study error: base = {spec.base!r}: TOML syntax: "
                          f"{' '.join(str(e).split())}") from None
@@ -517,10 +531,17 @@ def dumps_toml(cfg: dict) -> str:
 
 
 def write_atomic(path: Path, text: str):
+    """``text`` into ``path`` through a temporary file beside it, renamed over it (never
+    over a folder, a device or a pipe: ValueError, nothing left behind)."""
+    from .outpaths import replace_atomic
+
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        replace_atomic(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------ worker side
@@ -538,9 +559,18 @@ def read_point(pdir) -> dict:
     db = Path(pdir) / RESULTS
     if not db.exists():
         return empty
-    con = connect_read(db)
+    con = None
     try:
+        con = connect_read(db)
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master")}
+    except sqlite3.DatabaseError as e:
+        if con is not None:
+            con.close()
+        if isinstance(e, sqlite3.OperationalError):  # (locked, or being created just now)
+            raise
+        # "file is not a database", "database disk image is malformed"
+        raise BadResults(f"{db}: not a results database ({e})") from None
+    try:
         if "runs" not in tables:
             return empty
         row = con.execute("SELECT run_id, status FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
@@ -753,10 +783,13 @@ def study_status(out) -> dict:
                 if isinstance(e, ValidationError) else str(e))
             raise StudyError(f"study status {out}: study.json point {i} is not one that "
                              f"study run writes ({why})") from None
+        bad = None
         try:
             st = read_point(pdir)
         except sqlite3.Error:  # (a database a worker is creating just now)
             st = {"sizes": [], "status": None, "t_used": None}
+        except BadResults as e:
+            st, bad = {"sizes": [], "status": None, "t_used": None}, str(e)
         used = st["t_used"]
         sizes = st["sizes"]
         n = len(sizes)
@@ -767,7 +800,10 @@ def study_status(out) -> dict:
         if why is None and st["status"] == "done" and _budget_spent(used, stop):
             why = "max time"
         running = holder(pdir) if why is None else None
-        if why is not None:
+        if bad is not None:
+            state = "failed"
+            errors[m["key"]] = bad
+        elif why is not None:
             state = "done"
         elif m["key"] in errors and running is None:
             state = "failed"
@@ -1003,7 +1039,7 @@ class _DaskExec:
             address = self.cluster.scheduler_address
         try:
             self.client = client if client is not None else Client(address, timeout="20s")
-        except (OSError, TimeoutError) as e:
+        except (OSError, TimeoutError, ValueError) as e:  # ValueError: a bad address
             raise StudyError(f"--scheduler {address}: cannot connect ({e})") from None
         info = self.client.scheduler_info()
         self.workers = max(1, sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()))
@@ -1269,13 +1305,19 @@ class Study:
     def _run(self, *, workers, scheduler, client, progress, log, estimate) -> dict:
         from tqdm import tqdm
 
-        self.prepare()
+        # the workers first: a scheduler that cannot be reached is an error before the
+        # study folder is written
         if scheduler is not None or client is not None:
             ex = _DaskExec(scheduler, client=client,
                            local_workers=workers or self.spec.workers)
         else:
             n = workers or self.spec.workers or os.cpu_count() or 1
             ex = _LocalExec(n)
+        try:
+            self.prepare()
+        except BaseException:
+            ex.close()
+            raise
         todo = [p for p in self.points if not self.finished(p)]
         results = {p.key: {"key": p.key, "reason": "done before", "skipped": True}
                    for p in self.points if p not in todo}

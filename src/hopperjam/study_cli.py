@@ -48,17 +48,27 @@ def _estimate(study, workers, log):
     return est
 
 
-def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True,
-              engine="cpu"):
-    from .cli import Interrupted, UserError, _check_cuda, _out_dir, _refuse_run_folder
-    from .studies import Study
+def check_run_flags(workers=None, scheduler=None, engine="cpu"):
+    """UserError, one line, for a bad --workers, or --engine cuda without a GPU or with
+    a --scheduler (study run, study profiles, reproduce: before anything is written)."""
+    from .cli import UserError, _check_cuda
 
-    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers {workers}: must be >= 1")
     if engine == "cuda":
         if scheduler is not None:
             raise UserError(f"--scheduler {scheduler}: with --engine cuda the points run as "
                             f"replicas on this machine's GPU (a scheduler runs CPU workers)")
         _check_cuda()
+
+
+def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True,
+              engine="cpu"):
+    from .cli import Interrupted, _out_dir, _refuse_run_folder
+    from .studies import Study
+
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    check_run_flags(workers, scheduler, engine)
     study = Study.from_file(spec_path, out)
     _out_dir(out)  # before the speed measurement: a bad --out is one line, at once
     _refuse_run_folder(Path(out), out)
@@ -106,8 +116,6 @@ def cmd_study(args) -> int:
     from .cli import UserError
 
     if args.study_cmd == "run":
-        if args.workers is not None and args.workers < 1:
-            raise UserError(f"--workers {args.workers}: must be >= 1")
         _, _, bad = run_study(args.spec, args.out, workers=args.workers,
                               scheduler=args.scheduler, quiet=args.quiet,
                               estimate=not args.no_estimate, engine=args.engine)
@@ -123,9 +131,9 @@ def cmd_study(args) -> int:
         if args.out is None:
             sys.stdout.write(text)
         else:
-            if not Path(args.out).parent.is_dir():
-                raise UserError(f"study docs --out {args.out}: no folder {Path(args.out).parent}")
-            write_atomic(Path(args.out), text)
+            from .outpaths import check_output_file
+
+            write_atomic(check_output_file("study docs --out", args.out), text)
             print(f"wrote {args.out}", file=sys.stderr)
         return 0
     if args.study_cmd == "status":
@@ -187,7 +195,11 @@ def _status(out, as_json) -> int:
 def _profiles(spec_path, out, workers, scheduler) -> int:
     from .studies import load_study, profiles_available, run_profiles
 
+    from .cli import _out_dir
+
+    check_run_flags(workers, scheduler)
     spec, p = load_study(spec_path)
+    _out_dir(out)
     if not profiles_available():
         print("hopperjam study: profiles not available (hopperjam.measure.profile cannot be "
               "imported); skipped", file=sys.stderr)
@@ -222,6 +234,7 @@ def cmd_reproduce(args) -> int:
     from .cli import _out_dir, _refuse_run_folder
 
     spec_path = Path(args.spec) if args.spec else preset_path(args.preset)
+    check_run_flags(args.workers, args.scheduler, args.engine)
     spec, p = load_study(spec_path)  # a bad spec or --out: one line, before anything else
     out = _out_dir(args.out)
     _refuse_run_folder(out, args.out)

@@ -26,8 +26,7 @@ def cmd_validate(args) -> int:
 
     from .validate import format_table, run_validation
 
-    if args.beverloo and args.avalanches:
-        raise UserError("validate: choose one of --beverloo and --avalanches")
+    _check_mode_flags(args)
     if args.beverloo:
         return _validate_beverloo(args)
     if args.avalanches:
@@ -57,8 +56,8 @@ def _validate_beverloo(args) -> int:
 
     from .validate import beverloo_fit, discharge_rate
 
-    threads = args.threads or numba.config.NUMBA_NUM_THREADS
-    numba.set_num_threads(threads)
+    threads = _set_threads(args.threads if args.threads is not None
+                           else numba.config.NUMBA_NUM_THREADS)
     from .validate import BEVERLOO_T_SKIP, discharge_hopper
 
     Ds = args.D or [6, 7, 8, 9, 10, 11, 12]
@@ -207,8 +206,13 @@ def _avalanche_store(path, locks) -> Path:
         raise UserError(f"validate --store {path}: is a folder (give a file, e.g. "
                         f"{path / 'validate-avalanches.sqlite'})")
     from .cli import _runs_in
+    from .outpaths import check_output_file
     from .validate import POINT_PREFIX
 
+    try:
+        check_output_file("validate --store", path, make_parents=True)
+    except ValueError as e:
+        raise UserError(str(e)) from None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         locks.enter_context(file_lock(path, f"validate --store {path}"))
@@ -311,8 +315,6 @@ def _validate_avalanches(args) -> int:
 def _validate_avalanches_locked(args, locks) -> int:
     import json
 
-    import numba
-
     import numpy as np
 
     from .analysis.core import open_matters
@@ -323,6 +325,10 @@ def _validate_avalanches_locked(args, locks) -> int:
                     ("--height", args.height), ("--workers", args.workers)):
         if not v > 0:
             raise UserError(f"validate {name} = {v:g}: must be > 0")
+    for name, vals in (("--D", args.D or []), ("--D2", [args.D2]), ("--w", args.w)):
+        for v in vals:
+            if not math.isfinite(v):  # (the signs and the geometry: checked per point)
+                raise UserError(f"validate {name} = {v:g}: must be a finite length [d]")
     if args.plot is not None:
         check_figure_path("validate --plot", args.plot)
     if args.workers > 1 and args.engine == "cuda":
@@ -330,8 +336,7 @@ def _validate_avalanches_locked(args, locks) -> int:
                         f"in one process (leave --workers out)")
     seeds = list(dict.fromkeys(args.seed))
     Ds = args.D or [3.0, 3.5, 4.0]
-    threads = args.threads or 1
-    numba.set_num_threads(threads)
+    threads = _set_threads(args.threads if args.threads is not None else 1)
     out = {"seeds": seeds, "single": [], "double": []}
 
     # the points: (key, tag, avalanche_sizes_for keywords without the seed)
@@ -516,6 +521,47 @@ def _validate_profiles(dirs) -> int:
     text, ok = profile_report(profs, names)
     print(text)
     return 0 if ok else 1
+
+
+#: the flags that only one or two of validate's modes read (dest: flag, modes); "checks"
+#: is the mode without --beverloo, --avalanches or --profiles
+_MODE_FLAGS = {
+    "against": ("--against", {"checks"}), "discharge": ("--discharge", {"checks"}),
+    "json": ("--json", {"checks", "avalanches"}), "t_flow": ("--t-flow", {"beverloo"}),
+    "D": ("--D", {"beverloo", "avalanches"}),
+    "threads": ("--threads", {"checks", "beverloo", "avalanches"}),
+    **{d: (f, {"avalanches"}) for d, f in (
+        ("control", "--control"), ("engine", "--engine"), ("D2", "--D2"), ("w", "--w"),
+        ("n", "--n"), ("budget", "--budget"), ("width", "--width"), ("height", "--height"),
+        ("seed", "--seed"), ("store", "--store"), ("plot", "--plot"),
+        ("no_store", "--no-store"), ("workers", "--workers"))},
+}
+
+
+def _check_mode_flags(args):
+    """UserError, one line, for two modes at once or a flag the chosen mode does not
+    read (it would be ignored, a bad value included, without a word)."""
+    import argparse
+
+    modes = [m for m, on in (("--beverloo", args.beverloo), ("--avalanches", args.avalanches),
+                             ("--profiles", args.profiles is not None)) if on]
+    if len(modes) > 1:
+        raise UserError(f"validate: {' and '.join(modes)}: choose one of --beverloo, "
+                        f"--avalanches and --profiles")
+    mode = modes[0].lstrip("-") if modes else "checks"
+    ref = argparse.ArgumentParser()
+    add_parser(ref.add_subparsers())
+    defaults = ref._subparsers._group_actions[0].choices["validate"]
+    for dest, (flag, where) in _MODE_FLAGS.items():
+        v = getattr(args, dest)
+        if mode not in where and v != defaults.get_default(dest):
+            only = " or ".join(f"--{m}" if m != "checks" else "the checks (no mode flag)"
+                               for m in sorted(where))
+            given = flag if isinstance(v, bool) else f"{flag} " + (
+                " ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v)
+                if isinstance(v, list) else (f"{v:g}" if isinstance(v, float) else str(v)))
+            raise UserError(f"validate {given}: only with {only}, not with "
+                            f"{'--' + mode if mode != 'checks' else 'the checks'}")
 
 
 def add_parser(sub):

@@ -92,7 +92,7 @@ class PointData:
 def load_points(study_dir) -> list[PointData]:
     """Every point of a study folder (``points/*/point.json`` and ``results.sqlite``);
     points without results have an empty ``sizes``."""
-    from ..studies import read_point
+    from ..studies import BadResults, read_point
 
     root = Path(study_dir) / "points"
     if not Path(study_dir).is_dir():
@@ -112,6 +112,8 @@ def load_points(study_dir) -> list[PointData]:
             raise AnalysisError(f"{pj}: not a point.json that study run writes ({why})") from None
         try:
             st = read_point(pj.parent)
+        except BadResults as e:
+            raise AnalysisError(str(e)) from None
         except sqlite3.DatabaseError as e:
             raise AnalysisError(f"{pj.parent / 'results.sqlite'}: not a results database "
                                 f"({e})") from None

@@ -56,8 +56,13 @@ def read_data(path, type_map=None, convention="lammps-sphere"):
     for t, k in type_map.items():
         if k not in KIND_NAMES:
             raise DataFileError(f"type_map[{t}] = {k!r}: must be one of {KIND_NAMES}")
-    with open(path) as fh:
-        header, sec = _sections(fh.readlines())
+    if os.path.isdir(path):
+        raise DataFileError(f"{path}: is a folder, not a LAMMPS data file")
+    try:
+        with open(path) as fh:
+            header, sec = _sections(fh.readlines())
+    except UnicodeDecodeError:
+        raise DataFileError(f"{path}: not a LAMMPS data file (not text)") from None
     box = {}
     for line in header:
         w = line.split()
@@ -73,7 +78,25 @@ def read_data(path, type_map=None, convention="lammps-sphere"):
     except (ValueError, IndexError) as e:
         raise DataFileError(f"{path}: Atoms section is not atom_style sphere "
                             f"(id type diameter density x y z): {e}") from None
+    if not rows:
+        raise DataFileError(f"{path}: the Atoms section is empty")
+    declared = [int(w[0]) for w in (line.split() for line in header)
+                if len(w) == 2 and w[1] == "atoms" and w[0].isdigit()]
+    if declared and declared[0] != len(rows):
+        raise DataFileError(f"{path}: the header says {declared[0]} atoms, the Atoms section "
+                            f"has {len(rows)}")
+    if not np.all(np.isfinite(a)):
+        bad = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
+        raise DataFileError(f"{path}: Atoms line of atom {rows[bad][0]}: a value that is not "
+                            f"a finite number")
+    if np.any(a[:, 2] <= 0) or np.any(a[:, 3] <= 0):
+        bad = int(np.argmax((a[:, 2] <= 0) | (a[:, 3] <= 0)))
+        raise DataFileError(f"{path}: atom {rows[bad][0]}: diameter and density must be > 0")
     ids = a[:, 0].astype(np.int64)
+    uniq, counts = np.unique(ids, return_counts=True)
+    if np.any(counts > 1):
+        raise DataFileError(f"{path}: atom id {int(uniq[np.argmax(counts > 1)])} appears "
+                            f"{int(counts.max())} times in the Atoms section")
     types = a[:, 1].astype(np.int64)
     unknown = sorted(set(types.tolist()) - set(type_map))
     if unknown:
@@ -86,9 +109,22 @@ def read_data(path, type_map=None, convention="lammps-sphere"):
     vz = np.zeros(len(ids))
     om = np.zeros(len(ids))
     if "Velocities" in sec:
-        v = np.array([[float(x) for x in r.split()[:7]] for r in sec["Velocities"] if r])
+        try:
+            v = np.array([[float(x) for x in r.split()[:7]] for r in sec["Velocities"] if r],
+                         float).reshape(-1, 7)
+        except ValueError as e:
+            raise DataFileError(f"{path}: Velocities section is not id vx vy vz wx wy wz: "
+                                f"{e}") from None
         pos = {int(i): k for k, i in enumerate(ids)}
-        idx = np.array([pos[int(i)] for i in v[:, 0]])
+        missing = [int(i) for i in v[:, 0] if int(i) not in pos]
+        if missing:
+            raise DataFileError(f"{path}: Velocities of atom {missing[0]}, which is not in "
+                                f"the Atoms section")
+        idx = np.array([pos[int(i)] for i in v[:, 0]], np.int64)
+        if np.unique(idx).size != idx.size:
+            raise DataFileError(f"{path}: an atom id appears twice in the Velocities section")
+        if not np.all(np.isfinite(v)):
+            raise DataFileError(f"{path}: Velocities: a value that is not a finite number")
         vx[idx] = v[:, 1]
         vz[idx] = v[:, 2]
         om[idx] = v[:, 6]

@@ -181,7 +181,12 @@ class FlowProfile:
         """Read a table written by :meth:`to_csv` (a computed profile)."""
         path = Path(path)
         meta, rows, header = {}, [], None
-        for i, ln in enumerate(path.read_text().splitlines(), 1):
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{path}: not a profile table (not UTF-8 text: {e.reason} at "
+                             f"byte {e.start})") from None
+        for i, ln in enumerate(text.splitlines(), 1):
             if ln.startswith("#"):
                 k, _, v = ln[1:].partition("=")
                 meta[k.strip()] = _parse_meta(v.strip())

@@ -1,0 +1,240 @@
+"""Bad input is one line naming the flag or field and its value, exit status 2, no
+traceback, and nothing left behind: output paths that are folders, devices or in places
+that take no file (hopperjam.outpaths), --out folders a failed command made, bad LAMMPS
+data files, unreadable GSD and results files, flags of another validate mode, bad
+workers, schedulers and fill checkpoints (the cases of a bad-input audit of every
+command, 2026-12-21)."""
+import os
+import stat
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hopperjam import cli
+from hopperjam.outpaths import check_output_file, check_output_folder, replace_atomic
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tiny import tiny_hopper  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT.parent / "shared" / "bench" / "hopper_D8_settled.data"
+
+
+def one_line(capsys, argv, *needles):
+    """cli.main(argv) is 2 with one error line on stderr holding every needle."""
+    rc = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("hopperjam: error: "), (rc, err)
+    for n in needles:
+        assert n in err[0], err[0]
+    return err[0]
+
+
+def listing(d):
+    return sorted(str(p.relative_to(d)) for p in Path(d).rglob("*"))
+
+
+# ------------------------------------------------------------------ outpaths
+def test_output_checks(tmp_path):
+    (tmp_path / "f").write_text("x")
+    (tmp_path / "d").mkdir()
+    for path, why in [("", "an empty file name"), (tmp_path / "d", "is a folder"),
+                      ("/dev/null", "not a regular file"),
+                      (tmp_path / "f" / "x.md", "is a file, not a folder"),
+                      (tmp_path / "none" / "x.md", "no folder"),
+                      ("/proc/x.md", "cannot write in /proc")]:
+        with pytest.raises(ValueError, match=why):
+            check_output_file("--out", path)
+    assert check_output_file("--out", tmp_path / "new" / "x.md", make_parents=True).name == "x.md"
+    assert check_output_file("--out", tmp_path / "f") == tmp_path / "f"  # replaced: fine
+    for path, why in [("", "an empty folder name"), (tmp_path / "f", "not a directory"),
+                      (tmp_path / "f" / "sub", "is a file, not a folder"),
+                      ("/proc/new", "cannot write in /proc")]:
+        with pytest.raises(ValueError, match=why):
+            check_output_folder("--out", path)
+    assert listing(tmp_path) == ["d", "f"]  # the probes left nothing
+
+
+def test_replace_atomic_never_replaces_a_device_or_folder(tmp_path):
+    for final in ("/dev/null", tmp_path):
+        tmp = tmp_path / ".t.tmp"
+        tmp.write_text("text")
+        with pytest.raises(ValueError, match="not a regular file"):
+            replace_atomic(tmp, final)
+        assert not tmp.exists()
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["config-docs", "--out", "/dev/null"], "config-docs --out /dev/null: not a regular file"),
+    (["study", "docs", "--out", "/dev/null"], "study docs --out /dev/null: not a regular file"),
+    (["config-docs", "--out", "{d}"], "is a folder"),
+    (["config-docs", "--out", ""], "config-docs --out '': an empty file name"),
+    (["config-docs", "--out", "/proc/x.md"], "config-docs --out /proc/x.md: cannot write"),
+])
+def test_docs_output_paths(tmp_path, capsys, argv, needle):
+    one_line(capsys, [a.format(d=tmp_path) for a in argv], needle)
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)  # still the device
+    assert listing(tmp_path) == []  # no temporary file left
+
+
+# ------------------------------------------------------- --out folders made
+def test_a_failed_command_leaves_no_empty_out_folder(tmp_path, capsys):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny_hopper())
+    one_line(capsys, ["run", cfg, "--out", tmp_path / "a" / "b", "--threads", 0],
+             "--threads 0: must be >= 1")
+    for v, why in [('"/nonexist.npz"', "no such file"), ('"."', "is a folder"),
+                   ('"junk.npz"', "not a hopperjam checkpoint")]:
+        (tmp_path / "junk.npz").write_bytes(os.urandom(300))
+        (tmp_path / "fc.toml").write_text(tiny_hopper() + f"[run]\nfill_checkpoint = {v}\n")
+        for cmd in ("run", "profile"):
+            one_line(capsys, [cmd, tmp_path / "fc.toml", "--out", tmp_path / "o"],
+                     f"run.fill_checkpoint = {v.strip(chr(34))!r}: {why}")
+    one_line(capsys, ["fill", cfg, "--out", ""], "--out '': an empty folder name")
+    assert listing(tmp_path) == ["fc.toml", "junk.npz", "tiny.toml"]
+
+
+def test_study_flags_are_checked_before_anything_is_written(tmp_path, capsys):
+    quick = ROOT / "configs" / "studies" / "quick.toml"
+    one_line(capsys, ["study", "run", quick, "--out", tmp_path / "s", "--scheduler",
+                      "bogus://x", "--no-estimate"], "--scheduler bogus://x: cannot connect")
+    one_line(capsys, ["reproduce", "--preset", "quick", "--out", tmp_path / "r", "--workers",
+                      0], "--workers 0: must be >= 1")
+    one_line(capsys, ["study", "profiles", quick, "--out", tmp_path / "p", "--workers", -3],
+             "--workers -3: must be >= 1")
+    spec = tmp_path / "neg.toml"
+    spec.write_text(quick.read_text().replace("D = [3.0, 3.5, 4.0]", "D = [-1.0]").replace(
+        'base = "', f'base = "{quick.parent}/'))
+    one_line(capsys, ["reproduce", "--spec", spec, "--out", tmp_path / "r"],
+             "profiles D = -1", "hopper.D = -1: must be > 0")
+    (tmp_path / "bin.toml").write_bytes(b"\x96\x00\xff" * 50)
+    one_line(capsys, ["study", "run", tmp_path / "bin.toml", "--out", tmp_path / "s"],
+             "bin.toml: not UTF-8 text")
+    assert listing(tmp_path) == ["bin.toml", "neg.toml"]
+
+
+# --------------------------------------------------------- LAMMPS data files
+@pytest.mark.skipif(not BENCH.is_file(), reason="needs ../shared/bench")
+@pytest.mark.parametrize("edit, needle", [
+    (lambda ls: ls.__setitem__(2, "999 atoms"), "the header says 999 atoms, the Atoms section has"),
+    (lambda ls: ls.__setitem__(12, "12" + ls[12][ls[12].index(" "):]),
+     "atom id 12 appears 2 times"),
+    (lambda ls: ls.__setitem__(5045, "999999" + ls[5045][ls[5045].index(" "):]),
+     "Velocities of atom 999999, which is not in the Atoms section"),
+    (lambda ls: ls.__setitem__(13, " ".join(ls[13].split()[:4] + ["nan"] + ls[13].split()[5:])),
+     "a value that is not a finite number"),
+    (None, "not a LAMMPS data file (not text)"),
+])
+def test_bench_bad_data_file(tmp_path, capsys, edit, needle):
+    path = tmp_path / "x.data"
+    if edit is None:
+        path.write_bytes(b"\x96\xff\x00" * 100)
+    else:
+        lines = BENCH.read_text().splitlines()
+        edit(lines)
+        path.write_text("\n".join(lines) + "\n")
+    one_line(capsys, ["bench", "--data", path, "--steps", 10], needle)
+
+
+def test_bench_data_folder(tmp_path, capsys):
+    one_line(capsys, ["bench", "--data", tmp_path, "--steps", 10], f"--data {tmp_path}: is a folder")
+
+
+# -------------------------------------------------- unreadable GSD and results
+def test_render_unreadable_gsd_and_movie_flags(tmp_path, capsys):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "trajectory.gsd").write_bytes(os.urandom(300))
+    one_line(capsys, ["render", tmp_path / "a"], "trajectory.gsd: not a readable GSD file")
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "fill.gsd").write_bytes(b"")
+    one_line(capsys, ["render", tmp_path / "b"], "fill.gsd: not a readable GSD file")
+    one_line(capsys, ["render", tmp_path / "b", "--every", 2], "render --every 2: only with --movie")
+    one_line(capsys, ["render", tmp_path / "b", "--movie", "/proc/m.gif"],
+             "--movie /proc/m.gif: cannot write in /proc")
+
+
+def test_render_far_time_draws_the_last_frame(tmp_path):
+    """A time far past the last frame is the last frame (1e20 - t rounded to 1e20 for
+    every frame, which drew the first)."""
+    from hopperjam.io.gsd_writer import GSDWriter
+    from hopperjam.render import RunFrames
+    from hopperjam.state import GRAIN, State
+
+    with GSDWriter(tmp_path / "fill.gsd", "w") as w:
+        for t in (0.0, 1.0, 2.0):
+            st = State.from_arrays([1.0], [1.0], [1.0], [GRAIN], density=1.0)
+            st.time = t
+            w.write(st)
+    fr = RunFrames(tmp_path)
+    assert [fr.nearest(t) for t in (-1e20, 0.4, 1.6, 1e20)] == [0, 0, 2, 2]
+    fr.close()
+
+
+def test_a_point_database_that_is_not_one(tmp_path, capsys):
+    from hopperjam.studies import Study
+
+    quick = ROOT / "configs" / "studies" / "quick.toml"
+    out = tmp_path / "s"
+    study = Study.from_file(quick, out)
+    study.prepare()
+    bad = out / "points" / study.points[0].key / "results.sqlite"
+    bad.write_bytes(b"my notes " * 100)
+    assert cli.main(["study", "status", str(out)]) == 0
+    row = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(study.points[0].key)]
+    assert "failed:" in row[0] and "not a results database" in row[0]
+    needle = f"{bad}: not a results database"
+    one_line(capsys, ["study", "run", quick, "--out", out, "--no-estimate"], needle)
+    one_line(capsys, ["analyze", out], needle)
+    assert bad.read_bytes() == b"my notes " * 100
+
+
+def test_a_garbage_partial_fill_is_named(tmp_path, capsys):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny_hopper())
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "fill.partial.npz").write_bytes(b"garbage")
+    rc = cli.main(["fill", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "fill.partial.npz: not a readable partial fill" in err[-1]
+    assert (tmp_path / "o" / "fill.partial.npz").read_bytes() == b"garbage"  # kept
+
+
+# ------------------------------------------------------------------ validate
+@pytest.mark.parametrize("argv, needle", [
+    (["--profiles", "x", "--beverloo"], "--beverloo and --profiles: choose one of"),
+    (["--beverloo", "--avalanches"], "--beverloo and --avalanches: choose one of"),
+    (["--control", "--D", "-1"], "validate --D -1: only with --avalanches or --beverloo"),
+    (["--n", "0"], "validate --n 0: only with --avalanches, not with the checks"),
+    (["--avalanches", "--t-flow", "5"], "validate --t-flow 5: only with --beverloo"),
+    (["--beverloo", "--json"], "validate --json: only with --avalanches or the checks"),
+    (["--profiles", "x", "--threads", "2"], "validate --threads 2: only with"),
+    (["--beverloo", "--threads", "0"], "--threads 0: must be >= 1"),
+    (["--avalanches", "--threads", "999", "--no-store"], "--threads 999: at most"),
+    (["--avalanches", "--w", "inf", "--no-store"], "validate --w = inf: must be a finite length"),
+    (["--avalanches", "--store", "/dev/null"], "validate --store /dev/null: not a regular file"),
+    (["--avalanches", "--store", "/proc/x.sqlite"], "validate --store /proc/x.sqlite: cannot write"),
+])
+def test_validate_flags_of_another_mode_and_bad_values(tmp_path, capsys, monkeypatch, argv,
+                                                       needle):
+    monkeypatch.chdir(tmp_path)
+    one_line(capsys, ["validate", *argv], needle)
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize("kind", ["garbage", "folder"])
+def test_a_study_json_of_something_else_is_not_overwritten(tmp_path, capsys, kind):
+    quick = ROOT / "configs" / "studies" / "quick.toml"
+    idx = tmp_path / "study.json"
+    if kind == "folder":
+        idx.mkdir()
+    else:
+        idx.write_text('{"my": "notes"}')
+    for argv in (["study", "run", quick, "--out", tmp_path, "--no-estimate"],
+                 ["reproduce", "--preset", "quick", "--out", tmp_path]):
+        one_line(capsys, argv, f"{idx} is not the index that study run writes")
+    assert listing(tmp_path) == ["study.json"]
+    if kind == "garbage":
+        assert idx.read_text() == '{"my": "notes"}'
