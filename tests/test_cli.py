@@ -303,3 +303,16 @@ def test_readme_commands_block_lists_every_flag_of_the_parser():
     diff = {k: (sorted(doc[k] - code[k]), sorted(code[k] - doc[k])) for k in code
             if doc[k] != code[k]}
     assert diff == {}, "command: (in the README only, in the parser only)"
+
+
+def test_readme_layout_names_every_module():
+    """Each module and package of src/hopperjam is in the README's Layout block."""
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "README.md").read_text()
+    block = text.split("## Layout", 1)[1].split("```", 2)[1]
+    named = {ln.split()[0].split("/")[0] for ln in block.splitlines()
+             if ln.startswith("  ") and not ln.startswith("   ")}
+    src = root / "src" / "hopperjam"
+    mods = {p.name for p in src.glob("*.py") if p.name != "__init__.py"}
+    mods |= {p.name for p in src.iterdir() if p.is_dir() and p.name != "__pycache__"}
+    assert mods - named == set()
