@@ -643,10 +643,11 @@ assert sorted(sum(GROUPS, [])) == sorted(CASES)
 def main(names):
     try:
         from numba import cuda  # noqa: F401
-        from hopperjam.kernels.cuda import replicas  # noqa: F401
-    except Exception as e:  # pragma: no cover - depends on the installation
+    except ImportError as e:  # pragma: no cover - depends on the installation
         print(json.dumps({"skip": f"numba.cuda cannot be imported: {e}"}))
         return
+    # (outside the try: a bug in hopperjam's own GPU kernels fails the tests, not skips)
+    from hopperjam.kernels.cuda import replicas  # noqa: F401
     out = {}
     for name in names or CASES:
         out[name] = CASES[name]()

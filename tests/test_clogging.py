@@ -88,8 +88,10 @@ def test_single_orifice_avalanches_and_two_orifice_unjamming():
                               n_avalanches=5, wall_budget=900, threads=1)
     assert two["unjams"].sum() > 0
     assert "unjam" in [e[2] for e in two["events"]]
-    if two["sizes"].size:
-        assert two["sizes"].mean() / 2 > m0 + 2 * e0
+    # s_m = <s>/2 above s0, never skipped: with no avalanche finished in the budget, the
+    # unfinished one's exits so far (a lower bound of its size) stand in for it
+    s_two = two["sizes"] if two["sizes"].size else np.array([float(two["open"])])
+    assert s_two.size and s_two.mean() / 2 > m0 + 2 * e0
 
 
 def test_avalanche_sizes_for_one_orifice_open():

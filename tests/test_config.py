@@ -123,7 +123,7 @@ def test_overdamped_rejected():
 
 def test_geometry_errors_are_config_errors():
     err, msg = _error(BASE.replace("w = 6", "w = 40"))
-    assert err.field.startswith("hopper.") and "hopper.width = 30" in msg or "hopper.w" in msg
+    assert err.field == "hopper.width" and "hopper.width = 30" in msg
     err, msg = _error(BASE.replace("height = 20", "height = 35"))
     assert err.field == "fill.height" and "must be <=" in msg
 

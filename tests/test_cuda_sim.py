@@ -344,6 +344,18 @@ def _final_states(out):
     return res
 
 
+def _fill_steps(out) -> dict:
+    """{point key: the step of its fill's checkpoint} of a study folder."""
+    from hopperjam.checkpoint import blob_summary
+
+    res = {}
+    for pj in sorted(Path(out).glob("points/*/point.json")):
+        fk = json.loads(pj.read_text())["fill_key"]
+        ck = Path(out) / "fills" / fk / "fill.ckpt.npz"
+        res[pj.parent.name] = blob_summary(ck.read_bytes())["step"]
+    return res
+
+
 def _same_to_round_off(a, b):
     import numpy as np
     assert sorted(a) == sorted(b) and len(a) == 2
@@ -383,8 +395,10 @@ def test_study_run_engine_cuda_equals_cpu_and_either_engine_continues(tmp_path):
     err = study(spec1, gpu, "--engine", "cuda")
     assert "2 point(s) as replicas of one GPU engine" in err
     first = _final_states(gpu)
-    assert {k: v[0] for k, v in first.items()} == {"D3_n1_w0_mu0.5_s0": 488030,
-                                                   "D3.5_n1_w0_mu0.5_s0": 494030}
+    # each point 30 steps past its own fill (22 for max_time, to the next check of 10)
+    fills = _fill_steps(gpu)
+    assert len(set(fills.values())) == 2  # the fills settled at different steps
+    assert {k: v[0] for k, v in first.items()} == {k: s + 30 for k, s in fills.items()}
     _same_to_round_off(first, _final_states(cpu))
     err = study(spec1, gpu, "--engine", "cuda")  # finished: read back, nothing run
     assert "replicas" not in err and "2/2 points finished" in err
@@ -401,7 +415,7 @@ def test_study_run_engine_cuda_equals_cpu_and_either_engine_continues(tmp_path):
                         "--engine", "cuda", "--quiet"], env=env, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr
-    assert _final_states(cpu)["D3_n1_w0_mu0.5_s0"][0] == 488070
+    assert _final_states(cpu)["D3_n1_w0_mu0.5_s0"][0] == fills["D3_n1_w0_mu0.5_s0"] + 70
 
 
 @pytest.mark.parametrize("extra, start", [

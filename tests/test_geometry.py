@@ -150,6 +150,7 @@ def test_orifices_too_wide_for_the_hopper_say_the_width_they_need():
 def test_gap_exactly_one_bottom_particle():
     h = Hopper(width=20, wall_height=10, D=3.0, n_orifices=2, w=0.85)
     widths, _, _ = clear_widths(build_walls(h))
+    assert len(widths) == 2  # both holes, the one-particle gap between them kept
     np.testing.assert_allclose(widths, 3.0, atol=1e-12)
 
 

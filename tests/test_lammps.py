@@ -62,10 +62,12 @@ def test_forces_settled_packing(settled):
     g = ~ref["frozen"]
     assert g.sum() == settled.n_grains
     assert np.all(ref["frozen_raw_fx"] == 0.0)  # fix freeze zeroes them in LAMMPS
-    # Round-off floor: the overlap radsum - r of a contact carries ~1 ulp of r (d),
-    # times kn = 2e6 that is ~4e-10 mg per contact, ~2e-12 of the largest force
-    # here; an evaluation with other rounding (FMA, fast-math) differs by that.
-    # Allow 10x.
+    # Measured: 1.2e-16 of the largest force (docs/validation.md), the same operations
+    # in the same order as LAMMPS. The round-off floor of a build that rounds otherwise
+    # (FMA, fast-math) is higher: the overlap radsum - r of a contact carries ~1 ulp of
+    # r (d), times kn = 2e6 that is ~4e-10 mg per contact, ~2e-12 of the largest force
+    # here. REL_TOL = 1e-14 sits between the two: it fails on such a build, which then
+    # needs its own look, rather than hide a real difference of that size.
     tol = REL_TOL * fscale
     for k in ("fx", "fz"):
         err = np.abs(getattr(st, k)[idx] - ref[k])

@@ -11,23 +11,26 @@ from hopperjam.engine import ContactParams, Engine, SimulationError
 from hopperjam.kernels.neighbors import brute_force_pairs
 from hopperjam.kernels.reference import forces_all_pairs
 from hopperjam.state import GRAIN, WALL, State
-from hopperjam.validate import collide, energy_drift, gas, head_on, incline, two_discs
+from hopperjam.validate import TOL, collide, energy_drift, gas, head_on, incline, two_discs
 
 
 @pytest.mark.parametrize("frozen_partner", [False, True])
 def test_head_on_restitution_and_duration(frozen_partner):
     e_num, duration, e_exp, tc, eng = head_on(frozen_partner, dt=1e-6)
-    assert duration == pytest.approx(tc, rel=5e-3)
-    assert e_num == pytest.approx(e_exp, rel=5e-3)
+    assert duration == pytest.approx(tc, rel=TOL["head_on"])  # (measured 1.3e-5)
+    assert e_num == pytest.approx(e_exp, rel=TOL["head_on"])  # (4.5e-5, 3.8e-5)
     if not frozen_partner:  # momentum is conserved between two grains
         s = eng.state
         assert (s.mass * s.vx).sum() == pytest.approx(s.mass[0] * 1.0, rel=1e-12)
 
 
 def test_restitution_at_paper_dt():
-    """At the paper's dt = 2.5e-5 tau (t_c / 63) the restitution is still within 0.5 %."""
+    """At the paper's dt = 2.5e-5 tau (t_c / 63) the restitution is within 0.3 % (1.2e-3
+    measured), and the error is that of the time step: about 25 times the one at 1e-6."""
     e_num, _, e_exp, _, _ = head_on(False, dt=2.5e-5, v=0.5)
-    assert e_num == pytest.approx(e_exp, rel=5e-3)
+    assert e_num == pytest.approx(e_exp, rel=TOL["paper_dt"])
+    fine, _, _, _, _ = head_on(False, dt=1e-6, v=0.5)
+    assert 10 < abs(e_num / e_exp - 1) / abs(fine / e_exp - 1) < 60
 
 
 def test_oblique_collision_conserves_angular_momentum_and_spins_up():
@@ -53,8 +56,8 @@ def test_rolls_without_slipping_below_threshold(convention, k):
     mu = 0.5
     theta = math.atan(0.5 * mu * (1 + 1 / k))
     a, alpha, m, inertia = incline(theta, mu, convention)
-    assert a == pytest.approx(math.sin(theta) / (1 + k), rel=2e-2)
-    assert alpha * 0.5 == pytest.approx(a, rel=3e-2)  # rolling: alpha r = a
+    assert a == pytest.approx(math.sin(theta) / (1 + k), rel=TOL["rolling"])  # (9e-6, 4e-6)
+    assert alpha * 0.5 == pytest.approx(a, rel=TOL["rolling"])  # rolling: alpha r = a
 
 
 def test_slides_above_threshold():
@@ -62,14 +65,14 @@ def test_slides_above_threshold():
     mu = 0.3
     theta = math.atan(2.0 * mu * 3.0)  # disc: threshold tan = 3 mu
     a, alpha, m, inertia = incline(theta, mu, "disc")
-    assert a == pytest.approx(math.sin(theta) - mu * math.cos(theta), rel=2e-2)
-    assert alpha == pytest.approx(mu * m * math.cos(theta) * 0.5 / inertia, rel=2e-2)
+    assert a == pytest.approx(math.sin(theta) - mu * math.cos(theta), rel=TOL["sliding"])
+    assert alpha == pytest.approx(mu * m * math.cos(theta) * 0.5 / inertia, rel=TOL["sliding"])
 
 
 def test_energy_conserved_without_dissipation():
     drift, eng = energy_drift(steps=40000)
     assert eng.rebuilds > 3  # grains moved and the list was rebuilt
-    assert drift < 1e-4
+    assert drift < TOL["drift"]  # (measured 3.6e-6)
 
 
 def dense_random(n=400, seed=3):

@@ -288,7 +288,8 @@ def test_report_ratios():
     assert f"u/v at x =  7.5 d: {u / v:.3g} +- {err:.2g}" in text
     assert "x = 10, 20, 45 d not reached" in text
     nv, nu, nT = (p.normalised(q)[-1] for q in "vuT")
-    assert ok == (nv < nu and nv < nT)
+    assert nv < nu and nv < nT  # the synthetic profile: v decays fastest (0.025, 1.21, 0.63)
+    assert ok is True
 
 
 def test_flowing_time_target_is_reached_despite_round_off():
@@ -322,3 +323,38 @@ def test_profile_table_errors_name_the_file_and_line(tmp_path, body, why):
     with pytest.raises(ValueError) as e:
         FlowProfile.from_csv(p)
     assert str(e.value) == f"{p}: {why}"
+
+
+def test_sampler_stress_sums_are_the_grains_own_stresses_binned():
+    """The stress channel with real contacts (a real Engine; the other sampler tests have
+    none): each bin's sx, sz, sx2, sz2 are the sums of hopperjam.measure.stress's
+    per-grain sigma_xx, sigma_zz (and squares) over the in-band grains whose |x - centre|
+    falls in it, whatever the order of the pids (here not the particles' order)."""
+    from hopperjam.engine import ContactParams, Engine
+    from hopperjam.measure.stress import grain_stress
+
+    # orifice [8, 12]: a pair pressed along x in bins 0 and 1, a pair pressed along z in
+    # bin 3, a lone grain left of the centre (bin 3, mirrored), one above the band, a wall
+    x = np.array([10.0, 10.95, 13.0, 13.0, 7.05, 10.0, 0.0])
+    z = np.array([4.0, 4.0, 3.0, 3.95, 4.5, 9.0, 4.0])
+    kind = [GRAIN] * 6 + [WALL]
+    st = State.from_arrays(x, z, np.ones(7), kind, density=1.0, box=(-5, 25, -5, 20),
+                           pid=[5, 3, 9, 1, 7, 0, 2])
+    ds = DischargeState.new([[8.0, 12.0]])
+    ds.opened = True
+    smp = FlowSampler(ds, 0, 100, 2.5e-5, band_center=4.0, band_height=3.0, bin_width=1.0,
+                      x_max=4.0, block_time=1.0)
+    eng = Engine(st, ContactParams(), threads=1)
+    eng.compute_forces(update=False)
+    assert smp.measure(eng) is None  # positions only
+    st.step += 100
+    sums = smp.measure(eng)
+    sxx, szz, _ = grain_stress(eng)
+    want = np.zeros((4, smp.n_bins))
+    for i in np.flatnonzero((st.kind == GRAIN) & (st.z < 5.5)):  # the in-band grains (in
+        k = int(np.floor(abs(st.x[i] - 10.0) + 0.5))  # the engine's particle order)
+        want[:, k] += [sxx[i], szz[i], sxx[i] ** 2, szz[i] ** 2]
+    assert np.all(want[0, [0, 1]] < 0) and want[1, 3] < 0  # compressed: contacts there
+    got = sums[[QUANTITIES.index(q) for q in ("sx", "sz", "sx2", "sz2")]]
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(sums[QUANTITIES.index("n")], [1, 1, 0, 3, 0])

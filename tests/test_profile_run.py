@@ -157,9 +157,12 @@ def _hj(*args):
 def test_validate_profiles_cli(first):
     d, _ = first
     r = _hj("validate", "--profiles", d)
-    assert r.returncode in (0, 1), r.stderr
-    assert "u/v at x =    7 d" in r.stdout and "v decays faster than u and T" in r.stdout
     p = FlowProfile.from_csv(d / "profile.csv")
+    # the exit status says whether v decays fastest in this profile (0: yes, 1: no);
+    # here it does (v(x)/v(0) = 0.21 at the last bin, u 0.26)
+    nv, nu, nT = (p.normalised(q)[-1] for q in "vuT")
+    assert r.returncode == (0 if nv < nu and nv < nT else 1), r.stderr
+    assert "u/v at x =    7 d" in r.stdout and "v decays faster than u and T" in r.stdout
     (line,) = [ln for ln in r.stdout.splitlines() if "u/v at x =    7 d" in ln]
     u, ue, v, ve = (p.at(q, 7) for q in ("u", "u_err", "v", "v_err"))
     if v > 2 * ve:  # v resolved from 0: the ratio and its standard error

@@ -146,6 +146,17 @@ def _row(name, measured, reference, tol, unit=""):
                 ok=bool(rel <= tol), unit=unit)
 
 
+#: tolerances (relative errors; drift: of the total energy) of the analytic checks, each
+#: several times the error measured (2026-12-21; deterministic, single thread): head-on
+#: e and t_c at dt = 1e-6 tau: 4.5e-5 and 1.3e-5 grain-grain, 3.8e-5 and 1.3e-5
+#: grain-wall; at the paper's dt = 2.5e-5: 1.2e-3 and 4.2e-4 (the error falls linearly
+#: with dt); rolling below the threshold: a 9.4e-6 (disc) and 4.3e-6 (sphere), alpha r = a
+#: to 9.5e-6; sliding above it: a 7.8e-4, spin-up 1.9e-3 (the start of the contact);
+#: energy drift without dissipation over 40000 steps: 3.6e-6. They were 5e-3, 2e-2 and
+#: 1e-4 until then, wide enough to hide a 6 % error in the disc's moment of inertia.
+TOL = dict(head_on=5e-4, paper_dt=3e-3, rolling=1e-4, sliding=5e-3, drift=2e-5)
+
+
 def run_validation(against_lammps=False, progress=print, discharge=False, threads=1):
     """Run the analytic checks (and the LAMMPS ones) and return the table rows.
     ``discharge``: also the D = 8 steady discharge rate against LAMMPS (a few minutes)."""
@@ -154,26 +165,28 @@ def run_validation(against_lammps=False, progress=print, discharge=False, thread
     for frozen in (False, True):
         who = "grain-wall" if frozen else "grain-grain"
         e, tc, e_exp, tc_exp, _ = head_on(frozen, dt=1e-6)
-        rows.append(_row(f"restitution e, head-on {who}, dt=1e-6", e, e_exp, 5e-3))
-        rows.append(_row(f"contact time, head-on {who}, dt=1e-6", tc, tc_exp, 5e-3, "tau"))
+        rows.append(_row(f"restitution e, head-on {who}, dt=1e-6", e, e_exp, TOL["head_on"]))
+        rows.append(_row(f"contact time, head-on {who}, dt=1e-6", tc, tc_exp, TOL["head_on"],
+                         "tau"))
     e, _, e_exp, _, _ = head_on(False, dt=2.5e-5, v=0.5)
-    rows.append(_row("restitution e, grain-grain, paper dt 2.5e-5", e, e_exp, 5e-3))
+    rows.append(_row("restitution e, grain-grain, paper dt 2.5e-5", e, e_exp, TOL["paper_dt"]))
     mu = 0.5
     for conv, k in (("disc", 0.5), ("lammps-sphere", 0.4)):
         th = math.atan(0.5 * mu * (1 + 1 / k))
         a, *_ = incline(th, mu, conv)
         rows.append(_row(f"rolling on incline below threshold ({conv}): a", a,
-                         math.sin(th) / (1 + k), 2e-2, "g"))
+                         math.sin(th) / (1 + k), TOL["rolling"], "g"))
     mu = 0.3
     th = math.atan(2.0 * mu * 3.0)
     a, alpha, m, inertia = incline(th, mu, "disc")
     rows.append(_row("sliding above threshold: a = g(sin - mu cos)", a,
-                     math.sin(th) - mu * math.cos(th), 2e-2, "g"))
+                     math.sin(th) - mu * math.cos(th), TOL["sliding"], "g"))
     rows.append(_row("sliding above threshold: spin-up mu m g cos r / I", alpha,
-                     mu * m * math.cos(th) * 0.5 / inertia, 2e-2, "1/tau^2"))
+                     mu * m * math.cos(th) * 0.5 / inertia, TOL["sliding"], "1/tau^2"))
     drift, _ = energy_drift()
     rows.append(dict(check="energy drift, gamma = mu = 0, 40000 steps", measured=drift,
-                     reference=0.0, rel_error=drift, tol=1e-4, ok=bool(drift < 1e-4), unit=""))
+                     reference=0.0, rel_error=drift, tol=TOL["drift"],
+                     ok=bool(drift < TOL["drift"]), unit=""))
     if progress:
         progress(f"analytic checks done in {time.time() - t0:.1f} s")
     if against_lammps:
