@@ -162,3 +162,18 @@ def test_discharge_trajectory_divergence_time(settled):
     first, _, _ = divergence_time(st, nsteps=20000, every=250)
     print(f"positions first differ by 1e-6 d at step {first} (t = {first and first * 2.5e-5} tau)")
     assert first is None or first > 1000
+
+
+@pytest.mark.slow
+@lammps_test
+def test_validate_against_lammps_table_passes(settled):
+    """The table of ``hopperjam validate --against lammps`` end to end (about 20 s): every
+    row within its tolerance, the LAMMPS rows among them (measured: forces 1.2e-16 of the
+    largest, per-contact 9.8e-18, stresses 2.2e-16, trajectories 0 to 1.6e-19 d, the
+    divergence after 0.11 tau)."""
+    from hopperjam.validate import run_validation
+
+    rows = run_validation(against_lammps=True, progress=None)
+    assert len(rows) >= 17 and sum("LAMMPS" in r["check"] or "pair/local" in r["check"]
+                                   or "stress/atom" in r["check"] for r in rows) >= 6
+    assert [r["check"] for r in rows if not r["ok"]] == []
