@@ -126,3 +126,21 @@ def test_show_names_who_runs_a_folder(held, capsys):
     assert cli.main(["show", str(d)]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith(f"running now: pid {p.pid} on ") and " since 20" in last
+
+
+def test_taking_a_folder_lock_removes_the_temporary_files_a_killed_writer_left(tmp_path):
+    """kill -9 in the middle of an atomic write leaves its temporary file (the fill's
+    checkpoint, a partial fill, a figure); whoever takes the folder's lock next removes
+    them, and nothing else."""
+    names = [".fill.ckpt.tmp-18430.npz", ".tmp-rtb31a37.npz", ".profile.tmp-27665.png",
+             "trajectory.gsd.tmp-99.gsd", ".config.toml.tmp-7"]
+    keep = ["fill.ckpt.npz", "results.sqlite", "notes.txt", "tmp-notes.txt"]
+    for n in names + keep:
+        (tmp_path / n).write_bytes(b"x")
+    (tmp_path / "sub.tmp-1").mkdir()  # a folder: not ours to remove
+    with folder_lock(tmp_path, "test"):
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            keep + [LOCK_NAME, "sub.tmp-1"])
+        (tmp_path / ".x.tmp-5.npz").write_bytes(b"x")  # being written: taking it again
+        with folder_lock(tmp_path, "test"):  # within the process removes nothing
+            assert (tmp_path / ".x.tmp-5.npz").exists()

@@ -394,3 +394,29 @@ def test_sigterm_during_the_fill_keeps_it_and_the_same_command_continues_it(
     assert sa == sb
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_a_settled_fill_already_in_the_folder_is_not_made_again(fill_dir, tmp_path):
+    """A run into a folder that holds a settled fill of its settings (a start of the run
+    stopped between its fill and its discharge, or hopperjam fill into the same folder)
+    starts from it; and run --resume DIR of a folder that holds no run yet, only its
+    config.toml and fill (stopped during or just after its fill), starts the run there
+    instead of refusing. Both give the results of a run started from that fill."""
+    import shutil
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny(n=2, max_time=60.0))
+    ref = tmp_path / "ref"
+    r = hj("run", cfg, "--out", ref, "--threads", 1, "--quiet")  # fills itself
+    assert r.returncode == 0, r.stderr
+    for how in ("again", "resume"):
+        d = tmp_path / how
+        shutil.copytree(fill_dir, d)  # config.toml, fill.ckpt.npz, fill.data, fill.gsd
+        argv = ("run", cfg, "--out", d) if how == "again" else ("run", "--resume", d)
+        r = hj(*argv, "--threads", 1, "--quiet")
+        assert r.returncode == 0, r.stderr
+        assert "starting from the settled fill already in" in r.stderr
+        assert "filling first" not in r.stderr
+        if how == "resume":
+            assert "no run stored there yet" in r.stderr
+        assert results(d / "results.sqlite") == results(ref / "results.sqlite")

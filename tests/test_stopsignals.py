@@ -196,3 +196,24 @@ def test_deferred_stop_a_second_ctrl_c_a_second_later_is_delivered_at_once(sigte
         assert stopsignals.terminated()  # the first signal's delivery: status 143
     finally:
         stopsignals.restore_sigterm(prev)
+
+
+@pytest.mark.parametrize("where", ["parse", "imports"])
+def test_an_interrupt_while_the_command_starts_is_one_line(sigterm_default, monkeypatch,
+                                                           capsys, where):
+    """A Ctrl-C or SIGTERM during the start-up (argument parsing, then the imports of
+    _dispatch, numba's among them: about half a second) is one line and status 130, not
+    a traceback (it was one, and SIGTERM there ended the process by the signal)."""
+    import sys
+    import types
+
+    class Boom(types.ModuleType):
+        def __getattr__(self, name):
+            raise KeyboardInterrupt
+
+    if where == "parse":
+        monkeypatch.setattr(cli, "build_parser", lambda: Boom("p").parser)
+    else:  # `from .engine import SimulationError` is interrupted
+        monkeypatch.setitem(sys.modules, "hopperjam.engine", Boom("hopperjam.engine"))
+    assert cli.main(["config-docs"]) == 130
+    assert capsys.readouterr().err == f"{cli._INTERRUPTED_EARLY}\n"

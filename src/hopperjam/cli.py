@@ -410,6 +410,25 @@ def _compare_configs(old, new, sections, what):
         raise UserError(f"{what}: {key} = {va!r} there, {vb!r} in this config")
 
 
+def _settled_fill_for(fill_ck: Path, cfg) -> bool:
+    """Whether ``fill_ck`` (a folder's fill.ckpt.npz) is a settled fill made with ``cfg``'s
+    physics (grains, contact law, hopper, fill): the fill of an earlier start of the same
+    run that was interrupted before its discharge began, or of ``hopperjam fill`` into
+    the same folder. Anything unreadable: False."""
+    from .checkpoint import blob_summary
+    from .config import loads_config
+
+    try:
+        extra = blob_summary(fill_ck.read_bytes())["extra"]
+        if not extra.get("settled") or not extra.get("config_text"):
+            return False
+        made = loads_config(extra["config_text"], path=f"{fill_ck} (its config)")
+        _compare_configs(made, cfg, _PHYSICS, "")
+    except (OSError, ValueError, KeyError, UserError):
+        return False
+    return True
+
+
 def _load_engine(path, threads, *, quiet_threads):
     """Engine from a checkpoint file; a thread-count mismatch is one warning line (or none)."""
     import warnings
@@ -741,6 +760,15 @@ def _cmd_run(args, world, locks) -> int:
         if cfg_arg is None and not args.resume:
             raise UserError("run: CONFIG.toml is required (or --resume DIR)")
 
+    if args.resume and cfg_arg is None and Path(out_arg).is_dir():
+        # stopped during its fill (killed, or Ctrl-C), a run has no run stored yet: its
+        # config.toml (written before the fill) starts it, and the fill continues
+        d = Path(out_arg)
+        if _existing_run(d) is None and (d / "config.toml").is_file() and (
+                (d / PARTIAL_FILL).is_file() or (d / "fill.ckpt.npz").is_file()):
+            print(f"hopperjam run: --resume {out_arg}: no run stored there yet (stopped during "
+                  f"its fill): starting it from {d / 'config.toml'}", file=sys.stderr)
+            args.resume, cfg_arg = False, str(d / "config.toml")
     if args.resume:
         out = Path(out_arg)
         if not out.is_dir():
@@ -774,9 +802,15 @@ def _cmd_run(args, world, locks) -> int:
     else:
         threads_req = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads_req)
-    if kind == "cpu":
-        _say_if_busy(threads, "run", args.quiet)
+    if kind == "cpu" and not (args.resume and args.threads is None):  # (resumed: below,
+        _say_if_busy(threads, "run", args.quiet)  # with the run's own thread count)
     fill_ck = out / "fill.ckpt.npz"
+    conf = out / "config.toml"
+    if not args.resume and not (conf.is_file() and os.path.samefile(cfg_path, conf)):
+        from .studies import write_atomic
+
+        # before the fill: a run stopped during it is continued by run --resume DIR too
+        write_atomic(conf, cfg_path.read_text())
     store = None
     if args.resume:
         store = _open_store(out)
@@ -821,6 +855,10 @@ def _cmd_run(args, world, locks) -> int:
                     if tmp.exists():
                         tmp.unlink()
             print(f"hopperjam run: starting from the fill {src}", file=sys.stderr)
+        elif fill_ck.is_file() and _settled_fill_for(fill_ck, cfg):
+            # a start of this run interrupted between its fill and its discharge: no refill
+            print(f"hopperjam run: starting from the settled fill already in {fill_ck} "
+                  f"(made with these settings)", file=sys.stderr)
         else:
             print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
                   file=sys.stderr)
@@ -891,6 +929,8 @@ def _cmd_run(args, world, locks) -> int:
             print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
         if kind == "cpu":
             threads = _set_threads(run.engine.threads)
+            if args.threads is None:
+                _say_if_busy(threads, "run", args.quiet)
         elif kind == "cuda":  # the checkpoint holds a CPU engine: continue it on the GPU
             run.engine = run.sim.engine = _cuda_view(run.engine, settings)
         t0 = t_fill if t_fill is not None else run.engine.state.time
@@ -1540,20 +1580,27 @@ def main(argv=None) -> int:
     command as Ctrl-C does, :mod:`hopperjam.stopsignals`)."""
     from . import stopsignals
 
-    args = build_parser().parse_args(argv)
-    from .engines.mpi import launcher_rank, launcher_size
-
-    ranks = launcher_size(slurm=False)
-    if ranks > 1 and args.func is not cmd_run:
-        # every rank would run the same command on the same folder: one line, from rank 0
-        if launcher_rank() == 0:
-            _err(UserError(f"mpirun with {ranks} ranks: only 'hopperjam run' (engine lammps) "
-                           f"runs on several ranks; run 'hopperjam {args.command}' without "
-                           f"mpirun"))
-        return EXIT_USER_ERROR
+    # first: a SIGTERM from here on is a Ctrl-C, and one while the command starts up
+    # (its imports: numba's take a second) is one line, not a traceback
     previous = stopsignals.install_sigterm()
     try:
-        rc = _run_command(args)
+        try:
+            args = build_parser().parse_args(argv)
+            from .engines.mpi import launcher_rank, launcher_size
+
+            ranks = launcher_size(slurm=False)
+        except KeyboardInterrupt:
+            print(_INTERRUPTED_EARLY, file=sys.stderr)
+            rc = 130
+        else:
+            if ranks > 1 and args.func is not cmd_run:
+                # every rank would run the same command on the same folder: one line, rank 0
+                if launcher_rank() == 0:
+                    _err(UserError(f"mpirun with {ranks} ranks: only 'hopperjam run' (engine "
+                                   f"lammps) runs on several ranks; run 'hopperjam "
+                                   f"{args.command}' without mpirun"))
+                return EXIT_USER_ERROR
+            rc = _run_command(args)
     finally:
         stopsignals.restore_sigterm(previous)
     if rc == 130 and stopsignals.terminated():
@@ -1569,13 +1616,25 @@ def _run_command(args) -> int:
     return rc
 
 
-def _dispatch(args) -> int:
-    from .lock import FolderInUse
+#: what a Ctrl-C or SIGTERM during a command's start-up (before it did anything) says
+_INTERRUPTED_EARLY = "hopperjam: interrupted while starting: nothing was done"
 
+
+class _Unset(Exception):
+    """Stands for an exception class not imported yet (an interrupt during the imports)."""
+
+
+def _dispatch(args) -> int:
+    FolderInUse = SimulationError = _Unset
     try:
-        from .engine import SimulationError
-    except ImportError:  # pragma: no cover
-        SimulationError = RuntimeError
+        from .lock import FolderInUse
+        try:
+            from .engine import SimulationError
+        except ImportError:  # pragma: no cover
+            SimulationError = RuntimeError
+    except KeyboardInterrupt:
+        print(_INTERRUPTED_EARLY, file=sys.stderr)
+        return 130
     try:
         rc = args.func(args)
         sys.stdout.flush()  # (inside the try: a closed pipe is caught below)
@@ -1595,7 +1654,9 @@ def _dispatch(args) -> int:
     except Interrupted:
         return 130
     except KeyboardInterrupt:
-        print("hopperjam: interrupted", file=sys.stderr)
+        # (a command that keeps something says so itself, raising Interrupted)
+        print("hopperjam: interrupted; what was finished is kept (the same command again "
+              "continues from it)", file=sys.stderr)
         return 130
 
 

@@ -7,8 +7,9 @@ The lock is the kernel's advisory ``flock`` on a small file beside the data
 (``DIR/.hopperjam.lock``, or ``FILE.lock``). The kernel releases it when its holder ends
 in any way, kill -9 included, so a stale lock never blocks a later run. The file holds
 who took it (pid, host, start time, command) for the error message, and is removed when
-the lock is released. Within one process a held lock may be taken again (a ``reproduce``
-that runs its study's steps one after another). Where ``fcntl`` is missing (not POSIX)
+the lock is released. Whoever takes a folder's lock also removes the temporary files that
+a writer killed mid-write left there. Within one process a held lock may be taken again
+(a ``reproduce`` that runs its study's steps one after another). Where ``fcntl`` is missing (not POSIX)
 the lock does nothing. ``flock`` over NFS works only where the server supports it; on a
 cluster, give each job its own folder.
 """
@@ -140,9 +141,28 @@ def holder(folder) -> dict | None:
     return None
 
 
+def _is_temporary(name: str) -> bool:
+    """Whether ``name`` is one of the temporary files hopperjam writes beside an output
+    before renaming it over the output (``.NAME.tmp-PID.EXT``, ``NAME.tmp-PID.gsd``,
+    ``.tmp-XXXXXXXX.npz``)."""
+    return ".tmp-" in name or name.startswith(".tmp-")
+
+
+@contextlib.contextmanager
 def folder_lock(folder, what: str):
-    """:func:`path_lock` on ``folder/.hopperjam.lock`` (the folder must exist)."""
-    return path_lock(Path(folder) / LOCK_NAME, what)
+    """:func:`path_lock` on ``folder/.hopperjam.lock`` (the folder must exist). Taking it
+    (not again within the process) removes the temporary files a process killed in the
+    middle of a write (kill -9) left in the folder: whoever holds the lock is the
+    folder's only writer, so none of them is being written."""
+    lock = Path(folder) / LOCK_NAME
+    first = fcntl is not None and str(lock.resolve()) not in _held
+    with path_lock(lock, what):
+        if first:
+            for p in Path(folder).iterdir():
+                if _is_temporary(p.name) and p.is_file():
+                    with contextlib.suppress(OSError):
+                        p.unlink()
+        yield
 
 
 def file_lock(file, what: str):

@@ -1415,6 +1415,8 @@ class Study:
                                  (5.0 if sys.stderr.isatty() else 60.0)):
                     t = self.tallies()
                     bar.n = work_tally(rows, frac0, fractions(t), filled())[0] / 1e9
+                    bar.total = max(bar.total, bar.n)  # (more work than estimated: no
+                    # frac > 1, which tqdm clamps with a warning, and no negative ETA)
                     bar.set_postfix_str(postfix(n_of(t)), refresh=False)
                     bar.refresh()
                     last_refresh = now
