@@ -39,7 +39,7 @@ import sys
 import time
 from pathlib import Path
 
-from .outpaths import check_output_file, check_output_folder
+from .outpaths import check_output_file, check_output_folder, write_atomic
 
 EXIT_USER_ERROR = 2
 EXIT_NOT_SETTLED = 1
@@ -807,8 +807,6 @@ def _cmd_run(args, world, locks) -> int:
     fill_ck = out / "fill.ckpt.npz"
     conf = out / "config.toml"
     if not args.resume and not (conf.is_file() and os.path.samefile(cfg_path, conf)):
-        from .studies import write_atomic
-
         # before the fill: a run stopped during it is continued by run --resume DIR too
         write_atomic(conf, cfg_path.read_text())
     store = None
@@ -1330,8 +1328,6 @@ def cmd_config_docs(args) -> int:
     if args.out is None:
         sys.stdout.write(text)
         return 0
-    from .studies import write_atomic
-
     out = check_output_file("config-docs --out", args.out)
     write_atomic(out, text)
     print(f"wrote {out}", file=sys.stderr)

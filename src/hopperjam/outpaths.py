@@ -74,3 +74,15 @@ def replace_atomic(tmp: Path, final: Path) -> None:
         Path(tmp).unlink(missing_ok=True)
         raise ValueError(f"{final}: not a regular file: not replaced")
     os.replace(tmp, final)
+
+
+def write_atomic(path, text: str) -> None:
+    """``text`` into ``path`` through a temporary file beside it, renamed over it (never
+    over a folder, a device or a pipe: ValueError, nothing left behind)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        replace_atomic(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

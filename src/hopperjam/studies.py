@@ -69,6 +69,7 @@ from .config import ConfigError, _from_validation_error, _one, parse_config
 from .stopsignals import external_stop, set_external_stop
 from .stopsignals import in_finalizer as _in_finalizer
 from .stopsignals import resend_later
+from .outpaths import write_atomic
 from .store import connect_read, exit_count
 
 if sys.version_info >= (3, 11):
@@ -530,18 +531,6 @@ def dumps_toml(cfg: dict) -> str:
     return tomli_w.dumps(clean)
 
 
-def write_atomic(path: Path, text: str):
-    """``text`` into ``path`` through a temporary file beside it, renamed over it (never
-    over a folder, a device or a pipe: ValueError, nothing left behind)."""
-    from .outpaths import replace_atomic
-
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text)
-        replace_atomic(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------ worker side
