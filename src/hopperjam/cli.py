@@ -189,9 +189,10 @@ def _refuse_run_folder(out: Path, arg):
                         f"{what[1]}), not a study folder: choose another --out")
     idx = out / "study.json"
     if idx.exists() or idx.is_symlink():  # rewritten by the study: it must be its own
+        from .studies import is_study_index
+
         try:
-            data = json.loads(idx.read_text())
-            ok = isinstance(data, dict) and isinstance(data.get("points"), list)
+            ok = is_study_index(json.loads(idx.read_text()))
         except (OSError, ValueError):  # (UnicodeDecodeError is a ValueError)
             ok = False
         if not ok:
@@ -831,11 +832,8 @@ def _cmd_run(args, world, locks) -> int:
             if not fill_ck.is_file():
                 raise UserError(f"--resume {out}: the run has no checkpoint yet and "
                                 f"{fill_ck} is missing")
-        elif src is not None:
+        elif src is not None:  # (a file: _check_fill_source, before the folder was made)
             src = Path(src)
-            if not src.is_file():
-                raise UserError(f"run.fill_checkpoint = {rc.fill_checkpoint!r}: no such file "
-                                f"({src})")
             eng, _, extra = _load_engine(src, threads, quiet_threads=True)
             if extra.get("config_text"):
                 made = loads_config(extra["config_text"], path=f"{src} (its config)")

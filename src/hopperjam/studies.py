@@ -720,6 +720,13 @@ def _budget_spent(used, rule: Stop) -> bool:
 STATES = ("done", "partial", "failed", "not started")
 
 
+def is_study_index(idx) -> bool:
+    """Whether ``idx`` (study.json, parsed) has the shape that study run writes: a dict
+    with a list of points and, if any, a dict of results."""
+    return isinstance(idx, dict) and isinstance(idx.get("points"), list) and \
+        isinstance(idx.get("results") or {}, dict)
+
+
 def study_status(out) -> dict:
     """The state of a study folder ``out``, read only (safe beside a running study): its
     points as ``study run`` last wrote them (``out/study.json``) and what each has
@@ -752,8 +759,7 @@ def study_status(out) -> dict:
                          f"'hopperjam study run SPEC --out {out}' makes one)") from None
     except ValueError as e:
         raise StudyError(f"study status {out}: study.json is not JSON ({e})") from None
-    if not isinstance(idx, dict) or not isinstance(idx.get("points"), list) or \
-            not isinstance(idx.get("results") or {}, dict):
+    if not is_study_index(idx):
         raise StudyError(f"study status {out}: study.json is not the index that study run "
                          f"writes (no list of points)")
     errors = {k: r["error"] for k, r in (idx.get("results") or {}).items()
