@@ -217,3 +217,31 @@ def test_an_interrupt_while_the_command_starts_is_one_line(sigterm_default, monk
         monkeypatch.setitem(sys.modules, "hopperjam.engine", Boom("hopperjam.engine"))
     assert cli.main(["config-docs"]) == 130
     assert capsys.readouterr().err == f"{cli._INTERRUPTED_EARLY}\n"
+
+
+def test_a_second_interrupt_while_the_command_stops_is_one_line(sigterm_default, monkeypatch):
+    """A Ctrl-C during the clean-up of the first (here: while the first's message is
+    written) is one more line and status 130; it was a traceback, and the process died
+    by SIGINT (a caller saw the wait status -2)."""
+    import io
+    import sys
+
+    class SignalOnFirstWrite(io.StringIO):
+        sent = False
+
+        def write(self, text):
+            if not self.sent:
+                self.sent = True
+                _signal_self(signal.SIGINT)  # the second Ctrl-C
+            return super().write(text)
+
+    def interrupted(args):  # a command whose run is stopped by Ctrl-C
+        _signal_self(signal.SIGINT)
+        return 0
+
+    err = SignalOnFirstWrite()
+    monkeypatch.setattr(cli, "cmd_config_docs", interrupted)
+    monkeypatch.setattr(sys, "stderr", err)
+    assert cli.main(["config-docs"]) == 130
+    assert err.getvalue() == f"{cli._INTERRUPTED_AGAIN}\n"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored

@@ -1595,6 +1595,11 @@ def main(argv=None) -> int:
                                    f"{args.command}' without mpirun"))
                 return EXIT_USER_ERROR
             rc = _run_command(args)
+    except KeyboardInterrupt:
+        # a second Ctrl-C while the command stopped after the first (in its clean-up or
+        # its message): one line and status 130, not a traceback and death by SIGINT
+        _interrupted_again()
+        rc = 130
     finally:
         stopsignals.restore_sigterm(previous)
     if rc == 130 and stopsignals.terminated():
@@ -1612,6 +1617,25 @@ def _run_command(args) -> int:
 
 #: what a Ctrl-C or SIGTERM during a command's start-up (before it did anything) says
 _INTERRUPTED_EARLY = "hopperjam: interrupted while starting: nothing was done"
+
+#: what a second Ctrl-C, during the clean-up after the first, says
+_INTERRUPTED_AGAIN = ("hopperjam: interrupted again while stopping; what was committed is "
+                      "kept (the same command again continues from it)")
+
+
+def _interrupted_again():
+    """Say :data:`_INTERRUPTED_AGAIN`, with further Ctrl-Cs ignored while it is said."""
+    import signal
+
+    try:
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread: nothing to change
+        old = None
+    try:
+        print(_INTERRUPTED_AGAIN, file=sys.stderr)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
 
 
 class _Unset(Exception):

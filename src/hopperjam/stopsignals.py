@@ -6,8 +6,10 @@ every process of the job step, then SIGKILL after its ``KillWait``; PBS likewise
 command (:func:`install_sigterm`, from :func:`hopperjam.cli.main`) takes the first SIGTERM
 as KeyboardInterrupt, so the clean-up of a Ctrl-C runs (a run says how to resume; a study
 stops its workers and leaves no process behind) and the command ends with status 143 (128 + 15) instead of dying at once. Later
-SIGTERMs are ignored, so they cannot cut that clean-up short. A disposition inherited as
-ignored (SIG_IGN) is kept, as Python keeps an ignored SIGINT.
+SIGTERMs are ignored, so they cannot cut that clean-up short. A second Ctrl-C can: it
+is the user's "stop now", and ends the command with one more line and status 130 (what
+was committed is kept). A disposition inherited as ignored (SIG_IGN) is kept, as Python
+keeps an ignored SIGINT.
 
 While a discharge run steps (:class:`DeferredStop`), either signal is held until the run
 reaches its next check (every ``check_every`` = 100 steps), which then stops there and
