@@ -146,6 +146,29 @@ def test_sigterm_mid_profile_keeps_every_sample_and_resumes_to_the_same_profile(
     assert_same_profile(FlowProfile.from_csv(out / "profile.csv"), straight)
 
 
+def test_profile_interrupted_in_its_fill_draws_no_profile_bar(tmp_path, monkeypatch, capsys):
+    """A Ctrl-C during the fill: the fill's line on how to continue is the last; the
+    profile's bar was drawn above the fill's and again after that line (an open bar is
+    drawn once more when it is collected); it is now made once the fill is done."""
+    import gc
+
+    from hopperjam import cli
+    from hopperjam.measure import profile as P
+
+    def interrupted_fill(*a, **k):
+        print("hopperjam: interrupted during the fill", file=sys.stderr)
+        raise cli.Interrupted
+
+    monkeypatch.setattr(P, "_start_engine", interrupted_fill)
+    cfg = tmp_path / "p.toml"
+    cfg.write_text(tiny(1.0))
+    assert cli.main(["profile", str(cfg), "--out", str(tmp_path / "p"), "--threads", "1"]) == 130
+    gc.collect()
+    err = capsys.readouterr().err
+    assert err.rstrip().endswith("hopperjam: interrupted during the fill")
+    assert "profile:" not in err.replace("hopperjam profile:", "")
+
+
 def _hj(*args):
     import os
 

@@ -445,12 +445,17 @@ class _Bar:
         if now - self.last < self.every or self.sampler is None:
             return
         self.last = now
+        self._show()
+
+    def _show(self):
         t = min(self.sampler.flowing_time, self.bar.total)
         self.bar.set_postfix_str(f"restarts {self.run.ds.avalanche}, "
                                  f"exits {self.run.ds.total_exits}", refresh=False)
         self.bar.update(t - self.bar.n)
 
     def close(self):
+        if self.sampler is not None:  # its last line says where the run stopped
+            self._show()
         self.bar.close()
 
 
@@ -491,9 +496,11 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
     try:
         run_id = store.find_run(PROFILE_RUN)
         ck = store.checkpoint(run_id) if run_id is not None else None
-        bar = _Bar(pc.t_flow, 0.0, disable=not progress)
+        bar = None  # drawn once the run exists: not above the fill's bar, nor after its
+        # interrupt line (a bar left open is drawn again when it is collected)
         kw = dict(n_avalanches=10 ** 12, wall_budget=rc.wall_budget,
-                  checkpoint_every_s=rc.checkpoint_every, on_check=bar.on_check)
+                  checkpoint_every_s=rc.checkpoint_every,
+                  on_check=lambda sim: bar.on_check(sim))
         if ck is not None:
             old = parse_config(json.loads(store.run_info(run_id)["config"]),
                                path=f"{out / RESULTS} (runs.config)")
@@ -523,6 +530,7 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
                                   block_time=pc.t_flow / pc.n_blocks, velocity=pc.velocity,
                                   max_jump=pc.max_jump, keep_samples=pc.keep_samples)
         run.attach(sampler, pc.t_flow)
+        bar = _Bar(pc.t_flow, 0.0, disable=not progress)
         bar.sampler, bar.run = sampler, run
         bar.bar.update(min(sampler.flowing_time, pc.t_flow))
         if ck is None:
