@@ -191,15 +191,39 @@ def test_a_point_database_that_is_not_one(tmp_path, capsys):
     assert bad.read_bytes() == b"my notes " * 100
 
 
-def test_a_garbage_partial_fill_is_named(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def other_partial(tmp_path_factory):
+    """The bytes of a partial fill of the tiny hopper made with fill.seed = 2 (the
+    tiny config has 1): stopped by t_max after its first checks, which wrote it."""
+    from hopperjam.config import loads_config
+    from hopperjam.fill import fill
+
+    cfg = loads_config(tiny_hopper().replace("seed = 1", "seed = 2"))
+    part = tmp_path_factory.mktemp("partial") / "fill.partial.npz"
+    f = cfg.fill
+    fill(cfg.hopper(), f.height, **dict(cli._fill_settings(cfg), t_max=0.3), threads=1,
+         partial=part, partial_every_s=0.0)
+    return part.read_bytes()
+
+
+@pytest.mark.parametrize("command", ["fill", "run", "profile"])
+@pytest.mark.parametrize("bad", ["garbage", "other settings"])
+def test_a_bad_partial_fill_is_one_line_before_the_start_line(tmp_path, capsys, other_partial,
+                                                              command, bad):
+    """A garbage fill.partial.npz, or one of another fill.seed, in the --out of a
+    command that fills first: the error is the only line (the start line came first),
+    and the file is kept."""
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(tiny_hopper())
+    cfg.write_text(tiny_hopper() + ("[profile]\nt_flow = 1.0\n" if command == "profile" else ""))
     (tmp_path / "o").mkdir()
-    (tmp_path / "o" / "fill.partial.npz").write_bytes(b"garbage")
-    rc = cli.main(["fill", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2 and "fill.partial.npz: not a readable partial fill" in err[-1]
-    assert (tmp_path / "o" / "fill.partial.npz").read_bytes() == b"garbage"  # kept
+    part = tmp_path / "o" / "fill.partial.npz"
+    data = b"garbage" if bad == "garbage" else other_partial
+    part.write_bytes(data)
+    needle = ("fill.partial.npz: not a readable partial fill" if bad == "garbage" else
+              "fill.partial.npz: a partial fill made with other settings (fill.seed = 2 "
+              "there, 1 now); delete it to start a new fill")
+    one_line(capsys, [command, cfg, "--out", tmp_path / "o", "--quiet"], needle)
+    assert part.read_bytes() == data  # kept
 
 
 # ------------------------------------------------------------------ validate
@@ -209,7 +233,8 @@ def test_a_garbage_partial_fill_is_named(tmp_path, capsys):
     (["--control", "--D", "-1"], "validate --D -1: only with --avalanches or --beverloo"),
     (["--n", "0"], "validate --n 0: only with --avalanches, not with the checks"),
     (["--avalanches", "--t-flow", "5"], "validate --t-flow 5: only with --beverloo"),
-    (["--beverloo", "--json"], "validate --json: only with --avalanches or the checks"),
+    (["--profiles", "x", "--json"], "validate --json: only with --avalanches, --beverloo or "
+                                    "the checks"),
     (["--profiles", "x", "--threads", "2"], "validate --threads 2: only with"),
     (["--beverloo", "--threads", "0"], "--threads 0: must be >= 1"),
     (["--avalanches", "--threads", "999", "--no-store"], "--threads 999: at most"),

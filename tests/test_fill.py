@@ -209,6 +209,20 @@ def test_a_partial_fill_of_other_settings_is_refused(small_fill, tmp_path, one_t
     assert part.is_file()
     with pytest.raises(ValueError, match=r"fill.seed = 1 there, 2 now\); delete it"):
         fill(h, 15, partial=part, **dict(short, seed=2))
+    # check_partial (a command's check before it starts) says the same from the header
+    from hopperjam.fill import check_partial
+
+    full = dict(params=ContactParams(), seed=1, convention="disc", density=None,
+                ke_threshold=1e-8, t_max=200.0, packing_fraction=0.82, dilute_spacing=1.25,
+                check_every=2000, hold=1)
+    full.update(short)
+    check_partial(part, h, 15, **full)  # the fill's own settings: accepted
+    with pytest.raises(ValueError, match=r"fill.seed = 1 there, 2 now\); delete it"):
+        check_partial(part, h, 15, **dict(full, seed=2))
+    with pytest.raises(ValueError, match=r"fill.height = 15.0 there, 14.0 now"):
+        check_partial(part, h, 14, **full)
     part.write_bytes(b"not an npz")
     with pytest.raises(ValueError, match="not a readable partial fill"):
         fill(h, 15, partial=part, **short)
+    with pytest.raises(ValueError, match="not a readable partial fill"):
+        check_partial(part, h, 15, **full)

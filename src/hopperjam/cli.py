@@ -151,6 +151,7 @@ def cmd_fill(args) -> int:
             raise UserError(f"--out {args.out}: {out / RESULTS} holds a run started from "
                             f"the fill there, which a new fill would replace (with its "
                             f"config.toml): choose another --out")
+        check_partial_fill(cfg, hopper, out)
         _say_if_busy(threads, "fill", args.quiet)
         print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
         res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
@@ -258,11 +259,7 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
               f"{_partial_time(partial):.2f} tau)", file=sys.stderr)
     bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(quiet))
     try:
-        return fill(hopper, f.height, params=cfg.contact_params(), seed=f.seed,
-                    convention=cfg.grains.mass_convention, density=cfg.density,
-                    ke_threshold=f.ke_threshold, t_max=f.t_max,
-                    packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
-                    threads=threads, check_every=f.check_every, hold=f.hold, progress=bar,
+        return fill(hopper, f.height, **_fill_settings(cfg), threads=threads, progress=bar,
                     partial=partial, partial_every_s=cfg.run.checkpoint_every)
     except ValueError as e:
         if partial is not None and str(e).startswith(str(partial)):
@@ -278,6 +275,31 @@ def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
         raise Interrupted from None
     finally:
         bar.close()
+
+
+def _fill_settings(cfg) -> dict:
+    """:func:`hopperjam.fill.fill`'s keyword arguments from ``cfg`` (all but the
+    threads, the progress and the partial file)."""
+    f = cfg.fill
+    return dict(params=cfg.contact_params(), seed=f.seed,
+                convention=cfg.grains.mass_convention, density=cfg.density,
+                ke_threshold=f.ke_threshold, t_max=f.t_max,
+                packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
+                check_every=f.check_every, hold=f.hold)
+
+
+def check_partial_fill(cfg, hopper, out):
+    """UserError, one line, if ``out``'s partial fill (an interrupted fill's
+    ``fill.partial.npz``) is unreadable or of other settings than ``cfg``'s: the fill
+    would refuse it, but only after the command had said it starts."""
+    from .fill import check_partial
+
+    partial = Path(out) / PARTIAL_FILL
+    if partial.is_file():
+        try:
+            check_partial(partial, hopper, cfg.fill.height, **_fill_settings(cfg))
+        except ValueError as e:
+            raise UserError(str(e)) from None
 
 
 def _partial_time(path) -> float:
@@ -856,6 +878,7 @@ def _cmd_run(args, world, locks) -> int:
             print(f"hopperjam run: starting from the settled fill already in {fill_ck} "
                   f"(made with these settings)", file=sys.stderr)
         else:
+            check_partial_fill(cfg, hopper, out)
             print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
                   file=sys.stderr)
             res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
@@ -1363,6 +1386,8 @@ def cmd_profile(args) -> int:
 def _profile_into(args, cfg, cfg_path, out, threads) -> int:
     from .measure.profile import FlowProfile, profile_report, run_profile
 
+    if cfg.run.fill_checkpoint is None and not (out / "fill.ckpt.npz").is_file():
+        check_partial_fill(cfg, cfg.hopper(), out)  # (it fills first)
     _say_if_busy(threads, "profile", args.quiet)
     tmp = _tmp_name(out / "config.toml")
     try:

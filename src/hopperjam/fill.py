@@ -188,10 +188,46 @@ def _partial_key(hopper, H, params, seed, convention, density, ke_threshold, t_m
             "fill.check_every": int(check_every), "fill.hold": int(hold)}
 
 
+def check_partial(path, hopper, fill_height, *, params, seed, convention, density,
+                  ke_threshold, t_max, packing_fraction, dilute_spacing, check_every, hold,
+                  **_):
+    """ValueError, as :func:`fill` would raise it when it starts, if the partial fill at
+    ``path`` (:func:`fill`'s ``partial``) is unreadable or was made with other settings
+    than these (:func:`fill`'s, which it takes; others are ignored). Reads only the
+    file's header, not its engine: for a command to refuse the file before it says it
+    starts."""
+    from .checkpoint import blob_summary
+
+    key = _partial_key(hopper, float(fill_height), params, seed, convention, density,
+                       ke_threshold, t_max, packing_fraction, dilute_spacing, check_every,
+                       hold)
+    try:
+        with open(path, "rb") as f:
+            extra = blob_summary(f.read())["extra"]
+    except (OSError, ValueError, KeyError, EOFError) as e:  # (not an .npz: ValueError)
+        raise ValueError(f"{path}: not a readable partial fill ({' '.join(str(e).split())}); "
+                         f"delete it to start the fill again") from None
+    _check_partial_key(path, extra, key)
+
+
+def _check_partial_key(path, extra, key):
+    import json
+
+    pf = extra.get("partial_fill") if isinstance(extra, dict) else None
+    if pf is None or "key" not in pf:
+        raise ValueError(f"{path}: not a partial fill; delete it to start the fill again")
+    old = json.loads(json.dumps(pf["key"]))
+    new = json.loads(json.dumps(key))
+    for k in new:
+        if old.get(k) != new[k]:
+            raise ValueError(f"{path}: a partial fill made with other settings ({k} = "
+                             f"{old.get(k)!r} there, {new[k]!r} now); delete it to start a "
+                             f"new fill")
+
+
 def _load_partial(path, key, threads):
     """(engine, its loop state: a dict) of the partial fill at ``path``, which must have
     been made with the settings ``key``."""
-    import json
     import warnings
 
     from .checkpoint import load_checkpoint
@@ -203,17 +239,8 @@ def _load_partial(path, key, threads):
     except (OSError, ValueError, KeyError) as e:
         raise ValueError(f"{path}: not a readable partial fill ({e}); delete it to start "
                          f"the fill again") from None
-    pf = extra.get("partial_fill")
-    if pf is None:
-        raise ValueError(f"{path}: not a partial fill; delete it to start the fill again")
-    old = json.loads(json.dumps(pf["key"]))
-    new = json.loads(json.dumps(key))
-    for k in new:
-        if old.get(k) != new[k]:
-            raise ValueError(f"{path}: a partial fill made with other settings ({k} = "
-                             f"{old.get(k)!r} there, {new[k]!r} now); delete it to start a "
-                             f"new fill")
-    return eng, pf
+    _check_partial_key(path, extra, key)
+    return eng, extra["partial_fill"]
 
 
 def _save_partial(path, eng, key, quiet, n_extension, done, settled, ke, wall_s):

@@ -396,6 +396,8 @@ def format_table(rows):
 # ------------------------------------------------- discharge rate (Beverloo)
 #: the start of the flow [tau] that :func:`discharge_rate` does not count
 BEVERLOO_T_SKIP = 3.0
+#: the fill height [d] of :func:`discharge_rate`'s hopper
+BEVERLOO_HEIGHT = 30.0
 
 
 def discharge_hopper(D, width=40.0):
@@ -415,7 +417,7 @@ def avalanche_hopper(D, n_orifices=1, w=0.0, width=24.0):
     return Hopper(width=width, wall_height=1.2 * width + 6.0, D=D, n_orifices=n_orifices, w=w)
 
 
-def discharge_rate(D, width=40.0, height=30.0, t_flow=20.0, t_skip=BEVERLOO_T_SKIP, seed=0,
+def discharge_rate(D, width=40.0, height=BEVERLOO_HEIGHT, t_flow=20.0, t_skip=BEVERLOO_T_SKIP, seed=0,
                    threads=None, params=ContactParams(), ke_fill=1e-4, blocks=4, progress=None,
                    fill_progress=None):
     """Steady exit rate W [grains/tau] through one orifice of width D [d].

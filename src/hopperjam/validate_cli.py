@@ -58,7 +58,7 @@ def _validate_beverloo(args) -> int:
 
     threads = _set_threads(args.threads if args.threads is not None
                            else numba.config.NUMBA_NUM_THREADS)
-    from .validate import BEVERLOO_T_SKIP, discharge_hopper
+    from .validate import BEVERLOO_HEIGHT, BEVERLOO_T_SKIP, discharge_hopper
 
     Ds = args.D or [6, 7, 8, 9, 10, 11, 12]
     t_skip = BEVERLOO_T_SKIP
@@ -70,8 +70,9 @@ def _validate_beverloo(args) -> int:
         _check_hopper_flags(h, {"D": ("--D", D)}, f" (the hopper {h.width:g} d wide)")
     from tqdm import tqdm
 
-    rows = []
-    print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}", flush=True)
+    rows, exits = [], []
+    table = sys.stderr if args.json else sys.stdout  # --json: stdout holds the JSON only
+    print(f"{'D [d]':>6} {'W [grains/tau]':>15} {'+-':>7} {'exits':>6}", flush=True, file=table)
     # over the flow time of every D [tau]; the fills are not on it, but every D's fill
     # costs about the same (the same hopper), so the ETA from the average rate since the
     # start (smoothing 0) is right from the second D on, and high during the first
@@ -95,24 +96,39 @@ def _validate_beverloo(args) -> int:
                     f"filling: t = {t:.1f} tau, KE = {ke:.1e} mgd per grain"))
             bar.update(base + args.t_flow - bar.n)
             rows.append((D, W, dW))
-            bar.write(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", file=sys.stdout)
+            exits.append(n)
+            bar.write(f"{D:>6g} {W:>15.3f} {dW:>7.3f} {n:>6d}", file=table)
     finally:
         bar.close()
+    f, rc = None, 0
     if not all(dW > 0 for _, _, dW in rows):
         print(f"no fit: a rate has no error (too few exits in {args.t_flow - t_skip:g} tau "
-              f"of counted flow; raise --t-flow)")
-        return 1
-    if len(rows) < 3:
-        print("no fit: the fits need 3 widths or more (--D); the rates only")
-        return 0
-    f = beverloo_fit(*zip(*rows))
-    print(f"W = C (D - k)^(3/2): C = {f['C']:.3f} +- {f['dC']:.3f}, k = {f['k']:.2f} +- {f['dk']:.2f}")
-    if len(rows) < 4:
-        print("exponent free: needs 4 widths or more (--D); not fitted")
-        return 0
-    print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
-          f"k = {f['k_free']:.2f})")
-    return 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
+              f"of counted flow; raise --t-flow)", file=table)
+        rc = 1
+    elif len(rows) < 3:
+        print("no fit: the fits need 3 widths or more (--D); the rates only", file=table)
+    else:
+        f = beverloo_fit(*zip(*rows))
+        print(f"W = C (D - k)^(3/2): C = {f['C']:.3f} +- {f['dC']:.3f}, "
+              f"k = {f['k']:.2f} +- {f['dk']:.2f}", file=table)
+        if len(rows) < 4:
+            print("exponent free: needs 4 widths or more (--D); not fitted", file=table)
+        else:
+            print(f"exponent free: b = {f['b']:.2f} +- {f['db']:.2f} (C = {f['C_free']:.3f}, "
+                  f"k = {f['k_free']:.2f})", file=table)
+            rc = 0 if abs(f["b"] - 1.5) <= 2 * f["db"] else 1
+    if args.json:
+        # the measurement and its settings, for a data file (docs/data/beverloo.json)
+        h = discharge_hopper(Ds[0])
+        print(json.dumps(dict(
+            command="hopperjam validate --beverloo", units=dict(D="d", W="grains/tau"),
+            hopper=dict(width=h.width, fill_height=BEVERLOO_HEIGHT), t_flow=args.t_flow, t_skip=t_skip,
+            threads=threads, rows=[dict(D=D, W=W, dW=dW, exits=n)
+                                   for (D, W, dW), n in zip(rows, exits)],
+            fit=None if f is None else {k: (None if math.isnan(v) else float(v))
+                                        for k, v in f.items()},
+            ok=rc == 0), indent=1))
+    return rc
 
 
 def _check_hopper_flags(hopper, flags, where="", height=None):
@@ -527,7 +543,7 @@ def _validate_profiles(dirs) -> int:
 #: is the mode without --beverloo, --avalanches or --profiles
 _MODE_FLAGS = {
     "against": ("--against", {"checks"}), "discharge": ("--discharge", {"checks"}),
-    "json": ("--json", {"checks", "avalanches"}), "t_flow": ("--t-flow", {"beverloo"}),
+    "json": ("--json", {"checks", "beverloo", "avalanches"}), "t_flow": ("--t-flow", {"beverloo"}),
     "D": ("--D", {"beverloo", "avalanches"}),
     "threads": ("--threads", {"checks", "beverloo", "avalanches"}),
     **{d: (f, {"avalanches"}) for d, f in (
@@ -555,8 +571,10 @@ def _check_mode_flags(args):
     for dest, (flag, where) in _MODE_FLAGS.items():
         v = getattr(args, dest)
         if mode not in where and v != defaults.get_default(dest):
-            only = " or ".join(f"--{m}" if m != "checks" else "the checks (no mode flag)"
-                               for m in sorted(where))
+            names = [f"--{m}" if m != "checks" else "the checks (no mode flag)"
+                     for m in sorted(where)]
+            only = " or ".join(names) if len(names) < 3 else (
+                f"{', '.join(names[:-1])} or {names[-1]}")
             given = flag if isinstance(v, bool) else f"{flag} " + (
                 " ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v)
                 if isinstance(v, list) else (f"{v:g}" if isinstance(v, float) else str(v)))
