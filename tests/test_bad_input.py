@@ -152,6 +152,8 @@ def test_render_unreadable_gsd_and_movie_flags(tmp_path, capsys):
     (tmp_path / "b" / "fill.gsd").write_bytes(b"")
     one_line(capsys, ["render", tmp_path / "b"], "fill.gsd: not a readable GSD file")
     one_line(capsys, ["render", tmp_path / "b", "--every", 2], "render --every 2: only with --movie")
+    # the default's value given is refused too (it was taken for not given)
+    one_line(capsys, ["render", tmp_path / "b", "--fps", 10], "render --fps 10: only with --movie")
     one_line(capsys, ["render", tmp_path / "b", "--movie", "/proc/m.gif"],
              "--movie /proc/m.gif: cannot write in /proc")
 

@@ -139,8 +139,65 @@ def test_render_snapshots_and_movies(run_dir, tmp_path):
     mp4, note = render_movie(run_dir, tmp_path / "m.mp4", fps=4, every=2)
     assert mp4.suffix in (".mp4", ".gif")
     assert (note is None) == (mp4.suffix == ".mp4") and mp4.stat().st_size > 0
+    if mp4.suffix == ".mp4":  # every other frame
+        import imageio_ffmpeg
+
+        assert imageio_ffmpeg.count_frames_and_secs(str(mp4))[0] == len(range(0, n, 2))
     with pytest.raises(ValueError, match="mp4 or .gif"):
         render_movie(run_dir, tmp_path / "m.avi")
+
+
+@pytest.mark.parametrize("free", [0, 10 ** 9])
+def test_a_movie_that_ffmpeg_could_not_finish_is_one_line_and_no_file(run_dir, tmp_path,
+                                                                    monkeypatch, capsys, free):
+    """imageio-ffmpeg does not look at ffmpeg's exit status, so on a full disk an MP4
+    that ffmpeg could not finish was renamed into place and reported written (seen on a
+    24 KiB tmpfs: 'wrote m.mp4', status 0, a truncated file). The movie is now read
+    back by ffmpeg; here it reads back short, and the command says so in one line
+    (ENOSPC when the disk has under 1 MiB free) and leaves no file."""
+    import shutil
+
+    from hopperjam import cli
+
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    count = imageio_ffmpeg.count_frames_and_secs
+
+    def short(path):  # the probe reads back whole, the movie one frame short
+        n, secs = count(path)
+        return (n if ".probe-" in str(path) else n - 1), secs
+
+    monkeypatch.setattr(imageio_ffmpeg, "count_frames_and_secs", short)
+    usage = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage",
+                        lambda p: usage(p)._replace(free=free))
+    out = tmp_path / "m.mp4"
+    assert cli.main(["render", str(run_dir), "--movie", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    why = ("No space left on device (ffmpeg could not finish" if free == 0 else
+           "ffmpeg could not write the movie (its output is not a complete MP4")
+    assert len(err) == 1 and err[0].startswith(f"hopperjam: error: {out}: {why}"), err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_gif_that_cannot_be_written_is_one_line_naming_it(run_dir, tmp_path, monkeypatch,
+                                                           capsys):
+    """A GIF write that fails (ENOSPC from the file's write): one line naming the movie;
+    imageio's writer raised it again from its finalizer ('Exception ignored ...', a
+    traceback) and the line named no file."""
+    import errno
+    import pathlib
+
+    from hopperjam import cli
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", full)
+    out = tmp_path / "m.gif"
+    assert cli.main(["render", str(run_dir), "--movie", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"hopperjam: error: {out}: No space left on device"]
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_snapshot_times_outside_the_trajectory_draw_its_ends_and_say_so(run_dir, tmp_path):

@@ -1420,6 +1420,11 @@ def _profile_into(args, cfg, cfg_path, out, threads) -> int:
 
 
 # -------------------------------------------------------------------- render
+#: render --movie's frame rate [frames/s] and frame stride [trajectory frames], when
+#: --fps / --every are not given
+_MOVIE_FPS, _MOVIE_EVERY = 10.0, 1
+
+
 def cmd_render(args) -> int:
     from .render import check_options, render_movie, render_snapshots
 
@@ -1427,11 +1432,14 @@ def cmd_render(args) -> int:
     if not d.is_dir():
         raise UserError(f"render: {d}: no such directory")
     # all of them before the first picture is written
+    # (None: not given; a value given without --movie, the default's included, is refused)
     if args.movie is None:
-        for flag, v, default in (("--fps", args.fps, 10.0), ("--every", args.every, 1)):
-            if v != default:
+        for flag, v in (("--fps", args.fps), ("--every", args.every)):
+            if v is not None:
                 raise UserError(f"render {flag} {v:g}: only with --movie")
-    check_options(args.times, args.vmax, args.movie, args.fps, args.every)
+    fps = _MOVIE_FPS if args.fps is None else args.fps
+    every = _MOVIE_EVERY if args.every is None else args.every
+    check_options(args.times, args.vmax, args.movie, fps, every)
     out = _out_dir(args.out) if args.out else d
     if args.movie is None or args.times:
         paths = render_snapshots(d, args.times, out, vmax=args.vmax,
@@ -1440,8 +1448,8 @@ def cmd_render(args) -> int:
         for p in paths:
             print(f"wrote {p}")
     if args.movie is not None:
-        path, note = render_movie(d, Path(args.movie), fps=args.fps, vmax=args.vmax,
-                                  every=args.every, progress=not args.quiet)
+        path, note = render_movie(d, Path(args.movie), fps=fps, vmax=args.vmax,
+                                  every=every, progress=not args.quiet)
         if note:
             print(f"hopperjam render: {note}", file=sys.stderr)
         print(f"wrote {path}")
@@ -1571,9 +1579,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "warning)")
     rd.add_argument("--movie", default=None, metavar="OUT.mp4|OUT.gif",
                     help="also write a movie of every --every-th frame")
-    rd.add_argument("--fps", type=float, default=10.0, help="movie frames per second (default 10)")
-    rd.add_argument("--every", type=int, default=1, metavar="K",
-                    help="movie: every K-th trajectory frame (default 1)")
+    rd.add_argument("--fps", type=float, default=None,
+                    help=f"movie frames per second (default {_MOVIE_FPS:g})")
+    rd.add_argument("--every", type=int, default=None, metavar="K",
+                    help=f"movie: every K-th trajectory frame (default {_MOVIE_EVERY})")
     rd.add_argument("--vmax", type=float, default=None, metavar="V",
                     help="top of the speed colour scale [d/tau] (default: the 99th percentile "
                          "of the grain speeds drawn)")

@@ -17,6 +17,7 @@ written (no ffmpeg), a GIF is written beside it and the returned note says so.
 """
 from __future__ import annotations
 
+import errno
 import math
 import os
 from pathlib import Path
@@ -351,34 +352,88 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
             import imageio.v2 as iio2
             import imageio_ffmpeg  # noqa: F401
 
-            def open_mp4(p):
+            def open_mp4(p, log="error"):
                 return iio2.get_writer(p, format="FFMPEG", fps=fps, codec="libx264",
-                                       macro_block_size=16, ffmpeg_log_level="error")
+                                       macro_block_size=16, ffmpeg_log_level=log)
 
             # can an MP4 be written at all (ffmpeg, the codec)? one tiny frame, thrown away
             probe = path.with_name(f".{path.stem}.probe-{os.getpid()}.mp4")
             try:
-                w = open_mp4(probe)
+                w = open_mp4(probe, log="quiet")
                 w.append_data(np.zeros((16, 16, 3), np.uint8))
                 w.close()
+                _check_mp4(path, probe, 1)  # a full disk: OSError, not a GIF instead
             finally:
                 probe.unlink(missing_ok=True)
+        except OSError as e:
+            if e.errno == errno.ENOSPC:
+                raise
+            note = (f"could not write MP4 ({type(e).__name__}: {' '.join(str(e).split())[:120]}; "
+                    f"pip install imageio-ffmpeg); wrote a GIF instead")
+            path = path.with_suffix(".gif")
         except Exception as e:  # no ffmpeg: fall back to GIF
             note = (f"could not write MP4 ({type(e).__name__}: {' '.join(str(e).split())[:120]}; "
                     f"pip install imageio-ffmpeg); wrote a GIF instead")
             path = path.with_suffix(".gif")
         else:
             def write(p):
-                w = open_mp4(p)
+                # ffmpeg quiet: a failure is said once, by _mp4_failed (it said it in
+                # lines of its own, then imageio went on as if the movie were written)
+                w = open_mp4(p, log="quiet")
+                n = 0
                 try:
-                    for img in _movie_frames(run_dir, vmax, every, progress):
-                        w.append_data(img)
-                finally:
-                    w.close()
+                    try:
+                        for img in _movie_frames(run_dir, vmax, every, progress):
+                            w.append_data(img)
+                            n += 1
+                    finally:
+                        w.close()
+                except OSError:  # ffmpeg stopped (its pipe closed)
+                    _mp4_failed(path, p)
+                _check_mp4(path, p, n)
             return _write_atomic(path, write), None
     imgs = list(_movie_frames(run_dir, vmax, every, progress))
-    return _write_atomic(path, lambda p: iio.imwrite(p, np.stack(imgs), duration=1000.0 / fps,
-                                                     loop=0, extension=".gif")), note
+    # encoded in memory, then written: a failing write is one OSError (imageio's pillow
+    # writer, writing to the file, raised it again from its finalizer, "Exception ignored")
+    data = iio.imwrite("<bytes>", np.stack(imgs), duration=1000.0 / fps, loop=0,
+                       extension=".gif")
+
+    def write_gif(p):
+        try:
+            Path(p).write_bytes(data)
+        except OSError as e:  # (from write or close: no file name)
+            raise OSError(e.errno, e.strerror, str(path)) from None
+
+    return _write_atomic(path, write_gif), note
+
+
+def _check_mp4(final, tmp, n_frames):
+    """The MP4 ``tmp`` holds ``n_frames`` frames, as read back by ffmpeg; else
+    :func:`_mp4_failed`. (imageio-ffmpeg does not look at ffmpeg's exit status: a movie
+    ffmpeg could not finish, on a full disk say, was taken for written.)"""
+    import imageio_ffmpeg
+
+    try:
+        got, _ = imageio_ffmpeg.count_frames_and_secs(str(tmp))
+    except (RuntimeError, OSError, ValueError):
+        got = None
+    if got != n_frames:
+        _mp4_failed(final, tmp)
+
+
+def _mp4_failed(final, tmp):
+    """OSError naming ``final`` (the movie asked for): ffmpeg could not write it."""
+    import shutil
+
+    try:
+        full = shutil.disk_usage(Path(tmp).parent).free < 2 ** 20
+    except OSError:
+        full = False
+    if full:
+        raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} (ffmpeg could not finish "
+                                    f"the movie; nothing was written)", str(final))
+    raise OSError(errno.EIO, "ffmpeg could not write the movie (its output is not a "
+                             "complete MP4; nothing was written)", str(final))
 
 
 def _movie_frames(run_dir, vmax, every, progress):
