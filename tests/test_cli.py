@@ -74,7 +74,7 @@ def test_bench_missing_and_bad_data(tmp_path):
 
 
 def test_usage_error_is_one_line():
-    _assert_user_error(run("bench", "--steps", 10), "--data")
+    _assert_user_error(run("bench", "--data", "x.data"), "--steps")
     _assert_user_error(run("frobnicate"))
 
 

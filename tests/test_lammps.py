@@ -177,3 +177,34 @@ def test_validate_against_lammps_table_passes(settled):
     assert len(rows) >= 17 and sum("LAMMPS" in r["check"] or "pair/local" in r["check"]
                                    or "stress/atom" in r["check"] for r in rows) >= 6
     assert [r["check"] for r in rows if not r["ok"]] == []
+
+
+def test_the_shipped_benchmark_case_is_the_shared_one(tmp_path, monkeypatch):
+    """src/hopperjam/data/hopper_D8_settled.data.xz unpacks to the shared case byte for
+    byte (its sha256; and the shared file itself where this machine has it), and
+    default_bench_data falls back to it, unpacked once into the cache, where
+    ../shared/bench is missing; a damaged cached copy is unpacked again."""
+    import hashlib
+
+    def sha(p):
+        return hashlib.sha256(p.read_bytes()).hexdigest()
+
+    shared = L.default_bench_dir() / "hopper_D8_settled.data"
+    if shared.is_file():
+        assert sha(shared) == L.BENCH_SHA256
+    monkeypatch.setenv("HOPPERJAM_BENCH_DIR", str(tmp_path / "no-such-folder"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    path = L.default_bench_data()
+    assert path == tmp_path / "cache" / "hopperjam" / "hopper_D8_settled.data"
+    assert sha(path) == L.BENCH_SHA256
+    from hopperjam.io.lammps_data import read_data
+
+    st = read_data(path)  # the README's counts: 4736 grains, 286 wall, 9 plug particles
+    from hopperjam.state import GRAIN, PLUG, WALL
+
+    assert [int(np.sum(st.kind == k)) for k in (GRAIN, WALL, PLUG)] == [4736, 286, 9]
+    before = path.stat().st_mtime_ns
+    assert L.default_bench_data() == path and path.stat().st_mtime_ns == before  # reused
+    path.write_text("damaged")
+    assert sha(L.default_bench_data()) == L.BENCH_SHA256
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no temporary left

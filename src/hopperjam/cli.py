@@ -1268,7 +1268,12 @@ def cmd_bench(args) -> int:
         raise UserError(f"--steps {args.steps}: must be >= 1")
     if args.warmup < 0:
         raise UserError(f"--warmup {args.warmup}: must be >= 0")
-    data = Path(args.data)
+    if args.data is None:  # the shared benchmark case (or the copy shipped with us)
+        from .lammps_ref import default_bench_data
+
+        data = default_bench_data()
+    else:
+        data = Path(args.data)
     if not data.is_file():
         raise UserError(f"--data {data}: {'is a folder' if data.is_dir() else 'no such file'}")
     if args.vs is not None:
@@ -1492,7 +1497,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "lammps-sphere masses), delete the plug, run WARMUP untimed steps "
                                    "(JIT compilation) then time STEPS steps with the default contact "
                                    "parameters. Prints grain-steps/s = grains x steps / wall seconds.")
-    b.add_argument("--data", required=True, metavar="PATH")
+    b.add_argument("--data", default=None, metavar="PATH",
+                   help="default: the shared benchmark case, a settled hopper of 4736 grains "
+                        "with a D = 8 d orifice (../shared/bench/hopper_D8_settled.data, or "
+                        "the copy shipped with hopperjam)")
     b.add_argument("--steps", type=int, required=True, metavar="N")
     b.add_argument("--threads", type=int, default=None, metavar="K", help="default: all cores")
     b.add_argument("--warmup", type=int, default=300, metavar="W",

@@ -356,8 +356,57 @@ def default_bench_dir():
     return Path("/work/shared/bench")
 
 
+#: the shared benchmark case (../shared/bench/hopper_D8_settled.data, README there),
+#: shipped xz-compressed for the machines that lack that folder
+SHIPPED_BENCH = Path(__file__).resolve().parent / "data" / "hopper_D8_settled.data.xz"
+#: the sha256 of the case (the shared file's and the shipped one unpacked)
+BENCH_SHA256 = "e8f6af077cf710860fffc46ca8cc991ae601e4280ca9b4cad3eec7e2f5b1c27a"
+
+
 def default_bench_data():
-    return default_bench_dir() / "hopper_D8_settled.data"
+    """The benchmark case's LAMMPS data file: the shared one (:func:`default_bench_dir`)
+    where it exists, else the copy shipped with the package, unpacked once
+    (:func:`unpacked_bench`)."""
+    shared = default_bench_dir() / "hopper_D8_settled.data"
+    if shared.is_file() or not SHIPPED_BENCH.is_file():
+        return shared
+    return unpacked_bench()
+
+
+def unpacked_bench(cache=None) -> Path:
+    """:data:`SHIPPED_BENCH` unpacked into ``cache`` (default
+    ``$XDG_CACHE_HOME/hopperjam``, else ``~/.cache/hopperjam``; a temporary folder where
+    that cannot be written), checked against :data:`BENCH_SHA256`; a copy already
+    there with the right hash is reused. Returns its path."""
+    import hashlib
+    import lzma
+
+    def sha(path):
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+    if cache is None:
+        base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+        cache = Path(base) / "hopperjam"
+    out = Path(cache) / "hopper_D8_settled.data"
+    try:
+        if out.is_file() and sha(out) == BENCH_SHA256:
+            return out
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        try:
+            with lzma.open(SHIPPED_BENCH) as f:
+                tmp.write_bytes(f.read())
+            if sha(tmp) != BENCH_SHA256:
+                raise ValueError(f"{SHIPPED_BENCH}: unpacks to a file of another sha256 than "
+                                 f"the benchmark case's")
+            os.replace(tmp, out)
+        finally:
+            tmp.unlink(missing_ok=True)
+    except OSError:
+        if cache == Path(tempfile.gettempdir()) / f"hopperjam-{os.getuid()}":
+            raise
+        return unpacked_bench(Path(tempfile.gettempdir()) / f"hopperjam-{os.getuid()}")
+    return out
 
 
 def lammps_bench(data_path=None, nsteps=20000, threads=1, deck_dir=None, warmup=200):
@@ -532,4 +581,4 @@ def format_table(rows, small=False):
 __all__ = ["LammpsUnavailable", "load_lammps", "lammps_available", "new_lammps",
            "lammps_from_state", "model_commands", "lammps_forces", "lammps_run",
            "lammps_bench", "hopperjam_bench", "bench_state", "compare_speed", "format_table",
-           "default_bench_dir", "default_bench_data", "INSTALL_HINT"]
+           "default_bench_dir", "default_bench_data", "unpacked_bench", "INSTALL_HINT"]
