@@ -1,4 +1,5 @@
-"""docs/validation.md's avalanche numbers against the sizes they come from.
+"""docs/validation.md's avalanche numbers against the sizes they come from (and its
+discharge rates against docs/data/beverloo.json, the output of validate --beverloo --json).
 
 The tables of "Clogging and unjamming" quote means, errors, counts and ratios of the
 runs kept in docs/data/avalanches_D*.json; these tests recompute them with the scripts
@@ -602,3 +603,34 @@ def test_D4_w30_and_control_sentence_matches_the_data():
     w = compare_sizes(pooled_sizes(p), pooled_sizes(pts["w20"]), "two-sided")
     assert (f"the sizes of 30 d against 20 d: {w['ratio']:.2f} +- {w['err']:.2f}, two-sided "
             f"p = {w['p']:.2f}") in par
+
+
+def test_beverloo_paragraph_matches_the_data():
+    """docs' W(D), the fit and the free exponent are those of docs/data/beverloo.json
+    (validate --beverloo --json's output), to the digits quoted; the stored fit is what
+    beverloo_fit gives on the stored rates; and the exponent passes the command's own
+    test (3/2 within 2 standard errors)."""
+    from hopperjam.validate import beverloo_fit
+
+    d = json.loads((DATA / "beverloo.json").read_text())
+    D, W, dW = (np.array([r[k] for r in d["rows"]]) for k in ("D", "W", "dW"))
+    assert D.tolist() == [6, 7, 8, 9, 10, 11, 12] and d["ok"] is True
+    assert (d["t_flow"], d["t_skip"], d["threads"]) == (20.0, 3.0, 1)
+    f = beverloo_fit(D, W, dW)
+    for k, v in d["fit"].items():
+        assert f[k] == pytest.approx(v, rel=1e-6), k
+    para = DOC[DOC.index("## Discharge through non-jamming"):DOC.index("## Clogging and")]
+    para = " ".join(para.split())
+    quoted = re.search(r"W = ([\d., ]+) grains/tau\. The 2D Beverloo", para).group(1)
+    assert quoted.split(", ") == [f"{w:.2f}" for w in W]
+    m = re.search(r"C = ([\d.]+ \+- [\d.]+), k = ([\d.]+ \+- [\d.]+); with the exponent "
+                  r"free, b = ([\d.]+ \+- [\d.]+), within ([\d.]+) standard errors", para)
+    assert_quoted(m.group(1), f["C"], f["dC"], "C")
+    assert_quoted(m.group(2), f["k"], f["dk"], "k")
+    assert_quoted(m.group(3), f["b"], f["db"], "b")
+    assert float(m.group(4)) == round(abs(f["b"] - 1.5) / f["db"], 1) <= 2
+    # the earlier run the paragraph compares with: the largest relative difference
+    old = re.search(r"gave W = ([\d., ]+) grains/tau", para).group(1)
+    rel = np.abs(np.array([float(x) for x in old.split(", ")]) - W) / W
+    m = re.search(r"agree to within ([\d.]+) % \(D = (\d+) d\)", para)
+    assert float(m.group(1)) == round(100 * rel.max(), 1) and int(m.group(2)) == D[rel.argmax()]
