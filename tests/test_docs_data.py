@@ -9,6 +9,7 @@ number must match to the digits it is quoted with.
 """
 import functools
 import importlib.util
+import itertools
 import json
 import re
 from pathlib import Path
@@ -634,3 +635,66 @@ def test_beverloo_paragraph_matches_the_data():
     rel = np.abs(np.array([float(x) for x in old.split(", ")]) - W) / W
     m = re.search(r"agree to within ([\d.]+) % \(D = (\d+) d\)", para)
     assert float(m.group(1)) == round(100 * rel.max(), 1) and int(m.group(2)) == D[rel.argmax()]
+
+
+def _sci(v):
+    """A figure as validation.md quotes an error: two significant digits, 0 as 0."""
+    return "0" if v == 0 else f"{v:.1e}".replace("e-0", "e-")
+
+
+def test_validate_tables_match_the_data():
+    """The two tables of errors (analytic checks; LAMMPS) are the rows of
+    docs/data/validate_lammps.json (validate --against lammps --discharge --json), each
+    figure to the digits quoted, and every row there passed."""
+    rows = json.loads((DATA / "validate_lammps.json").read_text())
+    assert all(r["ok"] for r in rows) and len(rows) == 18
+    by = {r["check"]: r for r in rows}
+
+    def err(prefix):
+        (r,) = [r for c, r in by.items() if c.startswith(prefix)]
+        return r
+
+    cells = {}
+    lines = DOC.splitlines()
+    for head in ("| check | error | tolerance |", "| check | result |"):
+        i = lines.index(head)
+        for ln in itertools.takewhile(lambda t: t.startswith("|"), lines[i + 2:]):
+            c = [t.strip() for t in re.split(r"(?<!\\)\|", ln.strip().strip("|"))]
+            cells[c[0]] = c[1]
+    want = {
+        "restitution e, head-on, dt = 1e-6 tau (grain-grain / grain-wall)":
+            " / ".join(_sci(err(f"restitution e, head-on grain-{k}")["rel_error"])
+                       for k in ("grain", "wall")),
+        "contact time, head-on, dt = 1e-6 tau":
+            _sci(max(err(f"contact time, head-on grain-{k}")["rel_error"]
+                     for k in ("grain", "wall"))),
+        "restitution e, grain-grain, the paper's dt = 2.5e-5 tau (the error linear in dt)":
+            _sci(err("restitution e, grain-grain, paper dt")["rel_error"]),
+        "rolling below the threshold, a = g sin(theta)/(1 + k) (disc / sphere)":
+            " / ".join(_sci(err(f"rolling on incline below threshold ({k})")["rel_error"])
+                       for k in ("disc", "lammps-sphere")),
+        "sliding above it: a = g (sin - mu cos) / spin-up mu m g cos r / I":
+            " / ".join(_sci(err(f"sliding above threshold: {k}")["rel_error"])
+                       for k in ("a =", "spin-up")),
+        "energy drift without dissipation, 40000 steps":
+            _sci(err("energy drift")["rel_error"]),
+        "per-particle forces (max diff / max \\|F\\|)":
+            _sci(err("settled packing: per-particle forces")["rel_error"]),
+        "per-contact forces vs `compute pair/local` (8094 contacts)":
+            _sci(err("settled packing: 8094 per-contact")["rel_error"]),
+        "per-grain stresses vs `compute stress/atom` / (pi r^2)":
+            _sci(err("settled packing: per-grain stresses")["rel_error"]),
+        "two-grain head-on trajectory (max position difference)":
+            _sci(err("two-grain normal (head-on)")["measured"]) + " d",
+        "two-grain oblique, and oblique with sliding":
+            ", ".join(_sci(err(f"two-grain oblique{k} collision")["measured"]) + " d"
+                      for k in ("", ", sliding")),
+        "time until a discharge from the same state differs by 1e-6 d (chaos)":
+            f"{err('opened packing: time until')['measured']:.4g} tau",
+    }
+    for check, value in want.items():
+        assert cells[check] == value, (check, cells[check], value)
+    note = err("D=8 steady discharge rate")["note"]
+    m = re.match(r"ours ([\d.]+ \+- [\d.]+), LAMMPS ([\d.]+ \+- [\d.]+) grains/tau", note)
+    (cell,) = [v for c, v in cells.items() if c.startswith("steady discharge through the D = 8")]
+    assert cell == f"ours {m.group(1)}, LAMMPS {m.group(2)} grains/tau"
