@@ -1,9 +1,10 @@
 #!/bin/sh
 # The device checks of the GPU engine, in one go, for a session that has a GPU
 # (the image there has numba-cuda, numpy, scipy and pytest; hopperjam runs from src/).
-# Before the call, here:  mkdir -p benchmarks/data && cp ../shared/bench/hopper_D8_settled.data benchmarks/data/
-#                         sh benchmarks/gpu_wheels.sh   (pydantic, gsd, tomli-w for the device's Python)
-# (untracked, they travel with the working tree; or pass --data to gpu_replicas.py).
+# Before the call, here:  sh benchmarks/gpu_wheels.sh   (pydantic, gsd, tomli-w for the device's Python)
+# (untracked, they travel with the working tree). The benchmark case ships with the package
+# (src/hopperjam/data/hopper_D8_settled.data.xz, unpacked on first use); a copy in
+# benchmarks/data/ or --data to gpu_replicas.py is used first.
 # Then run:  sh benchmarks/gpu_check.sh      (about 2-5 minutes; results under $OUT)
 export PYTHONPATH=src PYTHONUNBUFFERED=1 NUMBA_NUM_THREADS=16
 OUT=${OUT:-.}

@@ -316,8 +316,13 @@ def main(argv=None):
         fail("no CUDA GPU available (numba.cuda.is_available() is False); "
              "set NUMBA_ENABLE_CUDASIM=1 to try a tiny setting in the simulator")
     data = a.data or next((p for p in DATA_CANDIDATES if os.path.exists(p)), None)
-    if data is None or not os.path.exists(data):
-        fail(f"no settled hopper data file (give --data; looked for {DATA_CANDIDATES})")
+    if data is None:  # the copy shipped with hopperjam (src/hopperjam/data/*.xz)
+        from hopperjam.lammps_ref import default_bench_data
+
+        data = str(default_bench_data())
+    if not os.path.exists(data):
+        fail(f"no settled hopper data file (give --data; looked for {DATA_CANDIDATES} "
+             f"and {data})")
     full = base_state(data)
     params = ContactParams()
     try:

@@ -22,7 +22,6 @@ from hopperjam.io.lammps_data import read_data
 from hopperjam.state import GRAIN, PER_PARTICLE, PLUG, State
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DATA = os.path.join(HERE, "..", "..", "shared", "bench", "hopper_D8_settled.data")
 
 
 def base_state(path):
@@ -84,11 +83,17 @@ def measure(st: State, steps: int, threads: int, warmup: int = 300):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=DATA)
+    ap.add_argument("--data", default=None,
+                    help="LAMMPS data file (default: the shared benchmark case, "
+                         "hopperjam.lammps_ref.default_bench_data)")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--json")
     a = ap.parse_args(argv)
+    if a.data is None:
+        from hopperjam.lammps_ref import default_bench_data
+
+        a.data = str(default_bench_data())
     base = base_state(a.data)
     cases = [("~1e3", cut(base, 1000)), ("~5e3", base), ("~1e4", tiled(base, 2)),
              ("~1e5", tiled(base, 21))]

@@ -27,8 +27,8 @@ from hopperjam import lammps_ref as L  # noqa: E402
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", default=str(REPO.parent / "shared" / "bench" / "hopper_D8_settled.data"),
-                    help="LAMMPS data file of the case (default: %(default)s)")
+    ap.add_argument("--data", default=str(L.default_bench_data()),
+                    help="LAMMPS data file of the case (default: the shared case, %(default)s)")
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--warmup", type=int, default=200, help="untimed steps before the timed run")
