@@ -698,3 +698,53 @@ def test_validate_tables_match_the_data():
     m = re.match(r"ours ([\d.]+ \+- [\d.]+), LAMMPS ([\d.]+ \+- [\d.]+) grains/tau", note)
     (cell,) = [v for c, v in cells.items() if c.startswith("steady discharge through the D = 8")]
     assert cell == f"ours {m.group(1)}, LAMMPS {m.group(2)} grains/tau"
+
+
+def _quoted_ok(text, value):
+    """``value`` rounds to the figure ``text`` ('0.0154', '1.28e-4', '138'), to its last
+    quoted digit."""
+    mant, _, exp = text.partition("e")
+    dec = len(mant.split(".")[1]) if "." in mant else 0
+    unit = 10.0 ** (-dec + (int(exp) if exp else 0))
+    return abs(float(text) - value) <= 0.5 * unit * (1 + 1e-9)
+
+
+def test_flow_profile_table_matches_the_data():
+    """flow.md's D = 5 d table is docs/data/profile_D5.csv (hopperjam profile
+    configs/profile.toml's output), every figure to its last quoted digit, u/v = u / v;
+    the run is the config's own (40 tau, 8 blocks, complete); and validation.md's u/v
+    sentence is what validate --profiles reports on it."""
+    from hopperjam.measure.profile import FlowProfile, profile_report
+
+    prof = FlowProfile.from_csv(DATA / "profile_D5.csv")
+    m = prof.meta
+    assert (m["flowing_time"], m["n_blocks"], m["complete"]) == (pytest.approx(40.0), 8, 1)
+    cfg = (ROOT / "configs" / "profile.toml").read_text()
+    assert re.search(r"^t_flow = 40\.0 ", cfg, re.M) and re.search(r"^n_blocks = 8 ", cfg, re.M)
+    flow = (ROOT / "docs" / "flow.md").read_text()
+    lines = flow.splitlines()
+    i = lines.index("| x [d] | v [d/tau] | u [d/tau] | T [mg/d] | u/v |")
+    rows = list(itertools.takewhile(lambda t: t.startswith("|"), lines[i + 2:]))
+    assert len(rows) == 6
+    for ln in rows:
+        c = [t.strip() for t in ln.strip().strip("|").split("|")]
+        k = int(np.flatnonzero(prof.x == float(c[0]))[0])
+        for cell, val, err in ((c[1], prof.v, prof.v_err), (c[2], prof.u, prof.u_err),
+                               (c[3], prof.T, prof.T_err)):
+            a, b = (t.strip() for t in cell.split("+-"))
+            if "e" in a:  # '1.28e-4 +- 0.34e-4': the error in the value's exponent
+                assert b.endswith(a[a.index("e"):]), cell
+            assert _quoted_ok(a, val[k]) and _quoted_ok(b, err[k]), (c[0], cell, val[k], err[k])
+        assert _quoted_ok(c[4], prof.u[k] / prof.v[k]), (c[0], c[4], prof.u[k] / prof.v[k])
+    text, ok = profile_report([prof], ["d"])
+    assert ok
+    uv = dict(re.findall(r"u/v at x = +(\d+) d: ([\d.]+ \+- [\d.]+)", text))
+    sentence = " ".join(DOC[DOC.index("## Flow fields"):].split())
+    assert (f"u/v = {uv['10']} at x = 10 d, {uv['20']} at 20 d" in sentence
+            and f"and {uv['45']} at 45 d" in sentence), uv
+    r = re.search(r"at x = 46 d: v/v\(0\) = ([\d.e-]+), u/u\(0\) = ([\d.e-]+), "
+                  r"T/T\(0\) = ([\d.e-]+)", text)
+    q = re.search(r"at 46 d, v/v\(0\) = ([\d.e-]+), u/u\(0\) = ([\d.e-]+), "
+                  r"T/T\(0\) = ([\d.]+)", sentence)
+    for quoted, got in zip(q.groups(), r.groups()):
+        assert _quoted_ok(quoted, float(got)), (quoted, got)
