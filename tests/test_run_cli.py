@@ -420,3 +420,44 @@ def test_a_settled_fill_already_in_the_folder_is_not_made_again(fill_dir, tmp_pa
         if how == "resume":
             assert "no run stored there yet" in r.stderr
         assert results(d / "results.sqlite") == results(ref / "results.sqlite")
+
+
+def test_a_full_database_is_one_line_and_the_run_resumes_to_the_same_results(fill_dir, tmp_path,
+                                                                            monkeypatch, capsys):
+    """SQLite's "database or disk is full" in a commit (here from PRAGMA max_page_count,
+    30 pages: the run's second checkpoint does not fit) is one line naming the file,
+    status 2, where it was a traceback (sqlite3.OperationalError) and status 1; the
+    database keeps its first commit, and the same run resumed with room finishes with
+    the results of the run that never failed."""
+    from hopperjam import cli
+    from hopperjam.store import Store
+
+    extra = f'fill_checkpoint = "{fill_dir / "fill.ckpt.npz"}"'
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny(n=4, max_time=200.0, ck=0.5, extra=extra))
+    r = hj("run", cfg, "--out", tmp_path / "ref", "--threads", 1, "--quiet")
+    assert r.returncode == 0, r.stderr
+    ref = results(tmp_path / "ref" / "results.sqlite")
+
+    init = Store._init_schema
+
+    def small(self):
+        init(self)
+        self.db.execute("PRAGMA max_page_count = 30")
+
+    monkeypatch.setattr(Store, "_init_schema", small)
+    out = tmp_path / "full"
+    db = out / "results.sqlite"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--threads", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # (the start lines, then the error)
+    assert [ln for ln in err if "error" in ln or "Traceback" in ln] == err[-1:], err
+    assert err[-1].startswith(
+        f"hopperjam: error: {db}: database or disk is full: this write was not stored"), err
+    assert query(db, "PRAGMA integrity_check") == [("ok",)]
+    assert query(db, "SELECT COUNT(*) FROM checkpoints") == [(1,)]  # the first commit's
+    kept = results(db)
+    assert kept["exits"] == ref["exits"][:len(kept["exits"])]
+    monkeypatch.undo()
+    assert cli.main(["run", "--resume", str(out), "--quiet"]) == 0
+    assert results(db) == ref
+    assert query(db, "SELECT status FROM runs") == [("done",)]

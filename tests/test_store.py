@@ -69,3 +69,49 @@ def test_an_odd_name_and_a_read_only_folder(tmp_path, monkeypatch):
         assert st.run_info(rid)["seed"] == 7
         with pytest.raises(sqlite3.OperationalError, match="readonly"):
             st.set_status(rid, "done")
+
+
+def test_a_reader_on_a_full_disk(tmp_path):
+    """Where the disk has no room for SQLite's shared-memory file (a reader in WAL mode
+    needs 32 KiB), a database with no pending write-ahead log is read as immutable
+    (exact: every commit is in the main file); one whose log holds commits is an
+    ENOSPC OSError naming the file (it was "not a results database (disk I/O error)")."""
+    import errno
+    import sqlite3
+
+    from hopperjam.store import Store, _read_on_a_full_disk
+
+    db = tmp_path / "r.sqlite"
+    s = Store(db)
+    rid = s.new_run("x", "", 0, "v")
+    s.commit(rid, exits=[(0, 0, 1.0)] * 5)
+    s.close()  # the last connection: the log is checkpointed and removed
+    con = _read_on_a_full_disk(db.absolute(), 5.0)
+    assert con.execute("SELECT COUNT(*) FROM exits").fetchone() == (5,)
+    with pytest.raises(sqlite3.OperationalError):  # it reads only
+        con.execute("DELETE FROM exits")
+    con.close()
+    w = Store(db)  # a writer that stays open: its commit is in the log
+    w.commit(rid, exits=[(0, 0, 2.0)])
+    assert (tmp_path / "r.sqlite-wal").stat().st_size > 0
+    with pytest.raises(OSError) as e:
+        _read_on_a_full_disk(db.absolute(), 5.0)
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(db.absolute())
+    w.close()
+
+
+def test_a_full_database_write_is_an_enospc_naming_the_file(tmp_path):
+    import errno
+
+    from hopperjam.store import Store
+
+    s = Store(tmp_path / "r.sqlite")
+    rid = s.new_run("x", "", 0, "v")
+    s.commit(rid, exits=[(0, 0, 1.0)] * 3)
+    s.db.execute("PRAGMA max_page_count = %d" % s.db.execute("PRAGMA page_count").fetchone()[0])
+    with pytest.raises(OSError) as e:
+        s.commit(rid, exits=[(0, 0, 2.0)] * 5000)
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(tmp_path / "r.sqlite")
+    assert "database or disk is full: this write was not stored" in str(e.value)
+    assert len(s.exits(rid)) == 3  # rolled back, the rows before kept
+    s.close()

@@ -985,10 +985,10 @@ def _cmd_run(args, world, locks) -> int:
               f"hopperjam run --resume {out}", file=sys.stderr)
         return 130
     except RuntimeError as e:
-        store.set_status(run_id, "failed")
+        _mark_failed(store, run_id)
         raise UserError(str(e)) from None
     except Exception:
-        store.set_status(run_id, "failed")
+        _mark_failed(store, run_id)
         raise
     finally:
         bar.close()
@@ -1647,6 +1647,15 @@ def main(argv=None) -> int:
     if rc == 130 and stopsignals.terminated():
         return stopsignals.EXIT_TERMINATED
     return rc
+
+
+def _mark_failed(store, run_id):
+    """Set the run's status to failed if the database takes the write (the error that
+    stopped the run, a full disk say, is the one to report)."""
+    try:
+        store.set_status(run_id, "failed")
+    except OSError:
+        pass
 
 
 def _run_command(args) -> int:

@@ -41,6 +41,12 @@ CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
 """
 
 
+def _no_room(e) -> bool:
+    """Whether the sqlite3 error ``e`` is SQLite's for a write that found no room."""
+    return isinstance(e, sqlite3.OperationalError) and str(e) in (
+        "database or disk is full", "disk I/O error")
+
+
 def connect_read(path, timeout: float = 60.0) -> sqlite3.Connection:
     """A connection that reads the SQLite file ``path`` and cannot write to it (safe
     beside the process that writes it: the writer keeps it in WAL mode).
@@ -56,9 +62,31 @@ def connect_read(path, timeout: float = 60.0) -> sqlite3.Connection:
     # as_uri: a name with '?', '#' or '%' in it stays one path
     con = sqlite3.connect(f"{p.as_uri()}?mode={'rw' if writable else 'ro'}", uri=True,
                           timeout=timeout)
-    if writable:
-        con.execute("PRAGMA query_only = ON")
+    try:
+        if writable:
+            con.execute("PRAGMA query_only = ON")
+        con.execute("SELECT 1 FROM sqlite_master LIMIT 1").fetchall()  # opens the WAL
+    except sqlite3.OperationalError as e:
+        con.close()
+        if not _no_room(e):
+            raise
+        return _read_on_a_full_disk(p, timeout)
     return con
+
+
+def _read_on_a_full_disk(p: Path, timeout) -> sqlite3.Connection:
+    """A reader for ``p`` where the disk has no room for the 32 KiB shared-memory file
+    that SQLite needs to read a database in WAL mode. With no write-ahead log (or an
+    empty one: every commit is in the main file) the file is read as immutable, which
+    needs no such file and is exact; else OSError (ENOSPC) naming it."""
+    import errno
+
+    wal = p.with_name(p.name + "-wal")
+    if not (wal.is_file() and wal.stat().st_size > 0):
+        return sqlite3.connect(f"{p.as_uri()}?mode=ro&immutable=1", uri=True, timeout=timeout)
+    raise OSError(errno.ENOSPC, "the disk is full, and SQLite needs room (32 KiB) to read "
+                                "this database, whose write-ahead log holds commits: free "
+                                "some space and run the command again", str(p))
 
 
 def exit_count(con, run_id, avalanche) -> int:
@@ -69,10 +97,33 @@ def exit_count(con, run_id, avalanche) -> int:
                            (run_id, avalanche)).fetchone()[0])
 
 
+def _writes(method):
+    """A :class:`Store` method that writes: SQLite's "database or disk is full" (and the
+    "disk I/O error" of a full disk) is raised as an OSError (ENOSPC) naming the file,
+    which the command line shows as one line. SQLite has rolled the transaction back:
+    the file keeps everything committed before."""
+    import errno
+    import functools
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.OperationalError as e:
+            if not _no_room(e):
+                raise
+            why = "database or disk is full" if "full" in str(e) else f"{e} (is the disk full?)"
+            raise OSError(errno.ENOSPC, f"{why}: this write was not stored (what was committed "
+                                        f"before is kept; free some space and run the same "
+                                        f"command again)", self.path) from None
+    return wrapper
+
+
 class Store:
     """A results database. ``path``: the SQLite file (created if missing).
     ``read_only``: open an existing file for reading only (safe beside the process that
-    writes it; the writing methods then raise sqlite3.OperationalError)."""
+    writes it; the writing methods then raise sqlite3.OperationalError). A write that
+    finds the disk full raises OSError (ENOSPC) naming the file, the file unchanged."""
 
     def __init__(self, path, read_only: bool = False):
         self.path = str(path)
@@ -80,6 +131,10 @@ class Store:
             self.db = connect_read(self.path)
             return
         self.db = sqlite3.connect(self.path, timeout=60.0)
+        self._init_schema()
+
+    @_writes
+    def _init_schema(self):
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
         self.db.executescript(SCHEMA)
@@ -95,6 +150,7 @@ class Store:
         self.close()
 
     # ---------------------------------------------------------------- runs
+    @_writes
     def new_run(self, name, config_text, seed, code_version):
         with self.db:
             cur = self.db.execute(
@@ -115,6 +171,7 @@ class Store:
             return None
         return dict(zip(("name", "config", "seed", "code_version", "status"), row))
 
+    @_writes
     def set_config(self, run_id, config_text, code_version):
         """Replace a run's config and code version (a run started again from scratch
         because it was killed before its first checkpoint)."""
@@ -122,11 +179,13 @@ class Store:
             self.db.execute("UPDATE runs SET config = ?, code_version = ?, status = 'running' "
                             "WHERE run_id = ?", (config_text, code_version, run_id))
 
+    @_writes
     def set_status(self, run_id, status):
         with self.db:
             self.db.execute("UPDATE runs SET status = ? WHERE run_id = ?", (status, run_id))
 
     # ---------------------------------------------------------- results
+    @_writes
     def commit(self, run_id, *, avalanches=(), exits=(), events=(), checkpoint=None):
         """Write result rows and (optionally) the checkpoint in one transaction.
 
