@@ -265,3 +265,75 @@ def test_a_study_json_of_something_else_is_not_overwritten(tmp_path, capsys, kin
     assert listing(tmp_path) == ["study.json"]
     if kind == "garbage":
         assert idx.read_text() == '{"my": "notes"}'
+
+
+# ------------------------------------------------------------ a full disk
+def test_naming_names_the_file_a_failed_write_was_for(tmp_path):
+    """outpaths.naming: a write's OSError that names no file, a temporary file, or (a
+    full disk) the source of a copy is raised again naming the final file; another
+    error naming a real file is left as it is."""
+    import errno
+
+    from hopperjam.outpaths import naming
+
+    final = tmp_path / "fill.data"
+    for e in (OSError(errno.ENOSPC, "No space left on device"),
+              OSError(errno.EIO, "Input/output error", str(tmp_path / ".fill.tmp-9.data")),
+              OSError(errno.ENOSPC, "No space left on device", "config.toml")):
+        with pytest.raises(OSError) as got, naming(final):
+            raise e
+        assert (got.value.errno, got.value.strerror, got.value.filename) == (
+            e.errno, e.strerror, str(final))
+    with pytest.raises(FileNotFoundError) as got, naming(final):  # a missing source
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", "in.toml")
+    assert got.value.filename == "in.toml"
+
+
+def test_a_full_disk_leaves_the_old_file_and_names_the_new_one(tmp_path, capsys, monkeypatch):
+    """save_atomic on a full disk (the write fails midway, a truncated temporary file
+    written): the old file as it was, no temporary file, the error names the file;
+    config-docs --out (write_atomic) and validate's --plot (save_atomic; it wrote the
+    figure in place, so a full disk left a truncated PNG under the final name) say so
+    in one line."""
+    import errno
+
+    from hopperjam.outpaths import save_atomic
+
+    final = tmp_path / "fig.png"
+    final.write_bytes(b"old figure")
+
+    def full(p):
+        Path(p).write_bytes(b"\x89PNG trunc")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError) as got:
+        save_atomic(final, full)
+    assert got.value.filename == str(final) and got.value.errno == errno.ENOSPC
+    assert final.read_bytes() == b"old figure" and listing(tmp_path) == ["fig.png"]
+
+    import matplotlib.figure
+    import warnings
+
+    from hopperjam.validate import plot_avalanche_check
+
+    def truncated(fig, p, **k):  # a PNG cut short by the full disk
+        Path(p).write_bytes(b"\x89PNG trunc")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as m:
+        m.setattr(matplotlib.figure.Figure, "savefig", truncated)
+        with pytest.raises(OSError) as got, warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # (no points: an empty legend)
+            plot_avalanche_check({}, final)
+    assert got.value.filename == str(final) and final.read_bytes() == b"old figure"
+    assert listing(tmp_path) == ["fig.png"]
+
+    def no_room(self, text, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", no_room)
+    out = tmp_path / "config.md"
+    rc = cli.main(["config-docs", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err == [f"hopperjam: error: {out}: No space left on device"]
+    assert listing(tmp_path) == ["fig.png"]

@@ -109,14 +109,17 @@ def save_checkpoint(path, engine: Engine, rng: np.random.Generator | None = None
     data["format"] = np.array(FORMAT)
     data["version"] = np.int64(VERSION)
 
+    from .outpaths import naming
+
     path = os.fspath(path)
     d = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=d)
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **data)
-            f.flush()
-            os.fsync(f.fileno())
+        with naming(path):  # (a full disk: "PATH: No space left on device")
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **data)
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -39,7 +39,7 @@ import sys
 import time
 from pathlib import Path
 
-from .outpaths import check_output_file, check_output_folder, write_atomic
+from .outpaths import check_output_file, check_output_folder, naming, save_atomic, write_atomic
 
 EXIT_USER_ERROR = 2
 EXIT_NOT_SETTLED = 1
@@ -368,13 +368,16 @@ def _write_fill_outputs(out: Path, cfg_path: Path, res, cfg, wall):
         "wall_s": float(wall),
     }
     try:
-        save_checkpoint(tmps["fill.ckpt.npz"], res.engine, rng=None, extra=extra)
+        with naming(finals["fill.ckpt.npz"]):
+            save_checkpoint(tmps["fill.ckpt.npz"], res.engine, rng=None, extra=extra)
         if not tmps["fill.ckpt.npz"].exists():
             raise UserError(f"checkpoint was not written to {tmps['fill.ckpt.npz']}")
-        write_data(tmps["fill.data"], res.state, title=f"hopperjam fill of {cfg_path.name}")
-        with GSDWriter(tmps["fill.gsd"], "w") as w:
+        with naming(finals["fill.data"]):
+            write_data(tmps["fill.data"], res.state, title=f"hopperjam fill of {cfg_path.name}")
+        with naming(finals["fill.gsd"]), GSDWriter(tmps["fill.gsd"], "w") as w:
             w.write(res.state)
-        shutil.copyfile(cfg_path, tmps["config.toml"])
+        with naming(finals["config.toml"]):
+            shutil.copyfile(cfg_path, tmps["config.toml"])
         for k in finals:
             os.replace(tmps[k], finals[k])
     finally:
@@ -867,7 +870,8 @@ def _cmd_run(args, world, locks) -> int:
             if not (fill_ck.exists() and os.path.samefile(src, fill_ck)):
                 tmp = _tmp_name(fill_ck)
                 try:
-                    shutil.copyfile(src, tmp)
+                    with naming(fill_ck):
+                        shutil.copyfile(src, tmp)
                     os.replace(tmp, fill_ck)
                 finally:
                     if tmp.exists():
@@ -895,7 +899,8 @@ def _cmd_run(args, world, locks) -> int:
     if not args.resume:
         tmp = _tmp_name(out / "config.toml")
         try:
-            tmp.write_text(config_text)
+            with naming(out / "config.toml"):
+                tmp.write_text(config_text)
             os.replace(tmp, out / "config.toml")
         finally:
             if tmp.exists():
@@ -1124,7 +1129,6 @@ def _run_plot(store, run_id, path):
 
     from .analysis.core import AnalysisError
     from .analysis.timeline import RunTimeline, timeline_figure
-    from .render import _write_atomic
 
     try:
         tl = RunTimeline.from_store(store, run_id)
@@ -1140,7 +1144,7 @@ def _run_plot(store, run_id, path):
         plt.close(timeline_figure(tl, p, title))
 
     def draw():
-        _write_atomic(Path(path), write)
+        save_atomic(Path(path), write)
         print(f"wrote {path}")
 
     return draw
@@ -1396,7 +1400,8 @@ def _profile_into(args, cfg, cfg_path, out, threads) -> int:
     _say_if_busy(threads, "profile", args.quiet)
     tmp = _tmp_name(out / "config.toml")
     try:
-        shutil.copyfile(cfg_path, tmp)
+        with naming(out / "config.toml"):
+            shutil.copyfile(cfg_path, tmp)
         os.replace(tmp, out / "config.toml")
     finally:
         if tmp.exists():

@@ -8,9 +8,30 @@ Each check raises ValueError with one line that names the option and the path.
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
+
+#: the errors of a write that found no room (a full disk, a quota, a file too large)
+_NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+@contextlib.contextmanager
+def naming(final):
+    """Inside the context, an OSError of a write meant for ``final`` is raised again
+    naming ``final``: one that names no file (a write's or a close's), one that names
+    a temporary file (``.NAME.tmp-...``, the file being written before its rename), and
+    a full disk's whatever it names (``shutil.copyfile`` names its source). The command
+    line then says ``FINAL: No space left on device`` in one line."""
+    try:
+        yield
+    except OSError as e:
+        name = None if e.filename is None else os.path.basename(os.fspath(e.filename))
+        if e.errno in _NO_ROOM or name is None or (name.startswith(".") and ".tmp" in name):
+            raise OSError(e.errno, e.strerror or str(e), os.fspath(final)) from None
+        raise
 
 
 def _probe(option: str, path, folder: Path) -> None:
@@ -76,13 +97,30 @@ def replace_atomic(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
+def save_atomic(final, write) -> Path:
+    """``write(tmp)`` (a function that writes a file at the path it is given) into a
+    temporary name beside ``final`` with its suffix, then renamed over ``final``
+    (:func:`replace_atomic`); a failed write leaves ``final`` as it was and no temporary
+    file, and its OSError names ``final`` (:func:`naming`). Returns ``final``."""
+    final = Path(final)
+    tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}{final.suffix}")
+    try:
+        with naming(final):
+            write(tmp)
+        replace_atomic(tmp, final)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return final
+
+
 def write_atomic(path, text: str) -> None:
     """``text`` into ``path`` through a temporary file beside it, renamed over it (never
     over a folder, a device or a pipe: ValueError, nothing left behind)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        tmp.write_text(text)
+        with naming(path):
+            tmp.write_text(text)
         replace_atomic(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .io.trajectory import CLOSED, FLOWING, JAMMED, STATE_NAMES
+from .outpaths import naming, save_atomic
 
 STATE_COLORS = {CLOSED: "0.45", FLOWING: "tab:green", JAMMED: "tab:red"}
 FROZEN_COLOR = "0.6"
@@ -301,7 +302,8 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None, note=None):
             final = out_dir / f"snapshot_t{tag}.png"
             tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}.png")
             try:
-                fig.savefig(tmp)
+                with naming(final):
+                    fig.savefig(tmp)
                 os.replace(tmp, final)
             finally:
                 plt.close(fig)
@@ -391,20 +393,13 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
                 except OSError:  # ffmpeg stopped (its pipe closed)
                     _mp4_failed(path, p)
                 _check_mp4(path, p, n)
-            return _write_atomic(path, write), None
+            return save_atomic(path, write), None
     imgs = list(_movie_frames(run_dir, vmax, every, progress))
     # encoded in memory, then written: a failing write is one OSError (imageio's pillow
     # writer, writing to the file, raised it again from its finalizer, "Exception ignored")
     data = iio.imwrite("<bytes>", np.stack(imgs), duration=1000.0 / fps, loop=0,
                        extension=".gif")
-
-    def write_gif(p):
-        try:
-            Path(p).write_bytes(data)
-        except OSError as e:  # (from write or close: no file name)
-            raise OSError(e.errno, e.strerror, str(path)) from None
-
-    return _write_atomic(path, write_gif), note
+    return save_atomic(path, lambda p: Path(p).write_bytes(data)), note
 
 
 def _check_mp4(final, tmp, n_frames):
@@ -464,13 +459,3 @@ def _movie_frames(run_dir, vmax, every, progress):
         frames.close()
 
 
-def _write_atomic(final, write):
-    final = Path(final)
-    tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}{final.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return final

@@ -66,6 +66,7 @@ class _Point:
     def __init__(self, study, p):
         from .checkpoint import load_checkpoint
         from .cli import RUN_NAME, _existing_run, _fill_time, _tmp_name, code_version
+        from .outpaths import naming
         from .config import load_config
         from .protocol.run import load_run
         from .store import Store
@@ -84,7 +85,8 @@ class _Point:
             if not fill_ck.is_file():
                 tmp = _tmp_name(fill_ck)
                 try:
-                    shutil.copyfile(rc.fill_checkpoint_path(cfg_path), tmp)
+                    with naming(fill_ck):
+                        shutil.copyfile(rc.fill_checkpoint_path(cfg_path), tmp)
                     os.replace(tmp, fill_ck)
                 finally:
                     if tmp.exists():

@@ -984,6 +984,10 @@ def plot_avalanche_check(res, path):
         ax.set_title(f"({next(letters)}) unjamming by the neighbour", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    from .outpaths import save_atomic
+
+    try:  # (a temporary name first: a failed write leaves an older figure as it was)
+        save_atomic(path, lambda p: fig.savefig(p, dpi=130))
+    finally:
+        plt.close(fig)
     return fig

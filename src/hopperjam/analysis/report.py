@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..outpaths import naming
 from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
                    S0Fit, SizeDistribution, format_ratio, load_points)
 
@@ -230,8 +231,12 @@ def _save(fig, out: Path, name: str) -> list[Path]:
     for ext in ("png", "pdf"):
         p = out / f"{name}.{ext}"
         tmp = out / f".{name}.tmp-{os.getpid()}.{ext}"
-        fig.savefig(tmp, dpi=150)
-        os.replace(tmp, p)
+        try:
+            with naming(p):
+                fig.savefig(tmp, dpi=150)
+            os.replace(tmp, p)
+        finally:
+            tmp.unlink(missing_ok=True)
         paths.append(p)
     return paths
 

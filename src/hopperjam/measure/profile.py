@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..outpaths import naming
 from ..protocol.discharge import Discharge, DischargeState
 from ..protocol.run import DischargeRun, engine_from_bytes
 from ..protocol.schedule import Operation, Periodic
@@ -169,7 +170,8 @@ class FlowProfile:
                                   for i, c in enumerate(row)))
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         try:
-            tmp.write_text("\n".join(lines) + "\n")
+            with naming(path):
+                tmp.write_text("\n".join(lines) + "\n")
             os.replace(tmp, path)
         finally:
             if tmp.exists():
@@ -288,7 +290,8 @@ def save_figure(fig, stem):
         final = stem.with_suffix(f".{ext}")
         tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}.{ext}")
         try:
-            fig.savefig(tmp, dpi=130)
+            with naming(final):
+                fig.savefig(tmp, dpi=130)
             os.replace(tmp, final)
         finally:
             if tmp.exists():
@@ -414,8 +417,9 @@ def _start_engine(cfg, out, threads, progress, config_path):
                         f"fill.t_max or fill.ke_threshold)")
     tmp = _tmp_name(fill_ck)
     try:
-        save_checkpoint(tmp, res.engine, rng=None, extra={"command": "profile fill",
-                                                         "config_json": _config_json(cfg)})
+        with naming(fill_ck):
+            save_checkpoint(tmp, res.engine, rng=None, extra={"command": "profile fill",
+                                                             "config_json": _config_json(cfg)})
         os.replace(tmp, fill_ck)
     finally:
         if tmp.exists():
