@@ -1124,3 +1124,18 @@ def test_worker_sigint_inside_a_finalizer_is_sent_again(monkeypatch):
     finally:
         signal.signal(signal.SIGINT, old[0])
         signal.signal(signal.SIGTERM, old[1])
+
+
+def test_a_failed_point_says_its_error_once(tmp_path):
+    """The last error line of a point's log, without its 'hopperjam: error: ' (the
+    study prefixes 'point KEY'; a full disk gave 'point X: point X: hopperjam: error:
+    ...')."""
+    from hopperjam.studies import _last_error
+
+    log = tmp_path / "log.txt"
+    log.write_text("$ hopperjam run ...\nhopperjam run: starting\n"
+                   "hopperjam: error: /p/results.sqlite: database or disk is full: ...\n")
+    assert _last_error(log) == "/p/results.sqlite: database or disk is full: ..."
+    log.write_text("nothing of note\n")
+    assert _last_error(log) == f"(see {log})"
+    assert _last_error(tmp_path / "missing.txt") == "(no log)"

@@ -602,11 +602,15 @@ def _call_cli(argv, log: Path) -> int:
 
 
 def _last_error(log: Path) -> str:
+    """The last error line of a point's or fill's log, without its ``hopperjam:
+    error:`` (the study adds its own prefix and the point's name)."""
     try:
         lines = [l for l in log.read_text().splitlines() if "error" in l]
     except OSError:
         return "(no log)"
-    return lines[-1] if lines else "(see the log)"
+    if not lines:
+        return f"(see {log})"
+    return lines[-1].removeprefix("hopperjam: error: ")
 
 
 # the worker's state for its SIGINT handler (_worker_init): whether a task is running,
@@ -694,7 +698,7 @@ def point_task(pdir: str, stop: dict) -> dict:
             reason = "interrupted"
             break
         if rc != 0:
-            raise RuntimeError(f"point {pdir.name}: {_last_error(log)}")
+            raise RuntimeError(_last_error(log))  # (the study says which point)
         after = read_point(pdir)
         if len(after["sizes"]) < target and after["status"] == "done":
             reason = "budget"  # run.max_time reached
