@@ -337,3 +337,30 @@ def test_a_full_disk_leaves_the_old_file_and_names_the_new_one(tmp_path, capsys,
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err == [f"hopperjam: error: {out}: No space left on device"]
     assert listing(tmp_path) == ["fig.png"]
+
+
+def test_a_fill_too_large_for_the_memory_is_one_line(tmp_path, capsys, monkeypatch):
+    """A fill whose grains would not fit in the available memory (fill.available_memory,
+    here 1 MiB; the tiny hopper's ~120 grains take ~0.5 MiB at BYTES_PER_GRAIN) is one
+    line before the start line, and no folder is left: it was a MemoryError traceback
+    (a 1e5 d wide hopper asked 7.7 GiB for its first array) or swap. A MemoryError
+    that no check foresaw is one line too."""
+    from hopperjam import fill as F
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny_hopper().replace("width = 12.0", "width = 48.0"))
+    monkeypatch.setattr(F, "available_memory", lambda: 2 ** 20)
+    one_line(capsys, ["fill", cfg, "--out", tmp_path / "o", "--quiet"],
+             "fill.height = 9.6 in hopper.width = 48", "GiB of memory, more than the 0.000977 "
+             "GiB available here")
+    assert not (tmp_path / "o").exists()
+    monkeypatch.setattr(F, "available_memory", lambda: None)  # (unknown: no check)
+
+    def no_memory(*a, **k):
+        raise MemoryError("Unable to allocate 7.72 GiB for an array")
+
+    monkeypatch.setattr(F, "initial_state", no_memory)
+    assert cli.main(["fill", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # (after the start line)
+    assert err[1:] == ["hopperjam: error: out of memory (Unable to allocate 7.72 GiB for an "
+                       "array): the case is too large for this machine's memory"], err

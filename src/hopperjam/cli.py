@@ -290,10 +290,12 @@ def _fill_settings(cfg) -> dict:
 
 def check_partial_fill(cfg, hopper, out):
     """UserError, one line, if ``out``'s partial fill (an interrupted fill's
-    ``fill.partial.npz``) is unreadable or of other settings than ``cfg``'s: the fill
-    would refuse it, but only after the command had said it starts."""
-    from .fill import check_partial
+    ``fill.partial.npz``) is unreadable or of other settings than ``cfg``'s, or if the
+    fill would not fit in memory: the fill would refuse it, but only after the command
+    had said it starts."""
+    from .fill import check_memory, check_partial
 
+    check_memory(hopper, cfg.fill.height, cfg.fill.packing_fraction)
     partial = Path(out) / PARTIAL_FILL
     if partial.is_file():
         try:
@@ -1716,6 +1718,9 @@ def _dispatch(args) -> int:
     except (UserError, SimulationError, ValueError, FolderInUse) as e:
         # ConfigError, GeometryError and DataFileError are ValueErrors
         return _err(e)
+    except MemoryError as e:  # (an input too large for this machine that no check caught)
+        return _err(f"out of memory{f' ({e})' if str(e) else ''}: the case is too large "
+                    f"for this machine's memory")
     except BrokenPipeError:  # (output piped into head, say): stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

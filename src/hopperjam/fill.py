@@ -251,6 +251,41 @@ def _save_partial(path, eng, key, quiet, n_extension, done, settled, ke, wall_s)
         "settled": bool(settled), "ke": float(ke), "wall_s": float(wall_s)}})
 
 
+#: the memory [bytes] a fill and a run take per grain, with room to spare: the engine's
+#: arrays are about 1.1 KB per grain (benchmarks/scaling.py), the set-up's a few more
+BYTES_PER_GRAIN = 4096
+
+
+def available_memory():
+    """The memory [bytes] this machine has available (Linux: MemAvailable of
+    /proc/meminfo), or None where it cannot be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(hopper, fill_height, packing_fraction):
+    """GeometryError, one line, where the fill of ``hopper`` to ``fill_height`` [d]
+    would not fit in the available memory (it ended in a MemoryError traceback, or
+    swapped): for a command to refuse it before it says it starts."""
+    _check_memory(n_grains_for_height(hopper, float(fill_height), packing_fraction), hopper,
+                  float(fill_height))
+
+
+def _check_memory(n, hopper, H):
+    avail = available_memory()
+    if avail is not None and n * BYTES_PER_GRAIN > avail:
+        raise GeometryError(
+            f"fill.height = {H:g} in hopper.width = {hopper.width:g}: {n:.3g} grains, about "
+            f"{n * BYTES_PER_GRAIN / 2 ** 30:.3g} GiB of memory, more than the "
+            f"{avail / 2 ** 30:.3g} GiB available here")
+
+
 def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
          seed: int = 0, convention="disc", density=None, ke_threshold=1e-8, t_max=200.0,
          packing_fraction=0.82, dilute_spacing=1.25, threads=None, check_every=2000,
@@ -307,6 +342,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     n = n_grains_for_height(hopper, H, packing_fraction)
     if n < 1:
         raise GeometryError(f"fill.height = {H:g}: gives no grains")
+    _check_memory(n, hopper, H)
 
     start = _time.monotonic()  # the fill's wall time counts from here (set-up, compile)
     key = _partial_key(hopper, H, params, seed, convention, density, ke_threshold, t_max,
