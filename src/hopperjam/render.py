@@ -367,13 +367,9 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
                 _check_mp4(path, probe, 1)  # a full disk: OSError, not a GIF instead
             finally:
                 probe.unlink(missing_ok=True)
-        except OSError as e:
-            if e.errno == errno.ENOSPC:
-                raise
-            note = (f"could not write MP4 ({type(e).__name__}: {' '.join(str(e).split())[:120]}; "
-                    f"pip install imageio-ffmpeg); wrote a GIF instead")
-            path = path.with_suffix(".gif")
         except Exception as e:  # no ffmpeg: fall back to GIF
+            if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+                raise  # (a full disk: a GIF would not fit either)
             note = (f"could not write MP4 ({type(e).__name__}: {' '.join(str(e).split())[:120]}; "
                     f"pip install imageio-ffmpeg); wrote a GIF instead")
             path = path.with_suffix(".gif")
@@ -382,15 +378,18 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
                 # ffmpeg quiet: a failure is said once, by _mp4_failed (it said it in
                 # lines of its own, then imageio went on as if the movie were written)
                 w = open_mp4(p, log="quiet")
-                n = 0
+                n, stopped = 0, False
                 try:
-                    try:
-                        for img in _movie_frames(run_dir, vmax, every, progress):
+                    for img in _movie_frames(run_dir, vmax, every, progress):
+                        try:
                             w.append_data(img)
-                            n += 1
-                    finally:
-                        w.close()
-                except OSError:  # ffmpeg stopped (its pipe closed)
+                        except OSError:  # ffmpeg stopped (its pipe closed)
+                            stopped = True
+                            break
+                        n += 1
+                finally:
+                    w.close()
+                if stopped:
                     _mp4_failed(path, p)
                 _check_mp4(path, p, n)
             return save_atomic(path, write), None
