@@ -79,14 +79,14 @@ def test_a_reader_on_a_full_disk(tmp_path):
     import errno
     import sqlite3
 
-    from hopperjam.store import Store, _read_on_a_full_disk
+    from hopperjam.store import Store, _read_without_shm
 
     db = tmp_path / "r.sqlite"
     s = Store(db)
     rid = s.new_run("x", "", 0, "v")
     s.commit(rid, exits=[(0, 0, 1.0)] * 5)
     s.close()  # the last connection: the log is checkpointed and removed
-    con = _read_on_a_full_disk(db.absolute(), 5.0)
+    con = _read_without_shm(db.absolute(), 5.0, full=True)
     assert con.execute("SELECT COUNT(*) FROM exits").fetchone() == (5,)
     with pytest.raises(sqlite3.OperationalError):  # it reads only
         con.execute("DELETE FROM exits")
@@ -95,7 +95,7 @@ def test_a_reader_on_a_full_disk(tmp_path):
     w.commit(rid, exits=[(0, 0, 2.0)])
     assert (tmp_path / "r.sqlite-wal").stat().st_size > 0
     with pytest.raises(OSError) as e:
-        _read_on_a_full_disk(db.absolute(), 5.0)
+        _read_without_shm(db.absolute(), 5.0, full=True)
     assert e.value.errno == errno.ENOSPC and e.value.filename == str(db.absolute())
     w.close()
 
@@ -114,4 +114,51 @@ def test_a_full_database_write_is_an_enospc_naming_the_file(tmp_path):
     assert e.value.errno == errno.ENOSPC and e.value.filename == str(tmp_path / "r.sqlite")
     assert "database or disk is full: this write was not stored" in str(e.value)
     assert len(s.exits(rid)) == 3  # rolled back, the rows before kept
+    s.close()
+
+
+def test_a_database_in_a_read_only_folder_is_read(tmp_path, monkeypatch, capsys):
+    """Where the folder (a read-only mount, another user's) takes no -shm file, SQLite's
+    mode=ro open of a WAL database fails ('unable to open database file'); the reader
+    then reads it as immutable (no pending log), so show, analyze and study status work
+    there (they said 'not a results database', and study status 'not started')."""
+    from hopperjam import cli
+
+    db = tmp_path / "r.sqlite"
+    s = Store(db)
+    rid = s.new_run("validate-avalanches D=3", "", 0, "v")
+    s.commit(rid, avalanches=[dict(idx=0, size=7, size_per_orifice=[7], unjams_per_orifice=[0],
+                                   start_time=0.0, end_time=1.0, duration=1.0, steps=10)])
+    s.close()
+    real = sqlite3.connect
+
+    class NoShm:  # what mode=ro gives in a folder it cannot write
+        def execute(self, *a):
+            raise sqlite3.OperationalError("unable to open database file")
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(os, "access", lambda p, mode: False)
+    monkeypatch.setattr(sqlite3, "connect",
+                        lambda name, **k: real(name, **k) if "immutable=1" in name else NoShm())
+    assert cli.main(["show", str(db)]) == 0
+    out = capsys.readouterr().out
+    assert "1 run" in out and "7.0" in out.splitlines()[-1]
+
+
+def test_a_write_to_a_read_only_database_is_one_oserror(tmp_path):
+    """SQLite's 'attempt to write a readonly database' (a read-only file in a writable
+    folder, another user's): an EACCES OSError naming the file, nothing changed (it was
+    a traceback from run --resume, profile and validate --store)."""
+    import errno
+
+    s = Store(tmp_path / "r.sqlite")
+    rid = s.new_run("x", "", 0, "v")
+    s.db.execute("PRAGMA query_only = ON")
+    with pytest.raises(OSError) as e:
+        s.set_status(rid, "done")
+    assert e.value.errno == errno.EACCES and e.value.filename == str(tmp_path / "r.sqlite")
+    assert "cannot be written" in str(e.value)
+    assert s.run_info(rid)["status"] == "running"
     s.close()

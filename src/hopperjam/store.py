@@ -68,25 +68,41 @@ def connect_read(path, timeout: float = 60.0) -> sqlite3.Connection:
         con.execute("SELECT 1 FROM sqlite_master LIMIT 1").fetchall()  # opens the WAL
     except sqlite3.OperationalError as e:
         con.close()
-        if not _no_room(e):
-            raise
-        return _read_on_a_full_disk(p, timeout)
+        if _no_room(e):
+            return _read_without_shm(p, timeout, full=True)
+        if not writable or _read_only_db(e):
+            return _read_without_shm(p, timeout, full=False)
+        raise
     return con
 
 
-def _read_on_a_full_disk(p: Path, timeout) -> sqlite3.Connection:
-    """A reader for ``p`` where the disk has no room for the 32 KiB shared-memory file
-    that SQLite needs to read a database in WAL mode. With no write-ahead log (or an
-    empty one: every commit is in the main file) the file is read as immutable, which
-    needs no such file and is exact; else OSError (ENOSPC) naming it."""
+def _read_only_db(e) -> bool:
+    """Whether the sqlite3 error ``e`` is SQLite's for a database it may not write."""
+    return isinstance(e, sqlite3.OperationalError) and (
+        "readonly database" in str(e) or "unable to open database file" in str(e))
+
+
+def _read_without_shm(p: Path, timeout, full: bool) -> sqlite3.Connection:
+    """A reader for ``p`` where SQLite cannot make the 32 KiB shared-memory file
+    (``-shm``) it needs to read a database in WAL mode: a full disk (``full``), or a
+    folder or file this process may not write (a read-only mount, another user's). With
+    no write-ahead log (or an empty one: every commit is in the main file) the file is
+    read as immutable, which needs no such file and is exact; else OSError naming it
+    (ENOSPC, or EACCES)."""
     import errno
 
     wal = p.with_name(p.name + "-wal")
     if not (wal.is_file() and wal.stat().st_size > 0):
         return sqlite3.connect(f"{p.as_uri()}?mode=ro&immutable=1", uri=True, timeout=timeout)
-    raise OSError(errno.ENOSPC, "the disk is full, and SQLite needs room (32 KiB) to read "
-                                "this database, whose write-ahead log holds commits: free "
-                                "some space and run the command again", str(p))
+    if full:
+        raise OSError(errno.ENOSPC, "the disk is full, and SQLite needs room (32 KiB) to "
+                                    "read this database, whose write-ahead log holds "
+                                    "commits: free some space and run the command again",
+                      str(p))
+    raise OSError(errno.EACCES, "cannot be read here: its write-ahead log holds commits, and "
+                                "SQLite must write beside it to read them (a read-only folder "
+                                "or another user's file); read it where it can be written, "
+                                "or copy the folder", str(p))
 
 
 def exit_count(con, run_id, avalanche) -> int:
@@ -110,6 +126,10 @@ def _writes(method):
         try:
             return method(self, *args, **kwargs)
         except sqlite3.OperationalError as e:
+            if _read_only_db(e) and not self.read_only:  # (a reader's write: a bug, as is)
+                raise OSError(errno.EACCES, "cannot be written (a read-only file or folder, or "
+                                            "another user's): nothing was changed in it",
+                              self.path) from None
             if not _no_room(e):
                 raise
             why = "database or disk is full" if "full" in str(e) else f"{e} (is the disk full?)"
@@ -127,6 +147,7 @@ class Store:
 
     def __init__(self, path, read_only: bool = False):
         self.path = str(path)
+        self.read_only = bool(read_only)
         if read_only:
             self.db = connect_read(self.path)
             return
