@@ -364,3 +364,33 @@ def test_a_fill_too_large_for_the_memory_is_one_line(tmp_path, capsys, monkeypat
     err = capsys.readouterr().err.strip().splitlines()  # (after the start line)
     assert err[1:] == ["hopperjam: error: out of memory (Unable to allocate 7.72 GiB for an "
                        "array): the case is too large for this machine's memory"], err
+
+
+def test_bench_steps_seeds_and_nesting_out_of_range_are_one_line(tmp_path, capsys):
+    """bench --steps 1e20 (an OverflowError traceback), run.seed = 1e20 (accepted, then
+    an OverflowError at the database), a TOML nested 5000 deep (a RecursionError
+    traceback of 3000 lines): one line each."""
+    one_line(capsys, ["bench", "--steps", 10 ** 20], "--steps 100000000000000000000: must be "
+             ">= 1 and <= 2^62")
+    cfg = tmp_path / "seed.toml"
+    cfg.write_text(tiny_hopper() + "[run]\nseed = 100000000000000000000\n")
+    one_line(capsys, ["run", cfg, "--out", tmp_path / "o"], "run.seed")
+    assert not (tmp_path / "o").exists()
+    deep = tmp_path / "deep.toml"
+    deep.write_text("z = " + "[" * 5000 + "]" * 5000 + "\n")
+    one_line(capsys, ["fill", deep, "--out", tmp_path / "o"], "nested too deeply to read")
+    spec = tmp_path / "spec.toml"
+    spec.write_text("x = " + "{a = " * 3000 + "1" + "}" * 3000 + "\n")
+    one_line(capsys, ["study", "run", spec, "--out", tmp_path / "s"], "nested too deeply")
+
+
+def test_an_interrupted_bench_does_not_promise_a_continuation(monkeypatch, capsys):
+    from hopperjam import engine
+
+    def interrupted(self, n, *a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(engine.Engine, "run", interrupted)
+    assert cli.main(["bench", "--steps", "10", "--threads", "1"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "hopperjam bench: interrupted (it keeps no results: nothing to continue)"

@@ -1270,10 +1270,10 @@ def _say_if_busy(threads, command, quiet=False):
 
 
 def cmd_bench(args) -> int:
-    if args.steps < 1:
-        raise UserError(f"--steps {args.steps}: must be >= 1")
-    if args.warmup < 0:
-        raise UserError(f"--warmup {args.warmup}: must be >= 0")
+    if not 1 <= args.steps <= 2 ** 62:
+        raise UserError(f"--steps {args.steps}: must be >= 1 and <= 2^62")
+    if not 0 <= args.warmup <= 2 ** 62:
+        raise UserError(f"--warmup {args.warmup}: must be >= 0 and <= 2^62")
     if args.data is None:  # the shared benchmark case (or the copy shipped with us)
         from .lammps_ref import default_bench_data
 
@@ -1734,9 +1734,22 @@ def _dispatch(args) -> int:
         return 130
     except KeyboardInterrupt:
         # (a command that keeps something says so itself, raising Interrupted)
-        print("hopperjam: interrupted; what was finished is kept (the same command again "
-              "continues from it)", file=sys.stderr)
+        if _keeps_nothing(args):
+            print(f"hopperjam {args.command}: interrupted (it keeps no results: nothing "
+                  f"to continue)", file=sys.stderr)
+        else:
+            print("hopperjam: interrupted; what was finished is kept (the same command "
+                  "again continues from it)", file=sys.stderr)
         return 130
+
+
+def _keeps_nothing(args) -> bool:
+    """Whether the command measures or prints without keeping results that a second
+    call would continue from: bench, show, config-docs, and validate's checks and
+    --beverloo (only --avalanches keeps a database)."""
+    command = getattr(args, "command", None)
+    return command in ("bench", "show", "config-docs") or (
+        command == "validate" and not getattr(args, "avalanches", False))
 
 
 if __name__ == "__main__":

@@ -125,7 +125,8 @@ class FillSection(_Section):
     """Filling by sedimentation (Landry et al. 2003): a dilute packing settles under gravity."""
 
     height: float = Field(gt=0.0, description="Target fill height H of the settled packing [d].")
-    seed: int = Field(0, ge=0, description="Random seed for diameters and positions [-].")
+    seed: int = Field(0, ge=0, le=2 ** 63 - 1,
+                      description="Random seed for diameters and positions [-].")
     ke_threshold: float = Field(1e-8, gt=0.0, description=(
         "Settled when the kinetic energy per grain falls below this [mgd]."))
     t_max: float = Field(200.0, gt=0.0, description="Longest simulated settling time [tau].")
@@ -229,7 +230,7 @@ class RunSection(_Section):
                                       description=(
         "Stop after this much simulated discharge time, counted from the end of the fill "
         "[tau]; unset: no limit."))
-    seed: int = Field(0, ge=0, description=(
+    seed: int = Field(0, ge=0, le=2 ** 63 - 1, description=(
         "Seed of the random numbers that place the reinserted grains [-]."))
     checkpoint_every: float = Field(60.0, gt=0.0, description=(
         "Wall time between checkpoints [s]; the results are written to the database with "
@@ -565,6 +566,10 @@ def loads_config(text: str, path=None) -> Config:
     """Parse and validate TOML text; raises :class:`ConfigError`."""
     try:
         data = tomllib.loads(text)
+    except RecursionError:  # (arrays or inline tables nested thousands deep)
+        where = path if path is not None else "<string>"
+        raise ConfigError(f"{where}: nested too deeply to read (arrays or tables within "
+                          f"each other thousands of levels deep)") from None
     except tomllib.TOMLDecodeError as e:
         where = path if path is not None else "<string>"
         line = getattr(e, "lineno", None)

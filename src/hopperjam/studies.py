@@ -358,6 +358,9 @@ def load_study(path) -> tuple[StudySpec, Path]:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"study error: {path}: TOML syntax: {' '.join(str(e).split())}") from None
+    except RecursionError:
+        raise StudyError(f"study error: {path}: nested too deeply to read (arrays or tables "
+                         f"within each other thousands of levels deep)") from None
     spec = parse_study(data, path)
     if spec.profiles.D:  # the profile runs too are checked before anything runs
         profile_configs(spec, path)
@@ -417,6 +420,9 @@ def _read_base(spec: StudySpec, spec_path) -> dict:
         base = Path(spec_path).resolve().parent / base
     try:
         return tomllib.loads(base.read_text(encoding="utf-8"))
+    except RecursionError:
+        raise StudyError(f"study error: base = {spec.base!r}: {base}: nested too deeply to "
+                         f"read") from None
     except OSError as e:
         raise StudyError(f"study error: base = {spec.base!r}: cannot read {base}: "
                          f"{e.strerror or e}") from None
