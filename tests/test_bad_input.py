@@ -354,6 +354,10 @@ def test_a_fill_too_large_for_the_memory_is_one_line(tmp_path, capsys, monkeypat
              "fill.height = 9.6 in hopper.width = 48", "GiB of memory, more than the 0.000977 "
              "GiB available here")
     assert not (tmp_path / "o").exists()
+    run_cfg = tmp_path / "run.toml"  # run too (it left DIR/config.toml behind)
+    run_cfg.write_text(cfg.read_text() + "[run]\nn_avalanches = 1\n")
+    one_line(capsys, ["run", run_cfg, "--out", tmp_path / "r", "--quiet"], "GiB of memory")
+    assert not (tmp_path / "r").exists()
     monkeypatch.setattr(F, "available_memory", lambda: None)  # (unknown: no check)
 
     def no_memory(*a, **k):

@@ -834,9 +834,18 @@ def _cmd_run(args, world, locks) -> int:
         _say_if_busy(threads, "run", args.quiet)  # with the run's own thread count)
     fill_ck = out / "fill.ckpt.npz"
     conf = out / "config.toml"
-    if not args.resume and not (conf.is_file() and os.path.samefile(cfg_path, conf)):
+
+    def keep_config():
+        if not (conf.is_file() and os.path.samefile(cfg_path, conf)):
+            write_atomic(conf, cfg_path.read_text())
+
+    if not args.resume and rc.fill_checkpoint is None:
+        # a fill that would be refused (memory, a partial fill of other settings) is
+        # refused before anything is written
+        if not (fill_ck.is_file() and _settled_fill_for(fill_ck, cfg)):
+            check_partial_fill(cfg, hopper, out)
         # before the fill: a run stopped during it is continued by run --resume DIR too
-        write_atomic(conf, cfg_path.read_text())
+        keep_config()
     store = None
     if args.resume:
         store = _open_store(out)
@@ -878,6 +887,7 @@ def _cmd_run(args, world, locks) -> int:
                 finally:
                     if tmp.exists():
                         tmp.unlink()
+            keep_config()  # (after the fill's checks: a refused fill leaves nothing here)
             print(f"hopperjam run: starting from the fill {src}", file=sys.stderr)
         elif fill_ck.is_file() and _settled_fill_for(fill_ck, cfg):
             # a start of this run interrupted between its fill and its discharge: no refill
