@@ -362,9 +362,17 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
                                      density=density, dilute_spacing=dilute_spacing)
         nw = st.meta["n_hopper_particles"]
         ne = ext_pids.size
+        g0 = st.kind == GRAIN
+        # the grains start at rest: their KE is below any threshold until they have
+        # fallen, so the pile counts as settled only after the highest one could have
+        # reached the bottom (a fill checked every step, or with a tiny dt, was
+        # "settled" after one step, 0.000 tau, at 2.2 times its target height)
+        t_fall = math.sqrt(2.0 * float(np.max(st.z[g0]))) if np.any(g0) else 0.0
         st.meta["fill"] = {"seed": int(seed), "target_height": H,
-                           "packing_fraction": packing_fraction, "ke_threshold": ke_threshold}
+                           "packing_fraction": packing_fraction, "ke_threshold": ke_threshold,
+                           "t_fall": t_fall}
         eng = Engine(st, params, threads=threads)
+    t_fall = float(st.meta["fill"].get("t_fall", 0.0))  # (a partial fill: its own)
     last = _time.monotonic()
     told = False  # an external stop (set_external_stop), not a signal
     with DeferredStop() as stop:
@@ -373,7 +381,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
             ke = st.kinetic_energy() / n
             if progress is not None:
                 progress(st.time, ke)
-            quiet = quiet + 1 if ke < ke_threshold else 0
+            quiet = quiet + 1 if ke < ke_threshold and st.time >= t_fall else 0
             if quiet >= int(hold):
                 settled = done = True
             elif st.time >= t_max:
