@@ -360,3 +360,13 @@ def test_show_plot_draws_the_run_timeline(run_dir, tmp_path, capsys):
         assert cap.err.count("\n") == 1
     left = {p.name for p in tmp_path.iterdir()} - {"two.sqlite-wal", "two.sqlite-shm"}
     assert left == {"timeline.png", "two.sqlite"}
+
+
+def test_times_nearest_the_same_frame_draw_it_once(run_dir, tmp_path):
+    """render --times with many values: one PNG per distinct frame, drawn once (50
+    values took 12 s for 10 PNGs; 1e6 would have taken days)."""
+    from hopperjam.render import render_snapshots
+
+    n = len(RunFrames(run_dir))
+    paths = render_snapshots(run_dir, [0.0] * 40 + [1e9] * 40, tmp_path)
+    assert len(paths) == 2 == len(set(paths)) and n > 2

@@ -273,7 +273,7 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None, note=None):
     written as OUT/snapshot_t{time}.png with that time (each to a temporary name,
     then renamed). ``note(text)``, if given, is told of a time before the first frame
     or after the last (the nearest frame, the first or the last, is drawn for it).
-    Returns the paths."""
+    Times nearest the same frame draw it once. Returns the paths."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -284,6 +284,7 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None, note=None):
     out_dir = Path(out_dir) if out_dir is not None else Path(run_dir)
     try:
         idx = [len(frames) - 1] if not times else [frames.nearest(t) for t in times]
+        idx = list(dict.fromkeys(idx))  # each frame once (times nearest the same frame)
         known = np.asarray(frames.times, float)
         known = known[np.isfinite(known)]
         span = float(known.max()) - frames.t0 if known.size else math.nan
