@@ -398,3 +398,16 @@ def test_an_interrupted_bench_does_not_promise_a_continuation(monkeypatch, capsy
     assert cli.main(["bench", "--steps", "10", "--threads", "1"]) == 130
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "hopperjam bench: interrupted (it keeps no results: nothing to continue)"
+
+
+def test_a_study_whose_fills_do_not_fit_in_memory_is_refused_up_front(tmp_path, capsys,
+                                                                      monkeypatch):
+    """Each point's fill is checked against the memory when the spec is read: it made
+    the study folder, then failed every point with the memory line."""
+    from hopperjam import fill as F
+
+    monkeypatch.setattr(F, "available_memory", lambda: 2 ** 20)
+    spec = ROOT / "configs" / "studies" / "quick.toml"
+    one_line(capsys, ["study", "run", spec, "--out", tmp_path / "s", "--no-estimate"],
+             "study error: series[0]", "GiB of memory, more than")
+    assert not (tmp_path / "s").exists()

@@ -467,6 +467,8 @@ def point_config(base: dict, overrides: list[dict], *, D, w, n, mu, seed,
 
 def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
     """Every point of the study, validated (a bad point is a one-line StudyError)."""
+    from .fill import check_memory
+    from .geometry import GeometryError
     base = _read_base(spec, spec_path)
     pts, seen = [], {}
     for si, s in enumerate(spec.series):
@@ -490,8 +492,9 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                                      + f"seed = {seed}")
                             try:
                                 c = parse_config(cfg)
-                                c.hopper()
-                            except ConfigError as e:
+                                # (GeometryError: the fill too large for this memory)
+                                check_memory(c.hopper(), c.fill.height, c.fill.packing_fraction)
+                            except (ConfigError, GeometryError) as e:
                                 raise StudyError(f"study error: {where}: {e}") from None
                             if c.protocol.open_orifices is not None:
                                 # the analysis pools points by (D, w, n_orifices, mu) and
