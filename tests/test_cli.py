@@ -110,8 +110,8 @@ D = 3.0
 [fill]
 height = 5.0
 seed = 3
-ke_threshold = 10.0   # [mgd]: settled at the first check (a test, not physics)
-t_max = 1.0
+ke_threshold = 10.0   # [mgd]: settled at the first check after the grains' free-fall
+t_max = 20.0          # time (a few tau; a test, not physics)
 check_every = 400
 """
 
