@@ -232,10 +232,10 @@ def test_a_pile_at_rest_before_it_has_fallen_is_not_settled(small_fill, one_thre
     """The grains start at rest, so with checks every step (or a tiny dt) the first
     check's KE is below any threshold: the fill was "settled" after one step, at 0.000
     tau, 2.2 times its target height. The pile now counts as settled only after the
-    highest grain's free-fall time sqrt(2 z_top) (here about 7 tau); an ordinary
-    fill, whose KE is above the threshold all through the fall, is unchanged."""
+    highest grain's free-fall time to the target height, sqrt(2 (z_top - H)); an
+    ordinary fill, whose KE is above the threshold all through the fall, is unchanged."""
     h, ref, _ = small_fill
     r = fill(h, 15, **dict(SMALL, check_every=1, hold=1, t_max=0.01))
     assert not r.settled and r.time == pytest.approx(0.01, abs=1e-4)
     t_fall = r.state.meta["fill"]["t_fall"]
-    assert 3.0 < t_fall < 12.0 and ref.settled and ref.time > t_fall
+    assert 1.0 < t_fall < 12.0 and ref.settled and ref.time > t_fall

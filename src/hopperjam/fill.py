@@ -365,9 +365,9 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
         g0 = st.kind == GRAIN
         # the grains start at rest: their KE is below any threshold until they have
         # fallen, so the pile counts as settled only after the highest one could have
-        # reached the bottom (a fill checked every step, or with a tiny dt, was
+        # fallen to the target height (a fill checked every step, or with a tiny dt, was
         # "settled" after one step, 0.000 tau, at 2.2 times its target height)
-        t_fall = math.sqrt(2.0 * float(np.max(st.z[g0]))) if np.any(g0) else 0.0
+        t_fall = math.sqrt(2.0 * max(float(np.max(st.z[g0])) - H, 0.0)) if np.any(g0) else 0.0
         st.meta["fill"] = {"seed": int(seed), "target_height": H,
                            "packing_fraction": packing_fraction, "ke_threshold": ke_threshold,
                            "t_fall": t_fall}
