@@ -95,9 +95,10 @@ class Contact(_Section):
     gamma_t: Optional[float] = Field(None, ge=0.0, json_schema_extra=_opt("gamma_n / 2"),
                                      description="Tangential damping gamma_t [1/tau]; unset: gamma_n / 2.")
     mu: float = Field(_CP.mu, ge=0.0, le=1.0, description="Friction coefficient mu [-].")
-    dt: float = Field(_CP.dt, gt=0.0, description=(
+    dt: float = Field(_CP.dt, ge=1e-9, description=(
         "Time step [tau]; must be <= 1/10 of the shortest binary contact time "
-        "pi / sqrt(kn/m_eff - gamma_n^2/4), m_eff = half the lightest grain mass."))
+        "pi / sqrt(kn/m_eff - gamma_n^2/4), m_eff = half the lightest grain mass "
+        "(and >= 1e-9 tau: below, one tau takes more than a billion steps)."))
     skin: float = Field(_CP.skin, gt=0.0, description="Verlet-list skin distance [d].")
     overlap_max: float = Field(_CP.overlap_max, gt=0.0, description=(
         "Largest overlap tolerated before a run stops with an error [d]."))
