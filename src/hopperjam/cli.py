@@ -839,11 +839,16 @@ def _cmd_run(args, world, locks) -> int:
         if not (conf.is_file() and os.path.samefile(cfg_path, conf)):
             write_atomic(conf, cfg_path.read_text())
 
+    # a settled fill of these settings already here (a start of this run interrupted
+    # between its fill and its discharge): no refill
+    have_fill = fill_ck.is_file() and _settled_fill_for(fill_ck, cfg)
+    checked = False
     if not args.resume and rc.fill_checkpoint is None:
         # a fill that would be refused (memory, a partial fill of other settings) is
         # refused before anything is written
-        if not (fill_ck.is_file() and _settled_fill_for(fill_ck, cfg)):
+        if not have_fill:
             check_partial_fill(cfg, hopper, out)
+            checked = True
         # before the fill: a run stopped during it is continued by run --resume DIR too
         keep_config()
     store = None
@@ -879,22 +884,15 @@ def _cmd_run(args, world, locks) -> int:
                 raise UserError(f"run.fill_checkpoint {src}: no plug particles (not a fill, or "
                                 f"already opened)")
             if not (fill_ck.exists() and os.path.samefile(src, fill_ck)):
-                tmp = _tmp_name(fill_ck)
-                try:
-                    with naming(fill_ck):
-                        shutil.copyfile(src, tmp)
-                    os.replace(tmp, fill_ck)
-                finally:
-                    if tmp.exists():
-                        tmp.unlink()
+                save_atomic(fill_ck, lambda p: shutil.copyfile(src, p))
             keep_config()  # (after the fill's checks: a refused fill leaves nothing here)
             print(f"hopperjam run: starting from the fill {src}", file=sys.stderr)
-        elif fill_ck.is_file() and _settled_fill_for(fill_ck, cfg):
-            # a start of this run interrupted between its fill and its discharge: no refill
+        elif have_fill:
             print(f"hopperjam run: starting from the settled fill already in {fill_ck} "
                   f"(made with these settings)", file=sys.stderr)
         else:
-            check_partial_fill(cfg, hopper, out)
+            if not checked:  # (run --resume of a run stopped in its fill)
+                check_partial_fill(cfg, hopper, out)
             print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
                   file=sys.stderr)
             res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
@@ -908,15 +906,7 @@ def _cmd_run(args, world, locks) -> int:
         raise UserError(f"run.max_time: {fill_ck} (the fill the run started from) is missing")
     max_time = None if rc.max_time is None else t_fill + rc.max_time
 
-    if not args.resume:
-        tmp = _tmp_name(out / "config.toml")
-        try:
-            with naming(out / "config.toml"):
-                tmp.write_text(config_text)
-            os.replace(tmp, out / "config.toml")
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+    if not args.resume:  # (its config.toml is written: keep_config, above)
         store = _open_store(out)
         run_id = store.new_run(RUN_NAME, config_text, rc.seed, code_version())
 
@@ -1410,14 +1400,7 @@ def _profile_into(args, cfg, cfg_path, out, threads) -> int:
     if cfg.run.fill_checkpoint is None and not (out / "fill.ckpt.npz").is_file():
         check_partial_fill(cfg, cfg.hopper(), out)  # (it fills first)
     _say_if_busy(threads, "profile", args.quiet)
-    tmp = _tmp_name(out / "config.toml")
-    try:
-        with naming(out / "config.toml"):
-            shutil.copyfile(cfg_path, tmp)
-        os.replace(tmp, out / "config.toml")
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    save_atomic(out / "config.toml", lambda p: shutil.copyfile(cfg_path, p))
     print(f"hopperjam profile: {cfg_path} -> {out}/ (threads {threads}, "
           f"t_flow {cfg.profile.t_flow:g} tau)", file=sys.stderr)
     wall0 = time.perf_counter()

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .io.trajectory import CLOSED, FLOWING, JAMMED, STATE_NAMES
-from .outpaths import naming, save_atomic
+from .outpaths import save_atomic
 
 STATE_COLORS = {CLOSED: "0.45", FLOWING: "tab:green", JAMMED: "tab:red"}
 FROZEN_COLOR = "0.6"
@@ -300,17 +300,10 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None, note=None):
             fig = _figure_for(f)
             draw_frame(f, fig.add_subplot(), vmax=vm, t0=frames.t0)
             tag = f"{f['time'] - frames.t0:.2f}" if f["time"] is not None else f"step{f['step']}"
-            final = out_dir / f"snapshot_t{tag}.png"
-            tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}.png")
             try:
-                with naming(final):
-                    fig.savefig(tmp)
-                os.replace(tmp, final)
+                paths.append(save_atomic(out_dir / f"snapshot_t{tag}.png", fig.savefig))
             finally:
                 plt.close(fig)
-                if tmp.exists():
-                    tmp.unlink()
-            paths.append(final)
     finally:
         frames.close()
     return paths

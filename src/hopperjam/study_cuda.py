@@ -65,8 +65,8 @@ class _Point:
 
     def __init__(self, study, p):
         from .checkpoint import load_checkpoint
-        from .cli import RUN_NAME, _existing_run, _fill_time, _tmp_name, code_version
-        from .outpaths import naming
+        from .cli import RUN_NAME, _existing_run, _fill_time, code_version
+        from .outpaths import save_atomic
         from .config import load_config
         from .protocol.run import load_run
         from .store import Store
@@ -83,14 +83,8 @@ class _Point:
             self.engine, self.rng, self.ds, self.wall_before = load_run(self.store, rid, 1)
         else:  # as hopperjam run CONFIG: from the fill, a copy of it kept in the folder
             if not fill_ck.is_file():
-                tmp = _tmp_name(fill_ck)
-                try:
-                    with naming(fill_ck):
-                        shutil.copyfile(rc.fill_checkpoint_path(cfg_path), tmp)
-                    os.replace(tmp, fill_ck)
-                finally:
-                    if tmp.exists():
-                        tmp.unlink()
+                save_atomic(fill_ck,
+                            lambda p: shutil.copyfile(rc.fill_checkpoint_path(cfg_path), p))
             self.engine, _, _ = load_checkpoint(fill_ck, threads=1)
             self.rng, self.ds, self.wall_before = np.random.default_rng(rc.seed), None, 0.0
             if rid is None:

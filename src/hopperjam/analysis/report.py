@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..outpaths import naming
+from ..outpaths import save_atomic
 from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
                    S0Fit, SizeDistribution, format_ratio, load_points)
 
@@ -229,15 +229,7 @@ def _save(fig, out: Path, name: str) -> list[Path]:
                                                       minor_thresholds=(1, 0.4)))
     paths = []
     for ext in ("png", "pdf"):
-        p = out / f"{name}.{ext}"
-        tmp = out / f".{name}.tmp-{os.getpid()}.{ext}"
-        try:
-            with naming(p):
-                fig.savefig(tmp, dpi=150)
-            os.replace(tmp, p)
-        finally:
-            tmp.unlink(missing_ok=True)
-        paths.append(p)
+        paths.append(save_atomic(out / f"{name}.{ext}", lambda p: fig.savefig(p, dpi=150)))
     return paths
 
 

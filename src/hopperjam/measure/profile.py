@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..outpaths import naming
+from ..outpaths import save_atomic
 from ..protocol.discharge import Discharge, DischargeState
 from ..protocol.run import DischargeRun, engine_from_bytes
 from ..protocol.schedule import Operation, Periodic
@@ -168,15 +168,7 @@ class FlowProfile:
                    self.u_err[k], self.T[k], self.T_err[k]]
             lines.append(",".join(str(int(c)) if i == 1 else repr(float(c))
                                   for i, c in enumerate(row)))
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        try:
-            with naming(path):
-                tmp.write_text("\n".join(lines) + "\n")
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        return path
+        return save_atomic(path, lambda p: Path(p).write_text("\n".join(lines) + "\n"))
 
     @classmethod
     def from_csv(cls, path):
@@ -287,16 +279,7 @@ def save_figure(fig, stem):
     stem = Path(stem)
     out = []
     for ext in ("png", "pdf"):
-        final = stem.with_suffix(f".{ext}")
-        tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}.{ext}")
-        try:
-            with naming(final):
-                fig.savefig(tmp, dpi=130)
-            os.replace(tmp, final)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        out.append(final)
+        out.append(save_atomic(stem.with_suffix(f".{ext}"), lambda p: fig.savefig(p, dpi=130)))
     return out
 
 
@@ -386,7 +369,7 @@ def _start_engine(cfg, out, threads, progress, config_path):
     """The filled hopper: run.fill_checkpoint, else DIR/fill.ckpt.npz of an earlier
     start, else a fresh fill (saved to DIR/fill.ckpt.npz)."""
     from ..checkpoint import save_checkpoint
-    from ..cli import (UserError, _compare_configs, _drop_partial, _load_engine, _tmp_name,
+    from ..cli import (UserError, _compare_configs, _drop_partial, _load_engine,
                        fill_from_config)
     from ..config import loads_config, parse_config
     from ..state import PLUG
@@ -415,15 +398,9 @@ def _start_engine(cfg, out, threads, progress, config_path):
     if not res.settled:
         raise UserError(f"the fill did not settle within fill.t_max = {f.t_max:g} tau (raise "
                         f"fill.t_max or fill.ke_threshold)")
-    tmp = _tmp_name(fill_ck)
-    try:
-        with naming(fill_ck):
-            save_checkpoint(tmp, res.engine, rng=None, extra={"command": "profile fill",
-                                                             "config_json": _config_json(cfg)})
-        os.replace(tmp, fill_ck)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    save_atomic(fill_ck, lambda p: save_checkpoint(
+        p, res.engine, rng=None, extra={"command": "profile fill",
+                                        "config_json": _config_json(cfg)}))
     _drop_partial(out)
     return res.engine
 
