@@ -411,3 +411,29 @@ def test_a_study_whose_fills_do_not_fit_in_memory_is_refused_up_front(tmp_path, 
     one_line(capsys, ["study", "run", spec, "--out", tmp_path / "s", "--no-estimate"],
              "study error: series[0]", "GiB of memory, more than")
     assert not (tmp_path / "s").exists()
+
+
+def test_a_write_in_a_read_only_folder_names_the_file_not_its_temporary(tmp_path, monkeypatch,
+                                                                      capsys):
+    """save_atomic where the folder takes no file (EROFS at the temporary file's open):
+    the error names the final file, not the temporary one; the clean-up's own unlink,
+    which raised EROFS too on a read-only file system (missing_ok covers only ENOENT),
+    hid it (seen: analyze on a read-only study named '.points.tmp-PID.csv')."""
+    import errno
+
+    from hopperjam import outpaths
+
+    def read_only(p):
+        raise OSError(errno.EROFS, "Read-only file system", str(p))
+
+    real_unlink = os.unlink
+
+    def unlink(p, *a, **k):  # as on a read-only file system, even for a missing file
+        if not os.path.lexists(p):
+            raise OSError(errno.EROFS, "Read-only file system", str(p))
+        return real_unlink(p, *a, **k)
+
+    monkeypatch.setattr(os, "unlink", unlink)
+    with pytest.raises(OSError) as got:
+        outpaths.save_atomic(tmp_path / "points.csv", read_only)
+    assert got.value.errno == errno.EROFS and got.value.filename == str(tmp_path / "points.csv")

@@ -381,6 +381,8 @@ def unpacked_bench(cache=None) -> Path:
     import hashlib
     import lzma
 
+    from .outpaths import discard
+
     def sha(path):
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
@@ -401,7 +403,7 @@ def unpacked_bench(cache=None) -> Path:
                                  f"the benchmark case's")
             os.replace(tmp, out)
         finally:
-            tmp.unlink(missing_ok=True)
+            discard(tmp)
     except OSError:
         if cache == Path(tempfile.gettempdir()) / f"hopperjam-{os.getuid()}":
             raise

@@ -86,13 +86,21 @@ def check_output_folder(option: str, path) -> Path:
     return p
 
 
+def discard(path) -> None:
+    """Remove the temporary file ``path`` if it is there. (``unlink(missing_ok=True)``
+    raises on a read-only file system, where the file could not have been made: that
+    error would hide the one that stopped the write.)"""
+    if os.path.lexists(path):
+        os.unlink(path)
+
+
 def replace_atomic(tmp: Path, final: Path) -> None:
     """``os.replace(tmp, final)``, refused (ValueError, ``tmp`` removed) where ``final``
     exists and is not a regular file: a rename would put a file in place of a folder's
     name, a device node or a pipe."""
     final = Path(final)
     if final.exists() and not final.is_file():
-        Path(tmp).unlink(missing_ok=True)
+        discard(tmp)
         raise ValueError(f"{final}: not a regular file: not replaced")
     os.replace(tmp, final)
 
@@ -109,7 +117,7 @@ def save_atomic(final, write) -> Path:
             write(tmp)
         replace_atomic(tmp, final)
     finally:
-        tmp.unlink(missing_ok=True)
+        discard(tmp)
     return final
 
 
@@ -123,4 +131,4 @@ def write_atomic(path, text: str) -> None:
             tmp.write_text(text)
         replace_atomic(tmp, path)
     finally:
-        tmp.unlink(missing_ok=True)
+        discard(tmp)

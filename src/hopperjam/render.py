@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .io.trajectory import CLOSED, FLOWING, JAMMED, STATE_NAMES
-from .outpaths import save_atomic
+from .outpaths import discard, save_atomic
 
 STATE_COLORS = {CLOSED: "0.45", FLOWING: "tab:green", JAMMED: "tab:red"}
 FROZEN_COLOR = "0.6"
@@ -360,7 +360,7 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
                 w.close()
                 _check_mp4(path, probe, 1)  # a full disk: OSError, not a GIF instead
             finally:
-                probe.unlink(missing_ok=True)
+                discard(probe)
         except Exception as e:  # no ffmpeg: fall back to GIF
             if isinstance(e, OSError) and e.errno == errno.ENOSPC:
                 raise  # (a full disk: a GIF would not fit either)

@@ -54,18 +54,19 @@ class _Computed:
 
     def to_csv(self, path):
         """Write :meth:`table` as CSV (temporary name, then rename)."""
-        import os
+        from ..outpaths import save_atomic
 
         rows = self.table()
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        with open(tmp, "w", newline="") as fh:
-            if rows:
-                w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-                w.writeheader()
-                w.writerows(rows)
-        os.replace(tmp, path)
-        return path
+
+        def write(tmp):
+            with open(tmp, "w", newline="") as fh:
+                if rows:
+                    w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                    w.writeheader()
+                    w.writerows(rows)
+
+        # (a failed write, a read-only folder say, leaves no temporary file and names PATH)
+        return save_atomic(Path(path), write)
 
 
 # ------------------------------------------------------------------ data
