@@ -842,13 +842,11 @@ def _cmd_run(args, world, locks) -> int:
     # a settled fill of these settings already here (a start of this run interrupted
     # between its fill and its discharge): no refill
     have_fill = fill_ck.is_file() and _settled_fill_for(fill_ck, cfg)
-    checked = False
     if not args.resume and rc.fill_checkpoint is None:
         # a fill that would be refused (memory, a partial fill of other settings) is
         # refused before anything is written
         if not have_fill:
             check_partial_fill(cfg, hopper, out)
-            checked = True
         # before the fill: a run stopped during it is continued by run --resume DIR too
         keep_config()
     store = None
@@ -891,7 +889,7 @@ def _cmd_run(args, world, locks) -> int:
             print(f"hopperjam run: starting from the settled fill already in {fill_ck} "
                   f"(made with these settings)", file=sys.stderr)
         else:
-            if not checked:  # (run --resume of a run stopped in its fill)
+            if args.resume:  # (a new run's fill was checked above)
                 check_partial_fill(cfg, hopper, out)
             print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
                   file=sys.stderr)

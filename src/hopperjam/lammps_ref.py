@@ -381,7 +381,7 @@ def unpacked_bench(cache=None) -> Path:
     import hashlib
     import lzma
 
-    from .outpaths import discard
+    from .outpaths import save_atomic
 
     def sha(path):
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
@@ -394,16 +394,15 @@ def unpacked_bench(cache=None) -> Path:
         if out.is_file() and sha(out) == BENCH_SHA256:
             return out
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-        try:
+
+        def unpack(tmp):
             with lzma.open(SHIPPED_BENCH) as f:
-                tmp.write_bytes(f.read())
+                Path(tmp).write_bytes(f.read())
             if sha(tmp) != BENCH_SHA256:
                 raise ValueError(f"{SHIPPED_BENCH}: unpacks to a file of another sha256 than "
                                  f"the benchmark case's")
-            os.replace(tmp, out)
-        finally:
-            discard(tmp)
+
+        save_atomic(out, unpack)
     except OSError:
         if cache == Path(tempfile.gettempdir()) / f"hopperjam-{os.getuid()}":
             raise
