@@ -10,7 +10,8 @@ from hopperjam.engine import ContactParams
 from hopperjam.fill import fill, measure_fill_height
 from hopperjam.geometry import Hopper
 from hopperjam.protocol.discharge import (Discharge, DischargeSettings, DischargeState,
-                                          contact_counts, scan_state, surface_profile)
+                                          contact_counts, pile_surface, scan_state,
+                                          surface_profile)
 from hopperjam.protocol.run import DischargeRun
 from hopperjam.protocol.schedule import Operation, Periodic, Simulation
 from hopperjam.state import GRAIN, PLUG
@@ -40,6 +41,108 @@ def fresh(filled):
     eng, _, _ = load_checkpoint(p)
     os.unlink(p)
     return h, eng
+
+
+def test_level_reinsertion_keeps_every_grain(filled):
+    """The level rule, 150 grains put back in batches of 5 with 1.2 tau of steps between
+    batches (they fall and land): N constant, every id present, each batch at rest just
+    above the surface where it is put, nothing put into anything."""
+    h, eng = fresh(filled)
+    st = eng.state
+    eng.compute_forces()
+    ds = DischargeState.new(h.orifice_edges())
+    ds.surface_target = 9.6
+    op = Discharge(ds, DischargeSettings(), h.width, np.random.default_rng(0))
+    pids = np.sort(st.pid.copy())
+    n = st.n
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        g = np.flatnonzero(st.kind == GRAIN)
+        idx = rng.choice(g, size=5, replace=False)
+        st.z[idx] = -20.0
+        top = pile_surface(st, h.width, exclude=op._falling(st)).profile(h.width)[1].max()
+        op._reinsert(eng, idx)
+        assert np.all(st.vx[idx] == 0) and np.all(st.vz[idx] == 0)
+        others = np.setdiff1d(np.arange(n), idx)
+        d = np.hypot(st.x[idx, None] - st.x[None, others], st.z[idx, None] - st.z[None, others])
+        assert (d - st.radius[idx, None] - st.radius[None, others]).min() > 0.0099
+        assert np.all(st.x[idx] > 0) and np.all(st.x[idx] < h.width)
+        # just above the pile: at most the 5 of a batch on one another
+        assert top < 9.6 + 2.5 and st.z[idx].max() < top + 0.5 + 5 * 1.15
+        eng.run(24000)
+        st = eng.state
+    assert st.n == n and np.array_equal(np.sort(st.pid), pids)
+
+
+def test_level_reinsertion_keeps_the_surface_level():
+    """A strongly asymmetric outflow: one orifice of D = 5 d beside the left wall of a
+    hopper 16 d wide filled to 10 d (166 grains), 40 tau of discharge (about 270 exits,
+    each grain put back 1.6 times). The old rule (random x) lets the right half's surface
+    stand 3.4 d above the left half's on average over the second 20 tau; the level rule
+    keeps it below 2 d (1.2 d measured), and its surface's highest and lowest points
+    closer (2.6 d against 5.7 d)."""
+    fast = ContactParams(kn=2e5, dt=5e-5)
+    h = Hopper(width=16, wall_height=22, D=5.0, centers=[3.5])
+    r = fill(h, 10.0, params=fast, seed=1, ke_threshold=1e-5, t_max=40, threads=1)
+    from hopperjam.checkpoint import load_checkpoint, save_checkpoint
+    import tempfile
+    fd, p = tempfile.mkstemp(suffix=".npz")
+    os.close(fd)
+    save_checkpoint(p, r.engine)
+    out = {}
+    for rule in ("random", "level"):
+        eng, _, _ = load_checkpoint(p)
+        store = Store(":memory:")
+        rid = store.new_run("asym", "", 0, "test")
+        s = DischargeSettings(reinsert=rule, surface_every=0.5, surface_range_max=100.0,
+                              surface_margin=0.0)
+        run = DischargeRun(eng, h.orifice_edges(), h.width, s, store, rid,
+                           np.random.default_rng(0), n_avalanches=10 ** 6,
+                           max_time=eng.state.time + 40.0)
+        run.run()
+        run.commit()
+        rows = store.surface(rid)
+        hs = np.array([q["heights"] for q in rows])
+        assert hs.shape[1] == 16 and hs.shape[0] >= 79  # 1 d bins, every 0.5 tau
+        assert run.ds.total_exits > 200
+        second = hs[hs.shape[0] // 2:]
+        tilt = (second[:, 8:].mean(1) - second[:, :8].mean(1)).mean()
+        spread = (second.max(1) - second.min(1)).mean()
+        out[rule] = tilt, spread
+        assert [q["highest"] for q in rows] == pytest.approx(hs.max(1).tolist(), abs=1e-3)
+        assert [q["lowest"] for q in rows] == pytest.approx(hs.min(1).tolist(), abs=1e-3)
+    os.unlink(p)
+    assert out["random"][0] > 2.5 and out["level"][0] < 2.0, out
+    assert out["level"][1] < out["random"][1] - 1.5, out
+
+
+def test_a_surface_out_of_bounds_stops_the_run_with_its_results_kept(filled):
+    """A bound the surface cannot keep (range 0.1 d) stops the run at its first record with
+    SurfaceError, one line naming the setting; the record is committed, and a resume of
+    the stopped run stops again at once."""
+    from hopperjam.errors import SurfaceError
+    h, eng = fresh(filled)
+    store = Store(":memory:")
+    rid = store.new_run("bound", "", 0, "test")
+    s = DischargeSettings(surface_range_max=0.1)
+    run = DischargeRun(eng, h.orifice_edges(), h.width, s, store, rid, np.random.default_rng(0),
+                       n_avalanches=5)
+    with pytest.raises(SurfaceError, match="protocol.surface_range_max = 0.1 d") as e:
+        run.run()
+    assert "\n" not in str(e.value)
+    rows = store.surface(rid)
+    assert len(rows) == 1 and rows[0]["highest"] - rows[0]["lowest"] > 0.1
+    again = DischargeRun.resume(store, rid, s, h.width, n_avalanches=5)
+    with pytest.raises(SurfaceError):
+        again.run()
+    # the walls' top: a margin larger than the room above the pile
+    h, eng = fresh(filled)
+    rid = store.new_run("margin", "", 0, "test")
+    s = DischargeSettings(surface_margin=h.wall_height)
+    run = DischargeRun(eng, h.orifice_edges(), h.width, s, store, rid, np.random.default_rng(0),
+                       n_avalanches=5)
+    with pytest.raises(SurfaceError, match="within protocol.surface_margin"):
+        run.run()
 
 
 def test_periodic_trigger():
@@ -90,13 +193,14 @@ def test_schedule_acts_at_trigger_steps_only(filled):
 
 
 def test_reinsertion_keeps_every_grain(filled):
-    """1e5 reinsertions: N constant, every id present, no overlap created, all put
-    back at rest just above the pile's surface."""
+    """1e5 reinsertions of the old rule (random x) without steps between them: N constant,
+    every id present, no overlap created, all put back at rest just above the pile's
+    surface."""
     h, eng = fresh(filled)
     st = eng.state
     eng.compute_forces()
     ds = DischargeState.new(h.orifice_edges())
-    op = Discharge(ds, DischargeSettings(), h.width, np.random.default_rng(0))
+    op = Discharge(ds, DischargeSettings(reinsert="random"), h.width, np.random.default_rng(0))
     g = np.flatnonzero(st.kind == GRAIN)
     pids = np.sort(st.pid.copy())
     n = st.n
@@ -177,8 +281,12 @@ def test_avalanches_recorded_consistently(filled, tmp_path):
     st = run.engine.state
     assert st.n_grains == n0  # the number of grains never changes
     assert not np.any(st.kind == PLUG)
-    H = measure_fill_height(st, h.width, base=0.5 * h.bottom_diameter)
-    assert abs(H - H0) < 1.0  # constant fill height (within 1 d; it moved 0.16 d here)
+    # constant fill height: the surface's mean, recorded every tau, within 1 d of its
+    # value at the opening (0.4 d here; the fill's density height, H0, is 0.6 d lower: the
+    # record is the top of the highest grains)
+    surf = store.surface(rid)
+    assert len(surf) >= 10 and surf[0]["mean"] == pytest.approx(H0 + 0.6, abs=0.3)
+    assert max(abs(q["mean"] - surf[0]["mean"]) for q in surf) < 1.0
 
 
 def test_same_seed_same_avalanches(filled, tmp_path):

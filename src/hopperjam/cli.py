@@ -1057,6 +1057,14 @@ def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
           + ", ".join(f"#{o} {int(c)}" for o, c in enumerate(per)))
     if t0 is not None:
         print(f"time          {st.time - t0:.3f} tau of discharge (step {st.step})")
+    surf = store.surface(run_id)
+    if surf:
+        lo = min(q["lowest"] for q in surf)
+        hi = max(q["highest"] for q in surf)
+        spread = max(q["highest"] - q["lowest"] for q in surf)
+        print(f"surface       mean {surf[0]['mean']:.2f} d at the opening, {surf[-1]['mean']:.2f} d "
+              f"now; lowest {lo:.2f} d, highest {hi:.2f} d, widest spread {spread:.2f} d "
+              f"({len(surf)} records)")
     rate = st.n_grains * steps / wall if wall > 0 else 0.0
     print(f"wall          {wall:.1f} s, {steps} steps, {rate:.3g} grain-steps/s")
     print(f"results       {out / RESULTS} (run {run_id})")

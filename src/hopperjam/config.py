@@ -201,6 +201,22 @@ class ProtocolSection(_Section):
         "Consecutive restarts without flow tolerated before the run stops with an error [-]."))
     insert_gap: float = Field(0.5, ge=0.0, description=(
         "Gap above the free surface at which grains are put back [d]."))
+    reinsert: Literal["level", "random"] = Field("level", description=(
+        "Where grains are put back above the free surface [-]: \"level\", where the surface has "
+        "sunk below its height at the opening, with a probability proportional to the depth "
+        "(else where it is lowest), which keeps it level however unevenly the orifices drain it; "
+        "\"random\", at a uniformly random x (the rule before 2026-12-24: the surface drifts and "
+        "tilts in long runs, kept for comparison)."))
+    surface_every: float = Field(1.0, ge=0.0, description=(
+        "Simulated time between records of the free surface's profile in the results database "
+        "(table surface) [tau]; 0: none, and no bounds checked."))
+    surface_margin: float = Field(1.0, ge=0.0, description=(
+        "A run stops (its results kept) when the free surface comes this close to the side "
+        "walls' top [d]: a grain put back there could fall over the wall."))
+    surface_range_max: float = Field(6.0, gt=0.0, description=(
+        "A run stops (its results kept) when the free surface's highest and lowest points are "
+        "more than this far apart [d]: the orifices would sit under columns of different "
+        "height, which the comparison of s_m with s0 assumes equal."))
     open_orifices: Optional[list[int]] = Field(None, json_schema_extra=_opt("all orifices"),
                                                description=(
         "Orifices opened, as indices 0 .. n_orifices-1 from the left [-]; unset: all. "
@@ -216,7 +232,9 @@ class ProtocolSection(_Section):
             remove_depth=self.remove_depth, t_quiet=self.t_quiet, v_rest=self.v_rest,
             rest_height=self.rest_height, k_arch=self.k_arch, max_breaks=self.max_breaks,
             insert_gap=self.insert_gap,
-            open_orifices=self.open_orifices)
+            open_orifices=self.open_orifices, reinsert=self.reinsert,
+            surface_every=self.surface_every, surface_margin=self.surface_margin,
+            surface_range_max=self.surface_range_max)
 
 
 class RunSection(_Section):

@@ -8,6 +8,9 @@ Tables (times in tau, sizes in grains):
 * ``exits``: run_id, avalanche, orifice, time -- one row per grain that left
 * ``events``: run_id, avalanche, orifice, kind ('jam' | 'unjam'), time
 * ``checkpoints``: run_id, step, time, blob -- the latest full-state checkpoint
+* ``surface``: run_id, time, mean, lowest, highest, x_lowest, x_highest, heights (JSON
+  list: the free surface's height [d] in bins of 1 d from the left wall) -- the pile's
+  free surface every ``protocol.surface_every`` tau of a discharge
 
 Rows produced between two checkpoints are written in the same transaction as
 the checkpoint, so the database always holds exactly the results up to its
@@ -37,6 +40,9 @@ CREATE TABLE IF NOT EXISTS events (
     run_id INTEGER, avalanche INTEGER, orifice INTEGER, kind TEXT, time REAL);
 CREATE TABLE IF NOT EXISTS checkpoints (
     run_id INTEGER PRIMARY KEY, step INTEGER, time REAL, blob BLOB);
+CREATE TABLE IF NOT EXISTS surface (
+    run_id INTEGER, time REAL, mean REAL, lowest REAL, highest REAL, x_lowest REAL,
+    x_highest REAL, heights TEXT);
 CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
 """
 
@@ -207,12 +213,13 @@ class Store:
 
     # ---------------------------------------------------------- results
     @_writes
-    def commit(self, run_id, *, avalanches=(), exits=(), events=(), checkpoint=None):
+    def commit(self, run_id, *, avalanches=(), exits=(), events=(), surface=(), checkpoint=None):
         """Write result rows and (optionally) the checkpoint in one transaction.
 
         ``avalanches``: dicts with the avalanche columns; ``exits``: tuples
         (avalanche, orifice, time); ``events``: tuples (avalanche, orifice, kind,
-        time); ``checkpoint``: (step, time, bytes).
+        time); ``surface``: tuples (time, mean, lowest, highest, x_lowest, x_highest,
+        heights list); ``checkpoint``: (step, time, bytes).
         """
         with self.db:
             self.db.executemany(
@@ -224,6 +231,9 @@ class Store:
                                 [(run_id, *e) for e in exits])
             self.db.executemany("INSERT INTO events VALUES (?,?,?,?,?)",
                                 [(run_id, *e) for e in events])
+            if surface:
+                self.db.executemany("INSERT INTO surface VALUES (?,?,?,?,?,?,?,?)",
+                                    [(run_id, *r[:6], json.dumps(r[6])) for r in surface])
             if checkpoint is not None:
                 step, t, blob = checkpoint
                 self.db.execute("INSERT OR REPLACE INTO checkpoints VALUES (?,?,?,?)",
@@ -264,6 +274,19 @@ class Store:
     def exit_count(self, run_id, avalanche):
         """:func:`exit_count` on this database."""
         return exit_count(self.db, run_id, avalanche)
+
+    def surface(self, run_id):
+        """The run's surface records, in time order: dicts with time [tau], mean, lowest,
+        highest [d], x_lowest, x_highest [d] and heights (list [d], bins of 1 d from the
+        left wall). A database written before the table existed has none."""
+        try:
+            rows = self.db.execute(
+                "SELECT time, mean, lowest, highest, x_lowest, x_highest, heights FROM surface "
+                "WHERE run_id = ? ORDER BY rowid", (run_id,)).fetchall()
+        except sqlite3.OperationalError:  # (a read-only old database: no such table)
+            return []
+        keys = ("time", "mean", "lowest", "highest", "x_lowest", "x_highest")
+        return [dict(zip(keys, r[:6]), heights=json.loads(r[6])) for r in rows]
 
     def events(self, run_id):
         return self.db.execute("SELECT avalanche, orifice, kind, time FROM events "

@@ -44,8 +44,15 @@ from typing import NamedTuple
 import numpy as np
 
 from ..kernels.placement import first_clear
-from ..state import GRAIN, PLUG
+from ..errors import SurfaceError
+from ..state import GRAIN, PLUG, WALL
 from .schedule import Operation, Periodic
+
+
+#: how grains are put back above the free surface (:func:`place_at_top`)
+REINSERT_RULES = ("level", "random")
+#: width of the surface profile's bins in the results database [d]
+SURFACE_BIN = 1.0
 
 
 @dataclass
@@ -62,10 +69,16 @@ class DischargeSettings:
     max_breaks: int = 10
     insert_gap: float = 0.5
     open_orifices: list | None = None  # orifice indices to open (None: all)
+    reinsert: str = "level"       # "level": where the surface is lowest; "random": any x
+    surface_every: float = 1.0    # [tau] between surface records (0: none, no bounds)
+    surface_margin: float = 1.0   # [d] the surface may come this close to the walls' top
+    surface_range_max: float = 6.0  # [d] largest highest - lowest point of the surface
 
     def __post_init__(self):
         if self.open_orifices is not None:
             self.open_orifices = [int(k) for k in self.open_orifices]
+        if self.reinsert not in REINSERT_RULES:
+            raise ValueError(f"reinsert = {self.reinsert!r}: one of {', '.join(REINSERT_RULES)}")
 
 
 @dataclass
@@ -87,10 +100,17 @@ class DischargeState:
     total_exits: int = 0
     opened: bool = False
     closed: list = field(default_factory=list)  # orifices left plugged (open_orifices)
+    opened_at: float | None = None    # time of the opening [tau]
+    surface_t: float | None = None    # time of the last surface record [tau]
+    surface_ref: list | None = None   # the surface profile at the opening [d], SURFACE_BIN bins
+    surface_target: float | None = None  # its mean: the level the reinsertion keeps [d]
+    failure: str | None = None        # why the run stopped (a surface out of bounds)
+    placed: dict = field(default_factory=dict)  # pid -> time put back [tau], while falling
     # rows not yet in the database
     rows_exits: list = field(default_factory=list)
     rows_events: list = field(default_factory=list)
     rows_avalanches: list = field(default_factory=list)
+    rows_surface: list = field(default_factory=list)
 
     @classmethod
     def new(cls, edges):
@@ -102,17 +122,27 @@ class DischargeState:
     def to_json(self):
         d = asdict(self)
         d["crossed"] = [[int(k), int(v)] for k, v in self.crossed.items()]
+        d["placed"] = [[int(k), float(v)] for k, v in self.placed.items()]
         return d
 
     @classmethod
     def from_json(cls, d):
         d = dict(d)
         d["crossed"] = {int(k): int(v) for k, v in d["crossed"]}
+        d["placed"] = {int(k): float(v) for k, v in d.get("placed", [])}
         return cls(**d)
 
     def take_rows(self):
+        """The avalanche, exit and event rows not yet stored (then emptied)."""
         rows = (self.rows_avalanches, self.rows_exits, self.rows_events)
         self.rows_avalanches, self.rows_exits, self.rows_events = [], [], []
+        return rows
+
+    def take_surface_rows(self):
+        """The surface records not yet stored (then emptied): tuples (time [tau], mean,
+        lowest, highest [d], x of the lowest, x of the highest [d], heights [d] per
+        :data:`SURFACE_BIN` bin of x from the left wall)."""
+        rows, self.rows_surface = self.rows_surface, []
         return rows
 
 
@@ -160,45 +190,150 @@ def contact_counts(engine):
     return np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
 
 
+class Surface:
+    """The pile's free surface, as the height [d] of the top (z + r) of the highest
+    grain with at least 2 contacts within ``half_width`` of x, on bins of ``bin`` d
+    from x = 0 (the left wall's inner side). Falling grains (no contacts) do not count,
+    so grains just put back do not raise it. Calling it with an array of x gives the
+    heights there; :meth:`cover` raises it where a grain has just been put."""
+
+    def __init__(self, top, bin_width, spread):
+        self.top = top
+        self.bin = float(bin_width)
+        self.spread = int(spread)
+
+    def _bins(self, xs):
+        k = (np.asarray(xs) / self.bin).astype(np.int64)
+        return np.minimum(np.maximum(k, 0), self.top.size - 1)
+
+    def __call__(self, xs):
+        return self.top[self._bins(xs)]
+
+    def cover(self, x, top):
+        """A grain put at x [d] whose top is at ``top`` [d]: the surface is at least
+        that high within the profile's half width of x (as if it had landed there)."""
+        k = int(self._bins(x))
+        lo, hi = max(k - self.spread, 0), min(k + self.spread + 1, self.top.size)
+        np.maximum(self.top[lo:hi], top, out=self.top[lo:hi])
+
+    def profile(self, width, bin_width=SURFACE_BIN):
+        """Heights [d] at the centres of bins ``bin_width`` wide across ``width`` [d]."""
+        nb = max(1, int(math.ceil(width / bin_width - 1e-9)))
+        xc = (np.arange(nb) + 0.5) * bin_width
+        return xc, self(np.minimum(xc, width))
+
+
 def surface_profile(state, counts, width, half_width=1.0):
-    """The pile's free surface: a function x -> height [d] of the top (z + r) of the
-    highest grain with at least 2 contacts within ``half_width`` of x (bins of
-    1/2 d). Falling grains (no contacts) do not count, so grains just put back do
-    not raise the surface."""
+    """The pile's free surface (a :class:`Surface`: x -> height [d]) of ``state``, from the
+    contact ``counts`` (N,) of the last force evaluation: the highest grains with at least 2
+    contacts, bins of 1/2 d. The measure of the ``"random"`` rule (kept as it was, so that
+    its runs repeat): while the pile flows many of its grains touch fewer than two others
+    at a given step, and it reads the surface too low there; :func:`pile_surface` does not."""
     g = (state.kind == GRAIN) & (counts >= 2)
+    return _surface_of(state, g, width, half_width)
+
+
+#: a grain is part of the pile when at least 2 particles are within this gap of it [d]
+PILE_GAP = 0.2
+
+
+def pile_surface(state, width, half_width=1.0, gap=PILE_GAP, exclude=None):
+    """The pile's free surface (a :class:`Surface`: x -> height [d], bins of 1/2 d): the
+    top (z + r) of the highest grain within ``half_width`` [d] of x that has at least two
+    particles (grains or walls) within a surface-to-surface ``gap`` [d] of it, leaving out
+    the grains where ``exclude`` (N,) is true (those just put back, still falling).
+
+    Unlike contacts, this holds while the pile flows (a moving grain touches its
+    neighbours only now and then, but stays close to them). Neighbours from a k-d tree
+    (scipy)."""
+    from scipy.spatial import cKDTree
+
+    n = state.n
+    pile = np.zeros(n, bool)
+    if n >= 2:
+        pos = np.column_stack((state.x, state.z))
+        pairs = cKDTree(pos).query_pairs(2.0 * float(state.radius.max()) + gap,
+                                         output_type="ndarray")
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = np.hypot(state.x[i] - state.x[j], state.z[i] - state.z[j])
+        close = d < state.radius[i] + state.radius[j] + gap
+        near = np.bincount(i[close], minlength=n) + np.bincount(j[close], minlength=n)
+        pile = (state.kind == GRAIN) & (near >= 2)
+        if exclude is not None:
+            pile &= ~exclude
+    return _surface_of(state, pile, width, half_width)
+
+
+def _surface_of(state, sel, width, half_width):
     nb = max(1, int(math.ceil(width / 0.5)))
     top = np.zeros(nb)
     spread = int(math.ceil(half_width / 0.5))
-    b = np.clip((state.x[g] / 0.5).astype(np.int64), 0, nb - 1)
-    h = state.z[g] + state.radius[g]
+    b = np.clip((state.x[sel] / 0.5).astype(np.int64), 0, nb - 1)
+    h = state.z[sel] + state.radius[sel]
     for s in range(-spread, spread + 1):
         np.maximum.at(top, np.clip(b + s, 0, nb - 1), h)
-
-    def surface(xs):
-        k = (np.asarray(xs) / 0.5).astype(np.int64)
-        return top[np.minimum(np.maximum(k, 0), nb - 1)]
-    return surface
+    return Surface(top, 0.5, spread)
 
 
-def place_at_top(state, idx, rng, width, surface_fn, gap, tries=64):
-    """Put grains ``idx`` back at rest just above the free surface, at random x in
-    the hopper, overlapping nothing (0.01 d clearance). ``surface_fn(x_array) ->
-    heights`` [d]. Tries ``tries`` random x at a time; if none fits, 1 d higher."""
+def place_at_top(state, idx, rng, width, surface_fn, gap, tries=64, rule="level",
+                 target=None):
+    """Put grains ``idx`` back at rest just above the free surface, overlapping nothing
+    (0.01 d clearance). ``surface_fn(x_array) -> heights`` [d] (a :class:`Surface`).
+    Each try draws ``tries`` random x in the hopper; if none is clear, 1 d higher.
+
+    ``rule``: ``"level"`` (default) fills the surface up to ``target`` [d] (the fill
+    height at the opening): of the candidates, one below the target is taken with a
+    probability proportional to its depth below it (a weighted random order of the
+    candidates, Efraimidis and Spirakis' keys u^(1/depth)); where none is below it (or
+    with no target), the lowest clear candidate. Each grain put back raises the surface
+    there (:meth:`Surface.cover`) for the next one. The grains so go where the pile has
+    sunk, in proportion to how far, and the surface stays level however unevenly the
+    orifices drain it. ``"random"`` takes the first clear candidate, a uniformly random
+    x (the rule before 2026-12-24, which lets the surface drift and tilt in long runs:
+    kept for comparison)."""
+    if rule not in REINSERT_RULES:
+        raise ValueError(f"reinsert rule {rule!r}: one of {', '.join(REINSERT_RULES)}")
+    level = rule == "level"
     for i in idx:
         r = state.radius[i]
         z_extra = 0.0
         while True:
             xs = rng.uniform(r, width - r, size=tries)
-            zs = surface_fn(xs) + gap + r + z_extra
+            hs = surface_fn(xs)
+            if level:
+                hs = np.asarray(hs, float)
+                depth = np.zeros(tries) if target is None else np.maximum(target - hs, 0.0)
+                u = rng.uniform(size=tries)
+                deep = depth > 0.0
+                key = np.where(deep, np.log(np.maximum(u, 1e-300)) / np.where(deep, depth, 1.0),
+                               -np.inf)
+                # the weighted order of the candidates below the target, then the others
+                # from the lowest up
+                order = np.lexsort((hs, -key))
+                xs, hs = xs[order], hs[order]
+            zs = hs + gap + r + z_extra
             k = first_clear(state.x, state.z, state.radius, xs, zs, r, i, 0.01)
             if k >= 0:
                 state.x[i], state.z[i] = xs[k], zs[k]
                 break
             z_extra += 1.0
+        if level and hasattr(surface_fn, "cover"):
+            surface_fn.cover(state.x[i], state.z[i] + r)
         state.vx[i] = state.vz[i] = state.omega[i] = 0.0
         state.fx[i] = 0.0
         state.torque[i] = 0.0
         state.fz[i] = 0.0  # gravity is re-added at the next force evaluation
+
+
+def wall_top(state) -> float:
+    """Height [d] of the side walls' top: the top of the highest frozen wall particle
+    (a grain put back above it can fall over the wall), else the hopper's
+    ``wall_height`` (state.meta), else infinite."""
+    w = state.kind == WALL
+    if w.any():
+        return float((state.z[w] + state.radius[w]).max())
+    h = (state.meta or {}).get("hopper", {}).get("wall_height")
+    return math.inf if h is None else float(h)
 
 
 def find_arch(engine, edges, k):
@@ -286,6 +421,7 @@ class Open(Operation):
         eng.remove(mask)
         st = eng.state
         self.ds.opened = True
+        self.ds.opened_at = float(st.time)
         if chosen is not None:
             self.ds.closed = [o for o in range(len(self.ds.edges)) if o not in chosen]
         self.ds.av_start_time = st.time
@@ -307,6 +443,7 @@ class Discharge(Operation):
         self._mid = 0.5 * (e[:, 0] + e[:, 1])
         self._regions = [(float(a), float(b), float(b - a) if settings.rest_height is None
                           else float(settings.rest_height)) for a, b in ds.edges]
+        self._wall_top = None  # the side walls' top [d], read from the state once
 
     def scan(self, engine):
         """This check's :class:`Scan` of the engine's state: from the engine itself where
@@ -327,6 +464,10 @@ class Discharge(Operation):
             return
         eng = sim.engine
         t = sim.time
+        if ds.surface_ref is None:  # the first check after the opening: the level to keep
+            _, h = pile_surface(eng.state, self.width, exclude=self._falling(eng.state)).profile(self.width)
+            ds.surface_ref = [round(float(v), 4) for v in h]
+            ds.surface_target = float(np.mean(ds.surface_ref))
         sc = self.scan(eng)
         # 1. exits
         order = np.argsort(sc.pid)
@@ -365,11 +506,70 @@ class Discharge(Operation):
         # 4. avalanche end
         if all(ds.jammed[o] or o in ds.closed for o in range(len(ds.edges))):
             self._end_avalanche(sim)
+        # 5. the free surface, recorded and bounded every surface_every tau
+        if s.surface_every > 0 and (ds.surface_t is None
+                                     or t - ds.surface_t >= s.surface_every - 1e-9):
+            self._record_surface(sim, t)
 
     def _reinsert(self, engine, idx):
         st = engine.state
-        surface = surface_profile(st, contact_counts(engine), self.width)
-        place_at_top(st, idx, self.rng, self.width, surface, self.s.insert_gap)
+        if self.s.reinsert == "random":
+            surface = surface_profile(st, contact_counts(engine), self.width)
+        else:
+            surface = pile_surface(st, self.width, exclude=self._falling(st))
+        place_at_top(st, idx, self.rng, self.width, surface, self.s.insert_gap,
+                     rule=self.s.reinsert, target=self.ds.surface_target)
+        t = float(st.time)
+        for p in st.pid[np.asarray(idx, np.int64)].tolist():
+            self.ds.placed[int(p)] = t
+
+    def _falling(self, st):
+        """(N,) bool: the grains put back less than their fall time ago (the insert gap's
+        free fall, sqrt(2 insert_gap), and 0.25 tau more), which the surface leaves out;
+        older entries are dropped."""
+        placed = self.ds.placed
+        if not placed:
+            return None
+        t_land = math.sqrt(2.0 * self.s.insert_gap) + 0.25
+        t = float(st.time)
+        for p in [p for p, t0 in placed.items() if t - t0 > t_land]:
+            del placed[p]
+        if not placed:
+            return None
+        return np.isin(st.pid, np.fromiter(placed.keys(), np.int64, len(placed)))
+
+    def _record_surface(self, sim, t):
+        """Record the surface profile (a row of ``surface`` in the results database) and
+        stop the run (committed, then :class:`~hopperjam.errors.SurfaceError`) if its
+        highest point is within ``surface_margin`` of the walls' top or its highest and
+        lowest points are more than ``surface_range_max`` apart."""
+        ds, s = self.ds, self.s
+        eng = sim.engine
+        st = eng.state
+        if self._wall_top is None:
+            self._wall_top = wall_top(st)
+        xc, h = pile_surface(st, self.width, exclude=self._falling(st)).profile(self.width)
+        lo, hi = int(np.argmin(h)), int(np.argmax(h))
+        ds.surface_t = t
+        ds.rows_surface.append((t, float(h.mean()), float(h[lo]), float(h[hi]), float(xc[lo]),
+                                float(xc[hi]), [round(float(v), 3) for v in h]))
+        why = None
+        if h[hi] > self._wall_top - s.surface_margin:
+            why = (f"the free surface reached z = {h[hi]:.2f} d at x = {xc[hi]:.1f} d, within "
+                   f"protocol.surface_margin = {s.surface_margin:g} d of the side walls' top "
+                   f"(z = {self._wall_top:.2f} d)")
+        elif h[hi] - h[lo] > s.surface_range_max:
+            why = (f"the free surface runs from z = {h[lo]:.2f} d (x = {xc[lo]:.1f} d) to "
+                   f"z = {h[hi]:.2f} d (x = {xc[hi]:.1f} d), more than "
+                   f"protocol.surface_range_max = {s.surface_range_max:g} d apart")
+        if why is not None and ds.failure is None:
+            hint = ("raise hopper.wall_height, lower fill.height or widen "
+                    "protocol.surface_margin / surface_range_max")
+            if s.reinsert != "level":
+                hint = f"set protocol.reinsert = \"level\" (it is {s.reinsert!r}), or " + hint
+            since = "" if ds.opened_at is None else f" ({t - ds.opened_at:.2f} tau after the opening)"
+            ds.failure = f"stopped at t = {t:.2f} tau{since}: {why}; {hint}"
+            sim.stop()
 
     def _end_avalanche(self, sim):
         ds, s = self.ds, self.s

@@ -52,6 +52,8 @@ def run_replicas(engine, runs, max_steps=None, replicas=None):
         interrupted = any(runs[r].interrupted for r in active)
     if interrupted:
         raise KeyboardInterrupt
+    for r in active:  # a replica whose surface left its bounds (committed, then stopped)
+        runs[r].raise_failure()
     return runs
 
 

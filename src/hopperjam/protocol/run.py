@@ -10,6 +10,7 @@ import time as _time
 import numpy as np
 
 from ..checkpoint import load_checkpoint, save_checkpoint
+from ..errors import SurfaceError
 from ..stopsignals import DeferredStop, external_stop
 from ..store import Store
 from .discharge import Discharge, DischargeSettings, DischargeState, Open
@@ -148,9 +149,10 @@ class DischargeRun:
     def commit(self):
         """Write pending rows and a checkpoint in one transaction."""
         av, ex, ev = self.ds.take_rows()
+        sf = self.ds.take_surface_rows()
         blob = engine_to_bytes(self.engine, self.rng, self.checkpoint_extra())
         st = self.engine.state
-        self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev,
+        self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev, surface=sf,
                           checkpoint=(st.step, st.time, blob))
         self.committed_step = st.step
 
@@ -168,6 +170,7 @@ class DischargeRun:
         import contextlib
 
         self.interrupted = False
+        self.raise_failure()  # a run stopped by its surface stays stopped
         with (contextlib.nullcontext(stop_request) if stop_request is not None
               else DeferredStop()) as req:
             self.stop_request = req
@@ -177,7 +180,15 @@ class DischargeRun:
                 self.stop_request = None
         if self.interrupted:  # a rank of an MPI run that the signal did not reach itself
             raise KeyboardInterrupt
+        self.raise_failure()
         return self
+
+    def raise_failure(self):
+        """Raise :class:`~hopperjam.errors.SurfaceError` if the protocol stopped the run
+        (its free surface out of bounds: ``ds.failure``); its results up to there are
+        committed."""
+        if self.ds.failure is not None:
+            raise SurfaceError(self.ds.failure)
 
     @classmethod
     def resume(cls, store: Store, run_id, settings, width, threads=None, **kw):
