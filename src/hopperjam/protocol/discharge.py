@@ -325,13 +325,14 @@ def place_at_top(state, idx, rng, width, surface_fn, gap, tries=64, rule="level"
         state.fz[i] = 0.0  # gravity is re-added at the next force evaluation
 
 
-def wall_top(state) -> float:
+def wall_top(state, width) -> float:
     """Height [d] of the side walls' top: the top of the highest frozen wall particle
-    (a grain put back above it can fall over the wall), else the hopper's
-    ``wall_height`` (state.meta), else infinite."""
-    w = state.kind == WALL
-    if w.any():
-        return float((state.z[w] + state.radius[w]).max())
+    outside the inner width ``width`` [d] (a grain put back above it can fall over the
+    wall), else the hopper's ``wall_height`` (state.meta), else infinite (a state without
+    side walls)."""
+    side = (state.kind == WALL) & ((state.x < 0.0) | (state.x > width))
+    if side.any():
+        return float((state.z[side] + state.radius[side]).max())
     h = (state.meta or {}).get("hopper", {}).get("wall_height")
     return math.inf if h is None else float(h)
 
@@ -399,8 +400,10 @@ def find_arch(engine, edges, k):
 class Open(Operation):
     """Remove the plugs of the chosen orifices (all by default), once."""
 
-    def __init__(self, ds: DischargeState, settings: DischargeSettings, step: int):
+    def __init__(self, ds: DischargeState, settings: DischargeSettings, step: int,
+                 width: float | None = None):
         self.ds, self.settings = ds, settings
+        self.width = width  # the hopper's inner width [d]: measure the surface to keep
         self.trigger = Periodic(1 << 62, phase=step)  # fires once, at ``step``
 
     def act(self, sim):
@@ -427,6 +430,62 @@ class Open(Operation):
         self.ds.av_start_time = st.time
         self.ds.av_start_step = st.step
         self.ds.last_exit = [st.time] * len(self.ds.edges)
+        if self.width is not None:
+            surface_reference(self.ds, st, self.width)
+            if self.settings.surface_every > 0:  # the first record: the surface at the opening
+                self.ds.rows_surface.append(surface_row(st.time, self.ds.surface_ref))
+                self.ds.surface_t = float(st.time)
+                if check_surface(self.ds, self.settings, st.time, self.ds.surface_ref,
+                                 wall_top(st, self.width)):
+                    sim.stop()
+
+
+def check_surface(ds: DischargeState, s: DischargeSettings, t, heights, top,
+                  bin_width=SURFACE_BIN) -> bool:
+    """Whether the surface ``heights`` [d] (bins of ``bin_width`` d) at time ``t`` [tau]
+    is out of bounds: its highest point within ``s.surface_margin`` of the walls' top
+    ``top`` [d], or its highest and lowest points more than ``s.surface_range_max``
+    apart. Then ``ds.failure`` says so in one line, naming the settings to change (the
+    run stops, commits, and raises :class:`~hopperjam.errors.SurfaceError`)."""
+    h = np.asarray(heights, float)
+    lo, hi = int(np.argmin(h)), int(np.argmax(h))
+    xlo, xhi = (lo + 0.5) * bin_width, (hi + 0.5) * bin_width
+    why = None
+    if h[hi] > top - s.surface_margin:
+        why = (f"the free surface reached z = {h[hi]:.2f} d at x = {xhi:.1f} d, within "
+               f"protocol.surface_margin = {s.surface_margin:g} d of the side walls' top "
+               f"(z = {top:.2f} d)")
+    elif h[hi] - h[lo] > s.surface_range_max:
+        why = (f"the free surface runs from z = {h[lo]:.2f} d (x = {xlo:.1f} d) to "
+               f"z = {h[hi]:.2f} d (x = {xhi:.1f} d), more than "
+               f"protocol.surface_range_max = {s.surface_range_max:g} d apart")
+    if why is None or ds.failure is not None:
+        return False
+    hint = ("raise hopper.wall_height, lower fill.height or widen "
+            "protocol.surface_margin / surface_range_max")
+    if s.reinsert != "level":
+        hint = f"set protocol.reinsert = \"level\" (it is {s.reinsert!r}), or " + hint
+    since = "" if ds.opened_at is None else f" ({t - ds.opened_at:.2f} tau after the opening)"
+    ds.failure = f"stopped at t = {t:.2f} tau{since}: {why}; {hint}"
+    return True
+
+
+def surface_row(t, heights, bin_width=SURFACE_BIN):
+    """A row of the ``surface`` table: (time [tau], mean, lowest, highest [d], x of the
+    lowest, x of the highest [d], heights [d] per bin of ``bin_width`` d from x = 0)."""
+    h = np.asarray(heights, float)
+    lo, hi = int(np.argmin(h)), int(np.argmax(h))
+    return (float(t), float(h.mean()), float(h[lo]), float(h[hi]), (lo + 0.5) * bin_width,
+            (hi + 0.5) * bin_width, [round(float(v), 3) for v in h])
+
+
+def surface_reference(ds: DischargeState, state, width, exclude=None):
+    """Keep the surface profile of ``state`` [d] (:func:`pile_surface`, 1 d bins) in
+    ``ds.surface_ref`` and its mean in ``ds.surface_target``: the level that the "level"
+    reinsertion keeps (measured at the opening)."""
+    _, h = pile_surface(state, width, exclude=exclude).profile(width)
+    ds.surface_ref = [round(float(v), 4) for v in h]
+    ds.surface_target = float(np.mean(ds.surface_ref))
 
 
 class Discharge(Operation):
@@ -464,10 +523,6 @@ class Discharge(Operation):
             return
         eng = sim.engine
         t = sim.time
-        if ds.surface_ref is None:  # the first check after the opening: the level to keep
-            _, h = pile_surface(eng.state, self.width, exclude=self._falling(eng.state)).profile(self.width)
-            ds.surface_ref = [round(float(v), 4) for v in h]
-            ds.surface_target = float(np.mean(ds.surface_ref))
         sc = self.scan(eng)
         # 1. exits
         order = np.argsort(sc.pid)
@@ -506,13 +561,17 @@ class Discharge(Operation):
         # 4. avalanche end
         if all(ds.jammed[o] or o in ds.closed for o in range(len(ds.edges))):
             self._end_avalanche(sim)
-        # 5. the free surface, recorded and bounded every surface_every tau
+        # 5. the free surface, recorded and bounded every surface_every tau from the
+        # opening (the first record at the first check)
         if s.surface_every > 0 and (ds.surface_t is None
                                      or t - ds.surface_t >= s.surface_every - 1e-9):
             self._record_surface(sim, t)
 
     def _reinsert(self, engine, idx):
         st = engine.state
+        if self.ds.surface_target is None and self.s.reinsert == "level":
+            # (a run opened without it: a checkpoint of an older version)
+            surface_reference(self.ds, st, self.width, exclude=self._falling(st))
         if self.s.reinsert == "random":
             surface = surface_profile(st, contact_counts(engine), self.width)
         else:
@@ -540,35 +599,15 @@ class Discharge(Operation):
 
     def _record_surface(self, sim, t):
         """Record the surface profile (a row of ``surface`` in the results database) and
-        stop the run (committed, then :class:`~hopperjam.errors.SurfaceError`) if its
-        highest point is within ``surface_margin`` of the walls' top or its highest and
-        lowest points are more than ``surface_range_max`` apart."""
-        ds, s = self.ds, self.s
-        eng = sim.engine
-        st = eng.state
-        if self._wall_top is None:
-            self._wall_top = wall_top(st)
-        xc, h = pile_surface(st, self.width, exclude=self._falling(st)).profile(self.width)
-        lo, hi = int(np.argmin(h)), int(np.argmax(h))
+        stop the run if it is out of bounds (:func:`check_surface`)."""
+        ds = self.ds
+        st = sim.engine.state
+        _, h = pile_surface(st, self.width, exclude=self._falling(st)).profile(self.width)
         ds.surface_t = t
-        ds.rows_surface.append((t, float(h.mean()), float(h[lo]), float(h[hi]), float(xc[lo]),
-                                float(xc[hi]), [round(float(v), 3) for v in h]))
-        why = None
-        if h[hi] > self._wall_top - s.surface_margin:
-            why = (f"the free surface reached z = {h[hi]:.2f} d at x = {xc[hi]:.1f} d, within "
-                   f"protocol.surface_margin = {s.surface_margin:g} d of the side walls' top "
-                   f"(z = {self._wall_top:.2f} d)")
-        elif h[hi] - h[lo] > s.surface_range_max:
-            why = (f"the free surface runs from z = {h[lo]:.2f} d (x = {xc[lo]:.1f} d) to "
-                   f"z = {h[hi]:.2f} d (x = {xc[hi]:.1f} d), more than "
-                   f"protocol.surface_range_max = {s.surface_range_max:g} d apart")
-        if why is not None and ds.failure is None:
-            hint = ("raise hopper.wall_height, lower fill.height or widen "
-                    "protocol.surface_margin / surface_range_max")
-            if s.reinsert != "level":
-                hint = f"set protocol.reinsert = \"level\" (it is {s.reinsert!r}), or " + hint
-            since = "" if ds.opened_at is None else f" ({t - ds.opened_at:.2f} tau after the opening)"
-            ds.failure = f"stopped at t = {t:.2f} tau{since}: {why}; {hint}"
+        ds.rows_surface.append(surface_row(t, h))
+        if self._wall_top is None:
+            self._wall_top = wall_top(st, self.width)
+        if check_surface(ds, self.s, t, h, self._wall_top):
             sim.stop()
 
     def _end_avalanche(self, sim):

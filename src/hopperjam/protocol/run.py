@@ -130,7 +130,7 @@ class DischargeRun:
         self.t_start = _time.monotonic()
         ops = []
         if not self.ds.opened:
-            ops.append(Open(self.ds, settings, engine_step(engine) + 1))
+            ops.append(Open(self.ds, settings, engine_step(engine) + 1, width=width))
         ops.append(Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche))
         if on_check is not None:
             ops.append(_Callback(on_check, settings.check_every))
@@ -170,7 +170,7 @@ class DischargeRun:
         import contextlib
 
         self.interrupted = False
-        self.raise_failure()  # a run stopped by its surface stays stopped
+        self.raise_failure(commit=False)  # a run stopped by its surface stays stopped
         with (contextlib.nullcontext(stop_request) if stop_request is not None
               else DeferredStop()) as req:
             self.stop_request = req
@@ -183,11 +183,13 @@ class DischargeRun:
         self.raise_failure()
         return self
 
-    def raise_failure(self):
+    def raise_failure(self, commit=True):
         """Raise :class:`~hopperjam.errors.SurfaceError` if the protocol stopped the run
         (its free surface out of bounds: ``ds.failure``); its results up to there are
         committed."""
         if self.ds.failure is not None:
+            if commit and not self.kept_all():
+                self.commit()  # (stopped between two checkpoint steps, e.g. at the opening)
             raise SurfaceError(self.ds.failure)
 
     @classmethod
