@@ -1058,8 +1058,9 @@ class _CpuView:
 def test_study_cuda_loop_equals_the_cpu_study(tmp_path, monkeypatch):
     """study run --engine cuda's loop (hopperjam.study_cuda) with the replica engine
     replaced by CPU engines: two points (seeds 0 and 1) in adaptive chunks (2 avalanches,
-    then 3, within 22 tau: seed 0 records its 2 and goes on, seed 1 has 1 when its time is
-    up) record exactly the CPU study's avalanches; run again, both are done before."""
+    then 3, within 22 tau: seed 0 records its 2, goes on and records its third, seed 1
+    records its 2 and its time is up in the next chunk) record exactly the CPU study's
+    avalanches; run again, both are done before."""
     import hopperjam.cuda_engine as ce
     from hopperjam.study_cuda import run_study_cuda
 
@@ -1079,8 +1080,9 @@ def test_study_cuda_loop_equals_the_cpu_study(tmp_path, monkeypatch):
         cpu = _sizes(tmp_path / "cpu" / "points" / k)
         assert _sizes(tmp_path / "gpu" / "points" / k) == cpu and len(cpu) >= 1
         assert (res[k]["n"], res[k]["reason"]) == (ref[k]["n"], ref[k]["reason"])
-    # seed 0 finished its first chunk and was given the next (the target raised to 3)
-    assert sorted(r["n"] for r in res.values()) == [1, 2]
+    # both finished their first chunk and were given the next (the target raised to 3);
+    # one finished it, the other's time was up (the sequence of the level reinsertion)
+    assert sorted(r["n"] for r in res.values()) == [2, 3]
     (eng,) = made
     assert max(eng.launches) == 2  # the two points stepped together
     again = run_study_cuda(Study.from_file(spec, tmp_path / "gpu"), progress=False,

@@ -44,7 +44,6 @@ from typing import NamedTuple
 import numpy as np
 
 from ..kernels.placement import first_clear
-from ..errors import SurfaceError
 from ..state import GRAIN, PLUG, WALL
 from .schedule import Operation, Periodic
 
