@@ -406,3 +406,19 @@ def test_one_orifice_open_in_a_two_orifice_hopper(tmp_path):
     st = run.engine.state
     assert np.array_equal(np.sort(st.pid[st.kind == PLUG]), plug1)  # orifice 1 still plugged
     assert not np.any(np.isin(st.pid, plug0))
+
+
+def test_a_run_keeps_the_reinsertion_rule_it_was_opened_with():
+    """A new run takes the settings' rule at its opening and keeps it in its checkpoints;
+    a checkpoint from before the rule was a setting (no 'reinsert', already opened) goes on
+    with the old rule, "random", whatever the settings say, so that its resumed run
+    repeats the uninterrupted one."""
+    edges = [[4.75, 7.25]]
+    op = Discharge(DischargeState.new(edges), DischargeSettings(), 12.0, np.random.default_rng(0))
+    assert op.rule() == "level"
+    old = DischargeState.new(edges).to_json()
+    old.pop("reinsert")
+    old["opened"] = True
+    ds = DischargeState.from_json(old)
+    op = Discharge(ds, DischargeSettings(reinsert="level"), 12.0, np.random.default_rng(0))
+    assert op.rule() == "random" and DischargeState.from_json(ds.to_json()).reinsert == "random"

@@ -100,6 +100,7 @@ class DischargeState:
     opened: bool = False
     closed: list = field(default_factory=list)  # orifices left plugged (open_orifices)
     opened_at: float | None = None    # time of the opening [tau]
+    reinsert: str | None = None       # the run's reinsertion rule, fixed at its opening
     surface_t: float | None = None    # time of the last surface record [tau]
     surface_ref: list | None = None   # the surface profile at the opening [d], SURFACE_BIN bins
     surface_target: float | None = None  # its mean: the level the reinsertion keeps [d]
@@ -424,6 +425,7 @@ class Open(Operation):
         st = eng.state
         self.ds.opened = True
         self.ds.opened_at = float(st.time)
+        self.ds.reinsert = self.settings.reinsert
         if chosen is not None:
             self.ds.closed = [o for o in range(len(self.ds.edges)) if o not in chosen]
         self.ds.av_start_time = st.time
@@ -462,8 +464,9 @@ def check_surface(ds: DischargeState, s: DischargeSettings, t, heights, top,
         return False
     hint = ("raise hopper.wall_height, lower fill.height or widen "
             "protocol.surface_margin / surface_range_max")
-    if s.reinsert != "level":
-        hint = f"set protocol.reinsert = \"level\" (it is {s.reinsert!r}), or " + hint
+    rule = ds.reinsert or s.reinsert
+    if rule != "level":
+        hint = f"set protocol.reinsert = \"level\" (this run's is {rule!r}), or " + hint
     since = "" if ds.opened_at is None else f" ({t - ds.opened_at:.2f} tau after the opening)"
     ds.failure = f"stopped at t = {t:.2f} tau{since}: {why}; {hint}"
     return True
@@ -566,17 +569,25 @@ class Discharge(Operation):
                                      or t - ds.surface_t >= s.surface_every - 1e-9):
             self._record_surface(sim, t)
 
+    def rule(self) -> str:
+        """The run's reinsertion rule: the one it was opened with (a run opened before the
+        rule was a setting, 2026-12-24, goes on with "random", so that a resumed run
+        gives the avalanches of the uninterrupted one)."""
+        if self.ds.reinsert is None:
+            self.ds.reinsert = "random" if self.ds.opened else self.s.reinsert
+        return self.ds.reinsert
+
     def _reinsert(self, engine, idx):
         st = engine.state
-        if self.ds.surface_target is None and self.s.reinsert == "level":
-            # (a run opened without it: a checkpoint of an older version)
+        rule = self.rule()
+        if self.ds.surface_target is None and rule == "level":
             surface_reference(self.ds, st, self.width, exclude=self._falling(st))
-        if self.s.reinsert == "random":
+        if rule == "random":
             surface = surface_profile(st, contact_counts(engine), self.width)
         else:
             surface = pile_surface(st, self.width, exclude=self._falling(st))
         place_at_top(st, idx, self.rng, self.width, surface, self.s.insert_gap,
-                     rule=self.s.reinsert, target=self.ds.surface_target)
+                     rule=rule, target=self.ds.surface_target)
         t = float(st.time)
         for p in st.pid[np.asarray(idx, np.int64)].tolist():
             self.ds.placed[int(p)] = t
