@@ -45,13 +45,9 @@ EXIT_USER_ERROR = 2
 EXIT_NOT_SETTLED = 1
 
 
-class UserError(Exception):
-    """An error to report on one line (exit status 2)."""
-
-
-class Interrupted(KeyboardInterrupt):
-    """A Ctrl-C or SIGTERM whose command has already said what it keeps and how to
-    continue (:func:`main` then adds nothing; status 130, or 143 after SIGTERM)."""
+# the user errors (one line, status 2) and the interrupt a command has already spoken
+# of, defined with the other errors; still importable from here
+from .errors import HopperjamError, Interrupted, UserError  # noqa: E402,F401
 
 
 def _err(msg) -> int:
@@ -1714,8 +1710,8 @@ def _dispatch(args) -> int:
         rc = args.func(args)
         sys.stdout.flush()  # (inside the try: a closed pipe is caught below)
         return rc
-    except (UserError, SimulationError, ValueError, FolderInUse) as e:
-        # ConfigError, GeometryError and DataFileError are ValueErrors
+    except (HopperjamError, SimulationError, ValueError, FolderInUse) as e:
+        # every error hopperjam raises on purpose (hopperjam.errors); other ValueErrors
         return _err(e)
     except MemoryError as e:  # (an input too large for this machine that no check caught)
         return _err(f"out of memory{f' ({e})' if str(e) else ''}: the case is too large "

@@ -34,17 +34,7 @@ from .params import ContactParams
 _CP = ContactParams()
 
 
-class ConfigError(ValueError):
-    """A configuration problem; ``str()`` is one line naming the field path and value.
-
-    ``field``: the dotted field path (e.g. ``"contact.mu"``) or None;
-    ``path``: the config file, when loaded from one.
-    """
-
-    def __init__(self, message, field=None, path=None):
-        super().__init__(message)
-        self.field = field
-        self.path = path
+from .errors import ConfigError  # noqa: E402  (defined with the other errors)
 
 
 _MODEL = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)

@@ -19,8 +19,7 @@ __all__ = ["ContactParams", "DT_FRACTION_OF_CONTACT_TIME", "Engine", "Simulation
            "check_params", "dt_bound", "numba_threads"]
 
 
-class SimulationError(RuntimeError):
-    """A run stopped on a numerical failure (NaN, a grain outside the box, an overlap)."""
+from .errors import SimulationError  # noqa: E402  (defined with the other errors)
 
 
 def dt_bound(params: ContactParams, state: State):

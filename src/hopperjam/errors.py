@@ -1,7 +1,11 @@
 """The exceptions hopperjam raises on purpose, in one place at the bottom of the layers.
 
 Every layer may raise them; only the command line turns them into one-line messages and
-exit codes. :class:`HopperjamError` is the base of all of them.
+exit codes (status 2). :class:`HopperjamError` is the base of all of them; each keeps
+the built-in base it had before (a :class:`ConfigError` is still a ``ValueError``, a
+:class:`SimulationError` a ``RuntimeError``), so code that caught those still does. The
+modules that raised them first (``config``, ``geometry``, ``engine``, ``lock``...) still
+export them under the same names.
 """
 from __future__ import annotations
 
@@ -10,7 +14,64 @@ class HopperjamError(Exception):
     """Base of the errors hopperjam raises on purpose (a message meant for the user)."""
 
 
+class UserError(HopperjamError):
+    """A problem of the user's input or files, reported on one line (exit status 2 on the
+    command line): a bad option, a folder that holds something else, an unreadable
+    checkpoint, a run that cannot resume with these settings."""
+
+
+class ConfigError(HopperjamError, ValueError):
+    """A configuration problem; ``str()`` is one line naming the field path and value.
+
+    ``field``: the dotted field path (e.g. ``"contact.mu"``) or None;
+    ``path``: the config file, when loaded from one.
+    """
+
+    def __init__(self, message, field=None, path=None):
+        super().__init__(message)
+        self.field = field
+        self.path = path
+
+
+class GeometryError(HopperjamError, ValueError):
+    """An invalid hopper or fill specification; the message names the field. From
+    :meth:`hopperjam.geometry.Hopper.validate` also in parts: ``field`` (the Hopper
+    attribute, e.g. ``"w"``) and ``why`` (the message after the value); None otherwise."""
+
+    def __init__(self, msg, field=None, why=None):
+        super().__init__(msg)
+        self.field = field
+        self.why = why
+
+
+class DataFileError(HopperjamError, ValueError):
+    """A LAMMPS data file that cannot be read."""
+
+
+class SimulationError(HopperjamError, RuntimeError):
+    """A run stopped on a numerical failure (NaN, a grain outside the box, an overlap)."""
+
+
 class SurfaceError(HopperjamError, RuntimeError):
     """A discharge run stopped because its free surface left the stated bounds
     (``protocol.surface_margin`` below the side walls' top, ``protocol.surface_range_max``
     between its highest and lowest points). The results up to the stop are committed."""
+
+
+class FolderInUse(HopperjamError, RuntimeError):
+    """Another process holds the folder's lock: its message names the holder."""
+
+
+class LammpsUnavailable(HopperjamError, RuntimeError):
+    """The ``lammps`` Python package (or its MPI library) cannot be loaded."""
+
+
+class AnalysisError(HopperjamError, ValueError):
+    """Data missing or unusable for an analysis (one line)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A Ctrl-C or SIGTERM whose command has already said what it keeps and how to
+    continue (the command line then adds nothing; status 130, or 143 after SIGTERM).
+    A KeyboardInterrupt, not a :class:`HopperjamError`: code that catches
+    KeyboardInterrupt still stops on it."""

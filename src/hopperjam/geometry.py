@@ -52,15 +52,7 @@ PLUG_SPACING_FRACTION = 0.98
 _EPS = 1e-9
 
 
-class GeometryError(ValueError):
-    """An invalid hopper or fill specification; the message names the field. From
-    :meth:`Hopper.validate` also in parts: ``field`` (the Hopper attribute, e.g. ``"w"``)
-    and ``why`` (the message after the value); None otherwise."""
-
-    def __init__(self, msg, field=None, why=None):
-        super().__init__(msg)
-        self.field = field
-        self.why = why
+from .errors import GeometryError  # noqa: E402  (defined with the other errors)
 
 
 def _fmt(v):

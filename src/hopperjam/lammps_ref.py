@@ -37,8 +37,7 @@ INSTALL_HINT = "pip install hopperjam[lammps]  (i.e. pip install lammps mpich)"
 LMP_ARGS = ("-log", "none", "-screen", "none", "-nocite")
 
 
-class LammpsUnavailable(RuntimeError):
-    """The ``lammps`` Python package (or its MPI library) cannot be loaded."""
+from .errors import LammpsUnavailable  # noqa: E402  (defined with the other errors)
 
 
 _lammps_module = None

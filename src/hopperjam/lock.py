@@ -33,8 +33,7 @@ LOCK_NAME = ".hopperjam.lock"
 _held: dict[str, list] = {}  # lock file (resolved) -> [fd, depth], in this process
 
 
-class FolderInUse(RuntimeError):
-    """Another process holds the lock: its message names the holder."""
+from .errors import FolderInUse  # noqa: E402  (defined with the other errors)
 
 
 def _info(path: Path) -> dict:

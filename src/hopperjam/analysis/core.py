@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 
 
-class AnalysisError(ValueError):
-    """Data missing or unusable for an analysis (one line)."""
+from ..errors import AnalysisError  # noqa: E402  (defined with the other errors)
 
 
 class NotComputed(RuntimeError):

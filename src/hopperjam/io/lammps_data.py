@@ -18,8 +18,7 @@ from ..state import KIND_NAMES, State, mass_and_inertia
 DEFAULT_TYPE_MAP = {1: "grain", 2: "wall", 3: "plug"}
 
 
-class DataFileError(ValueError):
-    pass
+from ..errors import DataFileError  # noqa: E402  (defined with the other errors)
 
 
 def _sections(lines):
