@@ -17,7 +17,7 @@ import re
 import sys
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
 if sys.version_info >= (3, 11):
@@ -330,6 +330,68 @@ class Config(BaseModel):
     profile: ProfileSection = Field(default_factory=ProfileSection,
                                     description="Flow profiles (hopperjam profile).")
 
+    #: the TOML text this config was read from (None: built from a dict, or overridden)
+    _source_text: Optional[str] = PrivateAttr(None)
+    #: the file it was read from, or that of the config it was derived from (None: none)
+    _source_path: Optional[str] = PrivateAttr(None)
+
+    def __eq__(self, other):
+        # the fields only: where a config was read from does not make it another config
+        if not isinstance(other, Config):
+            return NotImplemented
+        return self.__dict__ == other.__dict__
+
+    def __hash__(self):
+        return hash(self.model_dump_json())
+
+    # ------------------------------------------------------------- sources
+    @property
+    def source_text(self) -> Optional[str]:
+        """The TOML text this config was read from, as it was (comments included); None
+        for a config built from a dict or changed by :meth:`with_overrides`."""
+        return self._source_text
+
+    @property
+    def source_path(self) -> Optional[str]:
+        """The file this config (or the config it was derived from by
+        :meth:`with_overrides`) was read from; a relative ``run.fill_checkpoint`` is taken
+        from its folder. None if it came from no file."""
+        return self._source_path
+
+    def to_dict(self) -> dict:
+        """The config as nested dicts, sections by their TOML names, unset (None)
+        fields left out: what :func:`parse_config` takes back."""
+        return self.model_dump(by_alias=True, exclude_none=True)
+
+    def to_toml(self) -> str:
+        """The config as TOML text: the text it was read from if there is one (see
+        :attr:`source_text`), else every field's value (:meth:`to_dict`)."""
+        if self._source_text is not None:
+            return self._source_text
+        return dumps_toml(self.to_dict())
+
+    def with_overrides(self, **sections) -> "Config":
+        """A new, validated config: this one with the fields given per section replaced,
+        e.g. ``cfg.with_overrides(hopper={"D": 3.0, "n_orifices": 2, "w": 5.0},
+        run={"n_avalanches": 10})`` (units as in the file: d, tau, ...). A field given
+        as None is unset (its default). Any problem is a :class:`ConfigError` naming the
+        field, as for a file (``hopper={"D": -3}``: ``hopper.D = -3: must be > 0``)."""
+        data = self.to_dict()
+        for name, fields in sections.items():
+            if not isinstance(fields, dict):
+                raise ConfigError(f"config error: {name}: overrides must be a table (a dict "
+                                  f"of fields), got {type(fields).__name__}", field=name)
+            sec = dict(data.get(name, {})) if isinstance(data.get(name), dict) else {}
+            for k, v in fields.items():
+                if v is None:
+                    sec.pop(k, None)
+                else:
+                    sec[k] = v
+            data[name] = sec
+        new = parse_config(data)
+        new._source_path = self._source_path
+        return new
+
     # --------------------------------------------------------------- checks
     @model_validator(mode="after")
     def _cross_checks(self):
@@ -563,6 +625,16 @@ def _from_validation_error(e: ValidationError, path=None) -> ConfigError:
 
 
 # ------------------------------------------------------------------ loading
+def dumps_toml(data: dict) -> str:
+    """TOML text of a config mapping (sections of fields); None values left out (TOML
+    has no null: an unset field)."""
+    import tomli_w
+
+    clean = {k: {kk: vv for kk, vv in v.items() if vv is not None} if isinstance(v, dict) else v
+             for k, v in data.items() if v is not None}
+    return tomli_w.dumps(clean)
+
+
 def parse_config(data: dict[str, Any], path=None) -> Config:
     """Validate a config mapping (e.g. parsed TOML); raises :class:`ConfigError`."""
     try:
@@ -594,13 +666,23 @@ def loads_config(text: str, path=None) -> Config:
             raise ConfigError(f"config error: {where}, line {line}: TOML syntax: {msg}",
                               path=path) from None
         raise ConfigError(f"config error: {where}: TOML syntax: {msg}", path=path) from None
-    return parse_config(data, path)
+    cfg = parse_config(data, path)
+    cfg._source_text = text
+    return cfg
 
 
-def load_config(path) -> Config:
-    """Read and validate a TOML config file; raises :class:`ConfigError`
-    (also for a missing or unreadable file)."""
-    path = os.fspath(path)
+def load_config(source) -> Config:
+    """A validated :class:`Config` from ``source``: a TOML file's path (str or
+    path-like), TOML text (a str with a line break in it), or a dict of sections (as
+    parsed TOML); a Config is returned as it is. Raises :class:`ConfigError`, one line
+    naming the field (also for a missing or unreadable file)."""
+    if isinstance(source, Config):
+        return source
+    if isinstance(source, dict):
+        return parse_config(source)
+    if isinstance(source, str) and "\n" in source:
+        return loads_config(source)
+    path = os.fspath(source)
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
@@ -611,7 +693,9 @@ def load_config(path) -> Config:
     except UnicodeDecodeError as e:
         raise ConfigError(f"config error: {path}: not UTF-8 text ({e.reason} at byte {e.start})",
                           path=path) from None
-    return loads_config(text, path)
+    cfg = loads_config(text, path)
+    cfg._source_path = path
+    return cfg
 
 
 # ------------------------------------------------------------------ docs

@@ -532,12 +532,7 @@ def profile_configs(spec: StudySpec, spec_path=None) -> list[tuple[float, dict]]
 
 
 # ------------------------------------------------------------- TOML text
-def dumps_toml(cfg: dict) -> str:
-    import tomli_w
-
-    clean = {k: {kk: vv for kk, vv in v.items() if vv is not None} if isinstance(v, dict) else v
-             for k, v in cfg.items() if v is not None}
-    return tomli_w.dumps(clean)
+from .config import dumps_toml  # noqa: E402,F401  (the one TOML writer of a config)
 
 
 
@@ -832,7 +827,7 @@ def study_status(out) -> dict:
     totals["avalanches"] = sum(r["n"] for r in rows)
     fills = {m.get("fill_key") for m in idx["points"]} - {None}
     totals["fills"] = len(fills)
-    from .cli import PARTIAL_FILL
+    from .runs import PARTIAL_FILL
 
     made = {k for k in fills if (out / "fills" / k / "fill.ckpt.npz").is_file()}
     totals["fills_made"] = len(made)
