@@ -56,20 +56,9 @@ def _err(msg) -> int:
     return EXIT_USER_ERROR
 
 
-def _set_threads(threads):
-    """Apply ``--threads`` to numba's pool; returns the thread count in use."""
-    import numba
-
-    avail = numba.config.NUMBA_NUM_THREADS
-    if threads is None:
-        return numba.get_num_threads()
-    if threads < 1:
-        raise UserError(f"--threads {threads}: must be >= 1")
-    if threads > avail:
-        raise UserError(f"--threads {threads}: at most {avail} on this machine "
-                        f"(NUMBA_NUM_THREADS)")
-    numba.set_num_threads(threads)
-    return threads
+def _say(line):
+    """A run's line (:attr:`hopperjam.runs.Run.note`) on stderr."""
+    print(line, file=sys.stderr)
 
 
 def _hms(seconds) -> str:
@@ -78,59 +67,49 @@ def _hms(seconds) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
-def _tmp_name(final: Path) -> Path:
-    """A temporary name beside ``final`` with the same suffix (numpy appends .npz,
-    gsd wants .gsd)."""
-    return final.with_name(f".{final.stem}.tmp-{os.getpid()}{final.suffix}")
+# the run folder's names and helpers live in hopperjam.runs, the bars in
+# hopperjam.progress; the old names here stay for the command modules and tests
+from .progress import FillProgress as _FillProgress  # noqa: E402,F401
+from .progress import RunProgress as _RunProgress  # noqa: E402,F401
+from .runs import (PARTIAL_FILL, RESULTS, RUN_NAME, check_partial_fill,  # noqa: E402,F401
+                   code_version)
+from .runs import PHYSICS as _PHYSICS  # noqa: E402,F401
+from .runs import busy_note as _busy_note  # noqa: E402,F401
+from .runs import check_cuda as _check_cuda  # noqa: E402,F401
+from .runs import check_fill_source as _check_fill_source  # noqa: E402,F401
+from .runs import compare_configs as _compare_configs  # noqa: E402,F401
+from .runs import drop_partial as _drop_partial  # noqa: E402,F401
+from .runs import existing_run as _existing_run  # noqa: E402,F401
+from .runs import fill_settings as _fill_settings  # noqa: E402,F401
+from .runs import fill_time as _fill_time  # noqa: E402,F401
+from .runs import mark_failed as _mark_failed  # noqa: E402,F401
+from .runs import partial_time as _partial_time  # noqa: E402,F401
+from .runs import runs_in as _runs_in  # noqa: E402,F401
+from .runs import set_threads as _set_threads  # noqa: E402,F401
+from .runs import stored_runs as _stored_runs  # noqa: E402,F401
+
+
+def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
+    """:func:`hopperjam.runs.fill_from_config` with its lines on stderr."""
+    from .runs import fill_from_config as fill
+
+    return fill(cfg, hopper, threads, quiet=quiet, out=out, note=_say)
+
+
+def _load_engine(path, threads, *, quiet_threads):
+    """:func:`hopperjam.runs.load_engine` with its warning lines on stderr."""
+    from .runs import load_engine
+
+    return load_engine(path, threads, quiet_threads=quiet_threads, note=_say)
 
 
 # ---------------------------------------------------------------------- fill
-class _FillProgress:
-    """tqdm bar over simulated time [tau], with t, KE per grain and an ETA."""
-
-    def __init__(self, t_max, ke_threshold, disable=None):
-        from tqdm import tqdm
-
-        self.t_max = t_max
-        self.thr = ke_threshold
-        tty = sys.stderr.isatty()
-        self.bar = tqdm(total=t_max, unit="tau", desc="fill", disable=disable, dynamic_ncols=True,
-                        mininterval=0.5 if tty else 15.0, file=sys.stderr,
-                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.0f} tau "
-                                   "[{elapsed}{postfix}]")
-        self.t0 = time.perf_counter()
-        self.hist = []  # (wall s, log KE)
-
-    def __call__(self, t, ke):
-        now = time.perf_counter() - self.t0
-        self.hist.append((now, math.log(ke) if ke > 0 else -math.inf))
-        self.bar.set_postfix_str(f"t={t:.2f} tau, KE/grain={ke:.3g} mgd, ETA {self._eta(t, now)}",
-                                 refresh=False)
-        self.bar.update(max(0.0, min(t, self.t_max) - self.bar.n))
-
-    def _eta(self, t, now):
-        # upper bound: the wall time to reach t_max at the current pace
-        bound = now / t * (self.t_max - t) if t > 0 else math.inf
-        # estimate: extrapolate the recent decay of log KE to the threshold
-        est = math.inf
-        if len(self.hist) >= 4:
-            (w0, l0), (w1, l1) = self.hist[-4], self.hist[-1]
-            if w1 > w0 and l1 < l0 and math.isfinite(l1):
-                est = (math.log(self.thr) - l1) / ((l1 - l0) / (w1 - w0))
-        eta = min(bound, max(est, 0.0))
-        if not math.isfinite(eta):
-            return "?"
-        m, s = divmod(int(round(eta)), 60)
-        h, m = divmod(m, 60)
-        return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
-
-    def close(self):
-        self.bar.close()
-
-
 def cmd_fill(args) -> int:
     # every module the outputs need, imported before the (long) fill runs
+    from . import checkpoint, io  # noqa: F401
     from .config import load_config
+    from .io import gsd_writer, lammps_data  # noqa: F401
+    from .runs import Run
 
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
@@ -150,28 +129,38 @@ def cmd_fill(args) -> int:
         check_partial_fill(cfg, hopper, out)
         _say_if_busy(threads, "fill", args.quiet)
         print(f"hopperjam fill: {cfg_path} -> {out}/ (threads {threads})", file=sys.stderr)
-        res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
+        run = Run(out, cfg, config_path=cfg_path, note=_say)
+        res = run.fill(threads=threads, progress=not args.quiet)
+        _fill_summary(cfg, out, res)
     return 0 if res.settled else EXIT_NOT_SETTLED
 
 
+def _fill_summary(cfg, out, res):
+    """The summary of a fill saved in ``out`` (stdout; a warning on stderr when it did
+    not settle)."""
+    f = cfg.fill
+    st = res.state
+    status = "settled" if res.settled else f"NOT settled (KE/grain above {f.ke_threshold:g} mgd at t_max)"
+    print(f"grains        {res.n_grains}  (+ {st.n - res.n_grains} wall/plug particles)")
+    print(f"fill height   {res.fill_height:.2f} d  (target {f.height:g} d)")
+    print(f"KE per grain  {res.ke_per_grain:.3g} mgd  ({status})")
+    print(f"time          {res.time:.3f} tau  ({st.step} steps, {res.wall_s:.1f} s wall)")
+    print(f"wrote         {out}/fill.ckpt.npz fill.data fill.gsd config.toml")
+    if not res.settled:
+        print(f"hopperjam: warning: the packing did not settle within fill.t_max = {f.t_max:g} tau; "
+              f"raise fill.t_max or fill.ke_threshold", file=sys.stderr)
+
+
 def _not_a_study(out: Path, arg, what: str):
-    """A run's or a fill's --out must not be a study's folder (study.json): its files
-    would land beside the study's index and points."""
-    if (out / "study.json").is_file():
-        raise UserError(f"--out {arg}: a study folder ({out / 'study.json'}), not a {what} "
-                        f"folder: choose another --out")
+    from .runs import not_a_study
+
+    not_a_study(out, arg, what)
 
 
 def _not_a_profile(out: Path, what: str):
-    """hopperjam run must not take a profile's folder (its results.sqlite holds the
-    profile run, not a discharge run)."""
-    from .measure.profile import PROFILE_RUN
+    from .runs import not_a_profile
 
-    if any(name == PROFILE_RUN for _, name in _stored_runs(out)):
-        then = ("the same hopperjam profile command continues it" if what.startswith("--resume")
-                else "choose another --out")
-        raise UserError(f"{what}: a profile folder ({out / RESULTS} holds the run of "
-                        f"hopperjam profile), not a run folder: {then}")
+    not_a_profile(out, what)
 
 
 def _refuse_run_folder(out: Path, arg):
@@ -206,21 +195,9 @@ _MADE_DIRS: list = []
 def _out_dir(path) -> Path:
     """The ``--out`` folder ``path``, made if missing (its parents too): UserError, one
     line, for an empty name, a file there, or a place that takes no new file."""
-    try:
-        out = check_output_folder("--out", path)
-    except ValueError as e:
-        raise UserError(str(e)) from None
-    missing = []
-    q = out
-    while not q.exists():
-        missing.append(q)
-        q = q.parent
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"--out {out}: cannot be made ({e.strerror or e})") from None
-    _MADE_DIRS.extend(reversed(missing))
-    return out
+    from .runs import make_folder
+
+    return make_folder(path, _MADE_DIRS)
 
 
 def _drop_empty_made():
@@ -233,380 +210,7 @@ def _drop_empty_made():
             pass
 
 
-#: the unfinished fill of a folder (``fill(partial=...)``): an interrupted fill continues
-PARTIAL_FILL = "fill.partial.npz"
-
-
-def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
-    """The sedimentation fill of ``hopper`` with the settings of ``cfg`` (its [fill],
-    [contact] and [grains] sections), with a progress bar unless ``quiet``; returns
-    the :class:`~hopperjam.fill.FillResult` (settled or not).
-
-    ``out``: the folder whose ``fill.partial.npz`` keeps the unfinished fill (every
-    ``run.checkpoint_every`` s, and at Ctrl-C / SIGTERM, which then ends the command
-    with one line saying so): a fill there continues from it. The caller removes it
-    (:func:`_drop_partial`) once the fill is saved."""
-    from .fill import fill
-
-    f = cfg.fill
-    partial = None if out is None else Path(out) / PARTIAL_FILL
-    if partial is not None and partial.is_file():
-        print(f"hopperjam: continuing the interrupted fill in {partial} (t = "
-              f"{_partial_time(partial):.2f} tau)", file=sys.stderr)
-    bar = _FillProgress(f.t_max, f.ke_threshold, disable=bool(quiet))
-    try:
-        return fill(hopper, f.height, **_fill_settings(cfg), threads=threads, progress=bar,
-                    partial=partial, partial_every_s=cfg.run.checkpoint_every)
-    except ValueError as e:
-        if partial is not None and str(e).startswith(str(partial)):
-            raise UserError(str(e)) from None
-        raise
-    except KeyboardInterrupt:
-        bar.close()
-        if partial is None or not partial.is_file():
-            raise
-        print(f"hopperjam: interrupted during the fill; {partial} keeps it (t = "
-              f"{_partial_time(partial):.2f} tau): run the same command again to continue",
-              file=sys.stderr)
-        raise Interrupted from None
-    finally:
-        bar.close()
-
-
-def _fill_settings(cfg) -> dict:
-    """:func:`hopperjam.fill.fill`'s keyword arguments from ``cfg`` (all but the
-    threads, the progress and the partial file)."""
-    f = cfg.fill
-    return dict(params=cfg.contact_params(), seed=f.seed,
-                convention=cfg.grains.mass_convention, density=cfg.density,
-                ke_threshold=f.ke_threshold, t_max=f.t_max,
-                packing_fraction=f.packing_fraction, dilute_spacing=f.dilute_spacing,
-                check_every=f.check_every, hold=f.hold)
-
-
-def check_partial_fill(cfg, hopper, out):
-    """UserError, one line, if ``out``'s partial fill (an interrupted fill's
-    ``fill.partial.npz``) is unreadable or of other settings than ``cfg``'s, or if the
-    fill would not fit in memory: the fill would refuse it, but only after the command
-    had said it starts."""
-    from .fill import check_memory, check_partial
-
-    check_memory(hopper, cfg.fill.height, cfg.fill.packing_fraction)
-    partial = Path(out) / PARTIAL_FILL
-    if partial.is_file():
-        try:
-            check_partial(partial, hopper, cfg.fill.height, **_fill_settings(cfg))
-        except ValueError as e:
-            raise UserError(str(e)) from None
-
-
-def _partial_time(path) -> float:
-    """The simulated time [tau] a partial fill (``fill.partial.npz``) has reached."""
-    from .checkpoint import blob_summary
-
-    try:
-        return blob_summary(Path(path).read_bytes())["time"]
-    except (ValueError, KeyError, EOFError) as e:  # (numpy: a file that is not an .npz)
-        raise UserError(f"{path}: not a readable partial fill ({' '.join(str(e).split())}); "
-                        f"delete it to start the fill again") from None
-
-
-def _drop_partial(out):
-    """Remove ``out``'s partial fill (its fill is saved now)."""
-    try:
-        (Path(out) / PARTIAL_FILL).unlink()
-    except FileNotFoundError:
-        pass
-
-
-def _fill_into(cfg, cfg_path: Path, hopper, out: Path, threads, quiet=False):
-    """Fill the hopper by sedimentation, write DIR/fill.ckpt.npz, fill.data, fill.gsd,
-    config.toml and print the summary (a warning when it did not settle); returns the
-    :class:`~hopperjam.fill.FillResult`."""
-    from . import checkpoint, io  # noqa: F401
-    from .io import gsd_writer, lammps_data  # noqa: F401
-
-    f = cfg.fill
-    res = fill_from_config(cfg, hopper, threads, quiet=quiet, out=out)
-    wall = res.wall_s  # every call's, when an interrupted fill was continued
-    _write_fill_outputs(out, cfg_path, res, cfg, wall)
-    _drop_partial(out)
-
-    st = res.state
-    status = "settled" if res.settled else f"NOT settled (KE/grain above {f.ke_threshold:g} mgd at t_max)"
-    print(f"grains        {res.n_grains}  (+ {st.n - res.n_grains} wall/plug particles)")
-    print(f"fill height   {res.fill_height:.2f} d  (target {f.height:g} d)")
-    print(f"KE per grain  {res.ke_per_grain:.3g} mgd  ({status})")
-    print(f"time          {res.time:.3f} tau  ({st.step} steps, {wall:.1f} s wall)")
-    print(f"wrote         {out}/fill.ckpt.npz fill.data fill.gsd config.toml")
-    if not res.settled:
-        print(f"hopperjam: warning: the packing did not settle within fill.t_max = {f.t_max:g} tau; "
-              f"raise fill.t_max or fill.ke_threshold", file=sys.stderr)
-    return res
-
-
-def _write_fill_outputs(out: Path, cfg_path: Path, res, cfg, wall):
-    """Write every output under a temporary name first, then rename them all, so a
-    failure leaves the files already in ``out`` as they were."""
-    from .checkpoint import save_checkpoint
-    from .io.gsd_writer import GSDWriter
-    from .io.lammps_data import write_data
-
-    finals = {k: out / k for k in ("fill.ckpt.npz", "fill.data", "fill.gsd", "config.toml")}
-    tmps = {k: _tmp_name(p) for k, p in finals.items()}
-    extra = {
-        "command": "fill",
-        "config_file": str(cfg_path),
-        "config_text": cfg_path.read_text(),
-        "settled": bool(res.settled),
-        "fill_height": float(res.fill_height),
-        "ke_per_grain": float(res.ke_per_grain),
-        "time": float(res.time),
-        "n_grains": int(res.n_grains),
-        "wall_s": float(wall),
-    }
-    try:
-        with naming(finals["fill.ckpt.npz"]):
-            save_checkpoint(tmps["fill.ckpt.npz"], res.engine, rng=None, extra=extra)
-        if not tmps["fill.ckpt.npz"].exists():
-            raise UserError(f"checkpoint was not written to {tmps['fill.ckpt.npz']}")
-        with naming(finals["fill.data"]):
-            write_data(tmps["fill.data"], res.state, title=f"hopperjam fill of {cfg_path.name}")
-        with naming(finals["fill.gsd"]), GSDWriter(tmps["fill.gsd"], "w") as w:
-            w.write(res.state)
-        with naming(finals["config.toml"]):
-            shutil.copyfile(cfg_path, tmps["config.toml"])
-        for k in finals:
-            os.replace(tmps[k], finals[k])
-    finally:
-        for p in tmps.values():
-            if p.exists():
-                p.unlink()
-
-
 # ----------------------------------------------------------------------- run
-RUN_NAME = "discharge"
-RESULTS = "results.sqlite"
-#: sections that must not change between a run and its resumption (nor between a
-#: fill checkpoint and the run that starts from it)
-_PHYSICS = ("grains", "contact", "hopper_section", "fill")
-
-
-def code_version() -> str:
-    """``hopperjam.__version__``, plus ``git describe`` of the source tree when it is a
-    git checkout."""
-    import subprocess
-
-    from . import __version__
-
-    try:
-        r = subprocess.run(["git", "describe", "--always", "--dirty", "--tags"],
-                           cwd=Path(__file__).resolve().parent, capture_output=True,
-                           text=True, timeout=5)
-        desc = r.stdout.strip() if r.returncode == 0 else ""
-    except (OSError, subprocess.SubprocessError):
-        desc = ""
-    return f"{__version__} (git {desc})" if desc else __version__
-
-
-def _first_difference(a, b, prefix=""):
-    """The first dotted key where two nested dicts differ: (key, a value, b value), or None."""
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k), b.get(k)
-        key = f"{prefix}{k}"
-        if isinstance(va, dict) and isinstance(vb, dict):
-            d = _first_difference(va, vb, key + ".")
-            if d is not None:
-                return d
-        elif va != vb:
-            return key, va, vb
-    return None
-
-
-def _compare_configs(old, new, sections, what):
-    """UserError naming the first key of ``sections`` where the configs differ."""
-    a = old.model_dump(include=set(sections))
-    b = new.model_dump(include=set(sections))
-    d = _first_difference(a, b)
-    if d is not None:
-        key, va, vb = d
-        key = key.replace("hopper_section.", "hopper.")
-        raise UserError(f"{what}: {key} = {va!r} there, {vb!r} in this config")
-
-
-def _settled_fill_for(fill_ck: Path, cfg) -> bool:
-    """Whether ``fill_ck`` (a folder's fill.ckpt.npz) is a settled fill made with ``cfg``'s
-    physics (grains, contact law, hopper, fill): the fill of an earlier start of the same
-    run that was interrupted before its discharge began, or of ``hopperjam fill`` into
-    the same folder. Anything unreadable: False."""
-    from .checkpoint import blob_summary
-    from .config import loads_config
-
-    try:
-        extra = blob_summary(fill_ck.read_bytes())["extra"]
-        if not extra.get("settled") or not extra.get("config_text"):
-            return False
-        made = loads_config(extra["config_text"], path=f"{fill_ck} (its config)")
-        _compare_configs(made, cfg, _PHYSICS, "")
-    except (OSError, ValueError, KeyError, UserError):
-        return False
-    return True
-
-
-def _load_engine(path, threads, *, quiet_threads):
-    """Engine from a checkpoint file; a thread-count mismatch is one warning line (or none)."""
-    import warnings
-
-    from .checkpoint import load_checkpoint
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            eng, rng, extra = load_checkpoint(path, threads=threads)
-        except (KeyError, ValueError, OSError, EOFError) as e:
-            if isinstance(e, FileNotFoundError):
-                raise
-            raise UserError(f"{path}: not a readable hopperjam checkpoint ({e})") from None
-    if not quiet_threads:
-        for w in caught:
-            print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
-    return eng, rng, extra
-
-
-def _check_fill_source(cfg, cfg_path):
-    """UserError, one line, unless ``run.fill_checkpoint`` (if set) names a checkpoint
-    file (an .npz archive): checked before the --out folder is made or written."""
-    import zipfile
-
-    src = cfg.run.fill_checkpoint_path(cfg_path)
-    if src is None:
-        return
-    src = Path(src)
-    what = f"run.fill_checkpoint = {cfg.run.fill_checkpoint!r}"
-    if not src.is_file():
-        raise UserError(f"{what}: {'is a folder' if src.is_dir() else 'no such file'} ({src})")
-    if not zipfile.is_zipfile(src):
-        raise UserError(f"{what}: not a hopperjam checkpoint (not an .npz archive; {src})")
-
-
-def _check_cuda():
-    """A one-line UserError unless the GPU engine can run (a GPU, or the simulator)."""
-    try:
-        from .cuda_engine import cuda_available
-    except Exception as e:  # pragma: no cover - an import problem of the installation
-        raise UserError(f"engine.kind = 'cuda': cannot load the GPU engine ({e})") from None
-    ok, why = cuda_available()
-    if not ok:
-        raise UserError(f"engine.kind = 'cuda': {why}")
-
-
-def _cuda_view(eng, settings):
-    """The CPU engine's state, list and shear history moved to a one-replica GPU engine
-    (:class:`hopperjam.cuda_engine.ReplicaEngine`); returns its view (the engine
-    interface the protocol and the checkpoints use)."""
-    from .cuda_engine import ReplicaEngine
-
-    return ReplicaEngine.from_engines([eng], zexit=settings.exit_below).view(0)
-
-
-def _fill_time(path) -> float:
-    """Simulated time [tau] of the state in a fill checkpoint."""
-    import numpy as np
-
-    with np.load(path, allow_pickle=False) as f:
-        return float(f["time"])
-
-
-class _RunProgress:
-    """tqdm bar over avalanches, with the current avalanche's size s, the exit rate
-    and the simulated discharge time."""
-
-    def __init__(self, disable=False):
-        from collections import deque
-
-        self.every = 0.5 if sys.stderr.isatty() else 15.0
-        self.last = -math.inf
-        self.hist = deque(maxlen=12)  # (simulated time, exits so far)
-        self.run = self.bar = None
-        self.disabled = disable
-
-    def start(self, run, total, t0):
-        """Show the bar for ``run`` (a DischargeRun made with this object's callbacks)."""
-        from tqdm import tqdm
-
-        self.run, self.t0 = run, t0
-        self.bar = tqdm(total=total, initial=run.ds.avalanche, unit="av", desc="run",
-                        disable=self.disabled, dynamic_ncols=True, mininterval=self.every,
-                        file=sys.stderr,
-                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} avalanches "
-                                   "[{elapsed}<{remaining}{postfix}]")
-
-    def on_avalanche(self, row):
-        if self.bar is not None:
-            self.bar.update(1)
-
-    def on_check(self, sim):
-        if self.disabled or self.bar is None:
-            return
-        now = time.monotonic()
-        if now - self.last < self.every:
-            return
-        self.last = now
-        ds = self.run.ds
-        t = sim.time
-        self.hist.append((t, ds.total_exits))
-        (ta, ea), (tb, eb) = self.hist[0], self.hist[-1]
-        rate = (eb - ea) / (tb - ta) if tb > ta else 0.0
-        self.bar.set_postfix_str(f"s={sum(ds.av_exits)}, {rate:.2f} grains/tau, "
-                                 f"t={t - self.t0:.2f} tau", refresh=True)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
-
-
-def _open_store(out: Path):
-    from .store import Store
-
-    return Store(out / RESULTS)
-
-
-def _stored_runs(out: Path) -> list:
-    """(run_id, name) of every run stored in DIR/results.sqlite, by run_id; [] for no
-    file or no run (read only)."""
-    return _runs_in(out / RESULTS)
-
-
-def _runs_in(db: Path) -> list:
-    """(run_id, name) of every run in the results database ``db``, by run_id; [] for no
-    file or no run (read only); a file that is not one is a UserError."""
-    import sqlite3
-
-    from .store import connect_read
-
-    if not db.exists():
-        return []
-    try:
-        con = connect_read(db)
-        try:
-            has = con.execute("SELECT name FROM sqlite_master WHERE type='table' AND name='runs'"
-                              ).fetchone()
-            if not has:
-                return []
-            rows = con.execute("SELECT run_id, name FROM runs ORDER BY run_id").fetchall()
-        finally:
-            con.close()
-    except sqlite3.DatabaseError as e:
-        raise UserError(f"{db}: not a results database ({e})") from None
-    return [(int(r), n) for r, n in rows]
-
-
-def _existing_run(out: Path):
-    """run_id of the discharge run stored in DIR/results.sqlite, or None (no file, no run)."""
-    runs = _stored_runs(out)
-    return runs[-1][0] if runs else None
-
-
 class _NoStore:
     """The results store of MPI ranks > 0: they run the protocol (and the collective
     checkpoint writes) like rank 0 but write nothing; ``blob``: the checkpoint to
@@ -636,29 +240,9 @@ def _run_world():
 
 def _engine_kind(args, cfg, world) -> str:
     """The engine of a run: --engine, else engine.kind; checks it can run here."""
-    kind = args.engine or cfg.engine.kind
-    if kind == "cuda":
-        if cfg.engine.replicas != 1:
-            raise UserError(f"engine.replicas = {cfg.engine.replicas}: hopperjam run steps one "
-                            f"hopper (replicas = 1); batched replicas: "
-                            f"hopperjam.protocol.replicas.run_replicas")
-        _check_cuda()
-    if kind == "lammps":
-        from .lammps_ref import LammpsUnavailable, load_lammps
+    from .runs import engine_kind
 
-        try:
-            load_lammps()
-        except LammpsUnavailable as e:
-            raise UserError(f"engine 'lammps': {e}") from None
-    if world.size > 1 and kind != "lammps":
-        raise UserError(f"mpirun with {world.size} ranks: only the LAMMPS engine runs on "
-                        f"several ranks (use --engine lammps or engine.kind = \"lammps\")")
-    return kind
-
-
-def _lammps_threads(args, cfg):
-    """OpenMP threads per rank for the LAMMPS engine: --threads, engine.threads, else 1."""
-    return args.threads or cfg.engine.threads or 1
+    return engine_kind(args.engine, cfg, world)
 
 
 def _run_worker(world) -> int:
@@ -761,14 +345,14 @@ def cmd_run(args) -> int:
         set_external_stop(prev)
 
 
-def _cmd_run(args, world, locks) -> int:
-    """``locks``: the ExitStack that holds the run folder's lock until the command ends."""
-    import numpy as np
 
-    from .config import load_config, loads_config
+def _cmd_run(args, world, locks) -> int:
+    """``locks``: the ExitStack that holds the run folder's lock until the command ends.
+    The folder and the arguments are checked here; :meth:`hopperjam.runs.Run.discharge`
+    does the rest (its lines on stderr, its bars unless --quiet)."""
+    from .config import load_config
     from .lock import folder_lock
-    from .protocol.run import DischargeRun
-    from .state import PLUG
+    from .runs import Run, RunInterrupted
 
     # the two forms: run CONFIG --out DIR [--resume]; run --resume DIR [CONFIG]
     if args.out is None:
@@ -799,250 +383,58 @@ def _cmd_run(args, world, locks) -> int:
             raise UserError(f"--resume {out}: no such directory")
         locks.enter_context(folder_lock(out, f"run --resume {out}"))
         _not_a_profile(out, f"--resume {out_arg}")
-        run_id = _existing_run(out)
-        if run_id is None:
+        if _existing_run(out) is None:
             raise UserError(f"--resume {out}: no run in {out / RESULTS} to resume "
                             f"(start one with hopperjam run CONFIG.toml --out {out})")
         cfg_path = Path(cfg_arg) if cfg_arg is not None else out / "config.toml"
         cfg = load_config(cfg_path)
+        run = Run(out, cfg, config_path=cfg_path, note=_say)
     else:
         cfg_path = Path(cfg_arg)
         cfg = load_config(cfg_path)  # before anything is created
         _check_fill_source(cfg, cfg_path)
         out = _out_dir(out_arg)
         locks.enter_context(folder_lock(out, f"run --out {out}"))
-        _not_a_study(out, out_arg, "run")
-        _not_a_profile(out, f"--out {out_arg}")
-        if _existing_run(out) is not None:
-            raise UserError(f"--out {out_arg}: {out / RESULTS} already holds a run; "
-                            f"resume it with hopperjam run --resume {out_arg}, or choose "
-                            f"another --out")
-    kind = _engine_kind(args, cfg, world)
-    hopper = cfg.hopper()
-    settings = cfg.protocol.discharge_settings()
-    rc = cfg.run
-    if args.resume:  # the run's own thread count (bit-identical) unless --threads says
-        threads_req = args.threads
-    else:
-        threads_req = args.threads if args.threads is not None else cfg.engine.threads
-    threads = _set_threads(threads_req)
-    if kind == "cpu" and not (args.resume and args.threads is None):  # (resumed: below,
-        _say_if_busy(threads, "run", args.quiet)  # with the run's own thread count)
-    fill_ck = out / "fill.ckpt.npz"
-    conf = out / "config.toml"
+        run = Run.create(out, cfg, config_path=cfg_path, note=_say, label=out_arg,
+                         write_config=False)
 
-    def keep_config():
-        if not (conf.is_file() and os.path.samefile(cfg_path, conf)):
-            write_atomic(conf, cfg_path.read_text())
+    def filled(res):  # the fill the run made first: its summary, as hopperjam fill's
+        _fill_summary(cfg, out, res)
 
-    # a settled fill of these settings already here (a start of this run interrupted
-    # between its fill and its discharge): no refill
-    have_fill = fill_ck.is_file() and _settled_fill_for(fill_ck, cfg)
-    if not args.resume and rc.fill_checkpoint is None:
-        # a fill that would be refused (memory, a partial fill of other settings) is
-        # refused before anything is written
-        if not have_fill:
-            check_partial_fill(cfg, hopper, out)
-        # before the fill: a run stopped during it is continued by run --resume DIR too
-        keep_config()
-    store = None
-    if args.resume:
-        store = _open_store(out)
-        info = store.run_info(run_id)
-        old = loads_config(info["config"] or "", path=f"{out / RESULTS} (runs.config)")
-        _compare_configs(old, cfg, _PHYSICS + ("protocol",), f"--resume {out}: the run was made "
-                         f"with different settings")
-        if old.run.seed != rc.seed:
-            raise UserError(f"--resume {out}: the run was made with run.seed = {old.run.seed}, "
-                            f"this config has {rc.seed}")
-        config_text = info["config"]
-    else:
-        config_text = cfg_path.read_text()
+    def share(**plan):  # (rank 0 under mpirun: the other ranks wait for it)
+        _share_plan(world, **plan)
 
-    # ------------------------------------------------------- the starting state
-    started_fresh = not args.resume or store.checkpoint(run_id) is None
-    if started_fresh:
-        src = rc.fill_checkpoint_path(cfg_path) if not args.resume else None
-        if args.resume:
-            if not fill_ck.is_file():
-                raise UserError(f"--resume {out}: the run has no checkpoint yet and "
-                                f"{fill_ck} is missing")
-        elif src is not None:  # (a file: _check_fill_source, before the folder was made)
-            src = Path(src)
-            eng, _, extra = _load_engine(src, threads, quiet_threads=True)
-            if extra.get("config_text"):
-                made = loads_config(extra["config_text"], path=f"{src} (its config)")
-                _compare_configs(made, cfg, _PHYSICS, f"run.fill_checkpoint {src} was made with "
-                                 f"different settings")
-            if not np.any(eng.state.kind == PLUG):
-                raise UserError(f"run.fill_checkpoint {src}: no plug particles (not a fill, or "
-                                f"already opened)")
-            if not (fill_ck.exists() and os.path.samefile(src, fill_ck)):
-                save_atomic(fill_ck, lambda p: shutil.copyfile(src, p))
-            keep_config()  # (after the fill's checks: a refused fill leaves nothing here)
-            print(f"hopperjam run: starting from the fill {src}", file=sys.stderr)
-        elif have_fill:
-            print(f"hopperjam run: starting from the settled fill already in {fill_ck} "
-                  f"(made with these settings)", file=sys.stderr)
-        else:
-            if args.resume:  # (a new run's fill was checked above)
-                check_partial_fill(cfg, hopper, out)
-            print(f"hopperjam run: {cfg_path} -> {out}/ (threads {threads}): filling first",
-                  file=sys.stderr)
-            res = _fill_into(cfg, cfg_path, hopper, out, threads, quiet=bool(args.quiet))
-            if not res.settled:
-                raise UserError(f"the fill did not settle within fill.t_max = {cfg.fill.t_max:g} "
-                                f"tau (raise fill.t_max or fill.ke_threshold, or set "
-                                f"run.fill_checkpoint = \"{fill_ck}\" to start from it anyway)")
-        eng, _, _ = _load_engine(fill_ck, threads, quiet_threads=True)
-    t_fill = _fill_time(fill_ck) if fill_ck.is_file() else None
-    if rc.max_time is not None and t_fill is None:
-        raise UserError(f"run.max_time: {fill_ck} (the fill the run started from) is missing")
-    max_time = None if rc.max_time is None else t_fill + rc.max_time
-
-    if not args.resume:  # (its config.toml is written: keep_config, above)
-        store = _open_store(out)
-        run_id = store.new_run(RUN_NAME, config_text, rc.seed, code_version())
-
-    bar = _RunProgress(disable=bool(args.quiet))
-    kw = dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget, max_time=max_time,
-              checkpoint_every_s=rc.checkpoint_every, on_avalanche=bar.on_avalanche,
-              on_check=bar.on_check)
-    plan = dict(kind=kind, threads=_lammps_threads(args, cfg) if kind == "lammps" else threads,
-                edges=hopper.orifice_edges(), width=hopper.width, settings=settings,
-                seed=rc.seed, kw=dict(n_avalanches=rc.n_avalanches, wall_budget=rc.wall_budget,
-                                      max_time=max_time, checkpoint_every_s=rc.checkpoint_every))
-    if world.size > 1:
-        kw.update(sync=world.agree, sync_stop=world.agree_stop)
-    if started_fresh:
-        _share_plan(world, fresh=True, blob=fill_ck.read_bytes() if world.size > 1 else None,
-                    **plan)
-        if kind == "cuda":
-            eng = _cuda_view(eng, settings)
-        elif kind != "cpu":
-            from .engines import convert_engine
-
-            eng = convert_engine(eng, kind, plan["threads"])
-        run = DischargeRun(eng, hopper.orifice_edges(), hopper.width, settings, store, run_id,
-                           np.random.default_rng(rc.seed), **kw)
-        t0 = eng.state.time
-    else:
-        from .checkpoint import blob_engine_kind
-
-        blob = store.checkpoint(run_id)[2]
-        fmt = blob_engine_kind(blob)  # "lammps", or "cpu" (also written by cuda runs)
-        if fmt != ("lammps" if kind == "lammps" else "cpu"):
-            raise UserError(f"--resume {out}: the run's checkpoint is of engine {fmt!r}, this "
-                            f"run asks for {kind!r} (a LAMMPS run continues on LAMMPS, a cpu "
-                            f"or cuda run on cpu or cuda: give --engine {fmt})")
-        _share_plan(world, fresh=False, blob=blob, **plan)
-        if kind == "lammps":
-            threads_req = plan["threads"]
-        # the saved thread count gives a bit-identical continuation; --threads overrides it
-        import warnings
-
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            run = DischargeRun.resume(store, run_id, settings, hopper.width,
-                                      threads=threads_req, **kw)
-        for w in caught:
-            print(f"hopperjam: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
-        if kind == "cpu":
-            threads = _set_threads(run.engine.threads)
-            if args.threads is None:
-                _say_if_busy(threads, "run", args.quiet)
-        elif kind == "cuda":  # the checkpoint holds a CPU engine: continue it on the GPU
-            run.engine = run.sim.engine = _cuda_view(run.engine, settings)
-        t0 = t_fill if t_fill is not None else run.engine.state.time
-    done_before = run.ds.avalanche
-    if done_before >= rc.n_avalanches or (max_time is not None and run.engine.state.time >= max_time):
-        print(f"hopperjam run: {out}: nothing left to do", file=sys.stderr)
-        if not started_fresh:
-            store.set_status(run_id, "done")
-        _run_summary(store, run_id, run, out, wall=0.0, steps=0, reason="already done", t0=t0)
-        return 0
-
-    word = "resuming" if args.resume else "running"
-    how = (f"engine lammps, {world.size} MPI rank{'s' if world.size > 1 else ''} x "
-           f"{run.engine.threads} threads" if kind == "lammps" else
-           "engine cuda" if kind == "cuda" else f"threads {threads}")
-    print(f"hopperjam run: {word} {out}/ at t = {run.engine.state.time - t0:.3f} tau, "
-          f"{done_before}/{rc.n_avalanches} avalanches ({how}, run {run_id})",
-          file=sys.stderr)
-    traj = _attach_trajectory(run, cfg, out, fresh=started_fresh)
-    bar.start(run, rc.n_avalanches, t0)
-    if started_fresh:
-        run.commit()  # the initial checkpoint: a kill from now on resumes
-    step0 = run.engine.state.step
-    wall0 = time.perf_counter()
     try:
-        run.run()
-    except KeyboardInterrupt:
-        bar.close()
-        upto = (f"every result up to the interrupt (t = {run.engine.state.time - t0:.3f} tau, "
-                f"{run.ds.avalanche} avalanches)" if run.interrupted and run.kept_all() else
-                "the results up to the last checkpoint")
-        print(f"hopperjam: interrupted; {out / RESULTS} holds {upto}: continue with "
-              f"hopperjam run --resume {out}", file=sys.stderr)
+        res = run.discharge(engine=args.engine, threads=args.threads,
+                            progress=_RunProgress(disable=bool(args.quiet)),
+                            quiet=bool(args.quiet), on_fill=filled, _world=world,
+                            _share_plan=share)
+    except RunInterrupted as e:
+        print(e.message, file=sys.stderr)
         return 130
-    except RuntimeError as e:
-        _mark_failed(store, run_id)
+    except RuntimeError as e:  # (SimulationError, SurfaceError: the run is marked failed)
         raise UserError(str(e)) from None
-    except Exception:
-        _mark_failed(store, run_id)
-        raise
-    finally:
-        bar.close()
-        if traj is not None:
-            traj.close()
-    wall = time.perf_counter() - wall0
-    steps = run.engine.state.step - step0
-    if run.ds.avalanche >= rc.n_avalanches:
-        reason, status = f"{rc.n_avalanches} avalanches recorded", "done"
-    elif max_time is not None and run.engine.state.time >= max_time:
-        reason, status = f"run.max_time = {rc.max_time:g} tau reached", "done"
-    else:
-        reason, status = (f"run.wall_budget = {rc.wall_budget:g} s used (continue with "
-                          f"hopperjam run --resume {out})"), "stopped"
-    store.set_status(run_id, status)
-    _run_summary(store, run_id, run, out, wall=wall, steps=steps, reason=reason, t0=t0)
-    store.close()
+    _run_summary(out, res)
     return 0
 
 
-def _attach_trajectory(run, cfg, out: Path, fresh):
-    """With ``output.gsd_every``: a :class:`~hopperjam.io.trajectory.TrajectoryWriter`
-    appending frames (with the orifice states) to DIR/trajectory.gsd every gsd_every
-    tau, placed before the checkpoint operation; a fresh run starts the file with the
-    opening state, a resumed one drops the frames after its checkpoint. None without
-    ``output.gsd_every``."""
-    if cfg.output.gsd_every is None:
-        return None
-    from .io.trajectory import TrajectoryWriter, truncate_after
-
-    period = max(1, int(round(cfg.output.gsd_every / cfg.contact.dt)))
-    path = out / "trajectory.gsd"
-    if not fresh:
-        truncate_after(path, run.engine.state.step)
-    w = TrajectoryWriter(path, period, run.ds, mode="w" if fresh or not path.exists() else "a")
-    if fresh:
-        w.act(run.sim)
-    ops = run.sim.operations
-    ops.insert(len(ops) - 1, w)
-    return w
-
-
-def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
+def _run_summary(out, res):
+    """The summary of a :meth:`~hopperjam.runs.Run.discharge` call (stdout)."""
     import numpy as np
 
-    av = store.avalanches(run_id)
+    from .store import Store
+
+    run, run_id = res.run, res.run_id
+    with Store(out / RESULTS, read_only=True) as store:
+        av = store.avalanches(run_id)
+        exits = store.exits(run_id)
+        surf = store.surface(run_id)
     sizes = np.array([a["size"] for a in av], float)
-    exits = store.exits(run_id)
     n_or = len(run.ds.edges)
     per = np.bincount(np.array([e[1] for e in exits], np.int64), minlength=n_or) if exits \
         else np.zeros(n_or, np.int64)
     st = run.engine.state
-    print(f"stopped       {reason}")
+    print(f"stopped       {res.reason}")
     if sizes.size:
         se = (f"{sizes.std(ddof=1) / math.sqrt(sizes.size):.2f}" if sizes.size > 1 else "n/a")
         print(f"avalanches    {sizes.size}  mean s = {sizes.mean():.2f} +- {se} grains "
@@ -1051,9 +443,7 @@ def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
         print("avalanches    0")
     print(f"exits         {len(exits)}  per orifice: "
           + ", ".join(f"#{o} {int(c)}" for o, c in enumerate(per)))
-    if t0 is not None:
-        print(f"time          {st.time - t0:.3f} tau of discharge (step {st.step})")
-    surf = store.surface(run_id)
+    print(f"time          {st.time - res.t0:.3f} tau of discharge (step {st.step})")
     if surf:
         lo = min(q["lowest"] for q in surf)
         hi = max(q["highest"] for q in surf)
@@ -1061,8 +451,8 @@ def _run_summary(store, run_id, run, out, wall, steps, reason, t0=None):
         print(f"surface       mean {surf[0]['mean']:.2f} d at the opening, {surf[-1]['mean']:.2f} d "
               f"now; lowest {lo:.2f} d, highest {hi:.2f} d, widest spread {spread:.2f} d "
               f"({len(surf)} records)")
-    rate = st.n_grains * steps / wall if wall > 0 else 0.0
-    print(f"wall          {wall:.1f} s, {steps} steps, {rate:.3g} grain-steps/s")
+    rate = st.n_grains * res.steps / res.wall_s if res.wall_s > 0 else 0.0
+    print(f"wall          {res.wall_s:.1f} s, {res.steps} steps, {rate:.3g} grain-steps/s")
     print(f"results       {out / RESULTS} (run {run_id})")
 
 
@@ -1241,29 +631,6 @@ def _show_store(path, run=None, plot=None) -> int:
 
 
 # --------------------------------------------------------------------- bench
-def _busy_note(threads, command="bench") -> str | None:
-    """A warning line when other processes keep this machine's cores busy (the load
-    average of the last minute, taken before the work starts, above 0.5 on a core it
-    would use). ``command`` "bench": timings taken then are low, and a ratio against
-    LAMMPS depends on how each engine's threads meet the other work; "run", "fill",
-    "profile": a simulation of several threads waits at every step for the thread the
-    system has put aside. None when idle, or where the load average is not known."""
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):
-        return None
-    cores = os.cpu_count() or 1
-    if load <= 0.5 + max(0, cores - int(threads)):
-        return None
-    head = f"hopperjam {command}: note: the load average is {load:.1f} on {cores} cores"
-    if command != "bench":
-        return (f"{head}; other processes hold cores that its {threads} threads need, and "
-                f"each step waits for its slowest thread (tens of times slower at worst: "
-                f"docs/guide.md, Troubleshooting); --threads 1 avoids it")
-    return (f"{head} before the run; other processes share the CPU, so these timings are "
-            f"low (time on an idle machine for figures to quote)")
-
-
 def _say_if_busy(threads, command, quiet=False):
     """Print :func:`_busy_note` for a simulation of ``threads`` > 1 threads (stderr)."""
     note = _busy_note(threads, command) if threads > 1 and not quiet else None
@@ -1649,15 +1016,6 @@ def main(argv=None) -> int:
     if rc == 130 and stopsignals.terminated():
         return stopsignals.EXIT_TERMINATED
     return rc
-
-
-def _mark_failed(store, run_id):
-    """Set the run's status to failed if the database takes the write (the error that
-    stopped the run, a full disk say, is the one to report)."""
-    try:
-        store.set_status(run_id, "failed")
-    except OSError:
-        pass
 
 
 def _run_command(args) -> int:

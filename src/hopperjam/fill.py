@@ -56,6 +56,11 @@ class FillResult:
     n_grains: int
     wall_s: float = 0.0
 
+    @property
+    def height(self) -> float:
+        """The measured fill height [d] (:attr:`fill_height`)."""
+        return self.fill_height
+
 
 def n_grains_for_height(hopper: Hopper, fill_height, packing_fraction=0.82):
     """N = packing_fraction * width * H / mean grain area (rounded)."""

@@ -65,7 +65,9 @@ class _Point:
 
     def __init__(self, study, p):
         from .checkpoint import load_checkpoint
-        from .cli import RUN_NAME, _existing_run, _fill_time, code_version
+        from .runs import RUN_NAME, code_version
+        from .runs import existing_run as _existing_run
+        from .runs import fill_time as _fill_time
         from .outpaths import save_atomic
         from .config import load_config
         from .protocol.run import load_run

@@ -599,7 +599,7 @@ def _start_point(store, name, hopper, height, params, seed, ke_fill, threads,
     opened, nothing committed), wall time [s] used before)."""
     import json
 
-    from .cli import code_version
+    from .runs import code_version
     from .fill import fill
     from .protocol.run import load_run
 

@@ -333,8 +333,12 @@ def profile_report(profiles, names=None):
 
 
 # ----------------------------------------------------------------------- run
-PROFILE_RUN = "profile"
-RESULTS = "results.sqlite"
+from ..runs import PROFILE_RUN, RESULTS  # noqa: E402,F401  (the folder's names, once)
+
+
+def _stderr_line(line):
+    """A line of the fill (it continues an interrupted one, or was interrupted) on stderr."""
+    print(line, file=sys.stderr)
 
 
 def default_x_max(hopper, bin_width):
@@ -369,8 +373,10 @@ def _start_engine(cfg, out, threads, progress, config_path):
     """The filled hopper: run.fill_checkpoint, else DIR/fill.ckpt.npz of an earlier
     start, else a fresh fill (saved to DIR/fill.ckpt.npz)."""
     from ..checkpoint import save_checkpoint
-    from ..cli import (UserError, _compare_configs, _drop_partial, _load_engine,
-                       fill_from_config)
+    from ..errors import UserError
+    from ..runs import compare_configs as _compare_configs
+    from ..runs import drop_partial as _drop_partial
+    from ..runs import fill_from_config, load_engine
     from ..config import loads_config, parse_config
     from ..state import PLUG
 
@@ -381,7 +387,7 @@ def _start_engine(cfg, out, threads, progress, config_path):
         if not path.is_file():
             raise UserError(f"run.fill_checkpoint = {cfg.run.fill_checkpoint!r}: no such file "
                             f"({path})")
-        eng, _, extra = _load_engine(path, threads, quiet_threads=True)
+        eng, _, extra = load_engine(path, threads, quiet_threads=True)
         made = None
         if extra.get("config_text"):
             made = loads_config(extra["config_text"], path=f"{path} (its config)")
@@ -394,7 +400,8 @@ def _start_engine(cfg, out, threads, progress, config_path):
             raise UserError(f"{path}: no plug particles (not a fill, or already opened)")
         return eng
     f = cfg.fill
-    res = fill_from_config(cfg, cfg.hopper(), threads, quiet=not progress, out=out)
+    res = fill_from_config(cfg, cfg.hopper(), threads, quiet=not progress, out=out,
+                           note=_stderr_line)
     if not res.settled:
         raise UserError(f"the fill did not settle within fill.t_max = {f.t_max:g} tau (raise "
                         f"fill.t_max or fill.ke_threshold)")
@@ -459,7 +466,9 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
     """
     import numba
 
-    from ..cli import UserError, _compare_configs, code_version
+    from ..errors import UserError
+    from ..runs import code_version
+    from ..runs import compare_configs as _compare_configs
     from ..config import parse_config
     from ..store import Store
 
