@@ -73,3 +73,85 @@ def test_a_run_stopped_and_resumed_gives_the_recorded_sequence(cli_run, tmp_path
     full.write_text(text.replace("n_avalanches = 1", "n_avalanches = 3"))
     _hj("run", "--resume", out, full, "--quiet")
     assert _results(out) == RECORD
+
+
+@pytest.fixture(scope="module")
+def api_run(tmp_path_factory):
+    """The library's run of the record's config: Run.create, fill, discharge."""
+    import hopperjam as hj
+
+    d = tmp_path_factory.mktemp("api") / "run"
+    run = hj.Run.create(d, hj.load_config(RECORD["config"]))
+    fill = run.fill(threads=1, progress=False)
+    assert fill.settled and fill.height == fill.fill_height > 0
+    res = run.discharge(progress=False)
+    assert (res.status, res.avalanches, res.reason) == ("done", 3, "3 avalanches recorded")
+    return run
+
+
+def test_the_library_gives_the_recorded_sequence(api_run):
+    assert _results(api_run.path) == RECORD
+    assert (api_run.path / "config.toml").read_text() == RECORD["config"]
+
+
+def test_the_run_tables_hold_the_recorded_sequence(api_run):
+    """avalanches(), avalanches(per_orifice=True) (the long table), exits(), events()."""
+    import hopperjam as hj
+
+    run = hj.Run.open(api_run.path)
+    av = run.avalanches()
+    rec = RECORD["avalanches"]
+    assert av["idx"].tolist() == [a[0] for a in rec]
+    assert av["size"].tolist() == [a[1] for a in rec]
+    assert av["start"].tolist() == [a[4] for a in rec] and av["end"].tolist() == [a[5] for a in rec]
+    per = run.avalanches(per_orifice=True)
+    assert list(per.columns) == ["idx", "orifice", "size", "unjams"]
+    assert per.values.tolist() == [[a[0], o, s, u] for a in rec
+                                   for o, (s, u) in enumerate(zip(a[2], a[3]))]
+    assert run.exits().values.tolist() == RECORD["exits"]
+    assert run.events().values.tolist() == RECORD["events"]
+    s = run.summary()
+    assert s["status"] == "done" and s["avalanches"] == 3
+    assert s["mean_size"] == sum(a[1] for a in rec) / 3
+    assert s["exits"] == [sum(1 for e in RECORD["exits"] if e[1] == o) for o in (0, 1)]
+
+
+def test_a_library_run_interrupted_then_resumed_gives_the_recorded_sequence(api_run, tmp_path):
+    """A stop request (as a Ctrl-C's: the thread's external stop) after the first
+    avalanche ends discharge() at its next check with RunInterrupted, every result
+    committed; Run.open(...).discharge() continues to the recorded sequence."""
+    import hopperjam as hj
+    from hopperjam.stopsignals import set_external_stop
+
+    cfg = hj.load_config(RECORD["config"]).with_overrides(
+        run={"fill_checkpoint": str(api_run.path / "fill.ckpt.npz")})
+    run = hj.Run.create(tmp_path / "run", cfg)
+
+    class StopAfterOne:
+        seen = 0
+
+        def start(self, run, total, t0):
+            pass
+
+        def on_avalanche(self, row):
+            self.seen += 1
+
+        def on_check(self, sim):
+            pass
+
+        def close(self):
+            pass
+
+    bar = StopAfterOne()
+    prev = set_external_stop(lambda: bar.seen >= 1)
+    try:
+        with pytest.raises(hj.RunInterrupted) as e:
+            run.discharge(progress=bar)
+    finally:
+        set_external_stop(prev)
+    assert e.value.kept_all and isinstance(e.value, KeyboardInterrupt)
+    assert len(run.avalanches()) == 1
+    assert run.summary()["status"] == "running"
+    res = hj.Run.open(tmp_path / "run").discharge(progress=False)
+    assert res.status == "done"
+    assert _results(tmp_path / "run") == RECORD
