@@ -7,12 +7,16 @@ import os
 import tempfile
 import time as _time
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..errors import SurfaceError
 from ..stopsignals import DeferredStop, external_stop
-from ..store import Store
+
+if TYPE_CHECKING:  # (the results store is a layer above: only its type is named here)
+    from ..store import Store
 from .discharge import Discharge, DischargeSettings, DischargeState, Open
 from .schedule import Operation, Periodic, Simulation, engine_step
 
