@@ -48,8 +48,6 @@ LAYERS = [
 
 #: (importer, imported): the upward imports still to remove, and what removes each
 KNOWN_UPWARD = {
-    # a study runs each point through the command line (cli.main): issue 33, item 3
-    ("hopperjam.studies", "hopperjam.cli"),
     # the statistics helpers (mean_with_error, ratio_with_error, censored_mean,
     # format_ratio, velocity_ratio) belong below the runs, in one module of their own
     ("hopperjam.studies", "hopperjam.analysis.core"),
@@ -213,8 +211,7 @@ def test_every_known_upward_import_is_still_there():
 
 def test_no_module_outside_the_command_line_imports_it():
     cli = {m for m in modules(SRC) if layer_of(m) == len(LAYERS) - 1}
-    users = {(a, b) for a, b, _ in imports(SRC) if b in cli and a not in cli}
-    assert users <= KNOWN_UPWARD
+    assert sorted((a, b) for a, b, _ in imports(SRC) if b in cli and a not in cli) == []
 
 
 @pytest.fixture

@@ -47,7 +47,7 @@ EXIT_NOT_SETTLED = 1
 
 # the user errors (one line, status 2) and the interrupt a command has already spoken
 # of, defined with the other errors; still importable from here
-from .errors import HopperjamError, Interrupted, UserError  # noqa: E402,F401
+from .errors import HopperjamError, Interrupted, UserError, one_line  # noqa: E402,F401
 
 
 def _err(msg) -> int:
@@ -1072,17 +1072,13 @@ def _dispatch(args) -> int:
         # every error hopperjam raises on purpose (hopperjam.errors); other ValueErrors
         return _err(e)
     except MemoryError as e:  # (an input too large for this machine that no check caught)
-        return _err(f"out of memory{f' ({e})' if str(e) else ''}: the case is too large "
-                    f"for this machine's memory")
+        return _err(one_line(e))
     except BrokenPipeError:  # (output piped into head, say): stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 1
-    except FileNotFoundError as e:
-        return _err(f"{e.filename}: no such file")
-    except OSError as e:
-        name = f"{e.filename}: " if getattr(e, "filename", None) else ""
-        return _err(f"{name}{e.strerror or e}")
+    except OSError as e:  # (FileNotFoundError: "FILE: no such file")
+        return _err(one_line(e))
     except Interrupted:
         return 130
     except KeyboardInterrupt:

@@ -75,3 +75,23 @@ class Interrupted(KeyboardInterrupt):
     continue (the command line then adds nothing; status 130, or 143 after SIGTERM).
     A KeyboardInterrupt, not a :class:`HopperjamError`: code that catches
     KeyboardInterrupt still stops on it."""
+
+
+def one_line(e: BaseException) -> str:
+    """The one line that reports ``e`` to the user (the command line prints it after
+    ``hopperjam: error:``; a study names its point before it): the message with its
+    white space collapsed; for a missing file "FILE: no such file", for another OS error
+    "FILE: why"; for an exhausted memory a sentence saying so."""
+    if isinstance(e, MemoryError):
+        return (f"out of memory{f' ({e})' if str(e) else ''}: the case is too large for "
+                f"this machine's memory")
+    if isinstance(e, FileNotFoundError):
+        return f"{e.filename}: no such file"
+    if isinstance(e, OSError):
+        name = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        return " ".join(f"{name}{e.strerror or e}".split())
+    return " ".join(str(e).split())
+
+
+#: what a study's task reports as its point's error (the command line catches the same)
+REPORTED = (HopperjamError, ValueError, RuntimeError, OSError, MemoryError)

@@ -735,6 +735,8 @@ class Run:
         with folder_lock(out, f"run --out {out}"):
             run_id = existing_run(out)
             resume = run_id is not None
+            if not resume:  # (a run.fill_checkpoint that is not a checkpoint file: one line)
+                check_fill_source(cfg, self._base())
             kind = engine_kind(engine, cfg, world)
             hopper = cfg.hopper()
             settings = cfg.protocol.discharge_settings()

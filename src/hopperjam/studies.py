@@ -40,10 +40,13 @@ packing: the ``[grains]``, ``[contact]`` (mu included), ``[hopper]`` (width, hei
 n_orifices, w, ...) and ``[fill]`` sections; the fill key is a hash of those sections,
 so in practice there is one fill per point geometry, friction and seed, reused by a
 resumed point and by points that differ only in their stopping rule, protocol or
-``[run]`` settings. Points run in chunks of avalanches (``hopperjam run``, then
-``hopperjam run --resume`` with a higher ``run.n_avalanches``) until the stopping rule
-is met, so resumption, checkpoints and the results database come from the run machinery
-(:mod:`hopperjam.cli`, :mod:`hopperjam.protocol`).
+``[run]`` settings. Points run in chunks of avalanches (one
+:meth:`hopperjam.runs.Run.discharge` call each, with the chunk's ``n_avalanches``; the
+first starts the run, the next resume it) until the stopping rule is met, so
+resumption, checkpoints and the results database come from the run machinery
+(:mod:`hopperjam.runs`, :mod:`hopperjam.protocol`); a fill is
+:meth:`~hopperjam.runs.Run.fill` in its folder. Their lines go to the folder's
+``log.txt``.
 
 Units: lengths in d, time in tau = sqrt(d/g), avalanche sizes in grains.
 """
@@ -54,7 +57,6 @@ import hashlib
 import json
 import math
 import os
-import re
 import sqlite3
 import sys
 import time
@@ -596,13 +598,24 @@ def _time_since_fill(pdir, t_checkpoint: float):
         return float(t_checkpoint) - float(f["time"])
 
 
-def _call_cli(argv, log: Path) -> int:
-    """hopperjam.cli.main(argv) with stdout/stderr appended to ``log``."""
-    from . import cli
+class _Log:
+    """A point's or fill's ``log.txt``: what its :class:`~hopperjam.runs.Run` says
+    (``note``), then how the call ended; appended to, one line at a time."""
 
-    with open(log, "a") as fh, contextlib.redirect_stdout(fh), contextlib.redirect_stderr(fh):
-        print(f"$ hopperjam {' '.join(map(str, argv))}", flush=True)
-        return cli.main([str(a) for a in argv])
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def note(self, line):
+        with open(self.path, "a") as fh:
+            fh.write(f"{line}\n")
+
+    def error(self, e) -> str:
+        """Log ``e`` as the command line would say it; returns that line."""
+        from .errors import one_line
+
+        msg = one_line(e)
+        self.note(f"hopperjam: error: {msg}")
+        return msg
 
 
 def _last_error(log: Path) -> str:
@@ -650,22 +663,36 @@ def avalanche_point_task(kw: dict) -> dict:
 
 @_task
 def fill_task(fdir: str, config_text: str) -> dict:
-    """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists)."""
+    """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists) with
+    :meth:`hopperjam.runs.Run.fill` (one thread; an interrupted fill's
+    ``fill.partial.npz`` is continued); its lines go to ``fdir/log.txt``."""
+    from .config import load_config
+    from .errors import REPORTED
+    from .runs import FILL_CHECKPOINT, Run
+
     fdir = Path(fdir)
-    ck = fdir / "fill.ckpt.npz"
+    ck = fdir / FILL_CHECKPOINT
     if ck.is_file():
         return {"fill": str(fdir), "skipped": True}
     fdir.mkdir(parents=True, exist_ok=True)
     cfg = fdir / "fill-config.toml"
     write_atomic(cfg, config_text)
+    log = _Log(fdir / "log.txt")
+    log.note(f"$ hopperjam fill {cfg} --out {fdir} --threads 1 (Run.fill)")
     t0 = time.perf_counter()
-    rc = _call_cli(["fill", cfg, "--out", fdir, "--threads", 1, "--quiet"], fdir / "log.txt")
-    if rc == 130 and external_stop():  # told to stop (a Dask task): the fill kept its state
-        return {"fill": str(fdir), "skipped": False, "interrupted": True}
-    if rc == 1:  # not settled: the run refuses it; fail the dependent points clearly
+    try:
+        res = Run(fdir, load_config(cfg), config_path=cfg, note=log.note).fill(
+            threads=1, progress=False)
+    except KeyboardInterrupt:
+        if external_stop():  # told to stop (a Dask task): the fill kept its state
+            return {"fill": str(fdir), "skipped": False, "interrupted": True}
+        raise RuntimeError(f"fill {fdir}: interrupted (see {fdir}/log.txt)") from None
+    except REPORTED as e:
+        raise RuntimeError(f"fill {fdir}: {log.error(e)}") from None
+    log.note(f"fill: {res.n_grains} grains, KE per grain {res.ke_per_grain:.3g} mgd "
+             f"({'settled' if res.settled else 'NOT settled'}), {res.wall_s:.1f} s wall")
+    if not res.settled:  # the run refuses it; fail the dependent points clearly
         raise RuntimeError(f"fill {fdir}: did not settle within fill.t_max (see {fdir}/log.txt)")
-    if rc != 0 or not ck.is_file():
-        raise RuntimeError(f"fill {fdir}: {_last_error(fdir / 'log.txt')}")
     return {"fill": str(fdir), "skipped": False, "wall_s": time.perf_counter() - t0}
 
 
@@ -673,11 +700,17 @@ def fill_task(fdir: str, config_text: str) -> dict:
 def point_task(pdir: str, stop: dict) -> dict:
     """Run (or continue) one point until its stopping rule says done; returns
     {'key', 'n', 'mean', 'rse', 'reason', 'wall_s'}. The point folder holds
-    ``config.toml`` (written by :meth:`Study.prepare`, ``run.fill_checkpoint`` set)."""
+    ``config.toml`` (written by :meth:`Study.prepare`, ``run.fill_checkpoint`` set); each
+    chunk is one :meth:`hopperjam.runs.Run.discharge` call with the chunk's target
+    (one thread), whose lines go to ``pdir/log.txt``."""
+    from .config import load_config
+    from .errors import REPORTED
+    from .runs import Run
+
     pdir = Path(pdir)
     rule = Stop.model_validate(stop)
     cfg_path = pdir / "config.toml"
-    log = pdir / "log.txt"
+    log = _Log(pdir / "log.txt")
     t0 = time.perf_counter()
     reason = None
     while True:
@@ -690,19 +723,21 @@ def point_task(pdir: str, stop: dict) -> dict:
         if st["status"] == "done" and _budget_spent(st["t_used"], rule):
             reason = "budget"
             break
-        text = cfg_path.read_text()
-        text = re.sub(r"(?m)^n_avalanches = \d+$", f"n_avalanches = {target}", text)
-        write_atomic(cfg_path, text)
-        if st["status"] is None:
-            argv = ["run", cfg_path, "--out", pdir, "--threads", 1, "--quiet"]
-        else:
-            argv = ["run", "--resume", pdir, "--threads", 1, "--quiet"]
-        rc = _call_cli(argv, log)
-        if rc == 130 and external_stop():  # told to stop (a Dask task): committed there
-            reason = "interrupted"
-            break
-        if rc != 0:
-            raise RuntimeError(_last_error(log))  # (the study says which point)
+        log.note(f"$ hopperjam run {'--resume ' if st['status'] is not None else ''}{pdir} "
+                 f"--threads 1 (Run.discharge, n_avalanches = {target})")
+        try:
+            run = Run(pdir, load_config(cfg_path), config_path=cfg_path, note=log.note)
+            res = run.discharge(n_avalanches=target, threads=1, progress=False)
+        except KeyboardInterrupt as e:
+            if getattr(e, "message", None):  # (RunInterrupted: what the database holds)
+                log.note(e.message)
+            if external_stop():  # told to stop (a Dask task): committed there
+                reason = "interrupted"
+                break
+            raise RuntimeError(f"interrupted (see {log.path})") from None
+        except REPORTED as e:
+            raise RuntimeError(log.error(e)) from None  # (the study says which point)
+        log.note(f"stopped       {res.reason}")
         after = read_point(pdir)
         if len(after["sizes"]) < target and after["status"] == "done":
             reason = "budget"  # run.max_time reached
