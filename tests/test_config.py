@@ -174,3 +174,32 @@ def test_cuda_engine_with_replicas_is_accepted():
     cfg = loads_config(_with("engine", "kind = 'cuda'\nreplicas = 64"), "t.toml")
     assert cfg.engine.kind == "cuda" and cfg.engine.replicas == 64
     assert loads_config(BASE, "t.toml").engine.replicas == 1
+
+
+def test_overrides_are_validated():
+    """Config.with_overrides and model_copy(update=...) give a validated config:
+    hopper.D = -3 is a ConfigError naming the field (model_copy took it unchecked);
+    a field given None is unset; the source text stays with the file's config only."""
+    from tiny import tiny_hopper
+
+    from hopperjam import load_config
+    from hopperjam.errors import ConfigError, HopperjamError
+
+    cfg = load_config(tiny_hopper())
+    assert cfg.source_text == tiny_hopper()
+    new = cfg.with_overrides(hopper={"D": 3.0, "n_orifices": 2, "w": 2.0},
+                             run={"n_avalanches": 7})
+    assert (new.hopper_section.D, new.hopper_section.n_orifices, new.run.n_avalanches) == (
+        3.0, 2, 7)
+    assert new.source_text is None and load_config(new.to_toml()) == new
+    assert load_config(new.to_dict()) == new
+    with pytest.raises(ConfigError, match=r"hopper\.D = -3: must be > 0") as e:
+        cfg.with_overrides(hopper={"D": -3})
+    assert isinstance(e.value, HopperjamError) and e.value.field == "hopper.D"
+    with pytest.raises(ConfigError, match=r"hopper\.D = -3: must be > 0"):
+        cfg.model_copy(update={"hopper": {"D": -3}})
+    sec = cfg.hopper_section.model_copy()
+    assert cfg.model_copy(update={"hopper_section": sec}) == cfg
+    assert cfg.with_overrides(engine={"threads": None}).engine.threads is None
+    with pytest.raises(ConfigError, match="nope"):
+        cfg.with_overrides(nope={"x": 1})

@@ -22,7 +22,7 @@ SRC = ROOT / "src" / "hopperjam"
 #: the layers, bottom first: (name, modules); "pkg.*" is every module under pkg
 LAYERS = [
     ("base", ["hopperjam", "hopperjam.errors", "hopperjam.stopsignals",
-              "hopperjam.outpaths"]),
+              "hopperjam.outpaths", "hopperjam.stats"]),
     ("kernels", ["hopperjam.kernels", "hopperjam.kernels.*"]),
     # a State and its file formats, the hopper's geometry, the contact parameters
     ("state, geometry, parameters", ["hopperjam.state", "hopperjam.geometry",
@@ -48,11 +48,6 @@ LAYERS = [
 
 #: (importer, imported): the upward imports still to remove, and what removes each
 KNOWN_UPWARD = {
-    # the statistics helpers (mean_with_error, ratio_with_error, censored_mean,
-    # format_ratio, velocity_ratio) belong below the runs, in one module of their own
-    ("hopperjam.studies", "hopperjam.analysis.core"),
-    ("hopperjam.validate", "hopperjam.analysis.core"),
-    ("hopperjam.measure.profile", "hopperjam.analysis.core"),
     # Run.timeline() builds the analysis' RunTimeline: its reading of the store could
     # move to the runs layer, the compute object staying above
     ("hopperjam.runs", "hopperjam.analysis.timeline"),

@@ -32,14 +32,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
-from .outpaths import check_output_file, check_output_folder, naming, save_atomic, write_atomic
+from .outpaths import check_output_file, save_atomic, write_atomic
 
 EXIT_USER_ERROR = 2
 EXIT_NOT_SETTLED = 1
@@ -68,25 +67,20 @@ def _hms(seconds) -> str:
 
 
 # the run folder's names and helpers live in hopperjam.runs, the bars in
-# hopperjam.progress; the old names here stay for the command modules and tests
+# hopperjam.progress; the names here are those the commands use (and the tests:
+# _FillProgress, _busy_note, _fill_settings)
 from .progress import FillProgress as _FillProgress  # noqa: E402,F401
-from .progress import RunProgress as _RunProgress  # noqa: E402,F401
-from .runs import (PARTIAL_FILL, RESULTS, RUN_NAME, check_partial_fill,  # noqa: E402,F401
-                   code_version)
-from .runs import PHYSICS as _PHYSICS  # noqa: E402,F401
-from .runs import busy_note as _busy_note  # noqa: E402,F401
-from .runs import check_cuda as _check_cuda  # noqa: E402,F401
-from .runs import check_fill_source as _check_fill_source  # noqa: E402,F401
-from .runs import compare_configs as _compare_configs  # noqa: E402,F401
-from .runs import drop_partial as _drop_partial  # noqa: E402,F401
-from .runs import existing_run as _existing_run  # noqa: E402,F401
+from .progress import RunProgress as _RunProgress  # noqa: E402
+from .runs import PARTIAL_FILL, RESULTS, check_partial_fill  # noqa: E402
+from .runs import busy_note as _busy_note  # noqa: E402
+from .runs import check_cuda as _check_cuda  # noqa: E402,F401  (study_cli, validate_cli)
+from .runs import check_fill_source as _check_fill_source  # noqa: E402
+from .runs import existing_run as _existing_run  # noqa: E402
 from .runs import fill_settings as _fill_settings  # noqa: E402,F401
-from .runs import fill_time as _fill_time  # noqa: E402,F401
-from .runs import mark_failed as _mark_failed  # noqa: E402,F401
-from .runs import partial_time as _partial_time  # noqa: E402,F401
-from .runs import runs_in as _runs_in  # noqa: E402,F401
-from .runs import set_threads as _set_threads  # noqa: E402,F401
-from .runs import stored_runs as _stored_runs  # noqa: E402,F401
+from .runs import partial_time as _partial_time  # noqa: E402
+from .runs import runs_in as _runs_in  # noqa: E402,F401  (validate_cli)
+from .runs import set_threads as _set_threads  # noqa: E402
+from .runs import stored_runs as _stored_runs  # noqa: E402
 
 
 def fill_from_config(cfg, hopper, threads, quiet=False, out=None):
@@ -422,6 +416,7 @@ def _run_summary(out, res):
     """The summary of a :meth:`~hopperjam.runs.Run.discharge` call (stdout)."""
     import numpy as np
 
+    from .stats import mean_with_error
     from .store import Store
 
     run, run_id = res.run, res.run_id
@@ -436,8 +431,9 @@ def _run_summary(out, res):
     st = run.engine.state
     print(f"stopped       {res.reason}")
     if sizes.size:
-        se = (f"{sizes.std(ddof=1) / math.sqrt(sizes.size):.2f}" if sizes.size > 1 else "n/a")
-        print(f"avalanches    {sizes.size}  mean s = {sizes.mean():.2f} +- {se} grains "
+        mean, err = mean_with_error(sizes)
+        se = f"{err:.2f}" if err == err else "n/a"
+        print(f"avalanches    {sizes.size}  mean s = {mean:.2f} +- {se} grains "
               f"(standard error; min {sizes.min():.0f}, max {sizes.max():.0f})")
     else:
         print("avalanches    0")

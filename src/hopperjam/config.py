@@ -370,6 +370,20 @@ class Config(BaseModel):
             return self._source_text
         return dumps_toml(self.to_dict())
 
+    def model_copy(self, *, update=None, deep=False) -> "Config":
+        """A copy; with ``update`` ({section: fields} or {section: section model}), a
+        validated one (:meth:`with_overrides`): pydantic's own copy would take
+        ``hopper.D = -3`` unchecked."""
+        if not update:
+            return super().model_copy(deep=deep)
+        sections = {}
+        for name, value in update.items():
+            name = "hopper" if name == "hopper_section" else name
+            if isinstance(value, BaseModel):
+                value = value.model_dump(exclude_none=True)
+            sections[name] = value
+        return self.with_overrides(**sections)
+
     def with_overrides(self, **sections) -> "Config":
         """A new, validated config: this one with the fields given per section replaced,
         e.g. ``cfg.with_overrides(hopper={"D": 3.0, "n_orifices": 2, "w": 5.0},

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import os
 import shutil
 import time
@@ -1014,6 +1013,8 @@ class Run:
         orifice (list), ``checkpoint_time`` [tau] (None before the first)."""
         import numpy as np
 
+        from .stats import mean_with_error
+
         def read(st, rid):
             info = st.run_info(rid)
             sizes = np.array([a["size"] for a in st.avalanches(rid)], float)
@@ -1025,9 +1026,7 @@ class Run:
         n_or = self.config.hopper_section.n_orifices
         per = np.bincount(np.array([e[1] for e in ex], np.int64), minlength=n_or) if ex \
             else np.zeros(n_or, np.int64)
-        return dict(status=info["status"], avalanches=int(sizes.size),
-                    mean_size=float(sizes.mean()) if sizes.size else math.nan,
-                    size_sem=(float(sizes.std(ddof=1) / math.sqrt(sizes.size))
-                              if sizes.size > 1 else math.nan),
-                    exits=[int(c) for c in per],
+        mean, sem = mean_with_error(sizes)
+        return dict(status=info["status"], avalanches=int(sizes.size), mean_size=mean,
+                    size_sem=sem, exits=[int(c) for c in per],
                     checkpoint_time=None if ck is None else float(ck[1]))

@@ -789,7 +789,7 @@ def study_status(out) -> dict:
     "partial" (avalanches or a checkpoint stored, or running now, not finished:
     running, or interrupted), "not started". A folder without a readable study.json
     is a :class:`StudyError`."""
-    from .analysis.core import mean_with_error
+    from .stats import mean_with_error
     from .lock import holder
 
     out = Path(out)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis.core import censored_mean, mean_with_error  # noqa: F401  (this module's API)
+from .stats import censored_mean, mean_with_error  # noqa: F401  (this module's API)
 from .engine import ContactParams, Engine
 from .kernels.contact import contact_time, restitution
 from .kernels.neighbors import brute_force_pairs
@@ -799,7 +799,7 @@ def compare_sizes(a, b, alternative="greater"):
     """
     from scipy.stats import mannwhitneyu
 
-    from .analysis.core import ratio_with_error
+    from .stats import ratio_with_error
 
     a = np.asarray(a, float)
     b = np.asarray(b, float)

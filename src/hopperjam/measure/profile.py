@@ -291,7 +291,7 @@ def profile_report(profiles, names=None):
     Returns (text, ok) with ok = v decays faster than u and T in every profile. u/v
     comes with its standard error, or as a lower bound where v is not resolved from 0
     (:func:`hopperjam.analysis.core.velocity_ratio`)."""
-    from ..analysis.core import format_ratio, velocity_ratio
+    from ..stats import format_ratio, velocity_ratio
 
     lines = []
     ok = True
