@@ -259,3 +259,46 @@ def test_architecture_md_draws_the_layers():
         for p in pats:
             short = p.removeprefix("hopperjam.") if p != "hopperjam" else "hopperjam"
             assert f"`{short}`" in cell, (p, r)
+
+
+def backend_choices(src: Path) -> list:
+    """``module:line`` of every call that picks matplotlib's backend
+    (``matplotlib.use``, ``pyplot.switch_backend``) or sets ``MPLBACKEND``."""
+    found = []
+    for mod, path in modules(src).items():
+        for node in _walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and (
+                    node.func.attr in ("use", "switch_backend")) and isinstance(
+                    node.func.value, ast.Name) and node.func.value.id in (
+                    "matplotlib", "mpl", "plt", "pyplot"):
+                found.append(f"{mod}:{node.lineno}")
+            if isinstance(node, ast.Constant) and node.value == "MPLBACKEND":
+                found.append(f"{mod}:{node.lineno}")
+    return found
+
+
+def test_only_the_command_line_picks_a_matplotlib_backend():
+    """A notebook keeps its backend: no module below the command line picks one, save a
+    study's worker process (its own, drawing to files)."""
+    top = len(LAYERS) - 1
+    picks = [f for f in backend_choices(SRC) if layer_of(f.split(":")[0]) != top]
+    assert [f.split(":")[0] for f in picks] == ["hopperjam.studies"], picks
+
+
+def test_drawing_keeps_the_sessions_backend(tmp_path):
+    """In a session on another backend (here svg), the analysis' axes are drawn there:
+    importing and using the library does not switch it to Agg."""
+    import subprocess
+    import sys
+
+    code = ("import matplotlib\nmatplotlib.use('svg')\n"
+            "import hopperjam as hj, hopperjam.render, hopperjam.validate\n"
+            "import hopperjam.analysis.report, hopperjam.measure.profile\n"
+            "from hopperjam.analysis.core import _Computed\n"
+            "ax = _Computed._axes(None)\n"
+            "ax.figure.savefig('f.svg')\n"
+            "print(matplotlib.get_backend())\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "svg" and (tmp_path / "f.svg").is_file()

@@ -20,6 +20,8 @@ The names below are loaded when first used (``import hopperjam`` itself is light
   :meth:`~Config.with_overrides` gives a validated variant;
 * :class:`Run`: a run folder (:mod:`hopperjam.runs`), :class:`DischargeResult`,
   :class:`RunInterrupted`;
+* :class:`Study`: a sweep of points in a study folder (``Study.from_file(spec, out)``,
+  ``.run(workers=...)``, ``.status()``; :mod:`hopperjam.studies`);
 * :func:`run_profile`, :class:`FlowProfile`: flow profiles above one orifice
   (:mod:`hopperjam.measure.profile`);
 * :mod:`analysis`: the compute objects (``AvalancheStats``, ``S0Fit``,
@@ -37,6 +39,7 @@ _LAZY = {
     "Run": ("hopperjam.runs", "Run"),
     "DischargeResult": ("hopperjam.runs", "DischargeResult"),
     "RunInterrupted": ("hopperjam.runs", "RunInterrupted"),
+    "Study": ("hopperjam.studies", "Study"),
     "run_profile": ("hopperjam.measure.profile", "run_profile"),
     "FlowProfile": ("hopperjam.measure.profile", "FlowProfile"),
     "analysis": ("hopperjam.analysis", None),

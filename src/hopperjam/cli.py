@@ -984,6 +984,7 @@ def main(argv=None) -> int:
     # first: a SIGTERM from here on is a Ctrl-C, and one while the command starts up
     # (its imports: numba's take a second) is one line, not a traceback
     previous = stopsignals.install_sigterm()
+    _figures_to_files()
     try:
         try:
             args = build_parser().parse_args(argv)
@@ -1012,6 +1013,18 @@ def main(argv=None) -> int:
     if rc == 130 and stopsignals.terminated():
         return stopsignals.EXIT_TERMINATED
     return rc
+
+
+def _figures_to_files():
+    """The command line draws its figures to files only: matplotlib's Agg backend, for
+    this process and the study workers it starts (the library itself picks none). In a
+    Python session that already uses pyplot (``main`` called from it), pyplot keeps its
+    backend (switching would close its figures)."""
+    os.environ["MPLBACKEND"] = "Agg"
+    if "matplotlib" in sys.modules and "matplotlib.pyplot" not in sys.modules:
+        import matplotlib
+
+        matplotlib.use("Agg")
 
 
 def _run_command(args) -> int:

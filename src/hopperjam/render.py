@@ -274,9 +274,6 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None, note=None):
     then renamed). ``note(text)``, if given, is told of a time before the first frame
     or after the last (the nearest frame, the first or the last, is drawn for it).
     Times nearest the same frame draw it once. Returns the paths."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     check_options(times, vmax)
@@ -310,8 +307,12 @@ def render_snapshots(run_dir, times=None, out_dir=None, vmax=None, note=None):
 
 
 def _rgb(fig, size=None):
-    fig.canvas.draw()
-    a = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    # (the frame's pixels: an Agg canvas, whatever backend pyplot uses here)
+    canvas = fig.canvas if hasattr(fig.canvas, "buffer_rgba") else FigureCanvasAgg(fig)
+    canvas.draw()
+    a = np.asarray(canvas.buffer_rgba())[..., :3]
     if size is not None and a.shape[:2] != size:  # keep every frame the same size
         b = np.full(size + (3,), 255, np.uint8)
         h, w = min(size[0], a.shape[0]), min(size[1], a.shape[1])
@@ -335,9 +336,6 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
     use MP4 for long movies). ``progress``: a bar over the frames, with an ETA, on
     stderr. Written under a temporary name, then renamed: an interrupted render leaves
     no partial movie."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import imageio.v3 as iio
 
     check_options(vmax=vmax, movie=path, fps=fps, every=every)

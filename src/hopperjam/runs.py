@@ -672,6 +672,7 @@ class Run:
         callable ``(t [tau], KE per grain [m g d])``. Returns the
         :class:`~hopperjam.fill.FillResult` (``settled``, ``ke_per_grain`` [m g d],
         ``height`` [d], ``time`` [tau], ``n_grains``, ``wall_s`` [s]), settled or not.
+        A folder whose run has started is refused (UserError): its fill is the run's.
         A Ctrl-C keeps the fill in DIR/fill.partial.npz and raises
         :class:`~hopperjam.errors.Interrupted` (a KeyboardInterrupt)."""
         from .lock import folder_lock
@@ -680,6 +681,10 @@ class Run:
         hopper = cfg.hopper()
         threads = set_threads(threads if threads is not None else cfg.engine.threads)
         with folder_lock(self.path, f"fill --out {self.path}"):
+            if existing_run(self.path) is not None:  # its fill and config.toml are the run's
+                raise UserError(f"{self.path}: {self.results_path} holds a run started from "
+                                f"the fill there, which a new fill would replace: the run "
+                                f"continues with discharge(); fill another folder")
             check_partial_fill(cfg, hopper, self.path)
             return self._fill(hopper, threads, progress, fill_progress)
 

@@ -955,6 +955,8 @@ def _worker_init(parent: int | None = None):
     if parent is not None:
         _die_with_parent(parent)
     os.environ["NUMBA_NUM_THREADS"] = "1"
+    # a worker draws its figures (a profile's) to files only, off any screen
+    os.environ["MPLBACKEND"] = "Agg"
     # numba may be imported already (unpickling this initializer imports hopperjam) and
     # have read the machine's default; reload its config now, before any thread is
     # launched: numba reloads it at every compile and refuses a pool size that changed
@@ -1339,6 +1341,11 @@ class Study:
         with folder_lock(self.out, f"study run --out {self.out}"):
             return self._run(workers=workers, scheduler=scheduler, client=client,
                              progress=progress, log=log, estimate=estimate)
+
+    def status(self) -> dict:
+        """The state of every point in the study folder (:func:`study_status`):
+        {'points': [...], 'totals': {...}}."""
+        return study_status(self.out)
 
     def _run(self, *, workers, scheduler, client, progress, log, estimate) -> dict:
         from tqdm import tqdm

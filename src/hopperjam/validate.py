@@ -884,9 +884,6 @@ def plot_avalanche_check(res, path):
     at each D, drawn in (b) dash-dotted over the D of ``single`` and ``single_wide``.
     Sizes in grains, lengths in d. Writes ``path`` (any format matplotlib knows, by its
     suffix) and returns the Figure."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     single = [p for p in res.get("single", []) if p["n"]]

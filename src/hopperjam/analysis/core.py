@@ -39,9 +39,6 @@ class _Computed:
     @staticmethod
     def _axes(ax):
         if ax is None:
-            import matplotlib
-
-            matplotlib.use("Agg", force=False)
             import matplotlib.pyplot as plt
 
             _, ax = plt.subplots(figsize=(4.5, 3.5))

@@ -265,9 +265,6 @@ def _schematic(ax):
 
 def make_figures(res: Results, out=None) -> list[Path]:
     """Write the figures as PNG and PDF into ``out`` (default STUDY/figures/)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     out = Path(out) if out is not None else res.study / "figures"

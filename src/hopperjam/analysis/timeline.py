@@ -226,9 +226,6 @@ def timeline_figure(tl: RunTimeline, path=None, title: str = ""):
     with the events, the orifices' flowing / jammed strips, and the avalanche sizes;
     saved to ``path`` if given (any format matplotlib writes, by its suffix). Returns
     the Figure."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     fig, (a, s, b) = plt.subplots(3, 1, figsize=(7.5, 6.5), sharex=True,

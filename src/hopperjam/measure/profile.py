@@ -253,9 +253,6 @@ def _parse_meta(s):
 def profile_figure(profiles, labels=None):
     """Fig. 3c-e style: v, u, T against x (top row) and the same normalised by their
     x = 0 values (bottom row), one curve per profile. Returns the Figure."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.5), constrained_layout=True)
