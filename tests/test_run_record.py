@@ -155,3 +155,42 @@ def test_a_library_run_interrupted_then_resumed_gives_the_recorded_sequence(api_
     res = hj.Run.open(tmp_path / "run").discharge(progress=False)
     assert res.status == "done"
     assert _results(tmp_path / "run") == RECORD
+
+
+def test_the_folder_contract_refuses_what_it_would_break(tmp_path):
+    """Run.create on a folder that holds a run, a study or a profile, Run.open of no
+    folder or no run, and fill() into a started run's folder: one-line UserErrors (kinds
+    of HopperjamError), nothing written."""
+    import hopperjam as hj
+    from hopperjam.store import Store
+
+    cfg = hj.load_config(RECORD["config"])
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with Store(run_dir / "results.sqlite") as st:
+        st.new_run("discharge", RECORD["config"], 3, "x")
+    (run_dir / "config.toml").write_text(RECORD["config"])
+    with pytest.raises(hj.UserError, match="already holds a run"):
+        hj.Run.create(run_dir, cfg)
+    with pytest.raises(hj.HopperjamError, match="holds a run started from the fill there"):
+        hj.Run.open(run_dir).fill(threads=1, progress=False)
+    assert not (run_dir / "fill.ckpt.npz").exists()
+    study = tmp_path / "study"
+    study.mkdir()
+    (study / "study.json").write_text("{}")
+    with pytest.raises(hj.UserError, match="a study folder"):
+        hj.Run.create(study, cfg)
+    prof = tmp_path / "prof"
+    prof.mkdir()
+    with Store(prof / "results.sqlite") as st:
+        st.new_run("profile", "{}", 0, "x")
+    with pytest.raises(hj.UserError, match="a profile folder"):
+        hj.Run.create(prof, cfg)
+    with pytest.raises(hj.UserError, match="no such directory"):
+        hj.Run.open(tmp_path / "none")
+    with pytest.raises(hj.UserError, match="no run in"):
+        hj.Run.open(study)
+    with pytest.raises(hj.ConfigError, match=r"hopper\.D = -3"):
+        hj.Run.create(tmp_path / "bad", {"hopper": {"width": 12.0, "wall_height": 14.4,
+                                                     "D": -3.0}, "fill": {"height": 9.6}})
+    assert not (tmp_path / "bad").exists()
