@@ -40,10 +40,13 @@ packing: the ``[grains]``, ``[contact]`` (mu included), ``[hopper]`` (width, hei
 n_orifices, w, ...) and ``[fill]`` sections; the fill key is a hash of those sections,
 so in practice there is one fill per point geometry, friction and seed, reused by a
 resumed point and by points that differ only in their stopping rule, protocol or
-``[run]`` settings. Points run in chunks of avalanches (``hopperjam run``, then
-``hopperjam run --resume`` with a higher ``run.n_avalanches``) until the stopping rule
-is met, so resumption, checkpoints and the results database come from the run machinery
-(:mod:`hopperjam.cli`, :mod:`hopperjam.protocol`).
+``[run]`` settings. Points run in chunks of avalanches (one
+:meth:`hopperjam.runs.Run.discharge` call each, with the chunk's ``n_avalanches``; the
+first starts the run, the next resume it) until the stopping rule is met, so
+resumption, checkpoints and the results database come from the run machinery
+(:mod:`hopperjam.runs`, :mod:`hopperjam.protocol`); a fill is
+:meth:`~hopperjam.runs.Run.fill` in its folder. Their lines go to the folder's
+``log.txt``.
 
 Units: lengths in d, time in tau = sqrt(d/g), avalanche sizes in grains.
 """
@@ -54,7 +57,6 @@ import hashlib
 import json
 import math
 import os
-import re
 import sqlite3
 import sys
 import time
@@ -532,12 +534,7 @@ def profile_configs(spec: StudySpec, spec_path=None) -> list[tuple[float, dict]]
 
 
 # ------------------------------------------------------------- TOML text
-def dumps_toml(cfg: dict) -> str:
-    import tomli_w
-
-    clean = {k: {kk: vv for kk, vv in v.items() if vv is not None} if isinstance(v, dict) else v
-             for k, v in cfg.items() if v is not None}
-    return tomli_w.dumps(clean)
+from .config import dumps_toml  # noqa: E402,F401  (the one TOML writer of a config)
 
 
 
@@ -601,13 +598,24 @@ def _time_since_fill(pdir, t_checkpoint: float):
         return float(t_checkpoint) - float(f["time"])
 
 
-def _call_cli(argv, log: Path) -> int:
-    """hopperjam.cli.main(argv) with stdout/stderr appended to ``log``."""
-    from . import cli
+class _Log:
+    """A point's or fill's ``log.txt``: what its :class:`~hopperjam.runs.Run` says
+    (``note``), then how the call ended; appended to, one line at a time."""
 
-    with open(log, "a") as fh, contextlib.redirect_stdout(fh), contextlib.redirect_stderr(fh):
-        print(f"$ hopperjam {' '.join(map(str, argv))}", flush=True)
-        return cli.main([str(a) for a in argv])
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def note(self, line):
+        with open(self.path, "a") as fh:
+            fh.write(f"{line}\n")
+
+    def error(self, e) -> str:
+        """Log ``e`` as the command line would say it; returns that line."""
+        from .errors import one_line
+
+        msg = one_line(e)
+        self.note(f"hopperjam: error: {msg}")
+        return msg
 
 
 def _last_error(log: Path) -> str:
@@ -655,22 +663,36 @@ def avalanche_point_task(kw: dict) -> dict:
 
 @_task
 def fill_task(fdir: str, config_text: str) -> dict:
-    """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists)."""
+    """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists) with
+    :meth:`hopperjam.runs.Run.fill` (one thread; an interrupted fill's
+    ``fill.partial.npz`` is continued); its lines go to ``fdir/log.txt``."""
+    from .config import load_config
+    from .errors import REPORTED
+    from .runs import FILL_CHECKPOINT, Run
+
     fdir = Path(fdir)
-    ck = fdir / "fill.ckpt.npz"
+    ck = fdir / FILL_CHECKPOINT
     if ck.is_file():
         return {"fill": str(fdir), "skipped": True}
     fdir.mkdir(parents=True, exist_ok=True)
     cfg = fdir / "fill-config.toml"
     write_atomic(cfg, config_text)
+    log = _Log(fdir / "log.txt")
+    log.note(f"$ hopperjam fill {cfg} --out {fdir} --threads 1 (Run.fill)")
     t0 = time.perf_counter()
-    rc = _call_cli(["fill", cfg, "--out", fdir, "--threads", 1, "--quiet"], fdir / "log.txt")
-    if rc == 130 and external_stop():  # told to stop (a Dask task): the fill kept its state
-        return {"fill": str(fdir), "skipped": False, "interrupted": True}
-    if rc == 1:  # not settled: the run refuses it; fail the dependent points clearly
+    try:
+        res = Run(fdir, load_config(cfg), config_path=cfg, note=log.note).fill(
+            threads=1, progress=False)
+    except KeyboardInterrupt:
+        if external_stop():  # told to stop (a Dask task): the fill kept its state
+            return {"fill": str(fdir), "skipped": False, "interrupted": True}
+        raise RuntimeError(f"fill {fdir}: interrupted (see {fdir}/log.txt)") from None
+    except REPORTED as e:
+        raise RuntimeError(f"fill {fdir}: {log.error(e)}") from None
+    log.note(f"fill: {res.n_grains} grains, KE per grain {res.ke_per_grain:.3g} mgd "
+             f"({'settled' if res.settled else 'NOT settled'}), {res.wall_s:.1f} s wall")
+    if not res.settled:  # the run refuses it; fail the dependent points clearly
         raise RuntimeError(f"fill {fdir}: did not settle within fill.t_max (see {fdir}/log.txt)")
-    if rc != 0 or not ck.is_file():
-        raise RuntimeError(f"fill {fdir}: {_last_error(fdir / 'log.txt')}")
     return {"fill": str(fdir), "skipped": False, "wall_s": time.perf_counter() - t0}
 
 
@@ -678,11 +700,17 @@ def fill_task(fdir: str, config_text: str) -> dict:
 def point_task(pdir: str, stop: dict) -> dict:
     """Run (or continue) one point until its stopping rule says done; returns
     {'key', 'n', 'mean', 'rse', 'reason', 'wall_s'}. The point folder holds
-    ``config.toml`` (written by :meth:`Study.prepare`, ``run.fill_checkpoint`` set)."""
+    ``config.toml`` (written by :meth:`Study.prepare`, ``run.fill_checkpoint`` set); each
+    chunk is one :meth:`hopperjam.runs.Run.discharge` call with the chunk's target
+    (one thread), whose lines go to ``pdir/log.txt``."""
+    from .config import load_config
+    from .errors import REPORTED
+    from .runs import Run
+
     pdir = Path(pdir)
     rule = Stop.model_validate(stop)
     cfg_path = pdir / "config.toml"
-    log = pdir / "log.txt"
+    log = _Log(pdir / "log.txt")
     t0 = time.perf_counter()
     reason = None
     while True:
@@ -695,19 +723,21 @@ def point_task(pdir: str, stop: dict) -> dict:
         if st["status"] == "done" and _budget_spent(st["t_used"], rule):
             reason = "budget"
             break
-        text = cfg_path.read_text()
-        text = re.sub(r"(?m)^n_avalanches = \d+$", f"n_avalanches = {target}", text)
-        write_atomic(cfg_path, text)
-        if st["status"] is None:
-            argv = ["run", cfg_path, "--out", pdir, "--threads", 1, "--quiet"]
-        else:
-            argv = ["run", "--resume", pdir, "--threads", 1, "--quiet"]
-        rc = _call_cli(argv, log)
-        if rc == 130 and external_stop():  # told to stop (a Dask task): committed there
-            reason = "interrupted"
-            break
-        if rc != 0:
-            raise RuntimeError(_last_error(log))  # (the study says which point)
+        log.note(f"$ hopperjam run {'--resume ' if st['status'] is not None else ''}{pdir} "
+                 f"--threads 1 (Run.discharge, n_avalanches = {target})")
+        try:
+            run = Run(pdir, load_config(cfg_path), config_path=cfg_path, note=log.note)
+            res = run.discharge(n_avalanches=target, threads=1, progress=False)
+        except KeyboardInterrupt as e:
+            if getattr(e, "message", None):  # (RunInterrupted: what the database holds)
+                log.note(e.message)
+            if external_stop():  # told to stop (a Dask task): committed there
+                reason = "interrupted"
+                break
+            raise RuntimeError(f"interrupted (see {log.path})") from None
+        except REPORTED as e:
+            raise RuntimeError(log.error(e)) from None  # (the study says which point)
+        log.note(f"stopped       {res.reason}")
         after = read_point(pdir)
         if len(after["sizes"]) < target and after["status"] == "done":
             reason = "budget"  # run.max_time reached
@@ -759,7 +789,7 @@ def study_status(out) -> dict:
     "partial" (avalanches or a checkpoint stored, or running now, not finished:
     running, or interrupted), "not started". A folder without a readable study.json
     is a :class:`StudyError`."""
-    from .analysis.core import mean_with_error
+    from .stats import mean_with_error
     from .lock import holder
 
     out = Path(out)
@@ -832,7 +862,7 @@ def study_status(out) -> dict:
     totals["avalanches"] = sum(r["n"] for r in rows)
     fills = {m.get("fill_key") for m in idx["points"]} - {None}
     totals["fills"] = len(fills)
-    from .cli import PARTIAL_FILL
+    from .runs import PARTIAL_FILL
 
     made = {k for k in fills if (out / "fills" / k / "fill.ckpt.npz").is_file()}
     totals["fills_made"] = len(made)
@@ -925,6 +955,8 @@ def _worker_init(parent: int | None = None):
     if parent is not None:
         _die_with_parent(parent)
     os.environ["NUMBA_NUM_THREADS"] = "1"
+    # a worker draws its figures (a profile's) to files only, off any screen
+    os.environ["MPLBACKEND"] = "Agg"
     # numba may be imported already (unpickling this initializer imports hopperjam) and
     # have read the machine's default; reload its config now, before any thread is
     # launched: numba reloads it at every compile and refuses a pool size that changed
@@ -1309,6 +1341,11 @@ class Study:
         with folder_lock(self.out, f"study run --out {self.out}"):
             return self._run(workers=workers, scheduler=scheduler, client=client,
                              progress=progress, log=log, estimate=estimate)
+
+    def status(self) -> dict:
+        """The state of every point in the study folder (:func:`study_status`):
+        {'points': [...], 'totals': {...}}."""
+        return study_status(self.out)
 
     def _run(self, *, workers, scheduler, client, progress, log, estimate) -> dict:
         from tqdm import tqdm

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis.core import censored_mean, mean_with_error  # noqa: F401  (this module's API)
+from .stats import censored_mean, mean_with_error  # noqa: F401  (this module's API)
 from .engine import ContactParams, Engine
 from .kernels.contact import contact_time, restitution
 from .kernels.neighbors import brute_force_pairs
@@ -599,7 +599,7 @@ def _start_point(store, name, hopper, height, params, seed, ke_fill, threads,
     opened, nothing committed), wall time [s] used before)."""
     import json
 
-    from .cli import code_version
+    from .runs import code_version
     from .fill import fill
     from .protocol.run import load_run
 
@@ -799,7 +799,7 @@ def compare_sizes(a, b, alternative="greater"):
     """
     from scipy.stats import mannwhitneyu
 
-    from .analysis.core import ratio_with_error
+    from .stats import ratio_with_error
 
     a = np.asarray(a, float)
     b = np.asarray(b, float)
@@ -884,9 +884,6 @@ def plot_avalanche_check(res, path):
     at each D, drawn in (b) dash-dotted over the D of ``single`` and ``single_wide``.
     Sizes in grains, lengths in d. Writes ``path`` (any format matplotlib knows, by its
     suffix) and returns the Figure."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     single = [p for p in res.get("single", []) if p["n"]]
