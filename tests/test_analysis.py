@@ -217,7 +217,7 @@ def test_figures_and_report(tmp_path):
         s0 = 0.5 * math.exp(0.26 * D * D)
         pts.append(_point(D, 0.0, 1, rng.exponential(s0, 200)))
         profs.append(read_profile(_write_profile(tmp_path / f"p{D}.csv", D, xmax=45)))
-        for w in (2.5, 12.0, 25.0):
+        for w in (2.5, 12.0, 18.0, 25.0):
             pts.append(_point(D, w, 2, rng.exponential(2 * s0 * (1 + 20 / w), 100)))
     st = AvalancheStats().compute(pts)
     s0f = S0Fit().compute(st)
@@ -234,11 +234,49 @@ def test_figures_and_report(tmp_path):
     assert rows[0][0].startswith("s0 ~ exp(0.26 D^2)")
     assert f"{s0f.fit['C']:.3f}" in rows[0][1]
     small = [r for r in rows if "order of magnitude" in r[0]][0]
-    assert "at w = 2.5 d" in small[1] and small[2].startswith("enhanced")
+    assert "at w = 2.5 d" in small[1] and small[2].startswith("agrees (above 1, one-sided p")
     collapse = [r for r in rows if r[0].startswith("collapse")][0]
     assert "w = 25: chi2/dof" in collapse[1]
     rep = write_report(res, figs).read_text()
     assert "| the paper says | we get | verdict |" in rep and "figures/fig4.png" in rep
+    assert "within 2 standard errors of the paper's value and its relative error is below " \
+           "30 %" in rep
+    # two gaps above fit_w_min only: no Fig. 4, a sentence instead (and an old one removed)
+    few = [p for p in pts if p.w != 18.0]
+    st2 = AvalancheStats().compute(few)
+    gap2 = GapDependence().compute(st2, S0Fit().compute(st2))
+    res2 = Results(tmp_path, {"collapse_w_min": 20.0, "fit_w_min": 10.0}, st2, S0Fit().compute(st2),
+                   SizeDistribution().compute(st2), gap2, fp,
+                   FlowCorrelation(w_min=10.0).compute(gap2, fp))
+    figs2 = make_figures(res2, tmp_path / "figures")
+    assert not any(p.stem == "fig4" for p in figs2)
+    assert not (tmp_path / "figures" / "fig4.png").exists()
+    rep2 = write_report(res2, figs2).read_text()
+    assert "Fig. 4 (s_m against u(w) and T(w)) is not drawn: gaps above fit_w_min with a " \
+           "profile (D = 3 d: 2, D = 3.5 d: 2): fewer than 3" in rep2
+    fig4_row = [r for r in comparison(res2) if "Fig. 4c, d" in r[0]][0]
+    assert fig4_row[2].startswith("not measured")
+
+
+def test_verdict_rule():
+    """'agrees' only within 2 se and below 30 % relative error; imprecise measurements say
+    so with their relative error; a precise one further off says how far; one-sided tests
+    at p < 0.01."""
+    from hopperjam.analysis.core import agreement, one_sided
+
+    assert agreement(0.25, 0.02, 0.26)[0] == "agrees"
+    v, det = agreement(0.186, 0.116, 0.26)  # issue 41's C: 62 % relative error
+    assert v == "not measured precisely enough" and det == "relative error 62 %"
+    v, det = agreement(0.40, 0.03, 0.26)
+    assert v == "disagrees" and det.startswith("4.7 se")
+    assert agreement(0.30, 0.05, 0.26)[0] == "agrees"  # 0.8 se, 17 %
+    assert agreement(150.0, 30.0, 100.0, tol=0.5)[0] == "agrees"  # "about 100"
+    assert agreement(float("nan"), 1.0, 1.0)[0] == "not measured"
+    assert one_sided(1.91, 0.17, 1.0)[0] == "shown"
+    v, p = one_sided(2.39, 1.36, 1.0)  # issue 41's seed-1 w = 2.5 d point
+    assert v == "not measured precisely enough" and 0.1 < p < 0.2
+    assert one_sided(0.40, 0.22, 1.0)[0] == "the opposite shown"
+    assert one_sided(1.0, 0.0, 1.0)[0] == "not measured precisely enough"
 
 
 def test_unfinished_avalanche_columns():

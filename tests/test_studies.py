@@ -583,6 +583,44 @@ def test_profile_task_with_a_stand_in_module(tmp_path, monkeypatch):
     assert [f.parent.name for f in profile_files(out)] == ["D2.5", "D3"]
 
 
+def _check_verdicts(rep: str):
+    """The report's verdicts follow its stated rule on its own printed numbers: C of s0(D)
+    "agrees" only within 2 se of 0.26 with a relative error below 30 %, "not measured
+    precisely enough" at 30 % or more, else "disagrees"; s_m/s0 at the smallest gap
+    "agrees" (above 1) only at a one-sided p < 0.01, "disagrees" when below 1 at that
+    level, else "not measured precisely enough"."""
+    import re
+
+    from scipy.stats import norm
+
+    rows = [ln.split(" | ") for ln in rep.splitlines() if ln.startswith("| ") and
+            not ln.startswith("| the paper says") and not ln.startswith("| ---")]
+    rows = [(a.lstrip("| "), b, c.rstrip(" |")) for a, b, c in rows]
+    seen = 0
+    for say, got, verdict in rows:
+        if say.startswith("s0 ~ exp(0.26 D^2)") and "exp((" in got:
+            C, dC = map(float, re.search(r"exp\(\(([-\d.e]+) \+- ([\d.e]+|nan|inf)\) D\^2",
+                                          got).groups())
+            rel = dC / abs(C) if C else float("inf")
+            want = ("not measured precisely enough" if not rel < 0.30 else
+                    "agrees" if abs(C - 0.26) <= 2 * dC else "disagrees")
+            assert verdict.startswith(want), (got, verdict)
+            seen += 1
+        if say.startswith("s_m larger than s0"):
+            R, E = map(float, re.search(r"s_m/s0 = ([-\d.e]+) \+- ([\d.e]+|nan|inf)",
+                                        got).groups())
+            p = norm.sf((R - 1) / E) if E > 0 else float("nan")
+            want = ("agrees" if p < 0.01 else "disagrees" if 1 - p < 0.01 else
+                    "not measured precisely enough")
+            assert verdict.startswith(want), (got, verdict)
+            seen += 1
+        head = verdict.split(" (")[0]
+        assert head in ("agrees", "disagrees", "not measured precisely enough", "not measured",
+                        "unjams seen", "no unjam recorded", "see chi2/dof", "see the fits",
+                        "agrees that u/v grows") or verdict.startswith("not measured:"), verdict
+    assert seen == 2, rows
+
+
 @pytest.mark.slow
 def test_reproduce_tiny_end_to_end(tmp_path):
     """hopperjam reproduce on a tiny spec: study, analysis, figures, report (slow)."""
@@ -600,8 +638,12 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     rep = (out / "report.md").read_text()
     assert "| the paper says | we get | verdict |" in rep
-    for n in ("fig2", "fig3", "fig4", "sizes"):
+    for n in ("fig2", "fig3", "sizes"):
         assert (out / "figures" / f"{n}.png").stat().st_size > 1000
+    # no profiles, two gaps: Fig. 4 is a sentence, not an empty figure
+    assert not (out / "figures" / "fig4.png").exists()
+    assert "Fig. 4 (s_m against u(w) and T(w)) is not drawn: no profiles" in rep
+    _check_verdicts(rep)
     from hopperjam.analysis import load_points
 
     pts = load_points(out)

@@ -60,7 +60,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
@@ -253,6 +253,12 @@ class Analysis(_S):
         "Exponential-tail fit of the distribution of s/<s> above this value [-]."))
     collapse_w_min: float = Field(20.0, ge=0.0, description=(
         "The report checks the collapse of s_m/s0 for w > collapse_w_min [d] (paper: 20 d)."))
+    estimator: Literal["censored", "finished"] = Field("censored", description=(
+        "The mean avalanche size behind the headline numbers, fits, verdicts and figures [-]: "
+        "`censored`, (sum of the sizes + the exits of the avalanche each fill's budget cut "
+        "off) / n, the exponential MLE that counts the unfinished avalanche, which a fixed "
+        "budget does not bias low; `finished`, the mean of the finished avalanches only, "
+        "biased low when a budget holds few avalanches (docs/conventions.md)."))
 
 
 class StudySpec(_S):

@@ -160,6 +160,23 @@ def censored_mean(s, open_) -> float:
     return (float(s.sum()) + float(open_)) / s.size if s.size else math.nan
 
 
+def censored_mean_with_error(s, open_) -> tuple[float, float]:
+    """:func:`censored_mean` of the sizes ``s`` with the ``open_`` exits of the avalanches
+    the budget cut off, and its standard error: the larger of the exponential MLE's,
+    mean / sqrt(n) (n finished avalanches), and the sample error std(s)/sqrt(n) scaled
+    to this mean (sizes more spread than exponential, e.g. fills that differ); nan
+    where there are fewer than two sizes."""
+    s = np.asarray(s, float)
+    mean = censored_mean(s, open_)
+    if s.size < 2:
+        return mean, math.nan
+    fin, se_fin = mean_with_error(s)
+    se = mean / math.sqrt(s.size)
+    if fin > 0 and se_fin == se_fin:
+        se = max(se, se_fin * mean / fin)
+    return mean, float(se)
+
+
 def censored_interval(s, open_, conf: float = 0.95) -> tuple[float, float]:
     """Confidence interval [grains] of the mean of exponential sizes from the finished
     avalanches ``s`` and the ``open_`` exits of those the budget cut off: with the
@@ -275,6 +292,57 @@ def ratio_with_error(a, se_a, b, se_b) -> tuple[float, float]:
     return ratio, abs(ratio) * rel
 
 
+# --------------------------------------------------------------- verdicts
+#: the report's rule for "agrees": within AGREE_SE standard errors of the paper's value
+#: and a relative standard error below AGREE_REL; "above" / "below" a reference: a
+#: one-sided p below SIGNIFICANT_P (normal errors)
+AGREE_SE = 2.0
+AGREE_REL = 0.30
+SIGNIFICANT_P = 0.01
+
+
+def agreement(value, se, ref, *, tol=0.0) -> tuple[str, str]:
+    """(verdict, detail) of a measurement ``value`` +- ``se`` against the paper's ``ref``
+    (``tol``: the paper's own looseness, e.g. 0.5 for "about 100", as a fraction of ref).
+
+    * "agrees": |value - ref| <= AGREE_SE se + tol |ref| and se / |value| < AGREE_REL;
+    * "not measured precisely enough": se / |value| >= AGREE_REL (or se unknown), with
+      the relative error, since then a 2-se band holds almost anything;
+    * "disagrees": otherwise, with the distance in standard errors beyond the tolerance.
+    """
+    value, se, ref = float(value), float(se), float(ref)
+    if not math.isfinite(value):
+        return "not measured", "no value"
+    rel = se / abs(value) if value and math.isfinite(se) else math.inf
+    if not rel < AGREE_REL:
+        return ("not measured precisely enough",
+                f"relative error {100 * rel:.0f} %" if math.isfinite(rel) else "no error")
+    dist = max(abs(value - ref) - tol * abs(ref), 0.0) / se if se > 0 else math.inf
+    if dist <= AGREE_SE:
+        return "agrees", f"{abs(value - ref) / se:.1f} se from the paper's, relative error " \
+                         f"{100 * rel:.0f} %"
+    return "disagrees", f"{dist:.1f} se from the paper's{' range' if tol else ''}"
+
+
+def one_sided(value, se, ref, *, above=True) -> tuple[str, float]:
+    """(verdict, p) of "``value`` is above ``ref``" (``above``; else below) from a
+    measurement +- ``se`` (normal errors): p = P(Z > (value - ref)/se). "shown" when p <
+    SIGNIFICANT_P, "the opposite shown" when the other one-sided p is, else "not measured
+    precisely enough"."""
+    from scipy.stats import norm
+
+    value, se, ref = float(value), float(se), float(ref)
+    if not (math.isfinite(value) and math.isfinite(se) and se > 0):
+        return "not measured precisely enough", math.nan
+    z = (value - ref) / se if above else (ref - value) / se
+    p = float(norm.sf(z))
+    if p < SIGNIFICANT_P:
+        return "shown", p
+    if float(norm.cdf(z)) < SIGNIFICANT_P:
+        return "the opposite shown", p
+    return "not measured precisely enough", p
+
+
 # --------------------------------------------------------- AvalancheStats
 class AvalancheStats(_Computed):
     """Per point (seeds pooled when ``pool_seeds``): number of avalanches n, mean size
@@ -285,8 +353,11 @@ class AvalancheStats(_Computed):
     mean_s_cens = (sum of the sizes + open_s) / n, the maximum-likelihood
     mean of exponentially distributed sizes with the unfinished avalanches taken as
     right-censored (:func:`censored_mean`; biased high by about 1/n, as <s> is biased
-    low only for fills of few avalanches, :func:`budget_bias`; the figures and fits use
-    <s>), open_matters: whether the two differ by more than <s>'s standard error
+    low only for fills of few avalanches, :func:`budget_bias`), mean_s_fin and se_s_fin:
+    <s> of the finished avalanches and its error, estimator: which of the two mean_s,
+    se_s, s_m, se_s_m and rse are (``estimator`` = "finished", the default: <s>;
+    "censored": mean_s_cens with :func:`censored_mean_with_error`'s error; the study
+    report's headline, fits and figures use "censored"), open_matters: whether the two differ by more than <s>'s standard error
     (:func:`open_matters`: the point wants a longer budget), ci_lo and ci_hi: the 95 %
     confidence interval of the mean counting the unfinished exits
     (:func:`censored_interval`, for points of few avalanches), grains: the
@@ -297,9 +368,16 @@ class AvalancheStats(_Computed):
     an orifice per jam of it, is <s> for one orifice; nan where a fill's unjams are not
     known). Sizes in grains."""
 
-    def __init__(self, pool_seeds: bool = True, min_avalanches: int = 1):
+    ESTIMATORS = ("finished", "censored")
+
+    def __init__(self, pool_seeds: bool = True, min_avalanches: int = 1,
+                 estimator: str = "finished"):
+        if estimator not in self.ESTIMATORS:
+            raise AnalysisError(f"AvalancheStats estimator = {estimator!r}: one of "
+                                f"{', '.join(self.ESTIMATORS)}")
         self.pool_seeds = pool_seeds
         self.min_avalanches = int(min_avalanches)
+        self.estimator = estimator
 
     def compute(self, points: list[PointData]):
         groups = {}
@@ -313,9 +391,11 @@ class AvalancheStats(_Computed):
             if s.size < self.min_avalanches:
                 continue
             n_or = ps[0].n_orifices
-            mean, se = mean_with_error(s)
+            mean_f, se_f = mean_with_error(s)
             spread = fill_spread([p.sizes for p in ps])
             opened = sum(p.open_size for p in ps)
+            mean, se = ((mean_f, se_f) if self.estimator == "finished"
+                        else censored_mean_with_error(s, opened))
             ci = censored_interval(s, opened)
             split = dict(g=math.nan, g_err=math.nan, k=math.nan, u_frac=math.nan)
             if all(p.unjams is not None for p in ps) and s.size:
@@ -328,7 +408,8 @@ class AvalancheStats(_Computed):
                              open_s=int(opened),
                              grains=min((p.grains for p in ps if p.grains), default=None),
                              mean_s_cens=censored_mean(s, opened),
-                             open_matters=open_matters(s.size, se, opened),
+                             mean_s_fin=mean_f, se_s_fin=se_f, estimator=self.estimator,
+                             open_matters=open_matters(s.size, se_f, opened),
                              ci_lo=ci[0], ci_hi=ci[1],
                              se_fills=spread["se"], p_fills=spread["p"], **split))
         self._rows = rows
@@ -752,6 +833,15 @@ class FlowProfiles(_Computed):
     def profiles(self) -> dict:
         self._need()
         return self._p
+
+    def ratio_at(self, D, x) -> dict:
+        """:func:`velocity_ratio` (u/v with its error) of the profile of orifice D [d] at x
+        [d] from the orifice centre (the nearest bin), plus ``x`` (that bin's)."""
+        self._need()
+        p = self._p[D]
+        k = int(np.argmin(np.abs(p.x - float(x))))
+        r = velocity_ratio(p.u[k], p.u_err[k], p.v[k], p.v_err[k])
+        return dict(r, x=float(p.x[k]), v=float(p.v[k]), v_err=float(p.v_err[k]))
 
     def plot(self, ax=None, quantity: str = "v"):
         """One of Fig. 3c (v), 3d (u), 3e (T) against x >= 0, or ``u/v`` (only where v

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from ..outpaths import save_atomic
-from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
-                   S0Fit, SizeDistribution, format_ratio, load_points)
+from .core import (AGREE_REL, AGREE_SE, SIGNIFICANT_P, AnalysisError, AvalancheStats,
+                   FlowCorrelation, FlowProfiles, GapDependence, S0Fit, SizeDistribution,
+                   agreement, format_ratio, load_points, one_sided)
 
 
 @dataclass
@@ -66,19 +67,21 @@ def analyze(study) -> Results:
     study = Path(study)
     st = _settings(study)
     pts = load_points(study)
-    stats = AvalancheStats().compute(pts)
+    stats = AvalancheStats(estimator=st.get("estimator", "censored")).compute(pts)
     if not stats.rows:
         raise AnalysisError(f"{study}: no point has avalanches yet")
     res = Results(study, st, stats)
-    cens = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (<s> = {r['mean_s']:.0f}, <s>c = "
-            f"{r['mean_s_cens']:.0f}, se {r['se_s']:.0f})" for r in stats.rows
+    cens = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (finished only {r['mean_s_fin']:.0f}, "
+            f"censored {r['mean_s_cens']:.0f}, se {r['se_s_fin']:.0f})" for r in stats.rows
             if r["open_matters"]]
     if cens:
-        res.notes.append("censored by the budget (D/w/n_orifices): the avalanches left "
-                         "unfinished move the mean by more than its standard error; <s> "
-                         "(finished avalanches) and <s>c (the unfinished counted as "
-                         "censored) bracket it, so a longer budget would narrow it: "
-                         + ", ".join(cens))
+        res.notes.append("cut off by the budget (D/w/n_orifices): the avalanches left "
+                         "unfinished move the mean by more than its standard error; the mean "
+                         "of the finished avalanches alone would be biased low there, which is "
+                         "why the headline uses " + ("the censored estimate" if
+                                                     stats.estimator == "censored" else
+                                                     "(here, by choice) the finished ones")
+                         + "; a longer budget would narrow it: " + ", ".join(cens))
     # an avalanche larger than the hopper's contents on average: its grains pass the
     # orifice more than once per avalanche (docs/validation.md, the wider hoppers at D = 4 d)
     big = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (<s> = {r['mean_s']:.0f} > "
@@ -164,19 +167,20 @@ def _uv(row) -> str:
 
 def tables_text(res: Results) -> str:
     """The tables as plain text (what ``hopperjam analyze`` prints)."""
+    est = getattr(res.stats, "estimator", "finished")
     L = [f"study {res.study}", "",
-         "points (sizes in grains; se = standard error; se_f = <s>'s se counted over fills "
-         "(seeds), where there are two or more; open = exits of the avalanches left "
-         "unfinished at the end, summed over fills, not counted; <s>c = (sum s + open) / n, "
-         "the exponential MLE with them censored):",
+         f"points (sizes in grains; <s>, s_m and their se: {_ESTIMATOR_TEXT[est]}; se_f = the "
+         "finished avalanches' <s> se counted over fills (seeds), where there are two or more; "
+         "open = exits of the avalanches left unfinished at the end, summed over fills; "
+         "<s>fin = the mean of the finished avalanches alone):",
          f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'n':>5} {'<s>':>9} {'se':>8} {'se_f':>8} "
-         f"{'s_m':>9} {'se':>8} {'rse':>6} {'open':>6} {'<s>c':>7}"]
+         f"{'s_m':>9} {'se':>8} {'rse':>6} {'open':>6} {'<s>fin':>7}"]
     for r in res.stats.rows:
         L.append(f"{r['D']:>5g} {r['w']:>6g} {r['n_orifices']:>4d} {r['mu']:>5g} {r['n']:>5d} "
                  f"{_f(r['mean_s'], '.1f'):>9} {_f(r['se_s'], '.1f'):>8} "
                  f"{_f(r['se_fills'], '.1f'):>8} "
                  f"{_f(r['s_m'], '.1f'):>9} {_f(r['se_s_m'], '.1f'):>8} {_f(r['rse'], '.2f'):>6} "
-                 f"{r['open_s']:>6d} {_f(r['mean_s_cens'], '.1f'):>7}")
+                 f"{r['open_s']:>6d} {_f(r['mean_s_fin'], '.1f'):>7}")
     if res.s0 is not None:
         f = res.s0.fit
         L += ["", "s0(D) = A exp(C D^2):" + (
@@ -220,13 +224,41 @@ def tables_text(res: Results) -> str:
 
 
 # --------------------------------------------------------------- figures
-def _save(fig, out: Path, name: str) -> list[Path]:
-    from matplotlib.ticker import LogFormatter
+def plain_log_ticks(ax):
+    """Label the log axes of ``ax`` in plain numbers ("0.6", "20", "300": not "6e-01"):
+    decades always, and 2 and 5 times a decade where an axis spans less than about two
+    decades."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
 
-    for ax in fig.axes:  # minor log ticks labelled in plain numbers (within a decade or so)
-        if ax.get_yscale() == "log":
-            ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False,
-                                                      minor_thresholds=(1, 0.4)))
+    def plain(v, _pos=None):
+        return "" if v <= 0 else f"{v:g}"
+
+    for axis, scale, lim in ((ax.xaxis, ax.get_xscale(), ax.get_xlim()),
+                             (ax.yaxis, ax.get_yscale(), ax.get_ylim())):
+        if scale != "log":
+            continue
+        lo, hi = sorted(lim)
+        span = math.log10(hi / lo) if lo > 0 and hi > 0 else math.inf
+        axis.set_major_formatter(FuncFormatter(plain))
+        if span < 2.2:
+            def minor(v, _pos=None):
+                m = v / 10 ** math.floor(math.log10(v) + 1e-9) if v > 0 else 0
+                return plain(v) if round(m, 6) in (2.0, 5.0) else ""
+            axis.set_minor_formatter(FuncFormatter(minor))
+        else:
+            axis.set_minor_formatter(NullFormatter())
+
+
+def _figure_estimator(res: Results) -> str:
+    """The figures' footnote: which mean avalanche size they show."""
+    est = getattr(res.stats, "estimator", "finished")
+    return ("mean sizes: censored estimate, (sum of sizes + the unfinished avalanche's exits) / n"
+            if est == "censored" else "mean sizes: finished avalanches only")
+
+
+def _save(fig, out: Path, name: str) -> list[Path]:
+    for ax in fig.axes:
+        plain_log_ticks(ax)
     paths = []
     for ext in ("png", "pdf"):
         paths.append(save_atomic(out / f"{name}.{ext}", lambda p: fig.savefig(p, dpi=150)))
@@ -283,7 +315,8 @@ def make_figures(res: Results, out=None) -> list[Path]:
         _blank(axs[1], "no two-orifice points")
     for ax, t in zip(axs, "ab"):
         ax.set_title(f"({t})", loc="left", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.text(0.01, 0.01, _figure_estimator(res), fontsize=7, color="0.3")
     paths += _save(fig, out, "fig2")
     plt.close(fig)
     # Fig. 3
@@ -306,18 +339,20 @@ def make_figures(res: Results, out=None) -> list[Path]:
     fig.tight_layout()
     paths += _save(fig, out, "fig3")
     plt.close(fig)
-    # Fig. 4
-    fig, axs = plt.subplots(2, 2, figsize=(8, 6.5))
-    for ax, q, t in zip(axs.ravel(), ("u", "T", "u_norm", "T_norm"), "abcd"):
-        if res.flow is not None:
+    # Fig. 4, only where it has something to fit (else the report says why)
+    stale = [out / f"fig4.{e}" for e in ("png", "pdf")]
+    if _fig4_ready(res):
+        fig, axs = plt.subplots(2, 2, figsize=(8, 6.5))
+        for ax, q, t in zip(axs.ravel(), ("u", "T", "u_norm", "T_norm"), "abcd"):
             res.flow.plot(ax, which=q)
-        else:
-            _blank(ax, "profiles not available" if res.profiles is None else
-                   "no two-orifice point with a profile above fit_w_min")
-        ax.set_title(f"({t})", loc="left", fontsize=9)
-    fig.tight_layout()
-    paths += _save(fig, out, "fig4")
-    plt.close(fig)
+            ax.set_title(f"({t})", loc="left", fontsize=9)
+        fig.tight_layout()
+        paths += _save(fig, out, "fig4")
+        plt.close(fig)
+    else:
+        for q in stale:  # a figure of an earlier analysis with more points would mislead
+            if q.exists():
+                q.unlink()
     # sizes
     if res.sizes is not None:
         fig, ax = plt.subplots(figsize=(4.5, 3.5))
@@ -374,59 +409,159 @@ def _unjam_row(res: Results, small: list[dict], wmin: float) -> tuple[str, str, 
             "unjams seen (k > 1)" if seen else "no unjam recorded")
 
 
+#: the rule the verdicts follow, said in the report
+VERDICT_RULE = (
+    f"A row **agrees** when the measurement is within {AGREE_SE:g} standard errors of the "
+    f"paper's value and its relative error is below {100 * AGREE_REL:.0f} %, or, for a claim "
+    f"that something is larger (or falls), when a one-sided test gives p < {SIGNIFICANT_P:g}; "
+    f"it is **not measured precisely enough** otherwise (the relative error or p is given), "
+    f"and **disagrees** when it is precise and further away (the distance in standard errors) "
+    f"or the opposite is shown. Mean sizes: {{estimator}}.")
+
+_ESTIMATOR_TEXT = {
+    "censored": "the censored estimate (sum of the sizes + the exits of the avalanche each "
+                "fill's budget cut off) / n, which counts the unfinished avalanche, with the "
+                "larger of the exponential error mean/sqrt(n) and the sample error",
+    "finished": "the mean of the finished avalanches only (biased low where a budget holds "
+                "few avalanches)"}
+
+
+def _verdict(v: str, detail: str) -> str:
+    return f"{v} ({detail})" if detail else v
+
+
+def _ratio_rows(res: Results, g: list[dict]) -> list[tuple[str, str, str]]:
+    """The rows of the paper's Fig. 2 claims: s_m/s0 above 1 at the smallest gap, falling
+    with the gap towards 1 at the largest."""
+    rows = []
+    wmin = min(r["w"] for r in g)
+    small = [r for r in g if r["w"] == wmin]
+    best = max(small, key=lambda r: r["ratio"] - 2 * r["se_ratio"])
+    v, p = one_sided(best["ratio"], best["se_ratio"], 1.0)
+    rel = best["se_ratio"] / best["ratio"] if best["ratio"] else math.nan
+    verdict = {"shown": _verdict("agrees", f"above 1, one-sided p = {p:.2g}"),
+               "the opposite shown": _verdict("disagrees", f"below 1, one-sided p = {1 - p:.2g}"),
+               }.get(v, _verdict("not measured precisely enough",
+                                 f"one-sided p = {p:.2g}, relative error {100 * rel:.0f} %"))
+    rows.append(("s_m larger than s0 by up to about an order of magnitude at small w (Fig. 2)",
+                 f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = {wmin:g} d "
+                 f"(D = {best['D']:g} d, {best['n']} avalanches); largest over all w: "
+                 f"{max(r['ratio'] for r in g):.2f}", verdict))
+    rows.append(_unjam_row(res, small, wmin))
+    wmax = max(r["w"] for r in g)
+    if wmax == wmin:
+        rows.append(("s_m -> s0 at large w (Fig. 2a, dashed lines)",
+                     f"one gap only (w = {wmin:g} d)",
+                     "not measured: a sweep with a large gap (w >= 20 d) measures it"))
+        return rows
+    parts, verdicts = [], []
+    for D in sorted({r["D"] for r in g}):
+        rr = sorted((r for r in g if r["D"] == D), key=lambda r: r["w"])
+        a, b = rr[0], rr[-1]
+        if a["w"] == b["w"]:
+            continue
+        fall, pf = one_sided(a["ratio"] - b["ratio"], math.hypot(a["se_ratio"], b["se_ratio"]),
+                             0.0)
+        at1, det1 = agreement(b["ratio"], b["se_ratio"], 1.0)
+        parts.append(f"D = {D:g} d: {a['ratio']:.2f} +- {a['se_ratio']:.2f} at w = {a['w']:g} d, "
+                     f"{b['ratio']:.2f} +- {b['se_ratio']:.2f} at w = {b['w']:g} d (falls: "
+                     f"one-sided p = {pf:.2g}; against 1: {at1}, {det1})")
+        if fall == "shown" and at1 == "agrees":
+            verdicts.append("agrees")
+        elif fall == "the opposite shown" or at1 == "disagrees":
+            verdicts.append("disagrees")
+        else:
+            verdicts.append("not measured precisely enough")
+    verdict = ("agrees (falls, and is 1 within errors at the largest gap)"
+               if verdicts and all(v == "agrees" for v in verdicts) else
+               "disagrees (see the values)" if "disagrees" in verdicts else
+               "not measured precisely enough (see p and the relative errors)")
+    rows.append(("s_m -> s0 at large w (Fig. 2a, dashed lines)", "; ".join(parts) or "n/a",
+                 verdict))
+    return rows
+
+
+def _profile_rows(res: Results) -> list[tuple[str, str, str]]:
+    """u/v grows away from the orifice and reaches about 100 by x = 45 d."""
+    say = "u/v grows away from the orifice and reaches about 100 by x = 45 d (Fig. 3c, d)"
+    if res.profiles is None:
+        return [(say, "profiles not available",
+                 "not measured: the study's [profiles] table (hopperjam study profiles) "
+                 "measures them")]
+    parts, verdicts = [], []
+    for r in res.profiles.table():
+        D = r["D"]
+        near = res.profiles.ratio_at(D, 2.0)
+        far_x = min(r["x_max"], 45.0)
+        far = res.profiles.ratio_at(D, far_x)
+        if near["resolved"] and far["resolved"] and far["x"] > near["x"]:
+            g, pg = one_sided(far["ratio"] - near["ratio"], math.hypot(far["err"], near["err"]),
+                              0.0)
+            grow = f"grows from {format_ratio(near)} at x = {near['x']:g} d to {format_ratio(far)} " \
+                   f"at x = {far['x']:g} d (one-sided p = {pg:.2g})"
+        else:
+            g = "not measured precisely enough"
+            grow = f"u/v {format_ratio(far)} at x = {far['x']:g} d"
+        if r["x_max"] < 45.0 - 1e-9:
+            at45 = (f"x = 45 d not in the profile (it reaches {r['x_max']:g} d: a hopper at least "
+                    f"96 d wide measures it, e.g. configs/profile.toml)")
+            a45 = "not measured"
+        else:
+            a45, det = agreement(r["u_over_v"], r["u_over_v_err"], 100.0, tol=0.5)
+            at45 = f"at 45 d {_uv(r)}: {a45} with about 100 ({det})"
+        parts.append(f"D = {D:g} d: {grow}; {at45}")
+        if g == "shown" and a45 == "agrees":
+            verdicts.append("agrees")
+        elif g == "shown":
+            verdicts.append("grows" if a45 == "not measured" else a45)
+        else:
+            verdicts.append("not measured precisely enough" if g != "the opposite shown"
+                            else "disagrees")
+    if all(v == "agrees" for v in verdicts):
+        verdict = "agrees"
+    elif "disagrees" in verdicts:
+        verdict = "disagrees (see the values)"
+    elif all(v in ("agrees", "grows") for v in verdicts):
+        verdict = ("agrees that u/v grows (one-sided p < 0.01); the value at 45 d is not "
+                   "measured here")
+    else:
+        verdict = "not measured precisely enough (see p)"
+    return [(say, "; ".join(parts), verdict)]
+
+
 def comparison(res: Results) -> list[tuple[str, str, str]]:
-    """(paper says, we get, verdict) rows."""
+    """(paper says, we get, verdict) rows; the verdicts follow :data:`VERDICT_RULE`."""
     rows = []
     st = res.settings
     f = res.s0.fit if res.s0 is not None else None
     if f:
-        ok = abs(f["C"] - 0.26) <= 2 * f["dC"]
-        if not math.isfinite(f["dC"]) or f["dC"] > 0.13:
-            verdict = "inconclusive (standard error of C above half the paper's value)"
-        else:
-            verdict = "agrees (within 2 se)" if ok else "differs (more than 2 se)"
+        v, det = agreement(f["C"], f["dC"], S0Fit.PAPER_C)
+        if v == "not measured precisely enough":
+            det += ("; more avalanches per D, or D values further apart, measure it "
+                    "(--preset standard)")
         alt = ""
         if res.s0_fills is not None:
             g = res.s0_fills.fit
             alt = (f"; C = {g['C']:.3f} +- {g['dC']:.3f} with the errors counted over fills "
                    f"where the fills differ")
+        ns = ", ".join(str(r["n"]) for r in res.s0.table())
         rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)",
                      f"s0 = {f['A']:.3g} exp(({f['C']:.3f} +- {f['dC']:.3f}) D^2) from "
-                     f"{f['n']} D values" + alt, verdict))
+                     f"{f['n']} D values ({ns} avalanches)" + alt, _verdict(v, det)))
     else:
         rows.append(("s0 ~ exp(0.26 D^2) (Fig. 3b)", "no fit (fewer than 2 single-orifice D)",
-                     "n/a"))
+                     "not measured: single-orifice points at two or more D measure it"))
+    if res.sizes is not None:
+        p = res.sizes.pooled
+        v, det = agreement(p["lam"], p["d_lam"], 1.0)
+        rows.append(("the distribution of s/<s> has an exponential tail (p. 2)",
+                     f"P(s/<s> > x) ~ exp(-x/lam) for x > {res.sizes.x_min:g}: lam = "
+                     f"{_f(p['lam'], '.2f')} +- {_f(p['d_lam'], '.2f')} ({p['n_tail']} of "
+                     f"{p['n']} avalanches; exponential sizes give lam = 1)", _verdict(v, det)))
     g = res.gap.rows if res.gap is not None else []
     g = [r for r in g if r["ratio"] == r["ratio"]]
     if g:
-        wmin = min(r["w"] for r in g)
-        small = [r for r in g if r["w"] == wmin]
-        best = max(small, key=lambda r: r["ratio"])
-        cens, censored = "", False
-        for r in res.stats.rows:
-            if (r["D"], r["w"], r["n_orifices"]) == (best["D"], best["w"], best["n_orifices"]) \
-                    and r["open_s"] > 0 and best["s0"] == best["s0"]:
-                censored = r["open_matters"]
-                cens = (f"; counting the unfinished avalanches ({r['open_s']} exits so far) "
-                        f"as censored: s_m/s0 = "
-                        f"{r['mean_s_cens'] / r['n_orifices'] / best['s0']:.2f}")
-        rows.append(("s_m larger than s0 by up to about an order of magnitude at small w (Fig. 2)",
-                     f"s_m/s0 = {best['ratio']:.2f} +- {best['se_ratio']:.2f} at w = "
-                     f"{wmin:g} d (D = {best['D']:g} d){cens}; largest over all w: "
-                     f"{max(r['ratio'] for r in g):.2f}",
-                     "inconclusive: the avalanches the budget cut off move it beyond its "
-                     "error (see <s>c)" if censored
-                     else "enhanced (by more than 2 se)" if best["ratio"] - 2 * best["se_ratio"] > 1
-                     else "reduced (by more than 2 se)" if best["ratio"] + 2 * best["se_ratio"] < 1
-                     else "not significantly different from 1"))
-        rows.append(_unjam_row(res, small, wmin))
-        wmax = max(r["w"] for r in g)
-        big = [r for r in g if r["w"] == wmax]
-        txt = "; ".join(f"D = {r['D']:g}: {r['ratio']:.2f} +- {r['se_ratio']:.2f}" for r in big)
-        near = all(abs(r["ratio"] - 1) <= 2 * r["se_ratio"] for r in big)
-        rows.append(("s_m -> s0 at large w (Fig. 2a, dashed lines)",
-                     f"s_m/s0 at w = {wmax:g} d: {txt}",
-                     "consistent with 1 (2 se)" if near else "not yet at 1"))
+        rows += _ratio_rows(res, g)
         cw = st.get("collapse_w_min", 20.0)
         Ds = sorted({r["D"] for r in g})
         far = [r for r in g if r["w"] > cw]
@@ -446,28 +581,57 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                          "collapse within errors)"))
         else:
             rows.append(("collapse of s_m/s0 across D for w > 20 d (Fig. 2b)",
-                         f"n/a: the sweep has {len(Ds)} D value(s) and "
-                         f"{len(far)} point(s) with w > {cw:g} d", "n/a"))
+                         f"the sweep has {len(Ds)} D value(s) and {len(far)} point(s) with "
+                         f"w > {cw:g} d",
+                         "not measured: two or more D at gaps above 20 d measure it"))
     else:
         rows.append(("s_m enhanced at small w, s_m -> s0 at large w (Fig. 2)",
-                     "no two-orifice points with s0", "n/a"))
-    if res.profiles is not None:
-        txt = "; ".join(f"D = {r['D']:g}: {_uv(r)} at x = {_f(r['x_ratio'])} d"
-                        for r in res.profiles.table())
-        rows.append(("u/v reaches about 100 by x = 45 d (Fig. 3c, d)", txt,
-                     "x = 45 d not in the profile" if all(r["x_ratio"] < 45 - 1e-9 for r in
-                                                          res.profiles.table()) else "see values"))
-    else:
-        rows.append(("u/v reaches about 100 by x = 45 d (Fig. 3c, d)", "profiles not available",
-                     "n/a"))
-    if res.flow is not None:
+                     "no two-orifice points with s0",
+                     "not measured: two-orifice points and single-orifice points at the same "
+                     "D measure it"))
+    rows += _profile_rows(res)
+    if res.flow is not None and _fig4_ready(res):
         fr = [r for r in res.flow.fit_rows() if r["quantity"] in ("u_norm", "T_norm")]
         txt = "; ".join(f"s_m/s0 = {r['a']:.2g} exp(({r['b']:.2g} +- {r['db']:.1g}) "
                         f"{r['quantity'].replace('_norm', '/' + r['quantity'][0] + '(0)')})"
                         for r in fr)
         rows.append(("s_m/s0 grows exponentially with u(w)/u(0) and T(w)/T(0), intercept ~ 1 "
-                     "(Fig. 4c, d)", txt or "no fit", "see fits"))
+                     "(Fig. 4c, d)", txt or "no fit", "see the fits (Fig. 4)"))
+    else:
+        rows.append(("s_m/s0 grows exponentially with u(w)/u(0) and T(w)/T(0), intercept ~ 1 "
+                     "(Fig. 4c, d)", _fig4_missing(res),
+                     "not measured: three or more gaps above fit_w_min with profiles at their "
+                     "D measure it"))
     return rows
+
+
+FIG4_MIN_W = 3
+
+
+def _fig4_ready(res: Results) -> bool:
+    """Whether Fig. 4 has something to show: at D with a profile, at least
+    :data:`FIG4_MIN_W` gaps above fit_w_min."""
+    if res.flow is None:
+        return False
+    counts = {}
+    for r in res.flow.table():
+        counts.setdefault(r["D"], set()).add(r["w"])
+    return any(len(ws) >= FIG4_MIN_W for ws in counts.values())
+
+
+def _fig4_missing(res: Results) -> str:
+    """Why Fig. 4 is not drawn, as a sentence."""
+    if res.profiles is None:
+        return "no profiles, so no u(w), T(w) to correlate with s_m"
+    if res.flow is None:
+        return (f"no two-orifice point with w > fit_w_min = {res.settings.get('fit_w_min', 10):g} "
+                f"d at a D with a profile")
+    counts = {}
+    for r in res.flow.table():
+        counts.setdefault(r["D"], set()).add(r["w"])
+    txt = ", ".join(f"D = {D:g} d: {len(ws)}" for D, ws in sorted(counts.items()))
+    return (f"gaps above fit_w_min with a profile ({txt}): fewer than {FIG4_MIN_W} at every D, "
+            f"too few for an exponential fit")
 
 
 def write_report(res: Results, figures: list[Path], extra: dict | None = None) -> Path:
@@ -480,14 +644,17 @@ def write_report(res: Results, figures: list[Path], extra: dict | None = None) -
         L.append(f"* {k}: {v}")
     if extra:
         L.append("")
-    L += ["## Paper says / we get", "", "| the paper says | we get | verdict |",
-          "| --- | --- | --- |"]
+    est = res.stats.estimator if hasattr(res.stats, "estimator") else "finished"
+    L += ["## Paper says / we get", "", VERDICT_RULE.format(estimator=_ESTIMATOR_TEXT[est]), "",
+          "| the paper says | we get | verdict |", "| --- | --- | --- |"]
     for a, b, c in comparison(res):
         L.append(f"| {a} | {b} | {c} |")
     L += ["", "## Tables", "", "```", tables_text(res), "```", "", "## Figures", ""]
     for p in figures:
         if p.suffix == ".png":
             L += [f"![{p.stem}](figures/{p.name})", ""]
+    if not _fig4_ready(res):
+        L += [f"Fig. 4 (s_m against u(w) and T(w)) is not drawn: {_fig4_missing(res)}.", ""]
     path = res.study / "report.md"
     tmp = path.with_name(f".report.md.tmp-{os.getpid()}")
     tmp.write_text("\n".join(L) + "\n")
