@@ -33,6 +33,23 @@ def censored_mean(s, open_) -> float:
     return (float(s.sum()) + float(open_)) / s.size if s.size else math.nan
 
 
+def censored_mean_with_error(s, open_) -> tuple[float, float]:
+    """:func:`censored_mean` of the sizes ``s`` with the ``open_`` exits of the avalanches
+    the budget cut off, and its standard error: the larger of the exponential MLE's,
+    mean / sqrt(n) (n finished avalanches), and the sample error std(s)/sqrt(n) scaled
+    to this mean (sizes more spread than exponential, e.g. fills that differ); nan
+    where there are fewer than two sizes."""
+    s = np.asarray(s, float)
+    mean = censored_mean(s, open_)
+    if s.size < 2:
+        return mean, math.nan
+    fin, se_fin = mean_with_error(s)
+    se = mean / math.sqrt(s.size)
+    if fin > 0 and se_fin == se_fin:
+        se = max(se, se_fin * mean / fin)
+    return mean, float(se)
+
+
 def censored_interval(s, open_, conf: float = 0.95) -> tuple[float, float]:
     """Confidence interval [grains] of the mean of exponential sizes from the finished
     avalanches ``s`` and the ``open_`` exits of those the budget cut off: with the
