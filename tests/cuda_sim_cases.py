@@ -569,7 +569,8 @@ def case_scan_traffic(steps=40):
     from hopperjam.protocol.replicas import run_replicas
     from hopperjam.protocol.run import DischargeRun
     from hopperjam.store import Store
-    settings = DischargeSettings(check_every=10)
+    # (packings, not hoppers: no free surface to record or bound)
+    settings = DischargeSettings(check_every=10, surface_every=0.0)
     eng = ReplicaEngine([packing(seed=0), packing(seed=1)], ContactParams(), block=BLOCK)
     count = {"fetch": 0, "fetch_all": 0, "scan": 0}
 

@@ -306,7 +306,10 @@ def make_figures(res: Results, out=None) -> list[Path]:
     fig, axs = plt.subplots(1, 2, figsize=(9, 3.6))
     if res.gap is not None:
         res.gap.plot(axs[0], which="s_m")
-        res.gap.plot(axs[1], which="ratio")
+        if any(r["ratio"] == r["ratio"] for r in res.gap.rows):
+            res.gap.plot(axs[1], which="ratio")
+        else:
+            _blank(axs[1], "no s0 at these D (no single-orifice points): no s_m/s0")
     else:
         _blank(axs[0], "no two-orifice points")
         _blank(axs[1], "no two-orifice points")
