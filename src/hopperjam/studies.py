@@ -1514,11 +1514,16 @@ def measure_speed(seconds=2.0) -> float:
     with np.load(Path(__file__).resolve().parent / "data" / "speed_packing.npz") as a:
         st = State.from_arrays(a["x"], a["z"], a["diameter"], a["kind"], a["mass"],
                                a["inertia"], box=tuple(a["box"]))
-    eng = Engine(st, ContactParams(), threads=1)
+    prm = ContactParams()
+    eng = Engine(st, prm, threads=1)
     eng.remove(st.kind == PLUG)
     eng.run(1000)
+    # at most 2 tau of discharge in all: the first grains out of the orifice would reach
+    # the box's bottom (exit_depth = 10 d below) after about 4 tau, and nothing puts them
+    # back here (on an idle machine 2 s were 4.5 tau, and the measurement failed)
+    cap = int(2.0 / prm.dt) - 1000
     n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    while time.perf_counter() - t0 < seconds and n < cap:
         eng.run(500)
         n += 500
     return eng.state.n_grains * n / (time.perf_counter() - t0)

@@ -537,8 +537,7 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
     if f:
         v, det = agreement(f["C"], f["dC"], S0Fit.PAPER_C)
         if v == "not measured precisely enough":
-            det += ("; more avalanches per D, or D values further apart, measure it "
-                    "(--preset standard)")
+            det += "; more avalanches per D, or D values further apart, measure it"
         alt = ""
         if res.s0_fills is not None:
             g = res.s0_fills.fit
