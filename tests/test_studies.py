@@ -1183,3 +1183,19 @@ def test_a_failed_point_says_its_error_once(tmp_path):
     log.write_text("nothing of note\n")
     assert _last_error(log) == f"(see {log})"
     assert _last_error(tmp_path / "missing.txt") == "(no log)"
+
+
+def test_estimate_only_prints_the_cost_and_writes_nothing(tmp_path, capsys):
+    """study run and reproduce --estimate-only: the pre-run estimate with its core-hours on
+    stdout, exit 0, no study folder made (the paper preset's cost, without running it)."""
+    from hopperjam.cli import main
+
+    spec = _spec(tmp_path)
+    for argv in (["study", "run", str(spec), "--out", str(tmp_path / "a"), "--estimate-only"],
+                 ["reproduce", "--spec", str(spec), "--out", str(tmp_path / "b"),
+                  "--estimate-only", "--workers", "1"]):
+        assert main(argv) == 0
+        out = capsys.readouterr().out
+        assert "grain-steps left (" in out and " core-hours; profiles not counted)" in out
+    assert "on 1 worker(s)" in out  # reproduce's --workers 1
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -40,12 +40,29 @@ def _estimate(study, workers, log):
 
     speed = measure_speed()
     est = study.estimate(speed, workers)
+    core_h = est["grain_steps"] / speed / 3600.0 if speed > 0 else float("nan")
     log(f"hopperjam study: {len(study.points)} points, estimated {est['grain_steps']:.3g} "
-        f"grain-steps left, about {_hms(est['wall_s'])} wall on {workers} worker(s) at "
+        f"grain-steps left ({core_h:.3g} core-hours; profiles not counted), about "
+        f"{_hms(est['wall_s'])} wall on {workers} worker(s) at "
         f"{speed:.3g} grain-steps/s per worker (measured now; priors: s0 = "
         f"{_S0_PRIOR[0]:g} exp({_S0_PRIOR[1]:g} D^2), {_RATE_PRIOR:g} grains/tau per orifice, "
         f"or a resumed point's own pace; budgets cap it)")
     return est
+
+
+def estimate_only(spec_path, out, workers=None) -> int:
+    """``--estimate-only``: print the pre-run estimate (grain-steps, core-hours, wall time
+    on the workers) of the study ``spec_path`` into ``out`` (a study already there: what
+    is left of it) and write nothing."""
+    import os
+
+    from .studies import Study
+
+    check_run_flags(workers)
+    study = Study.from_file(spec_path, out)
+    n = workers or study.spec.workers or os.cpu_count() or 1
+    _estimate(study, n, print)
+    return 0
 
 
 def check_run_flags(workers=None, scheduler=None, engine="cpu"):
@@ -116,6 +133,8 @@ def cmd_study(args) -> int:
     from .cli import UserError
 
     if args.study_cmd == "run":
+        if args.estimate_only:
+            return estimate_only(args.spec, args.out, args.workers)
         _, _, bad = run_study(args.spec, args.out, workers=args.workers,
                               scheduler=args.scheduler, quiet=args.quiet,
                               estimate=not args.no_estimate, engine=args.engine)
@@ -234,6 +253,8 @@ def cmd_reproduce(args) -> int:
     from .cli import _out_dir, _refuse_run_folder
 
     spec_path = Path(args.spec) if args.spec else preset_path(args.preset)
+    if args.estimate_only:
+        return estimate_only(spec_path, args.out, args.workers)
     check_run_flags(args.workers, args.scheduler, args.engine)
     spec, p = load_study(spec_path)  # a bad spec or --out: one line, before anything else
     out = _out_dir(args.out)
@@ -307,6 +328,9 @@ def add_parsers(sub):
     r.add_argument("--engine", choices=("cpu", "cuda"), default="cpu", help=ENGINE_HELP)
     r.add_argument("--no-estimate", action="store_true",
                    help="skip the speed measurement and pre-run estimate")
+    r.add_argument("--estimate-only", action="store_true",
+                   help="print the estimate (grain-steps, core-hours, wall time) and exit, "
+                        "writing nothing")
     pr = ss.add_parser("profiles", help="measure the spec's flow-field profiles")
     pr.add_argument("spec", metavar="SPEC.toml")
     pr.add_argument("--out", required=True, metavar="DIR")
@@ -343,6 +367,9 @@ def add_parsers(sub):
     rp.add_argument("--workers", type=int, default=None, metavar="K")
     rp.add_argument("--scheduler", default=None, metavar="ADDRESS")
     rp.add_argument("--quiet", action="store_true")
+    rp.add_argument("--estimate-only", action="store_true",
+                    help="print the study's estimate (grain-steps, core-hours, wall time) and "
+                         "exit, writing nothing (e.g. --preset paper)")
     rp.add_argument("--engine", choices=("cpu", "cuda"), default="cpu",
                     help=ENGINE_HELP + " (the profiles run on the CPU)")
     rp.set_defaults(func=cmd_reproduce)
