@@ -1518,10 +1518,11 @@ def measure_speed(seconds=2.0) -> float:
     eng = Engine(st, prm, threads=1)
     eng.remove(st.kind == PLUG)
     eng.run(1000)
-    # at most 2 tau of discharge in all: the first grains out of the orifice would reach
-    # the box's bottom (exit_depth = 10 d below) after about 4 tau, and nothing puts them
-    # back here (on an idle machine 2 s were 4.5 tau, and the measurement failed)
-    cap = int(2.0 / prm.dt) - 1000
+    # at most 3 tau of discharge in all: a grain falling from rest at the bottom line
+    # reaches the box's bottom (exit_depth = 10 d below) after sqrt(20) = 4.5 tau, and
+    # nothing puts it back here (on an idle machine 2 s were 4.5 tau, and the measurement
+    # failed: 'grain 43 is outside the box')
+    cap = int(3.0 / prm.dt) - 1000
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds and n < cap:
         eng.run(500)
