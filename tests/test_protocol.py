@@ -1,4 +1,5 @@
 """The discharge protocol on a small hopper (soft, fast contacts)."""
+import math
 import os
 import signal
 
@@ -109,6 +110,7 @@ def test_level_reinsertion_keeps_the_surface_level():
         tilt = (second[:, 8:].mean(1) - second[:, :8].mean(1)).mean()
         spread = (second.max(1) - second.min(1)).mean()
         out[rule] = tilt, spread
+        assert all(len(q["columns"]) == 16 for q in rows)  # the area heights, same bins
         assert [q["highest"] for q in rows] == pytest.approx(hs.max(1).tolist(), abs=1e-3)
         assert [q["lowest"] for q in rows] == pytest.approx(hs.min(1).tolist(), abs=1e-3)
     os.unlink(p)
@@ -422,3 +424,22 @@ def test_a_run_keeps_the_reinsertion_rule_it_was_opened_with():
     ds = DischargeState.from_json(old)
     op = Discharge(ds, DischargeSettings(reinsert="level"), 12.0, np.random.default_rng(0))
     assert op.rule() == "random" and DischargeState.from_json(ds.to_json()).reinsert == "random"
+
+
+def test_column_heights_count_each_discs_area_in_the_window():
+    """Discs by hand: a disc's area counts in a window as far as the window holds it (cut
+    at its sides), over the packing fraction times the window's width; grains below the
+    bottom line and frozen particles do not count."""
+    from hopperjam.protocol.discharge import COLUMN_PACKING, column_heights
+    from hopperjam.state import WALL, State
+    st = State.from_arrays([1.5, 2.0, 2.0, 1.0, -0.5], [5.0, 7.0, -1.0, 3.0, 3.0], [1.0] * 5,
+                           [GRAIN, GRAIN, GRAIN, WALL, WALL], density=1.0)
+    a = math.pi / 4  # one disc's area
+    # windows 1 d wide: [0, 1], [1, 2], [2, 3]; the disc at 1.5 spans [1, 2], the one at
+    # 2.0 spans [1.5, 2.5], half in each of the last two
+    h = column_heights(st, 3.0, bin_width=1.0, window=1.0)
+    assert h == pytest.approx([0.0, 1.5 * a / COLUMN_PACKING, 0.5 * a / COLUMN_PACKING])
+    # windows 3 d wide, clipped at the walls: [0, 2], [0, 3], [1, 3]
+    h = column_heights(st, 3.0, bin_width=1.0, window=3.0)
+    assert h == pytest.approx([1.5 * a / (2 * COLUMN_PACKING), 2 * a / (3 * COLUMN_PACKING),
+                               2 * a / (2 * COLUMN_PACKING)])

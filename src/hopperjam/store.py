@@ -9,8 +9,10 @@ Tables (times in tau, sizes in grains):
 * ``events``: run_id, avalanche, orifice, kind ('jam' | 'unjam'), time
 * ``checkpoints``: run_id, step, time, blob -- the latest full-state checkpoint
 * ``surface``: run_id, time, mean, lowest, highest, x_lowest, x_highest, heights (JSON
-  list: the free surface's height [d] in bins of 1 d from the left wall) -- the pile's
-  free surface every ``protocol.surface_every`` tau of a discharge
+  list: the free surface's height [d] in bins of 1 d from the left wall, the top of the
+  highest grain there), columns (JSON list: the pile's height from its grains' area in
+  the same bins, ``protocol.discharge.column_heights``) -- the pile's free surface every
+  ``protocol.surface_every`` tau of a discharge
 
 Rows produced between two checkpoints are written in the same transaction as
 the checkpoint, so the database always holds exactly the results up to its
@@ -42,7 +44,7 @@ CREATE TABLE IF NOT EXISTS checkpoints (
     run_id INTEGER PRIMARY KEY, step INTEGER, time REAL, blob BLOB);
 CREATE TABLE IF NOT EXISTS surface (
     run_id INTEGER, time REAL, mean REAL, lowest REAL, highest REAL, x_lowest REAL,
-    x_highest REAL, heights TEXT);
+    x_highest REAL, heights TEXT, columns TEXT);
 CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
 """
 
@@ -165,6 +167,9 @@ class Store:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
         self.db.executescript(SCHEMA)
+        cols = [r[1] for r in self.db.execute("PRAGMA table_info(surface)")]
+        if "columns" not in cols:  # (a surface table of 2026-12-24 before the column)
+            self.db.execute("ALTER TABLE surface ADD COLUMN columns TEXT")
         self.db.commit()
 
     def close(self):
@@ -232,8 +237,12 @@ class Store:
             self.db.executemany("INSERT INTO events VALUES (?,?,?,?,?)",
                                 [(run_id, *e) for e in events])
             if surface:
-                self.db.executemany("INSERT INTO surface VALUES (?,?,?,?,?,?,?,?)",
-                                    [(run_id, *r[:6], json.dumps(r[6])) for r in surface])
+                self.db.executemany(
+                    "INSERT INTO surface (run_id, time, mean, lowest, highest, x_lowest, "
+                    "x_highest, heights, columns) VALUES (?,?,?,?,?,?,?,?,?)",
+                    [(run_id, *r[:6], json.dumps(r[6]),
+                      json.dumps(r[7]) if len(r) > 7 and r[7] is not None else None)
+                     for r in surface])
             if checkpoint is not None:
                 step, t, blob = checkpoint
                 self.db.execute("INSERT OR REPLACE INTO checkpoints VALUES (?,?,?,?)",
@@ -279,14 +288,20 @@ class Store:
         """The run's surface records, in time order: dicts with time [tau], mean, lowest,
         highest [d], x_lowest, x_highest [d] and heights (list [d], bins of 1 d from the
         left wall). A database written before the table existed has none."""
-        try:
-            rows = self.db.execute(
-                "SELECT time, mean, lowest, highest, x_lowest, x_highest, heights FROM surface "
-                "WHERE run_id = ? ORDER BY rowid", (run_id,)).fetchall()
-        except sqlite3.OperationalError:  # (a read-only old database: no such table)
+        rows = None
+        for cols in ("heights, columns", "heights, NULL"):  # (a table before 'columns')
+            try:
+                rows = self.db.execute(
+                    f"SELECT time, mean, lowest, highest, x_lowest, x_highest, {cols} "
+                    "FROM surface WHERE run_id = ? ORDER BY rowid", (run_id,)).fetchall()
+                break
+            except sqlite3.OperationalError:  # (a read-only old database: no such table)
+                continue
+        if rows is None:
             return []
         keys = ("time", "mean", "lowest", "highest", "x_lowest", "x_highest")
-        return [dict(zip(keys, r[:6]), heights=json.loads(r[6])) for r in rows]
+        return [dict(zip(keys, r[:6]), heights=json.loads(r[6]),
+                     columns=json.loads(r[7]) if r[7] else None) for r in rows]
 
     def events(self, run_id):
         return self.db.execute("SELECT avalanche, orifice, kind, time FROM events "

@@ -264,6 +264,36 @@ def pile_surface(state, width, half_width=1.0, gap=PILE_GAP, exclude=None):
     return _surface_of(state, pile, width, half_width)
 
 
+#: the packing fraction that turns a column's grain area into a height [-] (the fill's
+#: default, fill.packing_fraction)
+COLUMN_PACKING = 0.82
+
+
+def column_heights(state, width, bin_width=SURFACE_BIN, window=3.0, exclude=None,
+                   packing=COLUMN_PACKING):
+    """The pile's height [d] above the bottom line in bins of ``bin_width`` d from x = 0,
+    from the grains' area: the area of the grains (centre above z = 0) that lies within
+    ``window``/2 of the bin's centre in x (each disc cut by the window's sides; the
+    window clipped at the walls), over ``packing`` times the window's width. Unlike the top of the highest grain (:func:`pile_surface`) it does
+    not move by a grain diameter when one grain comes or goes, so it says how far the
+    fill's level has changed at x. ``exclude`` (N,): grains left out (falling)."""
+    g = (state.kind == GRAIN) & (state.z > 0.0)
+    if exclude is not None:
+        g &= ~exclude
+    nb = max(1, int(math.ceil(width / bin_width - 1e-9)))
+    xc = (np.arange(nb) + 0.5) * bin_width
+    lo = np.maximum(xc - 0.5 * window, 0.0)
+    hi = np.minimum(xc + 0.5 * window, width)
+    x, r = state.x[g], state.radius[g]
+
+    def left_of(u):  # (nb, n): each grain's area left of the vertical line x = u [d^2]
+        q = np.clip((u[:, None] - x[None, :]) / r[None, :], -1.0, 1.0)
+        return r[None, :] ** 2 * (np.arcsin(q) + q * np.sqrt(1.0 - q * q) + 0.5 * math.pi)
+
+    area = (left_of(hi) - left_of(lo)).sum(axis=1)  # each disc's part inside the window
+    return area / (packing * (hi - lo))
+
+
 def _surface_of(state, sel, width, half_width):
     nb = max(1, int(math.ceil(width / 0.5)))
     top = np.zeros(nb)
@@ -434,7 +464,8 @@ class Open(Operation):
         if self.width is not None:
             surface_reference(self.ds, st, self.width)
             if self.settings.surface_every > 0:  # the first record: the surface at the opening
-                self.ds.rows_surface.append(surface_row(st.time, self.ds.surface_ref))
+                self.ds.rows_surface.append(surface_row(st.time, self.ds.surface_ref,
+                                                        column_heights(st, self.width)))
                 self.ds.surface_t = float(st.time)
                 if check_surface(self.ds, self.settings, st.time, self.ds.surface_ref,
                                  wall_top(st, self.width)):
@@ -472,13 +503,15 @@ def check_surface(ds: DischargeState, s: DischargeSettings, t, heights, top,
     return True
 
 
-def surface_row(t, heights, bin_width=SURFACE_BIN):
+def surface_row(t, heights, columns=None, bin_width=SURFACE_BIN):
     """A row of the ``surface`` table: (time [tau], mean, lowest, highest [d], x of the
-    lowest, x of the highest [d], heights [d] per bin of ``bin_width`` d from x = 0)."""
+    lowest, x of the highest [d], heights [d] per bin of ``bin_width`` d from x = 0, and
+    the column heights [d] of :func:`column_heights` per bin, or None)."""
     h = np.asarray(heights, float)
     lo, hi = int(np.argmin(h)), int(np.argmax(h))
+    cols = None if columns is None else [round(float(v), 3) for v in columns]
     return (float(t), float(h.mean()), float(h[lo]), float(h[hi]), (lo + 0.5) * bin_width,
-            (hi + 0.5) * bin_width, [round(float(v), 3) for v in h])
+            (hi + 0.5) * bin_width, [round(float(v), 3) for v in h], cols)
 
 
 def surface_reference(ds: DischargeState, state, width, exclude=None):
@@ -612,9 +645,11 @@ class Discharge(Operation):
         stop the run if it is out of bounds (:func:`check_surface`)."""
         ds = self.ds
         st = sim.engine.state
-        _, h = pile_surface(st, self.width, exclude=self._falling(st)).profile(self.width)
+        falling = self._falling(st)
+        _, h = pile_surface(st, self.width, exclude=falling).profile(self.width)
         ds.surface_t = t
-        ds.rows_surface.append(surface_row(t, h))
+        ds.rows_surface.append(surface_row(t, h, column_heights(st, self.width,
+                                                               exclude=falling)))
         if self._wall_top is None:
             self._wall_top = wall_top(st, self.width)
         if check_surface(ds, self.s, t, h, self._wall_top):
