@@ -624,3 +624,16 @@ def test_s0_fit_with_errors_over_fills(tmp_path):
     assert analyze(other).s0_fills is None
     with pytest.raises(AnalysisError, match="errors = 'seeds'"):
         S0Fit(errors="seeds")
+
+
+def test_size_tail_is_compared_with_exponential_sizes_of_the_same_counts():
+    """Each point normalized by its own mean pulls the tail in when it has few avalanches:
+    exponential sizes, 2 per point, give lam = 0.5, not 1; lam_exp says so, and the
+    measured lam agrees with it."""
+    rng = np.random.default_rng(RNG_SEED)
+    sd = SizeDistribution().compute({i: rng.exponential(10.0, 2) for i in range(2000)})
+    p = sd.pooled
+    assert p["lam_exp"] == pytest.approx(0.5, abs=0.02)
+    assert abs(p["lam"] - p["lam_exp"]) < 2 * p["d_lam"]
+    big = SizeDistribution().compute({0: rng.exponential(10.0, 4000)}).pooled
+    assert big["lam_exp"] == pytest.approx(1.0, abs=0.01)

@@ -37,12 +37,14 @@ def censored_mean_with_error(s, open_) -> tuple[float, float]:
     """:func:`censored_mean` of the sizes ``s`` with the ``open_`` exits of the avalanches
     the budget cut off, and its standard error: the larger of the exponential MLE's,
     mean / sqrt(n) (n finished avalanches), and the sample error std(s)/sqrt(n) scaled
-    to this mean (sizes more spread than exponential, e.g. fills that differ); nan
-    where there are fewer than two sizes."""
+    to this mean (sizes more spread than exponential, e.g. fills that differ); for one
+    size, the exponential error alone (the mean itself); nan for none."""
     s = np.asarray(s, float)
     mean = censored_mean(s, open_)
-    if s.size < 2:
+    if s.size == 0:
         return mean, math.nan
+    if s.size == 1:  # no sample spread: the exponential MLE's error alone
+        return mean, float(mean)
     fin, se_fin = mean_with_error(s)
     se = mean / math.sqrt(s.size)
     if fin > 0 and se_fin == se_fin:

@@ -417,7 +417,9 @@ class SizeDistribution(_Computed):
     an exponential tail for all cases", after Zuriguel et al. 2011): for x > x_min the
     excess x - x_min of an exponential tail P(X > x) ~ exp(-x / lam) is exponential with
     mean lam, so lam is estimated (maximum likelihood) by the mean excess, with standard
-    error lam / sqrt(n_tail). For purely exponential sizes lam = 1."""
+    error lam / sqrt(n_tail). For purely exponential sizes lam = 1 with many avalanches
+    per point; ``lam_exp`` (each row) is what exponential sizes give with the row's
+    avalanche counts (:meth:`_exponential_lam`), the value to compare lam with."""
 
     def __init__(self, x_min: float = 1.0, min_avalanches: int = 2):
         self.x_min = float(x_min)
@@ -439,9 +441,29 @@ class SizeDistribution(_Computed):
             raise AnalysisError("no point with enough avalanches for a size distribution")
         allx = np.concatenate(list(self._x.values()))
         self._pooled = np.sort(allx)
-        self._rows = [self._tail(k, x) for k, x in self._x.items()]
-        self._rows.append(self._tail("pooled", allx))
+        self._rows = [dict(self._tail(k, x), lam_exp=self._exponential_lam([x.size]))
+                      for k, x in self._x.items()]
+        self._rows.append(dict(self._tail("pooled", allx), lam_exp=self._exponential_lam(
+            [x.size for x in self._x.values()])))
         return self._finish()
+
+    def _exponential_lam(self, counts, replicates=400) -> float:
+        """The pooled lam that exponential sizes give with these points' avalanche counts
+        (each point normalized by its own mean, as here): below 1 for few avalanches per
+        point (0.5 for 2, 0.8 for 5, 0.92 for 10), since a mean of few sizes pulls the
+        tail in. Monte Carlo, ``replicates`` sets of points, a fixed seed."""
+        rng = np.random.default_rng(20261224)
+        lams = []
+        for _ in range(replicates):
+            xs = []
+            for n in counts:
+                s = rng.exponential(1.0, n)
+                xs.append(s / s.mean())
+            t = np.concatenate(xs)
+            t = t[t > self.x_min] - self.x_min
+            if t.size:
+                lams.append(t.mean())
+        return float(np.mean(lams)) if lams else math.nan
 
     def _tail(self, label, x):
         t = x[x > self.x_min] - self.x_min

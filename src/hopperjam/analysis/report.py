@@ -552,11 +552,14 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                      "not measured: single-orifice points at two or more D measure it"))
     if res.sizes is not None:
         p = res.sizes.pooled
-        v, det = agreement(p["lam"], p["d_lam"], 1.0)
+        ref = p.get("lam_exp", 1.0)
+        v, det = agreement(p["lam"], p["d_lam"], ref)
         rows.append(("the distribution of s/<s> has an exponential tail (p. 2)",
                      f"P(s/<s> > x) ~ exp(-x/lam) for x > {res.sizes.x_min:g}: lam = "
                      f"{_f(p['lam'], '.2f')} +- {_f(p['d_lam'], '.2f')} ({p['n_tail']} of "
-                     f"{p['n']} avalanches; exponential sizes give lam = 1)", _verdict(v, det)))
+                     f"{p['n']} avalanches); exponential sizes with these points' "
+                     f"avalanche counts give lam = {_f(ref, '.2f')} (1 for many per point)",
+                     _verdict(v, det.replace("the paper's", "exponential's"))))
     g = res.gap.rows if res.gap is not None else []
     g = [r for r in g if r["ratio"] == r["ratio"]]
     if g:
