@@ -255,13 +255,14 @@ def test_stop_rules():
 def test_estimate_wall_is_the_shared_work_or_the_longest_point(tmp_path):
     """The estimate's wall time [s] at a speed [grain-steps/s]: the work shared out
     evenly over the workers, but never less than the longest point alone (it runs on
-    one worker): on the quick preset's 7 points."""
+    one worker): on the quick preset's 3 points."""
     spec = Path(__file__).resolve().parents[1] / "configs" / "studies" / "quick.toml"
     study = Study.from_file(spec, tmp_path / "q")
     rows = study.estimate(1.0e7, 1)["rows"]
     total, longest = sum(r["grain_steps"] for r in rows), max(r["grain_steps"] for r in rows)
-    assert len(rows) == 7 and total > 2 * longest  # two workers can share it evenly
-    for workers, wall in ((1, total), (2, total / 2), (7, longest), (100, longest)):
+    assert len(rows) == 3 and total > longest
+    for workers in (1, 2, 3, 100):
+        wall = max(total / workers, longest)
         assert study.estimate(1.0e7, workers)["wall_s"] == pytest.approx(wall / 1.0e7)
 
 
