@@ -106,7 +106,9 @@ def test_study_flags_are_checked_before_anything_is_written(tmp_path, capsys):
     one_line(capsys, ["study", "profiles", quick, "--out", tmp_path / "p", "--workers", -3],
              "--workers -3: must be >= 1")
     spec = tmp_path / "neg.toml"
-    spec.write_text(quick.read_text().replace("D = [3.0, 3.5, 4.0]", "D = [-1.0]").replace(
+    head, prof = quick.read_text().split("[profiles]")
+    assert "D = [3.0]" in prof  # (else the spec stays valid and the study runs)
+    spec.write_text((head + "[profiles]" + prof.replace("D = [3.0]", "D = [-1.0]", 1)).replace(
         'base = "', f'base = "{quick.parent}/'))
     one_line(capsys, ["reproduce", "--spec", spec, "--out", tmp_path / "r"],
              "profiles D = -1", "hopper.D = -1: must be > 0")
