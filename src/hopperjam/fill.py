@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .engine import ContactParams, Engine
-from .geometry import FILL_TOP_CLEARANCE, GeometryError, Hopper, build_walls, n_grains_for
+from .geometry import (FILL_TOP_CLEARANCE, GeometryError, Hopper, build_walls, disc_area_below,
+                       n_grains_for)
 from .state import GRAIN, WALL, State, mass_and_inertia
 
 #: free space [d] above the extended walls in the fill box
@@ -79,8 +80,7 @@ def measure_fill_height(state: State, width, base=0.0, slab=0.25):
     if ztop <= 0:
         return 0.0
     edges = np.arange(0.0, ztop + slab, slab)
-    u = np.clip((edges[None, :] - zc[:, None]) / r[:, None], -1.0, 1.0)
-    below = r[:, None] ** 2 * (np.arcsin(u) + u * np.sqrt(1.0 - u * u) + 0.5 * math.pi)
+    below = disc_area_below(edges[None, :] - zc[:, None], r[:, None])
     phi = np.diff(below, axis=1).sum(axis=0) / (width * slab)
     mid = 0.5 * (edges[:-1] + edges[1:])
     sel = (mid >= 2.0) & (mid <= 0.5 * ztop)

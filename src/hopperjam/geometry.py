@@ -59,6 +59,15 @@ def _fmt(v):
     return f"{v:g}" if isinstance(v, (int, float, np.floating, np.integer)) else repr(v)
 
 
+def disc_area_below(offset, radius):
+    """Area [d^2] of a disc of ``radius`` [d] on the near side of a straight line at the
+    signed distance ``offset`` [d] from its centre (the line's coordinate minus the
+    centre's, along the line's normal): 0 for offset <= -radius, pi radius^2 for offset
+    >= radius (a circular segment between). Broadcasts over arrays."""
+    q = np.clip(offset / radius, -1.0, 1.0)
+    return radius ** 2 * (np.arcsin(q) + q * np.sqrt(1.0 - q * q) + 0.5 * math.pi)
+
+
 def mean_grain_area(p):
     """<pi d^2 / 4> for d uniform in [1-p, 1+p] [d^2]."""
     return 0.25 * math.pi * (1.0 + p * p / 3.0)

@@ -44,6 +44,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..kernels.placement import first_clear
+from ..geometry import disc_area_below
 from ..state import GRAIN, PLUG, WALL
 from .schedule import Operation, Periodic
 
@@ -218,8 +219,7 @@ class Surface:
 
     def profile(self, width, bin_width=SURFACE_BIN):
         """Heights [d] at the centres of bins ``bin_width`` wide across ``width`` [d]."""
-        nb = max(1, int(math.ceil(width / bin_width - 1e-9)))
-        xc = (np.arange(nb) + 0.5) * bin_width
+        xc = bin_centres(width, bin_width)
         return xc, self(np.minimum(xc, width))
 
 
@@ -280,18 +280,20 @@ def column_heights(state, width, bin_width=SURFACE_BIN, window=3.0, exclude=None
     g = (state.kind == GRAIN) & (state.z > 0.0)
     if exclude is not None:
         g &= ~exclude
-    nb = max(1, int(math.ceil(width / bin_width - 1e-9)))
-    xc = (np.arange(nb) + 0.5) * bin_width
+    xc = bin_centres(width, bin_width)
     lo = np.maximum(xc - 0.5 * window, 0.0)
     hi = np.minimum(xc + 0.5 * window, width)
-    x, r = state.x[g], state.radius[g]
+    x, r = state.x[g][None, :], state.radius[g][None, :]
+    # (nb, n): each disc's part inside the window, left of hi less left of lo [d^2]
+    area = disc_area_below(hi[:, None] - x, r) - disc_area_below(lo[:, None] - x, r)
+    return area.sum(axis=1) / (packing * (hi - lo))
 
-    def left_of(u):  # (nb, n): each grain's area left of the vertical line x = u [d^2]
-        q = np.clip((u[:, None] - x[None, :]) / r[None, :], -1.0, 1.0)
-        return r[None, :] ** 2 * (np.arcsin(q) + q * np.sqrt(1.0 - q * q) + 0.5 * math.pi)
 
-    area = (left_of(hi) - left_of(lo)).sum(axis=1)  # each disc's part inside the window
-    return area / (packing * (hi - lo))
+def bin_centres(width, bin_width=SURFACE_BIN):
+    """x [d] of the centres of the bins ``bin_width`` d wide from x = 0 that cover
+    ``width`` [d] (the last one may reach past it)."""
+    nb = max(1, int(math.ceil(width / bin_width - 1e-9)))
+    return (np.arange(nb) + 0.5) * bin_width
 
 
 def _surface_of(state, sel, width, half_width):
@@ -597,7 +599,7 @@ class Discharge(Operation):
         if all(ds.jammed[o] or o in ds.closed for o in range(len(ds.edges))):
             self._end_avalanche(sim)
         # 5. the free surface, recorded and bounded every surface_every tau from the
-        # opening (the first record at the first check)
+        # opening (the first record is the opening's, made by Open)
         if s.surface_every > 0 and (ds.surface_t is None
                                      or t - ds.surface_t >= s.surface_every - 1e-9):
             self._record_surface(sim, t)
@@ -613,12 +615,13 @@ class Discharge(Operation):
     def _reinsert(self, engine, idx):
         st = engine.state
         rule = self.rule()
-        if self.ds.surface_target is None and rule == "level":
-            surface_reference(self.ds, st, self.width, exclude=self._falling(st))
         if rule == "random":
             surface = surface_profile(st, contact_counts(engine), self.width)
         else:
-            surface = pile_surface(st, self.width, exclude=self._falling(st))
+            falling = self._falling(st)
+            if self.ds.surface_target is None:  # (a run opened by an older version)
+                surface_reference(self.ds, st, self.width, exclude=falling)
+            surface = pile_surface(st, self.width, exclude=falling)
         place_at_top(st, idx, self.rng, self.width, surface, self.s.insert_gap,
                      rule=rule, target=self.ds.surface_target)
         t = float(st.time)
