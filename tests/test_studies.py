@@ -1200,3 +1200,26 @@ def test_estimate_only_prints_the_cost_and_writes_nothing(tmp_path, capsys):
         assert "grain-steps left (" in out and " core-hours; profiles not counted)" in out
     assert "on 1 worker(s)" in out  # reproduce's --workers 1
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_local_cluster_speaks_tls_and_refuses_other_clients():
+    """``--scheduler local`` starts a cluster bound to 127.0.0.1 that speaks TLS with a
+    certificate made for it alone: the study's client runs tasks on it; a client without
+    TLS, and one with another temporary certificate (another user's), cannot connect."""
+    pytest.importorskip("distributed")
+    pytest.importorskip("cryptography")
+    from distributed import Client
+    from distributed.security import Security
+
+    from hopperjam import studies
+
+    ex = studies._DaskExec("local", local_workers=1)
+    try:
+        addr = ex.cluster.scheduler_address
+        assert addr.startswith("tls://127.0.0.1:")
+        assert ex.client.submit(abs, -3).result() == 3
+        for kw in ({}, {"security": Security.temporary()}):
+            with pytest.raises((OSError, TypeError, TimeoutError)):
+                Client(addr, timeout="3s", **kw).close()
+    finally:
+        ex.close()

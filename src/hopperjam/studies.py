@@ -1060,6 +1060,19 @@ def _stoppable(event_name, beat_name, fn, *a):
         set_external_stop(prev)
 
 
+def _temporary_security():
+    """A dask ``Security`` with a fresh self-signed certificate, held in memory, that
+    both the client and the cluster require (``Security.temporary()``; it needs the
+    ``cryptography`` package, part of ``hopperjam[cluster]``)."""
+    try:
+        from distributed.security import Security
+
+        return Security.temporary()
+    except ImportError:
+        raise StudyError("--scheduler local: its TLS certificate needs the cryptography "
+                         "package (pip install 'hopperjam[cluster]')") from None
+
+
 class _DaskExec:
     """A dask.distributed cluster (``Client(address)``); the workers must see the
     study folder (a shared file system) and have hopperjam installed. Its tasks run
@@ -1076,15 +1089,21 @@ class _DaskExec:
                              "(pip install 'hopperjam[cluster]')") from None
         self.own = client is None
         self.cluster = None
+        security = None  # a remote address: dask's configured security (tls:// settings)
         if client is None and address == "local":
             # a cluster of our own on this machine, bound to the loopback interface only
+            # and speaking TLS with a certificate made for it alone (in memory), so that
+            # no other user of this machine can connect and submit work to its workers
+            security = _temporary_security()
             n = local_workers or os.cpu_count() or 1
             self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                         host="127.0.0.1", dashboard_address=None,
+                                        protocol="tls://", security=security,
                                         env={"NUMBA_NUM_THREADS": "1"})
             address = self.cluster.scheduler_address
         try:
-            self.client = client if client is not None else Client(address, timeout="20s")
+            self.client = (client if client is not None else
+                           Client(address, timeout="20s", security=security))
         except (OSError, TimeoutError, ValueError) as e:  # ValueError: a bad address
             raise StudyError(f"--scheduler {address}: cannot connect ({e})") from None
         info = self.client.scheduler_info()
