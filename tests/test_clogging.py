@@ -1,109 +1,96 @@
-"""Clogging statistics: the estimators on synthetic data with known answers (fast), and
-the protocol's avalanche statistics on a small hopper (slow)."""
+"""Clogging statistics (hopperjam.analysis.clogging) on hand-made data with known answers."""
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 
-from hopperjam.validate import (avalanche_sizes_for, enhancement, exponential_tail, mean_with_error,
-                                s0_fit)
+from hopperjam.analysis.clogging import ExitGaps, S0Forms, lapses, power_tail, unjam_counts
+from hopperjam.errors import AnalysisError
+
+D = np.array([2.5, 3.0, 3.5, 4.0, 4.5])
 
 
-def test_exponential_tail_recovers_scale():
+def test_s0_forms_recover_an_exact_exponential_squared_law():
+    """Totals exactly n s0(D) of s0 = 1.3 exp(0.38 D^2): the maximum-likelihood exp form
+    returns the law itself, with the exponential errors (C's from 500 avalanches)."""
+    n = np.full(D.size, 100)
+    f = S0Forms().compute(D=D, n=n, total=n * 1.3 * np.exp(0.38 * D ** 2))
+    p, e = f.fit("exp")["params"], f.fit("exp")["errors"]
+    assert p["C"] == pytest.approx(0.38, abs=1e-6)
+    assert math.exp(p["ln_A"]) == pytest.approx(1.3, rel=1e-5)
+    assert 0.005 < e["C"] < 0.02
+    assert f.best == "exp"
+    assert np.allclose(f.s0("exp", D), 1.3 * np.exp(0.38 * D ** 2), rtol=1e-5)
+    assert sum(r["weight"] for r in f.table()) == pytest.approx(1.0)
+
+
+def test_s0_forms_tell_a_critical_divergence_from_sampled_sizes():
+    """Exponential sizes drawn about s0 = 50 (5.2 - D)^-2 (fixed seed): the critical form
+    wins by more than 2 in AIC, and its D_c and gamma are within 2 se of the truth."""
+    rng = np.random.default_rng(1)
+    n = np.full(D.size, 100)
+    m = 50 * (5.2 - D) ** -2.0
+    tot = np.array([rng.exponential(mm, nn).sum() for mm, nn in zip(m, n)])
+    f = S0Forms().compute(D=D, n=n, total=tot)
+    assert f.best == "critical" and f.decisive
+    p, e = f.fit("critical")["params"], f.fit("critical")["errors"]
+    assert abs(p["D_c"] - 5.2) < 2 * e["D_c"] and abs(p["gamma"] - 2.0) < 2 * e["gamma"]
+    assert "describes s0(D) better" in f.verdict()
+
+
+def test_s0_forms_need_three_D():
+    with pytest.raises(AnalysisError, match="three or more D"):
+        S0Forms().compute(D=[3, 4], n=[10, 10], total=[300, 3000])
+
+
+def test_power_tail_recovers_a_pareto_exponent():
+    """Pareto lapses with alpha = 2.5 above t_min = 1 (fixed seed): the MLE within 2 se,
+    with t_min given and chosen by the KS rule."""
     rng = np.random.default_rng(3)
-    s = np.floor(rng.exponential(40.0, size=4000)) + 1  # geometric-like integer sizes, mean ~40.5
-    t = exponential_tail(s)
-    # memoryless: excesses over the median have the same scale as the whole distribution
-    assert abs(t["lam"] - 40.5) < 3 * t["dlam"]
-    assert t["ks_p"] > 0.01
-    assert abs(t["lam_over_mean"] - 1.0) < 0.1
+    x = (1 - rng.random(3000)) ** (-1 / 1.5)
+    for tm in (1.0, None):
+        r = power_tail(x, tm)
+        assert abs(r["alpha"] - 2.5) < 2 * r["se"], r
+        assert r["se"] == pytest.approx((r["alpha"] - 1) / math.sqrt(r["n_tail"]))
+    with pytest.raises(AnalysisError, match="10 or more"):
+        power_tail(x[:5])
 
 
-def test_exponential_tail_rejects_a_narrow_distribution():
-    rng = np.random.default_rng(4)
-    s = rng.normal(100.0, 5.0, size=2000)
-    t = exponential_tail(s)
-    assert t["ks_p"] < 1e-6
-    assert t["lam_over_mean"] < 0.1
+def _exits():
+    # orifice 0: exits at 0, 1, 3 (avalanche 0), then 10, 10.5 (avalanche 1)
+    # orifice 1: exits at 0.5, 6.5 (avalanche 0): one 6 tau lapse, a jam that reopened
+    return pd.DataFrame(dict(avalanche=[0, 0, 0, 0, 0, 1, 1], orifice=[0, 1, 0, 0, 1, 0, 0],
+                             time=[0.0, 0.5, 1.0, 3.0, 6.5, 10.0, 10.5]))
 
 
-def test_mean_with_error():
-    s = np.array([1.0, 2.0, 3.0, 6.0])
-    m, e = mean_with_error(s)
-    assert m == 3.0
-    assert math.isclose(e, np.std(s, ddof=1) / 2.0)
+def test_lapses_stay_within_an_avalanche():
+    lp = lapses(_exits())
+    assert lp[0].tolist() == [1.0, 2.0, 0.5] and lp[1].tolist() == [6.0]
+    assert lapses(_exits(), within_avalanche=False)[0].tolist() == [1.0, 2.0, 7.0, 0.5]
 
 
-def test_enhancement_ratio_error_and_p():
-    """s_m/s0 on seeded exponential sizes: a true ratio of 2 is recovered within 3 of
-    its stated errors and is clearly above 1 (small p); a true ratio of 1 is not
-    (p not small); the error is the propagated one."""
-    rng = np.random.default_rng(7)
-    one = rng.exponential(40.0, 400)
-    two = 2.0 * rng.exponential(80.0, 300)  # s_m = s/2 has mean 80
-    e = enhancement(two, one)
-    assert abs(e["ratio"] - 2.0) < 3 * e["err"]
-    assert e["z"] > 5 and e["p"] < 1e-6
-    same = enhancement(2.0 * rng.exponential(40.0, 300), one)
-    assert abs(same["ratio"] - 1.0) < 3 * same["err"] and same["p"] > 1e-3
-    # exact propagation on a tiny case: both relative errors 1/2
-    e = enhancement([2.0, 6.0], [1.0, 3.0])  # s_m = 1, 3: mean 2 +- 1; s0: 2 +- 1
-    assert e["ratio"] == pytest.approx(1.0)
-    assert e["err"] == pytest.approx(math.hypot(0.5, 0.5))
-    assert math.isnan(enhancement([5.0], [1.0, 2.0])["err"])
+def test_unjam_counts_under_both_definitions():
+    ev = pd.DataFrame(dict(avalanche=[0, 0], orifice=[1, 1], kind=["jam", "unjam"],
+                           time=[1.5, 6.4]))
+    t = unjam_counts(_exits(), ev, t_q=(0.75, 1.5, 5.0))
+    gap = t[t.definition == "gap"]
+    assert gap.unjams.tolist() == [3, 2, 1]  # lapses above 0.75: 1, 2, 6; above 1.5: 2, 6
+    assert gap.per_avalanche.tolist() == [0.75, 0.5, 0.25]  # 2 avalanches x 2 orifices
+    (proj,) = t[t.definition == "project"].itertuples()
+    assert proj.unjams == 1 and proj.per_avalanche == 0.25
 
 
-def test_s0_fit_exact_and_noisy():
-    D = np.array([3.0, 3.5, 4.0, 4.5, 5.0])
-    s = 2.0 * np.exp(0.26 * D ** 2)
-    f = s0_fit(D, s, 0.05 * s)
-    assert math.isclose(f["C"], 0.26, rel_tol=1e-10)
-    assert math.isclose(f["A"], 2.0, rel_tol=1e-9)
-    # noisy means: the fit's stated error covers the truth (seeded draws)
+def test_exit_gaps_call_a_heavy_tail_a_clog():
+    """Lapses with a Pareto tail alpha = 1.5 (a diverging mean) at one orifice and
+    exponential lapses at the other: the first is a clog, the second flows."""
     rng = np.random.default_rng(5)
-    n = 200
-    means, errs = [], []
-    for mu in s:
-        x = rng.exponential(mu, size=n)
-        m, e = mean_with_error(x)
-        means.append(m)
-        errs.append(e)
-    f = s0_fit(D, means, errs)
-    assert abs(f["C"] - 0.26) < 3 * f["dC"]
-    assert f["dC"] < 0.02
-
-
-@pytest.mark.slow
-def test_single_orifice_avalanches_and_two_orifice_unjamming():
-    """D = 3 in a 16 d hopper clogs repeatedly with an exponential-looking size
-    distribution; with two such orifices 5 d apart, orifices unjam while the other flows
-    and the per-orifice avalanche size is larger than the single-orifice one."""
-    one = avalanche_sizes_for(3.0, width=16.0, height=12.0, n_avalanches=30, wall_budget=900,
-                              threads=1)
-    assert one["sizes"].size >= 10
-    m0, e0 = mean_with_error(one["sizes"])
-    t = exponential_tail(one["sizes"])
-    assert t["ks_p"] > 0.01
-    two = avalanche_sizes_for(3.0, n_orifices=2, w=5.0, width=24.0, height=12.0,
-                              n_avalanches=5, wall_budget=900, threads=1)
-    assert two["unjams"].sum() > 0
-    assert "unjam" in [e[2] for e in two["events"]]
-    # s_m = <s>/2 above s0, never skipped: with no avalanche finished in the budget, the
-    # unfinished one's exits so far (a lower bound of its size) stand in for it
-    s_two = two["sizes"] if two["sizes"].size else np.array([float(two["open"])])
-    assert s_two.size and s_two.mean() / 2 > m0 + 2 * e0
-
-
-def test_avalanche_sizes_for_one_orifice_open():
-    """``open_orifices = [0]`` reaches the protocol: on the tiny two-orifice hopper (soft,
-    fast contacts) every grain of the avalanches leaves through orifice 0, and without it
-    both orifices flow."""
-    from hopperjam.engine import ContactParams
-
-    kw = dict(n_orifices=2, w=3.0, width=14.0, height=9.6, n_avalanches=1, wall_budget=300,
-              seed=1, threads=1, params=ContactParams(kn=2e5, dt=5e-5), ke_fill=1e-5)
-    c = avalanche_sizes_for(2.5, open_orifices=[0], **kw)
-    assert c["sizes"].size == 1
-    assert np.all(c["per_orifice"][:, 0] == c["sizes"]) and np.all(c["per_orifice"][:, 1] == 0)
-    both = avalanche_sizes_for(2.5, **kw)
-    assert both["per_orifice"][:, 1].sum() > 0
+    heavy = np.cumsum(0.05 * (1 - rng.random(800)) ** (-1 / 0.5))
+    light = np.cumsum(rng.exponential(0.05, 800))
+    ex = pd.DataFrame(dict(avalanche=np.zeros(1600, int),
+                           orifice=np.r_[np.zeros(800, int), np.ones(800, int)],
+                           time=np.r_[heavy, light]))
+    g = ExitGaps().compute(ex)
+    r0, r1 = g.table()
+    assert r0["clog"] and not r0["flow"] and abs(r0["alpha"] - 1.5) < 3 * r0["se"]
+    assert r1["flow"] and not r1["clog"]

@@ -10,13 +10,18 @@ results are guarded (reading one before ``compute`` raises :class:`NotComputed`)
 * :class:`FlowProfiles`: the flow-field profiles v, u, T against x (Fig. 3c-e).
 * :class:`FlowCorrelation`: s_m against u(w), T(w), the exponential fits and the collapse
   of s_m/s0 against u(w)/u(0), T(w)/T(0) (Fig. 4).
+* :class:`S0Forms` (:mod:`~hopperjam.analysis.clogging`): s0(D) as A exp(C D^2) against
+  A (D_c - D)^-gamma, maximum likelihood, errors and AIC.
+* :class:`ExitGaps`: the lapses between exits per orifice, their power-law tail alpha
+  and the clog criterion alpha <= 2; :func:`unjam_counts`: unjams under two definitions.
 
 Units: sizes in grains, lengths in d, speeds in d/tau, stresses in mg/d (2D).
 """
 from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
                    NotComputed, PointData, ProfileData, S0Fit, SizeDistribution, exp_fit,
                    load_points, read_profile)
+from .clogging import ExitGaps, S0Forms, power_tail, unjam_counts
 
-__all__ = ["AnalysisError", "AvalancheStats", "FlowCorrelation", "FlowProfiles", "GapDependence",
+__all__ = ["ExitGaps", "S0Forms", "power_tail", "unjam_counts", "AnalysisError", "AvalancheStats", "FlowCorrelation", "FlowProfiles", "GapDependence",
            "NotComputed", "PointData", "ProfileData", "S0Fit", "SizeDistribution", "exp_fit",
            "load_points", "read_profile"]

@@ -215,9 +215,13 @@ def tables_text(res: Results) -> str:
     if res.flow is not None:
         L += ["", f"fits y = a exp(b x) for w > {res.flow.w_min:g} d (profiles read at "
                   f"{res.flow.at!r}):"]
-        for r in res.flow.fit_rows():
+        fits = res.flow.fit_rows()
+        for r in fits:
             L.append(f"  {r['quantity']:>6} D = {r['D']}: a = {_f(r['a'])} +- {_f(r['da'])}, "
                      f"b = {_f(r['b'])} +- {_f(r['db'])} ({r['n']} points)")
+        if not fits:
+            L.append("  none: an exponential fit needs three or more gaps above this w "
+                     "with a profile at their D")
     if res.notes:
         L += ["", "notes:"] + [f"  {n}" for n in res.notes]
     return "\n".join(L)

@@ -1,0 +1,371 @@
+"""Clogging statistics beyond the paper: the form of s0(D) and the time lapses between
+exits.
+
+* :class:`S0Forms`: which law describes the single-orifice mean avalanche size s0(D):
+  the exponential-squared ``A exp(C D^2)`` (To et al. 2001, Janda et al., PRL 101, 248001
+  (2008); the paper: C = 0.26) or the critical divergence ``A (D_c - D)^-gamma``
+  (Zuriguel et al., PRE 71, 051303 (2005)), fitted by maximum likelihood to the
+  avalanche sizes themselves, each with its errors and Akaike's information criterion.
+* :class:`ExitGaps`: per orifice, the time lapses between consecutive exits, the
+  power-law tail exponent alpha of their distribution (maximum likelihood above t_min,
+  t_min by the Kolmogorov-Smirnov rule of Clauset, Shalizi & Newman, SIAM Rev. 51, 661
+  (2009)) with its error, and the clogging criterion of Zuriguel et al., Sci. Rep. 4,
+  7324 (2014): the mean lapse diverges, a clog, where alpha <= 2.
+* :func:`unjam_counts`: unjams per avalanche and orifice under two definitions, an exit
+  gap alone (no exit for t_q, then an exit again) against t_q, and the project's (the gap
+  and the grains over the orifice at rest: the ``unjam`` events the run recorded).
+
+Units: sizes in grains, D in d, times in tau = sqrt(d/g).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import AnalysisError
+from .core import _Computed
+
+
+# ------------------------------------------------------------------ helpers
+def _hessian(f, x, rel=1e-4):
+    """Central-difference Hessian of the scalar function f at x (steps rel * max(|x|, 1))."""
+    x = np.asarray(x, float)
+    n = x.size
+    h = rel * np.maximum(np.abs(x), 1.0)
+    H = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            ei, ej = np.eye(n)[i] * h[i], np.eye(n)[j] * h[j]
+            H[i, j] = H[j, i] = (f(x + ei + ej) - f(x + ei - ej) - f(x - ei + ej)
+                                 + f(x - ei - ej)) / (4.0 * h[i] * h[j])
+    return H
+
+
+def _exp_loglik(ln_m, n, total):
+    """Log-likelihood of exponential sizes with means exp(ln_m): sum of -n ln m - total / m
+    (``total``: the sizes' sum, plus the exits of right-censored avalanches)."""
+    return float(np.sum(-n * ln_m - total * np.exp(-ln_m)))
+
+
+# ------------------------------------------------------------------ S0Forms
+class S0Forms(_Computed):
+    """Two laws for s0(D), fitted by maximum likelihood to the single-orifice avalanche
+    sizes: at each D the sizes are taken as exponential with mean s0(D) (the paper's
+    tails; an avalanche cut off by the budget counts as right-censored), so that the
+    likelihood of a point depends only on its number of avalanches n and total
+    (sum of sizes + the open avalanche's exits).
+
+    * ``exp``: s0 = A exp(C D^2), parameters (ln A, C [1/d^2]);
+    * ``critical``: s0 = A (D_c - D)^-gamma, parameters (ln A, D_c [d], gamma), D_c above
+      the largest D measured.
+
+    :meth:`table`: one row per form: parameters and standard errors (from the inverse
+    Hessian of the log-likelihood), log-likelihood, AIC = 2k - 2 ln L, AICc, delta AIC
+    from the best form and the Akaike weight. :attr:`best` names the form with the
+    smaller AIC; :attr:`decisive` is True where its delta AIC to the other exceeds
+    ``DECISIVE_DAIC`` (2: Burnham & Anderson's rule of thumb for "substantially less
+    support"). With as many D values as parameters (3 for ``critical``) that form passes
+    through every point: its AIC then rests on its parameter count alone."""
+
+    FORMS = ("exp", "critical")
+    DECISIVE_DAIC = 2.0
+
+    def __init__(self, mu=None):
+        self.mu = mu
+
+    def compute(self, stats=None, *, D=None, n=None, total=None):
+        """From an :class:`~hopperjam.analysis.AvalancheStats` (its single-orifice points,
+        at friction ``mu`` where given), or from arrays ``D`` [d], ``n`` (avalanches) and
+        ``total`` [grains] (sum of sizes + open exits), one entry per D."""
+        if stats is not None:
+            rows = [r for r in stats.rows if r["n_orifices"] == 1
+                    and (self.mu is None or abs(r["mu"] - self.mu) < 1e-12)]
+            D = [r["D"] for r in rows]
+            n = [r["n"] for r in rows]
+            total = [float(np.sum(stats.sizes(r["D"], r["w"], 1, r["mu"]))) + r["open_s"]
+                     for r in rows]
+        D, n, total = (np.asarray(v, float) for v in (D, n, total))
+        ok = np.isfinite(D) & (n > 0) & (total > 0)
+        D, n, total = D[ok], n[ok], total[ok]
+        if np.unique(D).size < 3:
+            raise AnalysisError(f"S0Forms: the two laws need single-orifice points at three "
+                                f"or more D, got {np.unique(D).size}")
+        order = np.argsort(D)
+        self._D, self._n, self._total = D[order], n[order], total[order]
+        self._fits = {f: self._fit(f) for f in self.FORMS}
+        aic = {f: v["aic"] for f, v in self._fits.items()}
+        best = min(aic, key=aic.get)
+        w = {f: math.exp(-(a - aic[best]) / 2.0) for f, a in aic.items()}
+        tot = sum(w.values())
+        self._rows = []
+        for f in self.FORMS:
+            v = self._fits[f]
+            self._rows.append(dict(form=f, **{k: v[k] for k in ("params", "errors", "k")},
+                                   loglik=v["loglik"], aic=v["aic"], aicc=v["aicc"],
+                                   delta_aic=v["aic"] - aic[best], weight=w[f] / tot,
+                                   n_D=int(self._D.size), n_avalanches=int(self._n.sum())))
+        self._best = best
+        return self._finish()
+
+    # the laws, as ln s0 of the parameter vector p at the points' D
+    def _ln_m(self, form, p, D=None):
+        D = self._D if D is None else np.asarray(D, float)
+        if form == "exp":
+            return p[0] + p[1] * D * D
+        gap = p[1] - D
+        return p[0] - p[2] * np.log(np.where(gap > 0, gap, np.nan))
+
+    def _fit(self, form):
+        from scipy.optimize import minimize
+
+        D, n, tot = self._D, self._n, self._total
+        ln_mean = np.log(tot / n)
+        wts = n  # the relative error of a mean of n exponentials is 1/sqrt(n)
+        if form == "exp":
+            c, a = np.polyfit(D * D, ln_mean, 1, w=np.sqrt(wts))
+            starts = [np.array([a, c])]
+            names = ("ln_A", "C")
+        else:
+            starts = []
+            for gap in (0.05, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0):
+                Dc = D.max() + gap
+                g, a = np.polyfit(-np.log(Dc - D), ln_mean, 1, w=np.sqrt(wts))
+                starts.append(np.array([a, Dc, g]))
+            names = ("ln_A", "D_c", "gamma")
+
+        def nll(p):
+            lm = self._ln_m(form, p)
+            if not np.all(np.isfinite(lm)):
+                return 1e300
+            return -_exp_loglik(lm, n, tot)
+
+        best = None
+        for p0 in starts:
+            r = minimize(nll, p0, method="Nelder-Mead",
+                         options=dict(xatol=1e-10, fatol=1e-10, maxiter=20000, maxfev=40000))
+            if best is None or r.fun < best.fun:
+                best = r
+        p = best.x
+        H = _hessian(nll, p)
+        try:
+            cov = np.linalg.inv(H)
+            err = np.sqrt(np.where(np.diag(cov) > 0, np.diag(cov), np.nan))
+        except np.linalg.LinAlgError:
+            cov = np.full((p.size, p.size), np.nan)
+            err = np.full(p.size, np.nan)
+        ll = -float(best.fun)
+        k = p.size
+        N = float(n.sum())
+        aic = 2 * k - 2 * ll
+        aicc = aic + (2 * k * (k + 1) / (N - k - 1) if N > k + 1 else math.inf)
+        return dict(params=dict(zip(names, map(float, p))), errors=dict(zip(names, map(float, err))),
+                    cov=cov.tolist(), p=p, k=k, loglik=ll, aic=aic, aicc=aicc)
+
+    @property
+    def best(self) -> str:
+        """The form with the smaller AIC ("exp" or "critical")."""
+        self._need()
+        return self._best
+
+    @property
+    def decisive(self) -> bool:
+        """Whether the other form's delta AIC exceeds :data:`DECISIVE_DAIC`."""
+        self._need()
+        return all(r["delta_aic"] > self.DECISIVE_DAIC for r in self._rows
+                   if r["form"] != self._best)
+
+    def fit(self, form: str) -> dict:
+        """dict(params, errors, cov, k, loglik, aic, aicc) of one form."""
+        self._need()
+        return {k: v for k, v in self._fits[form].items() if k != "p"}
+
+    def s0(self, form: str, D) -> np.ndarray:
+        """The fitted s0 [grains] of one form at D [d] (nan at or beyond D_c)."""
+        self._need()
+        return np.exp(self._ln_m(form, self._fits[form]["p"], D))
+
+    def verdict(self) -> str:
+        """One sentence: which law the data favour and by how much."""
+        self._need()
+        other = next(f for f in self.FORMS if f != self._best)
+        d = next(r["delta_aic"] for r in self._rows if r["form"] == other)
+        name = {"exp": "A exp(C D^2)", "critical": "A (D_c - D)^-gamma"}
+        if d > self.DECISIVE_DAIC:
+            return (f"{name[self._best]} describes s0(D) better (delta AIC = {d:.1f} for "
+                    f"{name[other]}, from {int(self._n.sum())} avalanches at "
+                    f"{self._D.size} D)")
+        return (f"the data do not tell the two laws apart (delta AIC = {d:.1f} < "
+                f"{self.DECISIVE_DAIC:g}, from {int(self._n.sum())} avalanches at "
+                f"{self._D.size} D)")
+
+    def plot(self, ax=None):
+        """s0 against D (log scale) with the exponential errors s0/sqrt(n) and both laws."""
+        ax = self._axes(ax)
+        m = self._total / self._n
+        ax.errorbar(self._D, m, yerr=m / np.sqrt(self._n), fmt="o", color="k", capsize=2,
+                    label="simulation")
+        xx = np.linspace(self._D.min() - 0.2, self._D.max() + 0.3, 200)
+        for f, style in zip(self.FORMS, ("r-", "b--")):
+            p, e = self._fits[f]["params"], self._fits[f]["errors"]
+            lab = (rf"$A e^{{C D^2}}$, C = {p['C']:.2f} $\pm$ {e['C']:.2f}" if f == "exp" else
+                   rf"$A (D_c - D)^{{-\gamma}}$, $D_c$ = {p['D_c']:.1f}, "
+                   rf"$\gamma$ = {p['gamma']:.1f}")
+            ax.plot(xx, self.s0(f, xx), style, lw=1,
+                    label=lab + rf" ($\Delta$AIC {self._row(f)['delta_aic']:.1f})")
+        ax.set_yscale("log")
+        ax.set_xlabel("D [d]")
+        ax.set_ylabel(r"$s_0$ [grains]")
+        ax.legend(fontsize=7)
+        return ax
+
+    def _row(self, form):
+        return next(r for r in self._rows if r["form"] == form)
+
+
+# ------------------------------------------------------------------ ExitGaps
+def lapses(exits, *, within_avalanche: bool = True) -> dict:
+    """{orifice: time lapses [tau] between its consecutive exits} from an exits table
+    (columns ``avalanche``, ``orifice``, ``time``, as :meth:`hopperjam.Run.exits` gives).
+    ``within_avalanche``: only lapses whose two exits belong to the same avalanche (the
+    wait for the arch break between avalanches is the protocol's, not the flow's)."""
+    av = np.asarray(exits["avalanche"], np.int64)
+    orf = np.asarray(exits["orifice"], np.int64)
+    t = np.asarray(exits["time"], float)
+    out = {}
+    for o in np.unique(orf):
+        sel = orf == o
+        ta, aa = t[sel], av[sel]
+        idx = np.lexsort((ta, aa)) if within_avalanche else np.argsort(ta, kind="stable")
+        ta, aa = ta[idx], aa[idx]
+        dt = np.diff(ta)
+        if within_avalanche:
+            dt = dt[aa[1:] == aa[:-1]]
+        out[int(o)] = dt
+    return out
+
+
+def power_tail(x, t_min=None, *, min_tail: int = 10):
+    """Maximum-likelihood exponent alpha of a power-law tail p(x) ~ x^-alpha for x >= t_min
+    (alpha = 1 + n / sum ln(x / t_min), standard error (alpha - 1) / sqrt(n)); t_min None:
+    the value among the data that minimises the Kolmogorov-Smirnov distance between the
+    tail and the fitted law (Clauset, Shalizi & Newman 2009), keeping at least
+    ``min_tail`` values in the tail. Returns dict(alpha, se, t_min, n_tail, ks)."""
+    x = np.sort(np.asarray(x, float))
+    x = x[np.isfinite(x) & (x > 0)]
+    if x.size < min_tail:
+        raise AnalysisError(f"a power-law tail needs {min_tail} or more positive lapses, "
+                            f"got {x.size}")
+
+    def fit_at(tm):
+        tail = x[x >= tm]
+        s = float(np.sum(np.log(tail / tm)))
+        if tail.size < 2 or s <= 0:
+            return None
+        a = 1.0 + tail.size / s
+        emp = 1.0 - np.arange(tail.size) / tail.size  # P(X >= x_i) of the sorted tail
+        ks = float(np.max(np.abs(emp - (tail / tm) ** (1.0 - a))))
+        return dict(alpha=a, se=(a - 1.0) / math.sqrt(tail.size), t_min=float(tm),
+                    n_tail=int(tail.size), ks=ks)
+
+    if t_min is not None:
+        r = fit_at(float(t_min))
+        if r is None:
+            raise AnalysisError(f"t_min = {t_min}: fewer than 2 distinct lapses above it")
+        return r
+    cands = np.unique(x[: x.size - min_tail + 1])
+    if cands.size > 400:  # enough resolution for the choice, at a bounded cost
+        cands = np.unique(np.quantile(cands, np.linspace(0.0, 1.0, 400)))
+    fits = [f for f in (fit_at(c) for c in cands) if f is not None]
+    if not fits:
+        raise AnalysisError("no power-law tail could be fitted")
+    return min(fits, key=lambda f: f["ks"])
+
+
+class ExitGaps(_Computed):
+    """The time lapses between consecutive exits of each orifice and the power-law tail
+    of their distribution (Zuriguel et al., Sci. Rep. 4, 7324 (2014)): where the
+    exponent alpha <= 2 the mean lapse diverges, the criterion of a clog; above 2 a long
+    lapse is a pause in one flow. ``t_min`` [tau]: the tail's lower end (None: chosen by
+    :func:`power_tail`); ``within_avalanche``: see :func:`lapses`.
+
+    :meth:`table`: one row per orifice: ``orifice``, ``n`` lapses, ``mean`` and ``max``
+    [tau], ``alpha``, ``se``, ``t_min`` [tau], ``n_tail``, ``ks``, ``clog`` (alpha + 2 se
+    <= 2: diverging mean shown), ``flow`` (alpha - 2 se > 2: a finite mean shown)."""
+
+    def __init__(self, t_min=None, within_avalanche: bool = True, min_tail: int = 10):
+        self.t_min = t_min
+        self.within_avalanche = within_avalanche
+        self.min_tail = int(min_tail)
+
+    def compute(self, exits):
+        """``exits``: a DataFrame (or mapping) with columns avalanche, orifice, time, or a
+        :class:`hopperjam.Run` (its :meth:`~hopperjam.Run.exits`)."""
+        if hasattr(exits, "exits") and callable(exits.exits):
+            exits = exits.exits()
+        self._lapses = lapses(exits, within_avalanche=self.within_avalanche)
+        rows = []
+        for o, dt in sorted(self._lapses.items()):
+            r = dict(orifice=o, n=int(dt.size), mean=float(dt.mean()) if dt.size else math.nan,
+                     max=float(dt.max()) if dt.size else math.nan)
+            try:
+                f = power_tail(dt, self.t_min, min_tail=self.min_tail)
+            except AnalysisError:
+                f = dict(alpha=math.nan, se=math.nan, t_min=math.nan, n_tail=0, ks=math.nan)
+            r.update(f)
+            r["clog"] = bool(f["alpha"] + 2 * f["se"] <= 2.0)
+            r["flow"] = bool(f["alpha"] - 2 * f["se"] > 2.0)
+            rows.append(r)
+        self._rows = rows
+        return self._finish()
+
+    def lapses(self, orifice: int) -> np.ndarray:
+        """The lapses of one orifice [tau]."""
+        self._need()
+        return self._lapses[orifice]
+
+    def plot(self, ax=None):
+        """The complementary distribution P(lapse >= t) of each orifice (log-log) with its
+        fitted tail."""
+        ax = self._axes(ax)
+        for i, r in enumerate(self._rows):
+            dt = np.sort(self._lapses[r["orifice"]])
+            if not dt.size:
+                continue
+            ccdf = 1.0 - np.arange(dt.size) / dt.size
+            ax.loglog(dt, ccdf, ".", ms=2, color=f"C{i}", label=f"orifice {r['orifice']}")
+            if r["n_tail"]:
+                tt = np.geomspace(r["t_min"], dt.max(), 50)
+                frac = r["n_tail"] / dt.size
+                ax.loglog(tt, frac * (tt / r["t_min"]) ** (1 - r["alpha"]), "-",
+                          color=f"C{i}", lw=1,
+                          label=rf"$\alpha$ = {r['alpha']:.2f} $\pm$ {r['se']:.2f}")
+        ax.set_xlabel(r"lapse between exits $t$ [$\tau$]")
+        ax.set_ylabel(r"$P(\Delta t \geq t)$")
+        ax.legend(fontsize=7)
+        return ax
+
+
+def unjam_counts(exits, events=None, t_q=(0.25, 0.5, 1.0, 2.0, 5.0)):
+    """Unjams per avalanche and orifice under two definitions, as a DataFrame with one
+    row per definition and t_q: ``definition`` ("gap": a lapse longer than t_q between two
+    exits of the same orifice in one avalanche, the exit gap alone; "project": the
+    ``unjam`` events the run recorded, jams needing the grains over the orifice at rest
+    too, at the run's own protocol.t_quiet), ``t_q`` [tau] (nan for "project"),
+    ``unjams`` in all, ``per_avalanche`` (over avalanches and orifices)."""
+    import pandas as pd
+
+    n_av = int(np.unique(np.asarray(exits["avalanche"])).size) if len(exits["avalanche"]) else 0
+    lp = lapses(exits)
+    n_or = max(len(lp), 1)
+    rows = []
+    for tq in t_q:
+        k = int(sum(int(np.sum(dt > tq)) for dt in lp.values()))
+        rows.append(dict(definition="gap", t_q=float(tq), unjams=k,
+                         per_avalanche=k / (n_av * n_or) if n_av else math.nan))
+    if events is not None:
+        kinds = np.asarray(events["kind"])
+        k = int(np.sum(kinds == "unjam"))
+        rows.append(dict(definition="project", t_q=math.nan, unjams=k,
+                         per_avalanche=k / (n_av * n_or) if n_av else math.nan))
+    return pd.DataFrame(rows)
