@@ -94,3 +94,35 @@ def test_exit_gaps_call_a_heavy_tail_a_clog():
     r0, r1 = g.table()
     assert r0["clog"] and not r0["flow"] and abs(r0["alpha"] - 1.5) < 3 * r0["se"]
     assert r1["flow"] and not r1["clog"]
+
+
+def _tables(first0, first1, durations):
+    """Hand-made two-orifice avalanches (each starting at 100 k tau, orifices first
+    jamming after first0[k], first1[k]) and single-orifice avalanches of ``durations``."""
+    n = len(first0)
+    av2 = pd.DataFrame(dict(idx=np.arange(n), start=100.0 * np.arange(n)))
+    ev = [(k, o, "jam", 100.0 * k + t) for k in range(n)
+          for o, t in ((0, first0[k]), (1, first1[k]))]
+    ev2 = pd.DataFrame(ev, columns=["avalanche", "orifice", "kind", "time"])
+    av1 = pd.DataFrame(dict(idx=np.arange(len(durations)), duration=durations,
+                            start=np.zeros(len(durations))))
+    return (av2, ev2), (av1, ev2.iloc[:0])
+
+
+def test_independence_of_two_orifices_on_hand_made_avalanches():
+    """Two orifices whose first jams are independent draws of the single orifice's
+    durations: ratios 1 within 2 se, both flowing ~ S1^2; orifices that keep each other
+    flowing three times as long: ratio about 3, and the KS test tells."""
+    from hopperjam.analysis.clogging import Independence
+
+    rng = np.random.default_rng(7)
+    one = rng.exponential(10.0, 400)
+    dbl, sgl = _tables(rng.exponential(10.0, 400), rng.exponential(10.0, 400), one)
+    rows = {r["what"]: r for r in Independence().compute(dbl, sgl).table()}
+    for what in ("orifice 0", "orifice 1", "both"):
+        assert abs(rows[what]["ratio"] - 1) < 2 * rows[what]["se_ratio"], rows[what]
+    assert rows["both"]["mean_1"] == pytest.approx(5.0, rel=0.15)  # min of two: mean 10/2
+    dbl, sgl = _tables(rng.exponential(30.0, 400), rng.exponential(30.0, 400), one)
+    rows = {r["what"]: r for r in Independence().compute(dbl, sgl).table()}
+    assert rows["orifice 0"]["ratio"] == pytest.approx(3.0, rel=0.2)
+    assert rows["orifice 0"]["p_ks"] < 1e-6

@@ -20,8 +20,8 @@ Units: sizes in grains, lengths in d, speeds in d/tau, stresses in mg/d (2D).
 from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
                    NotComputed, PointData, ProfileData, S0Fit, SizeDistribution, exp_fit,
                    load_points, read_profile)
-from .clogging import ExitGaps, S0Forms, power_tail, unjam_counts
+from .clogging import ExitGaps, Independence, S0Forms, power_tail, unjam_counts
 
-__all__ = ["ExitGaps", "S0Forms", "power_tail", "unjam_counts", "AnalysisError", "AvalancheStats", "FlowCorrelation", "FlowProfiles", "GapDependence",
+__all__ = ["ExitGaps", "Independence", "S0Forms", "power_tail", "unjam_counts", "AnalysisError", "AvalancheStats", "FlowCorrelation", "FlowProfiles", "GapDependence",
            "NotComputed", "PointData", "ProfileData", "S0Fit", "SizeDistribution", "exp_fit",
            "load_points", "read_profile"]

@@ -11,6 +11,7 @@ exits.
   t_min by the Kolmogorov-Smirnov rule of Clauset, Shalizi & Newman, SIAM Rev. 51, 661
   (2009)) with its error, and the clogging criterion of Zuriguel et al., Sci. Rep. 4,
   7324 (2014): the mean lapse diverges, a clog, where alpha <= 2.
+* :class:`Independence`: first-jam survival of two orifices against S1 (Thomas & Durian 2015).
 * :func:`unjam_counts`: unjams per avalanche and orifice under two definitions, an exit
   gap alone (no exit for t_q, then an exit again) against t_q, and the project's (the gap
   and the grains over the orifice at rest: the ``unjam`` events the run recorded).
@@ -369,3 +370,110 @@ def unjam_counts(exits, events=None, t_q=(0.25, 0.5, 1.0, 2.0, 5.0)):
         rows.append(dict(definition="project", t_q=math.nan, unjams=k,
                          per_avalanche=k / (n_av * n_or) if n_av else math.nan))
     return pd.DataFrame(rows)
+
+
+# ------------------------------------------------------------------ Independence
+def first_jams(avalanches, events) -> dict:
+    """{orifice: times [tau] from each avalanche's start to that orifice's first jam}, and
+    ``"stuck"``: {orifice: how many avalanches it did not flow in at all (its first jam at
+    the start: the restart broke the other orifice's arch only)}. Tables as
+    :meth:`hopperjam.Run.avalanches` and :meth:`~hopperjam.Run.events` give."""
+    start = dict(zip(np.asarray(avalanches["idx"]), np.asarray(avalanches["start"], float)))
+    ev = events[np.asarray(events["kind"]) == "jam"]
+    out, stuck, seen = {}, {}, set()
+    for a, o, t in zip(np.asarray(ev["avalanche"]), np.asarray(ev["orifice"]),
+                       np.asarray(ev["time"], float)):
+        if (a, o) in seen or a not in start:
+            continue
+        seen.add((a, o))
+        dt = t - start[a]
+        if dt <= 1e-6:
+            stuck[int(o)] = stuck.get(int(o), 0) + 1
+        else:
+            out.setdefault(int(o), []).append(dt)
+    res = {o: np.asarray(v) for o, v in sorted(out.items())}
+    res["stuck"] = stuck
+    return res
+
+
+class Independence(_Computed):
+    """Do two orifices clog as independent openings (Thomas & Durian, PRL 114, 178001
+    (2015), for openings far apart)? From a two-orifice run and a single-orifice run of
+    the same D: the survival P(an orifice still flows at t after the avalanche's start)
+    of each orifice, up to its first jam, against the single orifice's survival S1(t)
+    (its avalanches' durations), and P(both still flow at t) against S1(t)^2.
+
+    :meth:`table`: one row per orifice and one for "both": ``what``, ``n``, ``mean``
+    first-jam time [tau] and its standard error, the single orifice's mean ``mean_1``
+    (for "both": the mean of the minimum of two independent draws from S1, by
+    resampling), their ``ratio`` with its error, and ``p_ks``, the two-sample
+    Kolmogorov-Smirnov p-value of the two samples (small: not independent openings);
+    ``stuck``: avalanches in which the orifice did not flow at all (left out)."""
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+
+    def compute(self, double, single):
+        """``double``, ``single``: :class:`hopperjam.Run` objects (or (avalanches, events)
+        pairs of DataFrames) of the two-orifice and the single-orifice run."""
+        from scipy.stats import ks_2samp
+
+        def tables(r):
+            return (r.avalanches(), r.events()) if hasattr(r, "avalanches") else r
+
+        av2, ev2 = tables(double)
+        av1, _ = tables(single)
+        s1 = np.asarray(av1["duration"], float)
+        if s1.size < 2:
+            raise AnalysisError("Independence: the single-orifice run needs two or more "
+                                "avalanches")
+        fj = first_jams(av2, ev2)
+        stuck = fj.pop("stuck")
+        rng = np.random.default_rng(self.seed)
+        rows = []
+
+        def row(what, x, ref, n_stuck):
+            m, se = float(np.mean(x)), float(np.std(x, ddof=1) / math.sqrt(x.size))
+            m1, se1 = float(np.mean(ref)), float(np.std(ref, ddof=1) / math.sqrt(s1.size))
+            ratio = m / m1
+            err = ratio * math.hypot(se / m, se1 / m1)
+            rows.append(dict(what=what, n=int(x.size), mean=m, se=se, mean_1=m1, se_1=se1,
+                             ratio=ratio, se_ratio=err, p_ks=float(ks_2samp(x, ref).pvalue),
+                             stuck=n_stuck))
+
+        for o, x in fj.items():
+            if x.size >= 2:
+                row(f"orifice {o}", x, s1, stuck.get(o, 0))
+        both = []
+        for a in np.unique(np.asarray(ev2["avalanche"])):
+            ev = ev2[(np.asarray(ev2["avalanche"]) == a) & (np.asarray(ev2["kind"]) == "jam")]
+            if len(ev):
+                st = float(np.asarray(av2["start"])[np.asarray(av2["idx"]) == a][0])
+                both.append(float(np.min(np.asarray(ev["time"], float))) - st)
+        both = np.asarray([b for b in both if b > 1e-6])
+        if both.size >= 2:
+            pairs = np.minimum(rng.choice(s1, 20000), rng.choice(s1, 20000))
+            row("both", both, pairs, sum(stuck.values()))
+        self._rows, self._fj, self._both, self._s1 = rows, fj, both, s1
+        return self._finish()
+
+    def plot(self, ax=None):
+        """Survival curves: each orifice up to its first jam and both, with S1 and S1^2."""
+        ax = self._axes(ax)
+
+        def surv(x):
+            x = np.sort(x)
+            return x, 1.0 - np.arange(1, x.size + 1) / x.size
+
+        t, s = surv(self._s1)
+        ax.step(t, s, "k-", where="post", label="one orifice $S_1$")
+        ax.step(t, s ** 2, "k--", where="post", label="$S_1^2$ (independent)")
+        for i, (o, x) in enumerate(self._fj.items()):
+            ax.step(*surv(x), where="post", color=f"C{i}", label=f"orifice {o}")
+        if self._both.size:
+            ax.step(*surv(self._both), where="post", color="C3", ls=":", label="both flow")
+        ax.set_yscale("log")
+        ax.set_xlabel(r"time since the avalanche's start $t$ [$\tau$]")
+        ax.set_ylabel("P(still flowing at t)")
+        ax.legend(fontsize=7)
+        return ax
