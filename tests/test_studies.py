@@ -594,6 +594,7 @@ def _check_verdicts(rep: str):
 
     from scipy.stats import norm
 
+    rep = rep.split("## Paper says / we get")[1].split("\n## ")[0]  # that table only
     rows = [ln.split(" | ") for ln in rep.splitlines() if ln.startswith("| ") and
             not ln.startswith("| the paper says") and not ln.startswith("| ---")]
     rows = [(a.lstrip("| "), b, c.rstrip(" |")) for a, b, c in rows]

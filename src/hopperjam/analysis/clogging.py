@@ -477,3 +477,198 @@ class Independence(_Computed):
         ax.set_ylabel("P(still flowing at t)")
         ax.legend(fontsize=7)
         return ax
+
+
+# ------------------------------------------------------------------ a study
+class StudyClogging(_Computed):
+    """The clogging statistics of every point of a study folder (each point's run
+    folder, :class:`hopperjam.Run`): the lapses' tail exponent alpha per point and
+    orifice (:class:`ExitGaps`), the unjam counts under both definitions
+    (:func:`unjam_counts`), for each two-orifice point the independence of its orifices
+    against the single-orifice point of the same D and seed (:class:`Independence`), and
+    the two laws of s0(D) where the study has single-orifice points at three or more D
+    (:class:`S0Forms`).
+
+    DataFrames after :meth:`compute`: :attr:`gaps` (D, w, n_orifices, seed, orifice, n,
+    mean, max, alpha, se, t_min, n_tail, clog, flow), :attr:`unjams` (D, w, n_orifices,
+    seed, definition, t_q, unjams, per_avalanche), :attr:`independence` (D, w, seed, what,
+    n, mean, se, mean_1, ratio, se_ratio, p_ks, stuck); :attr:`s0_forms` (or None);
+    :attr:`notes` for points left out."""
+
+    #: the protocol's default t_quiet [tau] (config protocol.t_quiet), where the two unjam
+    #: definitions are compared in :meth:`report_rows`
+    T_QUIET = 0.5
+
+    def __init__(self, t_q=(0.25, 0.5, 1.0, 2.0, 5.0)):
+        self.t_q = tuple(t_q)
+
+    def compute(self, study_dir, stats=None):
+        """``stats``: the study's :class:`~hopperjam.analysis.AvalancheStats` (for the
+        s0(D) laws; None: computed here)."""
+        import json
+        from pathlib import Path
+
+        import pandas as pd
+
+        from ..errors import HopperjamError
+        from ..runs import Run
+        from .core import AvalancheStats, load_points
+
+        root = Path(study_dir) / "points"
+        gaps, unj, runs, self.notes = [], [], {}, []
+        for pj in sorted(root.glob("*/point.json")):
+            m = json.loads(pj.read_text())
+            meta = dict(D=float(m["D"]), w=float(m["w"]), n_orifices=int(m["n_orifices"]),
+                        seed=int(m["seed"]))
+            try:
+                run = Run.open(pj.parent)
+                ex, ev = run.exits(), run.events()
+            except HopperjamError as e:
+                self.notes.append(f"{m['key']}: left out ({e})")
+                continue
+            if not len(ex):
+                continue
+            runs[m["key"]] = (meta, run)
+            for r in ExitGaps().compute(ex).table():
+                gaps.append({**meta, **r})
+            for r in unjam_counts(ex, ev, self.t_q).to_dict("records"):
+                unj.append({**meta, **r})
+        ind, self._independence = [], {}
+        singles = {(mt["D"], mt["seed"]): r for mt, r in runs.values() if mt["n_orifices"] == 1}
+        for mt, r in runs.values():
+            if mt["n_orifices"] != 2:
+                continue
+            one = singles.get((mt["D"], mt["seed"]))
+            if one is None:
+                one = next((r1 for (D, _), r1 in singles.items() if D == mt["D"]), None)
+            if one is None:
+                continue
+            try:
+                obj = Independence().compute(r, one)
+                self._independence[(mt["D"], mt["w"], mt["seed"])] = obj
+                for row in obj.table():
+                    ind.append({"D": mt["D"], "w": mt["w"], "seed": mt["seed"], **row})
+            except AnalysisError as e:
+                self.notes.append(f"independence at D = {mt['D']:g}, w = {mt['w']:g}: {e}")
+        self.gaps, self.unjams = pd.DataFrame(gaps), pd.DataFrame(unj)
+        self.independence = pd.DataFrame(ind)
+        self.s0_forms = None
+        try:
+            stats = stats or AvalancheStats(estimator="censored").compute(load_points(study_dir))
+            self.s0_forms = S0Forms().compute(stats)
+        except AnalysisError as e:
+            self.notes.append(f"s0(D) laws: {e}")
+        self._rows = self.gaps.to_dict("records")
+        return self._finish()
+
+    def to_csv(self, folder):
+        """clogging_gaps.csv, clogging_unjams.csv, clogging_independence.csv and
+        clogging_s0_forms.csv in ``folder``; returns their paths."""
+        from pathlib import Path
+
+        from ..outpaths import save_atomic
+
+        self._need()
+        tabs = {"gaps": self.gaps, "unjams": self.unjams, "independence": self.independence}
+        if self.s0_forms is not None:
+            tabs["s0_forms"] = __import__("pandas").DataFrame(
+                [dict(form=r["form"], **{f"{k}": v for k, v in r["params"].items()},
+                      **{f"d_{k}": v for k, v in r["errors"].items()}, aic=r["aic"],
+                      delta_aic=r["delta_aic"], weight=r["weight"])
+                 for r in self.s0_forms.table()])
+        out = []
+        for name, df in tabs.items():
+            p = Path(folder) / f"clogging_{name}.csv"
+            out.append(save_atomic(p, lambda tmp, df=df: df.to_csv(tmp, index=False)))
+        return out
+
+    def plot(self, ax=None):
+        """alpha of the lapses' tail against w (two-orifice points; the single orifice's at
+        w = 0, open symbols), with the clog line alpha = 2."""
+        self._need()
+        ax = self._axes(ax)
+        g = self.gaps
+        if len(g):
+            for i, D in enumerate(sorted(g.D.unique())):
+                for n_or, mk in ((1, "o"), (2, "s")):
+                    s = g[(g.D == D) & (g.n_orifices == n_or)]
+                    if len(s):
+                        ax.errorbar(s.w, s.alpha, yerr=s.se, fmt=mk, color=f"C{i}", capsize=2,
+                                    mfc="none" if n_or == 1 else f"C{i}",
+                                    label=f"D = {D:g} d, {n_or} orifice{'s' * (n_or > 1)}")
+        ax.axhline(2.0, color="k", ls="--", lw=1, label=r"$\alpha$ = 2: clog (mean diverges)")
+        ax.set_xlabel("w [d]")
+        ax.set_ylabel(r"tail exponent $\alpha$ of the lapses")
+        ax.legend(fontsize=7)
+        return ax
+
+    def plot_survival(self, ax=None, which="far"):
+        """:meth:`Independence.plot` of the two-orifice point at the largest gap
+        (``which`` = "far") or the smallest ("near"); None where there is none."""
+        self._need()
+        if not self._independence:
+            return None
+        keys = sorted(self._independence, key=lambda k: (k[1], k[0], k[2]))
+        D, w, seed = keys[-1] if which == "far" else keys[0]
+        ax = self._independence[(D, w, seed)].plot(ax)
+        ax.get_legend().set_title(f"D = {D:g} d, w = {w:g} d", prop={"size": 7})
+        return ax
+
+    def report_rows(self) -> list[tuple[str, str, str]]:
+        """(the literature says, we get, verdict) rows for the study report."""
+        self._need()
+        rows = []
+        g = self.gaps[self.gaps.n_orifices == 2] if len(self.gaps) else self.gaps
+        if len(g):
+            parts = [f"w = {r.w:g} d orifice {r.orifice}: {r.alpha:.2f} +- {r.se:.2f}"
+                     for r in g.itertuples()]
+            clog = bool(g.clog.any())
+            flow = bool(g.flow.all())
+            rows.append(("a clog is where the time lapses between exits have a power-law tail "
+                         "with alpha <= 2, so that their mean diverges (Zuriguel et al., "
+                         "Sci. Rep. 4, 7324 (2014))",
+                         "two-orifice lapses (within avalanches): " + "; ".join(parts),
+                         "a jammed orifice that reopens is a long gap in one flow (alpha > 2 "
+                         "at every orifice, by more than 2 se)" if flow else
+                         "clogs (alpha <= 2 within 2 se) at some orifices" if clog else
+                         "not measured precisely enough (alpha within 2 se of 2)"))
+        u = self.unjams
+        if len(u) and (u.definition == "project").any():
+            u2 = u[u.n_orifices == 2]
+            if len(u2):
+                proj = u2[u2.definition == "project"].per_avalanche.mean()
+                gap = u2[u2.definition == "gap"].groupby("t_q").per_avalanche.mean()
+                tq = min(gap.index, key=lambda t: abs(t - self.T_QUIET))
+                rows.append(("an unjam is a restart of a jammed orifice: counted from exit gaps "
+                             "alone (no exit for t_q, then an exit), pauses of a flowing orifice "
+                             "count too; the project also asks the grains over it to be at rest",
+                             "unjams per avalanche and orifice, two-orifice points: at rest "
+                             f"(the runs' events, t_quiet = {self.T_QUIET:g} tau) {proj:.2g}; "
+                             "exit gap alone " + ", ".join(f"{v:.2g} (t_q = {t:g} tau)"
+                                                           for t, v in gap.items()),
+                             f"the exit-gap definition counts {gap[tq] / proj:.0f} times as many "
+                             f"at t_q = {tq:g} tau" if proj > 0 else "no unjam at rest"))
+        ind = self.independence
+        if len(ind):
+            b = ind[ind.what == "both"]
+            parts = [f"w = {r.w:g} d: {r.ratio:.2f} +- {r.se_ratio:.2f} (KS p = {r.p_ks:.2g})"
+                     for r in b.itertuples()]
+            far = b[b.w == b.w.max()] if len(b) else b
+            ok = len(far) and all(abs(r.ratio - 1) <= 2 * r.se_ratio and r.se_ratio < 0.3 *
+                                  r.ratio for r in far.itertuples())
+            rows.append(("orifices far apart clog as independent openings (Thomas & Durian, "
+                         "PRL 114, 178001 (2015))",
+                         "mean time until the first of two orifices jams over that of the "
+                         "minimum of two single-orifice avalanches: " + "; ".join(parts),
+                         (f"agrees at w = {far.w.iloc[0]:g} d (1 within 2 se)" if ok else
+                          "not measured precisely enough at the largest gap")
+                         if len(far) else "not measured"))
+        if self.s0_forms is not None:
+            f = self.s0_forms
+            e, c = f.fit("exp"), f.fit("critical")
+            rows.append(("s0(D) ~ exp(C D^2) (Janda et al. 2008; the paper: C = 0.26) or "
+                         "(D_c - D)^-gamma (Zuriguel et al. 2005)",
+                         f"C = {e['params']['C']:.3f} +- {e['errors']['C']:.3f}; D_c = "
+                         f"{c['params']['D_c']:.2f} +- {c['errors']['D_c']:.2f}, gamma = "
+                         f"{c['params']['gamma']:.2f} +- {c['errors']['gamma']:.2f}", f.verdict()))
+        return rows

@@ -45,6 +45,8 @@ class Results:
     #: the s0 fit with the errors of points whose fills disagree counted over fills
     #: (S0Fit(errors="fills")); None where no single-orifice point's fills disagree
     s0_fills: S0Fit | None = None
+    #: the clogging statistics beyond the paper (:class:`~hopperjam.analysis.clogging.StudyClogging`)
+    clogging: object = None
 
 
 def _settings(study: Path) -> dict:
@@ -137,9 +139,15 @@ def analyze(study) -> Results:
                 res.gap, res.profiles)
         except AnalysisError as e:
             res.notes.append(f"flow correlation: {e}")
+    from .clogging import StudyClogging
+
+    res.clogging = StudyClogging().compute(study, stats)
+    res.notes += [f"clogging: {n}" for n in res.clogging.notes
+                  if not n.startswith("s0(D) laws")]
     out = study / "analysis"
     out.mkdir(exist_ok=True)
     stats.to_csv(out / "points.csv")
+    res.clogging.to_csv(out)
     for name, obj in (("s0.csv", res.s0), ("sizes.csv", res.sizes), ("gap.csv", res.gap),
                       ("profiles.csv", res.profiles), ("flow.csv", res.flow)):
         if obj is not None:
@@ -363,6 +371,22 @@ def make_figures(res: Results, out=None) -> list[Path]:
         res.sizes.plot(ax)
         fig.tight_layout()
         paths += _save(fig, out, "sizes")
+        plt.close(fig)
+    # the clogging statistics beyond the paper
+    c = getattr(res, "clogging", None)
+    if c is not None and len(c.gaps):
+        fig, axs = plt.subplots(1, 3, figsize=(12, 3.6))
+        c.plot(axs[0])
+        if c.plot_survival(axs[1], "near") is None:
+            _blank(axs[1], "no two-orifice point with a single-orifice one at its D")
+        if c.s0_forms is not None:
+            c.s0_forms.plot(axs[2])
+        elif c.plot_survival(axs[2], "far") is None:
+            _blank(axs[2], "no two-orifice point with a single-orifice one at its D")
+        for ax, t in zip(axs, "abc"):
+            ax.set_title(f"({t})", loc="left", fontsize=9)
+        fig.tight_layout()
+        paths += _save(fig, out, "clogging")
         plt.close(fig)
     # one two-orifice run against time: the jamming-unjamming sequence (Fig. 1's story)
     paths += _timeline(res, out)
@@ -655,6 +679,13 @@ def write_report(res: Results, figures: list[Path], extra: dict | None = None) -
           "| the paper says | we get | verdict |", "| --- | --- | --- |"]
     for a, b, c in comparison(res):
         L.append(f"| {a} | {b} | {c} |")
+    clog = res.clogging.report_rows() if getattr(res, "clogging", None) is not None else []
+    if clog:
+        L += ["", "## Clogging statistics beyond the paper", "",
+              "From the same runs (tables: analysis/clogging_*.csv; definitions: "
+              "docs/conventions.md).", "",
+              "| the literature says | we get | verdict |", "| --- | --- | --- |"]
+        L += [f"| {a} | {b} | {c} |" for a, b, c in clog]
     L += ["", "## Tables", "", "```", tables_text(res), "```", "", "## Figures", ""]
     for p in figures:
         if p.suffix == ".png":
