@@ -403,6 +403,9 @@ class S0Fit(_Computed):
             la = np.mean(np.log(w) - self.PAPER_C * D ** 2)
             ax.plot(xx, np.exp(la + self.PAPER_C * xx ** 2), "b--", lw=1,
                     label=r"paper: $e^{0.26 D^2}$ (shifted)")
+        else:
+            ax.text(0.03, 0.05, "one D only: no fit of s0(D)", transform=ax.transAxes,
+                    fontsize=8, color="0.3")
         ax.set_yscale("log")
         ax.set_xlabel("D [d]")
         ax.set_ylabel(r"$s_0$ [grains]")

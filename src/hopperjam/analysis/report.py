@@ -252,7 +252,12 @@ def plain_log_ticks(ax):
         lo, hi = sorted(lim)
         span = math.log10(hi / lo) if lo > 0 and hi > 0 else math.inf
         axis.set_major_formatter(FuncFormatter(plain))
-        if span < 2.2:
+        if span < 0.7:  # no decade, 2 or 5 inside the range: plain evenly spaced ticks
+            from matplotlib.ticker import MaxNLocator
+
+            axis.set_major_locator(MaxNLocator(nbins=4, steps=[1, 2, 2.5, 5, 10]))
+            axis.set_minor_formatter(NullFormatter())
+        elif span < 2.2:
             def minor(v, _pos=None):
                 m = v / 10 ** math.floor(math.log10(v) + 1e-9) if v > 0 else 0
                 return plain(v) if round(m, 6) in (2.0, 5.0) else ""
