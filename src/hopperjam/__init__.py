@@ -30,7 +30,29 @@ The names below are loaded when first used (``import hopperjam`` itself is light
 
 Nothing here picks a matplotlib backend; only the command line does.
 """
-__version__ = "0.1.0"
+
+
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml's ``version``, the one place
+    it is written); in a source tree that is not installed (``PYTHONPATH=src``), read
+    from that tree's pyproject.toml."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hopperjam")
+    except PackageNotFoundError:
+        import re
+        from pathlib import Path
+
+        try:
+            text = (Path(__file__).resolve().parents[2] / "pyproject.toml").read_text()
+        except OSError:
+            return "0+unknown"
+        m = re.search(r'^version\s*=\s*"([^"]+)"', text, re.M)
+        return m.group(1) if m else "0+unknown"
+
+
+__version__ = _version()
 
 #: public name -> (module, attribute); attribute None: the module itself
 _LAZY = {
