@@ -306,9 +306,10 @@ def test_readme_commands_block_lists_every_flag_of_the_parser():
 
 
 def test_readme_layout_names_every_module():
-    """Each module and package of src/hopperjam is in the README's Layout block."""
+    """Each module and package of src/hopperjam is in the Layout block of ARCHITECTURE.md
+    (where the layout moved from the README)."""
     root = Path(__file__).resolve().parents[1]
-    text = (root / "README.md").read_text()
+    text = (root / "ARCHITECTURE.md").read_text()
     block = text.split("## Layout", 1)[1].split("```", 2)[1]
     named = {ln.split()[0].split("/")[0] for ln in block.splitlines()
              if ln.startswith("  ") and not ln.startswith("   ")}
