@@ -21,7 +21,9 @@ from hopperjam.validate import mean_with_error
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "docs" / "data"
-DOC = (ROOT / "docs" / "validation.md").read_text()
+#: the validation runs' numbers and reasoning (moved from docs/validation.md, whose
+#: tables docs/make_validation.py now writes from the data: tests/test_docs_validation.py)
+DOC = (ROOT / "docs" / "notes" / "2026-12-24-validation-history.md").read_text()
 
 
 def _script(name):
@@ -646,7 +648,7 @@ def test_validate_tables_match_the_data():
     """The two tables of errors (analytic checks; LAMMPS) are the rows of
     docs/data/validate_lammps.json (validate --against lammps --discharge --json), each
     figure to the digits quoted, and every row there passed."""
-    rows = json.loads((DATA / "validate_lammps.json").read_text())
+    rows = json.loads((DATA / "validate_lammps.json").read_text())["rows"]
     assert all(r["ok"] for r in rows) and len(rows) == 18
     by = {r["check"]: r for r in rows}
 

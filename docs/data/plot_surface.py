@@ -40,7 +40,7 @@ def read_run(path):
 
 
 def from_runs(old, new, note):
-    d = dict(description=__doc__.strip(), provenance=note,
+    d = dict(description=__doc__.strip(), provenance=dict(notes=note),
              before=read_run(old), after=read_run(new))
     DATA.write_text(json.dumps(d, indent=1) + "\n")
     print("wrote", DATA)
