@@ -289,6 +289,20 @@ def single_rows():
                     f"C = {fit['C']:.3f} +- {fit['dC']:.3f}, A = {fit['A']:.2f} +- "
                     f"{fit['dA']:.2f}, chi2/dof = {fit['chi2']:.2f}/{fit['dof']}",
                     f"the paper: C = {data('paper.json')['claims']['C']:g}", files, when])
+    sf = data("s0_forms.json")["selections"]["narrow"]
+    fe, fc = (next(r for r in sf["forms"] if r["form"] == k) for k in ("exp", "critical"))
+    dA = max(r["delta_aic"] for r in sf["forms"])
+    out.append([f"the form of s0(D): A exp(C D^2) against A (D_c - D)^-gamma, maximum "
+                f"likelihood on the sizes at D = {min(sf['D']):g}-{max(sf['D']):g} d "
+                f"({sum(sf['n'])} avalanches)", "`python docs/data/s0_forms.py`",
+                f"C = {fe['params']['C']:.3f} +- {fe['errors']['C']:.3f}; D_c = "
+                f"{pm(fc['params']['D_c'], fc['errors']['D_c'])}, gamma = "
+                f"{pm(fc['params']['gamma'], fc['errors']['gamma'])}; delta AIC = {dA:.2f}: "
+                f"not told apart (at D = 5 d: s0 = {sf['s0_at_5']['exp']:.2g} against "
+                f"{sf['s0_at_5']['critical']:.2g})",
+                "the better law where delta AIC > 2 (Janda et al. 2008 against Zuriguel et "
+                "al. 2005)", link("s0_forms.json"),
+                dates(provenance("s0_forms.json")["date"])])
     s = fl.summary()
     out.append([f"the fills at D = 4 d agree: {len(s['fills'])} single-orifice fills "
                 f"({notes('fills-d4')})", "`python docs/data/fills.py`",

@@ -11,6 +11,7 @@ the table.
     python docs/data/s0_forms.py
 """
 import json
+import os
 import subprocess
 import sys
 import time
@@ -42,10 +43,16 @@ def selections():
 
 def main():
     t0 = time.time()
+    import platform
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE,
+                            capture_output=True, text=True).stdout.strip()
     out = {"description": __doc__.split("\n\n")[0].replace("\n", " "),
-           "command": "python docs/data/s0_forms.py",
-           "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE,
-                                    capture_output=True, text=True).stdout.strip(),
+           "provenance": {"command": "python docs/data/s0_forms.py",
+                          "seeds": "those of the avalanches_D*.json runs",
+                          "wall_time": "", "machine": f"{platform.machine()}, "
+                          f"{os.cpu_count()} cores", "commit": commit or "not recorded",
+                          "date": time.strftime("%Y-%m-%d")},
            "selections": {}}
     for name, sel in selections().items():
         D = sorted(sel)
@@ -64,7 +71,8 @@ def main():
                   f"weight {r['weight']:.2f})")
         print(f"  {f.verdict()}; at D = 5 d the laws give s0 = "
               + ", ".join(f"{f.s0(fm, [5.0])[0]:.3g} ({fm})" for fm in f.FORMS))
-    out["wall_s"] = round(time.time() - t0, 1)
+    out["provenance"]["wall_time"] = f"{time.time() - t0:.1f} s (the fits; the runs: see "\
+                                      f"the avalanches_D*.json files)"
     (HERE / "s0_forms.json").write_text(json.dumps(out, indent=1) + "\n")
 
 
