@@ -133,7 +133,7 @@ def test_render_snapshots_and_movies(run_dir, tmp_path):
     img = iio.imread(pngs[1])
     assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 300
     n = len(RunFrames(run_dir))
-    gif, note = render_movie(run_dir, tmp_path / "m.gif", fps=4)
+    gif, note = render_movie(run_dir, tmp_path / "new" / "m.gif", fps=4)  # folder made
     assert note is None and gif.is_file()
     assert iio.improps(gif, index=None).shape[0] == n
     mp4, note = render_movie(run_dir, tmp_path / "m.mp4", fps=4, every=2)
@@ -298,8 +298,8 @@ def test_states_from_events_table(tmp_path):
     (["--movie", "MOVIE.gif", "--fps", "nan"], "--fps nan: must be > 0"),
     (["--movie", "MOVIE.gif", "--every", "0"], "--every 0: must be >= 1"),
     (["--movie", "MOVIE.avi"], "--movie MOVIE.avi: the name must end in .mp4 or .gif"),
-    (["--times", "1", "--movie", "NOWHERE/m.gif"],
-     "--movie NOWHERE/m.gif: no folder NOWHERE"),
+    (["--times", "1", "--movie", "AFILE/m.gif"],
+     "--movie AFILE/m.gif: AFILE: is a file, not a folder"),
 ])
 def test_render_bad_option_is_one_line_before_any_picture(run_dir, tmp_path, capsys, argv,
                                                            msg):
@@ -307,7 +307,8 @@ def test_render_bad_option_is_one_line_before_any_picture(run_dir, tmp_path, cap
     no snapshot is written first (the --out folder is not even made)."""
     from hopperjam import cli
 
-    sub = {"MOVIE": str(tmp_path / "m"), "NOWHERE": str(tmp_path / "nowhere")}
+    sub = {"MOVIE": str(tmp_path / "m"), "AFILE": str(tmp_path / "afile")}
+    (tmp_path / "afile").write_text("")
 
     def fill_in(a):
         for k, v in sub.items():

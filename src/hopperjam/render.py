@@ -246,8 +246,8 @@ def _vmax_for(frames, idx):
 
 def check_options(times=None, vmax=None, movie=None, fps=10.0, every=1):
     """Raise ValueError, one line naming the option and its value, for a bad snapshot
-    time [tau], colour-scale top ``vmax`` [d/tau], ``movie`` path (.mp4 or .gif, in a
-    folder that exists), ``fps`` or ``every`` (checked with ``movie`` only)."""
+    time [tau], colour-scale top ``vmax`` [d/tau], ``movie`` path (.mp4 or .gif; folders
+    still missing are made when it is written), ``fps`` or ``every`` (checked with ``movie`` only)."""
     for t in times or ():
         if not math.isfinite(t):
             raise ValueError(f"--times {t:g}: must be a finite time [tau]")
@@ -260,7 +260,7 @@ def check_options(times=None, vmax=None, movie=None, fps=10.0, every=1):
         raise ValueError(f"--movie {path}: the name must end in .mp4 or .gif")
     from .outpaths import check_output_file
 
-    check_output_file("--movie", movie)
+    check_output_file("--movie", movie, make_parents=True)  # its folder is made
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"--fps {fps:g}: must be > 0")
     if every < 1:
@@ -340,6 +340,7 @@ def render_movie(run_dir, path, fps=10.0, vmax=None, every=1, progress=False):
 
     check_options(vmax=vmax, movie=path, fps=fps, every=every)
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     note = None
     if path.suffix.lower() == ".mp4":
         try:
