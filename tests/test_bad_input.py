@@ -201,11 +201,12 @@ def other_partial(tmp_path_factory):
     tiny config has 1): stopped by t_max after its first checks, which wrote it."""
     from hopperjam.config import loads_config
     from hopperjam.fill import fill
+    from hopperjam.runs import fill_settings
 
     cfg = loads_config(tiny_hopper().replace("seed = 1", "seed = 2"))
     part = tmp_path_factory.mktemp("partial") / "fill.partial.npz"
     f = cfg.fill
-    fill(cfg.hopper(), f.height, **dict(cli._fill_settings(cfg), t_max=0.3), threads=1,
+    fill(cfg.hopper(), f.height, **dict(fill_settings(cfg), t_max=0.3), threads=1,
          partial=part, partial_every_s=0.0)
     return part.read_bytes()
 

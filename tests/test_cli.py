@@ -159,12 +159,12 @@ def test_bench_says_when_the_machine_is_busy(monkeypatch, load, cores, threads, 
 
     monkeypatch.setattr(cli.os, "getloadavg", lambda: (load, 0.0, 0.0))
     monkeypatch.setattr(cli.os, "cpu_count", lambda: cores)
-    note = cli._busy_note(threads)
+    note = cli.common._busy_note(threads)
     assert (note is not None) == busy
     if busy:
         assert note.startswith(f"hopperjam bench: note: the load average is {load:.1f} on "
                                f"{cores} cores before the run")
-    run_note = cli._busy_note(threads, "run")
+    run_note = cli.common._busy_note(threads, "run")
     assert (run_note is not None) == busy
     if busy:
         assert run_note.startswith(f"hopperjam run: note: the load average is {load:.1f} on "
@@ -212,7 +212,7 @@ def test_output_into_a_closed_pipe_stops_quietly(tmp_path):
                       "    for _ in range(20000):\n"
                       "        print('x' * 100)\n"
                       "    return 0\n"
-                      "cli.cmd_show = long_table  # 2 MB of output, more than a pipe holds\n"
+                      "cli.show.cmd_show = long_table  # 2 MB of output, more than a pipe holds\n"
                       "sys.exit(cli.main(['show', '.']))\n")
     p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE)

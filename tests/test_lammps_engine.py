@@ -595,7 +595,7 @@ def test_engine_choice_errors(monkeypatch):
     """--engine / engine.kind: cuda is refused, several MPI ranks need lammps, and a
     missing lammps package is one line with the install hint."""
     import hopperjam.lammps_ref as ref
-    from hopperjam.cli import UserError, _engine_kind
+    from hopperjam.cli.run import UserError, _engine_kind
     from hopperjam.config import loads_config
     from hopperjam.engines.mpi import World
 

@@ -42,8 +42,8 @@ LAYERS = [
                                 "hopperjam.validate"]),
     ("analysis and pictures", ["hopperjam.analysis", "hopperjam.analysis.*",
                                "hopperjam.render"]),
-    ("command line", ["hopperjam.cli", "hopperjam.study_cli", "hopperjam.validate_cli",
-                      "hopperjam.__main__"]),
+    # the cli package: one module per command (or group), cli.common what they share
+    ("command line", ["hopperjam.cli", "hopperjam.cli.*", "hopperjam.__main__"]),
 ]
 
 #: (importer, imported): the upward imports still to remove, and what removes each
@@ -54,13 +54,9 @@ KNOWN_UPWARD = {
 }
 
 #: (importer, imported) within one layer, left out of the cycle check: the cycles still
-#: to remove. study_cli and validate_cli take their shared helpers (_out_dir, _hms,
-#: _check_cuda...) from cli.py, whose parser imports them: a cli/ package with a module
-#: of shared helpers and one per command ends it (issue 33, item 2)
-KNOWN_CYCLE_EDGES = {
-    ("hopperjam.study_cli", "hopperjam.cli"),
-    ("hopperjam.validate_cli", "hopperjam.cli"),
-}
+#: to remove, each with what removes it (none left: the cli package's commands take
+#: their shared helpers from cli.common, not from the package that assembles them)
+KNOWN_CYCLE_EDGES: set = set()
 
 
 def module_name(path: Path, src: Path) -> str:
@@ -201,7 +197,8 @@ def test_every_known_upward_import_is_still_there():
     assert sorted((KNOWN_UPWARD | KNOWN_CYCLE_EDGES) - edges) == []
     assert all(layer_of(b) > layer_of(a) for a, b in KNOWN_UPWARD)
     assert all(layer_of(b) == layer_of(a) for a, b in KNOWN_CYCLE_EDGES)
-    assert cycles(SRC, KNOWN_UPWARD) != []  # (each cycle edge still makes a cycle)
+    if KNOWN_CYCLE_EDGES:  # (each cycle edge still makes a cycle)
+        assert cycles(SRC, KNOWN_UPWARD) != []
 
 
 def test_no_module_outside_the_command_line_imports_it():

@@ -157,7 +157,7 @@ def test_profile_interrupted_in_its_fill_draws_no_profile_bar(tmp_path, monkeypa
 
     def interrupted_fill(*a, **k):
         print("hopperjam: interrupted during the fill", file=sys.stderr)
-        raise cli.Interrupted
+        raise cli.common.Interrupted
 
     monkeypatch.setattr(P, "_start_engine", interrupted_fill)
     cfg = tmp_path / "p.toml"

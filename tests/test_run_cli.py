@@ -351,7 +351,7 @@ def test_sigterm_during_the_fill_keeps_it_and_the_same_command_continues_it(
     cfg.write_text(tiny(n=1, max_time=30.0))
     out = tmp_path / "out"
     calls = []
-    progress = cli._FillProgress.__call__
+    progress = cli.common._FillProgress.__call__
 
     def signal_third(self, t, ke):
         progress(self, t, ke)
@@ -359,7 +359,7 @@ def test_sigterm_during_the_fill_keeps_it_and_the_same_command_continues_it(
         if len(calls) == 3:
             os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(cli._FillProgress, "__call__", signal_third)
+    monkeypatch.setattr(cli.common._FillProgress, "__call__", signal_third)
     argv = [command, str(cfg), "--out", str(out), "--threads", "1", "--quiet"]
     old = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # cli.main's handler goes over it
     try:

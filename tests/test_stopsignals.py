@@ -240,7 +240,7 @@ def test_a_second_interrupt_while_the_command_stops_is_one_line(sigterm_default,
         return 0
 
     err = SignalOnFirstWrite()
-    monkeypatch.setattr(cli, "cmd_config_docs", interrupted)
+    monkeypatch.setattr(cli.config_docs, "cmd_config_docs", interrupted)
     monkeypatch.setattr(sys, "stderr", err)
     assert cli.main(["config-docs"]) == 130
     assert err.getvalue() == f"{cli._INTERRUPTED_AGAIN}\n"

@@ -438,7 +438,8 @@ def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, caps
     import json
 
     import hopperjam.validate as V
-    from hopperjam import cli, validate_cli
+    from hopperjam import cli
+    from hopperjam.cli import validate as validate_cli
 
     batches = []
 
@@ -531,7 +532,7 @@ def test_avalanche_log_eta(monkeypatch, capsys):
     pickling (the --workers path) with its clock restarted."""
     import pickle
 
-    from hopperjam import validate_cli
+    from hopperjam.cli import validate as validate_cli
 
     clock = [1000.0]
     monkeypatch.setattr(validate_cli.time, "monotonic", lambda: clock[0])

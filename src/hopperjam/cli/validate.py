@@ -1,5 +1,5 @@
 """Command-line part for ``hopperjam validate`` (added to the main parser by
-:func:`add_parser`; errors are :class:`hopperjam.cli.UserError` lines):
+:func:`add_parser`; errors are :class:`hopperjam.errors.UserError` lines):
 
 * ``hopperjam validate [--against lammps [--discharge]]``: the engine against analytic
   results (two-grain collision, restitution, friction thresholds, energy) and LAMMPS.
@@ -17,14 +17,14 @@ import sys
 import time
 from pathlib import Path
 
-from .cli import UserError, _check_cuda, _hms, _set_threads, check_figure_path
+from .common import UserError, _check_cuda, _hms, _set_threads, check_figure_path
 
 def cmd_validate(args) -> int:
     import json
 
     import numba
 
-    from .validate import format_table, run_validation
+    from ..validate import format_table, run_validation
 
     _check_mode_flags(args)
     if args.beverloo:
@@ -36,7 +36,7 @@ def cmd_validate(args) -> int:
     threads = _set_threads(args.threads) if args.threads is not None else 1
     numba.set_num_threads(threads)
     if args.against == "lammps":
-        from .lammps_ref import load_lammps
+        from ..lammps_ref import load_lammps
         load_lammps()  # a clear LammpsUnavailable message if it is not installed
     elif args.discharge:
         raise UserError("validate --discharge: needs --against lammps")
@@ -54,11 +54,11 @@ def _validate_beverloo(args) -> int:
     """Steady discharge rate W(D) through one orifice and the 2D Beverloo fit."""
     import numba
 
-    from .validate import beverloo_fit, discharge_rate
+    from ..validate import beverloo_fit, discharge_rate
 
     threads = _set_threads(args.threads if args.threads is not None
                            else numba.config.NUMBA_NUM_THREADS)
-    from .validate import BEVERLOO_HEIGHT, BEVERLOO_T_SKIP, discharge_hopper
+    from ..validate import BEVERLOO_HEIGHT, BEVERLOO_T_SKIP, discharge_hopper
 
     Ds = args.D or [6, 7, 8, 9, 10, 11, 12]
     t_skip = BEVERLOO_T_SKIP
@@ -139,8 +139,8 @@ def _check_hopper_flags(hopper, flags, where="", height=None):
     not there is put on the ``"D"`` entry. ``where``: the point, for the message. Called
     for every point before any runs, so that a bad one stops the command before the good
     ones have spent their budgets."""
-    from .fill import FILL_TOP_CLEARANCE
-    from .geometry import GeometryError
+    from ..fill import FILL_TOP_CLEARANCE
+    from ..geometry import GeometryError
 
     try:
         hopper.validate()
@@ -214,16 +214,16 @@ def _avalanche_store(path, locks) -> Path:
     :func:`hopperjam.lock.file_lock`) is taken into the ExitStack ``locks`` first."""
     import sqlite3
 
-    from .lock import file_lock
-    from .store import Store
+    from ..lock import file_lock
+    from ..store import Store
 
     path = Path(path)
     if path.is_dir():
         raise UserError(f"validate --store {path}: is a folder (give a file, e.g. "
                         f"{path / 'validate-avalanches.sqlite'})")
-    from .cli import _runs_in
-    from .outpaths import check_output_file
-    from .validate import POINT_PREFIX
+    from .common import _runs_in
+    from ..outpaths import check_output_file
+    from ..validate import POINT_PREFIX
 
     try:
         check_output_file("validate --store", path, make_parents=True)
@@ -247,8 +247,8 @@ def _stored_points(store_path, kws, seeds, n) -> tuple[int, int]:
     """Of the point runs (``avalanche_sizes_for`` keywords ``kws`` x ``seeds``): how many
     ``store_path`` holds with at least ``n`` avalanches, and how many it holds only from
     another package version (not continued: :func:`hopperjam.validate.point_name`)."""
-    from .store import Store
-    from .validate import parse_point_name, point_name, stored_point
+    from ..store import Store
+    from ..validate import parse_point_name, point_name, stored_point
 
     stop = {"n_avalanches", "wall_budget"}
 
@@ -274,7 +274,7 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
     """Run every point once per seed into ``runs[(key, seed)]``: on the GPU engine (one
     batch of replicas per seed), on ``--workers`` processes, or one after another; each
     point's run is kept in ``store_path`` (None: nowhere)."""
-    from . import validate as V
+    from .. import validate as V
 
     def log(tag, sd):
         return _AvalancheLog(label(tag, sd), args.n, args.budget)
@@ -294,7 +294,7 @@ def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs
             runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
     elif args.workers > 1:
         # one point and seed per process, one numba thread each (the study's pool)
-        from .studies import _LocalExec, avalanche_point_task
+        from ..studies import _LocalExec, avalanche_point_task
 
         pool = _LocalExec(args.workers)
         try:
@@ -333,8 +333,8 @@ def _validate_avalanches_locked(args, locks) -> int:
 
     import numpy as np
 
-    from .analysis.core import open_matters
-    from .validate import (censored_mean, compare_sizes, enhancement, exponential_tail,
+    from ..analysis.core import open_matters
+    from ..validate import (censored_mean, compare_sizes, enhancement, exponential_tail,
                            mean_with_error, s0_fit)
 
     for name, v in (("--n", args.n), ("--budget", args.budget), ("--width", args.width),
@@ -369,7 +369,7 @@ def _validate_avalanches_locked(args, locks) -> int:
                          **common)) for w in args.w]
     # every point and seed checked before any runs (a bad one found late would stop the
     # command after the good ones had spent their budgets)
-    from .validate import avalanche_hopper
+    from ..validate import avalanche_hopper
 
     for sd in seeds:
         if sd < 0:
@@ -445,7 +445,7 @@ def _validate_avalanches_locked(args, locks) -> int:
               "<s>c = (sum of s + open)/n, with them counted as censored, bracket the mean "
               "(docs/conventions.md); a longer --budget narrows it: " + "; ".join(cut))
     if len(seeds) > 1:  # the fills (seeds) against each other (analysis.core.fill_spread)
-        from .analysis.core import fill_spread
+        from ..analysis.core import fill_spread
 
         print("fills: Kruskal-Wallis p of the seeds agreeing; <s>'s se over fills "
               "(small p: the se over avalanches above understates the uncertainty)")
@@ -509,7 +509,7 @@ def _validate_avalanches_locked(args, locks) -> int:
     if args.json:
         print(json.dumps(out, indent=1))
     if args.plot is not None:
-        from .validate import plot_avalanche_check
+        from ..validate import plot_avalanche_check
 
         plot_avalanche_check(out, args.plot)
         print(f"validate: figure {args.plot}", file=sys.stderr)
@@ -518,7 +518,7 @@ def _validate_avalanches_locked(args, locks) -> int:
 
 def _validate_profiles(dirs) -> int:
     """The flow-profile checks on DIR/profile.csv of each folder (or CSV files)."""
-    from .measure.profile import FlowProfile, profile_report
+    from ..measure.profile import FlowProfile, profile_report
 
     if not dirs:
         raise UserError("validate --profiles: give at least one DIR (a hopperjam profile "

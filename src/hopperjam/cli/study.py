@@ -1,6 +1,6 @@
 """Command-line parts for studies: ``hopperjam study run``, ``hopperjam analyze``,
 ``hopperjam figures`` and ``hopperjam reproduce`` (added to the main parser by
-:func:`add_parsers`; errors are :class:`hopperjam.cli.UserError` / ValueError lines).
+:func:`add_parsers`; errors are :class:`hopperjam.errors.UserError` / ValueError lines).
 
 * ``hopperjam study run SPEC.toml --out DIR [--workers K | --scheduler ADDRESS]``: run
   (or continue) a study; prints the estimated grain-steps and wall time first.
@@ -25,9 +25,9 @@ ENGINE_HELP = ("cpu: one point per worker process; cuda: every point a replica o
 
 def preset_path(name: str) -> Path:
     """configs/studies/<name>.toml of the source tree."""
-    from .cli import UserError
+    from .common import UserError
 
-    p = Path(__file__).resolve().parents[2] / "configs" / "studies" / f"{name}.toml"
+    p = Path(__file__).resolve().parents[3] / "configs" / "studies" / f"{name}.toml"
     if not p.is_file():
         raise UserError(f"--preset {name}: {p} not found (presets live in the source "
                         f"checkout's configs/studies/)")
@@ -35,8 +35,8 @@ def preset_path(name: str) -> Path:
 
 
 def _estimate(study, workers, log):
-    from .cli import _hms
-    from .studies import _RATE_PRIOR, _S0_PRIOR, measure_speed
+    from .common import _hms
+    from ..studies import _RATE_PRIOR, _S0_PRIOR, measure_speed
 
     speed = measure_speed()
     est = study.estimate(speed, workers)
@@ -56,7 +56,7 @@ def estimate_only(spec_path, out, workers=None) -> int:
     is left of it) and write nothing."""
     import os
 
-    from .studies import Study
+    from ..studies import Study
 
     check_run_flags(workers)
     study = Study.from_file(spec_path, out)
@@ -68,7 +68,7 @@ def estimate_only(spec_path, out, workers=None) -> int:
 def check_run_flags(workers=None, scheduler=None, engine="cpu"):
     """UserError, one line, for a bad --workers, or --engine cuda without a GPU or with
     a --scheduler (study run, study profiles, reproduce: before anything is written)."""
-    from .cli import UserError, _check_cuda
+    from .common import UserError, _check_cuda
 
     if workers is not None and workers < 1:
         raise UserError(f"--workers {workers}: must be >= 1")
@@ -81,15 +81,15 @@ def check_run_flags(workers=None, scheduler=None, engine="cpu"):
 
 def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, estimate=True,
               engine="cpu"):
-    from .cli import Interrupted, _out_dir, _refuse_run_folder
-    from .studies import Study
+    from .common import Interrupted, _out_dir, _refuse_run_folder
+    from ..studies import Study
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     check_run_flags(workers, scheduler, engine)
     study = Study.from_file(spec_path, out)
     _out_dir(out)  # before the speed measurement: a bad --out is one line, at once
     _refuse_run_folder(Path(out), out)
-    from .lock import folder_lock
+    from ..lock import folder_lock
 
     with folder_lock(out, f"study run --out {out}"):  # (a study already running: at once)
         try:
@@ -104,10 +104,10 @@ def run_study(spec_path, out, *, workers=None, scheduler=None, quiet=False, esti
 def _run_study(study, out, workers, scheduler, quiet, estimate, engine, log):
     import os
 
-    from .studies import _DaskExec
+    from ..studies import _DaskExec
 
     if engine == "cuda":
-        from .study_cuda import run_study_cuda
+        from ..study_cuda import run_study_cuda
 
         t0 = time.perf_counter()
         res = run_study_cuda(study, workers=workers, progress=not quiet, log=log)
@@ -130,7 +130,7 @@ def _run_study(study, out, workers, scheduler, quiet, estimate, engine, log):
 
 
 def cmd_study(args) -> int:
-    from .cli import UserError
+    from .common import UserError
 
     if args.study_cmd == "run":
         if args.estimate_only:
@@ -144,13 +144,13 @@ def cmd_study(args) -> int:
     if args.study_cmd == "profiles":
         return _profiles(args.spec, args.out, args.workers, args.scheduler)
     if args.study_cmd == "docs":
-        from .studies import study_markdown, write_atomic
+        from ..studies import study_markdown, write_atomic
 
         text = study_markdown() + "\n"
         if args.out is None:
             sys.stdout.write(text)
         else:
-            from .outpaths import check_output_file
+            from ..outpaths import check_output_file
 
             write_atomic(check_output_file("study docs --out", args.out), text)
             print(f"wrote {args.out}", file=sys.stderr)
@@ -176,8 +176,8 @@ def _status(out, as_json) -> int:
     import json
     import math
 
-    from .analysis.core import format_mean
-    from .studies import STATES, study_status
+    from ..analysis.core import format_mean
+    from ..studies import STATES, study_status
 
     st = study_status(out)
     if as_json:  # (NaN, for no mean yet, as null)
@@ -212,9 +212,9 @@ def _status(out, as_json) -> int:
 
 
 def _profiles(spec_path, out, workers, scheduler) -> int:
-    from .studies import load_study, profiles_available, run_profiles
+    from ..studies import load_study, profiles_available, run_profiles
 
-    from .cli import _out_dir
+    from .common import _out_dir
 
     check_run_flags(workers, scheduler)
     spec, p = load_study(spec_path)
@@ -229,7 +229,7 @@ def _profiles(spec_path, out, workers, scheduler) -> int:
 
 
 def cmd_analyze(args) -> int:
-    from .analysis.report import analyze, tables_text
+    from ..analysis.report import analyze, tables_text
 
     res = analyze(Path(args.dir))
     print(tables_text(res))
@@ -238,7 +238,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_figures(args) -> int:
-    from .analysis.report import analyze, make_figures
+    from ..analysis.report import analyze, make_figures
 
     res = analyze(Path(args.dir))
     paths = make_figures(res)
@@ -248,9 +248,9 @@ def cmd_figures(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .studies import load_study
+    from ..studies import load_study
 
-    from .cli import _out_dir, _refuse_run_folder
+    from .common import _out_dir, _refuse_run_folder
 
     spec_path = Path(args.spec) if args.spec else preset_path(args.preset)
     if args.estimate_only:
@@ -259,15 +259,15 @@ def cmd_reproduce(args) -> int:
     spec, p = load_study(spec_path)  # a bad spec or --out: one line, before anything else
     out = _out_dir(args.out)
     _refuse_run_folder(out, args.out)
-    from .lock import folder_lock
+    from ..lock import folder_lock
 
     with folder_lock(out, f"reproduce --out {out}"):
         return _reproduce(args, spec_path, spec, p, out)
 
 
 def _reproduce(args, spec_path, spec, p, out) -> int:
-    from .analysis.report import analyze, make_figures, write_report
-    from .studies import profiles_available, run_profiles
+    from ..analysis.report import analyze, make_figures, write_report
+    from ..studies import profiles_available, run_profiles
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     t0 = time.perf_counter()

@@ -1,0 +1,182 @@
+"""``hopperjam show DIR | FILE``: the avalanche table of a run folder, or the runs of a
+results database; ``--plot``: the run's timeline."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..outpaths import save_atomic
+from .common import PARTIAL_FILL, RESULTS, UserError, _existing_run, _partial_time, check_figure_path
+
+
+def cmd_show(args) -> int:
+    out = Path(args.dir)
+    if args.plot is not None:
+        check_figure_path("show --plot", args.plot)
+    if out.is_file():
+        return _show_store(out, args.run, args.plot)
+    run_id = _existing_run(out) if out.is_dir() else None
+    if run_id is None and (out / "study.json").is_file():
+        raise UserError(f"{out}: a study folder, not a run folder ('hopperjam study status "
+                        f"{out}' shows its points; 'hopperjam show {out}/points/<key>' one "
+                        f"point's avalanches)")
+    if run_id is None:
+        # show takes a run folder or a results database: name the one the path looks like
+        gone = "no such file" if out.suffix in (".sqlite", ".db") else "no such folder"
+        why = gone if not out.exists() else (
+            f"no run in {out / RESULTS}" if (out / RESULTS).is_file() else f"no {RESULTS} there")
+        part = out / PARTIAL_FILL
+        if part.is_file():
+            why += (f"; its fill was interrupted at t = {_partial_time(part):.2f} tau "
+                    f"({part}): run the command that made it again to continue")
+        raise UserError(f"{out}: {why}")
+    if args.run is not None and args.run != run_id:
+        raise UserError(f"show --run {args.run}: {out / RESULTS} holds run {run_id}")
+    from ..lock import holder
+    from ..store import Store
+
+    store = Store(out / RESULTS, read_only=True)
+    try:
+        _print_run(store, run_id, args.plot)
+        status = store.run_info(run_id)["status"]
+    finally:
+        store.close()
+    h = holder(out)
+    if h is not None:
+        print("running now" + (f": pid {h['pid']} on {h['host']} since {h['since']}" if h else ""))
+    elif status == "running":  # (its process ended without closing the run: killed)
+        print(f"not running now: interrupted after its last checkpoint; "
+              f"hopperjam run --resume {out} continues it")
+    return 0
+
+
+def _run_plot(store, run_id, path):
+    """``show --plot``: reads the run's timeline and returns the function that draws its
+    figure (:func:`hopperjam.analysis.timeline.timeline_figure`) to a temporary name,
+    renames it to ``path`` and says so; a run with no exits yet is a UserError here,
+    before anything is printed or written."""
+    import matplotlib.pyplot as plt
+
+    from ..analysis.core import AnalysisError
+    from ..analysis.timeline import RunTimeline, timeline_figure
+
+    try:
+        tl = RunTimeline.from_store(store, run_id)
+    except AnalysisError as e:
+        raise UserError(f"show --plot {path}: run {run_id}: {e}") from None
+    av = tl.sizes_per_orifice.sum(axis=1)
+    info = store.run_info(run_id)
+    title = (f"run {run_id} ({_run_label(info['name'])})\n{tl.n_orifices} orifice"
+             f"{'s' if tl.n_orifices > 1 else ''}, {av.size} avalanches"
+             + (f", <s> = {_mean_se(av.tolist())} grains" if av.size else ""))
+
+    def write(p):
+        plt.close(timeline_figure(tl, p, title))
+
+    def draw():
+        save_atomic(Path(path), write)
+        print(f"wrote {path}")
+
+    return draw
+
+
+def _mean_se(sizes) -> str:
+    """'<s> +- se' of a list of sizes (``analysis.core.mean_with_error``; <s> alone for
+    one)."""
+    from ..analysis.core import format_mean, mean_with_error
+
+    return format_mean(*mean_with_error(sizes), ".2f")
+
+
+def _print_run(store, run_id, plot=None):
+    """One run's avalanche table (times in tau, sizes in grains); with ``plot`` (a figure
+    path), then its timeline there (:func:`_run_plot`, whose errors come first)."""
+    draw = _run_plot(store, run_id, plot) if plot is not None else None
+    info = store.run_info(run_id)
+    av = store.avalanches(run_id)
+    ck = store.checkpoint(run_id)
+    print(f"run {run_id} ({_run_label(info['name'])}): status {info['status']}, seed {info['seed']}, "
+          f"code {info['code_version']}"
+          + (f", checkpoint at step {ck[0]}, t = {ck[1]:.3f} tau" if ck else ""))
+    print(f"{'idx':>5} {'size':>6} {'per orifice':>14} {'unjams':>10} {'start':>10} "
+          f"{'end':>10} {'duration':>9}")
+    for a in av:
+        print(f"{a['idx']:>5} {a['size']:>6} {str(a['size_per_orifice']):>14} "
+              f"{str(a['unjams_per_orifice']):>10} {a['start_time']:>10.3f} "
+              f"{a['end_time']:>10.3f} {a['duration']:>9.3f}")
+    if av:
+        print(f"{len(av)} avalanches, mean s = {_mean_se([a['size'] for a in av])} "
+              f"(standard error)")
+    if draw is not None:
+        draw()
+
+
+def _run_label(name) -> str:
+    """A short label of a stored run: a ``validate --avalanches`` point's parameters
+    (:func:`hopperjam.validate.point_name`), else the run's name."""
+    from ..validate import parse_point_name
+
+    p = parse_point_name(name)
+    if p is None:
+        return name
+    try:
+        lab = f"D={p['D']:g} orifices {p['n_orifices']}"
+        if p["n_orifices"] > 1:
+            lab += f" w={p['w']:g}"
+        if p.get("open_orifices") is not None:
+            lab += f" open {p['open_orifices']}"
+        return lab + f" width {p['width']:g} height {p['height']:g} seed {p['seed']}"
+    except (ValueError, KeyError, TypeError):
+        return name
+
+
+def _show_store(path, run=None, plot=None) -> int:
+    """``hopperjam show FILE``: the runs of a results database (e.g. the
+    ``validate --avalanches`` store), one line each; ``--run N``: that run's table."""
+    import sqlite3
+
+    from ..store import Store, connect_read
+
+    try:
+        con = connect_read(path)
+        rows = con.execute("SELECT run_id, name, status FROM runs ORDER BY run_id").fetchall()
+        con.close()
+    except sqlite3.DatabaseError as e:
+        raise UserError(f"{path}: not a results database ({e})") from None
+    if run is not None:
+        if run not in [r[0] for r in rows]:
+            raise UserError(f"show --run {run}: no such run in {path} (runs "
+                            f"{', '.join(str(r[0]) for r in rows) or 'none'})")
+        with Store(path, read_only=True) as st:
+            _print_run(st, run, plot)
+        return 0
+    if plot is not None and len(rows) == 1:
+        return _show_store(path, rows[0][0], plot)
+    if plot is not None:
+        raise UserError(f"show --plot {plot}: {path} holds {len(rows)} runs: choose one "
+                        f"with --run N")
+    print(f"{path}: {len(rows)} run{'s' if len(rows) != 1 else ''} (sizes in grains; "
+          f"hopperjam show {path} --run N for one run's avalanches)")
+    print(f"{'run':>4} {'status':>8} {'n':>5} {'<s> +- se':>16}  point")
+    with Store(path, read_only=True) as st:
+        for rid, name, status in rows:
+            sizes = [a["size"] for a in st.avalanches(rid)]
+            ms = _mean_se(sizes) if sizes else "-"
+            print(f"{rid:>4} {status:>8} {len(sizes):>5} {ms:>16}  {_run_label(name)}")
+    return 0
+
+
+def add_parser(sub):
+    """Add the show subcommand to the main parser."""
+    sh = sub.add_parser("show", help="print the avalanche table of a run folder, or the runs "
+                                     "of a results database")
+    sh.add_argument("dir", metavar="DIR|FILE",
+                    help="a run folder (its results.sqlite), or a results database such as "
+                         "the validate --avalanches store: one line per run")
+    sh.add_argument("--run", type=int, default=None, metavar="N",
+                    help="the avalanche table of run N")
+    sh.add_argument("--plot", default=None, metavar="FILE",
+                    help="also draw the run's timeline (.png, .pdf, .svg, ...): each "
+                         "orifice's cumulative exits [grains] against t [tau] since the "
+                         "opening with its jams and unjams, and each avalanche's size over "
+                         "its span (of a results database: with --run N)")
+    sh.set_defaults(func=cmd_show)
