@@ -47,11 +47,7 @@ LAYERS = [
 ]
 
 #: (importer, imported): the upward imports still to remove, and what removes each
-KNOWN_UPWARD = {
-    # Run.timeline() builds the analysis' RunTimeline: its reading of the store could
-    # move to the runs layer, the compute object staying above
-    ("hopperjam.runs", "hopperjam.analysis.timeline"),
-}
+KNOWN_UPWARD: set = set()
 
 #: (importer, imported) within one layer, left out of the cycle check: the cycles still
 #: to remove, each with what removes it (none left: the cli package's commands take

@@ -116,6 +116,29 @@ def test_the_run_tables_hold_the_recorded_sequence(api_run):
     assert s["exits"] == [sum(1 for e in RECORD["exits"] if e[1] == o) for o in (0, 1)]
 
 
+def test_the_run_timeline_holds_the_recorded_sequence(api_run):
+    """Run.timeline(): the rows (plain data, the runs layer); the analysis' RunTimeline
+    built from the run as from its store."""
+    import numpy as np
+
+    import hopperjam as hj
+    from hopperjam.analysis.timeline import RunTimeline
+    from hopperjam.store import Store
+
+    run = hj.Run.open(api_run.path)
+    rows = run.timeline()
+    assert rows.n_orifices == 2 and rows.exits.tolist() == [[float(v) for v in e]
+                                                            for e in RECORD["exits"]]
+    assert [list(e) for e in rows.events] == RECORD["events"]
+    tl = RunTimeline.from_run(run)
+    assert tl.sizes_per_orifice.tolist() == [a[2] for a in RECORD["avalanches"]]
+    with Store(api_run.path / "results.sqlite", read_only=True) as st:
+        ts = RunTimeline.from_store(st, run.run_id)
+    for k in (0, 1):
+        assert np.array_equal(tl.exit_times(k), ts.exit_times(k))
+        assert np.array_equal(tl.jammed_intervals(k), ts.jammed_intervals(k))
+
+
 def test_a_library_run_interrupted_then_resumed_gives_the_recorded_sequence(api_run, tmp_path):
     """A stop request (as a Ctrl-C's: the thread's external stop) after the first
     avalanche ends discharge() at its next check with RunInterrupted, every result

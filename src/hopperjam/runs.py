@@ -519,6 +519,34 @@ def mark_failed(store, run_id):
         pass
 
 
+@dataclasses.dataclass
+class TimelineRows:
+    """What a run's timeline is computed from, as its results database holds it:
+    ``exits`` (n, 3) float array of (avalanche, orifice, time [tau]) in exit order,
+    ``events``: list of (avalanche, orifice, kind 'jam' | 'unjam', time [tau]),
+    ``avalanches``: list of dicts (:meth:`hopperjam.store.Store.avalanches`: idx, size
+    [grains], size_per_orifice, start_time / end_time [tau], ...), ``n_orifices``: the
+    orifices of the run's config (a plugged one has no rows; 1 for a run stored
+    without a run config, as a ``validate --avalanches`` point)."""
+
+    exits: object
+    events: list
+    avalanches: list
+    n_orifices: int
+
+
+def timeline_rows(store, run_id: int) -> TimelineRows:
+    """The :class:`TimelineRows` of run ``run_id`` of a :class:`~hopperjam.store.Store`."""
+    from .config import loads_config
+
+    try:  # the config's rule (explicit centers count too), as the run was built
+        n = loads_config(store.run_info(run_id)["config"] or "").hopper_obj().n_orifices
+    except ValueError:  # not a run config (a validate point keeps its own record)
+        n = 1
+    return TimelineRows(store.exits_array(run_id), store.events(run_id),
+                        store.avalanches(run_id), n)
+
+
 class _OneRank:
     """The MPI world of a run in one process."""
 
@@ -1005,12 +1033,13 @@ class Run:
         return pd.DataFrame(rows, columns=["avalanche", "orifice", "kind", "time"]).astype(
             {"avalanche": "int64", "orifice": "int64", "kind": "object", "time": "float64"})
 
-    def timeline(self):
-        """The run's :class:`~hopperjam.analysis.timeline.RunTimeline` (cumulative exits
-        per orifice against time [tau], jams, unjams, avalanche spans)."""
-        from .analysis.timeline import RunTimeline
-
-        return self._read_run(lambda st, rid: RunTimeline.from_store(st, rid))
+    def timeline(self) -> "TimelineRows":
+        """The rows the run's timeline is made of (:class:`TimelineRows`: its exits,
+        jams and unjams, avalanches and orifice count), read in one go;
+        ``hj.analysis.RunTimeline.from_run(run)`` computes the timeline from them
+        (cumulative exits per orifice against time [tau], jammed stretches, avalanche
+        spans) and draws it."""
+        return self._read_run(timeline_rows)
 
     def summary(self) -> dict:
         """The run at a glance: ``status``, ``avalanches``, ``mean_size`` and

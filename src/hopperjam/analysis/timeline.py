@@ -55,18 +55,26 @@ class RunTimeline(_Computed):
         self.max_points = int(max_points)
 
     @classmethod
-    def from_store(cls, store, run_id: int, **kw) -> "RunTimeline":
-        """:meth:`compute` on run ``run_id`` of a :class:`~hopperjam.store.Store`, with
-        the orifices those of the run's config where it has one (a plugged orifice has
-        no rows), or more if its rows name more."""
-        from ..config import loads_config
+    def from_rows(cls, rows, **kw) -> "RunTimeline":
+        """:meth:`compute` on a :class:`hopperjam.runs.TimelineRows` (what
+        :meth:`hopperjam.runs.Run.timeline` returns), with the orifices of the run's
+        config, or more if its rows name more."""
+        return cls(**kw).compute(rows.exits, rows.events, rows.avalanches,
+                                 min_orifices=rows.n_orifices)
 
-        try:  # the config's rule (explicit centers count too), as the run was built
-            n = loads_config(store.run_info(run_id)["config"] or "").hopper_obj().n_orifices
-        except ValueError:  # not a run config (a validate point keeps its own record)
-            n = 1
-        return cls(**kw).compute(store.exits_array(run_id), store.events(run_id),
-                                 store.avalanches(run_id), min_orifices=n)
+    @classmethod
+    def from_run(cls, run, **kw) -> "RunTimeline":
+        """:meth:`from_rows` of a :class:`hopperjam.runs.Run` (``run.timeline()``)."""
+        return cls.from_rows(run.timeline(), **kw)
+
+    @classmethod
+    def from_store(cls, store, run_id: int, **kw) -> "RunTimeline":
+        """:meth:`from_rows` of run ``run_id`` of a :class:`~hopperjam.store.Store`
+        (:func:`hopperjam.runs.timeline_rows`: the orifices those of the run's config
+        where it has one, a plugged orifice having no rows)."""
+        from ..runs import timeline_rows
+
+        return cls.from_rows(timeline_rows(store, run_id), **kw)
 
     def compute(self, exits, events, avalanches, n_orifices: int | None = None,
                 min_orifices: int = 1):
