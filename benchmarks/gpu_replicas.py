@@ -8,7 +8,7 @@ different random velocity jitters (1e-6 d/tau, one seed each), which makes them
 independent trajectories. For each R x N: ``--warmup`` untimed steps (kernel
 compilation on the first case, list builds), then timed steps, about
 ``--work`` grain-steps per case (between 200 and 5000 steps). The CPU engine
-(:class:`hopperjam.engine.Engine`, all cores unless ``--cpu-threads``) runs one
+(:class:`hopperjam.engines.cpu.Engine`, all cores unless ``--cpu-threads``) runs one
 replica of the same N; "ratio" = GPU rate / CPU rate (the CPU would step the R
 replicas one after another at its per-grain rate). Memory: device memory used by the
 engine (free memory before minus after building it, from
@@ -54,7 +54,7 @@ import time
 
 import numpy as np
 
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.io.lammps_data import read_data
 from hopperjam.state import GRAIN, PLUG, State
 
@@ -128,7 +128,7 @@ def free_memory(cuda):
 
 
 def gpu_case(cuda, base: State, R, params, work, warmup, lo, hi, check_every, block):
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     free0 = free_memory(cuda)
     eng = ReplicaEngine([jittered(base, s) for s in range(R)], params, check_every=check_every,
                         record_pairs=False, block=block)
@@ -193,7 +193,7 @@ def protocol_case(cuda, base: State, R, params, steps, block, check_every=100):
     """R replicas with the discharge protocol for ``steps`` steps (see the module)."""
     import tempfile
 
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     from hopperjam.protocol.discharge import DischargeSettings
     from hopperjam.protocol.replicas import run_replicas
 

@@ -17,7 +17,7 @@ import time
 import numba
 import numpy as np
 
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.io.lammps_data import read_data
 from hopperjam.state import GRAIN, PER_PARTICLE, PLUG, State
 

@@ -4,7 +4,7 @@ cannot be switched on inside a pytest process that may already have imported it)
 
 ``python tests/cuda_sim_cases.py [--group k | CASE...]`` prints one JSON object (of
 every case, those of GROUPS[k], or those named): for each case the measured
-differences between the replica engine (:mod:`hopperjam.cuda_engine`, kernels in the
+differences between the replica engine (:mod:`hopperjam.engines.cuda`, kernels in the
 CUDA simulator) and the CPU engine on the same state, or ``{"skip": reason}`` when
 numba.cuda cannot be imported. Tiny systems only: the simulator runs each GPU thread
 as a Python thread.
@@ -20,7 +20,7 @@ os.environ.setdefault("NUMBA_ENABLE_CUDASIM", "1")
 
 import numpy as np  # noqa: E402
 
-from hopperjam.engine import ContactParams, Engine  # noqa: E402
+from hopperjam.engines.cpu import ContactParams, Engine  # noqa: E402
 from hopperjam.state import GRAIN, WALL, State, unit_mean_mass_density  # noqa: E402
 
 BLOCK = 16  # few simulated threads per block: the simulator starts one thread each
@@ -99,7 +99,7 @@ def history_diff(st_a, ca, st_b, cb):
 
 
 def case_two_grains(oblique, steps=80, chunk=20):
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     p = ContactParams(g=0.0)
     cpu = Engine(two_grains(oblique), p, threads=1)
     gpu = ReplicaEngine([two_grains(oblique)], p, block=BLOCK, check_every=7)
@@ -122,7 +122,7 @@ def case_two_grains(oblique, steps=80, chunk=20):
 def case_packing_forces():
     """Forces on the packing, with the shear history the CPU engine built in 20 steps
     taken over by the replica engine (setup force call, history not advanced)."""
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     p = ContactParams()
     cpu = Engine(packing(), p, threads=1)
     cpu.run(20)
@@ -148,7 +148,7 @@ def case_packing_forces():
 def case_packing_trajectory(steps=30):
     """A short dense trajectory from the same fresh state, a small skin so that the
     lists are rebuilt (history carried) inside it."""
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     p = ContactParams(skin=0.004)
     cpu = Engine(packing(vscale=2.0, seed=1), p, threads=1)
     gpu = ReplicaEngine([packing(vscale=2.0, seed=1)], p, block=BLOCK, check_every=10,
@@ -163,7 +163,7 @@ def case_packing_trajectory(steps=30):
 
 def case_replicas(steps=20):
     """Two different replicas stepped together equal each stepped alone (bit for bit)."""
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     p = ContactParams(skin=0.004)
     mk = [lambda: packing(n_grains=18, vscale=2.0, seed=2), lambda: two_grains(True)]
     both = ReplicaEngine([mk[0](), mk[1]()], p, block=BLOCK, check_every=6)
@@ -187,7 +187,7 @@ def case_exits(steps=200):
     """Grains in free fall (no contacts) counted as they cross z = zexit: compared with
     the crossing count from the kinematics z(t) = z0 + v0 t - g t^2 / 2 (the last grain
     starts below the line moving up: it crosses upward and is not counted)."""
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     p = ContactParams()
     z0 = np.array([0.002, 0.008, 0.5, 3.0, -0.003])
     st = State.from_arrays([0.0, 2.0, 4.0, 6.0, 8.0], z0, [1.0] * 5, [GRAIN] * 5,
@@ -203,7 +203,7 @@ def case_exits(steps=200):
 
 def case_remove():
     """Engine.remove on both engines (the protocol's opening), then 20 steps."""
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     p = ContactParams()
     cpu = Engine(packing(), p, threads=1)
     gpu = ReplicaEngine([packing()], p, block=BLOCK)
@@ -249,7 +249,7 @@ def case_protocol(steps=40, jams=False):
     so that orifices jam at the checks (from the device scan's speeds on the GPU),
     avalanches end, arches are found and broken."""
     import tempfile
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     from hopperjam.protocol.discharge import DischargeSettings
     from hopperjam.protocol.run import DischargeRun
     from hopperjam.store import Store
@@ -301,7 +301,7 @@ def case_protocol_replicas(steps=40, start=(0, 0)):
     ``start``: the replicas' first steps (different: their checks fall on different
     launches, as for fills that settled at different times)."""
     import tempfile
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     from hopperjam.protocol.discharge import DischargeSettings
     from hopperjam.protocol.replicas import run_replicas
     from hopperjam.protocol.run import DischargeRun
@@ -361,7 +361,7 @@ def case_replicas_signal(steps=40, start=(0, 1003)):
     and run_replicas then raises KeyboardInterrupt."""
     import signal
     import tempfile
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     from hopperjam.protocol.discharge import DischargeSettings
     from hopperjam.protocol.replicas import run_replicas
     from hopperjam.protocol.run import DischargeRun
@@ -482,7 +482,7 @@ def case_replace_and_checkpoint(steps=10):
     loaded and put on a new replica engine, continues bit for bit."""
     import tempfile
     from hopperjam.checkpoint import load_checkpoint, save_checkpoint
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     p = ContactParams(skin=0.004)
     a = lambda: packing(n_grains=18, vscale=2.0, seed=3)  # noqa: E731
     b = lambda: two_grains(True)  # noqa: E731
@@ -513,7 +513,7 @@ def case_scan():
     the host, for three replicas with one, two and three rest regions and 2, 4 and 6
     grains below their floor (the room for exits starts at 2 and grows); then after an
     edit of one replica's host state (uploaded before the scan) and after 5 steps."""
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     from hopperjam.protocol.discharge import Scan, scan_state
     specs = [(0.0, -1.1, [(0.5, 3.5, 3.0)]),
              (-0.5, -1.1, [(0.0, 2.0, 2.0), (3.0, 5.5, 1.5)]),
@@ -564,7 +564,7 @@ def case_scan_traffic(steps=40):
     after the opening, the checks download no state, only the scan (one for both
     replicas at each check)."""
     import tempfile
-    from hopperjam.cuda_engine import ReplicaEngine
+    from hopperjam.engines.cuda import ReplicaEngine
     from hopperjam.protocol.discharge import DischargeSettings
     from hopperjam.protocol.replicas import run_replicas
     from hopperjam.protocol.run import DischargeRun

@@ -392,7 +392,7 @@ def test_bench_steps_seeds_and_nesting_out_of_range_are_one_line(tmp_path, capsy
 
 
 def test_an_interrupted_bench_does_not_promise_a_continuation(monkeypatch, capsys):
-    from hopperjam import engine
+    from hopperjam.engines import cpu as engine
 
     def interrupted(self, n, *a, **k):
         raise KeyboardInterrupt

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hopperjam.checkpoint import load_checkpoint, save_checkpoint
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.fill import initial_state
 from hopperjam.geometry import Hopper
 from hopperjam.state import PER_PARTICLE

@@ -98,7 +98,7 @@ def test_avalanche_sizes_for_one_orifice_open():
     """``open_orifices = [0]`` reaches the protocol: on the tiny two-orifice hopper (soft,
     fast contacts) every grain of the avalanches leaves through orifice 0, and without it
     both orifices flow."""
-    from hopperjam.engine import ContactParams
+    from hopperjam.engines.cpu import ContactParams
 
     kw = dict(n_orifices=2, w=3.0, width=14.0, height=9.6, n_avalanches=1, wall_budget=300,
               seed=1, threads=1, params=ContactParams(kn=2e5, dt=5e-5), ke_fill=1e-5)

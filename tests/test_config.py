@@ -5,7 +5,7 @@ import pytest
 
 from hopperjam.config import (Config, ConfigError, config_markdown, dt_bound_for, load_config,
                               loads_config)
-from hopperjam.engine import ContactParams, dt_bound
+from hopperjam.engines.cpu import ContactParams, dt_bound
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -113,7 +113,7 @@ def test_config_layer_does_not_load_the_kernels():
     code = ("import sys; from hopperjam.config import load_config; "
             f"c = load_config({str(ROOT / 'configs' / 'quick.toml')!r}); c.contact_params(); "
             "c.fill_grains(); print(sorted(m for m in sys.modules "
-            "if m.split('.')[0] == 'numba' or m in ('hopperjam.engine', 'hopperjam.kernels')))")
+            "if m.split('.')[0] == 'numba' or m in ('hopperjam.engines.cpu', 'hopperjam.kernels')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"

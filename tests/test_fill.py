@@ -2,7 +2,7 @@ import numba
 import numpy as np
 import pytest
 
-from hopperjam.engine import ContactParams
+from hopperjam.engines.cpu import ContactParams
 from hopperjam.fill import (dilute_lattice, fill, initial_state, measure_fill_height,
                             n_grains_for_height)
 from hopperjam.geometry import GeometryError, Hopper

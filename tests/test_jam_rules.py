@@ -6,7 +6,7 @@ Units: d, tau."""
 import numpy as np
 import pytest
 
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.protocol.discharge import (Discharge, DischargeSettings, DischargeState,
                                           find_arch)
 from hopperjam.state import GRAIN, WALL, State

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hopperjam import lammps_ref as L
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.state import GRAIN, PLUG, State
 
 SKIP_REASON = f"LAMMPS Python module not importable; install it with: {L.INSTALL_HINT}"

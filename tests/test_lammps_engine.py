@@ -16,7 +16,7 @@ import pytest
 
 from hopperjam import lammps_ref as L
 from hopperjam.checkpoint import load_checkpoint, save_checkpoint
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.engines import EngineInterface, convert_engine, make_engine
 from hopperjam.state import GRAIN, PLUG, State
 import procs

@@ -29,7 +29,8 @@ LAYERS = [
                                      "hopperjam.params", "hopperjam.io",
                                      "hopperjam.io.gsd_writer", "hopperjam.io.lammps_data"]),
     # the engines, their checkpoints, LAMMPS in-process (its loader and reference runs)
-    ("engines", ["hopperjam.engine", "hopperjam.cuda_engine", "hopperjam.engines",
+    # engines.cpu (numba), engines.cuda (GPU replicas), engines.lammps, engines.mpi, engines.base
+    ("engines", ["hopperjam.engines",
                  "hopperjam.engines.*", "hopperjam.checkpoint", "hopperjam.lammps_ref"]),
     ("protocol and measurements", ["hopperjam.fill", "hopperjam.protocol.*",
                                    "hopperjam.measure", "hopperjam.measure.stress",

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hopperjam.engine import ContactParams, Engine, SimulationError
+from hopperjam.engines.cpu import ContactParams, Engine, SimulationError
 from hopperjam.kernels.neighbors import brute_force_pairs
 from hopperjam.kernels.reference import forces_all_pairs
 from hopperjam.state import GRAIN, WALL, State
@@ -219,7 +219,7 @@ def test_kernels_run_with_the_engines_thread_count(monkeypatch):
     run fails."""
     import numba
 
-    import hopperjam.engine as E
+    import hopperjam.engines.cpu as E
 
     seen = []
     real_advance = E.ks.advance

@@ -330,7 +330,7 @@ def test_sampler_stress_sums_are_the_grains_own_stresses_binned():
     none): each bin's sx, sz, sx2, sz2 are the sums of hopperjam.measure.stress's
     per-grain sigma_xx, sigma_zz (and squares) over the in-band grains whose |x - centre|
     falls in it, whatever the order of the pids (here not the particles' order)."""
-    from hopperjam.engine import ContactParams, Engine
+    from hopperjam.engines.cpu import ContactParams, Engine
     from hopperjam.measure.stress import grain_stress
 
     # orifice [8, 12]: a pair pressed along x in bins 0 and 1, a pair pressed along z in

@@ -7,7 +7,7 @@ import numba
 import numpy as np
 import pytest
 
-from hopperjam.engine import ContactParams
+from hopperjam.engines.cpu import ContactParams
 from hopperjam.fill import fill, measure_fill_height
 from hopperjam.geometry import Hopper
 from hopperjam.protocol.discharge import (Discharge, DischargeSettings, DischargeState,

@@ -213,8 +213,8 @@ def test_an_interrupt_while_the_command_starts_is_one_line(sigterm_default, monk
 
     if where == "parse":
         monkeypatch.setattr(cli, "build_parser", lambda: Boom("p").parser)
-    else:  # `from .engine import SimulationError` is interrupted
-        monkeypatch.setitem(sys.modules, "hopperjam.engine", Boom("hopperjam.engine"))
+    else:  # `from ..engines.cpu import SimulationError` is interrupted
+        monkeypatch.setitem(sys.modules, "hopperjam.engines.cpu", Boom("hopperjam.engines.cpu"))
     assert cli.main(["config-docs"]) == 130
     assert capsys.readouterr().err == f"{cli._INTERRUPTED_EARLY}\n"
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hopperjam import lammps_ref as L
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.measure.stress import contact_virial, grain_stress
 from hopperjam.state import GRAIN, WALL, State
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hopperjam.cuda_engine import ReplicaEngine
+from hopperjam.engines.cuda import ReplicaEngine
 from hopperjam.state import GRAIN
 from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
                                parse_study, rel_std_error, study_status)
@@ -1039,7 +1039,7 @@ def test_worker_init_then_a_run_and_a_compile():
     code = """
 import numba
 from hopperjam import studies
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.validate import two_discs
 studies._worker_init()
 Engine(two_discs(v=1.0), ContactParams(g=0.0), threads=1).run(10)
@@ -1054,7 +1054,7 @@ print(f(1), numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
 
 
 class _CpuReplicas:
-    """A stand-in for hopperjam.cuda_engine.ReplicaEngine that steps each replica on its
+    """A stand-in for hopperjam.engines.cuda.ReplicaEngine that steps each replica on its
     own CPU engine (one thread): what study run --engine cuda does around the engine (the
     chunks of the stopping rule, the replicas that stop while others go on, the stores)
     runs on it as on a GPU, and must give the CPU study's avalanches exactly."""
@@ -1062,7 +1062,7 @@ class _CpuReplicas:
     made = []
 
     def __init__(self, states, params, *, contacts, zexit=0.0, **kw):
-        from hopperjam.engine import Engine
+        from hopperjam.engines.cpu import Engine
         self.engines = [Engine(st, params, threads=1, contacts=c)
                         for st, c in zip(states, contacts)]
         self.launches = []
@@ -1104,7 +1104,7 @@ def test_study_cuda_loop_equals_the_cpu_study(tmp_path, monkeypatch):
     then 3, within 22 tau: seed 0 records its 2, goes on and records its third, seed 1
     records its 2 and its time is up in the next chunk) record exactly the CPU study's
     avalanches; run again, both are done before."""
-    import hopperjam.cuda_engine as ce
+    import hopperjam.engines.cuda as ce
     from hopperjam.study_cuda import run_study_cuda
 
     (tmp_path / "tiny.toml").write_text(TINY)

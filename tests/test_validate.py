@@ -220,7 +220,7 @@ def test_avalanche_point_interrupted_during_its_fill_continues_the_fill(tmp_path
     import os
     import signal
 
-    from hopperjam.engine import Engine
+    from hopperjam.engines.cpu import Engine
     from hopperjam.store import Store
     from hopperjam.validate import avalanche_sizes_for, fill_partial_path, point_name
 
@@ -476,7 +476,7 @@ def test_discharge_rate_counts_exits_after_the_skip():
     """validate.discharge_rate (behind ``validate --beverloo``) on a small hopper with
     soft, fast contacts: grains flow through a D = 5 orifice, and W is the exits after
     t_skip over the time (equal blocks: their mean rate is the total rate)."""
-    from hopperjam.engine import ContactParams
+    from hopperjam.engines.cpu import ContactParams
     from hopperjam.validate import discharge_rate
 
     W, dW, n = discharge_rate(5.0, width=14.0, height=8.0, t_flow=5.0, t_skip=1.0, threads=1,

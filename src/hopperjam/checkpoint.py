@@ -27,7 +27,7 @@ import warnings
 
 import numpy as np
 
-from .engine import ContactParams, Engine
+from .engines.cpu import ContactParams, Engine
 from .state import PER_PARTICLE, Contacts, State
 
 FORMAT = "hopperjam-checkpoint"

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .engine import ContactParams, Engine
+from .engines.cpu import ContactParams, Engine
 from .geometry import (FILL_TOP_CLEARANCE, GeometryError, Hopper, build_walls, disc_area_below,
                        n_grains_for)
 from .state import GRAIN, WALL, State, mass_and_inertia

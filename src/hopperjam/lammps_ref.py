@@ -136,7 +136,7 @@ SETTINGS_COMMANDS = ["units lj", "dimension 2", "atom_style sphere", "boundary f
 
 def lammps_from_state(state: State, params=None, threads=1, extra_commands=(), pre_commands=()):
     """A LAMMPS instance holding ``state`` with the model of ``params``
-    (a :class:`hopperjam.engine.ContactParams`; default: its defaults).
+    (a :class:`hopperjam.engines.cpu.ContactParams`; default: its defaults).
 
     The state goes through a temporary data file written by
     :func:`hopperjam.io.lammps_data.write_data` (density back-computed from the
@@ -146,7 +146,7 @@ def lammps_from_state(state: State, params=None, threads=1, extra_commands=(), p
     model commands (before any run); ``pre_commands`` run before ``read_data`` (e.g.
     ``atom_modify``). Returns the instance (call ``.close()``).
     """
-    from .engine import ContactParams
+    from .engines.cpu import ContactParams
 
     params = ContactParams() if params is None else params
     kw = _inertia_keyword(state)
@@ -439,7 +439,7 @@ def lammps_bench(data_path=None, nsteps=20000, threads=1, deck_dir=None, warmup=
             lmp.command(f"read_data {data_path}")
             lmp.command(f"include {forces}")
         else:
-            from .engine import ContactParams
+            from .engines.cpu import ContactParams
             lmp.commands_list(SETTINGS_COMMANDS)  # = common.lmp
             lmp.command(f"read_data {data_path}")
             lmp.commands_list(model_commands(ContactParams()))
@@ -474,7 +474,7 @@ def hopperjam_bench(state: State, nsteps=20000, threads=1, warmup=200, params=No
     ``numba.set_num_threads(K)`` is called first."""
     import numba
 
-    from .engine import ContactParams, Engine
+    from .engines.cpu import ContactParams, Engine
 
     params = ContactParams() if params is None else params
     st = state.copy()

@@ -1,7 +1,7 @@
 """The contact-law and integration parameters, and the time-step rule, in plain Python.
 
 Nothing here imports numba: the config layer (:mod:`hopperjam.config`) builds and checks
-these without loading the engine or its kernels. :mod:`hopperjam.engine` re-exports
+these without loading the engine or its kernels. :mod:`hopperjam.engines.cpu` re-exports
 them. Units: d, m, tau = sqrt(d/g) (so g = 1).
 """
 from __future__ import annotations

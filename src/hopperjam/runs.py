@@ -371,7 +371,7 @@ def check_fill_source(cfg, cfg_path):
 def check_cuda():
     """A one-line UserError unless the GPU engine can run (a GPU, or the simulator)."""
     try:
-        from .cuda_engine import cuda_available
+        from .engines.cuda import cuda_available
     except Exception as e:  # pragma: no cover - an import problem of the installation
         raise UserError(f"engine.kind = 'cuda': cannot load the GPU engine ({e})") from None
     ok, why = cuda_available()
@@ -381,9 +381,9 @@ def check_cuda():
 
 def cuda_view(eng, settings):
     """The CPU engine's state, list and shear history moved to a one-replica GPU engine
-    (:class:`hopperjam.cuda_engine.ReplicaEngine`); returns its view (the engine
+    (:class:`hopperjam.engines.cuda.ReplicaEngine`); returns its view (the engine
     interface the protocol and the checkpoints use)."""
-    from .cuda_engine import ReplicaEngine
+    from .engines.cuda import ReplicaEngine
 
     return ReplicaEngine.from_engines([eng], zexit=settings.exit_below).view(0)
 

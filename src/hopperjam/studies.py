@@ -1507,7 +1507,7 @@ def measure_speed(seconds=2.0) -> float:
     import numba
     import numpy as np
 
-    from .engine import ContactParams, Engine
+    from .engines.cpu import ContactParams, Engine
     from .state import PLUG, State
 
     numba.set_num_threads(1)

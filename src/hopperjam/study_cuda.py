@@ -2,7 +2,7 @@
 
 The fills are made on the CPU (a local pool, as :meth:`hopperjam.studies.Study.run`
 makes them). Then every unfinished point becomes one replica of a
-:class:`~hopperjam.cuda_engine.ReplicaEngine` (points with other contact parameters,
+:class:`~hopperjam.engines.cuda.ReplicaEngine` (points with other contact parameters,
 e.g. a friction series, get an engine of their own, run after the first), and all their
 discharge runs advance together (:func:`hopperjam.protocol.replicas.run_replicas`).
 
@@ -150,7 +150,7 @@ def run_study_cuda(study, *, workers=None, progress=True, log=print) -> dict:
 def _run_group(group, bar, log) -> dict:
     """One replica engine for ``group`` (points with the same contact parameters):
     chunk after chunk until every point's rule is met or its time used."""
-    from .cuda_engine import ReplicaEngine
+    from .engines.cuda import ReplicaEngine
     from .protocol.replicas import run_replicas
     from .protocol.run import DischargeRun
 

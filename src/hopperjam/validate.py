@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .stats import censored_mean, mean_with_error  # noqa: F401  (this module's API)
-from .engine import ContactParams, Engine
+from .engines.cpu import ContactParams, Engine
 from .kernels.contact import contact_time, restitution
 from .kernels.neighbors import brute_force_pairs
 from .state import GRAIN, WALL, State
@@ -699,7 +699,7 @@ def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall
     ``width`` [d] (default ``width``), ``open_orifices`` (as in
     :func:`avalanche_sizes_for`). Each point's hopper is filled on the CPU as in
     :func:`avalanche_sizes_for` (same seed), then all points become replicas of one
-    :class:`~hopperjam.cuda_engine.ReplicaEngine` and their discharge runs advance
+    :class:`~hopperjam.engines.cuda.ReplicaEngine` and their discharge runs advance
     together (:func:`hopperjam.protocol.replicas.run_replicas`); a point that has its
     ``n_avalanches`` (or has used ``wall_budget`` seconds) stops costing work.
     ``progress(k, row)`` is called after each avalanche of point k; ``max_steps``
@@ -746,7 +746,7 @@ def _batch(todo, points, hoppers, starts, store, settings, n_avalanches, wall_bu
     :func:`_start_point`), stepped together; their results go into ``out``."""
     from dataclasses import replace
 
-    from .cuda_engine import ReplicaEngine
+    from .engines.cuda import ReplicaEngine
     from .protocol.replicas import run_replicas
     from .protocol.run import DischargeRun
 

@@ -25,7 +25,7 @@ def cmd_bench(args) -> int:
     if args.vs is not None:
         return _bench_vs(args, data)
 
-    from ..engine import ContactParams, Engine
+    from ..engines.cpu import ContactParams, Engine
     from ..io.lammps_data import read_data
     from ..state import PLUG
 

@@ -173,7 +173,7 @@ def _dispatch(args) -> int:
     try:
         from ..lock import FolderInUse
         try:
-            from ..engine import SimulationError
+            from ..engines.cpu import SimulationError
         except ImportError:  # pragma: no cover
             SimulationError = RuntimeError
     except KeyboardInterrupt:

@@ -1,6 +1,6 @@
 """Engines behind one interface (:class:`~hopperjam.engines.base.EngineInterface`).
 
-* ``"cpu"``: :class:`hopperjam.engine.Engine` (numba, this package's own);
+* ``"cpu"``: :class:`hopperjam.engines.cpu.Engine` (numba, this package's own);
 * ``"lammps"``: :class:`hopperjam.engines.lammps.LammpsEngine` (LAMMPS in-process,
   ``pip install hopperjam[lammps]``; runs under ``mpirun -np N``).
 
@@ -21,8 +21,8 @@ def _check_kind(kind):
 
 def make_engine(kind, state, params=None, threads=None):
     """An engine of ``kind`` ("cpu" or "lammps") on ``state`` with ``params``
-    (:class:`~hopperjam.engine.ContactParams`, default: the paper's)."""
-    from ..engine import ContactParams, Engine
+    (:class:`~hopperjam.engines.cpu.ContactParams`, default: the paper's)."""
+    from .cpu import ContactParams, Engine
 
     _check_kind(kind)
     params = ContactParams() if params is None else params

@@ -1,6 +1,6 @@
 """The engine interface that the protocol, the fill checks and the checkpoints use.
 
-Two engines implement it: :class:`hopperjam.engine.Engine` (``kind = "cpu"``, numba)
+Two engines implement it: :class:`hopperjam.engines.cpu.Engine` (``kind = "cpu"``, numba)
 and :class:`hopperjam.engines.lammps.LammpsEngine` (``kind = "lammps"``, LAMMPS
 in-process through its Python module). Units: d, m, tau = sqrt(d/g).
 
@@ -18,7 +18,7 @@ The contract (what :mod:`hopperjam.protocol` relies on):
   not allowed: use :meth:`remove`. After other changes (radii, masses, the box)
   call :meth:`state_changed` (the LAMMPS engine refuses radius, mass and box changes).
 * ``run(nsteps)``: advance ``nsteps`` velocity-Verlet steps of ``params.dt``; raises
-  :class:`hopperjam.engine.SimulationError` on a numerical failure; returns self.
+  :class:`hopperjam.engines.cpu.SimulationError` on a numerical failure; returns self.
 * ``remove(mask)``: delete the particles where ``mask`` (N,) is true (the plugs when
   an orifice opens), keeping the shear history of the contacts that stay.
 * ``pair_forces()``: ``(i, j, fx, fz, overlap)`` of the touching pairs -- i, j are
@@ -26,7 +26,7 @@ The contract (what :mod:`hopperjam.protocol` relies on):
   force on i by j, overlap [d] > 0.
 * ``state_changed()``: call after changing the state other than by the in-place
   writes above.
-* ``params`` (:class:`hopperjam.engine.ContactParams`), ``threads`` (int) and
+* ``params`` (:class:`hopperjam.engines.cpu.ContactParams`), ``threads`` (int) and
   ``kind`` ("cpu" or "lammps", stored in checkpoints).
 """
 from __future__ import annotations

@@ -7,7 +7,7 @@ tau = sqrt(d/g) (LAMMPS ``units lj`` with d = m = g = 1).
 The model is the one of :mod:`hopperjam.lammps_ref` (and of the shared benchmark
 deck): ``atom_style sphere``, ``dimension 2``, ``boundary f f p``,
 ``pair_style gran/hooke/history kn kt gamma_n gamma_t mu 1`` (our
-:class:`~hopperjam.engine.ContactParams`), ``fix nve/sphere`` on the grains only
+:class:`~hopperjam.engines.cpu.ContactParams`), ``fix nve/sphere`` on the grains only
 (``disc`` for I = m r^2 / 2), ``fix gravity``, ``fix enforce2d``, and ``fix freeze``
 on the wall and plug particles (types 2 and 3), which are not integrated, so a
 grain-frozen contact has m_eff = m_grain as in our engine. The particles go to
@@ -68,7 +68,7 @@ import tempfile
 
 import numpy as np
 
-from ..engine import ContactParams, SimulationError, check_params
+from .cpu import ContactParams, SimulationError, check_params
 from ..io.lammps_data import lammps_id_offset
 from ..lammps_ref import (_inertia_keyword, _local_array, lammps_from_state, model_commands,
                           new_lammps)
@@ -117,7 +117,7 @@ class LammpsEngine:
 
     ``state``: the particles (its arrays are put in ascending pid order and then
     kept in sync, see the module docstring); ``params``: the contact law
-    (:class:`~hopperjam.engine.ContactParams`); ``threads``: OpenMP threads per MPI
+    (:class:`~hopperjam.engines.cpu.ContactParams`); ``threads``: OpenMP threads per MPI
     rank (``-sf omp -pk omp K`` when > 1). Under ``mpirun -np N`` every rank makes
     its own LammpsEngine on the same state (the LAMMPS instance spans the ranks)
     and gets the same gathered data back.

@@ -34,7 +34,7 @@ def contact_virial(state, pi, pj, fx, fz):
     """Per-particle virial W_ab = sum_j 1/2 r_ij,a F_ij,b [mg d], arrays (N,) each.
 
     ``pi, pj`` (P,) indices of touching pairs and ``fx, fz`` (P,) the force on pi by
-    pj [mg], e.g. from :meth:`hopperjam.engine.Engine.pair_forces`. Returns
+    pj [mg], e.g. from :meth:`hopperjam.engines.cpu.Engine.pair_forces`. Returns
     (wxx, wzz, wxz).
     """
     n = state.n

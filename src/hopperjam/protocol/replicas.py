@@ -9,7 +9,7 @@ run has stopped (its avalanches recorded, its time or wall budget used) is no lo
 stepped, so it costs no work. The protocol's decisions (exits, reinsertion, jams, arch
 breaking) are taken on the host, but a check needs no replica's state: the device
 answers its question for all replicas at once
-(:meth:`~hopperjam.cuda_engine.ReplicaEngine.discharge_scan`: the grains below the exit
+(:meth:`~hopperjam.engines.cuda.ReplicaEngine.discharge_scan`: the grains below the exit
 line, how many are to be put back, the largest speed above each opening), a few numbers
 per replica. Only a replica that puts grains back or ends an avalanche downloads its
 state (its slices of the arrays; uploaded again before the next steps), and its contact

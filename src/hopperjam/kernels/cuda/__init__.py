@@ -2,5 +2,5 @@
 
 Importing this package imports ``numba.cuda``; set ``NUMBA_ENABLE_CUDASIM=1``
 *before* the first ``from numba import cuda`` in the process to run the kernels on
-the CPU with numba's CUDA simulator. Only :mod:`hopperjam.cuda_engine` imports it.
+the CPU with numba's CUDA simulator. Only :mod:`hopperjam.engines.cuda` imports it.
 """

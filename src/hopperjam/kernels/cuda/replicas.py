@@ -332,7 +332,7 @@ def k_finish(p, x, z, vx, vz, w, fx, fz, tq, inv_m, inv_I, x0, z0, rep, roff, st
 # ------------------------------------------------------------ protocol scan
 #: the discharge protocol's per-check question, answered on the device (one thread per
 #: particle, all replicas at once) so that the host downloads a few numbers per replica
-#: instead of its state (:meth:`hopperjam.cuda_engine.ReplicaEngine.discharge_scan`).
+#: instead of its state (:meth:`hopperjam.engines.cuda.ReplicaEngine.discharge_scan`).
 #: Per replica r with ``son[r]`` set: ``zb[r]`` the exit line, ``zg[r]`` the line below
 #: which a grain is put back, ``nor[r]`` orifices with rest regions ``oreg[r, o]`` =
 #: (left, right, height) [d]. Out: ``si[r, 0]`` grains with z < zb (their local indices

@@ -5,7 +5,7 @@ device from the same source), the same velocity-Verlet order, dt, Verlet skin an
 rebuild rule (a replica's list is rebuilt when one of its particles has moved more
 than skin/2 since the last build, LAMMPS ``neigh_modify check yes``) and the same
 treatment of frozen particles (1/m = 1/I = 0, m_eff = the grain's mass) as the CPU
-:class:`hopperjam.engine.Engine`; so replica r evolves as a CPU engine on the same
+:class:`hopperjam.engines.cpu.Engine`; so replica r evolves as a CPU engine on the same
 state would, to round-off (the force sums run in another order). Units: d, m, tau.
 
 Kernels and layout: :mod:`hopperjam.kernels.cuda.replicas`. The host talks to the
@@ -29,10 +29,10 @@ import math
 
 import numpy as np
 
-from .engine import ContactParams, SimulationError, dt_bound
-from .kernels import neighbors as nb
-from .kernels import step as ks
-from .state import GRAIN, Contacts, State
+from .cpu import ContactParams, SimulationError, dt_bound
+from ..kernels import neighbors as nb
+from ..kernels import step as ks
+from ..state import GRAIN, Contacts, State
 
 _DYNAMIC = ("x", "z", "vx", "vz", "omega", "fx", "fz", "torque")
 _BIG = np.int64(1) << 62
@@ -44,7 +44,7 @@ def _cuda():
     except Exception as e:  # pragma: no cover - depends on the installation
         raise RuntimeError(f"numba.cuda cannot be imported ({e}); install numba-cuda "
                            f"(pip install -e '.[cuda]')") from e
-    from .kernels.cuda import replicas as kr
+    from ..kernels.cuda import replicas as kr
     return cuda, kr
 
 
@@ -144,7 +144,7 @@ class ReplicaEngine:
 
     ``states``: list of :class:`~hopperjam.state.State` (each replica's particles,
     box, step; the objects are kept and updated, see :meth:`state`); ``params``: the
-    :class:`~hopperjam.engine.ContactParams` shared by all replicas; ``zexit`` [d]
+    :class:`~hopperjam.engines.cpu.ContactParams` shared by all replicas; ``zexit`` [d]
     (float or one per replica): a grain whose centre crosses below it is counted in
     :attr:`exits`; ``check_every``: steps between host checks of the device's
     counters; ``block``: threads per block; ``nb_capacity`` / ``cell_capacity``:
@@ -206,7 +206,7 @@ class ReplicaEngine:
 
     @classmethod
     def from_engines(cls, engines, **kw):
-        """The replica engine that continues CPU engines (:class:`hopperjam.engine.Engine`,
+        """The replica engine that continues CPU engines (:class:`hopperjam.engines.cpu.Engine`,
         e.g. fills or loaded checkpoints), one replica each: their states, lists and shear
         histories, and their forces (set up again where the engine needed it, e.g. after
         ``state_changed``). They must share their contact parameters. ``kw``: as the
@@ -578,7 +578,7 @@ class ReplicaEngine:
 
     def pair_forces(self, r):
         """Replica r's per-pair results of its last force evaluation, as
-        :meth:`hopperjam.engine.Engine.pair_forces`: (i, j, fx, fz, overlap), the force
+        :meth:`hopperjam.engines.cpu.Engine.pair_forces`: (i, j, fx, fz, overlap), the force
         on i by j, for each touching pair once (i < j, local indices)."""
         if not self.record_pairs:
             raise RuntimeError("pair_forces needs record_pairs=True")

@@ -10,16 +10,16 @@ from contextlib import contextmanager
 import numba
 import numpy as np
 
-from .kernels import neighbors as nb
-from .kernels import step as ks
-from .params import DT_FRACTION_OF_CONTACT_TIME, ContactParams, dt_limit
-from .state import GRAIN, Contacts, State
+from ..kernels import neighbors as nb
+from ..kernels import step as ks
+from ..params import DT_FRACTION_OF_CONTACT_TIME, ContactParams, dt_limit
+from ..state import GRAIN, Contacts, State
 
 __all__ = ["ContactParams", "DT_FRACTION_OF_CONTACT_TIME", "Engine", "SimulationError",
            "check_params", "dt_bound", "numba_threads"]
 
 
-from .errors import SimulationError  # noqa: E402  (defined with the other errors)
+from ..errors import SimulationError  # noqa: E402  (defined with the other errors)
 
 
 def dt_bound(params: ContactParams, state: State):
