@@ -206,7 +206,7 @@ def other_partial(tmp_path_factory):
     cfg = loads_config(tiny_hopper().replace("seed = 1", "seed = 2"))
     part = tmp_path_factory.mktemp("partial") / "fill.partial.npz"
     f = cfg.fill
-    fill(cfg.hopper(), f.height, **dict(fill_settings(cfg), t_max=0.3), threads=1,
+    fill(cfg.geometry(), f.height, **dict(fill_settings(cfg), t_max=0.3), threads=1,
          partial=part, partial_every_s=0.0)
     return part.read_bytes()
 

@@ -139,15 +139,15 @@ def test_missing_file():
 @pytest.mark.parametrize("name", ["paper.toml", "quick.toml"])
 def test_shipped_configs_load(name):
     c = load_config(ROOT / "configs" / name)
-    h = c.hopper()
+    h = c.geometry()
     assert h.n_orifices == 2
     assert c.contact_params().kn == 2e6 and c.contact.dt == 2.5e-5 and c.contact.mu == 0.5
-    assert c.fill.height <= c.hopper_section.wall_height
+    assert c.fill.height <= c.hopper.wall_height
 
 
 def test_paper_config_is_the_paper():
     c = load_config(ROOT / "configs" / "paper.toml")
-    h = c.hopper_section
+    h = c.hopper
     assert c.fill.ke_threshold == 1e-8 and c.grains.p == 0.15 and c.contact.gamma_n == 50
     assert h.wall_height == pytest.approx(1.2 * h.width)
     assert h.width > 2 * h.w
@@ -189,7 +189,7 @@ def test_overrides_are_validated():
     assert cfg.source_text == tiny_hopper()
     new = cfg.with_overrides(hopper={"D": 3.0, "n_orifices": 2, "w": 2.0},
                              run={"n_avalanches": 7})
-    assert (new.hopper_section.D, new.hopper_section.n_orifices, new.run.n_avalanches) == (
+    assert (new.hopper.D, new.hopper.n_orifices, new.run.n_avalanches) == (
         3.0, 2, 7)
     assert new.source_text is None and load_config(new.to_toml()) == new
     assert load_config(new.to_dict()) == new
@@ -198,8 +198,8 @@ def test_overrides_are_validated():
     assert isinstance(e.value, HopperjamError) and e.value.field == "hopper.D"
     with pytest.raises(ConfigError, match=r"hopper\.D = -3: must be > 0"):
         cfg.model_copy(update={"hopper": {"D": -3}})
-    sec = cfg.hopper_section.model_copy()
-    assert cfg.model_copy(update={"hopper_section": sec}) == cfg
+    sec = cfg.hopper.model_copy()
+    assert cfg.model_copy(update={"hopper": sec}) == cfg
     assert cfg.with_overrides(engine={"threads": None}).engine.threads is None
     with pytest.raises(ConfigError, match="nope"):
         cfg.with_overrides(nope={"x": 1})

@@ -556,11 +556,11 @@ def test_profile_task_with_a_stand_in_module(tmp_path, monkeypatch):
     calls = []
 
     def run_profile(cfg, out, threads=None, progress=True):
-        calls.append((cfg.hopper_section.n_orifices, cfg.hopper_section.D, threads, progress))
+        calls.append((cfg.hopper.n_orifices, cfg.hopper.D, threads, progress))
         p = out / "profile.csv"
         p.write_text("# D = %g\n# band_center = 4\n# band_height = 3\n# bin_width = 1\n"
                      "# flowing_time = 1\n# n_blocks = 2\nx,n,v,v_err,u,u_err,T,T_err\n"
-                     "0,1,1,0.1,1,0.1,1,0.1\n1,1,0.5,0.1,0.8,0.1,0.9,0.1\n" % cfg.hopper_section.D)
+                     "0,1,1,0.1,1,0.1,1,0.1\n1,1,0.5,0.1,0.8,0.1,0.9,0.1\n" % cfg.hopper.D)
         return p
 
     mod = types.ModuleType("hopperjam.measure.profile")

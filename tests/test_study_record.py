@@ -34,3 +34,23 @@ def test_the_record_is_the_study_of_its_maker():
 def test_the_study_gives_the_recorded_points(tmp_path):
     got = MAKER.run_study(tmp_path)
     assert json.loads(json.dumps(got)) == RECORD["points"]
+
+
+def test_a_point_config_holds_the_rules_most_not_a_chunk(tmp_path):
+    """A point's config.toml: run.n_avalanches is the rule's most (max_avalanches = 3),
+    not its first chunk's 2; the chunk's target is an argument of Run.discharge."""
+    try:
+        import tomllib
+    except ImportError:  # (Python 3.10)
+        import tomli as tomllib
+
+    from hopperjam.studies import Study
+
+    (tmp_path / "base.toml").write_text(MAKER.BASE)
+    (tmp_path / "study.toml").write_text(MAKER.SPEC)
+    study = Study.from_file(tmp_path / "study.toml", tmp_path / "out")
+    assert [p.stop.first_target() for p in study.points] == [2, 2]
+    study.prepare()
+    for p in study.points:
+        cfg = tomllib.loads((study.pdir(p) / "config.toml").read_text())
+        assert cfg["run"]["n_avalanches"] == 3

@@ -320,7 +320,7 @@ class Config(BaseModel):
 
     grains: Grains = Field(default_factory=Grains, description="Grain sizes and masses.")
     contact: Contact = Field(default_factory=Contact, description="Contact law and time step.")
-    hopper_section: HopperSection = Field(alias="hopper", description="Hopper geometry.")
+    hopper: HopperSection = Field(description="Hopper geometry.")
     fill: FillSection = Field(description="Filling by sedimentation.")
     engine: EngineSection = Field(default_factory=EngineSection, description="Engine choice.")
     output: OutputSection = Field(default_factory=OutputSection, description="Output.")
@@ -378,7 +378,6 @@ class Config(BaseModel):
             return super().model_copy(deep=deep)
         sections = {}
         for name, value in update.items():
-            name = "hopper" if name == "hopper_section" else name
             if isinstance(value, BaseModel):
                 value = value.model_dump(exclude_none=True)
             sections[name] = value
@@ -422,7 +421,7 @@ class Config(BaseModel):
                 "kn = {kn}, lightest grain {mmin} m)",
                 {"path": "contact.dt", "value": c.dt, "bound": f"{bound:.4g}", "kn": _g(c.kn),
                  "mmin": f"{self.grains.lightest_mass():.4g}"})
-        h = self.hopper_section
+        h = self.hopper
         top = h.wall_height - FILL_TOP_CLEARANCE
         if self.fill.height > top:
             raise PydanticCustomError(
@@ -494,25 +493,22 @@ class Config(BaseModel):
         and fill.packing_fraction)."""
         from .geometry import n_grains_for
 
-        return n_grains_for(self.hopper_section.width, self.fill.height, self.grains.p,
+        return n_grains_for(self.hopper.width, self.fill.height, self.grains.p,
                             self.fill.packing_fraction)
 
-    def hopper_obj(self):
-        """The :class:`hopperjam.geometry.Hopper` (not validated)."""
-        from .geometry import Hopper
+    def geometry(self, validate=True):
+        """The :class:`hopperjam.geometry.Hopper` of the ``[hopper]`` section
+        (:attr:`hopper`, validated on its own) and the grain sizes; ``validate``: its
+        geometry checked as a whole, a problem a :class:`ConfigError` naming the
+        ``hopper`` field (False: built unchecked)."""
+        from .geometry import GeometryError, Hopper
 
-        h = self.hopper_section
-        return Hopper(width=h.width, wall_height=h.wall_height, D=h.D, n_orifices=h.n_orifices,
-                      w=h.w, centers=None if h.centers is None else tuple(h.centers),
-                      p=self.grains.p, exit_depth=h.exit_depth)
-
-    def hopper(self):
-        """The validated :class:`hopperjam.geometry.Hopper`; a geometry problem is a
-        :class:`ConfigError` naming the ``hopper`` field. (The ``[hopper]`` table
-        itself is :attr:`hopper_section`.)"""
-        from .geometry import GeometryError
-
-        hop = self.hopper_obj()
+        h = self.hopper
+        hop = Hopper(width=h.width, wall_height=h.wall_height, D=h.D, n_orifices=h.n_orifices,
+                     w=h.w, centers=None if h.centers is None else tuple(h.centers),
+                     p=self.grains.p, exit_depth=h.exit_depth)
+        if not validate:
+            return hop
         try:
             hop.validate()
         except GeometryError as e:
@@ -548,7 +544,7 @@ def _geometry_problem(cfg: Config):
     except ImportError:
         return None
     try:
-        cfg.hopper_obj().validate()
+        cfg.geometry(validate=False).validate()
     except GeometryError as e:
         return _geometry_field(str(e))
     return None

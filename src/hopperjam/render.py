@@ -88,7 +88,7 @@ class RunFrames:
             if cfg.is_file():
                 from .config import load_config
 
-                self._edges = np.asarray(load_config(cfg).hopper().orifice_edges(), float)
+                self._edges = np.asarray(load_config(cfg).geometry().orifice_edges(), float)
         return self._edges
 
     def _timeline(self):

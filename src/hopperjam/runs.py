@@ -66,7 +66,7 @@ PROFILE_RUN = "profile"
 #: config sections that must not change between a run and its resumption (nor between
 #: a fill checkpoint and the run that starts from it); a resumed run also keeps
 #: ``protocol`` (:data:`RESUME_FIXED`)
-PHYSICS = ("grains", "contact", "hopper_section", "fill")
+PHYSICS = ("grains", "contact", "hopper", "fill")
 RESUME_FIXED = PHYSICS + ("protocol",)
 
 _log = logging.getLogger("hopperjam")
@@ -156,7 +156,6 @@ def compare_configs(old, new, sections, what):
     d = first_difference(a, b)
     if d is not None:
         key, va, vb = d
-        key = key.replace("hopper_section.", "hopper.")
         raise UserError(f"{what}: {key} = {va!r} there, {vb!r} in this config")
 
 
@@ -540,7 +539,7 @@ def timeline_rows(store, run_id: int) -> TimelineRows:
     from .config import loads_config
 
     try:  # the config's rule (explicit centers count too), as the run was built
-        n = loads_config(store.run_info(run_id)["config"] or "").hopper_obj().n_orifices
+        n = loads_config(store.run_info(run_id)["config"] or "").geometry(validate=False).n_orifices
     except ValueError:  # not a run config (a validate point keeps its own record)
         n = 1
     return TimelineRows(store.exits_array(run_id), store.events(run_id),
@@ -706,7 +705,7 @@ class Run:
         from .lock import folder_lock
 
         cfg = self.config
-        hopper = cfg.hopper()
+        hopper = cfg.geometry()
         threads = set_threads(threads if threads is not None else cfg.engine.threads)
         with folder_lock(self.path, f"fill --out {self.path}"):
             if existing_run(self.path) is not None:  # its fill and config.toml are the run's
@@ -770,7 +769,7 @@ class Run:
             if not resume:  # (a run.fill_checkpoint that is not a checkpoint file: one line)
                 check_fill_source(cfg, self._base())
             kind = engine_kind(engine, cfg, world)
-            hopper = cfg.hopper()
+            hopper = cfg.geometry()
             settings = cfg.protocol.discharge_settings()
             rc = cfg.run
             n_av = rc.n_avalanches if n_avalanches is None else int(n_avalanches)
@@ -1057,7 +1056,7 @@ class Run:
             return info, sizes, ex, ck
 
         info, sizes, ex, ck = self._read_run(read)
-        n_or = self.config.hopper_section.n_orifices
+        n_or = self.config.hopper.n_orifices
         per = np.bincount(np.array([e[1] for e in ex], np.int64), minlength=n_or) if ex \
             else np.zeros(n_or, np.int64)
         mean, sem = mean_with_error(sizes)

@@ -161,10 +161,15 @@ class Stop(_S):
 
     # ---------------------------------------------------------- decisions
     def first_target(self) -> int:
-        """run.n_avalanches of a point's first chunk."""
-        if self.n_avalanches is not None:
-            return self.n_avalanches
-        return min(max(self.min_avalanches, self.chunk), self.max_avalanches)
+        """The avalanches of a point's first chunk (:meth:`decide` with none yet)."""
+        return self.decide([])[1]
+
+    def most(self) -> int:
+        """The most avalanches the rule records at a point: its ``n_avalanches``, else
+        ``max_avalanches``. A point's ``config.toml`` holds it as ``run.n_avalanches``
+        (so that ``hopperjam run --resume`` of the folder runs no further); each chunk's
+        own target is an argument of its :meth:`hopperjam.runs.Run.discharge` call."""
+        return self.n_avalanches if self.n_avalanches is not None else self.max_avalanches
 
     def expected(self) -> int:
         """Expected avalanches per point (adaptive: exponential sizes, CV = 1, so
@@ -175,7 +180,8 @@ class Stop(_S):
         return int(min(max(n, self.min_avalanches), self.max_avalanches))
 
     def decide(self, sizes) -> tuple[str, int]:
-        """('done' | 'budget' | 'more', next run.n_avalanches) for the sizes so far."""
+        """('done' | 'budget' | 'more', the next chunk's target: the avalanches to have
+        recorded when it ends) for the sizes so far."""
         n = len(sizes)
         if self.n_avalanches is not None:
             return ("done", n) if n >= self.n_avalanches else ("more", self.n_avalanches)
@@ -396,7 +402,8 @@ PHYSICS_SECTIONS = ("grains", "contact", "hopper", "fill")
 @dataclass
 class Point:
     """One study point. ``D``, ``w`` [d]; ``mu`` [-]; ``config``: the run config as a
-    mapping (without run.n_avalanches / fill_checkpoint, which the runner sets)."""
+    mapping (``run.n_avalanches`` the rule's most, :meth:`Stop.most`; without
+    ``run.fill_checkpoint``, which :meth:`Study.prepare` sets)."""
 
     key: str
     series: str
@@ -491,7 +498,7 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                             cfg = point_config(base, [spec.overrides, s.overrides], D=D, w=w,
                                                n=n, mu=mu, seed=seed,
                                                checkpoint_every=spec.checkpoint_every)
-                            cfg["run"]["n_avalanches"] = stop.first_target()
+                            cfg["run"]["n_avalanches"] = stop.most()
                             if stop.max_time is not None:
                                 cfg["run"]["max_time"] = float(stop.max_time)
                             where = (f"series[{si}] ({s.name}) point D = {D:g}, w = {w:g}, "
@@ -501,7 +508,7 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                             try:
                                 c = parse_config(cfg)
                                 # (GeometryError: the fill too large for this memory)
-                                check_memory(c.hopper(), c.fill.height, c.fill.packing_fraction)
+                                check_memory(c.geometry(), c.fill.height, c.fill.packing_fraction)
                             except (ConfigError, GeometryError) as e:
                                 raise StudyError(f"study error: {where}: {e}") from None
                             if c.protocol.open_orifices is not None:
@@ -532,7 +539,7 @@ def profile_configs(spec: StudySpec, spec_path=None) -> list[tuple[float, dict]]
         cfg = point_config(base, [spec.overrides, spec.profiles.overrides], D=D, w=0.0, n=1,
                            mu=None, seed=0, checkpoint_every=spec.checkpoint_every)
         try:
-            parse_config(cfg).hopper()
+            parse_config(cfg).geometry()
         except ConfigError as e:
             raise StudyError(f"study error: profiles D = {D:g}: {e}") from None
         out.append((float(D), cfg))
@@ -1245,10 +1252,8 @@ class Study:
             cfg["run"]["fill_checkpoint"] = str((self.fdir(p) / "fill.ckpt.npz").resolve())
             if not (d / "config.toml").exists():
                 write_atomic(d / "config.toml", dumps_toml(cfg))
-            else:  # keep the current chunk target; refresh the rest of [run]
+            else:  # refresh [run] (the rule may have changed), the physics kept
                 old = tomllib.loads((d / "config.toml").read_text())
-                cfg["run"]["n_avalanches"] = old.get("run", {}).get("n_avalanches",
-                                                                   cfg["run"]["n_avalanches"])
                 phys_old = {k: old.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
                 phys_new = {k: cfg.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
                 if json.dumps(phys_old, sort_keys=True, default=str) != \

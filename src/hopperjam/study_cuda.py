@@ -162,7 +162,7 @@ def _run_group(group, bar, log) -> dict:
     for r, pt in enumerate(group):
         _, target = pt.p.stop.decide(pt.sizes())
         rc = pt.cfg.run
-        hop = pt.cfg.hopper()
+        hop = pt.cfg.geometry()
         pt.run = DischargeRun(eng.view(r), hop.orifice_edges(), hop.width, pt.settings,
                               pt.store, pt.rid, pt.rng, n_avalanches=target, max_time=pt.max_time,
                               checkpoint_every_s=rc.checkpoint_every, ds=pt.ds,

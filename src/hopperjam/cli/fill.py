@@ -19,7 +19,7 @@ def cmd_fill(args) -> int:
     cfg_path = Path(args.config)
     cfg = load_config(cfg_path)
     # engine.kind = "lammps" or "cuda": the fill runs on the numba engine (see cmd_run)
-    hopper = cfg.hopper()
+    hopper = cfg.geometry()
     threads = args.threads if args.threads is not None else cfg.engine.threads
     threads = _set_threads(threads)
     out = _out_dir(args.out)

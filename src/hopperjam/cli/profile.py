@@ -44,7 +44,7 @@ def _profile_into(args, cfg, cfg_path, out, threads) -> int:
     from ..measure.profile import FlowProfile, profile_report, run_profile
 
     if cfg.run.fill_checkpoint is None and not (out / "fill.ckpt.npz").is_file():
-        check_partial_fill(cfg, cfg.hopper(), out)  # (it fills first)
+        check_partial_fill(cfg, cfg.geometry(), out)  # (it fills first)
     _say_if_busy(threads, "profile", args.quiet)
     save_atomic(out / "config.toml", lambda p: shutil.copyfile(cfg_path, p))
     print(f"hopperjam profile: {cfg_path} -> {out}/ (threads {threads}, "

@@ -349,8 +349,8 @@ def default_x_max(hopper, bin_width):
 def _check_single(cfg):
     from ..config import ConfigError
 
-    n = cfg.hopper_section.n_orifices
-    centers = cfg.hopper_section.centers
+    n = cfg.hopper.n_orifices
+    centers = cfg.hopper.centers
     if n != 1 or (centers is not None and len(centers) != 1):
         raise ConfigError(f"config error: hopper.n_orifices = {n}: hopperjam profile needs a "
                           f"hopper with a single orifice", field="hopper.n_orifices")
@@ -361,7 +361,7 @@ def _config_json(cfg):
 
 
 #: config sections that must not change when a profile run is resumed (profile.t_flow may)
-_FIXED = ("grains", "contact", "hopper_section", "fill", "protocol")
+_FIXED = ("grains", "contact", "hopper", "fill", "protocol")
 _FIXED_PROFILE = ("dt_s", "band_center", "band_height", "bin_width", "x_max", "velocity",
                   "max_jump", "n_blocks")
 
@@ -391,13 +391,13 @@ def _start_engine(cfg, out, threads, progress, config_path):
         elif extra.get("config_json"):
             made = parse_config(json.loads(extra["config_json"]), path=f"{path} (its config)")
         if made is not None:
-            _compare_configs(made, cfg, ("grains", "contact", "hopper_section", "fill"),
+            _compare_configs(made, cfg, ("grains", "contact", "hopper", "fill"),
                              f"fill {path} was made with different settings")
         if not np.any(eng.state.kind == PLUG):
             raise UserError(f"{path}: no plug particles (not a fill, or already opened)")
         return eng
     f = cfg.fill
-    res = fill_from_config(cfg, cfg.hopper(), threads, quiet=not progress, out=out,
+    res = fill_from_config(cfg, cfg.geometry(), threads, quiet=not progress, out=out,
                            note=_stderr_line)
     if not res.settled:
         raise UserError(f"the fill did not settle within fill.t_max = {f.t_max:g} tau (raise "
@@ -473,7 +473,7 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pc = cfg.profile
-    hopper = cfg.hopper()
+    hopper = cfg.geometry()
     if threads is None:
         threads = cfg.engine.threads or numba.config.NUMBA_NUM_THREADS
     numba.set_num_threads(int(threads))
