@@ -10,13 +10,16 @@ results are guarded (reading one before ``compute`` raises :class:`NotComputed`)
 * :class:`FlowProfiles`: the flow-field profiles v, u, T against x (Fig. 3c-e).
 * :class:`FlowCorrelation`: s_m against u(w), T(w), the exponential fits and the collapse
   of s_m/s0 against u(w)/u(0), T(w)/T(0) (Fig. 4).
+* :class:`RunTimeline`: one run's exits, jams and unjams against time
+  (``RunTimeline.from_run(run)`` of a :class:`hopperjam.runs.Run`).
 
 Units: sizes in grains, lengths in d, speeds in d/tau, stresses in mg/d (2D).
 """
 from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
                    NotComputed, PointData, ProfileData, S0Fit, SizeDistribution, exp_fit,
                    load_points, read_profile)
+from .timeline import RunTimeline
 
 __all__ = ["AnalysisError", "AvalancheStats", "FlowCorrelation", "FlowProfiles", "GapDependence",
-           "NotComputed", "PointData", "ProfileData", "S0Fit", "SizeDistribution", "exp_fit",
-           "load_points", "read_profile"]
+           "NotComputed", "PointData", "ProfileData", "RunTimeline", "S0Fit", "SizeDistribution",
+           "exp_fit", "load_points", "read_profile"]
