@@ -201,11 +201,12 @@ def other_partial(tmp_path_factory):
     tiny config has 1): stopped by t_max after its first checks, which wrote it."""
     from hopperjam.config import loads_config
     from hopperjam.fill import fill
+    from hopperjam.runs import fill_settings
 
     cfg = loads_config(tiny_hopper().replace("seed = 1", "seed = 2"))
     part = tmp_path_factory.mktemp("partial") / "fill.partial.npz"
     f = cfg.fill
-    fill(cfg.hopper(), f.height, **dict(cli._fill_settings(cfg), t_max=0.3), threads=1,
+    fill(cfg.geometry(), f.height, **dict(fill_settings(cfg), t_max=0.3), threads=1,
          partial=part, partial_every_s=0.0)
     return part.read_bytes()
 
@@ -391,7 +392,7 @@ def test_bench_steps_seeds_and_nesting_out_of_range_are_one_line(tmp_path, capsy
 
 
 def test_an_interrupted_bench_does_not_promise_a_continuation(monkeypatch, capsys):
-    from hopperjam import engine
+    from hopperjam.engines import cpu as engine
 
     def interrupted(self, n, *a, **k):
         raise KeyboardInterrupt

@@ -46,7 +46,7 @@ def test_first_run_commands_parse_and_their_config_loads():
         build_parser().parse_args(c)
     assert cmds[0][1] == "configs/tiny.toml"
     cfg = load_config(ROOT / cmds[0][1])
-    assert cfg.hopper().n_orifices == 2 and cfg.run.n_avalanches == 5
+    assert cfg.geometry().n_orifices == 2 and cfg.run.n_avalanches == 5
     assert "119 grains" in section  # what `hopperjam fill configs/tiny.toml` reports
 
 

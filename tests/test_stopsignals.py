@@ -213,8 +213,8 @@ def test_an_interrupt_while_the_command_starts_is_one_line(sigterm_default, monk
 
     if where == "parse":
         monkeypatch.setattr(cli, "build_parser", lambda: Boom("p").parser)
-    else:  # `from .engine import SimulationError` is interrupted
-        monkeypatch.setitem(sys.modules, "hopperjam.engine", Boom("hopperjam.engine"))
+    else:  # `from ..engines.cpu import SimulationError` is interrupted
+        monkeypatch.setitem(sys.modules, "hopperjam.engines.cpu", Boom("hopperjam.engines.cpu"))
     assert cli.main(["config-docs"]) == 130
     assert capsys.readouterr().err == f"{cli._INTERRUPTED_EARLY}\n"
 
@@ -240,7 +240,7 @@ def test_a_second_interrupt_while_the_command_stops_is_one_line(sigterm_default,
         return 0
 
     err = SignalOnFirstWrite()
-    monkeypatch.setattr(cli, "cmd_config_docs", interrupted)
+    monkeypatch.setattr(cli.config_docs, "cmd_config_docs", interrupted)
     monkeypatch.setattr(sys, "stderr", err)
     assert cli.main(["config-docs"]) == 130
     assert err.getvalue() == f"{cli._INTERRUPTED_AGAIN}\n"

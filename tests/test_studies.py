@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hopperjam.cuda_engine import ReplicaEngine
+from hopperjam.engines.cuda import ReplicaEngine
 from hopperjam.state import GRAIN
 from hopperjam.studies import (Stop, Study, StudyError, expand_points, load_study,
                                parse_study, rel_std_error, study_status)
@@ -556,11 +556,11 @@ def test_profile_task_with_a_stand_in_module(tmp_path, monkeypatch):
     calls = []
 
     def run_profile(cfg, out, threads=None, progress=True):
-        calls.append((cfg.hopper_section.n_orifices, cfg.hopper_section.D, threads, progress))
+        calls.append((cfg.hopper.n_orifices, cfg.hopper.D, threads, progress))
         p = out / "profile.csv"
         p.write_text("# D = %g\n# band_center = 4\n# band_height = 3\n# bin_width = 1\n"
                      "# flowing_time = 1\n# n_blocks = 2\nx,n,v,v_err,u,u_err,T,T_err\n"
-                     "0,1,1,0.1,1,0.1,1,0.1\n1,1,0.5,0.1,0.8,0.1,0.9,0.1\n" % cfg.hopper_section.D)
+                     "0,1,1,0.1,1,0.1,1,0.1\n1,1,0.5,0.1,0.8,0.1,0.9,0.1\n" % cfg.hopper.D)
         return p
 
     mod = types.ModuleType("hopperjam.measure.profile")
@@ -1040,7 +1040,7 @@ def test_worker_init_then_a_run_and_a_compile():
     code = """
 import numba
 from hopperjam import studies
-from hopperjam.engine import ContactParams, Engine
+from hopperjam.engines.cpu import ContactParams, Engine
 from hopperjam.validate import two_discs
 studies._worker_init()
 Engine(two_discs(v=1.0), ContactParams(g=0.0), threads=1).run(10)
@@ -1055,7 +1055,7 @@ print(f(1), numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
 
 
 class _CpuReplicas:
-    """A stand-in for hopperjam.cuda_engine.ReplicaEngine that steps each replica on its
+    """A stand-in for hopperjam.engines.cuda.ReplicaEngine that steps each replica on its
     own CPU engine (one thread): what study run --engine cuda does around the engine (the
     chunks of the stopping rule, the replicas that stop while others go on, the stores)
     runs on it as on a GPU, and must give the CPU study's avalanches exactly."""
@@ -1063,7 +1063,7 @@ class _CpuReplicas:
     made = []
 
     def __init__(self, states, params, *, contacts, zexit=0.0, **kw):
-        from hopperjam.engine import Engine
+        from hopperjam.engines.cpu import Engine
         self.engines = [Engine(st, params, threads=1, contacts=c)
                         for st, c in zip(states, contacts)]
         self.launches = []
@@ -1105,7 +1105,7 @@ def test_study_cuda_loop_equals_the_cpu_study(tmp_path, monkeypatch):
     then 3, within 22 tau: seed 0 records its 2, goes on and records its third, seed 1
     records its 2 and its time is up in the next chunk) record exactly the CPU study's
     avalanches; run again, both are done before."""
-    import hopperjam.cuda_engine as ce
+    import hopperjam.engines.cuda as ce
     from hopperjam.study_cuda import run_study_cuda
 
     (tmp_path / "tiny.toml").write_text(TINY)

@@ -66,7 +66,7 @@ PROFILE_RUN = "profile"
 #: config sections that must not change between a run and its resumption (nor between
 #: a fill checkpoint and the run that starts from it); a resumed run also keeps
 #: ``protocol`` (:data:`RESUME_FIXED`)
-PHYSICS = ("grains", "contact", "hopper_section", "fill")
+PHYSICS = ("grains", "contact", "hopper", "fill")
 RESUME_FIXED = PHYSICS + ("protocol",)
 
 _log = logging.getLogger("hopperjam")
@@ -156,7 +156,6 @@ def compare_configs(old, new, sections, what):
     d = first_difference(a, b)
     if d is not None:
         key, va, vb = d
-        key = key.replace("hopper_section.", "hopper.")
         raise UserError(f"{what}: {key} = {va!r} there, {vb!r} in this config")
 
 
@@ -371,7 +370,7 @@ def check_fill_source(cfg, cfg_path):
 def check_cuda():
     """A one-line UserError unless the GPU engine can run (a GPU, or the simulator)."""
     try:
-        from .cuda_engine import cuda_available
+        from .engines.cuda import cuda_available
     except Exception as e:  # pragma: no cover - an import problem of the installation
         raise UserError(f"engine.kind = 'cuda': cannot load the GPU engine ({e})") from None
     ok, why = cuda_available()
@@ -381,9 +380,9 @@ def check_cuda():
 
 def cuda_view(eng, settings):
     """The CPU engine's state, list and shear history moved to a one-replica GPU engine
-    (:class:`hopperjam.cuda_engine.ReplicaEngine`); returns its view (the engine
+    (:class:`hopperjam.engines.cuda.ReplicaEngine`); returns its view (the engine
     interface the protocol and the checkpoints use)."""
-    from .cuda_engine import ReplicaEngine
+    from .engines.cuda import ReplicaEngine
 
     return ReplicaEngine.from_engines([eng], zexit=settings.exit_below).view(0)
 
@@ -517,6 +516,34 @@ def mark_failed(store, run_id):
         store.set_status(run_id, "failed")
     except OSError:
         pass
+
+
+@dataclasses.dataclass
+class TimelineRows:
+    """What a run's timeline is computed from, as its results database holds it:
+    ``exits`` (n, 3) float array of (avalanche, orifice, time [tau]) in exit order,
+    ``events``: list of (avalanche, orifice, kind 'jam' | 'unjam', time [tau]),
+    ``avalanches``: list of dicts (:meth:`hopperjam.store.Store.avalanches`: idx, size
+    [grains], size_per_orifice, start_time / end_time [tau], ...), ``n_orifices``: the
+    orifices of the run's config (a plugged one has no rows; 1 for a run stored
+    without a run config, as a ``validate --avalanches`` point)."""
+
+    exits: object
+    events: list
+    avalanches: list
+    n_orifices: int
+
+
+def timeline_rows(store, run_id: int) -> TimelineRows:
+    """The :class:`TimelineRows` of run ``run_id`` of a :class:`~hopperjam.store.Store`."""
+    from .config import loads_config
+
+    try:  # the config's rule (explicit centers count too), as the run was built
+        n = loads_config(store.run_info(run_id)["config"] or "").geometry(validate=False).n_orifices
+    except ValueError:  # not a run config (a validate point keeps its own record)
+        n = 1
+    return TimelineRows(store.exits_array(run_id), store.events(run_id),
+                        store.avalanches(run_id), n)
 
 
 class _OneRank:
@@ -678,7 +705,7 @@ class Run:
         from .lock import folder_lock
 
         cfg = self.config
-        hopper = cfg.hopper()
+        hopper = cfg.geometry()
         threads = set_threads(threads if threads is not None else cfg.engine.threads)
         with folder_lock(self.path, f"fill --out {self.path}"):
             if existing_run(self.path) is not None:  # its fill and config.toml are the run's
@@ -742,7 +769,7 @@ class Run:
             if not resume:  # (a run.fill_checkpoint that is not a checkpoint file: one line)
                 check_fill_source(cfg, self._base())
             kind = engine_kind(engine, cfg, world)
-            hopper = cfg.hopper()
+            hopper = cfg.geometry()
             settings = cfg.protocol.discharge_settings()
             rc = cfg.run
             n_av = rc.n_avalanches if n_avalanches is None else int(n_avalanches)
@@ -1005,12 +1032,13 @@ class Run:
         return pd.DataFrame(rows, columns=["avalanche", "orifice", "kind", "time"]).astype(
             {"avalanche": "int64", "orifice": "int64", "kind": "object", "time": "float64"})
 
-    def timeline(self):
-        """The run's :class:`~hopperjam.analysis.timeline.RunTimeline` (cumulative exits
-        per orifice against time [tau], jams, unjams, avalanche spans)."""
-        from .analysis.timeline import RunTimeline
-
-        return self._read_run(lambda st, rid: RunTimeline.from_store(st, rid))
+    def timeline(self) -> "TimelineRows":
+        """The rows the run's timeline is made of (:class:`TimelineRows`: its exits,
+        jams and unjams, avalanches and orifice count), read in one go;
+        ``hj.analysis.RunTimeline.from_run(run)`` computes the timeline from them
+        (cumulative exits per orifice against time [tau], jammed stretches, avalanche
+        spans) and draws it."""
+        return self._read_run(timeline_rows)
 
     def summary(self) -> dict:
         """The run at a glance: ``status``, ``avalanches``, ``mean_size`` and
@@ -1028,7 +1056,7 @@ class Run:
             return info, sizes, ex, ck
 
         info, sizes, ex, ck = self._read_run(read)
-        n_or = self.config.hopper_section.n_orifices
+        n_or = self.config.hopper.n_orifices
         per = np.bincount(np.array([e[1] for e in ex], np.int64), minlength=n_or) if ex \
             else np.zeros(n_or, np.int64)
         mean, sem = mean_with_error(sizes)

@@ -2,7 +2,7 @@
 
 The fills are made on the CPU (a local pool, as :meth:`hopperjam.studies.Study.run`
 makes them). Then every unfinished point becomes one replica of a
-:class:`~hopperjam.cuda_engine.ReplicaEngine` (points with other contact parameters,
+:class:`~hopperjam.engines.cuda.ReplicaEngine` (points with other contact parameters,
 e.g. a friction series, get an engine of their own, run after the first), and all their
 discharge runs advance together (:func:`hopperjam.protocol.replicas.run_replicas`).
 
@@ -150,7 +150,7 @@ def run_study_cuda(study, *, workers=None, progress=True, log=print) -> dict:
 def _run_group(group, bar, log) -> dict:
     """One replica engine for ``group`` (points with the same contact parameters):
     chunk after chunk until every point's rule is met or its time used."""
-    from .cuda_engine import ReplicaEngine
+    from .engines.cuda import ReplicaEngine
     from .protocol.replicas import run_replicas
     from .protocol.run import DischargeRun
 
@@ -162,7 +162,7 @@ def _run_group(group, bar, log) -> dict:
     for r, pt in enumerate(group):
         _, target = pt.p.stop.decide(pt.sizes())
         rc = pt.cfg.run
-        hop = pt.cfg.hopper()
+        hop = pt.cfg.geometry()
         pt.run = DischargeRun(eng.view(r), hop.orifice_edges(), hop.width, pt.settings,
                               pt.store, pt.rid, pt.rng, n_avalanches=target, max_time=pt.max_time,
                               checkpoint_every_s=rc.checkpoint_every, ds=pt.ds,

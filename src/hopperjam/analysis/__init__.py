@@ -10,18 +10,24 @@ results are guarded (reading one before ``compute`` raises :class:`NotComputed`)
 * :class:`FlowProfiles`: the flow-field profiles v, u, T against x (Fig. 3c-e).
 * :class:`FlowCorrelation`: s_m against u(w), T(w), the exponential fits and the collapse
   of s_m/s0 against u(w)/u(0), T(w)/T(0) (Fig. 4).
+* :class:`RunTimeline`: one run's exits, jams and unjams against time
+  (``RunTimeline.from_run(run)`` of a :class:`hopperjam.runs.Run`).
 * :class:`S0Forms` (:mod:`~hopperjam.analysis.clogging`): s0(D) as A exp(C D^2) against
   A (D_c - D)^-gamma, maximum likelihood, errors and AIC.
 * :class:`ExitGaps`: the lapses between exits per orifice, their power-law tail alpha
   and the clog criterion alpha <= 2; :func:`unjam_counts`: unjams under two definitions.
+* :class:`Independence`: two orifices' first-jam survival against one orifice's
+  (Thomas & Durian 2015); :class:`StudyClogging`: all of them over a study's points.
 
 Units: sizes in grains, lengths in d, speeds in d/tau, stresses in mg/d (2D).
 """
 from .core import (AnalysisError, AvalancheStats, FlowCorrelation, FlowProfiles, GapDependence,
                    NotComputed, PointData, ProfileData, S0Fit, SizeDistribution, exp_fit,
                    load_points, read_profile)
-from .clogging import ExitGaps, Independence, S0Forms, power_tail, unjam_counts
+from .clogging import ExitGaps, Independence, S0Forms, StudyClogging, power_tail, unjam_counts
+from .timeline import RunTimeline
 
-__all__ = ["ExitGaps", "Independence", "S0Forms", "power_tail", "unjam_counts", "AnalysisError", "AvalancheStats", "FlowCorrelation", "FlowProfiles", "GapDependence",
-           "NotComputed", "PointData", "ProfileData", "S0Fit", "SizeDistribution", "exp_fit",
-           "load_points", "read_profile"]
+__all__ = ["AnalysisError", "AvalancheStats", "ExitGaps", "FlowCorrelation", "FlowProfiles",
+           "GapDependence", "Independence", "NotComputed", "PointData", "ProfileData",
+           "RunTimeline", "S0Fit", "S0Forms", "SizeDistribution", "StudyClogging", "exp_fit",
+           "load_points", "power_tail", "read_profile", "unjam_counts"]
