@@ -287,6 +287,48 @@ class StudySpec(_S):
     analysis: Analysis = Field(default_factory=Analysis, description="Analysis settings.")
 
 
+# ---------------------------------------------------------------- presets
+#: the study presets shipped with the package (configs/studies/<name>.toml), smallest first
+PRESETS = ("quick", "standard", "paper")
+
+
+def configs_dir() -> Path:
+    """The folder of the run configs and study presets shipped with the package
+    (``hopperjam/configs``; ``configs/`` of the source checkout links to it)."""
+    from importlib.resources import files
+
+    return Path(str(files("hopperjam") / "configs"))
+
+
+def preset_path(name: str) -> Path:
+    """The study preset ``name`` (one of :data:`PRESETS`): its TOML file in the package.
+    StudyError for an unknown name or a preset missing from the installation."""
+    if name not in PRESETS:
+        raise StudyError(f"--preset {name}: no such preset (one of {', '.join(PRESETS)})")
+    p = configs_dir() / "studies" / f"{name}.toml"
+    if not p.is_file():
+        raise StudyError(f"--preset {name}: {p} is missing from this installation of "
+                         f"hopperjam (reinstall it)")
+    return p
+
+
+def preset_summary(name: str) -> str:
+    """The first paragraph of a preset's opening comment (what it measures, its cost)."""
+    lines = []
+    for ln in preset_path(name).read_text().splitlines():
+        if not ln.startswith("#"):
+            break
+        t = ln.lstrip("#").strip()
+        if not t and lines:
+            break
+        if t:
+            lines.append(t)
+    text = " ".join(lines).split(" Units:")[0]
+    while len(text) > 240 and ". " in text[:-1]:  # the first sentences only
+        text = text[:text[:-1].rindex(". ") + 1]
+    return text
+
+
 # ---------------------------------------------------------------- loading
 def _branch(part) -> str | None:
     """Which branch of FloatList (a list, or a Range table) a location part names."""

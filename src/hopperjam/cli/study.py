@@ -8,7 +8,9 @@
 * ``hopperjam study status DIR [--json]``: where a study stands, per point (read only).
 * ``hopperjam analyze DIR``: the tables (and DIR/analysis/*.csv).
 * ``hopperjam figures DIR``: DIR/figures/fig2, fig3, fig4, sizes, timeline (.png, .pdf).
-* ``hopperjam reproduce --preset quick|paper --out DIR``: all of it and DIR/report.md.
+* ``hopperjam reproduce --preset quick|standard|paper --out DIR``: all of it and
+  DIR/report.md.
+* ``hopperjam presets [NAME]``: the presets, or one preset's TOML.
 """
 from __future__ import annotations
 
@@ -16,22 +18,10 @@ import sys
 import time
 from pathlib import Path
 
-PRESETS = ("quick", "paper")
 ENGINE_HELP = ("cpu: one point per worker process; cuda: every point a replica of one GPU "
                "engine, stepped together (fills on --workers CPU processes first; the "
                "results and checkpoints are the CPU engine's, so either engine continues a "
                "point)")
-
-
-def preset_path(name: str) -> Path:
-    """configs/studies/<name>.toml of the source tree."""
-    from .common import UserError
-
-    p = Path(__file__).resolve().parents[3] / "configs" / "studies" / f"{name}.toml"
-    if not p.is_file():
-        raise UserError(f"--preset {name}: {p} not found (presets live in the source "
-                        f"checkout's configs/studies/)")
-    return p
 
 
 def _estimate(study, workers, log):
@@ -247,8 +237,22 @@ def cmd_figures(args) -> int:
     return 0
 
 
+def cmd_presets(args) -> int:
+    from ..studies import PRESETS, preset_path, preset_summary
+
+    if args.name is not None:
+        sys.stdout.write(preset_path(args.name).read_text())
+        return 0
+    for name in PRESETS:
+        print(f"{name}: {preset_path(name)}")
+        print(f"  {preset_summary(name)}")
+    print("run one with: hopperjam reproduce --preset NAME --out DIR "
+          "(--estimate-only prints its cost first)")
+    return 0
+
+
 def cmd_reproduce(args) -> int:
-    from ..studies import load_study
+    from ..studies import load_study, preset_path
 
     from .common import _out_dir, _refuse_run_folder
 
@@ -304,7 +308,9 @@ def _reproduce(args, spec_path, spec, p, out) -> int:
 
 
 def add_parsers(sub):
-    """Add the study, analyze, figures and reproduce subcommands to the main parser."""
+    """Add the study, analyze, figures, reproduce and presets subcommands to the main
+    parser."""
+    from ..studies import PRESETS
     s = sub.add_parser("study", help="run a study (sweeps over D, w, n_orifices, mu, seeds)",
                        description="Studies from a study spec (configs/studies/*.toml; "
                                    "docs/guide.md).")
@@ -373,3 +379,10 @@ def add_parsers(sub):
     rp.add_argument("--engine", choices=("cpu", "cuda"), default="cpu",
                     help=ENGINE_HELP + " (the profiles run on the CPU)")
     rp.set_defaults(func=cmd_reproduce)
+    ps = sub.add_parser("presets", help="the study presets of reproduce --preset",
+                        description="List the study presets shipped with hopperjam (name, "
+                                    "file, what each measures and costs), or print one "
+                                    "preset's TOML (to copy and change: reproduce --spec).")
+    ps.add_argument("name", nargs="?", choices=PRESETS, metavar="NAME",
+                    help=f"one of {', '.join(PRESETS)}")
+    ps.set_defaults(func=cmd_presets)
