@@ -94,15 +94,51 @@ def discard(path) -> None:
         os.unlink(path)
 
 
+def fsync_file(path) -> None:
+    """Flush the file ``path`` (its data and size) to the disk (``fsync``)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_folder(path) -> None:
+    """Flush the folder ``path``'s entries (a rename, a new or removed name) to the disk.
+    Where a folder cannot be opened or synced (some file systems, another OS) nothing is
+    done: the rename itself is still atomic."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError as e:
+        if e.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+            raise
+    finally:
+        os.close(fd)
+
+
+def durable_replace(tmp, final) -> None:
+    """``os.replace(tmp, final)`` that survives a crash of the machine, not only of the
+    process: ``tmp``'s contents are synced to the disk before the rename and the folder
+    after it, so that a power loss leaves the old ``final`` or the whole new one (never a
+    new name on unwritten data). Every write-then-rename of hopperjam goes through here."""
+    fsync_file(tmp)
+    os.replace(tmp, final)
+    fsync_folder(os.path.dirname(os.path.abspath(os.fspath(final))))
+
+
 def replace_atomic(tmp: Path, final: Path) -> None:
-    """``os.replace(tmp, final)``, refused (ValueError, ``tmp`` removed) where ``final``
-    exists and is not a regular file: a rename would put a file in place of a folder's
-    name, a device node or a pipe."""
+    """:func:`durable_replace` of ``tmp`` over ``final``, refused (ValueError, ``tmp``
+    removed) where ``final`` exists and is not a regular file: a rename would put a file
+    in place of a folder's name, a device node or a pipe."""
     final = Path(final)
     if final.exists() and not final.is_file():
         discard(tmp)
         raise ValueError(f"{final}: not a regular file: not replaced")
-    os.replace(tmp, final)
+    durable_replace(tmp, final)
 
 
 def save_atomic(final, write) -> Path:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..outpaths import save_atomic
+from ..outpaths import durable_replace, save_atomic
 from .core import (AGREE_REL, AGREE_SE, SIGNIFICANT_P, AnalysisError, AvalancheStats,
                    FlowCorrelation, FlowProfiles, GapDependence, S0Fit, SizeDistribution,
                    agreement, format_ratio, load_points, one_sided)
@@ -660,5 +660,5 @@ def write_report(res: Results, figures: list[Path], extra: dict | None = None) -
     path = res.study / "report.md"
     tmp = path.with_name(f".report.md.tmp-{os.getpid()}")
     tmp.write_text("\n".join(L) + "\n")
-    os.replace(tmp, path)
+    durable_replace(tmp, path)
     return path

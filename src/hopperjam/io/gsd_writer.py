@@ -25,6 +25,7 @@ import os
 import gsd.hoomd
 import numpy as np
 
+from ..outpaths import durable_replace
 from ..state import KIND_NAMES, State
 
 TYPES = list(KIND_NAMES)  # ["grain", "wall", "plug"], typeid == state.kind
@@ -115,7 +116,7 @@ def write_frame(path, state: State):
     try:
         with GSDWriter(tmp, "w") as w:
             w.write(state)
-        os.replace(tmp, path)
+        durable_replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

@@ -168,13 +168,13 @@ def write_data(path, state: State, type_of_kind=None, density=None, title="hoppe
     for i in order:
         lines.append(f"{int(ids[i])} {float(state.vx[i])!r} {float(state.vz[i])!r} 0 0 0 "
                      f"{float(state.omega[i])!r}")
-    from ..outpaths import naming
+    from ..outpaths import durable_replace, naming
 
     tmp = f"{path}.tmp"
     try:
         with naming(path), open(tmp, "w") as fh:
             fh.write("\n".join(lines) + "\n")
-        os.replace(tmp, path)
+        durable_replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

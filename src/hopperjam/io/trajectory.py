@@ -22,6 +22,7 @@ import gsd.hoomd
 import numpy as np
 
 from ..protocol.schedule import Operation, Periodic
+from ..outpaths import durable_replace
 from .gsd_writer import GSDWriter
 
 CLOSED, FLOWING, JAMMED = 0, 1, 2
@@ -84,7 +85,7 @@ def truncate_after(path, step):
                 for f, s in zip(traj, steps):
                     if s <= step:
                         out.append(f)
-            os.replace(tmp, path)
+            durable_replace(tmp, path)
         finally:
             if os.path.exists(tmp):
                 os.remove(tmp)
