@@ -20,6 +20,31 @@ class UserError(HopperjamError):
     checkpoint, a run that cannot resume with these settings."""
 
 
+class StoredFileError(UserError, ValueError):
+    """A stored file that is not what it claims to be: a results database that fails
+    SQLite's check, lacks a table or a column of the schema, or disagrees with its own
+    checkpoint; a checkpoint that is truncated, foreign, fails its checksum or holds an
+    impossible state. ``path``: the file; ``reason``: what is wrong (the message is
+    ``"PATH: ..."``). Nothing was written to the file or beside it. (A ValueError too,
+    as the errors of unreadable files were before.)"""
+
+    def __init__(self, path, message, reason=None):
+        super().__init__(f"{path}: {message}")
+        self.path = str(path)
+        self.reason = message if reason is None else reason
+
+
+class CheckpointError(StoredFileError):
+    """A checkpoint file (or a checkpoint held in a results database) that is refused:
+    not an .npz archive, truncated or damaged, not a hopperjam checkpoint, without a
+    checksum (written before checkpoints had one), its checksum wrong, or its state
+    impossible (non-finite values, non-positive radii or masses, particles outside the
+    box). ``reason``: the part of the message after the file's name, in brackets."""
+
+    def __init__(self, path, headline, reason):
+        super().__init__(path, f"{headline} ({reason})", reason)
+
+
 class ConfigError(HopperjamError, ValueError):
     """A configuration problem; ``str()`` is one line naming the field path and value.
 

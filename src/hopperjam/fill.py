@@ -210,7 +210,8 @@ def check_partial(path, hopper, fill_height, *, params, seed, convention, densit
         with open(path, "rb") as f:
             extra = blob_summary(f.read())["extra"]
     except (OSError, ValueError, KeyError, EOFError) as e:  # (not an .npz: ValueError)
-        raise ValueError(f"{path}: not a readable partial fill ({' '.join(str(e).split())}); "
+        why = getattr(e, "reason", None) or " ".join(str(e).split())
+        raise ValueError(f"{path}: not a readable partial fill ({why}); "
                          f"delete it to start the fill again") from None
     _check_partial_key(path, extra, key)
 
@@ -242,7 +243,8 @@ def _load_partial(path, key, threads):
             warnings.simplefilter("ignore", RuntimeWarning)
             eng, _, extra = load_checkpoint(path, threads=threads)
     except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{path}: not a readable partial fill ({e}); delete it to start "
+        why = getattr(e, "reason", None) or " ".join(str(e).split())
+        raise ValueError(f"{path}: not a readable partial fill ({why}); delete it to start "
                          f"the fill again") from None
     _check_partial_key(path, extra, key)
     return eng, extra["partial_fill"]

@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 
 from .errors import Interrupted, UserError
-from .outpaths import check_output_folder, naming, save_atomic, write_atomic
+from .outpaths import check_output_folder, durable_replace, naming, save_atomic, write_atomic
 
 # ------------------------------------------------------------------ the folder's names
 #: the config the run was made with
@@ -193,9 +193,10 @@ def partial_time(path) -> float:
     from .checkpoint import blob_summary
 
     try:
-        return blob_summary(Path(path).read_bytes())["time"]
-    except (ValueError, KeyError, EOFError) as e:  # (numpy: a file that is not an .npz)
-        raise UserError(f"{path}: not a readable partial fill ({' '.join(str(e).split())}); "
+        return blob_summary(Path(path).read_bytes(), path)["time"]
+    except (ValueError, KeyError, EOFError) as e:  # (CheckpointError: a ValueError)
+        why = getattr(e, "reason", None) or " ".join(str(e).split())
+        raise UserError(f"{path}: not a readable partial fill ({why}); "
                         f"delete it to start the fill again") from None
 
 
@@ -294,11 +295,56 @@ def write_fill_outputs(out: Path, cfg_path: Path, res, config_text, wall):
             else:
                 Path(tmps[CONFIG_FILE]).write_text(config_text)
         for k in finals:
-            os.replace(tmps[k], finals[k])
+            durable_replace(tmps[k], finals[k])
     finally:
         for p in tmps.values():
             if p.exists():
                 p.unlink()
+
+
+#: the config field of each entry of a checkpoint's physics (:func:`check_fill_physics`)
+_PHYSICS_FIELDS = {"p": "grains.p", "convention": "grains.mass_convention",
+                   "density": "grains.density", "params": "contact", "hopper": "hopper"}
+
+
+def physics_difference(physics, cfg):
+    """The first difference between the physics a checkpoint was made with (its
+    ``physics`` entry, :func:`hopperjam.checkpoint.physics_of`) and ``cfg``'s: (config
+    field, the checkpoint's value, the config's), or None. The geometry is the hopper's
+    (``hopper.D``, ``hopper.width``, ... ; its ``p`` is ``grains.p``), the contact law
+    ``contact.kn`` etc. (their resolved values: an unset ``kt`` is 2/7 ``kn``)."""
+    hop = cfg.hopper().as_dict()
+    want = {"p": float(cfg.grains.p), "convention": cfg.grains.mass_convention,
+            "density": float(cfg.density), "params": cfg.contact_params().as_dict(),
+            "hopper": hop}
+    have = physics or {}
+    for key, field in _PHYSICS_FIELDS.items():
+        a, b = have.get(key), want[key]
+        if isinstance(b, dict):
+            a = a if isinstance(a, dict) else {}
+            for k in b:
+                va, vb = a.get(k), b[k]
+                if isinstance(va, list) or isinstance(vb, (list, tuple)):
+                    va = None if va is None else [float(v) for v in va]
+                    vb = None if vb is None else [float(v) for v in vb]
+                if va != vb:
+                    name = "grains.p" if (key, k) == ("hopper", "p") else f"{field}.{k}"
+                    return name, va, vb
+        elif a != b:
+            return field, a, b
+    return None
+
+
+def check_fill_physics(path, physics, cfg, what=None):
+    """UserError, one line, unless the fill checkpoint ``path`` was made with ``cfg``'s
+    geometry, contact law and grains (:func:`physics_difference`): a fill of another
+    hopper or contact law would be run, and stored, under this config's settings."""
+    d = physics_difference(physics, cfg)
+    if d is not None:
+        key, va, vb = d
+        what = what or f"{path}"
+        raise UserError(f"{what}: the fill was made for other physics: {key} = {va!r} there, "
+                        f"{vb!r} in this config")
 
 
 def settled_fill_for(fill_ck: Path, cfg) -> bool:
@@ -310,22 +356,24 @@ def settled_fill_for(fill_ck: Path, cfg) -> bool:
     from .config import loads_config
 
     try:
-        extra = blob_summary(fill_ck.read_bytes())["extra"]
+        summary = blob_summary(fill_ck.read_bytes(), fill_ck)
+        extra = summary["extra"]
         if not extra.get("settled") or not extra.get("config_text"):
             return False
         made = loads_config(extra["config_text"], path=f"{fill_ck} (its config)")
         compare_configs(made, cfg, PHYSICS, "")
+        check_fill_physics(fill_ck, summary["physics"], cfg)
     except (OSError, ValueError, KeyError, UserError):
         return False
     return True
 
 
 def fill_time(path) -> float:
-    """Simulated time [tau] of the state in a fill checkpoint."""
-    import numpy as np
+    """Simulated time [tau] of the state in a fill checkpoint (checked:
+    :func:`hopperjam.checkpoint.read_checkpoint`)."""
+    from .checkpoint import blob_summary
 
-    with np.load(path, allow_pickle=False) as f:
-        return float(f["time"])
+    return blob_summary(path)["time"]
 
 
 def load_engine(path, threads, *, quiet_threads, note=None):
@@ -344,7 +392,8 @@ def load_engine(path, threads, *, quiet_threads, note=None):
         except (KeyError, ValueError, OSError, EOFError) as e:
             if isinstance(e, FileNotFoundError):
                 raise
-            raise UserError(f"{path}: not a readable hopperjam checkpoint ({e})") from None
+            why = getattr(e, "reason", None) or " ".join(str(e).split())
+            raise UserError(f"{path}: not a readable hopperjam checkpoint ({why})") from None
     if not quiet_threads:
         for w in caught:
             note(f"hopperjam: warning: {' '.join(str(w.message).split())}")
@@ -725,6 +774,7 @@ class Run:
 
         import numpy as np
 
+        from .checkpoint import physics_of
         from .config import loads_config
         from .lock import folder_lock
         from .progress import RunProgress
@@ -802,6 +852,7 @@ class Run:
                         made = loads_config(extra["config_text"], path=f"{src} (its config)")
                         compare_configs(made, cfg, PHYSICS, f"run.fill_checkpoint {src} was "
                                         f"made with different settings")
+                    check_fill_physics(src, physics_of(eng), cfg, f"run.fill_checkpoint {src}")
                     if not np.any(eng.state.kind == PLUG):
                         raise UserError(f"run.fill_checkpoint {src}: no plug particles (not a "
                                         f"fill, or already opened)")

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..outpaths import save_atomic
+from ..outpaths import durable_replace, save_atomic
 from ..protocol.discharge import Discharge, DischargeState
 from ..protocol.run import DischargeRun, engine_from_bytes
 from ..protocol.schedule import Operation, Periodic
@@ -369,8 +369,9 @@ _FIXED_PROFILE = ("dt_s", "band_center", "band_height", "bin_width", "x_max", "v
 def _start_engine(cfg, out, threads, progress, config_path):
     """The filled hopper: run.fill_checkpoint, else DIR/fill.ckpt.npz of an earlier
     start, else a fresh fill (saved to DIR/fill.ckpt.npz)."""
-    from ..checkpoint import save_checkpoint
+    from ..checkpoint import physics_of, save_checkpoint
     from ..errors import UserError
+    from ..runs import check_fill_physics
     from ..runs import compare_configs as _compare_configs
     from ..runs import drop_partial as _drop_partial
     from ..runs import fill_from_config, load_engine
@@ -393,6 +394,7 @@ def _start_engine(cfg, out, threads, progress, config_path):
         if made is not None:
             _compare_configs(made, cfg, ("grains", "contact", "hopper_section", "fill"),
                              f"fill {path} was made with different settings")
+        check_fill_physics(path, physics_of(eng), cfg, f"fill {path}")
         if not np.any(eng.state.kind == PLUG):
             raise UserError(f"{path}: no plug particles (not a fill, or already opened)")
         return eng
@@ -553,7 +555,7 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
                  sums=np.array([s for _, s in sampler.samples]).reshape(
                      -1, len(QUANTITIES), sampler.n_bins),
                  quantities=np.array(QUANTITIES), bin_width=sampler.bin_width)
-        os.replace(tmp, out / "samples.npz")
+        durable_replace(tmp, out / "samples.npz")
     if not done:
         print(f"hopperjam profile: stopped by run.wall_budget at {sampler.flowing_time:.2f} of "
               f"{pc.t_flow:g} tau flowing; run it again with the same --out to continue",

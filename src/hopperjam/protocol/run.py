@@ -3,15 +3,13 @@ checkpoints inside the same database so that a killed run resumes exactly.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import time as _time
 
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..checkpoint import load_checkpoint, save_checkpoint
+from ..checkpoint import checkpoint_bytes, load_checkpoint
 from ..errors import SurfaceError
 from ..stopsignals import DeferredStop, external_stop
 
@@ -22,24 +20,14 @@ from .schedule import Operation, Periodic, Simulation, engine_step
 
 
 def engine_to_bytes(engine, rng, extra):
-    fd, tmp = tempfile.mkstemp(suffix=".npz")
-    os.close(fd)
-    try:
-        save_checkpoint(tmp, engine, rng, extra)
-        with open(tmp, "rb") as fh:
-            return fh.read()
-    finally:
-        os.unlink(tmp)
+    """The engine's checkpoint as bytes (:func:`hopperjam.checkpoint.checkpoint_bytes`)."""
+    return checkpoint_bytes(engine, rng, extra)
 
 
-def engine_from_bytes(blob, threads=None):
-    fd, tmp = tempfile.mkstemp(suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(blob)
-        return load_checkpoint(tmp, threads=threads)
-    finally:
-        os.unlink(tmp)
+def engine_from_bytes(blob, threads=None, name=None):
+    """(engine, rng, extra) from a checkpoint's bytes, checked first
+    (:func:`hopperjam.checkpoint.load_checkpoint`; ``name``: what its errors call it)."""
+    return load_checkpoint(bytes(blob), threads=threads, name=name)
 
 
 class Checkpoint(Operation):
@@ -211,7 +199,8 @@ def load_run(store: Store, run_id, threads=None):
     ck = store.checkpoint(run_id)
     if ck is None:
         raise ValueError(f"run {run_id} has no checkpoint to resume from")
-    engine, rng, extra = engine_from_bytes(ck[2], threads=threads)
+    engine, rng, extra = engine_from_bytes(
+        ck[2], threads=threads, name=f"{getattr(store, 'path', 'results')} (run {run_id}'s checkpoint)")
     return (engine, rng, DischargeState.from_json(extra["discharge"]),
             float(extra.get("wall_used", 0.0)))
 
