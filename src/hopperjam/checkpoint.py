@@ -283,9 +283,9 @@ def read_checkpoint(src, name=None) -> dict:
                               f"written by a newer hopperjam")
     if "checksum" not in data:
         raise CheckpointError(name, "not a usable hopperjam checkpoint",
-                              f"version {version}: it predates checksums, so its contents "
-                              f"cannot be checked; make it again (hopperjam fill, or the "
-                              f"run again from its fill)")
+                              f"version {version}, written before checkpoints carried a "
+                              f"checksum: its contents cannot be checked, so it is not used; "
+                              f"make it again with this version, e.g. with hopperjam fill")
     if str(data["checksum"][()]) != checksum(data):
         raise CheckpointError(name, "not a readable hopperjam checkpoint",
                               "its contents do not match its checksum: damaged or edited")

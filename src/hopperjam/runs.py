@@ -559,6 +559,230 @@ def attach_trajectory(run, cfg, out: Path, fresh):
     return w
 
 
+# ------------------------------------------------------------------- integrity
+class Check(tuple):
+    """One check of :func:`verify`: a tuple (check, ok, message): the check's name
+    ("results database", "checkpoint", "avalanches", "exits", "times", ...), whether it
+    passed, and a sentence (what was found, or what is wrong)."""
+
+    def __new__(cls, check, ok, message):
+        return super().__new__(cls, (str(check), bool(ok), str(message)))
+
+    check = property(lambda self: self[0])
+    ok = property(lambda self: self[1])
+    message = property(lambda self: self[2])
+
+
+def run_checks(store, run_id) -> list:
+    """The checks of run ``run_id``'s rows in ``store`` (a :class:`~hopperjam.store.Store`)
+    against its checkpoint, as :class:`Check` tuples: the checkpoint (readable, its
+    checksum and state good, the row's step and time those of its state; or none, with
+    no rows either: a run that has not begun its discharge), the avalanches (numbered 0
+    .. n-1 for the checkpoint's n, each size the sum of its orifices'), the exits (each
+    avalanche's exit rows as many as its size, per orifice, and the unfinished
+    avalanche's those the checkpoint counts: no duplicated or lost rows) and the times
+    (no row later than the checkpoint). Reads only."""
+    import sqlite3
+
+    from .checkpoint import blob_summary
+    from .errors import CheckpointError, one_line
+
+    db = store.path
+    out = []
+
+    def q(sql):
+        return store.db.execute(sql, (run_id,)).fetchall()
+
+    try:
+        ck = store.checkpoint(run_id)
+        n_rows = {t: q(f"SELECT COUNT(*) FROM {t} WHERE run_id = ?")[0][0]
+                  for t in ("avalanches", "exits", "events")}
+    except sqlite3.DatabaseError as e:
+        return [Check("rows", False, f"{db}: not readable ({' '.join(str(e).split())})")]
+    if ck is None:
+        if any(n_rows.values()):
+            out.append(Check("checkpoint", False, (
+                f"{db}: no checkpoint of run {run_id}, but {n_rows['avalanches']} avalanches, "
+                f"{n_rows['exits']} exits and {n_rows['events']} events stored: rows that no "
+                f"saved state continues (was its checkpoint deleted?)")))
+        else:
+            out.append(Check("checkpoint", True, "none yet: the discharge has not begun, it "
+                                                 "starts from the fill"))
+        return out
+    step, t, blob = ck
+    try:
+        summary = blob_summary(blob, f"{db} (run {run_id}'s checkpoint)")
+    except CheckpointError as e:
+        return out + [Check("checkpoint", False, one_line(e))]
+    if (summary["step"], summary["time"]) != (step, t):
+        return out + [Check("checkpoint", False, (
+            f"{db}: run {run_id}'s checkpoint row says step {step}, t = {t!r} tau, its state "
+            f"is at step {summary['step']}, t = {summary['time']!r} tau"))]
+    out.append(Check("checkpoint", True, f"step {step}, t = {t:.4f} tau: checksum and state "
+                                         f"good"))
+    ds = summary["extra"].get("discharge") if isinstance(summary["extra"], dict) else None
+    if not isinstance(ds, dict):
+        return out + [Check("rows", False, f"{db}: run {run_id}'s checkpoint holds no "
+                                           f"discharge state")]
+    try:
+        n_av = int(ds["avalanche"])
+        open_exits = [int(v) for v in ds["av_exits"]]
+    except (KeyError, TypeError, ValueError):
+        return out + [Check("rows", False, f"{db}: run {run_id}'s checkpoint holds no "
+                                           f"discharge state")]
+    import json
+
+    av = q("SELECT idx, size, size_per_orifice FROM avalanches WHERE run_id = ? ORDER BY idx")
+    idx = [r[0] for r in av]
+    ok = idx == list(range(n_av))
+    bad = []
+    per = {}
+    for i, size, spo in av:
+        try:
+            spo = [int(v) for v in json.loads(spo)]
+        except (TypeError, ValueError):
+            spo = None
+        if spo is None or sum(spo) != size:
+            bad.append(i)
+        per[i] = spo
+    if not ok:
+        first = next((k for k, i in enumerate(idx) if i != k), min(len(idx), n_av))
+        out.append(Check("avalanches", False, (
+            f"{db}: {len(idx)} avalanche rows, its checkpoint has {n_av} avalanches (the "
+            f"rows differ from 0, 1, ... {n_av - 1} at row {first})")))
+    elif bad:
+        out.append(Check("avalanches", False, f"{db}: avalanche {bad[0]}'s size is not the "
+                                              f"sum of its orifices' ({len(bad)} such rows)"))
+    else:
+        out.append(Check("avalanches", True, f"{n_av} avalanches, as its checkpoint says"))
+    counts = {}
+    for a, o, c in q("SELECT avalanche, orifice, COUNT(*) FROM exits WHERE run_id = ? "
+                     "GROUP BY avalanche, orifice"):
+        counts.setdefault(int(a), {})[int(o)] = int(c)
+    want = {i: {o: c for o, c in enumerate(spo or []) if c} for i, spo in per.items()}
+    want[n_av] = {o: c for o, c in enumerate(open_exits) if c}
+    have_total = sum(sum(v.values()) for v in counts.values())
+    want_total = sum(sum(v.values()) for v in want.values())
+    wrong = [a for a in sorted(set(counts) | set(want)) if counts.get(a, {}) != want.get(a, {})]
+    if have_total != want_total or wrong:
+        a = wrong[0] if wrong else None
+        where = ("" if a is None else
+                 f"; avalanche {a}: {sum(counts.get(a, {}).values())} exit rows, "
+                 + (f"its size {sum(want[a].values())}" if a in want and a < n_av else
+                    f"the checkpoint counts {sum(want[a].values())} so far" if a == n_av else
+                    "an avalanche the checkpoint has not reached"))
+        out.append(Check("exits", False, (
+            f"{db}: {have_total} exit rows for avalanches summing to {want_total} (with the "
+            f"{sum(open_exits)} exits of the unfinished one): duplicated or lost rows{where}")))
+    else:
+        out.append(Check("exits", True, f"{have_total} exit rows, each counted once"))
+    late = []
+    for table, col in (("exits", "time"), ("events", "time"), ("avalanches", "end_time"),
+                       ("surface", "time")):
+        try:
+            m = q(f"SELECT MAX({col}) FROM {table} WHERE run_id = ?")[0][0]
+        except sqlite3.OperationalError:  # (a legacy database with no surface table)
+            continue
+        if m is not None and m > t + 1e-9:
+            late.append(f"{table}.{col} = {m:.6g}")
+    if late:
+        out.append(Check("times", False, f"{db}: rows later than its checkpoint (t = {t:.6g} "
+                                         f"tau): {', '.join(late)}"))
+    else:
+        out.append(Check("times", True, "no row later than the checkpoint"))
+    return out
+
+
+def verify(path) -> list:
+    """Check the run folder ``path`` before it is trusted; returns the checks as
+    :class:`Check` tuples (check, ok, message), in this order: the config
+    (``config.toml`` loads), the fill (``fill.ckpt.npz``: an intact checkpoint with its
+    checksum, a possible state and the config's geometry and contact law), the partial
+    fill (``fill.partial.npz``, if there is one), the results database (SQLite's quick
+    check, the schema: :func:`hopperjam.store.check_database`), its run, and the run's
+    rows against its checkpoint (:func:`run_checks`). Checks that cannot be made (no
+    database yet) are left out; one that fails stops those that depend on it. Reads
+    only: nothing in the folder is written. ``Run.discharge`` makes the same checks
+    before it resumes, and refuses (one line, nothing written) where one fails."""
+    import sqlite3
+
+    from .checkpoint import blob_summary
+    from .config import load_config
+    from .errors import HopperjamError, one_line
+    from .store import Store
+
+    d = Path(path)
+    if not d.is_dir():
+        return [Check("folder", False, f"{d}: no such folder")]
+    out = []
+    cfg = None
+    conf = d / CONFIG_FILE
+    if conf.is_file():
+        try:
+            cfg = load_config(conf)
+            out.append(Check("config", True, f"{conf} loads"))
+        except HopperjamError as e:
+            out.append(Check("config", False, one_line(e)))
+    fill_ck = d / FILL_CHECKPOINT
+    if fill_ck.is_file():
+        try:
+            sm = blob_summary(fill_ck)
+            if cfg is not None:
+                check_fill_physics(fill_ck, sm["physics"], cfg)
+            out.append(Check("fill", True, f"{fill_ck}: checksum and state good"
+                                           + (", the config's physics" if cfg else "")))
+        except (HopperjamError, OSError) as e:
+            out.append(Check("fill", False, one_line(e)))
+    part = d / PARTIAL_FILL
+    if part.is_file():
+        try:
+            blob_summary(part)
+            out.append(Check("partial fill", True, f"{part}: checksum and state good"))
+        except (HopperjamError, OSError) as e:
+            out.append(Check("partial fill", False, one_line(e)))
+    db = d / RESULTS
+    if not db.is_file():
+        out.append(Check("results database", True, f"none yet ({db}): no run has started"))
+        return out
+    try:
+        store = Store(db, read_only=True)
+    except (HopperjamError, OSError, sqlite3.DatabaseError) as e:
+        return out + [Check("results database", False, one_line(e))]
+    try:
+        out.append(Check("results database", True,
+                         f"{db}: SQLite's quick check passes, schema version {store.version}"))
+        try:
+            runs = store.db.execute("SELECT run_id, name FROM runs ORDER BY run_id").fetchall()
+        except sqlite3.DatabaseError as e:
+            return out + [Check("run", False, f"{db}: not readable "
+                                              f"({' '.join(str(e).split())})")]
+        if not runs:
+            return out + [Check("run", True, f"{db} holds no run yet")]
+        run_id, name = runs[-1]
+        out.append(Check("run", True, f"run {run_id} ({name})"))
+        out += run_checks(store, run_id)
+    finally:
+        store.close()
+    return out
+
+
+def check_before_resume(out: Path, run_id):
+    """:func:`run_checks` of the run to resume, on a reader: a
+    :class:`~hopperjam.errors.StoredFileError` naming DIR/results.sqlite and the first
+    check that fails (the resume then writes nothing)."""
+    from .errors import StoredFileError
+    from .store import Store
+
+    db = out / RESULTS
+    with Store(db, read_only=True) as st:
+        bad = [c for c in run_checks(st, run_id) if not c.ok]
+    if bad:
+        msg = bad[0].message
+        prefix = f"{db}: "
+        msg = msg[len(prefix):] if msg.startswith(prefix) else msg
+        raise StoredFileError(db, f"{msg}; --resume {out} refused, nothing written")
+
+
 def mark_failed(store, run_id):
     """Set the run's status to failed if the database takes the write (the error that
     stopped the run, a full disk say, is the one to report)."""
@@ -825,7 +1049,10 @@ class Run:
                 keep_config()
             store = None
             if resume:
-                store = Store(out / RESULTS)
+                # the rows against the checkpoint, on a reader: a damaged or inconsistent
+                # database is refused before anything is written to it
+                check_before_resume(out, run_id)
+                store = Store(out / RESULTS, quick_check=False)
                 info = store.run_info(run_id)
                 old = loads_config(info["config"] or "", path=f"{out / RESULTS} (runs.config)")
                 compare_configs(old, cfg, RESUME_FIXED, f"--resume {out}: the run was made "

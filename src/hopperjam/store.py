@@ -18,6 +18,14 @@ Rows produced between two checkpoints are written in the same transaction as
 the checkpoint, so the database always holds exactly the results up to its
 checkpoint: a run killed at any moment resumes from there with nothing lost and
 nothing counted twice.
+
+Nothing is trusted before it is checked (:func:`check_database`, on every open of an
+existing file): SQLite's ``PRAGMA quick_check``, the schema version (``PRAGMA
+user_version``, :data:`SCHEMA_VERSION`; a file of no version with these tables and
+columns, written before the version was, is version 1), and every table and column of
+:data:`TABLES`. A file that fails is a :class:`~hopperjam.errors.StoredFileError` (one
+line naming it and what is wrong) and nothing is written to it: a table missing from a
+database is never made again there (a new, empty database is made only by a new run).
 """
 from __future__ import annotations
 
@@ -47,6 +55,89 @@ CREATE TABLE IF NOT EXISTS surface (
     x_highest REAL, heights TEXT, columns TEXT);
 CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
 """
+
+#: the schema version this code writes (``PRAGMA user_version``) and reads
+SCHEMA_VERSION = 1
+
+#: the tables of :data:`SCHEMA_VERSION` and their columns
+TABLES = {
+    "runs": ("run_id", "name", "config", "seed", "code_version", "created", "status"),
+    "avalanches": ("run_id", "idx", "size", "size_per_orifice", "unjams_per_orifice",
+                   "start_time", "end_time", "duration", "steps", "arch"),
+    "exits": ("run_id", "avalanche", "orifice", "time"),
+    "events": ("run_id", "avalanche", "orifice", "kind", "time"),
+    "checkpoints": ("run_id", "step", "time", "blob"),
+    "surface": ("run_id", "time", "mean", "lowest", "highest", "x_lowest", "x_highest",
+                "heights", "columns"),
+}
+
+#: what a database of no version (written before 2027-01, by the code of 2026-12) may
+#: lack and still be read: the surface table (before 2026-12-24) or its ``columns``
+#: (before the column heights); a writer adds them, and the version
+_LEGACY_OPTIONAL = {("surface", None), ("surface", "columns")}
+
+
+def _check_error(path, what):
+    from .errors import StoredFileError
+
+    return StoredFileError(path, what)
+
+
+def check_database(con, path, quick=True):
+    """The schema version of the results database on the sqlite3 connection ``con``
+    (its file ``path``, for the messages), after checking it: SQLite's ``PRAGMA
+    quick_check`` (unless not ``quick``), the version (``PRAGMA user_version``: at most
+    :data:`SCHEMA_VERSION`; 0, a file written before versions, counts as 1 where it has
+    the tables), and every table and column of :data:`TABLES`. None for a database with
+    no tables at all (a new, empty file). Anything else is a
+    :class:`~hopperjam.errors.StoredFileError`, one line naming ``path`` and what is
+    wrong. Reads only. A database locked by another writer for longer than the
+    connection's timeout is sqlite3.OperationalError, as before."""
+    try:
+        if quick:
+            rows = [" ".join(str(r[0]).replace("*** in database main ***", "").split())
+                    for r in con.execute("PRAGMA quick_check(4)").fetchall()]
+            if rows != ["ok"]:
+                more = "; ..." if len(rows) > 3 else ""
+                raise _check_error(path, f"damaged: SQLite's quick check finds "
+                                         f"{'; '.join(r for r in rows[:3] if r)}{more} "
+                                         f"(restore it from a copy; nothing was written)")
+        version = int(con.execute("PRAGMA user_version").fetchone()[0])
+        names = [r[0] for r in con.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()]
+        cols = {t: {r[1] for r in con.execute(f"PRAGMA table_info({t})")} for t in names
+                if t in TABLES}
+    except sqlite3.DatabaseError as e:
+        if isinstance(e, sqlite3.OperationalError) and "locked" in str(e):
+            raise
+        why = " ".join(str(e).split())
+        if "malformed" in why:
+            raise _check_error(path, f"damaged: SQLite says {why} (restore it from a copy; "
+                                     f"nothing was written)") from None
+        raise _check_error(path, f"not a results database ({why})") from None
+    if not names and version == 0:
+        return None
+    if version > SCHEMA_VERSION:
+        raise _check_error(path, f"written by a newer hopperjam (results schema version "
+                                 f"{version}; this one reads up to {SCHEMA_VERSION})")
+    if version < 0:
+        raise _check_error(path, f"not a results database (schema version {version})")
+    for table, want in TABLES.items():
+        if table not in cols:
+            if version == 0 and (table, None) in _LEGACY_OPTIONAL:
+                continue
+            raise _check_error(
+                path, f"not a results database of this hopperjam: it has no table "
+                      f"{table!r} (damaged, or another program's file; a table is never made "
+                      f"again in a database that holds results: restore it from a copy)")
+        for c in want:
+            if c not in cols[table]:
+                if version == 0 and (table, c) in _LEGACY_OPTIONAL:
+                    continue
+                raise _check_error(path, f"not a results database of this hopperjam: table "
+                                         f"{table!r} has no column {c!r} (damaged, or another "
+                                         f"program's file: restore it from a copy)")
+    return max(version, 1)
 
 
 def _no_room(e) -> bool:
@@ -153,24 +244,53 @@ class Store:
     writes it; the writing methods then raise sqlite3.OperationalError). A write that
     finds the disk full raises OSError (ENOSPC) naming the file, the file unchanged."""
 
-    def __init__(self, path, read_only: bool = False):
+    def __init__(self, path, read_only: bool = False, quick_check: bool = True):
         self.path = str(path)
         self.read_only = bool(read_only)
         if read_only:
             self.db = connect_read(self.path)
+            try:
+                self.version = check_database(self.db, self.path, quick=quick_check)
+                if self.version is None:
+                    raise _check_error(self.path, "not a results database (an empty SQLite "
+                                                  "file: no tables)")
+            except BaseException:
+                self.db.close()
+                raise
             return
         self.db = sqlite3.connect(self.path, timeout=60.0)
-        self._init_schema()
+        try:
+            self.version = check_database(self.db, self.path, quick=quick_check)
+            self._init_schema(new=self.version is None)
+        except BaseException:
+            self.db.close()
+            raise
+        self.version = SCHEMA_VERSION
 
     @_writes
-    def _init_schema(self):
+    def _init_schema(self, new):
+        """A new database (no tables): the schema, in one transaction (a kill meanwhile
+        leaves no half schema). An existing one, checked: WAL mode and full syncs; one of
+        no version gets what the code of 2026-12 may not have made (the surface table, its
+        ``columns``) and the version."""
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
-        self.db.executescript(SCHEMA)
-        cols = [r[1] for r in self.db.execute("PRAGMA table_info(surface)")]
-        if "columns" not in cols:  # (a surface table of 2026-12-24 before the column)
-            self.db.execute("ALTER TABLE surface ADD COLUMN columns TEXT")
-        self.db.commit()
+        if new:
+            self.db.executescript(f"BEGIN; {SCHEMA} PRAGMA user_version = {SCHEMA_VERSION}; "
+                                  f"COMMIT;")
+            return
+        if int(self.db.execute("PRAGMA user_version").fetchone()[0]) == SCHEMA_VERSION:
+            return
+        with self.db:  # (no version: written before 2027-01, the tables checked)
+            tables = {r[0] for r in self.db.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if "surface" not in tables:  # (before 2026-12-24)
+                self.db.execute(SCHEMA[SCHEMA.index("CREATE TABLE IF NOT EXISTS surface"):
+                                       SCHEMA.index("CREATE INDEX")])
+            cols = [r[1] for r in self.db.execute("PRAGMA table_info(surface)")]
+            if "columns" not in cols:  # (a surface table of 2026-12-24 before the column)
+                self.db.execute("ALTER TABLE surface ADD COLUMN columns TEXT")
+            self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
 
     def close(self):
         self.db.close()

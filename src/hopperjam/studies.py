@@ -72,7 +72,8 @@ from .stopsignals import external_stop, set_external_stop
 from .stopsignals import in_finalizer as _in_finalizer
 from .stopsignals import resend_later
 from .outpaths import write_atomic
-from .store import connect_read, exit_count
+from .errors import StoredFileError
+from .store import check_database, connect_read, exit_count
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -564,6 +565,10 @@ def read_point(pdir) -> dict:
     try:
         con = connect_read(db)
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master")}
+        check_database(con, db, quick=False)  # (the tables and columns read below)
+    except StoredFileError as e:
+        con.close()
+        raise BadResults(str(e)) from None
     except sqlite3.DatabaseError as e:
         if con is not None:
             con.close()
