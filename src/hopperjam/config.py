@@ -27,7 +27,7 @@ else:  # pragma: no cover
 
 from .state import MASS_CONVENTIONS, mass_and_inertia, unit_mean_mass_density
 
-from .geometry import FILL_TOP_CLEARANCE
+from .geometry import BOX_MARGIN_TOP, FILL_TOP_CLEARANCE
 from .params import ContactParams
 
 #: the engine's defaults (the paper's parameters) are the config's defaults
@@ -474,12 +474,57 @@ class Config(BaseModel):
             raise PydanticCustomError(
                 "config_check", "must be >= profile.bin_width = {b} d",
                 {"path": "profile.x_max", "value": pf.x_max, "b": _g(pf.bin_width)})
+        self._physical_bounds()
         err = _geometry_problem(self)
         if err is not None:
             field, msg = err
             raise PydanticCustomError("config_check", "{msg}", {"path": field, "msg": msg,
                                                                "whole": True})
         return self
+
+    def _physical_bounds(self):
+        """The bounds of :data:`PHYSICAL_BOUNDS` (docs/config.md says why each is what it
+        is): numbers that are valid but not physical, refused here rather than minutes
+        into a run."""
+        g, c, h, f, pr = self.grains, self.contact, self.hopper_section, self.fill, self.protocol
+        dmax, dmin = 1.0 + g.p, 1.0 - g.p
+
+        def bad(path, value, msg, **ctx):
+            raise PydanticCustomError("config_check", msg, {"path": path, "value": value, **ctx})
+
+        if h.D < dmax - 1e-12:
+            bad("hopper.D", h.D, "must be >= the largest grain diameter, (1 + grains.p) d = "
+                "{dmax} d (no grain of that size could leave: the flow stops at once)",
+                dmax=_g(dmax))
+        if c.skin >= dmin:
+            bad("contact.skin", c.skin, "must be < the smallest grain diameter, (1 - grains.p) "
+                "d = {dmin} d (a wider skin lists pairs a whole grain apart: the lists and every "
+                "step grow with it, to all pairs)", dmin=_g(dmin))
+        energy = KE_THRESHOLD_MAX * self.mean_grain_mass()
+        if f.ke_threshold > energy:
+            bad("fill.ke_threshold", f.ke_threshold, "must be <= {e} mgd ({k} times m g d, the "
+                "weight-scale energy of a mean grain: above it, grains still falling count as "
+                "settled)", k=_g(KE_THRESHOLD_MAX), e=_g(energy))
+        if self.output.gsd_every is not None and self.output.gsd_every < c.dt:
+            bad("output.gsd_every", self.output.gsd_every, "must be >= contact.dt = {dt} tau "
+                "(a frame is written at most once a step)", dt=_g(c.dt))
+        room = reinsertion_room(self)
+        if pr.insert_gap > room:
+            bad("protocol.insert_gap", pr.insert_gap, "must be <= {room} d: a grain put back "
+                "this far above the free surface would be placed above the box (its top is "
+                "{box} d above the side walls; the surface may rise to within "
+                "protocol.surface_margin of their top; the grain is up to {dmax} d wide and "
+                "1 d higher per retry)", room=_g(room), box=_g(BOX_MARGIN_TOP), dmax=_g(dmax))
+        if pr.surface_every > 0 and pr.surface_margin >= h.wall_height - f.height:
+            bad("protocol.surface_margin", pr.surface_margin, "must be < hopper.wall_height - "
+                "fill.height = {room} d (the pile's surface would start within the margin of "
+                "the walls' top: the run would stop at its opening)",
+                room=_g(h.wall_height - f.height))
+
+    def mean_grain_mass(self) -> float:
+        """The mean grain mass [m] (1 unless grains.density is set)."""
+        return self.grains.density_() / float(unit_mean_mass_density(self.grains.p,
+                                                                     self.grains.mass_convention))
 
     # ------------------------------------------------------------ builders
     def contact_params(self):
@@ -524,6 +569,26 @@ class Config(BaseModel):
     def density(self) -> float:
         """The grain density in use (see :meth:`Grains.density_`)."""
         return self.grains.density_()
+
+
+#: the largest fill.ke_threshold, in units of the weight-scale energy m g d of a mean grain
+KE_THRESHOLD_MAX = 10.0
+#: retries of the reinsertion counted in its room (each 1 d higher: place_at_top)
+_REINSERT_RETRIES = 1
+
+
+def reinsertion_room(cfg) -> float:
+    """The largest ``protocol.insert_gap`` [d] that keeps a grain put back inside the box:
+    the box's top is :data:`~hopperjam.geometry.BOX_MARGIN_TOP` above the side walls'
+    height; the free surface may rise to within ``protocol.surface_margin`` of the
+    walls' top (beyond, the run stops; with ``surface_every = 0`` nothing stops it, and
+    no margin counts), the top of the highest wall particle is up to half a wall grain
+    (1 + p)/2 above the walls' height; the grain put back is up to (1 + p) d wide, its
+    centre half that above the gap, and each retry of a crowded spot 1 d higher."""
+    dmax = 1.0 + cfg.grains.p
+    pr = cfg.protocol
+    margin = pr.surface_margin if pr.surface_every > 0 else 0.0
+    return BOX_MARGIN_TOP + margin - dmax - float(_REINSERT_RETRIES)
 
 
 def _geometry_field(msg):
@@ -784,6 +849,48 @@ def config_markdown() -> str:
         "",
         "Examples: `configs/paper.toml` (the paper's parameters), `configs/quick.toml` (a small, "
         "fast case).",
+        "",
+        "## Physical bounds",
+        "",
+        "Values that are valid numbers but not physical are refused when the config is read, "
+        "with the field named, instead of running for minutes and failing late or succeeding "
+        "wrongly. Each bound and why it is what it is:",
+        "",
+        "- `hopper.D` >= (1 + `grains.p`) d, the largest grain diameter: a narrower orifice "
+        "lets no grain of the largest size through, so the flow stops as soon as one reaches "
+        "it (D = 0.3 d failed after the whole fill with \"flow did not restart after 10 arch "
+        "breaks\").",
+        "- `contact.skin` < (1 - `grains.p`) d, the smallest grain diameter: the Verlet list "
+        "holds the pairs closer than the skin; one a grain wide holds second neighbours too, "
+        "and the list, its rebuilds and every step grow with the skin's area, up to all "
+        "pairs (a skin of 1e6 d crawled).",
+        f"- `fill.ke_threshold` <= {_g(KE_THRESHOLD_MAX)} m g d (m the mean grain mass, "
+        "m g d the weight-scale energy): a grain that has fallen 1 d carries 1 m g d, so a "
+        "threshold above a few m g d is met by grains still falling and the fill reports "
+        "\"settled\" while they move (1e10 passed at 0.69 mgd a grain). The paper's is 1e-8 "
+        "mgd; values up to the bound serve tests that stop a fill at once.",
+        "- `output.gsd_every` >= `contact.dt`: frames are written at steps, so a shorter "
+        "period wrote a frame every step (92 MB in 0.2 tau for 116 grains). Before a run "
+        "starts its trajectory, the frames it will write (to `run.max_time`, else at least 100) "
+        "are checked against the free space on the disk.",
+        "- `protocol.insert_gap` <= `geometry.BOX_MARGIN_TOP` (5 d) + `protocol.surface_margin` "
+        "- (1 + `grains.p`) d - 1 d (3.85 d with the defaults; the margin counts as 0 with "
+        "`surface_every = 0`): a grain is put back with its centre `insert_gap` + r above the "
+        "free surface, which may rise to within `surface_margin` of the side walls' top "
+        "(half a wall grain above `wall_height`) before the run stops, and 1 d higher for "
+        "each retry; the box ends 5 d above the walls, and a grain placed above it stops "
+        "the run at the first reinsertion (insert_gap = 1e6 did).",
+        "- `protocol.surface_margin` < `hopper.wall_height` - `fill.height` (where "
+        "`surface_every` > 0): the pile's surface starts near `fill.height`, so a larger "
+        "margin stops the run at its opening.",
+        "- Memory: the fill (and the run after it) must fit in the available memory, counted "
+        "as 4 KiB for every particle (grains, the side walls, the bottom row, the plugs and "
+        "the columns that extend the walls over the dilute packing during the fill), 32 B "
+        "for each cell of the neighbour search's grid over the box (cells 2 r_max + skin "
+        "wide: the box is `wall_height` + 5 d + `exit_depth` tall) and the neighbour list's "
+        "pairs beyond 8 a particle (a wider skin): `hopper.wall_height` or `exit_depth` = 1e9 "
+        "passed a check that counted the grains only and asked for a 6.5 GiB array. The line "
+        "names the field behind the largest part.",
         "",
     ]
     fields = {(f.alias or k): f for k, f in Config.model_fields.items()}

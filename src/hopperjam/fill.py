@@ -276,21 +276,89 @@ def available_memory():
     return None
 
 
-def check_memory(hopper, fill_height, packing_fraction):
-    """GeometryError, one line, where the fill of ``hopper`` to ``fill_height`` [d]
-    would not fit in the available memory (it ended in a MemoryError traceback, or
-    swapped): for a command to refuse it before it says it starts."""
-    _check_memory(n_grains_for_height(hopper, float(fill_height), packing_fraction), hopper,
-                  float(fill_height))
+def check_memory(hopper, fill_height, packing_fraction, *, skin=0.1, dilute_spacing=1.25):
+    """GeometryError, one line naming the field that makes the case large, where the fill
+    of ``hopper`` to ``fill_height`` [d] would not fit in the available memory
+    (:func:`memory_estimate`: grains, walls, plugs, the cell grid, the neighbour
+    buffers; it ended in a MemoryError traceback, or swapped): for a command to refuse it
+    before it says it starts."""
+    n = n_grains_for_height(hopper, float(fill_height), packing_fraction)
+    _check_memory(n, hopper, float(fill_height), skin=skin, dilute_spacing=dilute_spacing)
 
 
-def _check_memory(n, hopper, H):
+#: the memory [bytes] of one cell of the neighbour search's grid (its count and start
+#: offsets, int64, and the counting sort's share)
+BYTES_PER_CELL = 32
+#: the memory [bytes] of one listed pair beyond those BYTES_PER_GRAIN counts (8 per
+#: particle): the pair's ids, shear history, force buffers and constants
+BYTES_PER_PAIR = 96
+
+
+def memory_estimate(hopper, n_grains, *, skin=0.1, dilute_spacing=1.25) -> dict:
+    """The memory [bytes] a fill of ``n_grains`` grains in ``hopper`` (and the run after
+    it) takes, by part: ``grains``, ``walls`` (the side walls, the bottom row and the
+    plugs, and the columns that extend the walls over the dilute packing during the
+    fill), each :data:`BYTES_PER_GRAIN` a particle (its arrays and its usual share of
+    the neighbour list); ``cells``: the neighbour search's grid over the fill's box
+    (cells 2 r_max + skin wide, :data:`BYTES_PER_CELL` each); ``pairs``: the neighbour
+    list beyond 8 pairs a particle, which a skin wider than the paper's 0.1 d asks for;
+    ``total``; and ``field``: the config field behind the largest part
+    (``fill.height``, ``hopper.wall_height``, ``hopper.exit_depth``, ``hopper.width``
+    or ``contact.skin``). Counts from the geometry alone, nothing allocated."""
+    p = hopper.p
+    dmax, dmin = 1.0 + p, 1.0 - p
+    width, wh, depth = float(hopper.width), float(hopper.wall_height), float(hopper.exit_depth)
+    s = float(dilute_spacing) * dmax
+    ncols = max(1.0, math.floor(max(width - dmax - (s - dmax), 0.0) / s) + 1.0)
+    lattice_top = 0.5 * dmin + dmax + (float(n_grains) / ncols) * s
+    walls = 2.0 * (math.floor(wh / dmax) + 1.0) + width / dmin
+    walls += hopper.n_orifices * (hopper.D + dmin) / (0.98 * dmin)
+    ext = 2.0 * max(0.0, lattice_top + dmax - wh) / dmax
+    top = max(wh + 5.0, lattice_top + dmax + 5.0)  # (the box: geometry.BOX_MARGIN_TOP...)
+    cell = dmax + float(skin)
+    box_w = width + 2.0 * dmax + 4.0
+    cells = max(1.0, box_w / cell) * max(1.0, (depth + top) / cell)
+    n_all = float(n_grains) + walls + ext
+    # pairs within (d + skin) of each other: about 8 a particle at the paper's skin, more
+    # as the skin's annulus grows
+    per = 8.0 * ((dmax + float(skin)) / (dmax + 0.1)) ** 2
+    parts = dict(grains=float(n_grains) * BYTES_PER_GRAIN, walls=(walls + ext) * BYTES_PER_GRAIN,
+                 cells=cells * BYTES_PER_CELL,
+                 pairs=max(0.0, per - 8.0) * n_all * BYTES_PER_PAIR)
+    big = max(parts, key=parts.get)
+    if big == "grains":
+        field = "fill.height"
+    elif big == "walls":
+        field = "hopper.wall_height" if wh >= lattice_top else "fill.height"
+    elif big == "cells":
+        field = ("hopper.exit_depth" if depth > top else
+                 "hopper.wall_height" if top > box_w else "hopper.width")
+    else:
+        field = "contact.skin"
+    return dict(parts, total=sum(parts.values()), field=field, particles=n_all,
+                n_cells=cells)
+
+
+def _check_memory(n, hopper, H, *, skin=0.1, dilute_spacing=1.25):
     avail = available_memory()
-    if avail is not None and n * BYTES_PER_GRAIN > avail:
-        raise GeometryError(
-            f"fill.height = {H:g} in hopper.width = {hopper.width:g}: {n:.3g} grains, about "
-            f"{n * BYTES_PER_GRAIN / 2 ** 30:.3g} GiB of memory, more than the "
-            f"{avail / 2 ** 30:.3g} GiB available here")
+    if avail is None:
+        return
+    est = memory_estimate(hopper, n, skin=skin, dilute_spacing=dilute_spacing)
+    if est["total"] <= avail:
+        return
+    gib = est["total"] / 2 ** 30
+    tail = f"more than the {avail / 2 ** 30:.3g} GiB available here"
+    field = est["field"]
+    if field == "fill.height" and est["grains"] >= est["walls"]:
+        raise GeometryError(f"fill.height = {H:g} in hopper.width = {hopper.width:g}: {n:.3g} "
+                            f"grains, about {gib:.3g} GiB of memory, {tail}")
+    value = {"fill.height": H, "hopper.wall_height": hopper.wall_height,
+             "hopper.exit_depth": hopper.exit_depth, "hopper.width": hopper.width,
+             "contact.skin": skin}[field]
+    raise GeometryError(
+        f"{field} = {value:g}: the case takes about {gib:.3g} GiB of memory ({n:.3g} grains, "
+        f"{est['particles'] - n:.3g} wall and plug particles, a cell grid of "
+        f"{est['n_cells']:.3g} cells, the neighbour lists), {tail}")
 
 
 def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactParams(),
@@ -349,7 +417,7 @@ def fill(hopper: Hopper, fill_height: float, *, params: ContactParams = ContactP
     n = n_grains_for_height(hopper, H, packing_fraction)
     if n < 1:
         raise GeometryError(f"fill.height = {H:g}: gives no grains")
-    _check_memory(n, hopper, H)
+    _check_memory(n, hopper, H, skin=params.skin, dilute_spacing=dilute_spacing)
 
     start = _time.monotonic()  # the fill's wall time counts from here (set-up, compile)
     key = _partial_key(hopper, H, params, seed, convention, density, ke_threshold, t_max,

@@ -179,7 +179,8 @@ def check_partial_fill(cfg, hopper, out):
     had said it starts."""
     from .fill import check_memory, check_partial
 
-    check_memory(hopper, cfg.fill.height, cfg.fill.packing_fraction)
+    check_memory(hopper, cfg.fill.height, cfg.fill.packing_fraction, skin=cfg.contact.skin,
+                 dilute_spacing=cfg.fill.dilute_spacing)
     partial = Path(out) / PARTIAL_FILL
     if partial.is_file():
         try:
@@ -783,6 +784,69 @@ def check_before_resume(out: Path, run_id):
         raise StoredFileError(db, f"{msg}; --resume {out} refused, nothing written")
 
 
+#: the bytes of one particle in one trajectory frame (GSD: position, velocity, diameter,
+#: mass, inertia, type, with room to spare) and of one frame's own entries
+TRAJECTORY_BYTES_PER_PARTICLE = 100
+TRAJECTORY_BYTES_PER_FRAME = 2048
+#: the frames a trajectory must find room for where the run's length is not known
+#: (no run.max_time)
+TRAJECTORY_MIN_FRAMES = 100
+
+
+def check_trajectory_room(cfg, out: Path, duration=None):
+    """UserError, one line naming ``output.gsd_every``, where the trajectory's expected
+    size does not fit in the free space of ``out``'s disk: its frames every
+    ``output.gsd_every`` tau for ``duration`` tau (default ``run.max_time``; unknown:
+    :data:`TRAJECTORY_MIN_FRAMES` frames) of about the fill's particles (grains, walls
+    and plugs), :data:`TRAJECTORY_BYTES_PER_PARTICLE` bytes each. Nothing is written."""
+    import math
+
+    g = cfg.output.gsd_every
+    if g is None:
+        return
+    from .fill import memory_estimate
+
+    hopper = cfg.hopper()
+    n = memory_estimate(hopper, cfg.fill_grains(), skin=cfg.contact.skin,
+                        dilute_spacing=cfg.fill.dilute_spacing)["particles"]
+    duration = cfg.run.max_time if duration is None else duration
+    frames = (TRAJECTORY_MIN_FRAMES if duration is None
+              else max(1, math.ceil(max(0.0, duration) / g) + 1))
+    need = frames * (n * TRAJECTORY_BYTES_PER_PARTICLE + TRAJECTORY_BYTES_PER_FRAME)
+    q = Path(out)
+    while not q.exists():
+        q = q.parent
+    free = shutil.disk_usage(q).free
+    if need > free:
+        span = (f"{duration:g} tau of discharge" if duration is not None else
+                f"at least {frames} frames (no run.max_time)")
+        raise UserError(f"output.gsd_every = {g:g}: the trajectory would take about "
+                        f"{need / 2 ** 30:.3g} GiB ({frames:.3g} frames of {n:.3g} particles for "
+                        f"{span}), more than the {free / 2 ** 30:.3g} GiB free on the disk of "
+                        f"{out}: raise output.gsd_every or free some space")
+
+
+def _discharge_left(out: Path, run_id, max_run):
+    """The discharge time [tau] a resumed run has left of ``max_run`` (its checkpoint's
+    time less its fill's), or ``max_run`` where either is unknown."""
+    from .store import connect_read
+
+    if max_run is None:
+        return None
+    try:
+        con = connect_read(out / RESULTS)
+        try:
+            row = con.execute("SELECT time FROM checkpoints WHERE run_id = ?",
+                              (run_id,)).fetchone()
+        finally:
+            con.close()
+        if row is None or not (out / FILL_CHECKPOINT).is_file():
+            return max_run
+        return max(0.0, max_run - (float(row[0]) - fill_time(out / FILL_CHECKPOINT)))
+    except Exception:  # (a damaged file: the resume's own checks say what is wrong)
+        return max_run
+
+
 def mark_failed(store, run_id):
     """Set the run's status to failed if the database takes the write (the error that
     stopped the run, a full disk say, is the one to report)."""
@@ -1032,6 +1096,9 @@ class Run:
             fill_ck = out / FILL_CHECKPOINT
             conf = out / CONFIG_FILE
             cfg_path = self.config_path
+            # the trajectory's frames against the disk's free space, before anything
+            check_trajectory_room(cfg, out, _discharge_left(out, run_id, max_run) if resume
+                                  else max_run)
 
             def keep_config():
                 if cfg_path is None or not (conf.is_file() and os.path.samefile(cfg_path, conf)):

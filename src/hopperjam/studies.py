@@ -502,7 +502,9 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                             try:
                                 c = parse_config(cfg)
                                 # (GeometryError: the fill too large for this memory)
-                                check_memory(c.hopper(), c.fill.height, c.fill.packing_fraction)
+                                check_memory(c.hopper(), c.fill.height, c.fill.packing_fraction,
+                                             skin=c.contact.skin,
+                                             dilute_spacing=c.fill.dilute_spacing)
                             except (ConfigError, GeometryError) as e:
                                 raise StudyError(f"study error: {where}: {e}") from None
                             if c.protocol.open_orifices is not None:
