@@ -36,7 +36,7 @@ import numpy as np
 
 from .engine import ContactParams, Engine
 from .errors import CheckpointError
-from .state import PER_PARTICLE, Contacts, State
+from .state import GRAIN, PER_PARTICLE, Contacts, State
 
 FORMAT = "hopperjam-checkpoint"
 #: 2: a checksum of the contents and the physics they were made with (version 1, with
@@ -187,7 +187,7 @@ _POSITIVE = ("radius", "mass", "inertia")
 def _impossible(data) -> str | None:
     """What makes a checkpoint's state impossible (a sentence), or None: arrays of
     unequal lengths, non-finite values, non-positive radii, masses or moments of inertia,
-    negative inverse masses, unknown kinds, particles outside the box, a negative step."""
+    negative inverse masses, unknown kinds, grains outside the box, a negative step."""
     n = data["state.x"].shape[0] if data["state.x"].ndim == 1 else -1
     for k in PER_PARTICLE:
         a = data[f"state.{k}"]
@@ -216,11 +216,12 @@ def _impossible(data) -> str | None:
     bad = (kind < 0) | (kind > 2)
     if bad.any():
         return f"{int(bad.sum())} particles of an unknown kind"
+    # (the grains: a frozen particle may lie outside the box, as the engine allows)
     x, z = data["state.x"], data["state.z"]
-    out = (x < box[0]) | (x > box[1]) | (z < box[2]) | (z > box[3])
+    out = (kind == GRAIN) & ((x < box[0]) | (x > box[1]) | (z < box[2]) | (z > box[3]))
     if out.any():
         i = int(np.flatnonzero(out)[0])
-        return (f"{int(out.sum())} particles outside the box {box.tolist()} (the first at "
+        return (f"{int(out.sum())} grains outside the box {box.tolist()} (the first at "
                 f"x = {x[i]:.6g} d, z = {z[i]:.6g} d)")
     if np.unique(data["state.pid"]).size != n:
         return "particle ids (pid) repeated"
