@@ -464,25 +464,25 @@ def engine_kind(kind, cfg, world) -> str:
 # ------------------------------------------------------------------- the folder
 def runs_in(db: Path) -> list:
     """(run_id, name) of every run in the results database ``db``, by run_id; [] for no
-    file or no run (read only); a file that is not one is a UserError."""
+    file, an empty one or no run (read only); a file that is not one, or not of this
+    schema (:func:`hopperjam.store.check_database`: its tables and columns; SQLite's
+    quick check is left to the opens that read the rows) is a UserError."""
     import sqlite3
 
-    from .store import connect_read
+    from .store import check_database, connect_read
 
     if not db.exists():
         return []
     try:
         con = connect_read(db)
         try:
-            has = con.execute("SELECT name FROM sqlite_master WHERE type='table' AND name='runs'"
-                              ).fetchone()
-            if not has:
+            if check_database(con, db, quick=False) is None:
                 return []
             rows = con.execute("SELECT run_id, name FROM runs ORDER BY run_id").fetchall()
         finally:
             con.close()
     except sqlite3.DatabaseError as e:
-        raise UserError(f"{db}: not a results database ({e})") from None
+        raise UserError(f"{db}: not a results database ({' '.join(str(e).split())})") from None
     return [(int(r), n) for r, n in rows]
 
 

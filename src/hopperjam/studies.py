@@ -346,11 +346,62 @@ class _Errs:
         return self._e
 
 
+#: the most points a study may have (its point count is computed before any is made: a
+#: spec of 10^7 points hung without a word while they were made); the paper's has 88
+MAX_POINTS = 10000
+
+
+def _n_values(v) -> int:
+    """How many values a list or a :class:`Range` holds, without making them."""
+    if isinstance(v, Range):
+        return int(math.floor((v.stop - v.start) / v.step + 1e-9)) + 1
+    return len(v)
+
+
+def series_points(s: Series) -> int:
+    """The number of points series ``s`` expands to (D x (1 for each single orifice, the
+    w values for each n_orifices >= 2) x mu x seeds), counted without making them."""
+    per_n = sum(1 if n == 1 else _n_values(s.w) for n in s.n_orifices)
+    mus = 1 if s.mu is None else _n_values(s.mu)
+    return _n_values(s.D) * per_n * mus * len(s.seeds)
+
+
+def point_count(spec: StudySpec) -> int:
+    """The number of points of the study (before any duplicate is refused), counted
+    without expanding them."""
+    return sum(series_points(s) for s in spec.series)
+
+
+def check_point_count(spec: StudySpec, path=None):
+    """StudyError, one line, for a series that gives no points (an empty list: ``D =
+    []``, ``seeds = []``, ...) or a study of more than :data:`MAX_POINTS` points (with
+    its count)."""
+    where = f" (in {path})" if path else ""
+    for i, s in enumerate(spec.series):
+        if series_points(s) == 0:
+            empty = [k for k in ("D", "n_orifices", "seeds", "mu", "w")
+                     if getattr(s, k) is not None and _n_values(getattr(s, k)) == 0
+                     and (k != "w" or any(n > 1 for n in s.n_orifices))]
+            what = empty[0] if empty else "D"
+            raise StudyError(f"study error: series[{i}].{what} = []: the series ({s.name}) "
+                             f"has no points{where}", field=f"series[{i}].{what}", path=path)
+    n = point_count(spec)
+    if n > MAX_POINTS:
+        parts = ", ".join(f"{s.name}: {series_points(s)}" for s in spec.series)
+        raise StudyError(f"study error: {n} points ({parts}), more than the limit of "
+                         f"{MAX_POINTS} points a study may have{where}", field="series",
+                         path=path)
+
+
 def parse_study(data: dict, path=None) -> StudySpec:
+    """A validated :class:`StudySpec` (its point count checked: :func:`check_point_count`);
+    raises :class:`StudyError`."""
     try:
-        return StudySpec.model_validate(data)
+        spec = StudySpec.model_validate(data)
     except ValidationError as e:
         raise _spec_error(e, path) from None
+    check_point_count(spec, path)
+    return spec
 
 
 def load_study(path) -> tuple[StudySpec, Path]:
@@ -1239,21 +1290,17 @@ class Study:
 
     # --------------------------------------------------------------- set-up
     def prepare(self):
-        """Write the study folder (idempotent): spec copy, per-point config and meta."""
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "points").mkdir(exist_ok=True)
-        (self.out / "fills").mkdir(exist_ok=True)
-        if self.spec_path is not None:
-            write_atomic(self.out / "study.toml", self.spec_path.read_text())
+        """Write the study folder (idempotent): spec copy, per-point config and meta.
+        Every point is checked first (one run with other settings than the spec now gives
+        refuses the study: a StudyError), so that a refused study changes nothing in the
+        folder; then the files are written."""
+        plans = []
         for p in self.points:
             d = self.pdir(p)
-            d.mkdir(exist_ok=True)
             cfg = json.loads(json.dumps(p.config))
             cfg["run"]["fill_checkpoint"] = str((self.fdir(p) / "fill.ckpt.npz").resolve())
-            if not (d / "config.toml").exists():
-                write_atomic(d / "config.toml", dumps_toml(cfg))
-            else:  # keep the current chunk target; refresh the rest of [run]
-                old = tomllib.loads((d / "config.toml").read_text())
+            if (d / "config.toml").exists():  # keep the current chunk target; refresh the
+                old = tomllib.loads((d / "config.toml").read_text())  # rest of [run]
                 cfg["run"]["n_avalanches"] = old.get("run", {}).get("n_avalanches",
                                                                    cfg["run"]["n_avalanches"])
                 phys_old = {k: old.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
@@ -1262,11 +1309,19 @@ class Study:
                         json.dumps(phys_new, sort_keys=True, default=str) and \
                         (d / RESULTS).exists():
                     raise StudyError(f"study error: {d}: the point was run with other settings "
-                                     f"(the spec or the base config changed); use another --out")
-                write_atomic(d / "config.toml", dumps_toml(cfg))
+                                     f"(the spec or the base config changed); use another --out "
+                                     f"(nothing in {self.out} was changed)")
+            plans.append((p, d, cfg))
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "points").mkdir(exist_ok=True)
+        (self.out / "fills").mkdir(exist_ok=True)
+        if self.spec_path is not None:
+            write_atomic(self.out / "study.toml", self.spec_path.read_text())
+        for p, d, cfg in plans:
+            d.mkdir(exist_ok=True)
+            write_atomic(d / "config.toml", dumps_toml(cfg))
             write_atomic(d / "point.json", json.dumps(p.meta(), indent=1))
-            fd = self.fdir(p)
-            fd.mkdir(exist_ok=True)
+            self.fdir(p).mkdir(exist_ok=True)
         self._write_index()
 
     def _write_index(self, results=None):
