@@ -261,21 +261,21 @@ class Store:
         self.db = sqlite3.connect(self.path, timeout=60.0)
         try:
             self.version = check_database(self.db, self.path, quick=quick_check)
-            self._init_schema(new=self.version is None)
+            self._init_schema()
         except BaseException:
             self.db.close()
             raise
         self.version = SCHEMA_VERSION
 
     @_writes
-    def _init_schema(self, new):
-        """A new database (no tables): the schema, in one transaction (a kill meanwhile
-        leaves no half schema). An existing one, checked: WAL mode and full syncs; one of
-        no version gets what the code of 2026-12 may not have made (the surface table, its
-        ``columns``) and the version."""
+    def _init_schema(self):
+        """A new database (no tables, ``self.version`` None): the schema, in one
+        transaction (a kill meanwhile leaves no half schema). An existing one, checked:
+        WAL mode and full syncs; one of no version gets what the code of 2026-12 may not
+        have made (the surface table, its ``columns``) and the version."""
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
-        if new:
+        if self.version is None:
             self.db.executescript(f"BEGIN; {SCHEMA} PRAGMA user_version = {SCHEMA_VERSION}; "
                                   f"COMMIT;")
             return
