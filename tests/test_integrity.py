@@ -493,36 +493,57 @@ def test_a_refused_study_run_changes_nothing_in_its_folder(tmp_path, capsys):
 
 
 # ------------------------------------------------------------ random configs
-def _random_config(draw):
-    from hypothesis import strategies as st
-
-    p = draw(st.sampled_from([0.0, 0.15, 0.3]))
-    width = draw(st.floats(6.0, 14.0))
-    height = draw(st.floats(2.0, 8.0))
-    wall = height + draw(st.floats(-1.0, 8.0))
+#: the fields the random configs vary: (strategy of values within the bounds, of values
+#: outside them), given the grains' p, the fill height and the wall height
+def _fields(st, p, height, wall):
+    dmax, dmin = 1.0 + p, 1.0 - p
     return {
-        "grains": {"p": p},
-        "contact": {"kn": 2e5, "dt": draw(st.sampled_from([5e-5, 1e-3])),
-                    "skin": draw(st.sampled_from([0.05, 0.3, 0.8, 2.0, 1e6]))},
-        "hopper": {"width": width, "wall_height": wall,
-                   "D": draw(st.sampled_from([0.3, 1.0, 1.2, 2.5, 4.0])),
-                   "exit_depth": draw(st.sampled_from([3.0, 10.0, 1e9]))},
-        "fill": {"height": height, "seed": draw(st.integers(0, 5)),
-                 "ke_threshold": draw(st.sampled_from([1e-8, 1e-3, 5.0, 1e10]))},
-        "output": {} if draw(st.booleans()) else {
-            "gsd_every": draw(st.sampled_from([1e-7, 5e-5, 0.5]))},
-        "protocol": {"insert_gap": draw(st.sampled_from([0.0, 0.5, 3.0, 5.0, 1e6])),
-                     "surface_margin": draw(st.sampled_from([0.0, 1.0, 20.0]))},
+        "hopper.D": (st.floats(dmax + 0.01, 4.0), st.floats(0.05, dmax - 0.01)),
+        "contact.skin": (st.floats(0.02, 0.5), st.floats(dmin, 1e6)),
+        "contact.dt": (st.just(5e-5), st.floats(1e-3, 0.1)),
+        "hopper.exit_depth": (st.floats(5.5, 12.0), st.floats(1e8, 1e10)),
+        "fill.ke_threshold": (st.floats(1e-9, 5.0), st.floats(20.0, 1e12)),
+        "output.gsd_every": (st.one_of(st.none(), st.floats(5e-5, 1.0)),
+                             st.floats(1e-9, 4.9e-5)),
+        "protocol.insert_gap": (st.floats(0.0, 2.5), st.floats(4.0, 1e6)),
+        "protocol.surface_margin": (st.floats(0.0, 1.0), st.floats(wall - height, 50.0)),
+        "hopper.wall_height": (st.just(wall), st.floats(0.5, height + 1.9)),
     }
 
 
-def test_random_configs_are_run_or_refused_in_one_line(monkeypatch):
-    """Each random config (within and outside the bounds) is either refused with one
-    line (a HopperjamError: the config's bounds, the geometry, the memory estimate
-    against 1 GiB) or accepted, and then its fill runs a few steps."""
-    hypothesis = pytest.importorskip("hypothesis")
-    from hypothesis import HealthCheck, given, settings
+def _random_config_draw(draw):
+    """(config dict, the fields drawn outside their bounds): a hopper 6-14 d wide filled
+    2-8 d, walls 2.5-8 d above the fill; each field within its bounds, or (for up to
+    two fields drawn at random) outside them."""
     from hypothesis import strategies as st
+
+    p = draw(st.sampled_from([0.0, 0.15, 0.3]))
+    height = draw(st.floats(2.0, 8.0))
+    wall = height + draw(st.floats(2.5, 8.0))
+    fields = _fields(st, p, height, wall)
+    bad = draw(st.sets(st.sampled_from(sorted(fields)), max_size=2))
+    v = {k: draw(fields[k][1] if k in bad else fields[k][0]) for k in fields}
+    out = {} if v["output.gsd_every"] is None else {"gsd_every": v["output.gsd_every"]}
+    cfg = {
+        "grains": {"p": p},
+        "contact": {"kn": 2e5, "dt": v["contact.dt"], "skin": v["contact.skin"]},
+        "hopper": {"width": draw(st.floats(6.0, 14.0)), "wall_height": v["hopper.wall_height"],
+                   "D": v["hopper.D"], "exit_depth": v["hopper.exit_depth"]},
+        "fill": {"height": height, "seed": draw(st.integers(0, 5)),
+                 "ke_threshold": v["fill.ke_threshold"]},
+        "output": out,
+        "protocol": {"insert_gap": v["protocol.insert_gap"],
+                     "surface_margin": v["protocol.surface_margin"]},
+    }
+    return cfg, bad
+
+
+def test_random_configs_are_run_or_refused_in_one_line(monkeypatch):
+    """Each random config is refused with one line (a HopperjamError: the config's
+    bounds, the geometry, the memory estimate against 1 GiB) where a field is outside
+    its bounds, and otherwise accepted, its fill then run a few steps."""
+    pytest.importorskip("hypothesis")
+    from hypothesis import HealthCheck, given, settings
 
     from hopperjam import fill as F
     from hopperjam.config import load_config
@@ -534,9 +555,9 @@ def test_random_configs_are_run_or_refused_in_one_line(monkeypatch):
 
     @settings(max_examples=40, deadline=None, derandomize=True, database=None,
               suppress_health_check=list(HealthCheck))
-    @given(st.data())
-    def check(data):
-        cfg_dict = data.draw(st.composite(lambda draw: _random_config(draw))())
+    @given(_random_config())
+    def check(drawn):
+        cfg_dict, bad = drawn
         try:
             cfg = load_config(cfg_dict)
             hopper = cfg.hopper()
@@ -544,8 +565,10 @@ def test_random_configs_are_run_or_refused_in_one_line(monkeypatch):
                            skin=cfg.contact.skin, dilute_spacing=cfg.fill.dilute_spacing)
         except HopperjamError as e:
             assert "\n" not in str(e) and str(e).strip(), repr(e)
+            assert bad, f"refused, all fields within their bounds: {e} ({cfg_dict})"
             seen["refused"] += 1
             return
+        assert not bad, f"accepted with {sorted(bad)} outside their bounds: {cfg_dict}"
         steps = 20
         res = F.fill(hopper, cfg.fill.height, **dict(fill_settings(cfg),
                                                     t_max=steps * cfg.contact.dt,
@@ -554,5 +577,10 @@ def test_random_configs_are_run_or_refused_in_one_line(monkeypatch):
         seen["ran"] += 1
 
     check()
-    assert seen["refused"] and seen["ran"], seen
-    del hypothesis
+    assert seen["refused"] >= 5 and seen["ran"] >= 5, seen
+
+
+def _random_config():
+    from hypothesis import strategies as st
+
+    return st.composite(_random_config_draw)()

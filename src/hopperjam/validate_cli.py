@@ -214,6 +214,7 @@ def _avalanche_store(path, locks) -> Path:
     :func:`hopperjam.lock.file_lock`) is taken into the ExitStack ``locks`` first."""
     import sqlite3
 
+    from .errors import StoredFileError
     from .lock import file_lock
     from .store import Store
 
@@ -233,8 +234,9 @@ def _avalanche_store(path, locks) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
         locks.enter_context(file_lock(path, f"validate --store {path}"))
         Store(path).close()
-    except sqlite3.DatabaseError as e:
-        raise UserError(f"validate --store {path}: not a results database ({e})") from None
+    except (sqlite3.DatabaseError, StoredFileError) as e:  # (StoredFileError: its checks)
+        why = getattr(e, "reason", None) or f"not a results database ({e})"
+        raise UserError(f"validate --store {path}: {why}") from None
     # a run's or a profile's database (DIR/results.sqlite): its folder's commands take
     # the last run there as theirs, so the points' runs must not land in it
     if any(not name.startswith(POINT_PREFIX) for _, name in _runs_in(path)):
