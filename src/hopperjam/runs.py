@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 
 from .errors import Interrupted, UserError
-from .outpaths import check_output_folder, naming, save_atomic, write_atomic
+from .outpaths import check_output_folder, durable_replace, naming, save_atomic, write_atomic
 
 # ------------------------------------------------------------------ the folder's names
 #: the config the run was made with
@@ -178,7 +178,8 @@ def check_partial_fill(cfg, hopper, out):
     had said it starts."""
     from .fill import check_memory, check_partial
 
-    check_memory(hopper, cfg.fill.height, cfg.fill.packing_fraction)
+    check_memory(hopper, cfg.fill.height, cfg.fill.packing_fraction, skin=cfg.contact.skin,
+                 dilute_spacing=cfg.fill.dilute_spacing)
     partial = Path(out) / PARTIAL_FILL
     if partial.is_file():
         try:
@@ -192,9 +193,10 @@ def partial_time(path) -> float:
     from .checkpoint import blob_summary
 
     try:
-        return blob_summary(Path(path).read_bytes())["time"]
-    except (ValueError, KeyError, EOFError) as e:  # (numpy: a file that is not an .npz)
-        raise UserError(f"{path}: not a readable partial fill ({' '.join(str(e).split())}); "
+        return blob_summary(Path(path).read_bytes(), path)["time"]
+    except (ValueError, KeyError, EOFError) as e:  # (CheckpointError: a ValueError)
+        why = getattr(e, "reason", None) or " ".join(str(e).split())
+        raise UserError(f"{path}: not a readable partial fill ({why}); "
                         f"delete it to start the fill again") from None
 
 
@@ -293,11 +295,56 @@ def write_fill_outputs(out: Path, cfg_path: Path, res, config_text, wall):
             else:
                 Path(tmps[CONFIG_FILE]).write_text(config_text)
         for k in finals:
-            os.replace(tmps[k], finals[k])
+            durable_replace(tmps[k], finals[k])
     finally:
         for p in tmps.values():
             if p.exists():
                 p.unlink()
+
+
+#: the config field of each entry of a checkpoint's physics (:func:`check_fill_physics`)
+_PHYSICS_FIELDS = {"p": "grains.p", "convention": "grains.mass_convention",
+                   "density": "grains.density", "params": "contact", "hopper": "hopper"}
+
+
+def physics_difference(physics, cfg):
+    """The first difference between the physics a checkpoint was made with (its
+    ``physics`` entry, :func:`hopperjam.checkpoint.physics_of`) and ``cfg``'s: (config
+    field, the checkpoint's value, the config's), or None. The geometry is the hopper's
+    (``hopper.D``, ``hopper.width``, ... ; its ``p`` is ``grains.p``), the contact law
+    ``contact.kn`` etc. (their resolved values: an unset ``kt`` is 2/7 ``kn``)."""
+    hop = cfg.geometry().as_dict()
+    want = {"p": float(cfg.grains.p), "convention": cfg.grains.mass_convention,
+            "density": float(cfg.density), "params": cfg.contact_params().as_dict(),
+            "hopper": hop}
+    have = physics or {}
+    for key, field in _PHYSICS_FIELDS.items():
+        a, b = have.get(key), want[key]
+        if isinstance(b, dict):
+            a = a if isinstance(a, dict) else {}
+            for k in b:
+                va, vb = a.get(k), b[k]
+                if isinstance(va, list) or isinstance(vb, (list, tuple)):
+                    va = None if va is None else [float(v) for v in va]
+                    vb = None if vb is None else [float(v) for v in vb]
+                if va != vb:
+                    name = "grains.p" if (key, k) == ("hopper", "p") else f"{field}.{k}"
+                    return name, va, vb
+        elif a != b:
+            return field, a, b
+    return None
+
+
+def check_fill_physics(path, physics, cfg, what=None):
+    """UserError, one line, unless the fill checkpoint ``path`` was made with ``cfg``'s
+    geometry, contact law and grains (:func:`physics_difference`): a fill of another
+    hopper or contact law would be run, and stored, under this config's settings."""
+    d = physics_difference(physics, cfg)
+    if d is not None:
+        key, va, vb = d
+        what = what or f"{path}"
+        raise UserError(f"{what}: the fill was made for other physics: {key} = {va!r} there, "
+                        f"{vb!r} in this config")
 
 
 def settled_fill_for(fill_ck: Path, cfg) -> bool:
@@ -309,22 +356,24 @@ def settled_fill_for(fill_ck: Path, cfg) -> bool:
     from .config import loads_config
 
     try:
-        extra = blob_summary(fill_ck.read_bytes())["extra"]
+        summary = blob_summary(fill_ck.read_bytes(), fill_ck)
+        extra = summary["extra"]
         if not extra.get("settled") or not extra.get("config_text"):
             return False
         made = loads_config(extra["config_text"], path=f"{fill_ck} (its config)")
         compare_configs(made, cfg, PHYSICS, "")
+        check_fill_physics(fill_ck, summary["physics"], cfg)
     except (OSError, ValueError, KeyError, UserError):
         return False
     return True
 
 
 def fill_time(path) -> float:
-    """Simulated time [tau] of the state in a fill checkpoint."""
-    import numpy as np
+    """Simulated time [tau] of the state in a fill checkpoint (checked:
+    :func:`hopperjam.checkpoint.read_checkpoint`)."""
+    from .checkpoint import blob_summary
 
-    with np.load(path, allow_pickle=False) as f:
-        return float(f["time"])
+    return blob_summary(path)["time"]
 
 
 def load_engine(path, threads, *, quiet_threads, note=None):
@@ -343,7 +392,8 @@ def load_engine(path, threads, *, quiet_threads, note=None):
         except (KeyError, ValueError, OSError, EOFError) as e:
             if isinstance(e, FileNotFoundError):
                 raise
-            raise UserError(f"{path}: not a readable hopperjam checkpoint ({e})") from None
+            why = getattr(e, "reason", None) or " ".join(str(e).split())
+            raise UserError(f"{path}: not a readable hopperjam checkpoint ({why})") from None
     if not quiet_threads:
         for w in caught:
             note(f"hopperjam: warning: {' '.join(str(w.message).split())}")
@@ -413,25 +463,25 @@ def engine_kind(kind, cfg, world) -> str:
 # ------------------------------------------------------------------- the folder
 def runs_in(db: Path) -> list:
     """(run_id, name) of every run in the results database ``db``, by run_id; [] for no
-    file or no run (read only); a file that is not one is a UserError."""
+    file, an empty one or no run (read only); a file that is not one, or not of this
+    schema (:func:`hopperjam.store.check_database`: its tables and columns; SQLite's
+    quick check is left to the opens that read the rows) is a UserError."""
     import sqlite3
 
-    from .store import connect_read
+    from .store import check_database, connect_read
 
     if not db.exists():
         return []
     try:
         con = connect_read(db)
         try:
-            has = con.execute("SELECT name FROM sqlite_master WHERE type='table' AND name='runs'"
-                              ).fetchone()
-            if not has:
+            if check_database(con, db, quick=False) is None:
                 return []
             rows = con.execute("SELECT run_id, name FROM runs ORDER BY run_id").fetchall()
         finally:
             con.close()
     except sqlite3.DatabaseError as e:
-        raise UserError(f"{db}: not a results database ({e})") from None
+        raise UserError(f"{db}: not a results database ({' '.join(str(e).split())})") from None
     return [(int(r), n) for r, n in rows]
 
 
@@ -507,6 +557,293 @@ def attach_trajectory(run, cfg, out: Path, fresh):
     ops = run.sim.operations
     ops.insert(len(ops) - 1, w)
     return w
+
+
+# ------------------------------------------------------------------- integrity
+class Check(tuple):
+    """One check of :func:`verify`: a tuple (check, ok, message): the check's name
+    ("results database", "checkpoint", "avalanches", "exits", "times", ...), whether it
+    passed, and a sentence (what was found, or what is wrong)."""
+
+    def __new__(cls, check, ok, message):
+        return super().__new__(cls, (str(check), bool(ok), str(message)))
+
+    check = property(lambda self: self[0])
+    ok = property(lambda self: self[1])
+    message = property(lambda self: self[2])
+
+
+def run_checks(store, run_id) -> list:
+    """The checks of run ``run_id``'s rows in ``store`` (a :class:`~hopperjam.store.Store`)
+    against its checkpoint, as :class:`Check` tuples: the checkpoint (readable, its
+    checksum and state good, the row's step and time those of its state; or none, with
+    no rows either: a run that has not begun its discharge), the avalanches (numbered 0
+    .. n-1 for the checkpoint's n, each size the sum of its orifices'), the exits (each
+    avalanche's exit rows as many as its size, per orifice, and the unfinished
+    avalanche's those the checkpoint counts: no duplicated or lost rows) and the times
+    (no row later than the checkpoint). Reads only."""
+    import sqlite3
+
+    from .checkpoint import blob_summary
+    from .errors import CheckpointError, one_line
+
+    db = store.path
+    out = []
+
+    def q(sql):
+        return store.db.execute(sql, (run_id,)).fetchall()
+
+    try:
+        ck = store.checkpoint(run_id)
+        n_rows = {t: q(f"SELECT COUNT(*) FROM {t} WHERE run_id = ?")[0][0]
+                  for t in ("avalanches", "exits", "events")}
+    except sqlite3.DatabaseError as e:
+        return [Check("rows", False, f"{db}: not readable ({' '.join(str(e).split())})")]
+    if ck is None:
+        if any(n_rows.values()):
+            out.append(Check("checkpoint", False, (
+                f"{db}: no checkpoint of run {run_id}, but {n_rows['avalanches']} avalanches, "
+                f"{n_rows['exits']} exits and {n_rows['events']} events stored: rows that no "
+                f"saved state continues (was its checkpoint deleted?)")))
+        else:
+            out.append(Check("checkpoint", True, "none yet: the discharge has not begun, it "
+                                                 "starts from the fill"))
+        return out
+    step, t, blob = ck
+    try:
+        summary = blob_summary(blob, f"{db} (run {run_id}'s checkpoint)")
+    except CheckpointError as e:
+        return out + [Check("checkpoint", False, one_line(e))]
+    if (summary["step"], summary["time"]) != (step, t):
+        return out + [Check("checkpoint", False, (
+            f"{db}: run {run_id}'s checkpoint row says step {step}, t = {t!r} tau, its state "
+            f"is at step {summary['step']}, t = {summary['time']!r} tau"))]
+    out.append(Check("checkpoint", True, f"step {step}, t = {t:.4f} tau: checksum and state "
+                                         f"good"))
+    ds = summary["extra"].get("discharge") if isinstance(summary["extra"], dict) else None
+    if not isinstance(ds, dict):
+        return out + [Check("rows", False, f"{db}: run {run_id}'s checkpoint holds no "
+                                           f"discharge state")]
+    try:
+        n_av = int(ds["avalanche"])
+        open_exits = [int(v) for v in ds["av_exits"]]
+    except (KeyError, TypeError, ValueError):
+        return out + [Check("rows", False, f"{db}: run {run_id}'s checkpoint holds no "
+                                           f"discharge state")]
+    import json
+
+    av = q("SELECT idx, size, size_per_orifice FROM avalanches WHERE run_id = ? ORDER BY idx")
+    idx = [r[0] for r in av]
+    ok = idx == list(range(n_av))
+    bad = []
+    per = {}
+    for i, size, spo in av:
+        try:
+            spo = [int(v) for v in json.loads(spo)]
+        except (TypeError, ValueError):
+            spo = None
+        if spo is None or sum(spo) != size:
+            bad.append(i)
+        per[i] = spo
+    if not ok:
+        first = next((k for k, i in enumerate(idx) if i != k), min(len(idx), n_av))
+        out.append(Check("avalanches", False, (
+            f"{db}: {len(idx)} avalanche rows, its checkpoint has {n_av} avalanches (the "
+            f"rows differ from 0, 1, ... {n_av - 1} at row {first})")))
+    elif bad:
+        out.append(Check("avalanches", False, f"{db}: avalanche {bad[0]}'s size is not the "
+                                              f"sum of its orifices' ({len(bad)} such rows)"))
+    else:
+        out.append(Check("avalanches", True, f"{n_av} avalanches, as its checkpoint says"))
+    counts = {}
+    for a, o, c in q("SELECT avalanche, orifice, COUNT(*) FROM exits WHERE run_id = ? "
+                     "GROUP BY avalanche, orifice"):
+        counts.setdefault(int(a), {})[int(o)] = int(c)
+    want = {i: {o: c for o, c in enumerate(spo or []) if c} for i, spo in per.items()}
+    want[n_av] = {o: c for o, c in enumerate(open_exits) if c}
+    have_total = sum(sum(v.values()) for v in counts.values())
+    want_total = sum(sum(v.values()) for v in want.values())
+    wrong = [a for a in sorted(set(counts) | set(want)) if counts.get(a, {}) != want.get(a, {})]
+    if have_total != want_total or wrong:
+        a = wrong[0] if wrong else None
+        where = ("" if a is None else
+                 f"; avalanche {a}: {sum(counts.get(a, {}).values())} exit rows, "
+                 + (f"its size {sum(want[a].values())}" if a in want and a < n_av else
+                    f"the checkpoint counts {sum(want[a].values())} so far" if a == n_av else
+                    "an avalanche the checkpoint has not reached"))
+        out.append(Check("exits", False, (
+            f"{db}: {have_total} exit rows for avalanches summing to {want_total} (with the "
+            f"{sum(open_exits)} exits of the unfinished one): duplicated or lost rows{where}")))
+    else:
+        out.append(Check("exits", True, f"{have_total} exit rows, each counted once"))
+    late = []
+    for table, col in (("exits", "time"), ("events", "time"), ("avalanches", "end_time"),
+                       ("surface", "time")):
+        try:
+            m = q(f"SELECT MAX({col}) FROM {table} WHERE run_id = ?")[0][0]
+        except sqlite3.OperationalError:  # (a legacy database with no surface table)
+            continue
+        if m is not None and m > t + 1e-9:
+            late.append(f"{table}.{col} = {m:.6g}")
+    if late:
+        out.append(Check("times", False, f"{db}: rows later than its checkpoint (t = {t:.6g} "
+                                         f"tau): {', '.join(late)}"))
+    else:
+        out.append(Check("times", True, "no row later than the checkpoint"))
+    return out
+
+
+def verify(path) -> list:
+    """Check the run folder ``path`` before it is trusted; returns the checks as
+    :class:`Check` tuples (check, ok, message), in this order: the config
+    (``config.toml`` loads), the fill (``fill.ckpt.npz``: an intact checkpoint with its
+    checksum, a possible state and the config's geometry and contact law), the partial
+    fill (``fill.partial.npz``, if there is one), the results database (SQLite's quick
+    check, the schema: :func:`hopperjam.store.check_database`), its run, and the run's
+    rows against its checkpoint (:func:`run_checks`). Checks that cannot be made (no
+    database yet) are left out; one that fails stops those that depend on it. Reads
+    only: nothing in the folder is written. ``Run.discharge`` makes the same checks
+    before it resumes, and refuses (one line, nothing written) where one fails."""
+    import sqlite3
+
+    from .checkpoint import blob_summary
+    from .config import load_config
+    from .errors import HopperjamError, one_line
+    from .store import Store
+
+    d = Path(path)
+    if not d.is_dir():
+        return [Check("folder", False, f"{d}: no such folder")]
+    out = []
+    cfg = None
+    conf = d / CONFIG_FILE
+    if conf.is_file():
+        try:
+            cfg = load_config(conf)
+            out.append(Check("config", True, f"{conf} loads"))
+        except HopperjamError as e:
+            out.append(Check("config", False, one_line(e)))
+    fill_ck = d / FILL_CHECKPOINT
+    if fill_ck.is_file():
+        try:
+            sm = blob_summary(fill_ck)
+            if cfg is not None:
+                check_fill_physics(fill_ck, sm["physics"], cfg)
+            out.append(Check("fill", True, f"{fill_ck}: checksum and state good"
+                                           + (", the config's physics" if cfg else "")))
+        except (HopperjamError, OSError) as e:
+            out.append(Check("fill", False, one_line(e)))
+    part = d / PARTIAL_FILL
+    if part.is_file():
+        try:
+            blob_summary(part)
+            out.append(Check("partial fill", True, f"{part}: checksum and state good"))
+        except (HopperjamError, OSError) as e:
+            out.append(Check("partial fill", False, one_line(e)))
+    db = d / RESULTS
+    if not db.is_file():
+        out.append(Check("results database", True, f"none yet ({db}): no run has started"))
+        return out
+    try:
+        store = Store(db, read_only=True)
+    except (HopperjamError, OSError, sqlite3.DatabaseError) as e:
+        return out + [Check("results database", False, one_line(e))]
+    try:
+        out.append(Check("results database", True,
+                         f"{db}: SQLite's quick check passes, schema version {store.version}"))
+        try:
+            runs = store.db.execute("SELECT run_id, name FROM runs ORDER BY run_id").fetchall()
+        except sqlite3.DatabaseError as e:
+            return out + [Check("run", False, f"{db}: not readable "
+                                              f"({' '.join(str(e).split())})")]
+        if not runs:
+            return out + [Check("run", True, f"{db} holds no run yet")]
+        run_id, name = runs[-1]
+        out.append(Check("run", True, f"run {run_id} ({name})"))
+        out += run_checks(store, run_id)
+    finally:
+        store.close()
+    return out
+
+
+def check_before_resume(out: Path, run_id):
+    """:func:`run_checks` of the run to resume, on a reader: a
+    :class:`~hopperjam.errors.StoredFileError` naming DIR/results.sqlite and the first
+    check that fails (the resume then writes nothing)."""
+    from .errors import StoredFileError
+    from .store import Store
+
+    db = out / RESULTS
+    with Store(db, read_only=True) as st:
+        bad = [c for c in run_checks(st, run_id) if not c.ok]
+    if bad:
+        msg = bad[0].message
+        prefix = f"{db}: "
+        msg = msg[len(prefix):] if msg.startswith(prefix) else msg
+        raise StoredFileError(db, f"{msg}; --resume {out} refused, nothing written")
+
+
+#: the bytes of one particle in one trajectory frame (GSD: position, velocity, diameter,
+#: mass, inertia, type, with room to spare) and of one frame's own entries
+TRAJECTORY_BYTES_PER_PARTICLE = 100
+TRAJECTORY_BYTES_PER_FRAME = 2048
+#: the frames a trajectory must find room for where the run's length is not known
+#: (no run.max_time)
+TRAJECTORY_MIN_FRAMES = 100
+
+
+def check_trajectory_room(cfg, out: Path, duration=None):
+    """UserError, one line naming ``output.gsd_every``, where the trajectory's expected
+    size does not fit in the free space of ``out``'s disk: its frames every
+    ``output.gsd_every`` tau for ``duration`` tau (default ``run.max_time``; unknown:
+    :data:`TRAJECTORY_MIN_FRAMES` frames) of about the fill's particles (grains, walls
+    and plugs), :data:`TRAJECTORY_BYTES_PER_PARTICLE` bytes each. Nothing is written."""
+    import math
+
+    g = cfg.output.gsd_every
+    if g is None:
+        return
+    from .fill import memory_estimate
+
+    hopper = cfg.geometry()
+    n = memory_estimate(hopper, cfg.fill_grains(), skin=cfg.contact.skin,
+                        dilute_spacing=cfg.fill.dilute_spacing)["particles"]
+    duration = cfg.run.max_time if duration is None else duration
+    frames = (TRAJECTORY_MIN_FRAMES if duration is None
+              else max(1, math.ceil(max(0.0, duration) / g) + 1))
+    need = frames * (n * TRAJECTORY_BYTES_PER_PARTICLE + TRAJECTORY_BYTES_PER_FRAME)
+    q = Path(out)
+    while not q.exists():
+        q = q.parent
+    free = shutil.disk_usage(q).free
+    if need > free:
+        span = (f"{duration:g} tau of discharge" if duration is not None else
+                f"at least {frames} frames (no run.max_time)")
+        raise UserError(f"output.gsd_every = {g:g}: the trajectory would take about "
+                        f"{need / 2 ** 30:.3g} GiB ({frames:.3g} frames of {n:.3g} particles for "
+                        f"{span}), more than the {free / 2 ** 30:.3g} GiB free on the disk of "
+                        f"{out}: raise output.gsd_every or free some space")
+
+
+def _discharge_left(out: Path, run_id, max_run):
+    """The discharge time [tau] a resumed run has left of ``max_run`` (its checkpoint's
+    time less its fill's), or ``max_run`` where either is unknown."""
+    from .store import connect_read
+
+    if max_run is None:
+        return None
+    try:
+        con = connect_read(out / RESULTS)
+        try:
+            row = con.execute("SELECT time FROM checkpoints WHERE run_id = ?",
+                              (run_id,)).fetchone()
+        finally:
+            con.close()
+        if row is None or not (out / FILL_CHECKPOINT).is_file():
+            return max_run
+        return max(0.0, max_run - (float(row[0]) - fill_time(out / FILL_CHECKPOINT)))
+    except Exception:  # (a damaged file: the resume's own checks say what is wrong)
+        return max_run
 
 
 def mark_failed(store, run_id):
@@ -752,6 +1089,7 @@ class Run:
 
         import numpy as np
 
+        from .checkpoint import physics_of
         from .config import loads_config
         from .lock import folder_lock
         from .progress import RunProgress
@@ -785,6 +1123,9 @@ class Run:
             fill_ck = out / FILL_CHECKPOINT
             conf = out / CONFIG_FILE
             cfg_path = self.config_path
+            # the trajectory's frames against the disk's free space, before anything
+            check_trajectory_room(cfg, out, _discharge_left(out, run_id, max_run) if resume
+                                  else max_run)
 
             def keep_config():
                 if cfg_path is None or not (conf.is_file() and os.path.samefile(cfg_path, conf)):
@@ -802,7 +1143,10 @@ class Run:
                 keep_config()
             store = None
             if resume:
-                store = Store(out / RESULTS)
+                # the rows against the checkpoint, on a reader: a damaged or inconsistent
+                # database is refused before anything is written to it
+                check_before_resume(out, run_id)
+                store = Store(out / RESULTS, quick_check=False)
                 info = store.run_info(run_id)
                 old = loads_config(info["config"] or "", path=f"{out / RESULTS} (runs.config)")
                 compare_configs(old, cfg, RESUME_FIXED, f"--resume {out}: the run was made "
@@ -829,6 +1173,7 @@ class Run:
                         made = loads_config(extra["config_text"], path=f"{src} (its config)")
                         compare_configs(made, cfg, PHYSICS, f"run.fill_checkpoint {src} was "
                                         f"made with different settings")
+                    check_fill_physics(src, physics_of(eng), cfg, f"run.fill_checkpoint {src}")
                     if not np.any(eng.state.kind == PLUG):
                         raise UserError(f"run.fill_checkpoint {src}: no plug particles (not a "
                                         f"fill, or already opened)")
