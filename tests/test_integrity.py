@@ -584,3 +584,29 @@ def _random_config():
     from hypothesis import strategies as st
 
     return st.composite(_random_config_draw)()
+
+
+@pytest.mark.parametrize("case", ["duplicated exits", "table dropped"])
+def test_show_check_reports_each_check_and_fails_a_damaged_folder(copy, capsys, case):
+    """show --check DIR prints one line per check of verify(DIR) ('ok' or 'FAIL'), exits
+    0 for a good folder and 1 for a damaged one, and writes nothing; of a study folder,
+    one line per point."""
+    from hopperjam.cli import main
+
+    assert main(["show", "--check", str(copy)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 8 and all(ln.startswith("ok ") for ln in out), out
+    damage, needle = DB_CASES[case]
+    damage(copy)
+    before = snapshot(copy)
+    assert main(["show", "--check", str(copy)]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL" in out and needle in out
+    assert snapshot(copy) == before
+    study = copy.parent / "study"
+    (study / "points").mkdir(parents=True)
+    (study / "study.json").write_text("{}")
+    shutil.copytree(copy, study / "points" / "p1")
+    assert main(["show", "--check", str(study)]) == 1
+    first, *rest = capsys.readouterr().out.splitlines()
+    assert first.startswith("FAIL p1: ") and any(needle in ln for ln in rest)

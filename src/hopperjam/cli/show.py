@@ -8,8 +8,35 @@ from ..outpaths import save_atomic
 from .common import PARTIAL_FILL, RESULTS, UserError, _existing_run, _partial_time, check_figure_path
 
 
+def cmd_check(out: Path) -> int:
+    """``show --check``: the checks of :func:`hopperjam.runs.verify` for a run folder, or
+    for every point of a study folder; exit status 0 when all pass, 1 otherwise."""
+    from ..runs import verify
+
+    if not out.is_dir():
+        raise UserError(f"show --check {out}: no such folder")
+    study = (out / "study.json").is_file() and (out / "points").is_dir()
+    folders = sorted(p for p in (out / "points").iterdir() if p.is_dir()) if study else [out]
+    bad = 0
+    for d in folders:
+        checks = verify(d)
+        if study:
+            failed = [c for c in checks if not c.ok]
+            print(f"{'ok  ' if not failed else 'FAIL'} {d.name}: {len(checks)} checks"
+                  + "".join(f"\n       {c.check}: {c.message}" for c in failed))
+        else:
+            for c in checks:
+                print(f"{'ok  ' if c.ok else 'FAIL'} {c.check}: {c.message}")
+        bad += any(not c.ok for c in checks)
+        if not checks:
+            print(f"     {d}: nothing to check (no config, fill or results)")
+    return 1 if bad else 0
+
+
 def cmd_show(args) -> int:
     out = Path(args.dir)
+    if getattr(args, "check", False):
+        return cmd_check(out)
     if args.plot is not None:
         check_figure_path("show --plot", args.plot)
     if out.is_file():
@@ -179,4 +206,10 @@ def add_parser(sub):
                          "orifice's cumulative exits [grains] against t [tau] since the "
                          "opening with its jams and unjams, and each avalanche's size over "
                          "its span (of a results database: with --run N)")
+    sh.add_argument("--check", action="store_true",
+                    help="check the folder before trusting it (nothing is written): the "
+                         "config, the fill checkpoint's checksum, state and physics, the "
+                         "results database (SQLite's quick check, its schema) and the run's "
+                         "rows against its checkpoint; of a study folder, every point. "
+                         "Exit status 1 when a check fails")
     sh.set_defaults(func=cmd_show)
