@@ -246,6 +246,8 @@ class Profiles(_S):
     `hopperjam.measure.profile.run_profile`), one per D."""
 
     D: FloatList = Field(default_factory=list, description="Orifice widths [d]; empty: none.")
+    seed: int = Field(0, description=(
+        "Seed [-] of the profile runs' fill (fill.seed) and reinsertion sequence (run.seed)."))
     overrides: dict[str, dict[str, Any]] = Field(default_factory=dict, description=(
         "Config overrides for the profile runs (tables by section)."))
 
@@ -633,7 +635,8 @@ def profile_configs(spec: StudySpec, spec_path=None) -> list[tuple[float, dict]]
     out = []
     for D in _vals(spec.profiles.D):
         cfg = point_config(base, [spec.overrides, spec.profiles.overrides], D=D, w=0.0, n=1,
-                           mu=None, seed=0, checkpoint_every=spec.checkpoint_every)
+                           mu=None, seed=spec.profiles.seed,
+                           checkpoint_every=spec.checkpoint_every)
         try:
             parse_config(cfg).geometry()
         except ConfigError as e:
