@@ -126,3 +126,34 @@ def test_independence_of_two_orifices_on_hand_made_avalanches():
     rows = {r["what"]: r for r in Independence().compute(dbl, sgl).table()}
     assert rows["orifice 0"]["ratio"] == pytest.approx(3.0, rel=0.2)
     assert rows["orifice 0"]["p_ks"] < 1e-6
+
+
+def test_exit_rate_of_a_poisson_stream():
+    from hopperjam.analysis.clogging import exit_rate
+
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.exponential(0.1, 4000))  # 10 grains/tau
+    W, dW, n = exit_rate(t, t_skip=3.0)
+    assert abs(W - 10.0) < 3 * dW and 0 < dW < 1.0 and n > 3500
+
+
+def test_flow_rates_find_the_minimum_of_two_openings():
+    """Hand-made rates: W1 = 10 at mu = 0.5, two openings 24 at w = 1, 17 at w = 4, 20 at
+    w = 16, one opening of 2 D 26: the shape of the reference (highest at zero separation,
+    a minimum, then about twice one opening) is found; flat rates are not called a dip."""
+    from hopperjam.analysis.clogging import FlowRates
+
+    def rows(pair):
+        out = [dict(D=6.0, w=0.0, n_orifices=1, mu=0.5, W=10.0, dW=0.1),
+               dict(D=12.0, w=0.0, n_orifices=1, mu=0.5, W=26.0, dW=0.2)]
+        return out + [dict(D=6.0, w=w, n_orifices=2, mu=0.5, W=W, dW=0.2) for w, W in pair]
+
+    f = FlowRates().compute_rows(rows([(1.0, 24.0), (4.0, 17.0), (16.0, 20.0)]))
+    (curve,) = f.curves().values()
+    assert [c[0] for c in curve] == [0.0, 1.0, 4.0, 16.0]
+    assert curve[0][1] == pytest.approx(1.3) and curve[2][1] == pytest.approx(0.85)
+    ((_, got, verdict),) = f.report_rows()
+    assert verdict.startswith("agrees") and "w = 4 d" in verdict
+    f = FlowRates().compute_rows(rows([(1.0, 20.0), (4.0, 20.1), (16.0, 19.9)]))
+    ((_, _, verdict),) = f.report_rows()
+    assert verdict.startswith("no minimum")

@@ -493,7 +493,8 @@ class StudyClogging(_Computed):
     mean, max, alpha, se, t_min, n_tail, clog, flow), :attr:`unjams` (D, w, n_orifices,
     seed, definition, t_q, unjams, per_avalanche), :attr:`independence` (D, w, seed, what,
     n, mean, se, mean_1, ratio, se_ratio, p_ks, stuck); :attr:`s0_forms` (or None);
-    :attr:`notes` for points left out."""
+    :attr:`rates`, the :class:`FlowRates` of the points that do not jam; :attr:`notes`
+    for points left out."""
 
     #: the protocol's default t_quiet [tau] (config protocol.t_quiet), where the two unjam
     #: definitions are compared in :meth:`report_rows`
@@ -558,6 +559,7 @@ class StudyClogging(_Computed):
             self.s0_forms = S0Forms().compute(stats)
         except AnalysisError as e:
             self.notes.append(f"s0(D) laws: {e}")
+        self.rates = FlowRates().compute(study_dir)
         self._rows = self.gaps.to_dict("records")
         return self._finish()
 
@@ -569,7 +571,8 @@ class StudyClogging(_Computed):
         from ..outpaths import save_atomic
 
         self._need()
-        tabs = {"gaps": self.gaps, "unjams": self.unjams, "independence": self.independence}
+        tabs = {"gaps": self.gaps, "unjams": self.unjams, "independence": self.independence,
+                "rates": __import__("pandas").DataFrame(self.rates.table())}
         if self.s0_forms is not None:
             tabs["s0_forms"] = __import__("pandas").DataFrame(
                 [dict(form=r["form"], **{f"{k}": v for k, v in r["params"].items()},
@@ -671,4 +674,131 @@ class StudyClogging(_Computed):
                          f"C = {e['params']['C']:.3f} +- {e['errors']['C']:.3f}; D_c = "
                          f"{c['params']['D_c']:.2f} +- {c['errors']['D_c']:.2f}, gamma = "
                          f"{c['params']['gamma']:.2f} +- {c['errors']['gamma']:.2f}", f.verdict()))
+        return rows + self.rates.report_rows()
+
+
+# ------------------------------------------------------------------ FlowRates
+def exit_rate(times, t_skip: float = 3.0, blocks: int = 4) -> tuple[float, float, int]:
+    """Steady exit rate [grains/tau] of exit ``times`` [tau]: the exits from ``t_skip``
+    after the first exit to the last, over that time, with the standard error over
+    ``blocks`` equal time blocks. Returns (W, error, exits counted); nan where the window
+    is empty."""
+    t = np.sort(np.asarray(times, float))
+    if t.size < 2 or t[-1] - t[0] <= t_skip:
+        return math.nan, math.nan, 0
+    edges = np.linspace(t[0] + t_skip, t[-1], blocks + 1)
+    counts = np.histogram(t, bins=edges)[0]
+    rates = counts / np.diff(edges)
+    return float(rates.mean()), float(rates.std(ddof=1) / math.sqrt(blocks)), int(counts.sum())
+
+
+class FlowRates(_Computed):
+    """The steady discharge rate of each point of a study whose orifices do not jam
+    (points with no finished avalanche): W [grains/tau] of all orifices together
+    (:func:`exit_rate`), and, for two orifices, W against the gap w over twice the single
+    orifice's rate W1 at the same D and friction ("The dynamics of granular flow from a
+    silo with two symmetric openings", Proc. R. Soc. A: highest at zero separation,
+    falling to a minimum, then about 2 W1; friction sets the shape). A single orifice of
+    width 2 D stands for zero separation where the study has one.
+
+    :meth:`table`: D, w, n_orifices, mu, W, dW, exits, ratio = W / (2 W1) and its error
+    (nan without W1)."""
+
+    def __init__(self, t_skip: float = 3.0, blocks: int = 4):
+        self.t_skip, self.blocks = float(t_skip), int(blocks)
+
+    def compute(self, study_dir):
+        import json
+        from pathlib import Path
+
+        from ..errors import HopperjamError
+        from ..runs import Run
+
+        rows, self.notes = [], []
+        for pj in sorted((Path(study_dir) / "points").glob("*/point.json")):
+            m = json.loads(pj.read_text())
+            try:
+                run = Run.open(pj.parent)
+                av, ex = run.avalanches(), run.exits()
+            except HopperjamError as e:
+                self.notes.append(f"{m['key']}: left out ({e})")
+                continue
+            if len(av) or not len(ex):
+                continue  # it jams (or has not run): not a steady rate
+            W, dW, n = exit_rate(ex["time"], self.t_skip, self.blocks)
+            rows.append(dict(D=float(m["D"]), w=float(m["w"]), n_orifices=int(m["n_orifices"]),
+                             mu=float(m["mu"]), W=W, dW=dW, exits=n))
+        return self.compute_rows(rows)
+
+    def compute_rows(self, rows):
+        """From rows of D, w, n_orifices, mu, W, dW (and exits): the ratios and curves."""
+        rows = [dict(r) for r in rows]
+        self.notes = getattr(self, "notes", [])
+        for r in rows:
+            one = [q for q in rows if q["n_orifices"] == 1 and q["D"] == r["D"]
+                   and q["mu"] == r["mu"]]
+            if r["n_orifices"] == 2 and one:
+                W1, d1 = one[0]["W"], one[0]["dW"]
+                r["ratio"] = r["W"] / (2 * W1)
+                r["se_ratio"] = r["ratio"] * math.hypot(r["dW"] / r["W"], d1 / W1)
+            elif r["n_orifices"] == 1 and any(q["n_orifices"] == 1 and abs(2 * q["D"] - r["D"])
+                                              < 1e-9 and q["mu"] == r["mu"] for q in rows):
+                q = next(q for q in rows if q["n_orifices"] == 1 and abs(2 * q["D"] - r["D"])
+                         < 1e-9 and q["mu"] == r["mu"])
+                r["ratio"] = r["W"] / (2 * q["W"])  # zero separation: one opening of 2 D
+                r["se_ratio"] = r["ratio"] * math.hypot(r["dW"] / r["W"], q["dW"] / q["W"])
+            else:
+                r["ratio"] = r["se_ratio"] = math.nan
+        self._rows = sorted(rows, key=lambda r: (r["mu"], r["D"], r["n_orifices"], r["w"]))
+        return self._finish()
+
+    def curves(self) -> dict:
+        """{(D, mu): [(w, ratio, se), ...]}: W/(2 W1) against w, the merged opening of 2 D
+        at w = 0 where measured."""
+        self._need()
+        out = {}
+        for r in self._rows:
+            if r["n_orifices"] == 2 and r["ratio"] == r["ratio"]:
+                out.setdefault((r["D"], r["mu"]), []).append((r["w"], r["ratio"], r["se_ratio"]))
+        for r in self._rows:
+            key = (r["D"] / 2, r["mu"])
+            if r["n_orifices"] == 1 and r["ratio"] == r["ratio"] and key in out:
+                out[key].append((0.0, r["ratio"], r["se_ratio"]))
+        return {k: sorted(v) for k, v in out.items()}
+
+    def plot(self, ax=None):
+        """W / (2 W1) against w for each friction, the line 1 (two independent openings)."""
+        ax = self._axes(ax)
+        for i, ((D, mu), pts) in enumerate(sorted(self.curves().items())):
+            w, r, e = map(np.asarray, zip(*pts))
+            ax.errorbar(w, r, yerr=e, fmt="o-", color=f"C{i}", capsize=2,
+                        label=rf"D = {D:g} d, $\mu$ = {mu:g}")
+        ax.axhline(1.0, color="k", ls="--", lw=1, label="twice one orifice")
+        ax.set_xlabel("w [d] (0: one opening of 2 D)")
+        ax.set_ylabel(r"$W / 2W_1$")
+        ax.legend(fontsize=7)
+        return ax
+
+    def report_rows(self) -> list[tuple[str, str, str]]:
+        self._need()
+        rows = []
+        for (D, mu), pts in sorted(self.curves().items()):
+            if len(pts) < 3:
+                continue
+            w, r, e = map(np.asarray, zip(*pts))
+            k = int(np.argmin(r))
+            first, last = 0, len(r) - 1
+            dip = (k not in (first, last) and r[first] - r[k] > 2 * math.hypot(e[first], e[k])
+                   and r[last] - r[k] > 2 * math.hypot(e[last], e[k]))
+            txt = "; ".join(f"w = {a:g} d: {b:.3f} +- {c:.3f}" for a, b, c in pts)
+            verdict = ("agrees (highest at the smallest gap, a minimum at w = "
+                       f"{w[k]:g} d, then up)" if dip and r[first] >= r[last] else
+                       f"a minimum at w = {w[k]:g} d (more than 2 se below both ends)" if dip
+                       else "no minimum more than 2 se deep: not the paper's shape at this "
+                            "friction" if np.all(e < 0.1) else
+                       "not measured precisely enough")
+            rows.append(("two openings discharge fastest at zero separation, slowest at an "
+                         "intermediate gap, then about twice one opening; friction sets the "
+                         "shape (Proc. R. Soc. A, two symmetric openings)",
+                         f"W / 2 W1 at D = {D:g} d, mu = {mu:g}: {txt}", verdict))
         return rows

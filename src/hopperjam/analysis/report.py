@@ -380,7 +380,10 @@ def make_figures(res: Results, out=None) -> list[Path]:
     # the clogging statistics beyond the paper
     c = getattr(res, "clogging", None)
     if c is not None and len(c.gaps):
-        fig, axs = plt.subplots(1, 3, figsize=(12, 3.6))
+        rates = bool(c.rates.curves())
+        fig, axs = plt.subplots(1, 3 + rates, figsize=(12 + 4 * rates, 3.6))
+        if rates:
+            c.rates.plot(axs[3])
         c.plot(axs[0])
         if c.plot_survival(axs[1], "near") is None:
             _blank(axs[1], "no two-orifice point with a single-orifice one at its D")
@@ -388,7 +391,7 @@ def make_figures(res: Results, out=None) -> list[Path]:
             c.s0_forms.plot(axs[2])
         elif c.plot_survival(axs[2], "far") is None:
             _blank(axs[2], "no two-orifice point with a single-orifice one at its D")
-        for ax, t in zip(axs, "abc"):
+        for ax, t in zip(axs, "abcd"):
             ax.set_title(f"({t})", loc="left", fontsize=9)
         fig.tight_layout()
         paths += _save(fig, out, "clogging")
