@@ -520,7 +520,7 @@ class StudyClogging(_Computed):
         for pj in sorted(root.glob("*/point.json")):
             m = json.loads(pj.read_text())
             meta = dict(D=float(m["D"]), w=float(m["w"]), n_orifices=int(m["n_orifices"]),
-                        seed=int(m["seed"]))
+                        mu=float(m["mu"]), seed=int(m["seed"]))
             try:
                 run = Run.open(pj.parent)
                 ex, ev = run.exits(), run.events()

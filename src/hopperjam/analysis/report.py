@@ -70,8 +70,13 @@ def analyze(study) -> Results:
     st = _settings(study)
     pts = load_points(study)
     stats = AvalancheStats(estimator=st.get("estimator", "censored")).compute(pts)
-    if not stats.rows:
-        raise AnalysisError(f"{study}: no point has avalanches yet")
+    clogging = None
+    if not stats.rows:  # a study of orifices that do not jam still has its flow rates
+        from .clogging import StudyClogging
+
+        clogging = StudyClogging().compute(study, stats)
+        if not clogging.rates.table():
+            raise AnalysisError(f"{study}: no point has avalanches yet")
     res = Results(study, st, stats)
     cens = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (finished only {r['mean_s_fin']:.0f}, "
             f"censored {r['mean_s_cens']:.0f}, se {r['se_s_fin']:.0f})" for r in stats.rows
@@ -141,7 +146,7 @@ def analyze(study) -> Results:
             res.notes.append(f"flow correlation: {e}")
     from .clogging import StudyClogging
 
-    res.clogging = StudyClogging().compute(study, stats)
+    res.clogging = clogging or StudyClogging().compute(study, stats)
     res.notes += [f"clogging: {n}" for n in res.clogging.notes
                   if not n.startswith("s0(D) laws")]
     out = study / "analysis"
@@ -230,6 +235,24 @@ def tables_text(res: Results) -> str:
         if not fits:
             L.append("  none: an exponential fit needs three or more gaps above this w "
                      "with a profile at their D")
+    c = getattr(res, "clogging", None)
+    if c is not None and len(c.gaps):
+        L += ["", "lapses between exits (within avalanches), power-law tail alpha per orifice "
+                  "(analysis/clogging_gaps.csv):",
+              f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'orif':>4} {'lapses':>7} {'alpha':>6} "
+              f"{'se':>5} {'t_min':>6}"]
+        for r in c.gaps.itertuples():
+            L.append(f"{r.D:>5g} {r.w:>6g} {r.n_orifices:>4d} {r.mu:>5g} "
+                     f"{r.orifice:>4d} {r.n:>7d} {_f(r.alpha, '.2f'):>6} {_f(r.se, '.2f'):>5} "
+                     f"{_f(r.t_min, '.2f'):>6}")
+    if c is not None and c.rates.table():
+        L += ["", "steady discharge rates of the points that do not jam (W [grains/tau], "
+                  "ratio = W / 2 W1; analysis/clogging_rates.csv):",
+              f"{'D':>5} {'w':>6} {'n_or':>4} {'mu':>5} {'W':>8} {'dW':>6} {'ratio':>6} {'se':>6}"]
+        for r in c.rates.table():
+            L.append(f"{r['D']:>5g} {r['w']:>6g} {r['n_orifices']:>4d} {r['mu']:>5g} "
+                     f"{_f(r['W'], '.2f'):>8} {_f(r['dW'], '.2f'):>6} {_f(r['ratio'], '.3f'):>6} "
+                     f"{_f(r['se_ratio'], '.3f'):>6}")
     if res.notes:
         L += ["", "notes:"] + [f"  {n}" for n in res.notes]
     return "\n".join(L)
