@@ -157,3 +157,16 @@ def test_flow_rates_find_the_minimum_of_two_openings():
     f = FlowRates().compute_rows(rows([(1.0, 20.0), (4.0, 20.1), (16.0, 19.9)]))
     ((_, _, verdict),) = f.report_rows()
     assert verdict.startswith("no minimum")
+
+
+def test_never_jams_note_after_five_times_the_longest_expected_avalanche():
+    """D = 3 d: one orifice jams after ~10 tau (s0 ~ 40 grains at 4 grains/tau): a note
+    after 50 tau of flow without a jam; two orifices after 5 x 10 x that."""
+    from hopperjam.stats import expected_avalanche, never_jams_note
+
+    T1 = expected_avalanche(3.0)["duration"]
+    assert 9 < T1 < 11
+    assert never_jams_note(3.0, 1, 4.9 * T1) is None
+    assert "too wide for this hopper to jam" in never_jams_note(3.0, 1, 5.1 * T1)
+    assert never_jams_note(3.0, 2, 49 * T1) is None
+    assert "two or more orifices" in never_jams_note(3.0, 2, 51 * T1)

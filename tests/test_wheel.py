@@ -11,11 +11,19 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_a_wheel_installed_elsewhere_reads_its_presets(tmp_path):
+    import shutil
+
     wheels, site, work = tmp_path / "wheels", tmp_path / "site", tmp_path / "elsewhere"
     work.mkdir()
+    # built from a copy of the sources (an in-tree build/ could carry files since removed)
+    proj = tmp_path / "proj"
+    shutil.copytree(ROOT / "src", proj / "src",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.egg-info", "*.nbi", "*.nbc"))
+    for f in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / f, proj / f)
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
     r = subprocess.run(pip + ["wheel", "--no-deps", "--no-build-isolation", "-w", str(wheels),
-                              str(ROOT)], capture_output=True, text=True)
+                              str(proj)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     (whl,) = wheels.glob("hopperjam-*.whl")
     r = subprocess.run(pip + ["install", "--no-deps", "--target", str(site), str(whl)],

@@ -11,6 +11,8 @@ import math
 import sys
 import time
 
+from .stats import never_jams_note
+
 
 def _tqdm():
     """tqdm's class: the notebook widget inside a Jupyter kernel, else the text bar."""
@@ -105,8 +107,12 @@ class RunProgress:
         self.hist.append((t, ds.total_exits))
         (ta, ea), (tb, eb) = self.hist[0], self.hist[-1]
         rate = (eb - ea) / (tb - ta) if tb > ta else 0.0
+        note = never_jams_note(ds.edges[0][1] - ds.edges[0][0], len(ds.edges),
+                               t - ds.av_start_time) if ds.edges else None
         self.bar.set_postfix_str(f"s={sum(ds.av_exits)}, {rate:.2f} grains/tau, "
-                                 f"t={t - self.t0:.2f} tau", refresh=True)
+                                 f"t={t - self.t0:.2f} tau"
+                                 + ("; no jam yet: probably too wide to jam" if note else ""),
+                                 refresh=True)
 
     def close(self):
         if self.bar is not None:

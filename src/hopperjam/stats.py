@@ -195,3 +195,50 @@ def format_ratio(r: dict) -> str:
         return f"{r['ratio']:.3g}{e}"
     bound = f"> {r['lower']:.3g}" if math.isfinite(r["lower"]) else "n/a"
     return f"{bound} (v = {r['v']:.2g} +- {r['v_err']:.2g} d/tau, not resolved from 0)"
+
+
+# ------------------------------------------------------------------ priors
+#: a prior for the pre-run estimate of <s> through one orifice [grains], s0 = A exp(C D^2):
+#: the fit of docs/validation.md through the widest hopper's point at each D (one orifice,
+#: D = 3 d in a 20 d hopper, 3.5 d in 39 d, 4 d in 50 d and 4.5 d in 40 d;
+#: tests/test_docs_data.py keeps it equal to the data). It was (0.30, 0.476), from two
+#: early points in a 24 d hopper, until 2026-12-18, then (1.3, 0.375) without D = 4.5 d,
+#: then (1.35, 0.377) with D = 4 d's 40 d hopper until 2026-12-21
+S0_PRIOR = (1.27, 0.383)
+#: exit rate through one flowing orifice [grains/tau] (measured 5-10 on a 24 d hopper at
+#: D = 3-3.5; the quick study's first D = 3 avalanches came out at 1.3-2.5, intermittent;
+#: the D = 4 d runs of docs/data/avalanches_D4.json: 4.0 (20 d hopper), 3.7 (30 d, 40 d)
+#: over their whole discharge, the time between avalanches included)
+RATE_PRIOR = 4.0
+
+
+def expected_avalanche(D: float) -> dict:
+    """What the priors expect of one orifice of width ``D`` [d]: ``s0`` [grains]
+    (:data:`S0_PRIOR`), ``rate`` [grains/tau] (:data:`RATE_PRIOR`) and ``duration`` =
+    s0 / rate [tau], the mean time one orifice flows before it jams."""
+    s0 = S0_PRIOR[0] * math.exp(S0_PRIOR[1] * D * D)
+    return dict(s0=s0, rate=RATE_PRIOR, duration=s0 / RATE_PRIOR)
+
+
+#: the largest s_m/s0 the paper reports (about an order of magnitude, at small gaps)
+ENHANCEMENT_MAX = 10.0
+
+
+def never_jams_note(D: float, n_orifices: int, flowing: float) -> str | None:
+    """A sentence when a run has flowed ``flowing`` [tau] since its last avalanche ended
+    (or its opening) for more than 5 times the longest mean avalanche duration the priors
+    allow (:func:`expected_avalanche`; with two or more orifices, times
+    :data:`ENHANCEMENT_MAX`): exponentially distributed durations exceed that in fewer
+    than 1 % of avalanches, so the orifices are probably too wide (or the hopper too
+    small) to jam. None otherwise."""
+    e = expected_avalanche(D)
+    mean = e["duration"] * (ENHANCEMENT_MAX if n_orifices > 1 else 1.0)
+    if not flowing > 5.0 * mean:
+        return None
+    return (f"no avalanche has ended in {flowing:.0f} tau of flow; at D = {D:g} d "
+            + (f"one orifice jams after about {e['duration']:.2g} tau on average"
+               if n_orifices == 1 else
+               f"two or more orifices jam together after at most about {mean:.2g} tau "
+               f"on average")
+            + f" (s0 ~ {e['s0']:.3g} grains at {e['rate']:g} grains/tau): the orifices are "
+              "probably too wide for this hopper to jam")

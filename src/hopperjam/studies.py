@@ -1273,18 +1273,9 @@ class _DaskExec:
 
 
 # ------------------------------------------------------------------ study
-#: a prior for the pre-run estimate of <s> through one orifice [grains], s0 = A exp(C D^2):
-#: the fit of docs/validation.md through the widest hopper's point at each D (one orifice,
-#: D = 3 d in a 20 d hopper, 3.5 d in 39 d, 4 d in 50 d and 4.5 d in 40 d;
-#: tests/test_docs_data.py keeps it equal to the data). It was (0.30, 0.476), from two
-#: early points in a 24 d hopper, until 2026-12-18, then (1.3, 0.375) without D = 4.5 d,
-#: then (1.35, 0.377) with D = 4 d's 40 d hopper until 2026-12-21
-_S0_PRIOR = (1.27, 0.383)
-#: exit rate through one flowing orifice [grains/tau] (measured 5-10 on a 24 d hopper at
-#: D = 3-3.5; the quick study's first D = 3 avalanches came out at 1.3-2.5, intermittent;
-#: the D = 4 d runs of docs/data/avalanches_D4.json: 4.0 (20 d hopper), 3.7 (30 d, 40 d)
-#: over their whole discharge, the time between avalanches included)
-_RATE_PRIOR = 4.0
+#: the priors of the pre-run estimate (hopperjam.stats.S0_PRIOR, RATE_PRIOR: where they
+#: come from)
+from .stats import RATE_PRIOR as _RATE_PRIOR, S0_PRIOR as _S0_PRIOR  # noqa: E402
 
 
 def progress_tally(counts: dict, target: dict, finished: set) -> tuple:

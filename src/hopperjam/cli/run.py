@@ -258,6 +258,13 @@ def _run_summary(out, res):
               f"({len(surf)} records)")
     rate = st.n_grains * res.steps / res.wall_s if res.wall_s > 0 else 0.0
     print(f"wall          {res.wall_s:.1f} s, {res.steps} steps, {rate:.3g} grain-steps/s")
+    from ..stats import never_jams_note
+
+    e = run.ds.edges
+    note = never_jams_note(e[0][1] - e[0][0], n_or, st.time - run.ds.av_start_time) if e \
+        else None
+    if note:
+        print(f"note          {note}")
     print(f"results       {out / RESULTS} (run {run_id})")
 
 
