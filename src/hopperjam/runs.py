@@ -871,6 +871,18 @@ class TimelineRows:
     n_orifices: int
 
 
+def opening_time(store, run_id: int) -> float | None:
+    """When run ``run_id`` of a :class:`~hopperjam.store.Store` opened its orifices [tau,
+    on the fill's clock]: its first avalanche's start (the protocol starts the first
+    avalanche at the opening), else its first exit; None with neither. The one rule for
+    "since the opening" (the timeline, ``show``, the tables, ``render``)."""
+    av = store.avalanches(run_id)
+    if av:
+        return float(av[0]["start_time"])
+    ex = store.exits_array(run_id)
+    return float(ex[:, 2].min()) if len(ex) else None
+
+
 def timeline_rows(store, run_id: int) -> TimelineRows:
     """The :class:`TimelineRows` of run ``run_id`` of a :class:`~hopperjam.store.Store`."""
     from .config import loads_config
@@ -1356,26 +1368,43 @@ class Run:
         df = pd.DataFrame([(a["idx"], a["size"], a["start_time"], a["end_time"],
                             a["duration"], a["steps"]) for a in rows],
                           columns=["idx", "size", "start", "end", "duration", "steps"])
-        return df.astype({"idx": "int64", "size": "int64", "start": "float64",
-                          "end": "float64", "duration": "float64", "steps": "int64"})
+        df = df.astype({"idx": "int64", "size": "int64", "start": "float64",
+                        "end": "float64", "duration": "float64", "steps": "int64"})
+        t0 = self.t_open
+        df["start_since_open"] = df["start"] - t0
+        df["end_since_open"] = df["end"] - t0
+        return df
+
+    @property
+    def t_open(self) -> float:
+        """The time of the opening [tau, absolute: the fill's clock] (:func:`opening_time`);
+        nan before it. The tables' ``start``, ``end`` and ``time`` are absolute; their
+        ``..._since_open`` columns count from here, as the plots and ``render`` do."""
+        t = self._read_run(opening_time)
+        return float("nan") if t is None else t
 
     def exits(self):
         """Every grain that left, as a DataFrame: ``avalanche`` (its index), ``orifice``,
-        ``time`` [tau], in the order they left."""
+        ``time`` [tau, absolute], ``time_since_open`` [tau], in the order they left."""
         import pandas as pd
 
         rows = self._read_run(lambda st, rid: st.exits(rid))
-        return pd.DataFrame(rows, columns=["avalanche", "orifice", "time"]).astype(
+        df = pd.DataFrame(rows, columns=["avalanche", "orifice", "time"]).astype(
             {"avalanche": "int64", "orifice": "int64", "time": "float64"})
+        df["time_since_open"] = df["time"] - self.t_open
+        return df
 
     def events(self):
         """The jams and unjams, as a DataFrame: ``avalanche``, ``orifice``, ``kind``
-        ("jam" | "unjam"), ``time`` [tau], in time order."""
+        ("jam" | "unjam"), ``time`` [tau, absolute], ``time_since_open`` [tau], in time
+        order."""
         import pandas as pd
 
         rows = self._read_run(lambda st, rid: st.events(rid))
-        return pd.DataFrame(rows, columns=["avalanche", "orifice", "kind", "time"]).astype(
+        df = pd.DataFrame(rows, columns=["avalanche", "orifice", "kind", "time"]).astype(
             {"avalanche": "int64", "orifice": "int64", "kind": "object", "time": "float64"})
+        df["time_since_open"] = df["time"] - self.t_open
+        return df
 
     def timeline(self) -> "TimelineRows":
         """The rows the run's timeline is made of (:class:`TimelineRows`: its exits,

@@ -33,10 +33,33 @@ def cmd_check(out: Path) -> int:
     return 1 if bad else 0
 
 
+def cmd_table(out: Path, table: str, fmt: str) -> int:
+    """``show --csv`` / ``--json``: one of the run's tables (:class:`hopperjam.runs.Run`'s
+    DataFrames) on stdout: ``avalanches`` (one row per avalanche), ``orifices`` (the long
+    table: one row per avalanche and orifice), ``exits`` or ``events``; times [tau]
+    absolute and since the opening."""
+    import sys
+
+    from ..runs import Run
+
+    if not out.is_dir():
+        raise UserError(f"show --{fmt} {out}: a run folder is needed (no such folder)")
+    run = Run.open(out)
+    df = {"avalanches": run.avalanches, "orifices": lambda: run.avalanches(per_orifice=True),
+          "exits": run.exits, "events": run.events}[table]()
+    if fmt == "csv":
+        df.to_csv(sys.stdout, index=False)
+    else:
+        sys.stdout.write(df.to_json(orient="records", indent=1) + "\n")
+    return 0
+
+
 def cmd_show(args) -> int:
     out = Path(args.dir)
     if getattr(args, "check", False):
         return cmd_check(out)
+    if getattr(args, "csv", False) or getattr(args, "json", False):
+        return cmd_table(out, args.table, "csv" if args.csv else "json")
     if args.plot is not None:
         check_figure_path("show --plot", args.plot)
     if out.is_file():
@@ -121,15 +144,22 @@ def _print_run(store, run_id, plot=None):
     info = store.run_info(run_id)
     av = store.avalanches(run_id)
     ck = store.checkpoint(run_id)
+    from ..runs import opening_time
+
+    t0 = opening_time(store, run_id)
     print(f"run {run_id} ({_run_label(info['name'])}): status {info['status']}, seed {info['seed']}, "
           f"code {info['code_version']}"
-          + (f", checkpoint at step {ck[0]}, t = {ck[1]:.3f} tau" if ck else ""))
+          + (f", checkpoint at step {ck[0]}, t = {ck[1] - (t0 or 0.0):.3f} tau"
+             + (" since the opening" if t0 is not None else "") if ck else ""))
+    if t0 is not None:
+        print(f"times [tau] since the opening (t = {t0:.3f} tau on the fill's clock)")
+    t0 = t0 or 0.0
     print(f"{'idx':>5} {'size':>6} {'per orifice':>14} {'unjams':>10} {'start':>10} "
           f"{'end':>10} {'duration':>9}")
     for a in av:
         print(f"{a['idx']:>5} {a['size']:>6} {str(a['size_per_orifice']):>14} "
-              f"{str(a['unjams_per_orifice']):>10} {a['start_time']:>10.3f} "
-              f"{a['end_time']:>10.3f} {a['duration']:>9.3f}")
+              f"{str(a['unjams_per_orifice']):>10} {a['start_time'] - t0:>10.3f} "
+              f"{a['end_time'] - t0:>10.3f} {a['duration']:>9.3f}")
     if av:
         print(f"{len(av)} avalanches, mean s = {_mean_se([a['size'] for a in av])} "
               f"(standard error)")
@@ -206,6 +236,16 @@ def add_parser(sub):
                          "orifice's cumulative exits [grains] against t [tau] since the "
                          "opening with its jams and unjams, and each avalanche's size over "
                          "its span (of a results database: with --run N)")
+    fmt = sh.add_mutually_exclusive_group()
+    fmt.add_argument("--csv", action="store_true",
+                     help="print one of the run's tables as CSV (--table; times [tau] "
+                          "absolute and since the opening)")
+    fmt.add_argument("--json", action="store_true", help="the same as JSON records")
+    sh.add_argument("--table", default="avalanches",
+                    choices=("avalanches", "orifices", "exits", "events"),
+                    help="with --csv / --json: avalanches (one row each), orifices (one row "
+                         "per avalanche and orifice), exits, events (jams and unjams); "
+                         "default avalanches")
     sh.add_argument("--check", action="store_true",
                     help="check the folder before trusting it (nothing is written): the "
                          "config, the fill checkpoint's checksum, state and physics, the "
