@@ -122,6 +122,11 @@ def test_independence_of_two_orifices_on_hand_made_avalanches():
     for what in ("orifice 0", "orifice 1", "both"):
         assert abs(rows[what]["ratio"] - 1) < 2 * rows[what]["se_ratio"], rows[what]
     assert rows["both"]["mean_1"] == pytest.approx(5.0, rel=0.15)  # min of two: mean 10/2
+    # the events of an unfinished avalanche (no row in the avalanches table) are left out
+    (av2, ev2), sgl2 = _tables(rng.exponential(10.0, 5), rng.exponential(10.0, 5), one)
+    ev2 = pd.concat([ev2, pd.DataFrame([(5, 0, "jam", 510.0)], columns=ev2.columns)])
+    assert {r["what"]: r["n"] for r in Independence().compute((av2, ev2), sgl2).table()} == \
+        {"orifice 0": 5, "orifice 1": 5, "both": 5}
     dbl, sgl = _tables(rng.exponential(30.0, 400), rng.exponential(30.0, 400), one)
     rows = {r["what"]: r for r in Independence().compute(dbl, sgl).table()}
     assert rows["orifice 0"]["ratio"] == pytest.approx(3.0, rel=0.2)

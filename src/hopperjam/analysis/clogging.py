@@ -445,11 +445,11 @@ class Independence(_Computed):
             if x.size >= 2:
                 row(f"orifice {o}", x, s1, stuck.get(o, 0))
         both = []
+        starts = dict(zip(np.asarray(av2["idx"]), np.asarray(av2["start"], float)))
         for a in np.unique(np.asarray(ev2["avalanche"])):
             ev = ev2[(np.asarray(ev2["avalanche"]) == a) & (np.asarray(ev2["kind"]) == "jam")]
-            if len(ev):
-                st = float(np.asarray(av2["start"])[np.asarray(av2["idx"]) == a][0])
-                both.append(float(np.min(np.asarray(ev["time"], float))) - st)
+            if len(ev) and a in starts:  # (the unfinished avalanche has no row yet)
+                both.append(float(np.min(np.asarray(ev["time"], float))) - starts[a])
         both = np.asarray([b for b in both if b > 1e-6])
         if both.size >= 2:
             pairs = np.minimum(rng.choice(s1, 20000), rng.choice(s1, 20000))
