@@ -343,6 +343,18 @@ def two_orifice_rows():
                     f"= {pm(r['ratio_c'], r['ratio_c_err'])} (p = {pval(r['p_c'])})",
                     "s_c/s0 = 1: the hopper alone does not enlarge the avalanches",
                     link(name), dates(provenance(name, key)["date"])])
+    q = data("quick_seeds.json")
+    for r in q["runs"]:
+        out.append([f"the main job (`--preset quick`), seed {r['seed']}: D = 3 d, the report's "
+                    f"headline rows", "`hopperjam reproduce --preset quick --out runs/quick`",
+                    f"s_m/s0 = {pm(*r['ratio_w2.5'])} at w = 2.5 d (p = {pval(r['p_above'])}), "
+                    f"{pm(*r['ratio_w20'])} at w = 20 d (falls: p = {pval(r['p_falls'])}); "
+                    f"tail scale {pm(*r['lam'])} (exponential: {r['lam_exp']:.2f}); u/v "
+                    f"{pm(*r['uv_2'])} at 2 d to {r['uv_23'][0]:.0f} +- {r['uv_23'][1]:.0f} at "
+                    f"23 d (p = {pval(r['p_uv'])}); {r['wall_s']} s",
+                    "one-sided p < 0.01 for s_m/s0 > 1, for its fall and for the growth of u/v, "
+                    "in every seed", link("quick_seeds.json"),
+                    dates(provenance("quick_seeds.json")["date"])])
     return out
 
 
