@@ -154,11 +154,29 @@ class RunFrames:
         return d
 
 
+def _pile_speeds(frame) -> np.ndarray:
+    """The speeds [d/tau] of the grains in the pile: above the bottom (not those that
+    left) and up to its surface (the 99th percentile of the grains' heights: not those
+    falling back in from above), so that the colour scale goes to the flow, not to the
+    grains in free fall."""
+    from .state import GRAIN
+
+    g = frame["kind"] == GRAIN
+    z = frame["z"]
+    inside = g & (z > 0)
+    if not np.any(inside):
+        return np.hypot(frame["vx"][g], frame["vz"][g])
+    top = np.percentile(z[inside], 99)
+    pile = inside & (z <= top)
+    return np.hypot(frame["vx"][pile], frame["vz"][pile])
+
+
 def draw_frame(frame, ax=None, vmax=None, colorbar=True, title=True, t0=None):
     """Draw one frame (a :meth:`RunFrames.frame` dict) on ``ax``; returns the Axes.
 
     Grains coloured by speed [d/tau] on [0, ``vmax``] (default: the 99th percentile
-    of this frame's grain speeds), frozen particles grey, orifice states marked. The
+    of the speeds in this frame's pile, :func:`_pile_speeds`: grains falling out or back
+    in show at the top of the scale), frozen particles grey, orifice states marked. The
     title gives the time since ``t0`` [tau] (and the simulated time)."""
     import matplotlib.pyplot as plt
     from matplotlib.collections import EllipseCollection
@@ -173,7 +191,8 @@ def draw_frame(frame, ax=None, vmax=None, colorbar=True, title=True, t0=None):
     g = kind == GRAIN
     speed = np.hypot(frame["vx"], frame["vz"])
     if vmax is None:
-        vmax = float(np.percentile(speed[g], 99)) if np.any(g) else 1.0
+        sp = _pile_speeds(frame)
+        vmax = float(np.percentile(sp, 99)) if sp.size else 1.0
     vmax = max(vmax, 1e-6)
     norm = Normalize(0.0, vmax)
     fro = EllipseCollection(d[~g], d[~g], np.zeros(int((~g).sum())), units="xy",
@@ -231,15 +250,10 @@ def _figure_for(frame):
 
 
 def _vmax_for(frames, idx):
-    """99th percentile of the grain speeds over (up to 20 of) the frames ``idx``."""
-    from .state import GRAIN
-
+    """99th percentile of the pile's grain speeds (:func:`_pile_speeds`) over (up to 20
+    of) the frames ``idx``."""
     pick = idx if len(idx) <= 20 else [idx[int(k)] for k in np.linspace(0, len(idx) - 1, 20)]
-    sp = []
-    for k in pick:
-        f = frames.frame(k)
-        g = f["kind"] == GRAIN
-        sp.append(np.hypot(f["vx"][g], f["vz"][g]))
+    sp = [_pile_speeds(frames.frame(k)) for k in pick]
     sp = np.concatenate(sp) if sp else np.zeros(1)
     return max(float(np.percentile(sp, 99)) if sp.size else 1.0, 1e-3)
 
