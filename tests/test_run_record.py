@@ -108,8 +108,13 @@ def test_the_run_tables_hold_the_recorded_sequence(api_run):
     assert list(per.columns) == ["idx", "orifice", "size", "unjams"]
     assert per.values.tolist() == [[a[0], o, s, u] for a in rec
                                    for o, (s, u) in enumerate(zip(a[2], a[3]))]
-    assert run.exits().values.tolist() == RECORD["exits"]
-    assert run.events().values.tolist() == RECORD["events"]
+    ex, ev = run.exits(), run.events()
+    assert ex[["avalanche", "orifice", "time"]].values.tolist() == RECORD["exits"]
+    assert ev[["avalanche", "orifice", "kind", "time"]].values.tolist() == RECORD["events"]
+    # the same times on the opening's clock (the first avalanche's start)
+    assert run.t_open == rec[0][4]
+    assert (ex["time_since_open"] == ex["time"] - rec[0][4]).all()
+    assert (av["start_since_open"] == av["start"] - rec[0][4]).all()
     s = run.summary()
     assert s["status"] == "done" and s["avalanches"] == 3
     assert s["mean_size"] == sum(a[1] for a in rec) / 3
