@@ -343,6 +343,14 @@ def two_orifice_rows():
                     f"= {pm(r['ratio_c'], r['ratio_c_err'])} (p = {pval(r['p_c'])})",
                     "s_c/s0 = 1: the hopper alone does not enlarge the avalanches",
                     link(name), dates(provenance(name, key)["date"])])
+    rt = data("rates_two_orifices.json")
+    for (_, got, verdict) in rt["verdicts"]:
+        out.append(["two openings too wide to jam (D = 6 d): the discharge rate against the "
+                    "gap, over twice one opening's", "`hopperjam study run "
+                    "configs/studies/rate.toml --out DIR`", got.replace("W / 2 W1 at ", ""),
+                    "the reference (Proc. R. Soc. A, two symmetric openings): highest at zero "
+                    "separation, a minimum, then about 2", link("rates_two_orifices.json"),
+                    dates(provenance("rates_two_orifices.json")["date"]) + f" ({verdict})"])
     q = data("quick_seeds.json")
     for r in q["runs"]:
         out.append([f"the main job (`--preset quick`), seed {r['seed']}: D = 3 d, the report's "

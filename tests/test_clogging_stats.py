@@ -161,7 +161,7 @@ def test_flow_rates_find_the_minimum_of_two_openings():
     assert verdict.startswith("agrees") and "w = 4 d" in verdict
     f = FlowRates().compute_rows(rows([(1.0, 20.0), (4.0, 20.1), (16.0, 19.9)]))
     ((_, _, verdict),) = f.report_rows()
-    assert verdict.startswith("no minimum")
+    assert verdict.startswith("disagrees: no minimum")
 
 
 def test_never_jams_note_after_five_times_the_longest_expected_avalanche():

@@ -719,9 +719,12 @@ class FlowRates(_Computed):
             m = json.loads(pj.read_text())
             try:
                 run = Run.open(pj.parent)
-                av, ex = run.avalanches(), run.exits()
+                av, ex, status = run.avalanches(), run.exits(), run.summary()["status"]
             except HopperjamError as e:
                 self.notes.append(f"{m['key']}: left out ({e})")
+                continue
+            if status == "failed":
+                self.notes.append(f"{m['key']}: left out (the run failed)")
                 continue
             if len(av) or not len(ex):
                 continue  # it jams (or has not run): not a steady rate
@@ -794,8 +797,8 @@ class FlowRates(_Computed):
             verdict = ("agrees (highest at the smallest gap, a minimum at w = "
                        f"{w[k]:g} d, then up)" if dip and r[first] >= r[last] else
                        f"a minimum at w = {w[k]:g} d (more than 2 se below both ends)" if dip
-                       else "no minimum more than 2 se deep: not the paper's shape at this "
-                            "friction" if np.all(e < 0.1) else
+                       else "disagrees: no minimum more than 2 se deep (not the reference's "
+                            "shape at this friction)" if np.all(e < 0.1) else
                        "not measured precisely enough")
             rows.append(("two openings discharge fastest at zero separation, slowest at an "
                          "intermediate gap, then about twice one opening; friction sets the "
