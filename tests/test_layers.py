@@ -22,7 +22,7 @@ SRC = ROOT / "src" / "hopperjam"
 #: the layers, bottom first: (name, modules); "pkg.*" is every module under pkg
 LAYERS = [
     ("base", ["hopperjam", "hopperjam.errors", "hopperjam.stopsignals",
-              "hopperjam.outpaths", "hopperjam.stats"]),
+              "hopperjam.outpaths", "hopperjam.stats", "hopperjam.plotting"]),
     ("kernels", ["hopperjam.kernels", "hopperjam.kernels.*"]),
     # a State and its file formats, the hopper's geometry, the contact parameters
     ("state, geometry, parameters", ["hopperjam.state", "hopperjam.geometry",

@@ -892,7 +892,7 @@ def plot_avalanche_check(res, path):
     wide = [p for p in res.get("wide", []) if p["n"]]
     single_wide = [p for p in res.get("single_wide", []) if p["n"]]
     panels = 1 + (len(single) >= 2) + bool(double)
-    fig, axs = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
+    fig, axs = plt.subplots(1, panels, figsize=(5.2 * panels, 4.3), squeeze=False)
     axs = list(axs[0])
     ax = axs.pop(0)
     letters = iter("abc")
@@ -930,8 +930,8 @@ def plot_avalanche_check(res, path):
     else:
         ax.set_xlabel("avalanche size s [grains]")
     ax.set_ylabel(r"P(S/$\langle s\rangle$ > x)" if scaled else "P(S > s)")
-    ax.set_title(f"({next(letters)}) size distributions", fontsize=9)
-    ax.legend(fontsize=6)
+    ax.set_title(f"({next(letters)}) size distributions", fontsize=11)
+    ax.legend(fontsize=8)
     if len(single) >= 2:
         ax = axs.pop(0)
         D = np.array([p["D"] for p in single])
@@ -960,8 +960,8 @@ def plot_avalanche_check(res, path):
         ax.set_yscale("log")
         ax.set_xlabel("D [d]")
         ax.set_ylabel(r"$\langle s\rangle$ [grains]")
-        ax.set_title(f"({next(letters)}) one orifice", fontsize=9)
-        ax.legend(fontsize=7)
+        ax.set_title(f"({next(letters)}) one orifice", fontsize=11)
+        ax.legend(fontsize=8)
     if double:
         ax = axs.pop(0)
         ax.errorbar([p["w"] for p in double], [p["ratio"] for p in double],
@@ -978,8 +978,12 @@ def plot_avalanche_check(res, path):
         ax.axhline(1.0, color="0.6", lw=0.8)
         ax.set_xlabel("gap w [d]")
         ax.set_ylabel("ratio to the single-orifice <s>")
-        ax.set_title(f"({next(letters)}) unjamming by the neighbour", fontsize=9)
-        ax.legend(fontsize=7)
+        ax.set_title(f"({next(letters)}) unjamming by the neighbour", fontsize=11)
+        ax.legend(fontsize=8)
+    from .plotting import plain_log_ticks
+
+    for a in fig.axes:
+        plain_log_ticks(a)
     fig.tight_layout()
     from .outpaths import save_atomic
 
