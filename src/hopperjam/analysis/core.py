@@ -548,7 +548,8 @@ class GapDependence(_Computed):
                             marker="o", color=col, capsize=2, label=f"D = {D:g} d")
                 s0 = rr[0]["s0"]
                 if s0 == s0:
-                    ax.axhline(s0, color=col, ls="--", lw=1)
+                    ax.axhline(s0, color=col, ls="--", lw=1,
+                               label=f"$s_0$ (one orifice, D = {D:g} d)")
             else:
                 ax.errorbar(w, [r["ratio"] for r in rr], yerr=[r["se_ratio"] for r in rr],
                             marker="o", color=col, capsize=2, label=f"D = {D:g} d")
@@ -559,7 +560,7 @@ class GapDependence(_Computed):
             ax.set_ylabel(r"$s_m / s_0$")
         ax.set_yscale("log")
         ax.set_xlabel("w [d] (edge-to-edge gap)")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=9)
         return ax
 
 
