@@ -876,11 +876,16 @@ def opening_time(store, run_id: int) -> float | None:
     on the fill's clock]: its first avalanche's start (the protocol starts the first
     avalanche at the opening), else its first exit; None with neither. The one rule for
     "since the opening" (the timeline, ``show``, the tables, ``render``)."""
-    av = store.avalanches(run_id)
-    if av:
-        return float(av[0]["start_time"])
-    ex = store.exits_array(run_id)
-    return float(ex[:, 2].min()) if len(ex) else None
+    return opening_time_of(store.avalanches(run_id), store.exits_array(run_id))
+
+
+def opening_time_of(avalanches, exits) -> float | None:
+    """:func:`opening_time` of rows already read: ``avalanches`` (dicts with
+    ``start_time``, in index order) and ``exits`` ((n, 3) array of avalanche, orifice,
+    time)."""
+    if len(avalanches):
+        return float(min(avalanches, key=lambda a: a["idx"])["start_time"])
+    return float(exits[:, 2].min()) if len(exits) else None
 
 
 def timeline_rows(store, run_id: int) -> TimelineRows:
@@ -1370,7 +1375,7 @@ class Run:
                           columns=["idx", "size", "start", "end", "duration", "steps"])
         df = df.astype({"idx": "int64", "size": "int64", "start": "float64",
                         "end": "float64", "duration": "float64", "steps": "int64"})
-        t0 = self.t_open
+        t0 = df["start"].iloc[0] if len(df) else self.t_open  # (opening_time's rule)
         df["start_since_open"] = df["start"] - t0
         df["end_since_open"] = df["end"] - t0
         return df
@@ -1388,10 +1393,10 @@ class Run:
         ``time`` [tau, absolute], ``time_since_open`` [tau], in the order they left."""
         import pandas as pd
 
-        rows = self._read_run(lambda st, rid: st.exits(rid))
+        rows, t0 = self._read_run(lambda st, rid: (st.exits(rid), opening_time(st, rid)))
         df = pd.DataFrame(rows, columns=["avalanche", "orifice", "time"]).astype(
             {"avalanche": "int64", "orifice": "int64", "time": "float64"})
-        df["time_since_open"] = df["time"] - self.t_open
+        df["time_since_open"] = df["time"] - (float("nan") if t0 is None else t0)
         return df
 
     def events(self):
@@ -1400,10 +1405,10 @@ class Run:
         order."""
         import pandas as pd
 
-        rows = self._read_run(lambda st, rid: st.events(rid))
+        rows, t0 = self._read_run(lambda st, rid: (st.events(rid), opening_time(st, rid)))
         df = pd.DataFrame(rows, columns=["avalanche", "orifice", "kind", "time"]).astype(
             {"avalanche": "int64", "orifice": "int64", "kind": "object", "time": "float64"})
-        df["time_since_open"] = df["time"] - self.t_open
+        df["time_since_open"] = df["time"] - (float("nan") if t0 is None else t0)
         return df
 
     def timeline(self) -> "TimelineRows":

@@ -374,25 +374,28 @@ def unjam_counts(exits, events=None, t_q=(0.25, 0.5, 1.0, 2.0, 5.0)):
 
 # ------------------------------------------------------------------ Independence
 def first_jams(avalanches, events) -> dict:
-    """{orifice: times [tau] from each avalanche's start to that orifice's first jam}, and
+    """{orifice: times [tau] from each avalanche's start to that orifice's first jam},
     ``"stuck"``: {orifice: how many avalanches it did not flow in at all (its first jam at
-    the start: the restart broke the other orifice's arch only)}. Tables as
-    :meth:`hopperjam.Run.avalanches` and :meth:`~hopperjam.Run.events` give."""
+    the start: the restart broke the other orifice's arch only)}, and ``"first"``:
+    {avalanche: the time to its first jam of any orifice}. Tables as
+    :meth:`hopperjam.Run.avalanches` and :meth:`~hopperjam.Run.events` give; the events
+    of the unfinished avalanche (no avalanches row yet) are left out."""
     start = dict(zip(np.asarray(avalanches["idx"]), np.asarray(avalanches["start"], float)))
     ev = events[np.asarray(events["kind"]) == "jam"]
-    out, stuck, seen = {}, {}, set()
+    out, stuck, first, seen = {}, {}, {}, set()
     for a, o, t in zip(np.asarray(ev["avalanche"]), np.asarray(ev["orifice"]),
                        np.asarray(ev["time"], float)):
         if (a, o) in seen or a not in start:
             continue
         seen.add((a, o))
         dt = t - start[a]
+        first[int(a)] = min(first.get(int(a), math.inf), dt)
         if dt <= 1e-6:
             stuck[int(o)] = stuck.get(int(o), 0) + 1
         else:
             out.setdefault(int(o), []).append(dt)
     res = {o: np.asarray(v) for o, v in sorted(out.items())}
-    res["stuck"] = stuck
+    res["stuck"], res["first"] = stuck, first
     return res
 
 
@@ -428,7 +431,7 @@ class Independence(_Computed):
             raise AnalysisError("Independence: the single-orifice run needs two or more "
                                 "avalanches")
         fj = first_jams(av2, ev2)
-        stuck = fj.pop("stuck")
+        stuck, first = fj.pop("stuck"), fj.pop("first")
         rng = np.random.default_rng(self.seed)
         rows = []
 
@@ -444,13 +447,8 @@ class Independence(_Computed):
         for o, x in fj.items():
             if x.size >= 2:
                 row(f"orifice {o}", x, s1, stuck.get(o, 0))
-        both = []
-        starts = dict(zip(np.asarray(av2["idx"]), np.asarray(av2["start"], float)))
-        for a in np.unique(np.asarray(ev2["avalanche"])):
-            ev = ev2[(np.asarray(ev2["avalanche"]) == a) & (np.asarray(ev2["kind"]) == "jam")]
-            if len(ev) and a in starts:  # (the unfinished avalanche has no row yet)
-                both.append(float(np.min(np.asarray(ev["time"], float))) - starts[a])
-        both = np.asarray([b for b in both if b > 1e-6])
+        # both flowing: up to the avalanche's first jam (left out where one orifice stuck)
+        both = np.asarray([first[a] for a in sorted(first) if first[a] > 1e-6])
         if both.size >= 2:
             pairs = np.minimum(rng.choice(s1, 20000), rng.choice(s1, 20000))
             row("both", both, pairs, sum(stuck.values()))
@@ -480,6 +478,26 @@ class Independence(_Computed):
 
 
 # ------------------------------------------------------------------ a study
+def _point_runs(study_dir, notes):
+    """(meta, run) of each point folder of a study: meta = key, D, w, n_orifices, mu,
+    seed from its point.json, run its :class:`hopperjam.Run`; a folder that cannot be
+    opened is left out and said in ``notes``."""
+    import json
+    from pathlib import Path
+
+    from ..errors import HopperjamError
+    from ..runs import Run
+
+    for pj in sorted((Path(study_dir) / "points").glob("*/point.json")):
+        m = json.loads(pj.read_text())
+        meta = dict(key=m["key"], D=float(m["D"]), w=float(m["w"]),
+                    n_orifices=int(m["n_orifices"]), mu=float(m["mu"]), seed=int(m["seed"]))
+        try:
+            yield meta, Run.open(pj.parent)
+        except HopperjamError as e:
+            notes.append(f"{m['key']}: left out ({e})")
+
+
 class StudyClogging(_Computed):
     """The clogging statistics of every point of a study folder (each point's run
     folder, :class:`hopperjam.Run`): the lapses' tail exponent alpha per point and
@@ -496,9 +514,6 @@ class StudyClogging(_Computed):
     :attr:`rates`, the :class:`FlowRates` of the points that do not jam; :attr:`notes`
     for points left out."""
 
-    #: the protocol's default t_quiet [tau] (config protocol.t_quiet), where the two unjam
-    #: definitions are compared in :meth:`report_rows`
-    T_QUIET = 0.5
 
     def __init__(self, t_q=(0.25, 0.5, 1.0, 2.0, 5.0)):
         self.t_q = tuple(t_q)
@@ -506,34 +521,27 @@ class StudyClogging(_Computed):
     def compute(self, study_dir, stats=None):
         """``stats``: the study's :class:`~hopperjam.analysis.AvalancheStats` (for the
         s0(D) laws; None: computed here)."""
-        import json
-        from pathlib import Path
-
         import pandas as pd
 
-        from ..errors import HopperjamError
-        from ..runs import Run
         from .core import AvalancheStats, load_points
 
-        root = Path(study_dir) / "points"
-        gaps, unj, runs, self.notes = [], [], {}, []
-        for pj in sorted(root.glob("*/point.json")):
-            m = json.loads(pj.read_text())
-            meta = dict(D=float(m["D"]), w=float(m["w"]), n_orifices=int(m["n_orifices"]),
-                        mu=float(m["mu"]), seed=int(m["seed"]))
-            try:
-                run = Run.open(pj.parent)
-                ex, ev = run.exits(), run.events()
-            except HopperjamError as e:
-                self.notes.append(f"{m['key']}: left out ({e})")
-                continue
+        gaps, unj, tabs, rates, self.notes = [], [], {}, FlowRates(), []
+        rate_rows, rate_notes = [], []
+        for meta, run in _point_runs(study_dir, self.notes):
+            av, ex, ev = run.avalanches(), run.exits(), run.events()
+            row = rates.rate_row(meta, av, ex, run.summary()["status"], rate_notes)
+            if row is not None:
+                rate_rows.append(row)
             if not len(ex):
                 continue
-            runs[m["key"]] = (meta, run)
+            mt = {k: v for k, v in meta.items() if k != "key"}
+            tabs[meta["key"]] = (mt, (av, ev))
             for r in ExitGaps().compute(ex).table():
-                gaps.append({**meta, **r})
+                gaps.append({**mt, **r})
             for r in unjam_counts(ex, ev, self.t_q).to_dict("records"):
-                unj.append({**meta, **r})
+                unj.append({**mt, **r})
+        self.rates = rates.compute_rows(rate_rows, rate_notes)
+        runs = tabs  # (meta, (avalanches, events)) per point: read once
         ind, self._independence = [], {}
         singles = {(mt["D"], mt["seed"]): r for mt, r in runs.values() if mt["n_orifices"] == 1}
         for mt, r in runs.values():
@@ -559,7 +567,6 @@ class StudyClogging(_Computed):
             self.s0_forms = S0Forms().compute(stats)
         except AnalysisError as e:
             self.notes.append(f"s0(D) laws: {e}")
-        self.rates = FlowRates().compute(study_dir)
         self._rows = self.gaps.to_dict("records")
         return self._finish()
 
@@ -568,13 +575,15 @@ class StudyClogging(_Computed):
         clogging_s0_forms.csv in ``folder``; returns their paths."""
         from pathlib import Path
 
+        import pandas as pd
+
         from ..outpaths import save_atomic
 
         self._need()
         tabs = {"gaps": self.gaps, "unjams": self.unjams, "independence": self.independence,
-                "rates": __import__("pandas").DataFrame(self.rates.table())}
+                "rates": pd.DataFrame(self.rates.table())}
         if self.s0_forms is not None:
-            tabs["s0_forms"] = __import__("pandas").DataFrame(
+            tabs["s0_forms"] = pd.DataFrame(
                 [dict(form=r["form"], **{f"{k}": v for k, v in r["params"].items()},
                       **{f"d_{k}": v for k, v in r["errors"].items()}, aic=r["aic"],
                       delta_aic=r["delta_aic"], weight=r["weight"])
@@ -641,12 +650,16 @@ class StudyClogging(_Computed):
             if len(u2):
                 proj = u2[u2.definition == "project"].per_avalanche.mean()
                 gap = u2[u2.definition == "gap"].groupby("t_q").per_avalanche.mean()
-                tq = min(gap.index, key=lambda t: abs(t - self.T_QUIET))
+                from ..config import ProtocolSection
+
+                # where the two definitions are compared: the protocol's default t_quiet
+                t_quiet = ProtocolSection.model_fields["t_quiet"].default
+                tq = min(gap.index, key=lambda t: abs(t - t_quiet))
                 rows.append(("an unjam is a restart of a jammed orifice: counted from exit gaps "
                              "alone (no exit for t_q, then an exit), pauses of a flowing orifice "
                              "count too; the project also asks the grains over it to be at rest",
                              "unjams per avalanche and orifice, two-orifice points: at rest "
-                             f"(the runs' events, t_quiet = {self.T_QUIET:g} tau) {proj:.2g}; "
+                             f"(the runs' events, t_quiet = {t_quiet:g} tau) {proj:.2g}; "
                              "exit gap alone " + ", ".join(f"{v:.2g} (t_q = {t:g} tau)"
                                                            for t, v in gap.items()),
                              f"the exit-gap definition counts {gap[tq] / proj:.0f} times as many "
@@ -708,48 +721,42 @@ class FlowRates(_Computed):
         self.t_skip, self.blocks = float(t_skip), int(blocks)
 
     def compute(self, study_dir):
-        import json
-        from pathlib import Path
-
-        from ..errors import HopperjamError
-        from ..runs import Run
-
         rows, self.notes = [], []
-        for pj in sorted((Path(study_dir) / "points").glob("*/point.json")):
-            m = json.loads(pj.read_text())
-            try:
-                run = Run.open(pj.parent)
-                av, ex, status = run.avalanches(), run.exits(), run.summary()["status"]
-            except HopperjamError as e:
-                self.notes.append(f"{m['key']}: left out ({e})")
-                continue
-            if status == "failed":
-                self.notes.append(f"{m['key']}: left out (the run failed)")
-                continue
-            if len(av) or not len(ex):
-                continue  # it jams (or has not run): not a steady rate
-            W, dW, n = exit_rate(ex["time"], self.t_skip, self.blocks)
-            rows.append(dict(D=float(m["D"]), w=float(m["w"]), n_orifices=int(m["n_orifices"]),
-                             mu=float(m["mu"]), W=W, dW=dW, exits=n))
-        return self.compute_rows(rows)
+        for meta, run in _point_runs(study_dir, self.notes):
+            row = self.rate_row(meta, run.avalanches(), run.exits(), run.summary()["status"])
+            if row is not None:
+                rows.append(row)
+        return self.compute_rows(rows, self.notes)
 
-    def compute_rows(self, rows):
-        """From rows of D, w, n_orifices, mu, W, dW (and exits): the ratios and curves."""
+    def rate_row(self, meta, avalanches, exits, status, notes=None):
+        """The rate row of one point (``meta``: its D, w, n_orifices, mu), or None where it
+        jams, has not run, or failed (then said in ``notes``)."""
+        if status == "failed":
+            (self.notes if notes is None else notes).append(
+                f"{meta['key']}: left out (the run failed)")
+            return None
+        if len(avalanches) or not len(exits):
+            return None  # it jams (or has not run): not a steady rate
+        W, dW, n = exit_rate(exits["time"], self.t_skip, self.blocks)
+        return dict(D=meta["D"], w=meta["w"], n_orifices=meta["n_orifices"], mu=meta["mu"],
+                    W=W, dW=dW, exits=n)
+
+    def compute_rows(self, rows, notes=()):
+        """From rows of D, w, n_orifices, mu, W, dW (and exits): the ratios and curves;
+        ``notes``: what was left out."""
         rows = [dict(r) for r in rows]
-        self.notes = getattr(self, "notes", [])
+        self.notes = list(notes)
+        one = {}  # (D, mu): the first single orifice's (W, dW)
         for r in rows:
-            one = [q for q in rows if q["n_orifices"] == 1 and q["D"] == r["D"]
-                   and q["mu"] == r["mu"]]
-            if r["n_orifices"] == 2 and one:
-                W1, d1 = one[0]["W"], one[0]["dW"]
-                r["ratio"] = r["W"] / (2 * W1)
-                r["se_ratio"] = r["ratio"] * math.hypot(r["dW"] / r["W"], d1 / W1)
-            elif r["n_orifices"] == 1 and any(q["n_orifices"] == 1 and abs(2 * q["D"] - r["D"])
-                                              < 1e-9 and q["mu"] == r["mu"] for q in rows):
-                q = next(q for q in rows if q["n_orifices"] == 1 and abs(2 * q["D"] - r["D"])
-                         < 1e-9 and q["mu"] == r["mu"])
-                r["ratio"] = r["W"] / (2 * q["W"])  # zero separation: one opening of 2 D
-                r["se_ratio"] = r["ratio"] * math.hypot(r["dW"] / r["W"], q["dW"] / q["W"])
+            if r["n_orifices"] == 1:
+                one.setdefault((round(r["D"], 9), r["mu"]), (r["W"], r["dW"]))
+        for r in rows:
+            # two orifices against twice one of theirs; one opening of 2 D (zero
+            # separation) against twice one of D
+            ref = one.get((round(r["D"] if r["n_orifices"] == 2 else r["D"] / 2, 9), r["mu"]))
+            if r["n_orifices"] in (1, 2) and ref is not None:
+                r["ratio"] = r["W"] / (2 * ref[0])
+                r["se_ratio"] = r["ratio"] * math.hypot(r["dW"] / r["W"], ref[1] / ref[0])
             else:
                 r["ratio"] = r["se_ratio"] = math.nan
         self._rows = sorted(rows, key=lambda r: (r["mu"], r["D"], r["n_orifices"], r["w"]))

@@ -87,11 +87,10 @@ class RunTimeline(_Computed):
         n = max(seen + [int(min_orifices)]) if n_orifices is None else int(n_orifices)
         if max(seen) > n:
             raise AnalysisError(f"n_orifices = {n}: the run's rows name orifice {max(seen) - 1}")
-        if av:
-            t_open = float(av[0]["start_time"])
-        elif ex.size:
-            t_open = float(ex[:, 2].min())
-        else:
+        from ..runs import opening_time_of
+
+        t_open = opening_time_of(av, ex)
+        if t_open is None:
             raise AnalysisError("the run has no exits yet: nothing to draw")
         self.n_orifices, self.t_open = n, t_open
         self._exits = [np.sort(ex[ex[:, 1] == k, 2]) - t_open for k in range(n)]
