@@ -26,6 +26,7 @@ import numpy as np
 
 from .io.trajectory import CLOSED, FLOWING, JAMMED, STATE_NAMES
 from .outpaths import discard, save_atomic
+from .runs import CONFIG_FILE, FILL_GSD, RESULTS
 
 STATE_COLORS = {CLOSED: "0.45", FLOWING: "tab:green", JAMMED: "tab:red"}
 FROZEN_COLOR = "0.6"
@@ -46,7 +47,7 @@ class RunFrames:
 
         self.dir = Path(run_dir)
         traj = self.dir / "trajectory.gsd"
-        self.path = traj if traj.is_file() else self.dir / "fill.gsd"
+        self.path = traj if traj.is_file() else self.dir / FILL_GSD
         if not self.path.is_file():
             raise FileNotFoundError(2, "no trajectory.gsd or fill.gsd", str(traj))
         try:
@@ -84,7 +85,7 @@ class RunFrames:
     def _config_edges(self):
         if self._edges is None:
             self._edges = np.zeros((0, 2))
-            cfg = self.dir / "config.toml"
+            cfg = self.dir / CONFIG_FILE
             if cfg.is_file():
                 from .config import load_config
 
@@ -96,7 +97,7 @@ class RunFrames:
         run (False: no database; None: no run or no exits in it yet), read once."""
         if self._tl is None:
             self._tl = False
-            db = self.dir / "results.sqlite"
+            db = self.dir / RESULTS
             if db.is_file():
                 import sqlite3
 

@@ -400,6 +400,34 @@ def load_engine(path, threads, *, quiet_threads, note=None):
     return eng, rng, extra
 
 
+def load_fill_source(src, cfg, threads, what="run.fill_checkpoint"):
+    """The engine of a fill checkpoint ``src`` that a run (or a profile) starts from,
+    checked against ``cfg``: made with the same grains, contact law, hopper and fill
+    (its stored config, when it has one, and its physics), and still plugged. Each
+    refusal is one UserError line naming ``what`` and the file."""
+    import json
+
+    import numpy as np
+
+    from .checkpoint import physics_of
+    from .config import loads_config, parse_config
+    from .state import PLUG
+
+    src = Path(src)
+    eng, _, extra = load_engine(src, threads, quiet_threads=True)
+    made = None
+    if extra.get("config_text"):
+        made = loads_config(extra["config_text"], path=f"{src} (its config)")
+    elif extra.get("config_json"):  # (the fills hopperjam profile makes)
+        made = parse_config(json.loads(extra["config_json"]), path=f"{src} (its config)")
+    if made is not None:
+        compare_configs(made, cfg, PHYSICS, f"{what} {src} was made with different settings")
+    check_fill_physics(src, physics_of(eng), cfg, f"{what} {src}")
+    if not np.any(eng.state.kind == PLUG):
+        raise UserError(f"{what} {src}: no plug particles (not a fill, or already opened)")
+    return eng
+
+
 def check_fill_source(cfg, cfg_path):
     """UserError, one line, unless ``run.fill_checkpoint`` (if set) names a checkpoint
     file (an .npz archive): checked before the run folder is made or written."""
@@ -1106,12 +1134,10 @@ class Run:
 
         import numpy as np
 
-        from .checkpoint import physics_of
         from .config import loads_config
         from .lock import folder_lock
         from .progress import RunProgress
         from .protocol.run import DischargeRun
-        from .state import PLUG
         from .store import Store
 
         world = _world if _world is not None else _OneRank()
@@ -1185,15 +1211,7 @@ class Run:
                                         f"{fill_ck} is missing")
                 elif src is not None:  # (a file: check_fill_source, before the folder)
                     src = Path(src)
-                    eng, _, extra = load_engine(src, nthreads, quiet_threads=True)
-                    if extra.get("config_text"):
-                        made = loads_config(extra["config_text"], path=f"{src} (its config)")
-                        compare_configs(made, cfg, PHYSICS, f"run.fill_checkpoint {src} was "
-                                        f"made with different settings")
-                    check_fill_physics(src, physics_of(eng), cfg, f"run.fill_checkpoint {src}")
-                    if not np.any(eng.state.kind == PLUG):
-                        raise UserError(f"run.fill_checkpoint {src}: no plug particles (not a "
-                                        f"fill, or already opened)")
+                    eng = load_fill_source(src, cfg, nthreads)
                     if not (fill_ck.exists() and os.path.samefile(src, fill_ck)):
                         save_atomic(fill_ck, lambda p: shutil.copyfile(src, p))
                     keep_config()  # (after the fill's checks: a refused fill leaves nothing)

@@ -652,7 +652,7 @@ from .config import dumps_toml  # noqa: E402,F401  (the one TOML writer of a con
 
 
 # ------------------------------------------------------------ worker side
-RESULTS = "results.sqlite"
+from .runs import CONFIG_FILE, FILL_CHECKPOINT, RESULTS  # noqa: E402  (the folder's names, once)
 
 
 def read_point(pdir) -> dict:
@@ -707,7 +707,7 @@ def _time_since_fill(pdir, t_checkpoint: float):
     None without that checkpoint."""
     import numpy as np
 
-    ck = Path(pdir) / "fill.ckpt.npz"
+    ck = Path(pdir) / FILL_CHECKPOINT
     if not ck.is_file():
         return None
     with np.load(ck, allow_pickle=False) as f:
@@ -825,7 +825,7 @@ def point_task(pdir: str, stop: dict) -> dict:
 
     pdir = Path(pdir)
     rule = Stop.model_validate(stop)
-    cfg_path = pdir / "config.toml"
+    cfg_path = pdir / CONFIG_FILE
     log = _Log(pdir / "log.txt")
     t0 = time.perf_counter()
     reason = None
@@ -980,7 +980,7 @@ def study_status(out) -> dict:
     totals["fills"] = len(fills)
     from .runs import PARTIAL_FILL
 
-    made = {k for k in fills if (out / "fills" / k / "fill.ckpt.npz").is_file()}
+    made = {k for k in fills if (out / "fills" / k / FILL_CHECKPOINT).is_file()}
     totals["fills_made"] = len(made)
     totals["fills_partial"] = sum((out / "fills" / k / PARTIAL_FILL).is_file()
                                   for k in fills - made)
@@ -1360,9 +1360,9 @@ class Study:
         for p in self.points:
             d = self.pdir(p)
             cfg = json.loads(json.dumps(p.config))
-            cfg["run"]["fill_checkpoint"] = str((self.fdir(p) / "fill.ckpt.npz").resolve())
-            if (d / "config.toml").exists():  # refresh [run] (the rule may have
-                old = tomllib.loads((d / "config.toml").read_text())  # changed): physics kept
+            cfg["run"]["fill_checkpoint"] = str((self.fdir(p) / FILL_CHECKPOINT).resolve())
+            if (d / CONFIG_FILE).exists():  # refresh [run] (the rule may have
+                old = tomllib.loads((d / CONFIG_FILE).read_text())  # changed): physics kept
                 phys_old = {k: old.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
                 phys_new = {k: cfg.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
                 if json.dumps(phys_old, sort_keys=True, default=str) != \
@@ -1379,7 +1379,7 @@ class Study:
             write_atomic(self.out / "study.toml", self.spec_path.read_text())
         for p, d, cfg in plans:
             d.mkdir(exist_ok=True)
-            write_atomic(d / "config.toml", dumps_toml(cfg))
+            write_atomic(d / CONFIG_FILE, dumps_toml(cfg))
             write_atomic(d / "point.json", json.dumps(p.meta(), indent=1))
             self.fdir(p).mkdir(exist_ok=True)
         self._write_index()
@@ -1440,7 +1440,7 @@ class Study:
             t = n_left * t_av
             if p.stop.max_time is not None:
                 t = min(t, max(0.0, p.stop.max_time - (used or 0.0)))
-            fill_t = 0.0 if (self.fdir(p) / "fill.ckpt.npz").is_file() else 30.0
+            fill_t = 0.0 if (self.fdir(p) / FILL_CHECKPOINT).is_file() else 30.0
             steps = (t + fill_t) / c.contact.dt
             rows.append(dict(key=p.key, grains=int(grains), tau=t, grain_steps=grains * steps,
                              fill_grain_steps=grains * fill_t / c.contact.dt))
@@ -1516,7 +1516,7 @@ class Study:
             return {k: n for k, (n, _) in t.items()}
 
         def filled():  # (a point that ended, or failed, has no fill work left either)
-            return {p.key: p.key in results or (self.fdir(p) / "fill.ckpt.npz").is_file()
+            return {p.key: p.key in results or (self.fdir(p) / FILL_CHECKPOINT).is_file()
                     for p in todo}
 
         t0 = self.tallies()
@@ -1538,7 +1538,7 @@ class Study:
         waiting = {}  # fill key -> [points]
         try:
             for p in todo:
-                if (self.fdir(p) / "fill.ckpt.npz").is_file():
+                if (self.fdir(p) / FILL_CHECKPOINT).is_file():
                     f = ex.submit(point_task, str(self.pdir(p)), p.stop.model_dump())
                     pend[f] = ("point", p)
                     continue
@@ -1685,8 +1685,8 @@ def profile_task(pdir: str, config_text: str) -> dict:
     if have:
         return {"profile": str(have[0]), "skipped": True}
     pdir.mkdir(parents=True, exist_ok=True)
-    write_atomic(pdir / "config.toml", config_text)
-    cfg = loads_config(config_text, path=str(pdir / "config.toml"))
+    write_atomic(pdir / CONFIG_FILE, config_text)
+    cfg = loads_config(config_text, path=str(pdir / CONFIG_FILE))
     run_profile = importlib.import_module(PROFILE_MODULE).run_profile
     t0 = time.perf_counter()
     with open(pdir / "log.txt", "a") as fh, contextlib.redirect_stdout(fh), \

@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from .runs import CONFIG_FILE, FILL_CHECKPOINT
 from .studies import RESULTS, _LocalExec, fill_task, point_result
 
 
@@ -33,7 +34,7 @@ def _make_fills(study, points, workers, log):
     Returns {point key: error} of the points whose fill failed."""
     need = {}
     for p in points:
-        if not (study.fdir(p) / "fill.ckpt.npz").is_file():
+        if not (study.fdir(p) / FILL_CHECKPOINT).is_file():
             need.setdefault(p.fill_key, p)
     if not need:
         return {}
@@ -64,8 +65,7 @@ class _Point:
     config, store and run id, the state it continues from (CPU engine), and its clock."""
 
     def __init__(self, study, p):
-        from .checkpoint import load_checkpoint
-        from .runs import RUN_NAME, code_version
+        from .runs import RUN_NAME, code_version, load_fill_source
         from .runs import existing_run as _existing_run
         from .runs import fill_time as _fill_time
         from .outpaths import save_atomic
@@ -75,19 +75,19 @@ class _Point:
 
         self.p = p
         self.pdir = study.pdir(p)
-        cfg_path = self.pdir / "config.toml"
+        cfg_path = self.pdir / CONFIG_FILE
         self.cfg = load_config(cfg_path)
         rc = self.cfg.run
-        fill_ck = self.pdir / "fill.ckpt.npz"
+        fill_ck = self.pdir / FILL_CHECKPOINT
         rid = _existing_run(self.pdir)
         self.store = Store(self.pdir / RESULTS)
         if rid is not None and self.store.checkpoint(rid) is not None:
             self.engine, self.rng, self.ds, self.wall_before = load_run(self.store, rid, 1)
-        else:  # as hopperjam run CONFIG: from the fill, a copy of it kept in the folder
-            if not fill_ck.is_file():
-                save_atomic(fill_ck,
-                            lambda p: shutil.copyfile(rc.fill_checkpoint_path(cfg_path), p))
-            self.engine, _, _ = load_checkpoint(fill_ck, threads=1)
+        else:  # as Run.discharge starts: from the fill, checked, a copy of it kept here
+            src = fill_ck if fill_ck.is_file() else rc.fill_checkpoint_path(cfg_path)
+            self.engine = load_fill_source(src, self.cfg, 1)
+            if src is not fill_ck:
+                save_atomic(fill_ck, lambda p: shutil.copyfile(src, p))
             self.rng, self.ds, self.wall_before = np.random.default_rng(rc.seed), None, 0.0
             if rid is None:
                 rid = self.store.new_run(RUN_NAME, cfg_path.read_text(), rc.seed,

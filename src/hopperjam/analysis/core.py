@@ -17,6 +17,7 @@ import numpy as np
 
 
 from ..errors import AnalysisError  # noqa: E402  (defined with the other errors)
+from ..runs import CONFIG_FILE  # noqa: E402  (the folder's names, once)
 
 
 class NotComputed(RuntimeError):
@@ -120,7 +121,7 @@ def load_points(study_dir) -> list[PointData]:
         unjams = (unjams.reshape(sizes.size, meta[3]) if unjams.size == sizes.size * meta[3]
                   else None)
         out.append(PointData(*meta, sizes, m.get("series", ""), int(st.get("open_size", 0)),
-                             _contents(pj.parent / "config.toml"), unjams))
+                             _contents(pj.parent / CONFIG_FILE), unjams))
     return out
 
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..outpaths import durable_replace, save_atomic
+from ..runs import RESULTS
 from .core import (AGREE_REL, AGREE_SE, SIGNIFICANT_P, AnalysisError, AvalancheStats,
                    FlowCorrelation, FlowProfiles, GapDependence, S0Fit, SizeDistribution,
                    agreement, format_ratio, load_points, one_sided)
@@ -407,7 +408,7 @@ def _timeline(res: Results, out: Path) -> list[Path]:
     pdir = study_timeline_point(res.study)
     if pdir is None:
         return []
-    with Store(pdir / "results.sqlite", read_only=True) as st:
+    with Store(pdir / RESULTS, read_only=True) as st:
         (run_id,) = st.db.execute("SELECT MAX(run_id) FROM runs").fetchone()
         try:
             tl = RunTimeline.from_store(st, run_id)

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from ..outpaths import save_atomic
+from ..runs import CONFIG_FILE, FILL_CHECKPOINT
 from .common import (RESULTS, Interrupted, UserError, _check_fill_source, _not_a_study,
                      _out_dir, _say_if_busy, _set_threads, _stored_runs,
                      check_partial_fill)
@@ -43,10 +44,10 @@ def cmd_profile(args) -> int:
 def _profile_into(args, cfg, cfg_path, out, threads) -> int:
     from ..measure.profile import FlowProfile, profile_report, run_profile
 
-    if cfg.run.fill_checkpoint is None and not (out / "fill.ckpt.npz").is_file():
+    if cfg.run.fill_checkpoint is None and not (out / FILL_CHECKPOINT).is_file():
         check_partial_fill(cfg, cfg.geometry(), out)  # (it fills first)
     _say_if_busy(threads, "profile", args.quiet)
-    save_atomic(out / "config.toml", lambda p: shutil.copyfile(cfg_path, p))
+    save_atomic(out / CONFIG_FILE, lambda p: shutil.copyfile(cfg_path, p))
     print(f"hopperjam profile: {cfg_path} -> {out}/ (threads {threads}, "
           f"t_flow {cfg.profile.t_flow:g} tau)", file=sys.stderr)
     wall0 = time.perf_counter()

@@ -12,6 +12,7 @@ from .common import (EXIT_USER_ERROR, PARTIAL_FILL, RESULTS, UserError, _RunProg
                      _check_fill_source, _err, _existing_run, _not_a_profile, _out_dir,
                      _say)
 from .fill import _fill_summary
+from ..runs import CONFIG_FILE, FILL_CHECKPOINT
 
 
 class _NoStore:
@@ -175,11 +176,11 @@ def _cmd_run(args, world, locks) -> int:
         # stopped during its fill (killed, or Ctrl-C), a run has no run stored yet: its
         # config.toml (written before the fill) starts it, and the fill continues
         d = Path(out_arg)
-        if _existing_run(d) is None and (d / "config.toml").is_file() and (
-                (d / PARTIAL_FILL).is_file() or (d / "fill.ckpt.npz").is_file()):
+        if _existing_run(d) is None and (d / CONFIG_FILE).is_file() and (
+                (d / PARTIAL_FILL).is_file() or (d / FILL_CHECKPOINT).is_file()):
             print(f"hopperjam run: --resume {out_arg}: no run stored there yet (stopped during "
                   f"its fill): starting it from {d / 'config.toml'}", file=sys.stderr)
-            args.resume, cfg_arg = False, str(d / "config.toml")
+            args.resume, cfg_arg = False, str(d / CONFIG_FILE)
     if args.resume:
         out = Path(out_arg)
         if not out.is_dir():
@@ -189,7 +190,7 @@ def _cmd_run(args, world, locks) -> int:
         if _existing_run(out) is None:
             raise UserError(f"--resume {out}: no run in {out / RESULTS} to resume "
                             f"(start one with hopperjam run CONFIG.toml --out {out})")
-        cfg_path = Path(cfg_arg) if cfg_arg is not None else out / "config.toml"
+        cfg_path = Path(cfg_arg) if cfg_arg is not None else out / CONFIG_FILE
         cfg = load_config(cfg_path)
         run = Run(out, cfg, config_path=cfg_path, note=_say)
     else:

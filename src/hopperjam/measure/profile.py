@@ -330,7 +330,7 @@ def profile_report(profiles, names=None):
 
 
 # ----------------------------------------------------------------------- run
-from ..runs import PROFILE_RUN, RESULTS  # noqa: E402,F401  (the folder's names, once)
+from ..runs import FILL_CHECKPOINT, PROFILE_RUN, RESULTS  # noqa: E402,F401  (the folder's names, once)
 
 
 def _stderr_line(line):
@@ -368,36 +368,22 @@ _FIXED_PROFILE = ("dt_s", "band_center", "band_height", "bin_width", "x_max", "v
 
 def _start_engine(cfg, out, threads, progress, config_path):
     """The filled hopper: run.fill_checkpoint, else DIR/fill.ckpt.npz of an earlier
-    start, else a fresh fill (saved to DIR/fill.ckpt.npz)."""
-    from ..checkpoint import physics_of, save_checkpoint
+    start, else a fresh fill (saved to DIR/fill.ckpt.npz). A fill from a file is
+    checked as a run checks it (:func:`hopperjam.runs.load_fill_source`)."""
+    from ..checkpoint import save_checkpoint
     from ..errors import UserError
-    from ..runs import check_fill_physics
-    from ..runs import compare_configs as _compare_configs
     from ..runs import drop_partial as _drop_partial
-    from ..runs import fill_from_config, load_engine
-    from ..config import loads_config, parse_config
-    from ..state import PLUG
+    from ..runs import fill_from_config, load_fill_source
 
-    fill_ck = out / "fill.ckpt.npz"
+    fill_ck = out / FILL_CHECKPOINT
     src = cfg.run.fill_checkpoint_path(config_path)
-    path = Path(src) if src is not None else (fill_ck if fill_ck.is_file() else None)
-    if path is not None:
-        if not path.is_file():
+    if src is not None:
+        if not Path(src).is_file():
             raise UserError(f"run.fill_checkpoint = {cfg.run.fill_checkpoint!r}: no such file "
-                            f"({path})")
-        eng, _, extra = load_engine(path, threads, quiet_threads=True)
-        made = None
-        if extra.get("config_text"):
-            made = loads_config(extra["config_text"], path=f"{path} (its config)")
-        elif extra.get("config_json"):
-            made = parse_config(json.loads(extra["config_json"]), path=f"{path} (its config)")
-        if made is not None:
-            _compare_configs(made, cfg, ("grains", "contact", "hopper", "fill"),
-                             f"fill {path} was made with different settings")
-        check_fill_physics(path, physics_of(eng), cfg, f"fill {path}")
-        if not np.any(eng.state.kind == PLUG):
-            raise UserError(f"{path}: no plug particles (not a fill, or already opened)")
-        return eng
+                            f"({src})")
+        return load_fill_source(src, cfg, threads)
+    if fill_ck.is_file():
+        return load_fill_source(fill_ck, cfg, threads, what="the fill")
     f = cfg.fill
     res = fill_from_config(cfg, cfg.geometry(), threads, quiet=not progress, out=out,
                            note=_stderr_line)
