@@ -242,3 +242,36 @@ def never_jams_note(D: float, n_orifices: int, flowing: float) -> str | None:
                f"on average")
             + f" (s0 ~ {e['s0']:.3g} grains at {e['rate']:g} grains/tau): the orifices are "
               "probably too wide for this hopper to jam")
+
+
+def exp_fit(x, y, dy=None):
+    """Fit y = a exp(b x) as the weighted straight line ln y = ln a + b x
+    (scipy.optimize.curve_fit; weights from the relative errors dy/y, taken as absolute
+    sigmas of ln y; without dy, unweighted with the residual scatter as sigma).
+    Returns dict(a, da, b, db, ln_a, d_ln_a, cov, n, chi2 (of ln y against the line, in
+    those sigmas; with no dy, nan), dof = n - 2). Too few points: AnalysisError."""
+    from scipy.optimize import curve_fit
+
+    from .errors import AnalysisError
+
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    ok = np.isfinite(x) & np.isfinite(y) & (y > 0)
+    if dy is not None:
+        dy = np.asarray(dy, float)
+        ok &= np.isfinite(dy) & (dy > 0)
+    if ok.sum() < 2:
+        raise AnalysisError(f"an exponential fit needs 2 or more positive points, got {ok.sum()}")
+    x, ly = x[ok], np.log(y[ok])
+    sig = dy[ok] / y[ok] if dy is not None else None
+    p0 = np.polyfit(x, ly, 1) if x.size >= 2 else (0.0, ly.mean())
+    popt, pcov = curve_fit(lambda t, la, b: la + b * t, x, ly, p0=(p0[1], p0[0]), sigma=sig,
+                           absolute_sigma=sig is not None)
+    if not np.all(np.isfinite(pcov)):  # two points, unweighted: no scatter to estimate
+        pcov = np.full((2, 2), np.nan)
+    la, b = popt
+    dla, db = np.sqrt(np.diag(pcov))
+    a = math.exp(la)
+    chi2 = (float(np.sum(((ly - la - b * x) / sig) ** 2)) if sig is not None else math.nan)
+    return dict(a=a, da=a * dla, b=float(b), db=float(db), ln_a=float(la), d_ln_a=float(dla),
+                cov=pcov.tolist(), n=int(x.size), chi2=chi2, dof=int(x.size) - 2)

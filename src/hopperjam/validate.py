@@ -851,20 +851,13 @@ def exponential_tail(s, quantile=0.5):
 
 
 def s0_fit(D, s, ds):
-    """Fit <s> = A exp(C D^2) by weighted least squares of ln<s> against D^2
-    (weights from the relative errors ds/s). Returns dict(A, dA, C, dC, chi2, dof)."""
-    D, s, ds = (np.asarray(a, float) for a in (D, s, ds))
-    y = np.log(s)
-    sy = ds / s
-    X = np.column_stack([np.ones_like(D), D ** 2])
-    Wt = 1.0 / sy ** 2
-    cov = np.linalg.inv(X.T @ (X * Wt[:, None]))
-    beta = cov @ (X.T @ (Wt * y))
-    res = y - X @ beta
-    chi2 = float(np.sum(Wt * res ** 2))
-    A = math.exp(beta[0])
-    return dict(A=A, dA=A * math.sqrt(cov[0, 0]), C=float(beta[1]), dC=math.sqrt(cov[1, 1]),
-                chi2=chi2, dof=int(D.size - 2))
+    """Fit <s> = A exp(C D^2): :func:`hopperjam.stats.exp_fit` in D^2 (weighted least
+    squares of ln<s>, weights from the relative errors ds/s). Returns dict(A, dA, C, dC,
+    chi2, dof)."""
+    from .stats import exp_fit
+
+    f = exp_fit(np.asarray(D, float) ** 2, s, ds)
+    return dict(A=f["a"], dA=f["da"], C=f["b"], dC=f["db"], chi2=f["chi2"], dof=f["dof"])
 
 
 def plot_avalanche_check(res, path):

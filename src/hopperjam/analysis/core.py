@@ -299,33 +299,7 @@ class AvalancheStats(_Computed):
 
 
 # ------------------------------------------------------------------ fits
-def exp_fit(x, y, dy=None):
-    """Fit y = a exp(b x) as the weighted straight line ln y = ln a + b x
-    (scipy.optimize.curve_fit; weights from the relative errors dy/y, taken as absolute
-    sigmas of ln y; without dy, unweighted with the residual scatter as sigma).
-    Returns dict(a, da, b, db, ln_a, d_ln_a, cov, n)."""
-    from scipy.optimize import curve_fit
-
-    x = np.asarray(x, float)
-    y = np.asarray(y, float)
-    ok = np.isfinite(x) & np.isfinite(y) & (y > 0)
-    if dy is not None:
-        dy = np.asarray(dy, float)
-        ok &= np.isfinite(dy) & (dy > 0)
-    if ok.sum() < 2:
-        raise AnalysisError(f"an exponential fit needs 2 or more positive points, got {ok.sum()}")
-    x, ly = x[ok], np.log(y[ok])
-    sig = dy[ok] / y[ok] if dy is not None else None
-    p0 = np.polyfit(x, ly, 1) if x.size >= 2 else (0.0, ly.mean())
-    popt, pcov = curve_fit(lambda t, la, b: la + b * t, x, ly, p0=(p0[1], p0[0]), sigma=sig,
-                           absolute_sigma=sig is not None)
-    if not np.all(np.isfinite(pcov)):  # two points, unweighted: no scatter to estimate
-        pcov = np.full((2, 2), np.nan)
-    la, b = popt
-    dla, db = np.sqrt(np.diag(pcov))
-    a = math.exp(la)
-    return dict(a=a, da=a * dla, b=float(b), db=float(db), ln_a=float(la), d_ln_a=float(dla),
-                cov=pcov.tolist(), n=int(x.size))
+from ..stats import exp_fit  # noqa: E402,F401  (the one weighted exponential fit)
 
 
 class S0Fit(_Computed):
