@@ -940,7 +940,8 @@ class DischargeResult:
     """How a :meth:`Run.discharge` call ended: ``reason`` (a sentence), ``status``
     ("done", "stopped": the wall budget, or "already done"), ``wall_s`` [s] and ``steps``
     of this call, ``t0`` [tau]: the time the discharge counts from (the end of the fill),
-    ``time`` [tau] of the discharge so far, ``avalanches``: recorded in all,
+    ``time`` [tau] of the discharge so far, ``avalanches``: recorded in all (a stopped
+    run continues with another ``discharge()`` of ``Run.open(DIR)``),
     ``run_id``; ``run``: the :class:`~hopperjam.protocol.run.DischargeRun` (engine,
     protocol state)."""
 
@@ -957,14 +958,16 @@ class DischargeResult:
 
 class RunInterrupted(Interrupted):
     """A Ctrl-C or SIGTERM stopped :meth:`Run.discharge` at its next check, which
-    committed the results; ``message`` says what the database holds and how to go on,
-    ``kept_all``: whether it holds every result up to the interrupt (else up to the last
-    checkpoint). A KeyboardInterrupt."""
+    committed the results; ``what`` says what the database holds, ``out`` is the run's
+    folder, ``message`` both and how to go on from Python, ``kept_all``: whether it holds
+    every result up to the interrupt (else up to the last checkpoint). A
+    KeyboardInterrupt."""
 
-    def __init__(self, message, kept_all):
-        super().__init__(message)
-        self.message = message
-        self.kept_all = kept_all
+    def __init__(self, what, kept_all, out=None):
+        self.what, self.out, self.kept_all = what, out, kept_all
+        self.message = (what if out is None else
+                        f"{what}: continue with hopperjam.Run.open({str(out)!r}).discharge()")
+        super().__init__(self.message)
 
 
 class Run:
@@ -1332,9 +1335,8 @@ class Run:
                 upto = (f"every result up to the interrupt (t = "
                         f"{run.engine.state.time - t0:.3f} tau, {run.ds.avalanche} avalanches)"
                         if kept else "the results up to the last checkpoint")
-                raise RunInterrupted(f"hopperjam: interrupted; {out / RESULTS} holds {upto}: "
-                                     f"continue with hopperjam run --resume {out}",
-                                     kept) from None
+                raise RunInterrupted(f"hopperjam: interrupted; {out / RESULTS} holds {upto}",
+                                     kept, out) from None
             except Exception:
                 mark_failed(store, run_id)
                 raise
@@ -1349,8 +1351,7 @@ class Run:
             elif t_max is not None and run.engine.state.time >= t_max:
                 reason, status = f"run.max_time = {max_run:g} tau reached", "done"
             else:
-                reason, status = (f"run.wall_budget = {budget:g} s used (continue with "
-                                  f"hopperjam run --resume {out})"), "stopped"
+                reason, status = f"run.wall_budget = {budget:g} s used", "stopped"
             store.set_status(run_id, status)
             res = result(reason, status, wall, steps)
             store.close()

@@ -845,8 +845,8 @@ def point_task(pdir: str, stop: dict) -> dict:
             run = Run(pdir, load_config(cfg_path), config_path=cfg_path, note=log.note)
             res = run.discharge(n_avalanches=target, threads=1, progress=False)
         except KeyboardInterrupt as e:
-            if getattr(e, "message", None):  # (RunInterrupted: what the database holds)
-                log.note(e.message)
+            if getattr(e, "what", None):  # (RunInterrupted: what the database holds; the
+                log.note(e.what)  # study continues it when run again)
             if external_stop():  # told to stop (a Dask task): committed there
                 reason = "interrupted"
                 break

@@ -214,7 +214,7 @@ def _cmd_run(args, world, locks) -> int:
                             quiet=bool(args.quiet), on_fill=filled, _world=world,
                             _share_plan=share)
     except RunInterrupted as e:
-        print(e.message, file=sys.stderr)
+        print(f"{e.what}: continue with hopperjam run --resume {e.out}", file=sys.stderr)
         return 130
     except RuntimeError as e:  # (SimulationError, SurfaceError: the run is marked failed)
         raise UserError(str(e)) from None
@@ -239,7 +239,8 @@ def _run_summary(out, res):
     per = np.bincount(np.array([e[1] for e in exits], np.int64), minlength=n_or) if exits \
         else np.zeros(n_or, np.int64)
     st = run.engine.state
-    print(f"stopped       {res.reason}")
+    print(f"stopped       {res.reason}" + (f" (continue with hopperjam run --resume {out})"
+                                            if res.status == "stopped" else ""))
     if sizes.size:
         mean, err = mean_with_error(sizes)
         se = f"{err:.2f}" if err == err else "n/a"
