@@ -178,6 +178,9 @@ def test_a_library_run_interrupted_then_resumed_gives_the_recorded_sequence(api_
     finally:
         set_external_stop(prev)
     assert e.value.kept_all and isinstance(e.value, KeyboardInterrupt)
+    assert e.value.out == tmp_path / "run"  # the way on, in the library's terms
+    assert e.value.message.endswith(f"continue with hopperjam.Run.open({str(tmp_path / 'run')!r})"
+                                    f".discharge()")
     assert len(run.avalanches()) == 1
     assert run.summary()["status"] == "running"
     res = hj.Run.open(tmp_path / "run").discharge(progress=False)
