@@ -242,8 +242,8 @@ class Series(_S):
 
 
 class Profiles(_S):
-    """Flow-field profiles through one flowing orifice (issue #4's
-    `hopperjam.measure.profile.run_profile`), one per D."""
+    """Flow-field profiles through one flowing orifice
+    (`hopperjam.measure.profile.run_profile`, the paper's Fig. 3c-e), one per D."""
 
     D: FloatList = Field(default_factory=list, description="Orifice widths [d]; empty: none.")
     seed: int = Field(0, description=(
@@ -1662,7 +1662,7 @@ PROFILE_MODULE = "hopperjam.measure.profile"
 
 
 def profiles_available() -> bool:
-    """Whether the flow-field profile measurement (issue #4) can be imported."""
+    """Whether the flow-field profile measurement (:mod:`hopperjam.measure.profile`) can be imported."""
     import importlib
 
     try:

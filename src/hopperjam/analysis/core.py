@@ -542,7 +542,7 @@ class GapDependence(_Computed):
 # -------------------------------------------------------------- profiles
 @dataclass
 class ProfileData:
-    """A flow-field profile (issue #4's CSV): ``meta`` from the ``# key = value`` lines
+    """A flow-field profile (the CSV of :func:`hopperjam.measure.profile.run_profile`): ``meta`` from the ``# key = value`` lines
     (at least D, band_center, band_height, bin_width, flowing_time, n_blocks), and the
     columns x [d, distance from the orifice centre], n, v, v_err, u, u_err [d/tau],
     T, T_err [mg/d]."""

@@ -100,9 +100,9 @@ def add_parser(sub):
                                    "(JIT compilation) then time STEPS steps with the default contact "
                                    "parameters. Prints grain-steps/s = grains x steps / wall seconds.")
     b.add_argument("--data", default=None, metavar="PATH",
-                   help="default: the shared benchmark case, a settled hopper of 4736 grains "
-                        "with a D = 8 d orifice (../shared/bench/hopper_D8_settled.data, or "
-                        "the copy shipped with hopperjam)")
+                   help="default: the benchmark case, a settled hopper of 4736 grains with a "
+                        "D = 8 d orifice (hopper_D8_settled.data in $HOPPERJAM_BENCH_DIR "
+                        "where set, else the copy shipped with hopperjam)")
     b.add_argument("--steps", type=int, required=True, metavar="N")
     b.add_argument("--threads", type=int, default=None, metavar="K", help="default: all cores")
     b.add_argument("--warmup", type=int, default=300, metavar="W",

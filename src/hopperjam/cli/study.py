@@ -289,7 +289,7 @@ def _reproduce(args, spec_path, spec, p, out) -> int:
             prof_note = (f"measured for D = {', '.join(f'{D:g}' for D in pr)}"
                          + (f"; FAILED for D = {failed}" if failed else ""))
         else:
-            prof_note = ("profiles not available: hopperjam.measure.profile (issue #4) cannot "
+            prof_note = ("profiles not available: hopperjam.measure.profile cannot "
                          "be imported; the profile-based analyses are skipped")
             log(f"hopperjam reproduce: {prof_note}")
     t_prof = time.perf_counter() - t1
