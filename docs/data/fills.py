@@ -30,6 +30,7 @@ import numpy as np
 from scipy import stats
 
 from hopperjam.analysis.core import fill_spread, mean_with_error
+from hopperjam.plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE
 
 HERE = Path(__file__).resolve().parent
 N_SIM = 20000
@@ -168,11 +169,11 @@ def plot(s, path):
         k = [i for i, r in enumerate(rows) if r["width"] == w]
         ax.errorbar(x[k], [rows[i]["mean"] for i in k], [rows[i]["se"] for i in k], fmt="o",
                     color=c, capsize=3, label=f"hopper {w:g} d wide")
-    ax.set_xticks(x, [f"seed {r['seed']}\nn = {r['n']}" for r in rows], fontsize=8)
+    ax.set_xticks(x, [f"seed {r['seed']}\nn = {r['n']}" for r in rows], fontsize=NOTE_SIZE)
     ax.set_ylabel("<s> of the fill [grains]")
     ax.set_title(f"one orifice, D = 4 d: {len(rows)} fills (spread p = {s['T_perm_p']:.3f})",
                  fontsize=10)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=LEGEND_SIZE, loc="upper left")
     fig.savefig(path, dpi=120)
     return fig
 

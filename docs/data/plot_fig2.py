@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from hopperjam.analysis.core import censored_interval, censored_mean, jam_split, ratio_with_error
+from hopperjam.plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE
 from hopperjam.validate import (compare_sizes, enhancement, mean_with_error, pooled_open,
                                 pooled_sizes)
 
@@ -92,7 +93,7 @@ def plot(rr, out):
     import matplotlib.pyplot as plt
     from matplotlib.ticker import FuncFormatter
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4.6))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 6.6))
     for i, D in enumerate(sorted({r["D"] for r in rr})):
         g = [r for r in rr if r["D"] == D]
         col = f"C{i}"
@@ -101,13 +102,13 @@ def plot(rr, out):
                    color=col, capsize=2, label=f"D = {D:g} d (n = {sum(r['n'] for r in g)})")
         a.axhline(g[0]["s0"], color=col, ls="--", lw=1)
         b.errorbar(w, [r["ratio"] for r in g], yerr=[r["ratio_err"] for r in g], marker="o",
-                   color=col, capsize=2, label=f"D = {D:g} d: s_m/s0")
+                   color=col, capsize=2, label=rf"D = {D:g} d: $s_m/s_0$")
         k = [r for r in g if r["open"] is not None]
         if k:  # the 95 % interval counting the unfinished avalanches (s0's error aside)
             # the bar's top is cut at 10 <s>c/2 (an arrow head where it goes on)
             top = [min(r["s_m_ci"][1], 10.0 * r["s_m_c"]) for r in k]
             cut = [(r["w"] - 0.3, t) for r, t in zip(k, top) if t < r["s_m_ci"][1]]
-            for ax, div, lab in ((a, 1.0, "95 % interval and <s>c/2, unfinished counted"),
+            for ax, div, lab in ((a, 1.0, r"95 % interval, $\langle s\rangle_c/2$ (unfinished counted)"),
                                  (b, g[0]["s0"], None)):
                 ax.vlines([r["w"] - 0.3 for r in k], [r["s_m_ci"][0] / div for r in k],
                           [t / div for t in top], color=col, lw=4, alpha=0.3,
@@ -120,7 +121,7 @@ def plot(rr, out):
         if c:
             b.errorbar([r["w"] + 0.3 for r in c], [r["ratio_c"] for r in c],
                        yerr=[r["ratio_c_err"] for r in c], marker="s", mfc="none", ls=":",
-                       color=col, capsize=2, label=f"D = {D:g} d: s_m/s_c (control)")
+                       color=col, capsize=2, label=rf"D = {D:g} d: $s_m/s_c$ (control)")
     a.set_ylabel(r"$s_m = \langle s\rangle / 2$ [grains] (dashed: $s_0$)")
     b.axhline(1.0, color="k", ls="--", lw=1)
     b.set_ylabel(r"$s_m / s_0$, $s_m / s_c$")
@@ -129,9 +130,9 @@ def plot(rr, out):
         ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(FuncFormatter(_minor_label))
         ax.set_xlabel("w [d] (edge-to-edge gap)")
-        ax.set_title(f"({t})", loc="left", fontsize=9)
+        ax.set_title(f"({t})", loc="left", fontsize=PANEL_SIZE)
         # below the axes: the data reach every corner of them (w = 30 d at the right)
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
+        ax.legend(fontsize=LEGEND_SIZE, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1)
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out, dpi=130)

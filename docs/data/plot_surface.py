@@ -16,6 +16,8 @@ import sqlite3
 import sys
 from pathlib import Path
 
+from hopperjam.plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE
+
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "surface_D3_w20.json"
 FIG = HERE.parent / "figures" / "surface_D3_w20.png"
@@ -61,12 +63,12 @@ def draw():
         ax.plot(r["t"], r["mean"], color=col, lw=1.2, label=f"{lab}: mean, lowest-highest")
     wall = 22.42
     ax.axhline(wall, color="k", lw=1)
-    ax.text(5, wall + 0.2, "top of the side walls", fontsize=8, va="bottom")
+    ax.text(5, wall + 0.2, "top of the side walls", fontsize=NOTE_SIZE, va="bottom")
     ax.set_xlabel("t since the opening [τ]")
     ax.set_ylabel("free surface height [d]")
     ax.set_ylim(12, 24.5)
-    ax.legend(fontsize=8, loc="lower right")
-    ax.set_title("D = 3 d, w = 20 d, hopper 36 d wide, filled to 18 d", fontsize=9)
+    ax.legend(fontsize=LEGEND_SIZE, loc="lower right")
+    ax.set_title("D = 3 d, w = 20 d, hopper 36 d wide, filled to 18 d", fontsize=PANEL_SIZE)
     ax = axs[1]
     for key, col in (("before", "C3"), ("after", "C0")):
         r = d[key]
@@ -78,12 +80,12 @@ def draw():
     ax.axhline(wall, color="k", lw=1)
     for c in (6.5, 29.5):  # the orifices: D = 3 d centred 11.5 d either side of the middle
         ax.axvspan(c - 1.5, c + 1.5, ymax=0.06, color="k", alpha=0.6, lw=0)
-    ax.text(6.5, 12.9, "orifices", fontsize=7, ha="left", va="bottom")
+    ax.text(6.5, 12.9, "orifices", fontsize=NOTE_SIZE, ha="left", va="bottom")
     ax.set_xlabel("x [d] (from the left wall)")
     ax.set_ylabel("height [d]")
     ax.set_ylim(12, 24.5)
-    ax.legend(fontsize=8, loc="lower right")
-    ax.set_title("surface profile, last record", fontsize=9)
+    ax.legend(fontsize=LEGEND_SIZE, loc="lower right")
+    ax.set_title("surface profile, last record", fontsize=PANEL_SIZE)
     fig.tight_layout()
     FIG.parent.mkdir(exist_ok=True)
     fig.savefig(FIG, dpi=150)

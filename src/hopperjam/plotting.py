@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import math
 
+#: font sizes [pt] of the figures' legends, notes and panel labels, chosen for figures
+#: 7-13 in wide shown on a slide (legible at half size): one place for all of them
+LEGEND_SIZE = 9
+NOTE_SIZE = 9
+PANEL_SIZE = 11
+
 
 def plain_log_ticks(ax):
     """Label the log axes of ``ax`` in plain numbers ("0.6", "20", "300": not "6e-01"):

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE  # (the figures' font sizes)
 from .stats import censored_mean, mean_with_error  # noqa: F401  (this module's API)
 from .engines.cpu import ContactParams, Engine
 from .kernels.contact import contact_time, restitution
@@ -923,8 +924,8 @@ def plot_avalanche_check(res, path):
     else:
         ax.set_xlabel("avalanche size s [grains]")
     ax.set_ylabel(r"P(S/$\langle s\rangle$ > x)" if scaled else "P(S > s)")
-    ax.set_title(f"({next(letters)}) size distributions", fontsize=11)
-    ax.legend(fontsize=8)
+    ax.set_title(f"({next(letters)}) size distributions", fontsize=PANEL_SIZE)
+    ax.legend(fontsize=LEGEND_SIZE)
     if len(single) >= 2:
         ax = axs.pop(0)
         D = np.array([p["D"] for p in single])
@@ -953,8 +954,8 @@ def plot_avalanche_check(res, path):
         ax.set_yscale("log")
         ax.set_xlabel("D [d]")
         ax.set_ylabel(r"$\langle s\rangle$ [grains]")
-        ax.set_title(f"({next(letters)}) one orifice", fontsize=11)
-        ax.legend(fontsize=8)
+        ax.set_title(f"({next(letters)}) one orifice", fontsize=PANEL_SIZE)
+        ax.legend(fontsize=LEGEND_SIZE)
     if double:
         ax = axs.pop(0)
         ax.errorbar([p["w"] for p in double], [p["ratio"] for p in double],
@@ -971,8 +972,8 @@ def plot_avalanche_check(res, path):
         ax.axhline(1.0, color="0.6", lw=0.8)
         ax.set_xlabel("gap w [d]")
         ax.set_ylabel("ratio to the single-orifice <s>")
-        ax.set_title(f"({next(letters)}) unjamming by the neighbour", fontsize=11)
-        ax.legend(fontsize=8)
+        ax.set_title(f"({next(letters)}) unjamming by the neighbour", fontsize=PANEL_SIZE)
+        ax.legend(fontsize=LEGEND_SIZE)
     from .plotting import plain_log_ticks
 
     for a in fig.axes:

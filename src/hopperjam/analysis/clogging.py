@@ -20,6 +20,8 @@ Units: sizes in grains, D in d, times in tau = sqrt(d/g).
 """
 from __future__ import annotations
 
+from ..plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE  # noqa: E402  (the figures' font sizes)
+
 import math
 
 import numpy as np
@@ -217,7 +219,7 @@ class S0Forms(_Computed):
         ax.set_yscale("log")
         ax.set_xlabel("D [d]")
         ax.set_ylabel(r"$s_0$ [grains]")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
     def _row(self, form):
@@ -343,7 +345,7 @@ class ExitGaps(_Computed):
                           label=rf"$\alpha$ = {r['alpha']:.2f} $\pm$ {r['se']:.2f}")
         ax.set_xlabel(r"lapse between exits $t$ [$\tau$]")
         ax.set_ylabel(r"$P(\Delta t \geq t)$")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
 
@@ -473,7 +475,8 @@ class Independence(_Computed):
         ax.set_yscale("log")
         ax.set_xlabel(r"time since the avalanche's start $t$ [$\tau$]")
         ax.set_ylabel("P(still flowing at t)")
-        ax.legend(fontsize=7)
+        # (the curves fall from the top left: the lower left stays clear of them)
+        ax.legend(fontsize=LEGEND_SIZE, loc="lower left", framealpha=0.9)
         return ax
 
 
@@ -611,7 +614,7 @@ class StudyClogging(_Computed):
         ax.axhline(2.0, color="k", ls="--", lw=1, label=r"$\alpha$ = 2: clog (mean diverges)")
         ax.set_xlabel("w [d]")
         ax.set_ylabel(r"tail exponent $\alpha$ of the lapses")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
     def plot_survival(self, ax=None, which="far"):
@@ -623,7 +626,7 @@ class StudyClogging(_Computed):
         keys = sorted(self._independence, key=lambda k: (k[1], k[0], k[2]))
         D, w, seed = keys[-1] if which == "far" else keys[0]
         ax = self._independence[(D, w, seed)].plot(ax)
-        ax.get_legend().set_title(f"D = {D:g} d, w = {w:g} d", prop={"size": 7})
+        ax.get_legend().set_title(f"D = {D:g} d, w = {w:g} d", prop={"size": LEGEND_SIZE})
         return ax
 
     def report_rows(self) -> list[tuple[str, str, str]]:
@@ -786,7 +789,7 @@ class FlowRates(_Computed):
         ax.axhline(1.0, color="k", ls="--", lw=1, label="twice one orifice")
         ax.set_xlabel("w [d] (0: one opening of 2 D)")
         ax.set_ylabel(r"$W / 2W_1$")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
     def report_rows(self) -> list[tuple[str, str, str]]:

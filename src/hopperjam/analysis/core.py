@@ -7,6 +7,8 @@ Units: avalanche sizes s in grains; D, w, x in d; v, u in d/tau; T in mg/d (2D s
 """
 from __future__ import annotations
 
+from ..plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE  # noqa: E402  (the figures' font sizes)
+
 import csv
 import json
 import math
@@ -294,7 +296,7 @@ class AvalancheStats(_Computed):
         ax.set_xlabel("w [d]")
         ax.set_ylabel(r"$\langle s\rangle$ [grains]")
         ax.set_yscale("log")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
 
@@ -380,11 +382,13 @@ class S0Fit(_Computed):
                     label=r"paper: $e^{0.26 D^2}$ (shifted)")
         else:
             ax.text(0.03, 0.05, "one D only: no fit of s0(D)", transform=ax.transAxes,
-                    fontsize=8, color="0.3")
+                    fontsize=NOTE_SIZE, color="0.3")
+            if D.size:  # (not 2.85 ... 3.15 in steps of 0.05 around a lone D)
+                ax.set_xlim(D.min() - 0.5, D.max() + 0.5)
         ax.set_yscale("log")
         ax.set_xlabel("D [d]")
         ax.set_ylabel(r"$s_0$ [grains]")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
 
@@ -470,7 +474,7 @@ class SizeDistribution(_Computed):
         ax.set_yscale("log")
         ax.set_xlabel(r"$x = s/\langle s\rangle$")
         ax.set_ylabel(r"$P(s/\langle s\rangle > x)$")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
 
@@ -535,7 +539,7 @@ class GapDependence(_Computed):
             ax.set_ylabel(r"$s_m / s_0$")
         ax.set_yscale("log")
         ax.set_xlabel("w [d] (edge-to-edge gap)")
-        ax.legend(fontsize=9)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
 
@@ -686,7 +690,7 @@ class FlowProfiles(_Computed):
         ax.set_ylabel(label)
         if quantity in ("u/v",):
             ax.set_yscale("log")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
 
@@ -782,7 +786,7 @@ class FlowCorrelation(_Computed):
         ax.set_xlabel({"u": "u(w) [d/τ]", "T": "T(w) [mg/d]", "u_norm": "u(w) / u(0)",
                        "T_norm": "T(w) / T(0)"}[which])
         ax.set_ylabel(r"$s_m / s_0$" if norm else r"$s_m$ [grains]")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=LEGEND_SIZE)
         return ax
 
 

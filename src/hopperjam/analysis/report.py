@@ -15,6 +15,8 @@ Units: sizes in grains, lengths in d, speeds in d/tau, stresses in mg/d.
 """
 from __future__ import annotations
 
+from ..plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE  # noqa: E402  (the figures' font sizes)
+
 import math
 import os
 from dataclasses import dataclass, field
@@ -279,7 +281,7 @@ def _save(fig, out: Path, name: str) -> list[Path]:
 
 
 def _blank(ax, text):
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=8,
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=NOTE_SIZE,
             wrap=True)
     ax.set_xticks([])
     ax.set_yticks([])
@@ -299,9 +301,9 @@ def _schematic(ax):
     ax.text(L + 0.12, 0.5 * H, "H", va="center")
     ax.text(0.5 * L, 0.05, "D", ha="center", va="bottom")
     ax.annotate("", xy=(0.2, 1.02), xytext=(0.2, 0.92), arrowprops=dict(arrowstyle="->"))
-    ax.text(0.23, 0.96, "z", fontsize=8)
+    ax.text(0.23, 0.96, "z", fontsize=NOTE_SIZE)
     ax.annotate("", xy=(0.3, 0.92), xytext=(0.2, 0.92), arrowprops=dict(arrowstyle="->"))
-    ax.text(0.31, 0.9, "x", fontsize=8)
+    ax.text(0.31, 0.9, "x", fontsize=NOTE_SIZE)
     ax.set_xlim(-0.15, L + 0.3)
     ax.set_ylim(-0.35, Hw + 0.05)
     ax.set_aspect("equal")
@@ -327,9 +329,9 @@ def make_figures(res: Results, out=None) -> list[Path]:
         _blank(axs[0], "no two-orifice points")
         _blank(axs[1], "no two-orifice points")
     for ax, t in zip(axs, "ab"):
-        ax.set_title(f"({t})", loc="left", fontsize=9)
+        ax.set_title(f"({t})", loc="left", fontsize=PANEL_SIZE)
     fig.tight_layout(rect=(0, 0.05, 1, 1))
-    fig.text(0.01, 0.01, _figure_estimator(res), fontsize=7, color="0.3")
+    fig.text(0.01, 0.01, _figure_estimator(res), fontsize=NOTE_SIZE, color="0.3")
     paths += _save(fig, out, "fig2")
     plt.close(fig)
     # Fig. 3
@@ -348,7 +350,7 @@ def make_figures(res: Results, out=None) -> list[Path]:
         else:
             _blank(ax, "profiles not available")
     for ax, t in zip(axs, "abcde"):
-        ax.set_title(f"({t})", loc="left", fontsize=9)
+        ax.set_title(f"({t})", loc="left", fontsize=PANEL_SIZE)
     fig.tight_layout()
     paths += _save(fig, out, "fig3")
     plt.close(fig)
@@ -358,7 +360,7 @@ def make_figures(res: Results, out=None) -> list[Path]:
         fig, axs = plt.subplots(2, 2, figsize=(8, 6.5))
         for ax, q, t in zip(axs.ravel(), ("u", "T", "u_norm", "T_norm"), "abcd"):
             res.flow.plot(ax, which=q)
-            ax.set_title(f"({t})", loc="left", fontsize=9)
+            ax.set_title(f"({t})", loc="left", fontsize=PANEL_SIZE)
         fig.tight_layout()
         paths += _save(fig, out, "fig4")
         plt.close(fig)
@@ -377,18 +379,27 @@ def make_figures(res: Results, out=None) -> list[Path]:
     c = getattr(res, "clogging", None)
     if c is not None and len(c.gaps):
         rates = bool(c.rates.curves())
-        fig, axs = plt.subplots(1, 3 + rates, figsize=(12 + 4 * rates, 3.6))
+        fig, axs = plt.subplots(1, 3 + rates, figsize=(12 + 4 * rates, 4.6))
         if rates:
             c.rates.plot(axs[3])
         c.plot(axs[0])
-        if c.plot_survival(axs[1], "near") is None:
+        titles = [f"({t})" for t in "abcd"]
+        survival = [1] if c.plot_survival(axs[1], "near") is not None else []
+        if not survival:
             _blank(axs[1], "no two-orifice point with a single-orifice one at its D")
         if c.s0_forms is not None:
             c.s0_forms.plot(axs[2])
         elif c.plot_survival(axs[2], "far") is None:
             _blank(axs[2], "no two-orifice point with a single-orifice one at its D")
-        for ax, t in zip(axs, "abcd"):
-            ax.set_title(f"({t})", loc="left", fontsize=9)
+        else:
+            survival.append(2)
+        for k in survival:  # the survival curves fill their axes: the legend goes below,
+            leg = axs[k].get_legend()  # its title (the point) into the panel's title
+            titles[k] += f" {leg.get_title().get_text()}"
+            axs[k].legend(fontsize=LEGEND_SIZE, loc="upper center", ncol=2,
+                          bbox_to_anchor=(0.5, -0.2))
+        for ax, t in zip(axs, titles):
+            ax.set_title(t, loc="left", fontsize=PANEL_SIZE)
         fig.tight_layout()
         paths += _save(fig, out, "clogging")
         plt.close(fig)

@@ -11,6 +11,8 @@ draws it (:func:`timeline_figure`).
 """
 from __future__ import annotations
 
+from ..plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE  # noqa: E402  (the figures' font sizes)
+
 from pathlib import Path
 
 import numpy as np
@@ -179,7 +181,7 @@ class RunTimeline(_Computed):
         ax.plot([], [], "ko", ms=5, mfc="none", label="unjam (reopened)")
         ax.set_ylabel("exits [grains]")
         ax.set_xlabel("t since the opening [tau]")
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=LEGEND_SIZE, loc="upper left")
         return ax
 
     def plot_states(self, ax=None):
@@ -191,10 +193,10 @@ class RunTimeline(_Computed):
             jam = self.jammed_intervals(k)
             ax.broken_barh([(a, b - a) for a, b in jam], (k - 0.35, 0.7), color="0.25", lw=0)
         ax.set_yticks(range(self.n_orifices), [f"orifice {k}" for k in range(self.n_orifices)],
-                      fontsize=8)
+                      fontsize=NOTE_SIZE)
         ax.set_ylim(self.n_orifices - 0.5, -0.5)
         ax.set_xlabel("t since the opening [tau]")
-        ax.set_title("flowing (colour) / jammed (grey)", fontsize=8, loc="left")
+        ax.set_title("flowing (colour) / jammed (grey)", fontsize=NOTE_SIZE, loc="left")
         return ax
 
     def plot_sizes(self, ax=None):
@@ -224,7 +226,7 @@ class RunTimeline(_Computed):
         ax.set_ylabel("avalanche size s [grains]")
         ax.set_xlabel("t since the opening [tau]")
         if (self.n_orifices > 1 and len(self.spans)) or self.open_exits.sum():
-            ax.legend(fontsize=7, loc="upper left")
+            ax.legend(fontsize=LEGEND_SIZE, loc="upper left")
         return ax
 
 
