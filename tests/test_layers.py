@@ -25,13 +25,14 @@ LAYERS = [
               "hopperjam.outpaths", "hopperjam.stats", "hopperjam.plotting"]),
     ("kernels", ["hopperjam.kernels", "hopperjam.kernels.*"]),
     # a State and its file formats, the hopper's geometry, the contact parameters
-    ("state, geometry, parameters", ["hopperjam.state", "hopperjam.geometry",
+    ("state, geometry, parameters", ["hopperjam.state", "hopperjam.state3d", "hopperjam.geometry",
                                      "hopperjam.params", "hopperjam.io",
                                      "hopperjam.io.gsd_writer", "hopperjam.io.lammps_data"]),
     # the engines, their checkpoints, LAMMPS in-process (its loader and reference runs)
     # engines.cpu (numba), engines.cuda (GPU replicas), engines.lammps, engines.mpi, engines.base
     ("engines", ["hopperjam.engines",
-                 "hopperjam.engines.*", "hopperjam.checkpoint", "hopperjam.lammps_ref"]),
+                 "hopperjam.engines.*", "hopperjam.checkpoint", "hopperjam.lammps_ref",
+                 "hopperjam.lammps_ref3d"]),
     ("protocol and measurements", ["hopperjam.fill", "hopperjam.protocol.*",
                                    "hopperjam.measure", "hopperjam.measure.stress",
                                    "hopperjam.measure.sampler"]),
@@ -40,7 +41,7 @@ LAYERS = [
     # the run folder; run_profile drives a profile's run folder as Run drives a discharge's
     ("runs", ["hopperjam.runs", "hopperjam.progress", "hopperjam.measure.profile"]),
     ("studies and validation", ["hopperjam.studies", "hopperjam.study_cuda",
-                                "hopperjam.validate"]),
+                                "hopperjam.validate", "hopperjam.validate3d"]),
     ("analysis and pictures", ["hopperjam.analysis", "hopperjam.analysis.*",
                                "hopperjam.render"]),
     # the cli package: one module per command (or group), cli.common what they share
