@@ -137,7 +137,7 @@ def test_oblique_sticking_impact_reverses_the_tangential_velocity():
 
 def test_oblique_sticking_impact_on_a_wall():
     r = oblique_impact(mu=1e3, wall=True)
-    assert r["beta"] == pytest.approx(-1.0, abs=TOL3D["sticking"])
+    assert r["beta"] == pytest.approx(-1.0, abs=TOL3D["wall_impact"])
     assert r["jn"] == pytest.approx(2 * r["m"] * 1.0, rel=1e-3)  # e = 1 without damping
 
 
@@ -147,8 +147,8 @@ def test_oblique_sliding_impact_impulse_ratio_and_spin_up():
     mu = 0.1
     r = oblique_impact(mu=mu, v_t=2.0, wall=True)
     assert r["jn"] == pytest.approx(2 * r["m"] * 1.0, rel=1e-3)
-    assert r["jt"] / r["jn"] == pytest.approx(mu, rel=TOL3D["sliding_impact"])
-    assert r["spin"] == pytest.approx(r["r"] * r["jt"] / r["I"], rel=TOL3D["sliding_impact"])
+    assert r["jt"] / r["jn"] == pytest.approx(mu, rel=TOL3D["wall_impact"])
+    assert r["spin"] == pytest.approx(r["r"] * r["jt"] / r["I"], rel=TOL3D["wall_impact"])
     assert r["spin_off"] < 1e-9 * abs(r["spin"])
     assert r["beta"] > 0.5  # still sliding forward at the end
 

@@ -24,13 +24,14 @@ AXIS = np.array([1.0, 2.0, 2.0]) / 3.0
 
 #: tolerances (relative errors; drift: of the total energy), each several times the
 #: error measured (2026-12-24, docs/notes/2026-12-24-3d-engine.md): head-on e and t_c
-#: at dt = 1e-6 tau, grain-grain and grain-wall (measured 4.5e-5 / 1.3e-5 and 3.8e-5 /
-#: 1.3e-5, the 2D values: the law is the same along the line of centres); sticking
-#: oblique impact, tangential restitution -1 (measured 2e-4); sliding oblique impact,
-#: tangential over normal impulse = mu and spin-up (measured 4e-5, 3e-5); incline
-#: sliding (measured 8e-4 / 1.9e-3) and rolling (measured 4e-6); energy drift of a
-#: dissipation-free gas over 40000 steps (measured 2e-6 with mu = 0, 3e-6 with mu = 1e3).
-TOL3D = dict(head_on=5e-4, sticking=3e-3, sliding_impact=1e-3, sliding=5e-3, rolling=1e-4,
+#: at dt = 1e-6 tau, 4.5e-5 / 1.3e-5 grain-grain and 3.8e-5 / 1.3e-5 grain-wall (the 2D
+#: values: along the line of centres the law is the same); oblique sticking impact
+#: of two spheres, tangential restitution -1 to 5.6e-4 (n turns during the contact);
+#: on a flat wall, sticking -1 and sliding J_t / J_n = mu and spin-up, each to 2.4e-7;
+#: incline, sliding a 6.0e-4 and spin-up 1.8e-3 (the start of the contact), rolling
+#: 6.4e-6; energy of a dissipation-free gas over 40000 steps, 6.5e-6 with mu = 0 and
+#: 1.4e-4 with mu = 1e3 (the history's time step, ~10x less at dt / 2).
+TOL3D = dict(head_on=5e-4, sticking=3e-3, wall_impact=1e-5, sliding=5e-3, rolling=1e-4,
              drift=2e-5, drift_sticking=5e-4)
 
 
@@ -253,13 +254,13 @@ def run_validation_3d(progress=print):
                      TOL3D["sticking"]))
     r = oblique_impact(mu=1e3, wall=True)
     rows.append(_row("3D: oblique sticking impact on a wall, tangential restitution", r["beta"],
-                     -1.0, TOL3D["sticking"]))
+                     -1.0, TOL3D["wall_impact"]))
     mu = 0.1
     r = oblique_impact(mu=mu, v_t=2.0, wall=True)
-    rows.append(_row("3D: oblique sliding impact, J_t / J_n = mu", r["jt"] / r["jn"], mu,
-                     TOL3D["sliding_impact"]))
-    rows.append(_row("3D: oblique sliding impact, spin-up r J_t / I", r["spin"],
-                     r["r"] * r["jt"] / r["I"], TOL3D["sliding_impact"], "1/tau"))
+    rows.append(_row("3D: oblique sliding impact on a wall, J_t / J_n = mu", r["jt"] / r["jn"],
+                     mu, TOL3D["wall_impact"]))
+    rows.append(_row("3D: oblique sliding impact on a wall, spin-up r J_t / I", r["spin"],
+                     r["r"] * r["jt"] / r["I"], TOL3D["wall_impact"], "1/tau"))
     mu = 0.2
     th = math.atan(2.0 * 3.5 * mu)  # twice the rolling threshold tan = 7/2 mu
     a, alpha, _, m, inertia = incline_3d(th, mu)

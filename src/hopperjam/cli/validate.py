@@ -40,9 +40,15 @@ def cmd_validate(args) -> int:
         load_lammps()  # a clear LammpsUnavailable message if it is not installed
     elif args.discharge:
         raise UserError("validate --discharge: needs --against lammps")
-    rows = run_validation(against_lammps=args.against == "lammps",
-                          progress=lambda m: print(m, file=sys.stderr),
+    progress = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    rows = run_validation(against_lammps=args.against == "lammps", progress=progress,
                           discharge=bool(args.discharge), threads=threads)
+    if args.three_d:
+        from ..validate3d import lammps_rows_3d, run_validation_3d
+
+        rows += run_validation_3d(progress=progress)
+        if args.against == "lammps":
+            rows += lammps_rows_3d(progress=progress)
     if args.json:
         print(json.dumps(rows, indent=1))
     else:
@@ -545,6 +551,7 @@ def _validate_profiles(dirs) -> int:
 #: is the mode without --beverloo, --avalanches or --profiles
 _MODE_FLAGS = {
     "against": ("--against", {"checks"}), "discharge": ("--discharge", {"checks"}),
+    "three_d": ("--3d", {"checks"}),
     "json": ("--json", {"checks", "beverloo", "avalanches"}), "t_flow": ("--t-flow", {"beverloo"}),
     "D": ("--D", {"beverloo", "avalanches"}),
     "threads": ("--threads", {"checks", "beverloo", "avalanches"}),
@@ -601,6 +608,11 @@ def add_parser(sub):
                         "orifice of the shared hopper, ours vs LAMMPS (3 tau each; a few "
                         "minutes on one core)")
     v.add_argument("--json", action="store_true", help="print the rows as JSON")
+    v.add_argument("--3d", action="store_true", dest="three_d",
+                   help="also the 3D engine's checks (spheres: head-on e and t_c, oblique "
+                        "sticking and sliding impacts, incline, energy; with --against lammps "
+                        "forces and torques on a packing and two-sphere trajectories against "
+                        "LAMMPS in 3D)")
     v.add_argument("--beverloo", action="store_true",
                    help="instead: steady exit rate W(D) through one non-jamming orifice "
                         "(hopper 40 d wide, filled to 30 d, constant fill height) and the 2D "
