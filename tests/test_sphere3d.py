@@ -248,3 +248,37 @@ def test_two_sphere_trajectory_equals_lammps_3d(v_t):
     from hopperjam.validate3d import two_sphere_trajectory_error
 
     assert two_sphere_trajectory_error(v_t) < 1e-10
+
+
+def test_planar_run_equals_the_2d_engine():
+    """The 2D engine (LAMMPS-sphere inertia) and the 3D engine on the same grains in the
+    plane y = 0 follow the same trajectories (2D (x, z) -> 3D (x, 0, z), omega ->
+    (0, -omega, 0): the 2D out-of-plane axis is x cross z = -y), to round-off: the two
+    engines sum forces in another order, so not bit for bit."""
+    from hopperjam.engines.cpu import Engine
+    from hopperjam.state import State
+    from hopperjam.validate import gas
+
+    g2 = gas(n=30, seed=3)
+    st2 = State.from_arrays(g2.x, g2.z, g2.diameter, g2.kind, density=6 / np.pi,
+                            convention="lammps-sphere", vx=g2.vx, vz=g2.vz,
+                            omega=np.where(g2.kind == GRAIN, 3.0 * np.sin(np.arange(g2.n)), 0.0),
+                            box=g2.box)
+    zeros = np.zeros(st2.n)
+    st3 = State3D.from_arrays(np.c_[st2.x, zeros, st2.z], st2.diameter, st2.kind,
+                              mass=st2.mass, vel=np.c_[st2.vx, zeros, st2.vz],
+                              omega=np.c_[zeros, -st2.omega, zeros],
+                              box=(g2.box[0], g2.box[1], -1.0, 1.0, g2.box[2], g2.box[3]))
+    params = ContactParams(mu=0.3)
+    e2 = Engine(st2, params, threads=1)
+    e3 = Engine3D(st3, params)
+    for _ in range(4):
+        e2.run(1000)
+        e3.run(1000)
+        a, b = e2.state, e3.state
+        i2, i3 = np.argsort(a.pid), np.argsort(b.pid)
+        assert np.abs(b.pos[1]).max() == 0.0 and np.abs(b.omega[[0, 2]]).max() == 0.0
+        assert np.abs(a.x[i2] - b.x[i3]).max() < 1e-10
+        assert np.abs(a.z[i2] - b.z[i3]).max() < 1e-10
+        assert np.abs(a.omega[i2] + b.omega[1, i3]).max() < 1e-7
+    assert e2.rebuilds > 1 and e3.rebuilds > 1
