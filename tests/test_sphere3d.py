@@ -253,8 +253,10 @@ def test_two_sphere_trajectory_equals_lammps_3d(v_t):
 def test_planar_run_equals_the_2d_engine():
     """The 2D engine (LAMMPS-sphere inertia) and the 3D engine on the same grains in the
     plane y = 0 follow the same trajectories (2D (x, z) -> 3D (x, 0, z), omega ->
-    (0, -omega, 0): the 2D out-of-plane axis is x cross z = -y), to round-off: the two
-    engines sum forces in another order, so not bit for bit."""
+    (0, -omega, 0): the 2D out-of-plane axis is x cross z = -y), to round-off. (Measured:
+    bit for bit in this dilute gas -- the same pair order, and the law's 3D operations
+    on a plane are the 2D ones; a grain with several contacts may differ by round-off,
+    the engines add gravity in another order.)"""
     from hopperjam.engines.cpu import Engine
     from hopperjam.state import State
     from hopperjam.validate import gas
