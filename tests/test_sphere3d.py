@@ -284,3 +284,19 @@ def test_planar_run_equals_the_2d_engine():
         assert np.abs(a.z[i2] - b.z[i3]).max() < 1e-10
         assert np.abs(a.omega[i2] + b.omega[1, i3]).max() < 1e-7
     assert e2.rebuilds > 1 and e3.rebuilds > 1
+
+
+def test_validate_3d_rows_pass():
+    """The rows ``hopperjam validate --3d`` prints (the analytic ones) all pass."""
+    from hopperjam.validate3d import run_validation_3d
+
+    rows = run_validation_3d(progress=None)
+    assert len(rows) == 13 and all(r["ok"] for r in rows), [r for r in rows if not r["ok"]]
+
+
+def test_validate_3d_flag_only_with_the_checks(capsys):
+    """--3d belongs to the checks: with another mode it is refused in one line."""
+    from hopperjam.cli import main
+
+    assert main(["validate", "--3d", "--beverloo"]) == 2
+    assert "validate --3d: only with the checks" in capsys.readouterr().err

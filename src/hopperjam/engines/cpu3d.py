@@ -5,7 +5,8 @@ Units: d, m, tau = sqrt(d/g) (so g = 1); gravity along -z. The model is LAMMPS'
 on the grains (I = 2/5 m r^2) and ``fix freeze`` on the frozen particles
 (:mod:`hopperjam.kernels.contact`, :mod:`hopperjam.kernels.step3d`): the same
 :class:`~hopperjam.params.ContactParams` and the same dt bound as the 2D engine.
-No periodic boundaries and no walls other than frozen spheres (a foundation: issue #35).
+No periodic boundaries and no walls other than frozen spheres yet: a foundation for 3D
+hoppers (docs/notes/2026-12-24-3d-engine.md).
 
 Checkpoints (:meth:`Engine3D.save`, :meth:`Engine3D.load`): one ``.npz`` holding the
 state, the neighbour list with its history (whole buffers) and the parameters; a run
