@@ -44,14 +44,11 @@ def gather_3d(pos, vel, omega, radius, pi, pj, G):
 
 
 @njit(cache=True, error_model="numpy")
-def pair_law_3d(n, G, prs, pme, S, PF, kn, kt, inv_kt, gn, gt, mu, dt, update):
-    """The 3D law over the first ``n`` pairs: PF rows = force on i (3), t (3), overlap;
-    the history S (3, P) is replaced by the new one."""
-    g0, g1, g2, g3, g4, g5, g6, g7, g8 = G[0], G[1], G[2], G[3], G[4], G[5], G[6], G[7], G[8]
-    s0, s1, s2 = S[0], S[1], S[2]
-    p0, p1, p2, p3, p4, p5, p6 = PF[0], PF[1], PF[2], PF[3], PF[4], PF[5], PF[6]
-    for k in range(n):
-        fx, fy, fz, tx, ty, tz, a, b, c, ov = hooke_history_3d(
+def _law_forces(g0, g1, g2, g3, g4, g5, g6, g7, g8, prs, pme, s0, s1, s2, p0, p1, p2, p3, p4,
+                p5, p6, kn, kt, inv_kt, gn, gt, mu, dt, update):
+    """The 3D law over contiguous per-pair arrays, writing force (3), t (3), overlap."""
+    for k in range(g0.shape[0]):
+        fx, fy, fz, tx, ty, tz, _, _, _, ov = hooke_history_3d(
             g0[k], g1[k], g2[k], prs[k], g3[k], g4[k], g5[k], g6[k], g7[k], g8[k], pme[k],
             s0[k], s1[k], s2[k], kn, kt, inv_kt, gn, gt, mu, dt, update)
         p0[k] = fx
@@ -61,9 +58,35 @@ def pair_law_3d(n, G, prs, pme, S, PF, kn, kt, inv_kt, gn, gt, mu, dt, update):
         p4[k] = ty
         p5[k] = tz
         p6[k] = ov
+
+
+@njit(cache=True, error_model="numpy")
+def _law_history(g0, g1, g2, g3, g4, g5, g6, g7, g8, prs, pme, s0, s1, s2, kn, kt, inv_kt, gn,
+                 gt, mu, dt, update):
+    """The 3D law over contiguous per-pair arrays, replacing the history by the new one."""
+    for k in range(g0.shape[0]):
+        _, _, _, _, _, _, a, b, c, _ = hooke_history_3d(
+            g0[k], g1[k], g2[k], prs[k], g3[k], g4[k], g5[k], g6[k], g7[k], g8[k], pme[k],
+            s0[k], s1[k], s2[k], kn, kt, inv_kt, gn, gt, mu, dt, update)
         s0[k] = a
         s1[k] = b
         s2[k] = c
+
+
+@njit(cache=True, error_model="numpy")
+def pair_law_3d(n, G, prs, pme, S, PF, kn, kt, inv_kt, gn, gt, mu, dt, update):
+    """The 3D law over the first ``n`` pairs: PF rows = force on i (3), t (3), overlap;
+    the history S (3, P) is replaced by the new one.
+
+    The law runs twice, first for the forces (from the old history), then for the new
+    history: one loop writing all ten outputs is not vectorized (LLVM: "too many memory
+    checks needed"), these two are, and together take about a quarter of its time. Both
+    evaluate the same operations on the same inputs, so they agree exactly."""
+    args = (G[0][:n], G[1][:n], G[2][:n], G[3][:n], G[4][:n], G[5][:n], G[6][:n], G[7][:n],
+            G[8][:n], prs[:n], pme[:n], S[0][:n], S[1][:n], S[2][:n])
+    _law_forces(*args, PF[0][:n], PF[1][:n], PF[2][:n], PF[3][:n], PF[4][:n], PF[5][:n],
+                PF[6][:n], kn, kt, inv_kt, gn, gt, mu, dt, update)
+    _law_history(*args, kn, kt, inv_kt, gn, gt, mu, dt, update)
 
 
 @njit(cache=True, error_model="numpy")
@@ -100,8 +123,10 @@ def compute_forces_3d(update, pos, vel, omega, radius, pi, pj, prs, pme, npairs,
     (3, N). ``update`` 1.0 / 0.0: advance the shear history or not (LAMMPS' setup
     call). Returns the largest overlap [d]."""
     kt = prm[P_KT]
-    a = pi[:npairs]
-    b = pj[:npairs]
+    # unsigned views of the pair indices: no negative-index wraparound code in the
+    # indexed loops (as in the 2D step)
+    a = pi.view(np.uint32)[:npairs]
+    b = pj.view(np.uint32)[:npairs]
     gather_3d(pos, vel, omega, radius, a, b, G)
     pair_law_3d(npairs, G, prs, pme, S, PF, prm[P_KN], kt, 1.0 / kt, prm[P_GN], prm[P_GT],
                 prm[P_MU], prm[P_DT], update)
