@@ -300,3 +300,18 @@ def test_validate_3d_flag_only_with_the_checks(capsys):
 
     assert main(["validate", "--3d", "--beverloo"]) == 2
     assert "validate --3d: only with the checks" in capsys.readouterr().err
+
+
+def test_errors_name_the_grain_and_the_pair():
+    from hopperjam.errors import SimulationError
+
+    st = State3D.from_arrays([[0, 0, 0]], [1.0], [GRAIN], vel=[[50.0, 0, 0]],
+                             box=(-1, 1, -1, 1, -1, 1))
+    with pytest.raises(SimulationError, match="grain 0 is outside the box"):
+        Engine3D(st, ContactParams(g=0.0)).run(2000)
+    st = State3D.from_arrays([[0, 0, 0], [0, 0, 0.9]], [1.0, 1.0], [WALL, GRAIN],
+                             box=(-5, 5, -5, 5, -5, 5))
+    with pytest.raises(SimulationError, match=r"overlap 0\.09\d* d between 0 and 1 exceeds"):
+        Engine3D(st, ContactParams()).run(1)
+    with pytest.raises(ValueError, match="stability bound"):
+        Engine3D(st, ContactParams(dt=1e-2))
