@@ -21,7 +21,7 @@ rescaled so that the tangential force equals mu |F_n| (LAMMPS' rescaling,
 which keeps the damping part).
 
 Two laws, one set of formulas. :func:`hooke_history` is the 2D law (discs in the x-z
-plane), :func:`hooke_history_3d` the 3D one (spheres; LAMMPS' code as it is, x, y, z
+plane), :func:`hooke_history_3d` the 3D one (spheres; LAMMPS' formulas in x, y, z
 with z vertical). What does not depend on the dimension is written once, as small
 ``inline="always"`` functions that both laws call: the normal coefficient
 (:func:`_normal_coeff`), the tangential spring-dashpot of one component
