@@ -19,6 +19,9 @@ from hopperjam.validate3d import (TOL3D, energy_drift_3d, gas_3d, head_on_3d, in
                                   oblique_impact, packing_3d)
 
 KN, KT, GN, GT, MU, DT = 2e6, 2e6 * 2 / 7, 50.0, 25.0, 0.5, 2.5e-5
+#: sha256 of _law_2d_outputs() with the 2D law as it was before 2D and 3D shared their
+#: formulas (commit dc52b8f; the same with the shared helpers)
+LAW_2D_SHA256 = "19fefd22b3d7428a2b588ee03b754b90e9551bb21708544a0e70c43183033009"
 
 
 def _random_pairs(rng, n, scale):
@@ -315,3 +318,39 @@ def test_errors_name_the_grain_and_the_pair():
         Engine3D(st, ContactParams()).run(1)
     with pytest.raises(ValueError, match="stability bound"):
         Engine3D(st, ContactParams(dt=1e-2))
+
+
+def _law_2d_outputs():
+    """The 2D pair law (kernels.step.pair_law) on 20000 fixed random pairs, update 0 and 1,
+    histories 0, 1e-4 and 1e-2 d (sticking and sliding contacts): every output's bytes."""
+    from hopperjam.kernels.step import pair_law
+
+    rng = np.random.default_rng(7)
+    P = 20000
+    gdx, gdz = rng.normal(size=P), rng.normal(size=P)
+    nrm = np.hypot(gdx, gdz)
+    rs = rng.uniform(0.9, 1.1, P)
+    r = rs * rng.uniform(0.97, 1.02, P)
+    gdx *= r / nrm
+    gdz *= r / nrm
+    gvx, gvz, gws = rng.normal(size=P), rng.normal(size=P), rng.normal(size=P)
+    pme = rng.uniform(0.3, 1, P)
+    out = []
+    for update in (0.0, 1.0):
+        for scale in (0.0, 1e-4, 1e-2):
+            sx, sz = scale * rng.normal(size=P), scale * rng.normal(size=P)
+            pfx, pfz, ptq, pov = (np.zeros(P) for _ in range(4))
+            pair_law(gdx, gdz, gvx, gvz, gws, rs, pme, sx, sz, pfx, pfz, ptq, pov,
+                     2e6, 2e6 * 2 / 7, 1 / (2e6 * 2 / 7), 50.0, 25.0, 0.5, 2.5e-5, update)
+            out += [pfx, pfz, ptq, pov, sx, sz]
+    return b"".join(a.tobytes() for a in out)
+
+
+def test_2d_law_unchanged_bit_for_bit():
+    """The 2D law's outputs are those of the code before 2D and 3D shared their formulas
+    (sha256 taken then, docs/notes/2026-12-24-3d-engine.md): a change of the shared
+    helpers that changes one bit of the 2D law fails here. (A build that rounds
+    otherwise -- FMA contraction, fast-math -- fails too, as the LAMMPS checks do.)"""
+    import hashlib
+
+    assert hashlib.sha256(_law_2d_outputs()).hexdigest() == LAW_2D_SHA256
