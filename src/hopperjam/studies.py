@@ -144,6 +144,11 @@ class Stop(_S):
     max_time: Optional[float] = Field(None, gt=0.0, json_schema_extra={"default_text": "no limit"},
                                       description=(
         "Budget: most simulated discharge time per point [tau] (run.max_time)."))
+    wall_budget: Optional[float] = Field(None, gt=0.0, json_schema_extra={
+        "default_text": "no limit"}, description=(
+        "Budget: most wall time per point and study run [s] (run.wall_budget): a point "
+        "that spends it stops there, unfinished, and the next study run continues it with "
+        "the budget again."))
     chunk: int = Field(10, ge=1, description=(
         "Adaptive mode: avalanches run between two tests of the target [-]."))
 
@@ -576,8 +581,12 @@ def point_config(base: dict, overrides: list[dict], *, D, w, n, mu, seed,
     return cfg
 
 
-def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
-    """Every point of the study, validated (a bad point is a one-line StudyError)."""
+def expand_points(spec: StudySpec, spec_path=None, *, controls=False) -> list[Point]:
+    """Every point of the study, validated (a bad point is a one-line StudyError).
+    ``controls``: points may close orifices (``protocol.open_orifices`` in a series'
+    overrides: the control points of ``hopperjam validate --avalanches --control``,
+    whose key ends in ``_open`` and the open orifices, e.g. ``_open0``); a study of the
+    command line refuses them (its analysis takes every orifice as open)."""
     from .fill import check_memory
     from .geometry import GeometryError
     base = _read_base(spec, spec_path)
@@ -597,6 +606,8 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                             cfg["run"]["n_avalanches"] = stop.most()
                             if stop.max_time is not None:
                                 cfg["run"]["max_time"] = float(stop.max_time)
+                            if stop.wall_budget is not None:
+                                cfg["run"]["wall_budget"] = float(stop.wall_budget)
                             where = (f"series[{si}] ({s.name}) point D = {D:g}, w = {w:g}, "
                                      f"n_orifices = {n}, "
                                      + ("" if mu is None else f"mu = {mu:g}, ")
@@ -609,7 +620,7 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                                              dilute_spacing=c.fill.dilute_spacing)
                             except (ConfigError, GeometryError) as e:
                                 raise StudyError(f"study error: {where}: {e}") from None
-                            if c.protocol.open_orifices is not None:
+                            if c.protocol.open_orifices is not None and not controls:
                                 # the analysis pools points by (D, w, n_orifices, mu) and
                                 # takes every orifice as open (s_m = <s>/n_orifices)
                                 raise StudyError(
@@ -619,6 +630,8 @@ def expand_points(spec: StudySpec, spec_path=None) -> list[Point]:
                                     f"validate --avalanches --control)")
                             mu_v = c.contact.mu
                             key = (f"D{_num(D)}_n{n}_w{_num(w)}_mu{_num(mu_v)}_s{seed}")
+                            if c.protocol.open_orifices is not None:
+                                key += "_open" + "-".join(map(str, c.protocol.open_orifices))
                             if key in seen:
                                 raise StudyError(f"study error: {where}: the same point as in "
                                                  f"series {seen[key]}")
@@ -769,15 +782,6 @@ def _task(fn):
 
 
 @_task
-def avalanche_point_task(kw: dict) -> dict:
-    """One point and seed of ``hopperjam validate --avalanches --workers``:
-    :func:`hopperjam.validate.avalanche_sizes_for` with keywords ``kw``."""
-    from .validate import avalanche_sizes_for
-
-    return avalanche_sizes_for(**kw)
-
-
-@_task
 def fill_task(fdir: str, config_text: str) -> dict:
     """Make the fill in ``fdir`` (skipped when ``fdir/fill.ckpt.npz`` exists) with
     :meth:`hopperjam.runs.Run.fill` (one thread; an interrupted fill's
@@ -812,13 +816,32 @@ def fill_task(fdir: str, config_text: str) -> dict:
     return {"fill": str(fdir), "skipped": False, "wall_s": time.perf_counter() - t0}
 
 
+class AvalancheRows:
+    """A :meth:`hopperjam.runs.Run.discharge` ``progress`` that only hands each
+    recorded avalanche's row to ``on_avalanche(row)`` (no bars)."""
+
+    def __init__(self, on_avalanche):
+        self.on_avalanche = on_avalanche
+
+    def start(self, run, total, t0):
+        pass
+
+    def on_check(self, sim):
+        pass
+
+    def close(self):
+        pass
+
+
 @_task
-def point_task(pdir: str, stop: dict) -> dict:
+def point_task(pdir: str, stop: dict, on_avalanche=None) -> dict:
     """Run (or continue) one point until its stopping rule says done; returns
     {'key', 'n', 'mean', 'rse', 'reason', 'wall_s'}. The point folder holds
     ``config.toml`` (written by :meth:`Study.prepare`, ``run.fill_checkpoint`` set); each
     chunk is one :meth:`hopperjam.runs.Run.discharge` call with the chunk's target
-    (one thread), whose lines go to ``pdir/log.txt``."""
+    (one thread), whose lines go to ``pdir/log.txt``. A chunk stopped by the rule's
+    ``wall_budget`` ends the task (reason 'budget'; the point stays unfinished).
+    ``on_avalanche(row)`` (picklable): called after each avalanche recorded."""
     from .config import load_config
     from .errors import REPORTED
     from .runs import Run
@@ -843,7 +866,9 @@ def point_task(pdir: str, stop: dict) -> dict:
                  f"--threads 1 (Run.discharge, n_avalanches = {target})")
         try:
             run = Run(pdir, load_config(cfg_path), config_path=cfg_path, note=log.note)
-            res = run.discharge(n_avalanches=target, threads=1, progress=False)
+            res = run.discharge(n_avalanches=target, threads=1,
+                                progress=False if on_avalanche is None else
+                                AvalancheRows(on_avalanche), quiet=True)
         except KeyboardInterrupt as e:
             if getattr(e, "what", None):  # (RunInterrupted: what the database holds; the
                 log.note(e.what)  # study continues it when run again)
@@ -854,6 +879,9 @@ def point_task(pdir: str, stop: dict) -> dict:
         except REPORTED as e:
             raise RuntimeError(log.error(e)) from None  # (the study says which point)
         log.note(f"stopped       {res.reason}")
+        if res.status == "stopped":  # the wall budget of this study run
+            reason = "budget"
+            break
         after = read_point(pdir)
         if len(after["sizes"]) < target and after["status"] == "done":
             reason = "budget"  # run.max_time reached
@@ -1327,16 +1355,18 @@ class Study:
     (``point.json``, ``config.toml``, ``results.sqlite``, ``log.txt``), ``fills/<key>/``,
     ``profiles/``; ``study.json`` records the points and their state."""
 
-    def __init__(self, spec: StudySpec, spec_path, out):
+    def __init__(self, spec: StudySpec, spec_path, out, *, controls=False):
         self.spec = spec
         self.spec_path = Path(spec_path) if spec_path is not None else None
         self.out = Path(out)
-        self.points = expand_points(spec, spec_path)
+        self.points = expand_points(spec, spec_path, controls=controls)
 
     @classmethod
-    def from_file(cls, path, out):
+    def from_file(cls, path, out, *, controls=False):
+        """The study of the spec file ``path`` in folder ``out`` (``controls``: as
+        :func:`expand_points`)."""
         spec, p = load_study(path)
-        return cls(spec, p, out)
+        return cls(spec, p, out, controls=controls)
 
     def fill_config_text(self, p: Point) -> str:
         """The config (TOML) that ``hopperjam fill`` makes point ``p``'s fill with."""
@@ -1455,27 +1485,32 @@ class Study:
 
     # ---------------------------------------------------------------- run
     def run(self, *, workers=None, scheduler=None, client=None, progress=True,
-            log=print, estimate=None) -> dict:
+            log=print, estimate=None, on_avalanche=None) -> dict:
         """Run every unfinished point (fills first, each as soon as needed).
         ``scheduler``: a dask.distributed address (or ``client``: a Client); else a local
         process pool of ``workers`` (default: the spec's, else all cores). ``estimate``:
         this study's :meth:`estimate`, made just before (the progress bar's work; made
         here when None). Returns {key: result or {'error': message}}. Holds the study
         folder's lock (:mod:`hopperjam.lock`) while it runs: another ``study run`` on the
-        same folder meanwhile stops at once with :class:`~hopperjam.lock.FolderInUse`."""
+        same folder meanwhile stops at once with :class:`~hopperjam.lock.FolderInUse`.
+        ``on_avalanche(point)``: None, or a picklable callable ``(row)`` that the point's
+        worker calls after each avalanche it records (its row: ``idx``, ``size``,
+        ``size_per_orifice``, ``unjams_per_orifice``, ...)."""
         from .lock import folder_lock
 
         self.out.mkdir(parents=True, exist_ok=True)
         with folder_lock(self.out, f"study run --out {self.out}"):
             return self._run(workers=workers, scheduler=scheduler, client=client,
-                             progress=progress, log=log, estimate=estimate)
+                             progress=progress, log=log, estimate=estimate,
+                             on_avalanche=on_avalanche or (lambda p: None))
 
     def status(self) -> dict:
         """The state of every point in the study folder (:func:`study_status`):
         {'points': [...], 'totals': {...}}."""
         return study_status(self.out)
 
-    def _run(self, *, workers, scheduler, client, progress, log, estimate) -> dict:
+    def _run(self, *, workers, scheduler, client, progress, log, estimate,
+             on_avalanche) -> dict:
         from tqdm import tqdm
 
         # the workers first: a scheduler that cannot be reached is an error before the
@@ -1539,7 +1574,8 @@ class Study:
         try:
             for p in todo:
                 if (self.fdir(p) / FILL_CHECKPOINT).is_file():
-                    f = ex.submit(point_task, str(self.pdir(p)), p.stop.model_dump())
+                    f = ex.submit(point_task, str(self.pdir(p)), p.stop.model_dump(),
+                                  on_avalanche(p))
                     pend[f] = ("point", p)
                     continue
                 waiting.setdefault(p.fill_key, []).append(p)
@@ -1567,7 +1603,8 @@ class Study:
                                 log(f"hopperjam study: point {p.key}: its fill stopped "
                                     f"before the end; run the study again to continue")
                             elif err is None:
-                                g = ex.submit(point_task, str(self.pdir(p)), p.stop.model_dump())
+                                g = ex.submit(point_task, str(self.pdir(p)),
+                                              p.stop.model_dump(), on_avalanche(p))
                                 pend[g] = ("point", p)
                             else:
                                 results[p.key] = {"key": p.key, "error": err}
@@ -1788,8 +1825,8 @@ def study_markdown() -> str:
          "series' `overrides`, then the point's values: `hopper.D`, `hopper.n_orifices`, "
          "`hopper.w` (0 with one orifice; `hopper.centers` dropped), `contact.mu` (when the "
          "series lists mu), `fill.seed` = `run.seed` = the seed, `engine.threads` = 1, "
-         "`run.checkpoint_every` from the spec, `run.max_time` from the stopping rule; "
-         "`output.gsd_every` is dropped (no trajectories) and `run.wall_budget` unset.", ""]
+         "`run.checkpoint_every` from the spec, `run.max_time` and `run.wall_budget` from "
+         "the stopping rule; `output.gsd_every` is dropped (no trajectories).", ""]
     L += table(StudySpec, "Top level")
     L += table(Stop, "`[stop]` (and `[series.stop]`)")
     L += table(Series, "`[[series]]`")

@@ -114,10 +114,13 @@ def _groups(points):
     return list(out.values())
 
 
-def run_study_cuda(study, *, workers=None, progress=True, log=print) -> dict:
+def run_study_cuda(study, *, workers=None, progress=True, log=print, on_avalanche=None,
+                   max_steps=None) -> dict:
     """Run every unfinished point of ``study`` (a :class:`~hopperjam.studies.Study`) on
     the GPU replica engine (see the module). Returns {key: result or {'error': message}}
-    as :meth:`Study.run` does; result: {'key', 'n', 'mean', 'rse', 'reason', 'wall_s'}."""
+    as :meth:`Study.run` does; result: {'key', 'n', 'mean', 'rse', 'reason', 'wall_s'}.
+    ``on_avalanche(point)``: as :meth:`Study.run`'s (called in this process);
+    ``max_steps``: at most this many steps per chunk (tests)."""
     from tqdm import tqdm
 
     study.prepare()
@@ -138,7 +141,7 @@ def run_study_cuda(study, *, workers=None, progress=True, log=print) -> dict:
                           "[{elapsed}<{remaining}{postfix}]")
     try:
         for group in _groups(points):
-            results.update(_run_group(group, bar, log))
+            results.update(_run_group(group, bar, log, on_avalanche, max_steps))
     finally:
         bar.close()
         for pt in points:
@@ -147,9 +150,20 @@ def run_study_cuda(study, *, workers=None, progress=True, log=print) -> dict:
     return results
 
 
-def _run_group(group, bar, log) -> dict:
+def _row_callback(bar, cb):
+    if cb is None:
+        return lambda row: bar.update(1)
+
+    def on_row(row):
+        bar.update(1)
+        cb(row)
+    return on_row
+
+
+def _run_group(group, bar, log, on_avalanche=None, max_steps=None) -> dict:
     """One replica engine for ``group`` (points with the same contact parameters):
-    chunk after chunk until every point's rule is met or its time used."""
+    chunk after chunk until every point's rule is met, its time used or its wall budget
+    (``run.wall_budget``, from this call's start) spent."""
     from .engines.cuda import ReplicaEngine
     from .protocol.replicas import run_replicas
     from .protocol.run import DischargeRun
@@ -165,8 +179,10 @@ def _run_group(group, bar, log) -> dict:
         hop = pt.cfg.geometry()
         pt.run = DischargeRun(eng.view(r), hop.orifice_edges(), hop.width, pt.settings,
                               pt.store, pt.rid, pt.rng, n_avalanches=target, max_time=pt.max_time,
+                              wall_budget=rc.wall_budget,
                               checkpoint_every_s=rc.checkpoint_every, ds=pt.ds,
-                              on_avalanche=lambda row: bar.update(1),
+                              on_avalanche=_row_callback(
+                                  bar, None if on_avalanche is None else on_avalanche(pt.p)),
                               wall_before=pt.wall_before)
         if pt.ds is None:
             pt.run.commit()  # the filled hopper: an interrupted study resumes from here
@@ -174,13 +190,20 @@ def _run_group(group, bar, log) -> dict:
     out = {}
     active = list(range(len(group)))
     while active:
-        run_replicas(eng, runs, replicas=active)
+        run_replicas(eng, runs, max_steps=max_steps, replicas=active)
         more = []
         for r in active:
             pt = group[r]
             pt.run.commit()
             sizes = pt.sizes()
             decision, target = pt.p.stop.decide(sizes)
+            spent = pt.run.wall_budget is not None and \
+                time.monotonic() - pt.run.t_start >= pt.run.wall_budget
+            if decision == "more" and (spent or max_steps is not None):
+                pt.store.set_status(pt.rid, "stopped")  # continued by the next call
+                out[pt.p.key] = point_result(pt.p.key, sizes, "budget",
+                                             time.perf_counter() - t0)
+                continue
             if decision == "more" and not pt.time_used_up():
                 pt.run.n_avalanches = target
                 more.append(r)
