@@ -413,67 +413,57 @@ def case_replicas_signal(steps=40, start=(0, 1003)):
 
 
 def case_study_batch(steps=8):
-    """validate.avalanche_sizes_batch: two study points (D = 3 and 3.5 in an 8 d wide
-    hopper filled to 3 d, filled on the CPU; settled to 1e-3 m g d per grain, so the
-    fills end at different steps) as replicas of one engine, a few steps."""
-    import shutil
-    import sqlite3
+    """validate --avalanches --engine cuda's path (validate.run_avalanche_study with the
+    cuda engine: hopperjam.study_cuda): two points of a validate study (D = 3 and 3.5 in
+    an 8 d wide hopper filled to 3 d, filled on the CPU by the study; settled to 1e-3
+    m g d per grain, so the fills end at different times) as replicas of one engine, a
+    few steps (``max_steps``); then the same steps as two calls of half as many."""
     import tempfile
-    from hopperjam.validate import avalanche_sizes_batch, avalanche_sizes_for
-    pts = [dict(D=3.0), dict(D=3.5)]
-    kw = dict(width=8.0, height=3.0, wall_budget=60.0, seed=0, threads=1, ke_fill=1e-3,
-              max_steps=steps)
+    from pathlib import Path
+
+    from hopperjam.runs import FILL_CHECKPOINT, fill_time
+    from hopperjam.study_cuda import run_study_cuda
+    from hopperjam.validate import avalanche_point, avalanche_result, avalanche_study
+    pts = [avalanche_point("D=3", 3.0, width=8.0), avalanche_point("D=3.5", 3.5, width=8.0)]
+    kw = dict(seeds=[0], n_avalanches=1, wall_budget=60.0, height=3.0, ke_fill=1e-3)
+
+    def final(study):
+        xs = []
+        for p in study.points:
+            from hopperjam.store import Store
+            with Store(study.pdir(p) / "results.sqlite", read_only=True) as st:
+                b = st.checkpoint(1)[2]
+            with np.load(io.BytesIO(b)) as f:
+                xs.append(np.concatenate([f["state.x"], f["state.z"], f["state.vx"]]))
+        return xs
+
     with tempfile.TemporaryDirectory() as tmp:
-        db = f"{tmp}/av.sqlite"
-        # checkpoint_every_s = 0: each fill writes its partial file at every check
-        res = avalanche_sizes_batch(pts, n_avalanches=1, store_path=db, checkpoint_every_s=0.0,
-                                    **kw)
-        # the store now holds both points' runs (0 avalanches each): asked for 0, the
-        # batch reads them back and runs nothing
-        back = avalanche_sizes_batch(pts, n_avalanches=0, store_path=db, **kw)
-        with sqlite3.connect(db) as c:
-            stored = c.execute("SELECT status, config FROM runs ORDER BY run_id").fetchall()
-        # both points filled and stored by the CPU engine (asked for 0 avalanches:
-        # filled, checkpointed, not run), the fills made once and copied
-        filled = f"{tmp}/cpu_fills.sqlite"
-        for pt in pts:
-            avalanche_sizes_for(pt["D"], n_avalanches=0, store_path=filled,
-                                **{k: v for k, v in kw.items() if k != "max_steps"})
-        db2, db3 = f"{tmp}/split.sqlite", f"{tmp}/cpu.sqlite"
-        shutil.copy(filled, db2)
-        shutil.copy(filled, db3)
-        # the same steps as two calls of half as many (an interrupted batch, run again):
-        # the second continues both points from their checkpoints
-        kw2 = dict(kw, max_steps=steps // 2)
-        avalanche_sizes_batch(pts, n_avalanches=1, store_path=db2, **kw2)
-        split = avalanche_sizes_batch(pts, n_avalanches=1, store_path=db2, **kw2)
-
-        def final(path):
-            with sqlite3.connect(path) as c:
-                n_runs = c.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
-                blobs = [b for b, in c.execute("SELECT blob FROM checkpoints ORDER BY run_id")]
-            xs = []
-            for b in blobs:
-                with np.load(io.BytesIO(b)) as f:
-                    xs.append(np.concatenate([f["state.x"], f["state.z"], f["state.vx"]]))
-            return n_runs, xs
-
-        # the points the CPU engine filled continue on the GPU engine as if the batch
-        # had filled them
-        avalanche_sizes_batch(pts, n_avalanches=1, store_path=db3, **kw)
-        (n1, x1), (n2, x2), (n3, x3) = final(db), final(db2), final(db3)
-        import glob
-        partials = len(glob.glob(f"{tmp}/*.partial.npz"))  # gone once the fill is stored
+        study = avalanche_study(Path(tmp) / "one", pts, **kw)
+        run_study_cuda(study, workers=1, progress=False, log=lambda line: None,
+                       max_steps=steps)
+        res = [avalanche_result(study.pdir(p), 1) for p in study.points]
+        stored = [json.loads((study.out / "study.json").read_text())["results"][p.key]["reason"]
+                  for p in study.points]
+        from hopperjam.runs import Run
+        status = [Run.open(study.pdir(p)).summary()["status"] for p in study.points]
+        t0 = [fill_time(study.pdir(p) / FILL_CHECKPOINT) for p in study.points]
+        # read back without running again
+        back = [avalanche_result(study.pdir(p), 1) for p in study.points]
+        x1 = final(study)
+        split = avalanche_study(Path(tmp) / "split", pts, **kw)
+        for _ in range(2):  # an interrupted call, run again: continues from the checkpoints
+            run_study_cuda(split, workers=1, progress=False, log=lambda line: None,
+                           max_steps=steps // 2)
+        res2 = [avalanche_result(split.pdir(p), 1) for p in split.points]
+        x2 = final(split)
+        runs = [Run.open(split.pdir(p)).run_id for p in split.points]
     return {"t_discharge": [r["t_discharge"] for r in res], "n_grains": [r["n_grains"] for r in res],
             "n_avalanches": [int(r["sizes"].size) for r in res], "steps": steps,
-            "dt": ContactParams().dt, "stored": [s[0] for s in stored],
-            "t0": [json.loads(s[1])["t0"] for s in stored],
+            "dt": ContactParams().dt, "stored": status, "reasons": stored, "t0": t0,
             "back_t_discharge": [r["t_discharge"] for r in back],
             "back_n_grains": [r["n_grains"] for r in back],
-            "split_t_discharge": [r["t_discharge"] for r in split], "runs": [n1, n2],
-            "split_max_abs_diff": [float(np.max(np.abs(a - b))) for a, b in zip(x1, x2)],
-            "cpu_runs": n3, "partials_left": partials, "cpu_max_abs_diff": [float(np.max(np.abs(a - b)))
-                                                 for a, b in zip(x1, x3)]}
+            "split_t_discharge": [r["t_discharge"] for r in res2], "runs": runs,
+            "split_max_abs_diff": [float(np.max(np.abs(a - b))) for a, b in zip(x1, x2)]}
 
 
 def case_replace_and_checkpoint(steps=10):

@@ -78,14 +78,13 @@ def test_single_orifice_avalanches_and_two_orifice_unjamming():
     """D = 3 in a 16 d hopper clogs repeatedly with an exponential-looking size
     distribution; with two such orifices 5 d apart, orifices unjam while the other flows
     and the per-orifice avalanche size is larger than the single-orifice one."""
-    one = avalanche_sizes_for(3.0, width=16.0, height=12.0, n_avalanches=30, wall_budget=900,
-                              threads=1)
+    one = avalanche_sizes_for(3.0, width=16.0, height=12.0, n_avalanches=30, wall_budget=900)
     assert one["sizes"].size >= 10
     m0, e0 = mean_with_error(one["sizes"])
     t = exponential_tail(one["sizes"])
     assert t["ks_p"] > 0.01
     two = avalanche_sizes_for(3.0, n_orifices=2, w=5.0, width=24.0, height=12.0,
-                              n_avalanches=5, wall_budget=900, threads=1)
+                              n_avalanches=5, wall_budget=900)
     assert two["unjams"].sum() > 0
     assert "unjam" in [e[2] for e in two["events"]]
     # s_m = <s>/2 above s0, never skipped: with no avalanche finished in the budget, the
@@ -101,7 +100,7 @@ def test_avalanche_sizes_for_one_orifice_open():
     from hopperjam.engines.cpu import ContactParams
 
     kw = dict(n_orifices=2, w=3.0, width=14.0, height=9.6, n_avalanches=1, wall_budget=300,
-              seed=1, threads=1, params=ContactParams(kn=2e5, dt=5e-5), ke_fill=1e-5)
+              seed=1, params=ContactParams(kn=2e5, dt=5e-5), ke_fill=1e-5)
     c = avalanche_sizes_for(2.5, open_orifices=[0], **kw)
     assert c["sizes"].size == 1
     assert np.all(c["per_orifice"][:, 0] == c["sizes"]) and np.all(c["per_orifice"][:, 1] == 0)

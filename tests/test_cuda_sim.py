@@ -267,30 +267,24 @@ def test_a_signal_stops_every_replica_at_its_next_check_with_its_rows_committed(
 
 
 def test_study_points_as_replicas_run_end_to_end(results):
-    """validate.avalanche_sizes_batch (hopperjam validate --avalanches --engine cuda):
-    CPU fills, both points stepped together for 8 steps, results in the CPU format,
-    kept in the store."""
+    """validate --avalanches --engine cuda (its points a study, run by study_cuda):
+    the study's CPU fills, both points stepped together for 8 steps, results in the
+    points' run folders (CPU format), read back through the library."""
     r = results["study_batch"]
     assert r["t0"][0] != r["t0"][1]  # the fills settled at different times
     for t in r["t_discharge"]:
         assert abs(t - r["steps"] * r["dt"]) < 1e-12
     assert all(n > 0 for n in r["n_grains"])
     assert r["n_avalanches"] == [0, 0]  # 8 steps: no avalanche can end yet
-    # kept in the store when the batch ends, read back without running again
-    assert r["stored"] == ["stopped", "stopped"]
+    # kept in the run folders, unfinished, when the call ends; read back as they are
+    assert r["stored"] == ["stopped", "stopped"] and r["reasons"] == ["budget", "budget"]
     assert r["back_t_discharge"] == r["t_discharge"]
     assert r["back_n_grains"] == r["n_grains"]
-    # fills made by the CPU engine, then interrupted after 4 steps and run again: each
-    # point continued from its checkpoint (no new fill, no new run) and ends where the
-    # batch's own fills and 8 straight steps do
-    assert r["runs"] == [2, 2]
+    # interrupted after 4 steps and run again: each point continued from its checkpoint
+    # (its one run) and ends where 8 straight steps do
+    assert r["runs"] == [1, 1]
     assert r["split_t_discharge"] == r["t_discharge"]
     assert r["split_max_abs_diff"] == [0.0, 0.0]
-    # both points filled and stored by the CPU engine, continued by the batch: their
-    # runs, not new ones, and the batch's states (the CPU fill is the batch's fill)
-    assert r["cpu_runs"] == 2
-    assert r["cpu_max_abs_diff"] == [0.0, 0.0]
-    assert r["partials_left"] == 0  # each fill's partial file removed once it is stored
 
 
 def test_replace_and_checkpoint_round_trip(results):

@@ -17,6 +17,21 @@ def test_beverloo_fit_recovers_synthetic_law():
     assert f["b"] == pytest.approx(1.5, abs=3 * f["db"] + 1e-9)
 
 
+def _per_point(fake):
+    """``validate.run_avalanche_study`` replaced: ``fake(D, n_orifices=, w=, width=,
+    height=, n_avalanches=, wall_budget=, seed=, open_orifices=)`` gives each point's
+    result (the simulations replaced; the study path itself runs in the tests below)."""
+    def run(study, engine="cpu", workers=1, on_avalanche=None, log=print):
+        stop = study.spec.stop
+        return {p.key: fake(p.D, n_orifices=p.n_orifices, w=p.w,
+                            width=p.config["hopper"]["width"],
+                            height=p.config["fill"]["height"], n_avalanches=stop.n_avalanches,
+                            wall_budget=stop.wall_budget, seed=p.seed,
+                            open_orifices=p.config.get("protocol", {}).get("open_orifices"))
+                for p in study.points}
+    return run
+
+
 @pytest.mark.parametrize("Ds, rc, last", [
     (["8"], 0, "no fit: the fits need 3 widths or more (--D); the rates only"),
     (["6", "8"], 0, "no fit: the fits need 3 widths or more (--D); the rates only"),
@@ -78,8 +93,8 @@ def test_validate_avalanches_table_and_json(monkeypatch, capsys, tmp_path):
                     durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
                     n_grains=100, open=8000 if D == 4.0 else 7)  # (D = 4: a long one cut)
 
-    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
-    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches.sqlite
+    monkeypatch.setattr(V, "run_avalanche_study", _per_point(fake))
+    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches
     rc = cli.main(["validate", "--avalanches", "--D", "3", "3.5", "4", "--D2", "3",
                    "--w", "5", "--n", "200", "--width", "20", "--height", "15", "--json"])
     out = capsys.readouterr().out
@@ -122,8 +137,8 @@ def test_validate_avalanches_control(monkeypatch, capsys, tmp_path):
                     durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
                     n_grains=100)
 
-    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
-    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches.sqlite
+    monkeypatch.setattr(V, "run_avalanche_study", _per_point(fake))
+    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches
     rc = cli.main(["validate", "--avalanches", "--D", "3", "--D2", "3", "--w", "5", "10",
                    "--n", "300", "--width", "20", "--height", "15", "--control", "--json"])
     out = capsys.readouterr().out
@@ -156,8 +171,8 @@ def test_validate_avalanches_pools_seeds(monkeypatch, capsys, tmp_path):
                     durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
                     n_grains=100)
 
-    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
-    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches.sqlite
+    monkeypatch.setattr(V, "run_avalanche_study", _per_point(fake))
+    monkeypatch.chdir(tmp_path)  # the default store, runs/validate-avalanches
     cli.main(["validate", "--avalanches", "--D", "3", "--D2", "3", "--w", "5", "--n", "4",
               "--seed", "0", "1", "2", "--json"])
     out = capsys.readouterr().out
@@ -176,28 +191,22 @@ def test_validate_avalanches_pools_seeds(monkeypatch, capsys, tmp_path):
 
 
 def test_avalanche_point_continues_its_stored_run(tmp_path):
-    """``store_path``: a point already in the store is read back, not run again; asked
+    """``store``: a point already in the study folder is read back, not run again; asked
     for more avalanches, its run continues from its checkpoint and gives exactly the
     sizes of one uninterrupted run (a D = 2 orifice in a hopper 8 d wide, filled to 4 d:
-    it clogs within seconds). A run row left without a checkpoint (a call killed between
-    its fill and its first commit) is taken up again, not duplicated."""
-    from hopperjam.store import Store
-    from hopperjam.validate import avalanche_sizes_for, point_name
+    it clogs within seconds)."""
+    import hopperjam as hj
+    from hopperjam.validate import avalanche_sizes_for
 
-    db = tmp_path / "av.sqlite"
-    with Store(db) as st:  # killed before its first checkpoint: no results, no checkpoint
-        orphan = st.new_run(point_name(2.0, width=8.0, height=4.0, seed=1), "{}", 1, "old")
-    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1)
-    first = avalanche_sizes_for(2.0, n_avalanches=1, store_path=db, **kw)
-    again = avalanche_sizes_for(2.0, n_avalanches=1, store_path=db, **kw)
+    db = tmp_path / "av"
+    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1)
+    first = avalanche_sizes_for(2.0, n_avalanches=1, store=db, **kw)
+    again = avalanche_sizes_for(2.0, n_avalanches=1, store=db, **kw)
     assert again["sizes"].tolist() == first["sizes"].tolist()
     assert again["t_discharge"] == first["t_discharge"]
-    with Store(db) as st:
-        (rid,) = [r[0] for r in st.db.execute("SELECT run_id FROM runs")]
-        assert rid == orphan and st.run_info(rid)["code_version"] != "old"
-        assert st.run_info(rid)["name"] == point_name(2.0, width=8.0, height=4.0, seed=1)
-        assert st.run_info(rid)["status"] == "done"
-    more = avalanche_sizes_for(2.0, n_avalanches=2, store_path=db, **kw)
+    (pdir,) = (db / "points").iterdir()
+    assert hj.Run.open(pdir).summary()["status"] == "done"
+    more = avalanche_sizes_for(2.0, n_avalanches=2, store=db, **kw)
     straight = avalanche_sizes_for(2.0, n_avalanches=2, **kw)
     assert more["sizes"].tolist() == straight["sizes"].tolist()
     assert more["sizes"].tolist()[:1] == first["sizes"].tolist()
@@ -206,101 +215,97 @@ def test_avalanche_point_continues_its_stored_run(tmp_path):
     assert more["wall"] > first["wall"]  # summed over the calls
     assert len(more["events"]) == len(straight["events"])
     assert first["open"] == more["open"] == 0  # each has its avalanches: none unfinished
-    # another seed is another point
-    assert point_name(2.0, width=8.0, height=4.0, seed=2) != point_name(2.0, width=8.0,
-                                                                        height=4.0, seed=1)
-
-
-def test_avalanche_point_interrupted_during_its_fill_continues_the_fill(tmp_path, monkeypatch):
-    """A SIGINT at the fill's 3rd check of a point with a store: the fill stops there,
-    keeps its state beside the store (validate.fill_partial_path) and KeyboardInterrupt
-    is raised, nothing stored yet; called again, the point continues
-    that fill and gives exactly the avalanches of an uninterrupted call, and the partial
-    file is gone once the filled hopper is committed."""
-    import os
-    import signal
-
-    from hopperjam.engines.cpu import Engine
-    from hopperjam.store import Store
-    from hopperjam.validate import avalanche_sizes_for, fill_partial_path, point_name
-
-    db = tmp_path / "av.sqlite"
-    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=1, threads=1, n_avalanches=1)
-    part = fill_partial_path(db, point_name(2.0, width=8.0, height=4.0, seed=1))
-    calls = []
-    run = Engine.run
-
-    def signal_third(self, n_steps, *a, **k):
-        out = run(self, n_steps, *a, **k)
-        calls.append(n_steps)
-        if len(calls) == 3:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(Engine, "run", signal_third)
-    old = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            avalanche_sizes_for(2.0, store_path=db, **kw)
-    finally:
-        signal.signal(signal.SIGINT, old)
-        monkeypatch.undo()
-    assert len(calls) == 3 and part.is_file()
-    with Store(db) as st:
-        assert st.db.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 0
-    from hopperjam import fill as fill_mod
-
-    loaded = []
-    load = fill_mod._load_partial
-    monkeypatch.setattr(fill_mod, "_load_partial",
-                        lambda *a: loaded.append(a[0]) or load(*a))
-    got = avalanche_sizes_for(2.0, store_path=db, **kw)
-    monkeypatch.undo()
-    assert loaded == [part] and not part.exists()  # continued from it, then removed
-    ref = avalanche_sizes_for(2.0, **kw)
-    assert got["sizes"].tolist() == ref["sizes"].tolist()
-    assert got["t_discharge"] == ref["t_discharge"] and len(got["events"]) == len(ref["events"])
+    assert len(list((db / "fills").iterdir())) == 1  # filled once
 
 
 def test_avalanche_point_stopped_by_its_budget_keeps_the_unfinished_avalanche(tmp_path):
     """A run whose wall budget ends before its avalanches (a D = 5 d orifice in a hopper
     10 d wide, which flows for long) returns ``open``, the exits of the avalanche it
-    was in: with the finished avalanches' sizes, every exit the store recorded."""
-    from hopperjam.store import Store
+    was in: with the finished avalanches' sizes, every exit the run recorded; the point
+    is left unfinished ("stopped"), for the next call to continue."""
+    import hopperjam as hj
     from hopperjam.validate import avalanche_sizes_for
 
-    db = tmp_path / "av.sqlite"
+    db = tmp_path / "av"
     r = avalanche_sizes_for(5.0, n_avalanches=50, width=10.0, height=6.0, wall_budget=4,
-                            seed=1, threads=1, store_path=db)
-    with Store(db) as st:
-        (rid,) = [q[0] for q in st.db.execute("SELECT run_id FROM runs")]
-        assert st.run_info(rid)["status"] == "stopped"
-        assert r["open"] + int(r["sizes"].sum()) == len(st.exits(rid))
-        assert st.exit_count(rid, len(r["sizes"])) == r["open"]
+                            seed=1, store=db)
+    (pdir,) = (db / "points").iterdir()
+    run = hj.Run.open(pdir)
+    assert run.summary()["status"] == "stopped"
+    ex = run.exits()
+    assert r["open"] + int(r["sizes"].sum()) == len(ex)
+    assert int((ex["avalanche"] == len(r["sizes"])).sum()) == r["open"]
     assert r["t_discharge"] < 2.0 or r["open"] > 0  # (2 tau: grains are leaving by then)
 
 
-def test_avalanche_point_advanced_by_another_process_is_one_error(tmp_path):
-    """Two commands on one store and point: the one that resumed from the older
-    checkpoint cannot write its avalanches over the other's (the rows' primary key);
-    it raises a ValueError (one line in the CLI), and the store keeps the other's."""
-    import sqlite3
+def test_avalanche_point_matches_the_record_of_the_old_path():
+    """The new path (a point of a study: its fill made by ``Run.fill`` in the study's
+    fills/ folder and saved, its discharge started by ``Run.discharge`` from that
+    checkpoint) gives the avalanches that the old ``avalanche_sizes_for`` (its own fill,
+    its own DischargeRun on the engine the fill left) gave for the same point before
+    the change: D = 3 d, a hopper 12 d wide filled to 10 d, seed 0, three avalanches
+    (tests/data/validate_avalanche_record.json, recorded with the old code)."""
+    import json
+    from pathlib import Path
 
     from hopperjam.validate import avalanche_sizes_for
 
-    db = tmp_path / "av.sqlite"  # (seed 4: avalanches of 1 grain, each over in 3 tau)
-    kw = dict(width=8.0, height=4.0, wall_budget=120, seed=4, threads=1, store_path=db)
-    avalanche_sizes_for(2.0, n_avalanches=1, **kw)
-    with sqlite3.connect(db) as c:
-        old = c.execute("SELECT step, time, blob FROM checkpoints").fetchone()
-    done = avalanche_sizes_for(2.0, n_avalanches=2, **kw)  # "the other process"
-    with sqlite3.connect(db) as c:  # this one had loaded the older checkpoint
-        c.execute("UPDATE checkpoints SET step = ?, time = ?, blob = ?", old)
-    with pytest.raises(ValueError, match="advanced by another process"):
-        avalanche_sizes_for(2.0, n_avalanches=2, **kw)
-    with sqlite3.connect(db) as c:
-        sizes = [r[0] for r in c.execute("SELECT size FROM avalanches ORDER BY idx")]
-    assert sizes == done["sizes"].tolist()
+    rec = json.loads((Path(__file__).parent / "data" /
+                      "validate_avalanche_record.json").read_text())
+    r = avalanche_sizes_for(3.0, width=12.0, height=10.0, n_avalanches=3, wall_budget=1200,
+                            seed=0)
+    assert r["sizes"].tolist() == rec["sizes"]
+    assert r["per_orifice"].tolist() == rec["per_orifice"]
+    assert r["unjams"].tolist() == rec["unjams"]
+    assert r["durations"].tolist() == rec["durations"]
+    assert [list(e) for e in r["events"]] == rec["events"]
+    assert r["t_discharge"] == rec["t_discharge"]
+    assert r["n_grains"] == rec["n_grains"] and r["open"] == rec["open"]
+
+
+def test_validate_avalanches_store_is_a_study_of_runs(tmp_path, capsys):
+    """``validate --avalanches --store DIR`` on a tiny point: DIR is a study folder
+    (study.toml, study.json, points/<key>/ and fills/<key>/), its point a run folder that
+    ``hj.Run.open`` reads (the JSON's sizes are its avalanches), ``hopperjam study
+    status`` reads the folder; the same command again reads the point back (nothing
+    run); a --store file of the old format (one results database of point runs) is
+    refused in one line, the file left as it was."""
+    import json
+
+    import hopperjam as hj
+    from hopperjam import cli
+    from hopperjam.store import Store
+    from hopperjam.studies import study_status
+
+    db = tmp_path / "av"
+    argv = ["validate", "--avalanches", "--D", "2", "--w", "--n", "1", "--width", "8",
+            "--height", "4", "--budget", "120", "--seed", "1", "--store", str(db), "--json"]
+    cli.main(argv)
+    out, err = capsys.readouterr()
+    res = json.loads(out[out.index("{"):])
+    assert (db / "study.toml").is_file() and (db / "study.json").is_file()
+    (pdir,) = (db / "points").iterdir()
+    assert pdir.name == "D2_n1_w0_mu0.5_s1"
+    av = hj.Run.open(pdir).avalanches()
+    assert av["size"].tolist() == res["single"][0]["sizes"]
+    assert len(list((db / "fills").iterdir())) == 1
+    assert study_status(db)["totals"]["done"] == 1
+    cli.main(argv)
+    out2, err = capsys.readouterr()
+    assert "(1 of 1 point runs finished there before)" in err
+    assert json.loads(out2[out2.index("{"):])["single"] == res["single"]
+    old = tmp_path / "old.sqlite"
+    with Store(old) as st:
+        st.new_run('validate-avalanches {"D": 2.0, "seed": 1}', "{}", 1, "0.1")
+    before = old.read_bytes()
+    rc = cli.main(argv[:-3] + ["--store", str(old)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1, err
+    assert err == (f"hopperjam: error: validate --store {old}: a results database of the "
+                   f"old format (one run per point, before the points became a study's): "
+                   f"not resumed; give a folder (the points' study, e.g. "
+                   f"runs/validate-avalanches)\n")
+    assert old.read_bytes() == before
 
 
 def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
@@ -313,7 +318,7 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     import subprocess
     import sys
 
-    db = tmp_path / "av.sqlite"
+    db = tmp_path / "av"
     cmd = [sys.executable, "-m", "hopperjam.cli", "validate", "--avalanches", "--D", "2", "--w",
            "--n", "2", "--width", "8", "--height", "4", "--budget", "120", "--workers", "2",
            "--seed", "0", "1", "--store", str(db), "--json"]
@@ -343,47 +348,55 @@ def test_validate_avalanches_workers_interrupted_and_resumed(tmp_path):
     from hopperjam.validate import avalanche_sizes_for
 
     ref = avalanche_sizes_for(2.0, width=8.0, height=4.0, n_avalanches=2, wall_budget=120,
-                              seed=1, threads=1)
+                              seed=1)
     assert one["sizes_by_seed"][1] == ref["sizes"].tolist()
-    import sqlite3
+    import hopperjam as hj
 
-    with sqlite3.connect(db) as c:  # each point and seed continued its run: not filled again
-        assert c.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 2
+    # each point and seed continued its run (one run in its folder), not filled again
+    assert sorted(p.name for p in (db / "fills").iterdir()) == sorted(
+        p.name for p in (db / "fills").iterdir() if (p / "fill.ckpt.npz").is_file())
+    assert len(list((db / "fills").iterdir())) == 2
+    for pdir in (db / "points").iterdir():
+        assert hj.Run.open(pdir).run_id == 1
     # all there now: a third call reads both back
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert "(2 of 2 point runs finished there before)" in r.stderr, r.stderr
 
 
-@pytest.mark.parametrize("kind", ["not a database", "folder", "a run's database"])
+@pytest.mark.parametrize("kind", ["not a database", "a run's folder", "a run's database"])
 def test_validate_avalanches_bad_store(tmp_path, capsys, kind):
-    """A --store that is not a results database, or one that holds a hopperjam run (whose
-    folder's commands would take the points' last run as theirs): one line naming the
-    option and the file, exit 2, the file left as it was (the run's alone in it)."""
+    """A --store that is a file (notes, or a hopperjam run's results database) or a
+    folder that this command did not make (a run's: the points' study must not land in
+    it): one line naming the option and the path, exit 2, the path left as it was."""
     import sqlite3
 
     from hopperjam import cli
     from hopperjam.store import Store
 
     path = tmp_path / "x.sqlite"
-    if kind == "folder":
-        path.mkdir()
-    elif kind == "a run's database":
-        path = tmp_path / "run" / "results.sqlite"
-        path.parent.mkdir()
-        with Store(path) as st:
+    if kind != "not a database":
+        db = tmp_path / "run" / "results.sqlite"
+        db.parent.mkdir()
+        with Store(db) as st:
             st.new_run("r", "", 0, "x")
+        path = db if kind == "a run's database" else db.parent
     else:
         path.write_text("my notes, not a database\n" * 100)
     rc = cli.main(["validate", "--avalanches", "--D", "3", "--w", "--store", str(path)])
     err = capsys.readouterr().err
     assert rc == 2
     assert err.count("\n") == 1 and f"--store {path}" in err, err
+    if kind == "a run's folder":
+        assert err.endswith("holds files that are not a validate --avalanches study (no "
+                            f"{path / 'study.toml'} made by it): give another folder\n")
+        assert sorted(p.name for p in path.iterdir()) == ["results.sqlite"]
+    else:
+        assert err.endswith(": is a file; give a folder (the points' study, e.g. "
+                            "runs/validate-avalanches)\n")
     if kind == "a run's database":
-        assert err.endswith("holds runs that are not validate points (a hopperjam run's or "
-                            "profile's database): give another file\n")
         with sqlite3.connect(path) as c:
             assert c.execute("SELECT name FROM runs").fetchall() == [("r",)]
-    elif kind != "folder":
+    elif kind == "not a database":
         assert path.read_text() == "my notes, not a database\n" * 100
 
 
@@ -419,9 +432,9 @@ def test_validate_bad_point_stops_before_any_run(monkeypatch, tmp_path, capsys, 
     def no_run(*a, **kw):
         raise AssertionError("a point ran")
 
-    monkeypatch.setattr(V, "avalanche_sizes_for", no_run)
+    monkeypatch.setattr(V, "run_avalanche_study", no_run)
     monkeypatch.setattr(V, "discharge_rate", no_run)
-    db = tmp_path / "sub" / "av.sqlite"
+    db = tmp_path / "sub" / "av"
     store = ["--store", str(db)] if "--avalanches" in argv else []  # (its flag only)
     rc = cli.main(["validate", *argv, *store])
     out, err = capsys.readouterr()
@@ -430,10 +443,12 @@ def test_validate_bad_point_stops_before_any_run(monkeypatch, tmp_path, capsys, 
     assert not db.parent.exists()
 
 
-def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, capsys, tmp_path):
-    """``--engine cuda``: per seed, one batch of replicas holds every point (single
-    orifices, two orifices, controls with orifice 1 plugged), and each result lands in
-    its own row (the GPU is replaced by seeded sizes; the batch itself is tested under
+def test_validate_avalanches_cuda_runs_every_point_and_seed_at_once(monkeypatch, capsys,
+                                                                     tmp_path):
+    """``--engine cuda``: the study holds every point (single orifices, two orifices,
+    controls with orifice 1 plugged) and seed, run on the cuda engine (the study's GPU
+    path, every point a replica of one engine), and each result lands in its own row
+    (the GPU is replaced by seeded sizes; the study's GPU path itself is tested under
     the CUDA simulator in tests/test_cuda_sim.py)."""
     import json
 
@@ -443,29 +458,29 @@ def test_validate_avalanches_cuda_batches_every_point_per_seed(monkeypatch, caps
 
     batches = []
 
-    def fake_batch(points, seed=0, n_avalanches=50, **kw):
-        batches.append((seed, [dict(p) for p in points]))
-        out = []
-        for p in points:
-            n_or = p.get("n_orifices", 1)
-            mean = 40.0 if n_or == 1 or p.get("open_orifices") == [0] else 160.0
-            s = np.random.default_rng(seed).exponential(mean, n_avalanches).astype(np.int64) + 1
-            out.append(dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_or), int),
-                            durations=np.ones(s.size), events=[], t_discharge=1.0, wall=1.0,
-                            n_grains=100))
-        return out
+    def fake(D, n_orifices=1, w=0.0, n_avalanches=50, seed=0, open_orifices=None, **kw):
+        batches[-1][1].append((D, n_orifices, w, open_orifices, seed))
+        mean = 40.0 if n_orifices == 1 or open_orifices == [0] else 160.0
+        s = np.random.default_rng(seed).exponential(mean, n_avalanches).astype(np.int64) + 1
+        return dict(sizes=s, per_orifice=np.c_[s], unjams=np.ones((s.size, n_orifices), int),
+                    durations=np.ones(s.size), events=[], t_discharge=1.0, wall=1.0,
+                    n_grains=100)
+
+    def fake_run(study, engine="cpu", **kw):
+        batches.append((engine, []))
+        return _per_point(fake)(study, engine, **kw)
 
     monkeypatch.setattr(validate_cli, "_check_cuda", lambda: None)
-    monkeypatch.setattr(V, "avalanche_sizes_batch", fake_batch)
+    monkeypatch.setattr(V, "run_avalanche_study", fake_run)
     monkeypatch.chdir(tmp_path)
     rc = cli.main(["validate", "--avalanches", "--engine", "cuda", "--D", "3", "--w", "5",
                    "--control", "--n", "300", "--seed", "0", "7", "--json"])
     out = capsys.readouterr().out
     assert rc == 0, out
-    assert [b[0] for b in batches] == [0, 7]
-    pts = batches[0][1]
-    assert [(p["D"], p.get("n_orifices", 1), p.get("w", 0.0), p.get("open_orifices"))
-            for p in pts] == [(3.0, 1, 0.0, None), (3.0, 2, 5.0, None), (3.0, 2, 5.0, [0])]
+    ((engine, pts),) = batches
+    assert engine == "cuda"
+    assert pts == [(3.0, 1, 0.0, None, 0), (3.0, 1, 0.0, None, 7), (3.0, 2, 5.0, None, 0),
+                   (3.0, 2, 5.0, None, 7), (3.0, 2, 5.0, [0], 0), (3.0, 2, 5.0, [0], 7)]
     res = json.loads(out[out.index("{"):])
     assert res["single"][0]["n"] == res["double"][0]["n"] == res["control"][0]["n"] == 600
     c = res["control"][0]
@@ -488,20 +503,25 @@ def test_discharge_rate_counts_exits_after_the_skip():
 
 def test_show_lists_the_runs_of_a_store(tmp_path, capsys):
     """``hopperjam show FILE``: one line per stored run, with its avalanche count, mean
-    size and standard error and, for a validate --avalanches point, its parameters;
+    size and standard error and, for a point of an old-format validate --avalanches
+    store (one results database, a run per point), its parameters;
     ``--run N`` prints that run's avalanches; a wrong N or a file that is not a
     database is one line."""
     import math
 
     from hopperjam import cli
+    import json
+
     from hopperjam.store import Store
-    from hopperjam.validate import point_name
+    from hopperjam.validate import POINT_PREFIX
 
     db = tmp_path / "av.sqlite"
     sizes = [3, 10, 41]
+    name = POINT_PREFIX + json.dumps(dict(D=3.0, n_orifices=2, w=10.0, width=28.0, height=15.0,
+                                          seed=11, ke_fill=1e-4, open_orifices=[0],
+                                          version="0.1"), sort_keys=True)
     with Store(db) as st:
-        rid = st.new_run(point_name(3.0, n_orifices=2, w=10.0, width=28.0, height=15.0, seed=11,
-                                    open_orifices=[0]), "{}", 11, "test")
+        rid = st.new_run(name, "{}", 11, "test")
         st.commit(rid, avalanches=[dict(idx=k, size=s, size_per_orifice=[s, 0],
                                         unjams_per_orifice=[0, 0], start_time=k, end_time=k + 0.5,
                                         duration=0.5, steps=100) for k, s in enumerate(sizes)])
@@ -574,7 +594,7 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
                     durations=np.ones(s.size), events=[], t_discharge=10.0, wall=1.0,
                     n_grains=100)
 
-    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
+    monkeypatch.setattr(V, "run_avalanche_study", _per_point(fake))
     monkeypatch.chdir(tmp_path)
     args = ["validate", "--avalanches", "--D", "3", "3.5", "--w", "5", "10", "--n", "50",
             "--control", "--json"]
@@ -632,32 +652,3 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
     (fw,) = [ln for ln in b.get_lines() if ln.get_label().startswith("widest hoppers")]
     assert fw.get_xdata()[-1] == 4.5 and fw.get_ydata()[-1] == pytest.approx(
         1.3 * np.exp(0.38 * 4.5 ** 2))
-
-
-def test_validate_avalanches_says_when_a_point_is_stored_by_another_version(monkeypatch,
-                                                                             capsys, tmp_path):
-    """A point stored only by another hopperjam version is not continued (its name
-    includes the version); the command says so in one line before it starts it again."""
-    import json
-
-    import hopperjam.validate as V
-    from hopperjam import cli
-    from hopperjam.store import Store
-
-    def fake(D, n_orifices=1, n_avalanches=50, **kw):
-        s = np.arange(1, n_avalanches + 1, dtype=np.int64)
-        return dict(sizes=s, per_orifice=np.c_[s], unjams=np.zeros((s.size, n_orifices), int),
-                    durations=np.ones(s.size), events=[], t_discharge=1.0, wall=1.0,
-                    n_grains=100)
-
-    db = tmp_path / "av.sqlite"
-    name = V.point_name(3.0, width=24.0, height=20.0, seed=0)
-    old = V.parse_point_name(name)
-    old["version"] = "0.0.1"
-    with Store(db) as st:
-        st.new_run(V.POINT_PREFIX + json.dumps(old, sort_keys=True), "{}", 0, "0.0.1")
-    monkeypatch.setattr(V, "avalanche_sizes_for", fake)
-    cli.main(["validate", "--avalanches", "--D", "3", "--w", "--n", "5", "--store", str(db)])
-    err = capsys.readouterr().err
-    assert "(0 of 1 point runs finished there before)" in err
-    assert "1 of them is there only from another hopperjam version, and starts again" in err

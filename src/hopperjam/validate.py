@@ -409,7 +409,7 @@ def discharge_hopper(D, width=40.0):
 
 
 def avalanche_hopper(D, n_orifices=1, w=0.0, width=24.0):
-    """The hopper of :func:`avalanche_sizes_for`: ``n_orifices`` orifices of width ``D``
+    """The hopper of a ``validate --avalanches`` point: ``n_orifices`` orifices of width ``D``
     [d] at edge-to-edge gap ``w`` [d], ``width`` [d] wide, walls 1.2 ``width`` + 6 d
     high (not validated)."""
     from .geometry import Hopper
@@ -484,31 +484,23 @@ def beverloo_fit(D, W, dW):
 
 
 # ------------------------------------------- avalanche statistics (clogging)
-#: how the run names of :func:`point_name` begin
+#: how the run names of the old results database of ``validate --avalanches`` (one run
+#: per point in one file, before its points became a study's) begin; :func:`parse_point_name`
+#: reads them (``hopperjam show FILE``)
 POINT_PREFIX = "validate-avalanches "
-
-
-def point_name(D, n_orifices=1, w=0.0, width=24.0, height=20.0, seed=0,
-               params=ContactParams(), ke_fill=1e-4, open_orifices=None):
-    """The name under which :func:`avalanche_sizes_for` keeps a point's run in its store:
-    every input that changes the hopper, the fill or the discharge (not the stopping
-    rule: a run asked for more avalanches continues the stored one), and the package
-    version (a run is never continued by another release)."""
-    import dataclasses
-    import json
-
-    from . import __version__
-    from .protocol.discharge import DischargeSettings
-
-    ident = dict(D=float(D), n_orifices=int(n_orifices), w=float(w), width=float(width),
-                 height=float(height), seed=int(seed), ke_fill=float(ke_fill),
-                 open_orifices=DischargeSettings(open_orifices=open_orifices).open_orifices,
-                 contact=dataclasses.asdict(params), version=__version__)
-    return POINT_PREFIX + json.dumps(ident, sort_keys=True)
+#: the fill of a point of ``validate --avalanches``: settled to this KE per grain [m g d]
+AVALANCHE_KE_FILL = 1e-4
+#: ... within this settling time [tau]
+AVALANCHE_FILL_T_MAX = 80.0
+#: wall time between a point's checkpoints [s]
+AVALANCHE_CHECKPOINT_EVERY = 60.0
+#: the first line of the study.toml that ``validate --avalanches`` writes in its --store
+AVALANCHE_STUDY_HEADER = "# hopperjam validate --avalanches: its points as a study"
 
 
 def parse_point_name(name):
-    """The parameters of a :func:`point_name` (a dict), or None for another run name."""
+    """The parameters of a run name of an old-format ``validate --avalanches`` results
+    database (a dict), or None for another run name."""
     import json
 
     if not name.startswith(POINT_PREFIX):
@@ -520,257 +512,153 @@ def parse_point_name(name):
     return d if isinstance(d, dict) else None
 
 
-def _point_result(store, rid, n_avalanches, n_orifices, t0, t_end, wall, n_grains):
-    """A point's result dict from its stored run (its first ``n_avalanches``)."""
-    av = store.avalanches(rid)[:n_avalanches]
-    if len(av) == n_avalanches and n_avalanches > 0:
-        t_end = min(t_end, av[-1]["end_time"])  # a longer stored run: up to the n-th end
-    events = [e for e in store.events(rid) if e[0] < n_avalanches]
-    # a run stopped short of n_avalanches (its budget) ends inside an avalanche
-    open_ = store.exit_count(rid, len(av)) if len(av) < n_avalanches else 0
-    return dict(sizes=np.array([a["size"] for a in av], np.int64),
-                per_orifice=np.array([a["size_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
-                unjams=np.array([a["unjams_per_orifice"] for a in av], np.int64).reshape(-1, n_orifices),
-                durations=np.array([a["duration"] for a in av], float),
-                events=events, t_discharge=t_end - t0, wall=wall, n_grains=n_grains,
-                open=open_)
+def avalanche_base_config(height=20.0, params=ContactParams(), ke_fill=AVALANCHE_KE_FILL) -> dict:
+    """The config mapping that every point of a ``validate --avalanches`` study shares:
+    the fill to ``height`` [d] (settled to ``ke_fill`` m g d per grain within
+    :data:`AVALANCHE_FILL_T_MAX` tau) and the contact law ``params`` (its ``g`` must be
+    1: the config's unit of acceleration). The hopper and the orifices are the
+    points' (:func:`avalanche_point`)."""
+    if params.g != 1.0:
+        raise ValueError(f"params.g = {params.g:g}: a config's gravity is 1 (g is the unit)")
+    contact = {k: float(v) for k, v in dict(
+        kn=params.kn, kt=params.kt, gamma_n=params.gamma_n, gamma_t=params.gamma_t,
+        mu=params.mu, dt=params.dt, skin=params.skin,
+        overlap_max=params.overlap_max).items() if v is not None}
+    return {"hopper": {}, "contact": contact,
+            "fill": {"height": float(height), "ke_threshold": float(ke_fill),
+                     "t_max": AVALANCHE_FILL_T_MAX}}
 
 
-def _run_t0(store, rid):
-    """The time [tau] at which the point's discharge began (its fill's end)."""
-    import json
-
-    return json.loads(store.run_info(rid)["config"])["t0"]
-
-
-def stored_point(store, name):
-    """The point's stored run and what its last checkpoint says, without building the
-    engine: (run_id, :func:`hopperjam.checkpoint.blob_summary` of the checkpoint, the
-    avalanches recorded by then), or None when there is no run with a checkpoint."""
-    from .checkpoint import blob_summary
-
-    rid = store.find_run(name)
-    ck = None if rid is None else store.checkpoint(rid)
-    if ck is None:
-        return None
-    c = blob_summary(ck[2])
-    return rid, c, int(c["extra"]["discharge"]["avalanche"])
+def avalanche_point(name, D, n_orifices=1, w=0.0, width=24.0, open_orifices=None) -> dict:
+    """One point of a ``validate --avalanches`` study as a series of its spec (a
+    mapping; its seeds are the study's): ``n_orifices`` orifices of width ``D`` [d] at
+    edge-to-edge gap ``w`` [d] in the hopper of :func:`avalanche_hopper` (``width`` [d]
+    wide, walls 1.2 ``width`` + 6 d high); ``open_orifices``: those opened (the others
+    plugged, ``protocol.open_orifices``), default all."""
+    h = avalanche_hopper(D, n_orifices, w, width)
+    s = {"name": str(name), "D": [float(D)], "n_orifices": [int(n_orifices)],
+         "overrides": {"hopper": {"width": float(h.width), "wall_height": float(h.wall_height)}}}
+    if n_orifices > 1:
+        s["w"] = [float(w)]
+    if open_orifices is not None:
+        s["overrides"]["protocol"] = {"open_orifices": [int(k) for k in open_orifices]}
+    return s
 
 
-def _finished_result(store, name, n_avalanches, n_orifices):
-    """The result of the point's stored run when its last checkpoint has its
-    ``n_avalanches``, read from the store (the engine is not built); None when there is
-    none or it is short."""
-    got = stored_point(store, name)
-    if got is None or got[2] < n_avalanches:
-        return None
-    rid, c, _ = got
-    return _point_result(store, rid, n_avalanches, n_orifices, _run_t0(store, rid), c["time"],
-                         float(c["extra"].get("wall_used", 0.0)), int(np.sum(c["kind"] == GRAIN)))
+def avalanche_study(out, points, *, seeds=(0,), n_avalanches=50, wall_budget=600.0,
+                    height=20.0, params=ContactParams(), ke_fill=AVALANCHE_KE_FILL):
+    """The :class:`~hopperjam.studies.Study` of ``validate --avalanches`` in folder
+    ``out``: ``points`` (:func:`avalanche_point` series) x ``seeds``, each run until
+    ``n_avalanches`` avalanches or ``wall_budget`` s of a call
+    (``stop.wall_budget``); its spec and base config are written to ``out/study.toml``
+    and ``out/base.toml`` once every point is checked (a point run with other physics
+    before: StudyError, nothing written). A point's fill is ``fills/<key>/`` (the
+    control points share their two-orifice hopper's), its run ``points/<key>/``, a
+    :class:`~hopperjam.runs.Run` folder."""
+    import tempfile
+
+    from .config import dumps_toml
+    from .outpaths import write_atomic
+    from .studies import Study
+
+    out = Path(out)
+    spec = {"base": "base.toml", "checkpoint_every": AVALANCHE_CHECKPOINT_EVERY,
+            "stop": {"n_avalanches": int(n_avalanches), "wall_budget": float(wall_budget)},
+            "series": [dict(s, seeds=[int(sd) for sd in seeds]) for s in points]}
+    spec_text = f"{AVALANCHE_STUDY_HEADER}\n{dumps_toml(spec)}"
+    base_text = dumps_toml(avalanche_base_config(height, params, ke_fill))
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "study.toml").write_text(spec_text)
+        (Path(tmp) / "base.toml").write_text(base_text)
+        study = Study.from_file(Path(tmp) / "study.toml", out, controls=True)
+        study.prepare()  # (copies study.toml into out)
+    write_atomic(out / "base.toml", base_text)
+    study.spec_path = out / "study.toml"
+    return study
 
 
-def fill_partial_path(store_path, name) -> Path:
-    """The file beside a results database that keeps the unfinished fill of the point
-    ``name`` (:func:`point_name`), so that a call interrupted during the fill continues
-    it (``fill(partial=...)``): ``STORE.fill-<12 hex digits of the name's SHA-1>.partial.npz``.
-    Removed once the filled hopper is committed to the store."""
-    import hashlib
+def run_avalanche_study(study, *, engine="cpu", workers=1, on_avalanche=None, log=print):
+    """Run the unfinished points of a :func:`avalanche_study` (``engine`` "cpu": on a
+    local pool of ``workers`` processes, :meth:`~hopperjam.studies.Study.run`;
+    "cuda": every point a replica of one GPU engine,
+    :func:`~hopperjam.study_cuda.run_study_cuda`) and read every point back:
+    {point key: :func:`avalanche_result`}. ``on_avalanche(point)``: as
+    :meth:`Study.run`'s. A point that failed is a RuntimeError naming it."""
+    if engine == "cuda":
+        from .study_cuda import run_study_cuda
 
-    digest = hashlib.sha1(name.encode()).hexdigest()[:12]
-    return Path(f"{store_path}.fill-{digest}.partial.npz")
-
-
-def _drop_fill_partial(store, run_id):
-    """Remove the partial fill of ``run_id``'s point (its filled hopper is committed)."""
-    fill_partial_path(store.path, store.run_info(run_id)["name"]).unlink(missing_ok=True)
-
-
-def _start_point(store, name, hopper, height, params, seed, ke_fill, threads,
-                 partial_every_s=60.0):
-    """Where a point's discharge run starts: the last checkpoint of its stored run, or
-    (none yet, or killed before its first checkpoint) a fresh fill. A run row killed
-    before its first checkpoint holds no results (they are written only with a
-    checkpoint), so the fresh fill goes under that run again rather than a new one.
-    The fill keeps its unfinished state in :func:`fill_partial_path` every
-    ``partial_every_s`` seconds and at a Ctrl-C / SIGTERM (then KeyboardInterrupt), and
-    continues from it when called again; the caller removes it once the filled hopper is
-    committed (:func:`_drop_fill_partial`).
-    Returns (run_id, t0 [tau], engine (CPU), rng, DischargeState or None (new: not yet
-    opened, nothing committed), wall time [s] used before)."""
-    import json
-
-    from .runs import code_version
-    from .fill import fill
-    from .protocol.run import load_run
-
-    rid = store.find_run(name)
-    if rid is not None and store.checkpoint(rid) is not None:
-        engine, rng, ds, wall_before = load_run(store, rid, threads)
-        return rid, _run_t0(store, rid), engine, rng, ds, wall_before
-    r = fill(hopper, height, params=params, seed=seed, ke_threshold=ke_fill, t_max=80.0,
-             threads=threads, partial=fill_partial_path(store.path, name),
-             partial_every_s=partial_every_s)
-    t0 = r.engine.state.time
-    if rid is None:
-        rid = store.new_run(name, json.dumps({"t0": t0}), seed, code_version())
+        res = run_study_cuda(study, progress=False, log=log, on_avalanche=on_avalanche)
     else:
-        store.set_config(rid, json.dumps({"t0": t0}), code_version())
-    return rid, t0, r.engine, np.random.default_rng(seed), None, 0.0
+        res = study.run(workers=workers, progress=False, log=log, on_avalanche=on_avalanche)
+    for key, r in res.items():
+        if r and "error" in r:
+            raise RuntimeError(f"point {key}: {r['error']}")
+    return {p.key: avalanche_result(study.pdir(p), study.spec.stop.n_avalanches)
+            for p in study.points}
 
 
-def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50,
-                        wall_budget=600.0, seed=0, threads=None, params=ContactParams(),
-                        ke_fill=1e-4, progress=None, open_orifices=None, store_path=None,
-                        checkpoint_every_s=60.0):
-    """Run the discharge protocol on a small hopper and return its avalanches.
-
-    A hopper ``width`` [d] wide with ``n_orifices`` orifices of width ``D`` [d] at
-    edge-to-edge gap ``w`` [d] is filled to ``height`` [d] (settled to ``ke_fill``
-    mgd per grain), opened, and run until ``n_avalanches`` avalanches are recorded
-    or ``wall_budget`` seconds (of this call) have passed. ``progress(row)`` is called
-    after each avalanche. ``open_orifices`` (indices, default all) opens only those
-    orifices; the others stay plugged (the control of one orifice open in a two-orifice
-    hopper).
-
-    ``store_path``: a results database (:class:`~hopperjam.store.Store`) that keeps the
-    run under :func:`point_name`, with a checkpoint every ``checkpoint_every_s`` seconds:
-    a call for a point already there continues its run (nothing to do when it has its
-    avalanches), so an interrupted call loses at most the time since the last
-    checkpoint; a call interrupted during the fill keeps the unfinished fill beside the
-    database (:func:`fill_partial_path`) and continues it. None: a temporary database,
-    gone after the call.
+def avalanche_result(pdir, n_avalanches) -> dict:
+    """A point's results read back from its run folder ``pdir`` through the library
+    (:meth:`hopperjam.runs.Run.open`: its avalanches, per orifice too, and events;
+    :func:`~hopperjam.studies.read_point`): its first ``n_avalanches``.
 
     Returns dict(sizes (n,), per_orifice (n, n_orifices), unjams (n, n_orifices),
     durations (n,) [tau], events (list of (avalanche, orifice, kind, time)),
-    t_discharge [tau], wall [s] (over all calls), n_grains, open: the exits [grains] of
-    the avalanche left unfinished when the budget ended, 0 when the run has its
-    ``n_avalanches``; (sum of sizes + open)/n is the exponential sizes' mean with it
-    right-censored, docs/conventions.md).
-    """
-    import sqlite3
+    t_discharge [tau] (up to the n-th avalanche's end, or the last checkpoint), wall [s]
+    (over all calls), n_grains, open: the exits [grains] of the avalanche left
+    unfinished when the budget ended, 0 when the run has its ``n_avalanches``;
+    (sum of sizes + open)/n is the exponential sizes' mean with it right-censored,
+    docs/conventions.md)."""
+    from .checkpoint import blob_summary
+    from .runs import FILL_CHECKPOINT, Run, fill_time
+    from .store import Store
+    from .studies import read_point
+
+    run = Run.open(pdir)
+    n_or = run.config.hopper.n_orifices
+    av = run.avalanches().iloc[:n_avalanches]
+    per = run.avalanches(per_orifice=True)
+    per = per[per["idx"] < len(av)]
+    ev = run.events()
+    ev = ev[ev["avalanche"] < n_avalanches]
+    st = read_point(pdir)
+    with Store(run.results_path, read_only=True) as db:
+        c = blob_summary(db.checkpoint(run.run_id)[2])
+    t0, t_end = fill_time(Path(pdir) / FILL_CHECKPOINT), c["time"]
+    if len(av) == n_avalanches and n_avalanches > 0:  # a longer run: up to the n-th end
+        t_end = min(t_end, float(av["end"].iloc[-1]))
+    return dict(sizes=av["size"].to_numpy(np.int64),
+                per_orifice=per["size"].to_numpy(np.int64).reshape(-1, n_or),
+                unjams=per["unjams"].to_numpy(np.int64).reshape(-1, n_or),
+                durations=av["duration"].to_numpy(float),
+                events=[(int(a), int(o), str(k), float(t)) for a, o, k, t in
+                        ev[["avalanche", "orifice", "kind", "time"]].itertuples(index=False)],
+                t_discharge=float(t_end - t0), wall=float(c["extra"].get("wall_used", 0.0)),
+                n_grains=int(np.sum(c["kind"] == GRAIN)),
+                open=int(st["open_size"]) if len(av) < n_avalanches else 0)
+
+
+def avalanche_sizes_for(D, n_orifices=1, w=0.0, width=24.0, height=20.0, n_avalanches=50,
+                        wall_budget=600.0, seed=0, params=ContactParams(),
+                        ke_fill=AVALANCHE_KE_FILL, open_orifices=None, store=None,
+                        engine="cpu"):
+    """One point of ``validate --avalanches`` (:func:`avalanche_point`, one ``seed``)
+    as a study of its own, run (:func:`run_avalanche_study`, one worker) and read back:
+    :func:`avalanche_result`. ``store``: the study folder, which keeps the run (a call
+    for a point already there continues it; nothing to do when it has its avalanches);
+    None: a temporary folder, gone after the call."""
     import tempfile
 
-    from .protocol.discharge import DischargeSettings
-    from .protocol.run import DischargeRun
-    from .store import Store
-
-    h = avalanche_hopper(D, n_orifices, w, width)
-    settings = DischargeSettings(open_orifices=open_orifices)
-    name = point_name(D, n_orifices, w, width, height, seed, params, ke_fill, open_orifices)
     with tempfile.TemporaryDirectory() as tmp:
-        store = Store(store_path if store_path is not None else f"{tmp}/r.sqlite")
-        try:
-            done = _finished_result(store, name, n_avalanches, n_orifices)
-            if done is not None:
-                return done
-            rid, t0, engine, rng, ds, wall_before = _start_point(
-                store, name, h, height, params, seed, ke_fill, threads, checkpoint_every_s)
-            run = DischargeRun(engine, h.orifice_edges(), h.width, settings, store, rid, rng,
-                               n_avalanches=n_avalanches, wall_budget=wall_budget,
-                               checkpoint_every_s=checkpoint_every_s, ds=ds,
-                               on_avalanche=progress, wall_before=wall_before)
-            if ds is None:
-                run.commit()  # the filled hopper: from now on an interrupted call resumes
-                _drop_fill_partial(store, rid)
-            try:
-                if run.ds.avalanche < n_avalanches:
-                    run.run()
-                    run.commit()
-            except sqlite3.IntegrityError:
-                raise ValueError(f"{store_path}: the stored run {rid} of this point was "
-                                 f"advanced by another process meanwhile (two commands "
-                                 f"on one --store?); run it again when that one is "
-                                 f"done") from None
-            store.set_status(rid, "done" if run.ds.avalanche >= n_avalanches else "stopped")
-            st = run.engine.state
-            return _point_result(store, rid, n_avalanches, n_orifices, t0, st.time,
-                                 run.wall_used(), int(np.sum(st.kind == GRAIN)))
-        finally:
-            store.close()
-
-
-def avalanche_sizes_batch(points, width=24.0, height=20.0, n_avalanches=50, wall_budget=600.0,
-                          seed=0, threads=None, params=ContactParams(), ke_fill=1e-4,
-                          progress=None, max_steps=None, store_path=None,
-                          checkpoint_every_s=60.0):
-    """:func:`avalanche_sizes_for` for several study points at once on the GPU engine.
-
-    ``points``: list of dicts with ``D`` [d] and optionally ``n_orifices``, ``w`` [d],
-    ``width`` [d] (default ``width``), ``open_orifices`` (as in
-    :func:`avalanche_sizes_for`). Each point's hopper is filled on the CPU as in
-    :func:`avalanche_sizes_for` (same seed), then all points become replicas of one
-    :class:`~hopperjam.engines.cuda.ReplicaEngine` and their discharge runs advance
-    together (:func:`hopperjam.protocol.replicas.run_replicas`); a point that has its
-    ``n_avalanches`` (or has used ``wall_budget`` seconds) stops costing work.
-    ``progress(k, row)`` is called after each avalanche of point k; ``max_steps``
-    caps the steps (tests). ``store_path``, ``checkpoint_every_s``: as in
-    :func:`avalanche_sizes_for`, the same runs: a point stored with its
-    ``n_avalanches`` is read back and not run, any other continues from its last
-    checkpoint (by either engine). Returns one result dict per point, in
-    :func:`avalanche_sizes_for`'s format (``wall`` is the shared wall time of this call).
-    """
-    import tempfile
-
-    from .protocol.discharge import DischargeSettings
-    from .store import Store
-
-    settings = DischargeSettings()
-    out = [None] * len(points)
-    with tempfile.TemporaryDirectory() as tmp:
-        store = Store(store_path if store_path is not None else f"{tmp}/r.sqlite")
-        try:
-            todo, hoppers, starts = [], [], []
-            for k, pt in enumerate(points):
-                wd = float(pt.get("width", width))
-                h = avalanche_hopper(float(pt["D"]), int(pt.get("n_orifices", 1)),
-                                     float(pt.get("w", 0.0)), wd)
-                name = point_name(pt["D"], h.n_orifices, pt.get("w", 0.0), wd, height, seed,
-                                  params, ke_fill, pt.get("open_orifices"))
-                out[k] = _finished_result(store, name, n_avalanches, h.n_orifices)
-                if out[k] is None:
-                    todo.append(k)
-                    hoppers.append(h)
-                    starts.append(_start_point(store, name, h, height, params, seed, ke_fill,
-                                               threads, checkpoint_every_s))
-            if todo:
-                _batch(todo, points, hoppers, starts, store, settings, n_avalanches,
-                       wall_budget, progress, max_steps, out, checkpoint_every_s)
-        finally:
-            store.close()
-    return out
-
-
-def _batch(todo, points, hoppers, starts, store, settings, n_avalanches, wall_budget,
-           progress, max_steps, out, checkpoint_every_s):
-    """The replicas of :func:`avalanche_sizes_batch`: points ``todo`` (their hoppers and
-    :func:`_start_point`), stepped together; their results go into ``out``."""
-    from dataclasses import replace
-
-    from .engines.cuda import ReplicaEngine
-    from .protocol.replicas import run_replicas
-    from .protocol.run import DischargeRun
-
-    eng = ReplicaEngine.from_engines([s[2] for s in starts], zexit=settings.exit_below)
-    wall0 = time.perf_counter()
-    runs = []
-    for r, (k, h, (rid, _, _, rng, ds, wall_before)) in enumerate(zip(todo, hoppers, starts)):
-        cb = None if progress is None else (lambda row, k=k: progress(k, row))
-        st_k = replace(settings, open_orifices=points[k].get("open_orifices"))
-        runs.append(DischargeRun(eng.view(r), h.orifice_edges(), h.width, st_k, store, rid, rng,
-                                 n_avalanches=n_avalanches, wall_budget=wall_budget,
-                                 checkpoint_every_s=checkpoint_every_s, ds=ds,
-                                 on_avalanche=cb, wall_before=wall_before))
-        if ds is None:
-            runs[-1].commit()  # the filled hopper: an interrupted batch resumes from here
-            _drop_fill_partial(store, rid)
-    run_replicas(eng, runs, max_steps=max_steps)
-    wall = time.perf_counter() - wall0
-    for r, run in enumerate(runs):
-        run.commit()
-        store.set_status(run.run_id, "done" if run.ds.avalanche >= n_avalanches else "stopped")
-        st = run.engine.state
-        out[todo[r]] = _point_result(store, run.run_id, n_avalanches, hoppers[r].n_orifices,
-                                     starts[r][1], st.time, wall, int(np.sum(st.kind == GRAIN)))
+        study = avalanche_study(store if store is not None else Path(tmp) / "study",
+                                [avalanche_point("point", D, n_orifices, w, width,
+                                                 open_orifices)],
+                                seeds=[seed], n_avalanches=n_avalanches,
+                                wall_budget=wall_budget, height=height, params=params,
+                                ke_fill=ke_fill)
+        (res,) = run_avalanche_study(study, engine=engine, workers=1,
+                                     log=lambda line: None).values()
+    return res
 
 
 def pooled_sizes(point) -> np.ndarray:

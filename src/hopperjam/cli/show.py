@@ -168,8 +168,9 @@ def _print_run(store, run_id, plot=None):
 
 
 def _run_label(name) -> str:
-    """A short label of a stored run: a ``validate --avalanches`` point's parameters
-    (:func:`hopperjam.validate.point_name`), else the run's name."""
+    """A short label of a stored run: a point's parameters in an old-format ``validate
+    --avalanches`` results database (:func:`hopperjam.validate.parse_point_name`), else
+    the run's name."""
     from ..validate import parse_point_name
 
     p = parse_point_name(name)
@@ -188,7 +189,7 @@ def _run_label(name) -> str:
 
 def _show_store(path, run=None, plot=None) -> int:
     """``hopperjam show FILE``: the runs of a results database (e.g. the
-    ``validate --avalanches`` store), one line each; ``--run N``: that run's table."""
+    old format's ``validate --avalanches`` store), one line each; ``--run N``: that run's table."""
     import sqlite3
 
     from ..store import Store, connect_read

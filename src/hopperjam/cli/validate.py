@@ -208,129 +208,57 @@ def _pool_runs(runs):
                 by_seed=[r["sizes"].tolist() for r in runs])
 
 
-def _avalanche_store(path, locks) -> Path:
-    """The results database of ``validate --avalanches``: created (with its folder) when
-    missing; a file that is not one is a UserError. Its lock (``FILE.lock``,
-    :func:`hopperjam.lock.file_lock`) is taken into the ExitStack ``locks`` first."""
-    import sqlite3
-
-    from ..errors import StoredFileError
-    from ..lock import file_lock
-    from ..store import Store
+def _avalanche_store(path) -> Path:
+    """The study folder of ``validate --avalanches`` (``--store``): missing, empty, or
+    one that this command made (its ``study.toml`` begins with
+    :data:`hopperjam.validate.AVALANCHE_STUDY_HEADER`); anything else is a UserError, one
+    line: a file (the old format, one results database for every point, among them)
+    is refused, never resumed into."""
+    from ..validate import AVALANCHE_STUDY_HEADER, parse_point_name
 
     path = Path(path)
-    if path.is_dir():
-        raise UserError(f"validate --store {path}: is a folder (give a file, e.g. "
-                        f"{path / 'validate-avalanches.sqlite'})")
-    from .common import _runs_in
-    from ..outpaths import check_output_file
-    from ..validate import POINT_PREFIX
+    if path.is_file() or (path.exists() and not path.is_dir()):
+        old = False
+        try:  # an old-format store: a results database of validate points
+            from ..store import connect_read
 
-    try:
-        check_output_file("validate --store", path, make_parents=True)
-    except ValueError as e:
-        raise UserError(str(e)) from None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        locks.enter_context(file_lock(path, f"validate --store {path}"))
-        Store(path).close()
-    except (sqlite3.DatabaseError, StoredFileError) as e:  # (StoredFileError: its checks)
-        why = getattr(e, "reason", None) or f"not a results database ({e})"
-        raise UserError(f"validate --store {path}: {why}") from None
-    # a run's or a profile's database (DIR/results.sqlite): its folder's commands take
-    # the last run there as theirs, so the points' runs must not land in it
-    if any(not name.startswith(POINT_PREFIX) for _, name in _runs_in(path)):
-        raise UserError(f"validate --store {path}: holds runs that are not validate points "
-                        f"(a hopperjam run's or profile's database): give another file")
-    return path
-
-
-def _stored_points(store_path, kws, seeds, n) -> tuple[int, int]:
-    """Of the point runs (``avalanche_sizes_for`` keywords ``kws`` x ``seeds``): how many
-    ``store_path`` holds with at least ``n`` avalanches, and how many it holds only from
-    another package version (not continued: :func:`hopperjam.validate.point_name`)."""
-    from ..store import Store
-    from ..validate import parse_point_name, point_name, stored_point
-
-    stop = {"n_avalanches", "wall_budget"}
-
-    def unversioned(name):  # a point's parameters without the version, or None
-        d = parse_point_name(name)
-        return None if d is None else json.dumps({k: v for k, v in d.items()
-                                                  if k != "version"}, sort_keys=True)
-
-    have = other = 0
-    with Store(store_path) as st:
-        names = [r[0] for r in st.db.execute("SELECT name FROM runs")]
-        older = {unversioned(nm) for nm in names} - {None}
-        for kw in kws:
-            for sd in seeds:
-                name = point_name(**{k: v for k, v in kw.items() if k not in stop}, seed=sd)
-                got = stored_point(st, name)  # what the run would continue from
-                have += got is not None and got[2] >= n
-                other += st.find_run(name) is None and unversioned(name) in older
-    return have, other
-
-
-def _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label):
-    """Run every point once per seed into ``runs[(key, seed)]``: on the GPU engine (one
-    batch of replicas per seed), on ``--workers`` processes, or one after another; each
-    point's run is kept in ``store_path`` (None: nowhere)."""
-    from .. import validate as V
-
-    def log(tag, sd):
-        return _AvalancheLog(label(tag, sd), args.n, args.budget)
-
-    if args.engine == "cuda":
-        # every point is a replica of one GPU engine, all stepped together (per seed)
-        _check_cuda()
-        print(f"engine cuda: {len(points)} study points as replicas (fills on the CPU first)",
-              file=sys.stderr)
-        pts = [{k: v for k, v in kw.items() if k not in common} for _, _, kw in points]
-        for sd in seeds:
-            logs = [log(tag, sd) for _, tag, _ in points]
-            res = V.avalanche_sizes_batch(
-                pts, width=args.width, height=args.height, n_avalanches=args.n,
-                wall_budget=args.budget, seed=sd, threads=threads, store_path=store_path,
-                progress=lambda k, row: logs[k](row))
-            runs.update({(key, sd): r for (key, _, _), r in zip(points, res)})
-    elif args.workers > 1:
-        # one point and seed per process, one numba thread each (the study's pool)
-        from ..studies import _LocalExec, avalanche_point_task
-
-        pool = _LocalExec(args.workers)
+            con = connect_read(path)
+            try:
+                names = [r[0] for r in con.execute("SELECT name FROM runs")]
+            finally:
+                con.close()
+            old = bool(names) and all(parse_point_name(n) is not None for n in names)
+        except Exception:  # noqa: BLE001 -- not a database, or another one
+            pass
+        what = ("a results database of the old format (one run per point, before the "
+                "points became a study's): not resumed" if old else "is a file")
+        raise UserError(f"validate --store {path}: {what}; give a folder (the points' "
+                        f"study, e.g. runs/validate-avalanches)")
+    if path.is_dir() and any(path.iterdir()):
+        spec = path / "study.toml"
         try:
-            futs = {(key, sd): pool.submit(avalanche_point_task, dict(
-                **kw, seed=sd, threads=1, store_path=store_path,
-                progress=log(tag, sd)))
-                for key, tag, kw in points for sd in seeds}
-            runs.update({k: f.result() for k, f in futs.items()})
-        except BaseException:
-            # Ctrl-C, or a point failed: no queued point starts, and the running ones
-            # stop at their last checkpoint
-            pool.close(cancel=True)
-            raise
-        pool.close()
-    else:
-        for key, tag, kw in points:
-            for sd in seeds:
-                runs[(key, sd)] = V.avalanche_sizes_for(
-                    **kw, seed=sd, threads=threads, store_path=store_path,
-                    progress=log(tag, sd))
+            mine = spec.read_text().startswith(AVALANCHE_STUDY_HEADER)
+        except (OSError, UnicodeDecodeError):
+            mine = False
+        if not mine:
+            raise UserError(f"validate --store {path}: holds files that are not a validate "
+                            f"--avalanches study (no {spec} made by it): give another folder")
+    return path
 
 
 def _validate_avalanches(args) -> int:
     """Clogging statistics: s0(D), its exponential tail and exp(C D^2) growth; unjamming
     with two orifices (and the one-orifice control). Every point runs once per seed
-    (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine. The results
-    database (``--store``) is locked while the command runs (:mod:`hopperjam.lock`)."""
-    import contextlib
+    (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine: the points
+    of a study in the folder ``--store`` (:func:`hopperjam.validate.avalanche_study`;
+    ``--no-store``: a temporary one), locked while they run (:mod:`hopperjam.lock`)."""
+    import tempfile
 
-    with contextlib.ExitStack() as locks:
-        return _validate_avalanches_locked(args, locks)
+    with tempfile.TemporaryDirectory() as tmp:
+        return _validate_avalanches_in(args, Path(tmp) / "study")
 
 
-def _validate_avalanches_locked(args, locks) -> int:
+def _validate_avalanches_in(args, tmp_store) -> int:
     import json
 
     import numpy as np
@@ -353,25 +281,25 @@ def _validate_avalanches_locked(args, locks) -> int:
         raise UserError(f"validate --workers {args.workers}: the cuda engine runs every point "
                         f"in one process (leave --workers out)")
     seeds = list(dict.fromkeys(args.seed))
-    Ds = args.D or [3.0, 3.5, 4.0]
-    threads = _set_threads(args.threads if args.threads is not None else 1)
+    Ds = list(dict.fromkeys(args.D or [3.0, 3.5, 4.0]))
+    args.w = list(dict.fromkeys(args.w))
     out = {"seeds": seeds, "single": [], "double": []}
 
-    # the points: (key, tag, avalanche_sizes_for keywords without the seed)
-    common = dict(height=args.height, n_avalanches=args.n, wall_budget=args.budget)
-    points = [(("D", D), f"D={D:g}", dict(D=D, width=args.width, **common)) for D in Ds]
+    # the points: (key, tag, hopper keywords); each a series of the study (named by
+    # its tag)
+    points = [(("D", D), f"D={D:g}", dict(D=D, width=args.width)) for D in Ds]
     width_w = {w: max(args.width, 2 * args.D2 + w + 12.0) for w in args.w}
-    points += [(("w", w), f"w={w:g}", dict(D=args.D2, n_orifices=2, w=w, width=width_w[w],
-                                            **common)) for w in args.w]
+    points += [(("w", w), f"w={w:g}", dict(D=args.D2, n_orifices=2, w=w, width=width_w[w]))
+               for w in args.w]
     if args.control:
         # the same two-orifice hopper (same fill) with orifice 0 open and orifice 1
         # plugged: separates the second orifice's effect from the hopper's width
         points += [(("c", w), f"control w={w:g}",
-                    dict(D=args.D2, n_orifices=2, w=w, width=width_w[w], open_orifices=[0],
-                         **common)) for w in args.w]
+                    dict(D=args.D2, n_orifices=2, w=w, width=width_w[w], open_orifices=[0]))
+                   for w in args.w]
     # every point and seed checked before any runs (a bad one found late would stop the
     # command after the good ones had spent their budgets)
-    from ..validate import avalanche_hopper
+    from .. import validate as V
 
     for sd in seeds:
         if sd < 0:
@@ -381,41 +309,57 @@ def _validate_avalanches_locked(args, locks) -> int:
                  "width": ("--width", args.width)}
         if kind != "D":
             flags["w"] = ("--w", kw["w"])
-        _check_hopper_flags(avalanche_hopper(kw["D"], kw.get("n_orifices", 1), kw.get("w", 0.0),
-                                             kw["width"]),
+        _check_hopper_flags(V.avalanche_hopper(kw["D"], kw.get("n_orifices", 1),
+                                               kw.get("w", 0.0), kw["width"]),
                             flags, f" (point {tag}, hopper {kw['width']:g} d wide)", args.height)
-    store_path = None if args.no_store else _avalanche_store(args.store, locks)
-    runs = {}  # (key, seed) -> result
+    store = tmp_store if args.no_store else _avalanche_store(args.store)
+    if not args.no_store and Path(args.store) == Path(_DEFAULT_STORE) and \
+            Path(_OLD_DEFAULT_STORE).is_file():
+        print(f"validate --avalanches: {_OLD_DEFAULT_STORE} (the old format's default "
+              f"store) is left as it is: its points are not resumed", file=sys.stderr)
+    from ..studies import StudyError
+
+    try:
+        study = V.avalanche_study(store, [V.avalanche_point(tag, **kw) for _, tag, kw in points],
+                                  seeds=seeds, n_avalanches=args.n, wall_budget=args.budget,
+                                  height=args.height)
+    except StudyError as e:
+        raise UserError(f"validate --store {store}: "
+                        f"{str(e).replace('use another --out', 'use another --store')}") from None
+    by_series = {tag: key for key, tag, _ in points}
 
     def label(tag, sd):
         return f"{tag} seed {sd}" if len(seeds) > 1 else tag
 
-    if store_path is not None:
-        have, other = _stored_points(store_path, [kw for _, _, kw in points], seeds, args.n)
-        print(f"validate --avalanches: results in {store_path} ({have} of "
+    have = sum(study.finished(p) for p in study.points)
+    if not args.no_store:
+        print(f"validate --avalanches: results in {store} ({have} of "
               f"{len(points) * len(seeds)} point runs finished there before)", file=sys.stderr)
-        if other:
-            is_, start = ("is", "starts") if other == 1 else ("are", "start")
-            print(f"validate --avalanches: {other} of them {is_} there only from another "
-                  f"hopperjam version, and {start} again (a run is never continued by "
-                  f"another version)", file=sys.stderr)
-    else:
-        have = 0
     left = len(points) * len(seeds) - have
     if left:
-        par = len(points) if args.engine == "cuda" else args.workers  # cuda: a batch per seed
+        if args.engine == "cuda":
+            _check_cuda()
+            print(f"engine cuda: {left} study points as replicas (fills on the CPU first)",
+                  file=sys.stderr)
+        par = left if args.engine == "cuda" else args.workers  # cuda: all at once
         print(f"validate --avalanches: {left} point run{'s' if left != 1 else ''} to go, at "
               f"most {_hms(math.ceil(left / par) * args.budget)} of wall time (--budget "
               f"{args.budget:g} s each{f', {par} at a time' if par > 1 else ''}; fills extra)",
               file=sys.stderr)
     try:
-        _run_avalanche_points(args, points, seeds, common, threads, store_path, runs, label)
+        got = V.run_avalanche_study(
+            study, engine=args.engine, workers=args.workers,
+            on_avalanche=lambda p: _AvalancheLog(label(p.series, p.seed), args.n, args.budget),
+            log=lambda line: print(line, file=sys.stderr))
     except KeyboardInterrupt:
-        where = (f"{store_path} keeps each point's avalanches up to where it stopped (and "
-                 f"an unfinished fill beside it): run the same command again to continue" if store_path is not None else
-                 "nothing was kept (--no-store)")
+        where = (f"{store} keeps each point's avalanches up to where it stopped (and an "
+                 f"unfinished fill): run the same command again to continue"
+                 if not args.no_store else "nothing was kept (--no-store)")
         print(f"validate: interrupted; {where}", file=sys.stderr)
         return 130
+    except RuntimeError as e:
+        raise UserError(f"validate --avalanches: {e}") from None
+    runs = {(by_series[p.series], p.seed): got[p.key] for p in study.points}
     res = {key: _pool_runs([runs[(key, sd)] for sd in seeds]) for key, _, _ in points}
 
     print(f"single orifice: hopper {args.width:g} d wide, filled to {args.height:g} d; sizes "
@@ -547,13 +491,18 @@ _MODE_FLAGS = {
     "against": ("--against", {"checks"}), "discharge": ("--discharge", {"checks"}),
     "json": ("--json", {"checks", "beverloo", "avalanches"}), "t_flow": ("--t-flow", {"beverloo"}),
     "D": ("--D", {"beverloo", "avalanches"}),
-    "threads": ("--threads", {"checks", "beverloo", "avalanches"}),
+    "threads": ("--threads", {"checks", "beverloo"}),
     **{d: (f, {"avalanches"}) for d, f in (
         ("control", "--control"), ("engine", "--engine"), ("D2", "--D2"), ("w", "--w"),
         ("n", "--n"), ("budget", "--budget"), ("width", "--width"), ("height", "--height"),
         ("seed", "--seed"), ("store", "--store"), ("plot", "--plot"),
         ("no_store", "--no-store"), ("workers", "--workers"))},
 }
+
+
+#: ``--store``'s default, and the old format's (one results database for every point)
+_DEFAULT_STORE = "runs/validate-avalanches"
+_OLD_DEFAULT_STORE = "runs/validate-avalanches.sqlite"
 
 
 def _check_mode_flags(args):
@@ -635,16 +584,19 @@ def add_parser(sub):
                    help="seeds for --avalanches: each gives its own fill and arch-breaking "
                         "draws; with several, every point runs once per seed and the sizes "
                         "are pooled")
-    v.add_argument("--store", default="runs/validate-avalanches.sqlite", metavar="FILE",
-                   help="--avalanches: results database that keeps every point's run, with a "
-                        "checkpoint each minute; the same command again continues an "
-                        "interrupted run and reads finished points back (a larger --n "
-                        "extends them). Default runs/validate-avalanches.sqlite")
+    v.add_argument("--store", default=_DEFAULT_STORE, metavar="DIR",
+                   help="--avalanches: the study folder that keeps the points (study.toml; "
+                        "each point and seed a run folder points/KEY/, hopperjam.Run.open "
+                        "reads it; fills/ their fills), with a checkpoint each minute; the "
+                        "same command again continues an interrupted run and reads finished "
+                        "points back (a larger --n extends them). A file (the old format's "
+                        "results database among them) is refused. Default "
+                        "runs/validate-avalanches")
     v.add_argument("--plot", default=None, metavar="FILE",
                    help="--avalanches: also draw the size distributions, <s>(D) with its fit "
                         "and s_m/s0 against w into FILE (.png, .pdf, .svg)")
     v.add_argument("--no-store", action="store_true", dest="no_store",
-                   help="--avalanches: keep nothing (a temporary database per point)")
+                   help="--avalanches: keep nothing (a temporary study folder)")
     v.add_argument("--workers", type=int, default=1, metavar="K",
                    help="--avalanches: run the points (and seeds) on K processes at once, one "
                         "numba thread each (default 1: one after another)")
