@@ -285,7 +285,7 @@ def test_validate_avalanches_store_is_a_study_of_runs(tmp_path, capsys):
     res = json.loads(out[out.index("{"):])
     assert (db / "study.toml").is_file() and (db / "study.json").is_file()
     (pdir,) = (db / "points").iterdir()
-    assert pdir.name == "D2_n1_w0_mu0.5_s1"
+    assert pdir.name == "D2_n1_w0_mu0.5_s1_L8_H4"
     av = hj.Run.open(pdir).avalanches()
     assert av["size"].tolist() == res["single"][0]["sizes"]
     assert len(list((db / "fills").iterdir())) == 1

@@ -581,12 +581,15 @@ def point_config(base: dict, overrides: list[dict], *, D, w, n, mu, seed,
     return cfg
 
 
-def expand_points(spec: StudySpec, spec_path=None, *, controls=False) -> list[Point]:
+def expand_points(spec: StudySpec, spec_path=None, *, validation=False) -> list[Point]:
     """Every point of the study, validated (a bad point is a one-line StudyError).
-    ``controls``: points may close orifices (``protocol.open_orifices`` in a series'
-    overrides: the control points of ``hopperjam validate --avalanches --control``,
-    whose key ends in ``_open`` and the open orifices, e.g. ``_open0``); a study of the
-    command line refuses them (its analysis takes every orifice as open)."""
+    ``validation``: the points of ``hopperjam validate --avalanches``
+    (:func:`hopperjam.validate.avalanche_study`): their keys also name the hopper's
+    width and the fill height (``_L24_H20``: one folder keeps the points of several
+    hoppers), and they may close orifices (``protocol.open_orifices`` in a series'
+    overrides: the ``--control`` points, whose key ends in ``_open`` and the open
+    orifices, e.g. ``_open0``), which a study of the command line refuses (its analysis
+    takes every orifice as open)."""
     from .fill import check_memory
     from .geometry import GeometryError
     base = _read_base(spec, spec_path)
@@ -620,7 +623,7 @@ def expand_points(spec: StudySpec, spec_path=None, *, controls=False) -> list[Po
                                              dilute_spacing=c.fill.dilute_spacing)
                             except (ConfigError, GeometryError) as e:
                                 raise StudyError(f"study error: {where}: {e}") from None
-                            if c.protocol.open_orifices is not None and not controls:
+                            if c.protocol.open_orifices is not None and not validation:
                                 # the analysis pools points by (D, w, n_orifices, mu) and
                                 # takes every orifice as open (s_m = <s>/n_orifices)
                                 raise StudyError(
@@ -630,6 +633,8 @@ def expand_points(spec: StudySpec, spec_path=None, *, controls=False) -> list[Po
                                     f"validate --avalanches --control)")
                             mu_v = c.contact.mu
                             key = (f"D{_num(D)}_n{n}_w{_num(w)}_mu{_num(mu_v)}_s{seed}")
+                            if validation:
+                                key += f"_L{_num(c.hopper.width)}_H{_num(c.fill.height)}"
                             if c.protocol.open_orifices is not None:
                                 key += "_open" + "-".join(map(str, c.protocol.open_orifices))
                             if key in seen:
@@ -1355,18 +1360,18 @@ class Study:
     (``point.json``, ``config.toml``, ``results.sqlite``, ``log.txt``), ``fills/<key>/``,
     ``profiles/``; ``study.json`` records the points and their state."""
 
-    def __init__(self, spec: StudySpec, spec_path, out, *, controls=False):
+    def __init__(self, spec: StudySpec, spec_path, out, *, validation=False):
         self.spec = spec
         self.spec_path = Path(spec_path) if spec_path is not None else None
         self.out = Path(out)
-        self.points = expand_points(spec, spec_path, controls=controls)
+        self.points = expand_points(spec, spec_path, validation=validation)
 
     @classmethod
-    def from_file(cls, path, out, *, controls=False):
-        """The study of the spec file ``path`` in folder ``out`` (``controls``: as
+    def from_file(cls, path, out, *, validation=False):
+        """The study of the spec file ``path`` in folder ``out`` (``validation``: as
         :func:`expand_points`)."""
         spec, p = load_study(path)
-        return cls(spec, p, out, controls=controls)
+        return cls(spec, p, out, validation=validation)
 
     def fill_config_text(self, p: Point) -> str:
         """The config (TOML) that ``hopperjam fill`` makes point ``p``'s fill with."""

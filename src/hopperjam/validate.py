@@ -554,7 +554,8 @@ def avalanche_study(out, points, *, seeds=(0,), n_avalanches=50, wall_budget=600
     and ``out/base.toml`` once every point is checked (a point run with other physics
     before: StudyError, nothing written). A point's fill is ``fills/<key>/`` (the
     control points share their two-orifice hopper's), its run ``points/<key>/``, a
-    :class:`~hopperjam.runs.Run` folder."""
+    :class:`~hopperjam.runs.Run` folder (keys as :func:`~hopperjam.studies.expand_points`
+    with ``validation``: e.g. ``D3_n2_w5_mu0.5_s0_L24_H20_open0``)."""
     import tempfile
 
     from .config import dumps_toml
@@ -570,7 +571,7 @@ def avalanche_study(out, points, *, seeds=(0,), n_avalanches=50, wall_budget=600
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "study.toml").write_text(spec_text)
         (Path(tmp) / "base.toml").write_text(base_text)
-        study = Study.from_file(Path(tmp) / "study.toml", out, controls=True)
+        study = Study.from_file(Path(tmp) / "study.toml", out, validation=True)
         study.prepare()  # (copies study.toml into out)
     write_atomic(out / "base.toml", base_text)
     study.spec_path = out / "study.toml"

@@ -229,7 +229,7 @@ def add_parser(sub):
                                      "of a results database")
     sh.add_argument("dir", metavar="DIR|FILE",
                     help="a run folder (its results.sqlite), or a results database such as "
-                         "the validate --avalanches store: one line per run")
+                         "an old-format validate --avalanches store: one line per run")
     sh.add_argument("--run", type=int, default=None, metavar="N",
                     help="the avalanche table of run N")
     sh.add_argument("--plot", default=None, metavar="FILE",

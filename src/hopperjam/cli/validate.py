@@ -5,7 +5,8 @@
   results (two-grain collision, restitution, friction thresholds, energy) and LAMMPS.
 * ``hopperjam validate --beverloo``: the steady exit rate W(D) and its 2D Beverloo fit.
 * ``hopperjam validate --avalanches``: clogging statistics of small hoppers (one orifice
-  at each --D, two at each gap --w), kept in a results database that resumes.
+  at each --D, two at each gap --w): the points of a study in the --store folder
+  (:func:`hopperjam.validate.avalanche_study`), which resumes.
 * ``hopperjam validate --profiles DIR ...``: the flow-profile checks of ``hopperjam
   profile`` runs.
 """
