@@ -99,10 +99,11 @@ def test_commands_on_a_folder_in_use_are_one_line(held, capsys, cmd):
 
 
 def test_validate_store_in_use_is_one_line(tmp_path, capsys):
-    """validate --avalanches on a results database another process is filling: one
-    line, and the database is not created."""
-    db = tmp_path / "av.sqlite"
-    p = _hold(tmp_path / "av.sqlite.lock")
+    """validate --avalanches on a study folder (its --store) another process is
+    writing: one line, and nothing is written there."""
+    db = tmp_path / "av"
+    db.mkdir()
+    p = _hold(db / ".hopperjam.lock")
     try:
         assert cli.main(["validate", "--avalanches", "--D", "3", "--n", "2",
                          "--store", str(db)]) == 2
@@ -112,7 +113,7 @@ def test_validate_store_in_use_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith(f"hopperjam: error: validate --store {db}: in use by another "
                               f"hopperjam (pid {p.pid} on "), err
-    assert not db.exists()
+    assert os.listdir(db) == [".hopperjam.lock"]
 
 
 def test_show_names_who_runs_a_folder(held, capsys):

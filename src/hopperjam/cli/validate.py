@@ -209,16 +209,19 @@ def _pool_runs(runs):
                 by_seed=[r["sizes"].tolist() for r in runs])
 
 
-def _avalanche_store(path) -> Path:
-    """The study folder of ``validate --avalanches`` (``--store``): missing, empty, or
-    one that this command made (its ``study.toml`` begins with
-    :data:`hopperjam.validate.AVALANCHE_STUDY_HEADER`); anything else is a UserError, one
-    line: a file (the old format, one results database for every point, among them)
-    is refused, never resumed into."""
+def _avalanche_store(path, locks) -> Path:
+    """The study folder of ``validate --avalanches`` (``--store``), made if missing and
+    locked (:func:`hopperjam.lock.folder_lock`, into the ExitStack ``locks``) for the
+    command: missing, empty, or one that this command made (its ``study.toml`` begins
+    with :data:`hopperjam.validate.AVALANCHE_STUDY_HEADER`); anything else is a
+    UserError, one line: a file (the old format, one results database for every point,
+    among them) is refused, never resumed into."""
+    from ..lock import LOCK_NAME, folder_lock
+    from ..outpaths import check_output_folder
     from ..validate import AVALANCHE_STUDY_HEADER, parse_point_name
 
     path = Path(path)
-    if path.is_file() or (path.exists() and not path.is_dir()):
+    if path.is_file():
         old = False
         try:  # an old-format store: a results database of validate points
             from ..store import connect_read
@@ -235,7 +238,11 @@ def _avalanche_store(path) -> Path:
                 "points became a study's): not resumed" if old else "is a file")
         raise UserError(f"validate --store {path}: {what}; give a folder (the points' "
                         f"study, e.g. runs/validate-avalanches)")
-    if path.is_dir() and any(path.iterdir()):
+    try:
+        check_output_folder("validate --store", path)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if path.is_dir() and any(p.name != LOCK_NAME for p in path.iterdir()):
         spec = path / "study.toml"
         try:
             mine = spec.read_text().startswith(AVALANCHE_STUDY_HEADER)
@@ -244,6 +251,8 @@ def _avalanche_store(path) -> Path:
         if not mine:
             raise UserError(f"validate --store {path}: holds files that are not a validate "
                             f"--avalanches study (no {spec} made by it): give another folder")
+    path.mkdir(parents=True, exist_ok=True)
+    locks.enter_context(folder_lock(path, f"validate --store {path}"))
     return path
 
 
@@ -253,13 +262,14 @@ def _validate_avalanches(args) -> int:
     (``--seed S ...``, pooled), on ``--workers`` processes or the GPU engine: the points
     of a study in the folder ``--store`` (:func:`hopperjam.validate.avalanche_study`;
     ``--no-store``: a temporary one), locked while they run (:mod:`hopperjam.lock`)."""
+    import contextlib
     import tempfile
 
-    with tempfile.TemporaryDirectory() as tmp:
-        return _validate_avalanches_in(args, Path(tmp) / "study")
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as locks:
+        return _validate_avalanches_in(args, Path(tmp) / "study", locks)
 
 
-def _validate_avalanches_in(args, tmp_store) -> int:
+def _validate_avalanches_in(args, tmp_store, locks) -> int:
     import json
 
     import numpy as np
@@ -313,7 +323,7 @@ def _validate_avalanches_in(args, tmp_store) -> int:
         _check_hopper_flags(V.avalanche_hopper(kw["D"], kw.get("n_orifices", 1),
                                                kw.get("w", 0.0), kw["width"]),
                             flags, f" (point {tag}, hopper {kw['width']:g} d wide)", args.height)
-    store = tmp_store if args.no_store else _avalanche_store(args.store)
+    store = tmp_store if args.no_store else _avalanche_store(args.store, locks)
     if not args.no_store and Path(args.store) == Path(_DEFAULT_STORE) and \
             Path(_OLD_DEFAULT_STORE).is_file():
         print(f"validate --avalanches: {_OLD_DEFAULT_STORE} (the old format's default "
