@@ -652,3 +652,37 @@ def test_validate_avalanches_plot(monkeypatch, capsys, tmp_path):
     (fw,) = [ln for ln in b.get_lines() if ln.get_label().startswith("widest hoppers")]
     assert fw.get_xdata()[-1] == 4.5 and fw.get_ydata()[-1] == pytest.approx(
         1.3 * np.exp(0.38 * 4.5 ** 2))
+
+
+def test_avalanche_study_points_express_the_old_hopper_and_fill(tmp_path):
+    """A validate study's points hold in their config what the old path built in code:
+    the hopper (width, walls 1.2 width + 6 d, D, n_orifices, w), the fill (height,
+    settled to 1e-4 m g d per grain within 80 tau, fill.seed), the contact law, the
+    seed of the arch-breaking draws (run.seed) and, for a control, the plugged orifice
+    (protocol.open_orifices); the control shares its two-orifice hopper's fill. Nothing
+    runs here."""
+    from hopperjam.config import load_config
+    from hopperjam.engines.cpu import ContactParams
+    from hopperjam.validate import avalanche_hopper, avalanche_point, avalanche_study
+
+    prm = ContactParams(kn=2e5, dt=5e-5, mu=0.3)
+    study = avalanche_study(tmp_path / "st", [
+        avalanche_point("D=3", 3.0, width=20.0),
+        avalanche_point("w=5", 3.5, 2, 5.0, width=23.0),
+        avalanche_point("control w=5", 3.5, 2, 5.0, width=23.0, open_orifices=[0])],
+        seeds=[11], n_avalanches=7, wall_budget=30.0, height=15.0, params=prm)
+    one, two, ctl = study.points
+    assert [p.key for p in study.points] == [
+        "D3_n1_w0_mu0.3_s11_L20_H15", "D3.5_n2_w5_mu0.3_s11_L23_H15",
+        "D3.5_n2_w5_mu0.3_s11_L23_H15_open0"]
+    assert ctl.fill_key == two.fill_key != one.fill_key
+    for p, h in ((one, avalanche_hopper(3.0, width=20.0)),
+                 (ctl, avalanche_hopper(3.5, 2, 5.0, width=23.0))):
+        c = load_config(study.pdir(p) / "config.toml")
+        assert c.geometry() == h
+        assert (c.fill.height, c.fill.ke_threshold, c.fill.t_max, c.fill.seed) == (
+            15.0, 1e-4, 80.0, 11)
+        assert c.contact_params() == prm
+        assert (c.run.seed, c.run.n_avalanches, c.run.wall_budget) == (11, 7, 30.0)
+    assert load_config(study.pdir(ctl) / "config.toml").protocol.open_orifices == [0]
+    assert load_config(study.pdir(two) / "config.toml").protocol.open_orifices is None

@@ -323,6 +323,8 @@ def _validate_avalanches_in(args, tmp_store, locks) -> int:
         _check_hopper_flags(V.avalanche_hopper(kw["D"], kw.get("n_orifices", 1),
                                                kw.get("w", 0.0), kw["width"]),
                             flags, f" (point {tag}, hopper {kw['width']:g} d wide)", args.height)
+    if args.engine == "cuda":
+        _check_cuda()  # (before the store is made)
     store = tmp_store if args.no_store else _avalanche_store(args.store, locks)
     if not args.no_store and Path(args.store) == Path(_DEFAULT_STORE) and \
             Path(_OLD_DEFAULT_STORE).is_file():
@@ -349,7 +351,6 @@ def _validate_avalanches_in(args, tmp_store, locks) -> int:
     left = len(points) * len(seeds) - have
     if left:
         if args.engine == "cuda":
-            _check_cuda()
             print(f"engine cuda: {left} study points as replicas (fills on the CPU first)",
                   file=sys.stderr)
         par = left if args.engine == "cuda" else args.workers  # cuda: all at once
