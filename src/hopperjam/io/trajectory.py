@@ -6,7 +6,8 @@
 of the protocol as frame log entries:
 
 * ``hopperjam/orifice_edges`` (n, 2) float64: left and right edge of each orifice [d];
-* ``hopperjam/orifice_state`` (n,) uint8: 0 closed (plugged, or not opened yet),
+* ``hopperjam/orifice_state`` (n,) uint8: 0 closed (plugged, not opened yet, or closed
+  by the run's schedule),
   1 flowing (open, not jammed), 2 jammed (uint8, not int8: GSD's int8 is its character
   type, and OVITO shows an int8 array as a string that ends at the first 0, closed);
 * ``hopperjam/avalanche`` (1,) int64: the avalanche counter of the protocol.
@@ -35,7 +36,7 @@ def orifice_states(ds):
     out = np.zeros(n, np.uint8)
     if ds.opened:
         for o in range(n):
-            if o in ds.closed:
+            if ds.is_closed(o):
                 continue
             out[o] = JAMMED if ds.jammed[o] else FLOWING
     return out

@@ -73,6 +73,7 @@ class DischargeSettings:
     surface_every: float = 1.0    # [tau] between surface records (0: none, no bounds)
     surface_margin: float = 1.0   # [d] the surface may come this close to the walls' top
     surface_range_max: float = 6.0  # [d] largest highest - lowest point of the surface
+    schedule: object = None       # the orifices' schedule (protocol.gates.GatePlan), or None
 
     def __post_init__(self):
         if self.open_orifices is not None:
@@ -107,6 +108,7 @@ class DischargeState:
     surface_target: float | None = None  # its mean: the level the reinsertion keeps [d]
     failure: str | None = None        # why the run stopped (a surface out of bounds)
     placed: dict = field(default_factory=dict)  # pid -> time put back [tau], while falling
+    gates: dict | None = None  # a scheduled run's gates (protocol.gates.Gates), from the opening
     # rows not yet in the database
     rows_exits: list = field(default_factory=list)
     rows_events: list = field(default_factory=list)
@@ -119,6 +121,11 @@ class DischargeState:
         return cls(edges=[list(map(float, e)) for e in edges], av_exits=[0] * n,
                    av_unjams=[0] * n, jammed=[False] * n, jam_time=[0.0] * n,
                    last_exit=[0.0] * n)
+
+    def is_closed(self, o) -> bool:
+        """Whether orifice ``o`` is closed: left plugged (``open_orifices``) or closed by
+        the schedule now."""
+        return o in self.closed or (self.gates is not None and self.gates["shut"][o])
 
     def to_json(self):
         d = asdict(self)
@@ -433,9 +440,10 @@ class Open(Operation):
     """Remove the plugs of the chosen orifices (all by default), once."""
 
     def __init__(self, ds: DischargeState, settings: DischargeSettings, step: int,
-                 width: float | None = None):
+                 width: float | None = None, gates=None):
         self.ds, self.settings = ds, settings
         self.width = width  # the hopper's inner width [d]: measure the surface to keep
+        self.gates = gates  # a scheduled run's Gates: the plugs it may close are kept
         self.trigger = Periodic(1 << 62, phase=step)  # fires once, at ``step``
 
     def act(self, sim):
@@ -446,8 +454,15 @@ class Open(Operation):
         plugs = st.meta.get("plugs", {})
         chosen = self.settings.open_orifices
         pids = []
+        kept = set()
+        if self.gates is not None:
+            kept = {o for o in range(len(self.ds.edges)) if self.gates.plan.gated(o)}
+            if not plugs and kept:  # (a state read from a data file: its plugs by x)
+                from .gates import plugs_by_orifice
+
+                plugs = plugs_by_orifice(st, self.ds.edges)
         for o, p in plugs.items():
-            if chosen is None or int(o) in chosen:
+            if (chosen is None or int(o) in chosen) and int(o) not in kept:
                 pids += list(p)
         if not plugs:  # a state read from a data file: every PLUG particle
             mask = st.kind == PLUG
@@ -463,6 +478,9 @@ class Open(Operation):
         self.ds.av_start_time = st.time
         self.ds.av_start_step = st.step
         self.ds.last_exit = [st.time] * len(self.ds.edges)
+        if self.gates is not None:
+            self.gates.start(sim)
+            st = eng.state
         if self.width is not None:
             surface_reference(self.ds, st, self.width)
             if self.settings.surface_every > 0:  # the first record: the surface at the opening
@@ -561,6 +579,7 @@ class Discharge(Operation):
         eng = sim.engine
         t = sim.time
         sc = self.scan(eng)
+        g = ds.gates
         # 1. exits
         order = np.argsort(sc.pid)
         for pid, x in zip(sc.pid[order].tolist(), sc.x[order].tolist()):
@@ -572,6 +591,9 @@ class Discharge(Operation):
             ds.total_exits += 1
             ds.last_exit[o] = t
             ds.rows_exits.append((ds.avalanche, o, t))
+            if g is not None:
+                g["passed"][o] += 1
+                g["exit_t"][o] = t
             if ds.jammed[o]:
                 ds.jammed[o] = False
                 ds.av_unjams[o] += 1
@@ -588,15 +610,17 @@ class Discharge(Operation):
         # 3. jams: the grains above the opening (0 < z < rest height) are at rest; an
         # empty region counts as at rest (a high arch resting beside the opening)
         for o in range(len(ds.edges)):
-            if o in ds.closed or ds.jammed[o] or t - ds.last_exit[o] < s.t_quiet:
+            if ds.is_closed(o) or ds.jammed[o] or t - ds.last_exit[o] < s.t_quiet:
                 continue
             if math.sqrt(sc.v2max[o]) >= s.v_rest:
                 continue
             ds.jammed[o] = True
             ds.jam_time[o] = max(ds.last_exit[o], ds.av_start_time)
             ds.rows_events.append((ds.avalanche, o, "jam", ds.jam_time[o]))
-        # 4. avalanche end
-        if all(ds.jammed[o] or o in ds.closed for o in range(len(ds.edges))):
+        # 4. avalanche end (every open orifice jammed; with all of a schedule's closed,
+        # the avalanche waits)
+        if all(ds.jammed[o] or ds.is_closed(o) for o in range(len(ds.edges))) and (
+                g is None or not all(ds.is_closed(o) for o in range(len(ds.edges)))):
             self._end_avalanche(sim)
         # 5. the free surface, recorded and bounded every surface_every tau from the
         # opening (the first record is the opening's, made by Open)
@@ -674,14 +698,15 @@ class Discharge(Operation):
         arches = []
         remove = []
         for o, e in enumerate(ds.edges):
-            if o in ds.closed:
+            if ds.is_closed(o):
                 continue
             arch, lowest, span, height, method = find_arch(sim.engine, e, k)
             arches.append(dict(orifice=o, pids=arch, removed=lowest, span=span, height=height,
                                method=method))
             remove += lowest
         if size > 0:
-            end = max(ds.jam_time)
+            end = (max(ds.jam_time) if ds.gates is None else
+                   max(ds.jam_time[o] for o in range(len(ds.edges)) if not ds.is_closed(o)))
             row = dict(idx=ds.avalanche, size=size, size_per_orifice=list(ds.av_exits),
                        unjams_per_orifice=list(ds.av_unjams), start_time=ds.av_start_time,
                        end_time=end, duration=end - ds.av_start_time,

@@ -16,6 +16,7 @@ from ..stopsignals import DeferredStop, external_stop
 if TYPE_CHECKING:  # (the results store is a layer above: only its type is named here)
     from ..store import Store
 from .discharge import Discharge, DischargeSettings, DischargeState, Open
+from .gates import Gates
 from .schedule import Operation, Periodic, Simulation, engine_step
 
 
@@ -121,9 +122,15 @@ class DischargeRun:
         self.ds = ds if ds is not None else DischargeState.new(edges)
         self.t_start = _time.monotonic()
         ops = []
+        discharge = Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche)
+        gates = (None if settings.schedule is None
+                 else Gates(self.ds, settings, settings.schedule, discharge))
         if not self.ds.opened:
-            ops.append(Open(self.ds, settings, engine_step(engine) + 1, width=width))
-        ops.append(Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche))
+            ops.append(Open(self.ds, settings, engine_step(engine) + 1, width=width,
+                            gates=gates))
+        ops.append(discharge)
+        if gates is not None:  # (after the exits of each check are counted)
+            ops.append(gates)
         if on_check is not None:
             ops.append(_Callback(on_check, settings.check_every))
         ops.append(Stopper(self, settings.check_every))
