@@ -227,6 +227,179 @@ class ProtocolSection(_Section):
             surface_range_max=self.surface_range_max)
 
 
+class ScheduleSection(_Section):
+    """Orifice schedules (`hopperjam.protocol.gates`): each orifice's gate open or closed over
+    time, counted from the opening [tau] and applied at the protocol's checks. Closing puts the
+    orifice's plug back (the grains overlapping it are first put back at the top); opening
+    removes it. A closed orifice takes no part in the avalanches (no jam there); while every
+    orifice is closed the avalanche waits. Each close and open is an `events` row (kind
+    `close` / `open`). No `[schedule]` section: every orifice open throughout."""
+
+    kind: Literal["periodic", "telegraph", "times", "rule"] = Field(description=(
+        "The schedule [-]: `periodic` (period, duty, phase), `telegraph` (random open and "
+        "closed stretches: mean_open, mean_closed, seed), `times` (toggles or closed), `rule` "
+        "(close_after, reopen_after, on the measured state)."))
+    orifices: Optional[list[int]] = Field(None, json_schema_extra=_opt("every opened orifice"),
+                                          description=(
+        "The orifices the schedule drives, as indices 0 .. n_orifices-1 [-]; the others stay "
+        "open. Per-orifice lists (phase, toggles, closed) still have one entry per orifice of "
+        "the hopper."))
+    period: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("required for periodic"),
+                                    description=(
+        "`periodic`: the period [tau]; at least two protocol checks (2 check_every dt)."))
+    duty: Optional[float] = Field(None, gt=0.0, le=1.0, json_schema_extra=_opt(
+        "required for periodic"), description=(
+        "`periodic`: the open fraction of each period [-] (1: always open)."))
+    phase: Optional[list[float]] = Field(None, json_schema_extra=_opt("0 for every orifice"),
+                                         description=(
+        "`periodic`: per orifice, the time [tau] since the opening at which its open part of "
+        "the period starts (open while (t - phase) mod period < duty period)."))
+    mean_open: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt(
+        "required for telegraph"), description="`telegraph`: mean open stretch [tau].")
+    mean_closed: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt(
+        "required for telegraph"), description="`telegraph`: mean closed stretch [tau].")
+    seed: int = Field(0, ge=0, le=2 ** 63 - 1, description=(
+        "`telegraph`: seed of the stretches [-] (stretch k of orifice o from a generator "
+        "seeded with (seed, o, k): a resumed run gets the same sequence)."))
+    start_closed: bool = Field(False, description=(
+        "`telegraph`: the first stretch of each orifice is a closed one [-]."))
+    toggles: Optional[list[list[float]]] = Field(None, json_schema_extra=_opt("none"),
+                                                 description=(
+        "`times`: per orifice, increasing times [tau] since the opening at which it toggles "
+        "(it starts open; 0 closes it at the opening); or give `closed`."))
+    closed: Optional[list[list[list[float]]]] = Field(None, json_schema_extra=_opt("none"),
+                                                      description=(
+        "`times`: per orifice, the intervals [[close, open], ...] [tau] since the opening in "
+        "which it is closed, increasing and apart; or give `toggles`."))
+    close_after: Optional[int] = Field(None, ge=1, json_schema_extra=_opt("never"),
+                                       description=(
+        "`rule`: an orifice closes once this many grains have left through it since it "
+        "(last) opened [grains]."))
+    reopen_after: Optional[float] = Field(None, gt=0.0, json_schema_extra=_opt("never"),
+                                          description=(
+        "`rule`: a closed orifice opens again after this long closed [tau]."))
+    reopen_jammed: bool = Field(False, description=(
+        "Any kind: a jammed open orifice whose left or right neighbour flows (open, not "
+        "jammed, an exit within t_quiet) is reopened at once: the k_arch lowest grains of its "
+        "arch are put back at the top (event `reopen`) [-]."))
+
+    _KIND_FIELDS = {"periodic": ("period", "duty", "phase"),
+                    "telegraph": ("mean_open", "mean_closed", "seed", "start_closed"),
+                    "times": ("toggles", "closed"),
+                    "rule": ("close_after", "reopen_after")}
+
+    def gate_plan(self, n_orifices: int, opened=None):
+        """The protocol's :class:`~hopperjam.protocol.gates.GatePlan` for a hopper of
+        ``n_orifices`` (``opened``: the orifices the protocol opens, None: all)."""
+        from .protocol import gates as G
+
+        which = self.orifices if self.orifices is not None else (
+            list(range(n_orifices)) if opened is None else list(opened))
+        gates = {}
+        for o in which:
+            if self.kind == "periodic":
+                ph = self.phase[o] if self.phase is not None else 0.0
+                gates[o] = G.PeriodicGate(self.period, self.duty, ph)
+            elif self.kind == "telegraph":
+                gates[o] = G.TelegraphGate(self.mean_open, self.mean_closed, self.seed,
+                                           self.start_closed)
+            elif self.kind == "times":
+                gates[o] = G.TimesGate(self.toggle_times(o))
+            else:
+                gates[o] = (G.RuleGate(self.close_after, self.reopen_after)
+                            if self.close_after is not None else G.TimesGate([]))
+        return G.GatePlan(gates, reopen_jammed=self.reopen_jammed, kind=self.kind)
+
+    def toggle_times(self, o) -> list:
+        """`times`: orifice ``o``'s toggle times [tau] (from `toggles` or `closed`)."""
+        if self.toggles is not None:
+            return list(self.toggles[o])
+        if self.closed is not None:
+            return [t for iv in self.closed[o] for t in iv]
+        return []
+
+    def check(self, n_orifices, opened, step_time, engine_kind):
+        """PydanticCustomError naming the field for a schedule that does not fit the
+        hopper (``n_orifices``, ``opened``: the orifices opened, or None for all), the
+        protocol's check interval ``step_time`` [tau] or the engine."""
+        def bad(field, value, msg, **ctx):
+            if value is not None:
+                ctx["value"] = value
+            raise PydanticCustomError("config_check", msg, {"path": f"schedule.{field}", **ctx})
+
+        for kind, names in self._KIND_FIELDS.items():
+            if kind == self.kind:
+                continue
+            for f in names:  # (a default value, as to_toml writes it, is not "given")
+                v = getattr(self, f)
+                if v is not None and v != type(self).model_fields[f].default:
+                    bad(f, v, "is not used by kind = \"{k}\"", k=self.kind)
+        if engine_kind == "cuda":
+            bad("kind", self.kind, "is not supported by the cuda engine (engine.kind): run it "
+                "on cpu or lammps")
+        if self.orifices is not None:
+            oo = self.orifices
+            if not oo:
+                bad("orifices", oo, "must name at least one orifice (or be unset: all)")
+            if len(set(oo)) != len(oo):
+                bad("orifices", oo, "lists an orifice twice")
+            for o in oo:
+                if not 0 <= o < n_orifices:
+                    bad("orifices", oo, "orifice {o} does not exist (indices 0 .. {last})",
+                        o=o, last=n_orifices - 1)
+                if opened is not None and o not in opened:
+                    bad("orifices", oo, "orifice {o} is not opened (protocol.open_orifices)",
+                        o=o)
+
+        def per_orifice(field):
+            v = getattr(self, field)
+            if v is not None and len(v) != n_orifices:
+                bad(field, v, "needs one entry per orifice ({n}, hopper.n_orifices), has {m}",
+                    n=n_orifices, m=len(v))
+            return v
+
+        if self.kind == "periodic":
+            for f in ("period", "duty"):
+                if getattr(self, f) is None:
+                    bad(f, None, "required with kind = \"periodic\"")
+            if self.period < 2.0 * step_time - 1e-12:
+                bad("period", self.period, "must be at least two protocol checks, {lo} tau "
+                    "(2 protocol.check_every contact.dt)", lo=_g(2.0 * step_time))
+            per_orifice("phase")
+        elif self.kind == "telegraph":
+            for f in ("mean_open", "mean_closed"):
+                if getattr(self, f) is None:
+                    bad(f, None, "required with kind = \"telegraph\"")
+        elif self.kind == "times":
+            if self.toggles is not None and self.closed is not None:
+                bad("closed", self.closed, "give toggles or closed, not both")
+            if self.toggles is None and self.closed is None:
+                bad("toggles", None, "toggles or closed is required with kind = \"times\"")
+            if self.toggles is not None:
+                for o, ts in enumerate(per_orifice("toggles")):
+                    if any(t < 0 for t in ts):
+                        bad("toggles", self.toggles, "orifice {o}: times must be >= 0", o=o)
+                    if any(b <= a for a, b in zip(ts, ts[1:])):
+                        bad("toggles", self.toggles, "orifice {o}: times must increase", o=o)
+            else:
+                for o, ivs in enumerate(per_orifice("closed")):
+                    if any(len(iv) != 2 for iv in ivs):
+                        bad("closed", self.closed, "orifice {o}: each interval is [close, "
+                            "open]", o=o)
+                    ts = [t for iv in ivs for t in iv]
+                    if any(t < 0 for t in ts):
+                        bad("closed", self.closed, "orifice {o}: times must be >= 0", o=o)
+                    if any(b <= a for a, b in zip(ts, ts[1:])):
+                        bad("closed", self.closed, "orifice {o}: intervals must be "
+                            "increasing and apart (close < open < next close)", o=o)
+        else:
+            if self.close_after is None and not self.reopen_jammed:
+                bad("close_after", None, "required with kind = \"rule\" (or "
+                    "reopen_jammed = true)")
+            if self.reopen_after is not None and self.close_after is None:
+                bad("reopen_after", self.reopen_after, "needs close_after")
+
+
 class RunSection(_Section):
     """A discharge run (`hopperjam run`): how long, the random seed, checkpoints."""
 
@@ -329,6 +502,8 @@ class Config(BaseModel):
     run: RunSection = Field(default_factory=RunSection, description="Discharge run.")
     profile: ProfileSection = Field(default_factory=ProfileSection,
                                     description="Flow profiles (hopperjam profile).")
+    schedule: Optional[ScheduleSection] = Field(None, description=(
+        "Orifice schedules (none: every orifice open throughout)."))
 
     #: the TOML text this config was read from (None: built from a dict, or overridden)
     _source_text: Optional[str] = PrivateAttr(None)
@@ -391,6 +566,9 @@ class Config(BaseModel):
         field, as for a file (``hopper={"D": -3}``: ``hopper.D = -3: must be > 0``)."""
         data = self.to_dict()
         for name, fields in sections.items():
+            if fields is None and name == "schedule":  # (an optional section: removed)
+                data.pop(name, None)
+                continue
             if not isinstance(fields, dict):
                 raise ConfigError(f"config error: {name}: overrides must be a table (a dict "
                                   f"of fields), got {type(fields).__name__}", field=name)
@@ -454,6 +632,10 @@ class Config(BaseModel):
             if len(set(oo)) != len(oo):
                 raise PydanticCustomError("config_check", "lists an orifice twice",
                                           {"path": "protocol.open_orifices", "value": oo})
+        if self.schedule is not None:
+            n_or = len(h.centers) if h.centers is not None else h.n_orifices
+            self.schedule.check(n_or, pr.open_orifices, pr.check_every * c.dt,
+                                self.engine.kind)
         pf = self.profile
         steps = pf.dt_s / c.dt
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
@@ -560,6 +742,17 @@ class Config(BaseModel):
             field, msg = _geometry_field(str(e))
             raise ConfigError(f"config error: {msg}", field=field) from None
         return hop
+
+    def discharge_settings(self):
+        """The protocol's :class:`~hopperjam.protocol.discharge.DischargeSettings` of the
+        ``[protocol]`` section (:meth:`ProtocolSection.discharge_settings`) with the
+        ``[schedule]`` section's plan (``schedule``: a
+        :class:`~hopperjam.protocol.gates.GatePlan`, None without one)."""
+        s = self.protocol.discharge_settings()
+        if self.schedule is not None:
+            s.schedule = self.schedule.gate_plan(self.geometry(validate=False).n_orifices,
+                                                 self.protocol.open_orifices)
+        return s
 
     @property
     def density(self) -> float:
@@ -775,7 +968,7 @@ def load_config(source) -> Config:
 
 # ------------------------------------------------------------------ docs
 SECTIONS = ("grains", "contact", "hopper", "fill", "engine", "output", "protocol", "run",
-            "profile")
+            "profile", "schedule")
 
 
 def _type_name(ann) -> str:
@@ -786,6 +979,10 @@ def _type_name(ann) -> str:
 
         args = typing.get_args(ann)
         return " \\| ".join(f"`\"{a}\"`" for a in args)
+    if "list[list[list[float]]]" in r:
+        return "list (per orifice) of [close, open] pairs"
+    if "list[list[float]]" in r:
+        return "list (per orifice) of lists of numbers"
     if "list[float]" in r:
         return "list of numbers"
     if "list[int]" in r:
@@ -893,7 +1090,12 @@ def config_markdown() -> str:
     for name in SECTIONS:
         f = fields[name]
         model = f.annotation
-        req = " (required)" if f.is_required() else ""
+        if not isinstance(model, type):  # (Optional[Section]: a section that may be absent)
+            import typing
+
+            model = next(a for a in typing.get_args(model) if a is not type(None))
+        req = " (required)" if f.is_required() else (
+            " (optional)" if f.default is None else "")
         lines += [f"## `[{name}]`{req}", "", (model.__doc__ or "").strip(), "",
                   "| key | type | default | allowed | description |",
                   "| --- | --- | --- | --- | --- |"]
@@ -906,5 +1108,6 @@ def config_markdown() -> str:
 
 
 __all__ = ["Config", "ConfigError", "Grains", "Contact", "HopperSection", "FillSection",
-           "EngineSection", "OutputSection", "ProtocolSection", "RunSection", "ProfileSection", "MASS_CONVENTIONS", "load_config", "loads_config",
+           "EngineSection", "OutputSection", "ProtocolSection", "RunSection", "ProfileSection",
+           "ScheduleSection", "MASS_CONVENTIONS", "load_config", "loads_config",
            "parse_config", "dt_bound_for", "config_markdown"]

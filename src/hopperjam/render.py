@@ -134,6 +134,9 @@ class RunFrames:
             end = np.where(iv[:, 1] >= tl.t_end, np.inf, iv[:, 1])
             if np.any((iv[:, 0] <= ts) & (ts < end)):
                 st[k] = JAMMED
+            shut = tl.closed_intervals(k)  # (closed by the run's orifice schedule)
+            if np.any((shut[:, 0] <= ts) & (ts < shut[:, 1])):
+                st[k] = CLOSED
         return st
 
     def frame(self, k):

@@ -67,7 +67,7 @@ PROFILE_RUN = "profile"
 #: a fill checkpoint and the run that starts from it); a resumed run also keeps
 #: ``protocol`` (:data:`RESUME_FIXED`)
 PHYSICS = ("grains", "contact", "hopper", "fill")
-RESUME_FIXED = PHYSICS + ("protocol",)
+RESUME_FIXED = PHYSICS + ("protocol", "schedule")
 
 _log = logging.getLogger("hopperjam")
 
@@ -1124,8 +1124,11 @@ class Run:
             if not resume:  # (a run.fill_checkpoint that is not a checkpoint file: one line)
                 check_fill_source(cfg, self._base())
             kind = engine_kind(engine, cfg, world)
+            if kind == "cuda" and cfg.schedule is not None:
+                raise UserError("engine cuda: orifice schedules ([schedule]) are not supported "
+                                "by the cuda engine; run on cpu or lammps")
             hopper = cfg.geometry()
-            settings = cfg.protocol.discharge_settings()
+            settings = cfg.discharge_settings()
             rc = cfg.run
             n_av = rc.n_avalanches if n_avalanches is None else int(n_avalanches)
             budget = rc.wall_budget if wall_budget is None else wall_budget
@@ -1422,7 +1425,9 @@ class Run:
     def summary(self) -> dict:
         """The run at a glance: ``status``, ``avalanches``, ``mean_size`` and
         ``size_sem`` [grains] (standard error; NaN for fewer than 2), ``exits`` per
-        orifice (list), ``checkpoint_time`` [tau] (None before the first)."""
+        orifice (list), ``checkpoint_time`` [tau] (None before the first), ``schedule``:
+        the kind of the run's orifice schedule (``[schedule]``; None: every orifice open
+        throughout) and ``closes`` per orifice (its ``close`` events)."""
         import numpy as np
 
         from .stats import mean_with_error
@@ -1432,13 +1437,16 @@ class Run:
             sizes = np.array([a["size"] for a in st.avalanches(rid)], float)
             ex = st.exits(rid)
             ck = st.checkpoint(rid)
-            return info, sizes, ex, ck
+            return info, sizes, ex, ck, st.events(rid)
 
-        info, sizes, ex, ck = self._read_run(read)
+        info, sizes, ex, ck, ev = self._read_run(read)
         n_or = self.config.hopper.n_orifices
         per = np.bincount(np.array([e[1] for e in ex], np.int64), minlength=n_or) if ex \
             else np.zeros(n_or, np.int64)
         mean, sem = mean_with_error(sizes)
         return dict(status=info["status"], avalanches=int(sizes.size), mean_size=mean,
                     size_sem=sem, exits=[int(c) for c in per],
-                    checkpoint_time=None if ck is None else float(ck[1]))
+                    checkpoint_time=None if ck is None else float(ck[1]),
+                    schedule=None if self.config.schedule is None else self.config.schedule.kind,
+                    closes=[sum(1 for e in ev if e[1] == k and e[2] == "close")
+                            for k in range(n_or)])

@@ -6,7 +6,8 @@ Tables (times in tau, sizes in grains):
 * ``avalanches``: run_id, idx, size, size_per_orifice (JSON list),
   unjams_per_orifice (JSON list), start_time, end_time, duration, steps, arch (JSON)
 * ``exits``: run_id, avalanche, orifice, time -- one row per grain that left
-* ``events``: run_id, avalanche, orifice, kind ('jam' | 'unjam'), time
+* ``events``: run_id, avalanche, orifice, kind ('jam' | 'unjam'; with an orifice schedule
+  also 'close' | 'open' | 'reopen', :mod:`hopperjam.protocol.gates`), time
 * ``checkpoints``: run_id, step, time, blob -- the latest full-state checkpoint
 * ``surface``: run_id, time, mean, lowest, highest, x_lowest, x_highest, heights (JSON
   list: the free surface's height [d] in bins of 1 d from the left wall, the top of the

@@ -95,6 +95,11 @@ class _Point:
         self.rid = rid
         t_fill = _fill_time(fill_ck)
         self.max_time = None if rc.max_time is None else t_fill + rc.max_time
+        if self.cfg.schedule is not None:
+            from .errors import UserError
+
+            raise UserError(f"{cfg_path}: [schedule]: orifice schedules are not supported by "
+                            f"the cuda engine (run the study with --engine cpu)")
         self.settings = self.cfg.protocol.discharge_settings()
         self.run = None
 

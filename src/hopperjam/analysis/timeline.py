@@ -17,6 +17,9 @@ import numpy as np
 
 from .core import AnalysisError, _Computed
 
+#: the kinds of the ``events`` rows: the protocol's, and those of an orifice schedule
+EVENT_KINDS = ("jam", "unjam", "close", "open", "reopen")
+
 #: a gap between an orifice's exits longer than this [tau] is kept whole in the thinned
 #: curve (the protocol's jam test needs t_q = 0.5 tau without an exit)
 GAP_KEEP = 0.25
@@ -42,7 +45,9 @@ class RunTimeline(_Computed):
     * ``n_orifices``, ``t_open`` [tau]; ``t_end``: the last exit since the opening [tau];
     * ``exit_times(k)``: orifice k's exit times since the opening [tau], shape (n_k,),
       sorted; its cumulative exits at the i-th is i + 1;
-    * ``event_times(k, kind)``: its 'jam' or 'unjam' times since the opening [tau];
+    * ``event_times(k, kind)``: its 'jam' or 'unjam' times since the opening [tau] (with
+      an orifice schedule also 'close', 'open', 'reopen');
+    * ``closed_intervals(k)``: the stretches in which the schedule kept it closed;
     * ``spans``: (n, 2) start and end of each recorded avalanche since the opening [tau];
       ``sizes_per_orifice``: (n, n_orifices) [grains];
     * ``open_exits``: per orifice, the exits of the avalanche after the last recorded one
@@ -96,7 +101,7 @@ class RunTimeline(_Computed):
         self._exits = [np.sort(ex[ex[:, 1] == k, 2]) - t_open for k in range(n)]
         self._events = {(k, kind): np.array(sorted(float(e[3]) - t_open for e in ev
                                                    if int(e[1]) == k and e[2] == kind))
-                        for k in range(n) for kind in ("jam", "unjam")}
+                        for k in range(n) for kind in EVENT_KINDS}
         self.spans = np.array([[a["start_time"] - t_open, a["end_time"] - t_open] for a in av],
                               float).reshape(-1, 2)
         self.sizes_per_orifice = np.array([a["size_per_orifice"] for a in av],
@@ -107,6 +112,9 @@ class RunTimeline(_Computed):
         # the unfinished avalanche's first exit (None: no such avalanche), the last exit
         self._tail_start = float(after[:, 2].min()) - t_open if after.size else None
         self.t_end = float(ex[:, 2].max()) - t_open if ex.size else 0.0
+        # (a schedule's last close or open may come after the last exit)
+        gate = [float(e[3]) - t_open for e in ev if e[2] in ("close", "open")]
+        self.t_end = max([self.t_end] + gate)
         return self._finish()
 
     def exit_times(self, k: int) -> np.ndarray:
@@ -115,9 +123,19 @@ class RunTimeline(_Computed):
 
     def event_times(self, k: int, kind: str) -> np.ndarray:
         self._need()
-        if kind not in ("jam", "unjam"):
-            raise ValueError(f"kind = {kind!r}: 'jam' or 'unjam'")
+        if kind not in EVENT_KINDS:
+            raise ValueError(f"kind = {kind!r}: one of {', '.join(EVENT_KINDS)}")
         return self._events[(k, kind)]
+
+    def closed_intervals(self, k: int) -> np.ndarray:
+        """(m, 2): the stretches [tau, since the opening] in which the run's orifice
+        schedule kept orifice k closed: from each 'close' to the next 'open', else to the
+        end of the run (none without a schedule)."""
+        self._need()
+        closes, opens = self.event_times(k, "close"), self.event_times(k, "open")
+        nxt = np.append(opens, np.inf)[np.searchsorted(opens, closes, side="left")]
+        end = np.where(np.isfinite(nxt), nxt, max(self.t_end, *closes) if closes.size else 0.0)
+        return np.stack([closes, end], axis=1).reshape(-1, 2)
 
     def jammed_intervals(self, k: int) -> np.ndarray:
         """(m, 2): the stretches [tau, since the opening] in which orifice k stood jammed:
@@ -138,6 +156,11 @@ class RunTimeline(_Computed):
         stop = starts[np.minimum(j, starts.size - 1)]
         # the first unjam after each jam (inf: none)
         un = np.append(unjams, np.inf)[np.searchsorted(unjams, jams, side="right")]
+        # a jam ends when the schedule closes the orifice (closed is not jammed) or the
+        # reopen_jammed rule breaks its arch
+        for kind in ("close", "reopen"):
+            te = self.event_times(k, kind)
+            un = np.minimum(un, np.append(te, np.inf)[np.searchsorted(te, jams, side="left")])
         return np.stack([jams, np.where(un <= stop, un, stop)], axis=1).reshape(-1, 2)
 
     def cumulative_at(self, k: int, t) -> np.ndarray:
@@ -160,8 +183,15 @@ class RunTimeline(_Computed):
 
     def plot(self, ax=None):
         """Each orifice's cumulative exits [grains] against t [tau], jams as crosses and
-        unjams as open circles on its curve, recorded avalanches shaded in turn."""
+        unjams as open circles on its curve, recorded avalanches shaded in turn; with an
+        orifice schedule, each orifice's closed stretches shaded in its colour."""
         ax = self._axes(ax)
+        for k in range(self.n_orifices):
+            shut = self.closed_intervals(k)
+            if shut.size:
+                ax.broken_barh([(a, b - a) for a, b in shut], (0.0, 1.0), color=f"C{k}",
+                               alpha=0.12, lw=0, transform=ax.get_xaxis_transform(),
+                               label=f"orifice {k} closed")
         # one artist for every shaded span (thousands in a long run)
         ax.broken_barh([(a, b - a) for a, b in self.spans[::2]], (0.0, 1.0), color="0.93",
                        lw=0, transform=ax.get_xaxis_transform())
@@ -186,15 +216,24 @@ class RunTimeline(_Computed):
         """A strip per orifice: its colour while it flows, dark grey while it stands
         jammed (:meth:`jammed_intervals`), over t [tau] since the opening."""
         ax = self._axes(ax)
+        any_closed = False
         for k in range(self.n_orifices):
             ax.broken_barh([(0.0, self.t_end)], (k - 0.35, 0.7), color=f"C{k}", alpha=0.8, lw=0)
             jam = self.jammed_intervals(k)
             ax.broken_barh([(a, b - a) for a, b in jam], (k - 0.35, 0.7), color="0.25", lw=0)
+            shut = self.closed_intervals(k)
+            if shut.size:
+                any_closed = True
+                ax.broken_barh([(a, b - a) for a, b in shut], (k - 0.35, 0.7), color="white",
+                               edgecolor="0.45", hatch="////", lw=0.0)
         ax.set_yticks(range(self.n_orifices), [f"orifice {k}" for k in range(self.n_orifices)],
                       fontsize=8)
         ax.set_ylim(self.n_orifices - 0.5, -0.5)
         ax.set_xlabel("t since the opening [tau]")
-        ax.set_title("flowing (colour) / jammed (grey)", fontsize=8, loc="left")
+        title = "flowing (colour) / jammed (grey)"
+        if any_closed:
+            title += " / closed by the schedule (hatched)"
+        ax.set_title(title, fontsize=8, loc="left")
         return ax
 
     def plot_sizes(self, ax=None):
