@@ -1085,6 +1085,42 @@ def config_markdown() -> str:
         "passed a check that counted the grains only and asked for a 6.5 GiB array. The line "
         "names the field behind the largest part.",
         "",
+        "## Orifice schedules",
+        "",
+        "An optional `[schedule]` section opens and closes the orifices during a run "
+        "(`hopperjam.protocol.gates`); without it every orifice stays open, exactly as before. "
+        "Times count from the opening, in tau, and act at the protocol's checks. For example, "
+        "two orifices taking turns every 3 tau, and a random telegraph gate:",
+        "",
+        "```toml",
+        "[schedule]",
+        "kind = \"periodic\"",
+        "period = 6.0          # [tau]",
+        "duty = 0.5            # open half of each period",
+        "phase = [0.0, 3.0]    # [tau], one per orifice",
+        "```",
+        "",
+        "```toml",
+        "[schedule]",
+        "kind = \"telegraph\"",
+        "mean_open = 3.0       # [tau]",
+        "mean_closed = 1.5     # [tau]",
+        "seed = 7",
+        "```",
+        "",
+        "`kind = \"times\"` takes per-orifice `toggles` (it starts open) or `closed` "
+        "intervals; `kind = \"rule\"` closes an orifice after `close_after` grains since it "
+        "opened and reopens it `reopen_after` tau later; `reopen_jammed = true` (any kind) "
+        "breaks the arch of a jammed orifice while a neighbour flows. Closing puts the "
+        "orifice's plug particles back in place (they are kept, parked outside the side "
+        "walls while it is open); the few grains that overlap the plug's places are first put "
+        "back at the top, like the grains of a broken arch, so the plug overlaps nothing and "
+        "adds no force spike. A closed orifice passes no grain and is not jammed: an "
+        "avalanche ends when every open orifice is jammed, and waits while all are closed. "
+        "Each close and open is an `events` row (kind `close` / `open`, `reopen` for the "
+        "rule), drawn on the run's timeline as hatched stretches; `Run.summary()` names the "
+        "schedule. The `cuda` engine and `hopperjam profile` refuse a schedule.",
+        "",
     ]
     fields = {(f.alias or k): f for k, f in Config.model_fields.items()}
     for name in SECTIONS:

@@ -480,8 +480,6 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
         threads = cfg.engine.threads or numba.config.NUMBA_NUM_THREADS
     numba.set_num_threads(int(threads))
     if cfg.schedule is not None:
-        from ..errors import UserError
-
         raise UserError("[schedule]: hopperjam profile keeps its orifice open; remove the "
                         "schedule section for a profile")
     settings = cfg.protocol.discharge_settings()

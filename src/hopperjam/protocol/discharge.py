@@ -458,9 +458,7 @@ class Open(Operation):
         if self.gates is not None:
             kept = {o for o in range(len(self.ds.edges)) if self.gates.plan.gated(o)}
             if not plugs and kept:  # (a state read from a data file: its plugs by x)
-                from .gates import plugs_by_orifice
-
-                plugs = plugs_by_orifice(st, self.ds.edges)
+                plugs = self.gates.plugs(st)
         for o, p in plugs.items():
             if (chosen is None or int(o) in chosen) and int(o) not in kept:
                 pids += list(p)

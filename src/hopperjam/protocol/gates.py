@@ -62,6 +62,7 @@ import math
 import numpy as np
 
 from ..state import GRAIN, PLUG, WALL
+from .discharge import find_arch
 from .schedule import Operation, Periodic
 
 #: spacing [d] of the parking places of the plug particles outside the walls
@@ -202,6 +203,10 @@ class Gates(Operation):
         self.ds, self.s, self.plan, self.discharge = ds, settings, plan, discharge
         self.trigger = Periodic(settings.check_every)
 
+    def plugs(self, state) -> dict:
+        """{orifice: [pids]} of the plug particles (:func:`plugs_by_orifice`)."""
+        return plugs_by_orifice(state, self.ds.edges)
+
     # ------------------------------------------------------------ opening
     def start(self, sim):
         """At the protocol's opening (called by Open, after it removed the plugs of the
@@ -324,8 +329,6 @@ class Gates(Operation):
                 and t - g["exit_t"][k] < self.s.t_quiet)
 
     def _reopen_jammed(self, sim, t):
-        from .discharge import find_arch
-
         ds, g, eng = self.ds, self.ds.gates, sim.engine
         n = len(ds.edges)
         for o in range(n):
