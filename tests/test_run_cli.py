@@ -187,6 +187,36 @@ def test_kill9_and_resume_gives_the_uninterrupted_results(fill_dir, tmp_path):
     assert results(db) == ref
 
 
+def test_kill9_and_resume_of_a_scheduled_run_gives_the_uninterrupted_results(fill_dir,
+                                                                            tmp_path):
+    """An orifice schedule ([schedule], a random telegraph gate on the one orifice, so
+    that the avalanche also waits while it is closed) under kill -9 and --resume: the
+    uninterrupted run's closes, opens, exits and avalanches."""
+    extra = (f'fill_checkpoint = "{fill_dir / "fill.ckpt.npz"}"\n\n[schedule]\n'
+             f'kind = "telegraph"\nmean_open = 2.0\nmean_closed = 0.7\nseed = 5\n')
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny(n=4, max_time=200.0, ck=0.5, extra=extra))
+    ref_dir, cut_dir = tmp_path / "ref", tmp_path / "cut"
+    r = hj("run", cfg, "--out", ref_dir, "--threads", 1)
+    assert r.returncode == 0, r.stderr
+    assert "schedule      telegraph: closes per orifice: #0 " in r.stdout
+    ref = results(ref_dir / "results.sqlite")
+    assert len(ref["avalanches"]) == 4
+    assert {"close", "open"} <= {e[3] for e in ref["events"]}
+    db = cut_dir / "results.sqlite"
+    proc = hj_start("run", cfg, "--out", cut_dir, "--threads", 1, "--quiet")
+    _kill_after_progress(proc, db, 3.0)
+    assert len(results(db)["avalanches"]) < 4
+    r = hj("run", "--resume", cut_dir, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert results(db) == ref
+    # the resume keeps the schedule it was started with
+    other = tmp_path / "other.toml"
+    other.write_text(cfg.read_text().replace("seed = 5", "seed = 6"))
+    r = hj("run", "--resume", cut_dir, other, "--quiet")
+    assert r.returncode == 2 and "schedule.seed = 5 there, 6 in this config" in r.stderr
+
+
 def _default_sigint():
     signal.signal(signal.SIGINT, signal.SIG_DFL)  # a background job's shell ignores it
 

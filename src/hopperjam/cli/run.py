@@ -248,6 +248,17 @@ def _run_summary(out, res):
         print("avalanches    0")
     print(f"exits         {len(exits)}  per orifice: "
           + ", ".join(f"#{o} {int(c)}" for o, c in enumerate(per)))
+    g = run.ds.gates
+    if g is not None:  # (an orifice schedule, [schedule])
+        with Store(out / RESULTS, read_only=True) as store:
+            ev = store.events(run_id)
+        closes = [sum(1 for e in ev if e[1] == o and e[2] == "close") for o in range(n_or)]
+        line = (f"schedule      {run.settings.schedule.kind}: closes per orifice: "
+                + ", ".join(f"#{o} {c}" for o, c in enumerate(closes))
+                + f"; {sum(g['moved'])} grains put back from the plugs' places")
+        if any(g["reopens"]):
+            line += f"; {sum(g['reopens'])} jammed orifices reopened"
+        print(line)
     print(f"time          {st.time - res.t0:.3f} tau of discharge (step {st.step})")
     if surf:
         lo = min(q["lowest"] for q in surf)
