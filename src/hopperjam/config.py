@@ -1118,7 +1118,7 @@ def config_markdown() -> str:
         "adds no force spike. A closed orifice passes no grain and is not jammed: an "
         "avalanche ends when every open orifice is jammed, and waits while all are closed. "
         "Each close and open is an `events` row (kind `close` / `open`, `reopen` for the "
-        "rule), drawn on the run's timeline as hatched stretches; `Run.summary()` names the "
+        "rule), drawn on the run's timeline as shaded stretches; `Run.summary()` names the "
         "schedule. The `cuda` engine and `hopperjam profile` refuse a schedule.",
         "",
     ]

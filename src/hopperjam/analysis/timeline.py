@@ -214,7 +214,8 @@ class RunTimeline(_Computed):
 
     def plot_states(self, ax=None):
         """A strip per orifice: its colour while it flows, dark grey while it stands
-        jammed (:meth:`jammed_intervals`), over t [tau] since the opening."""
+        jammed (:meth:`jammed_intervals`), light grey while an orifice schedule keeps it
+        closed (:meth:`closed_intervals`), over t [tau] since the opening."""
         ax = self._axes(ax)
         any_closed = False
         for k in range(self.n_orifices):
@@ -224,15 +225,15 @@ class RunTimeline(_Computed):
             shut = self.closed_intervals(k)
             if shut.size:
                 any_closed = True
-                ax.broken_barh([(a, b - a) for a, b in shut], (k - 0.35, 0.7), color="white",
-                               edgecolor="0.45", hatch="////", lw=0.0)
+                ax.broken_barh([(a, b - a) for a, b in shut], (k - 0.35, 0.7), color="0.88",
+                               lw=0)
         ax.set_yticks(range(self.n_orifices), [f"orifice {k}" for k in range(self.n_orifices)],
                       fontsize=8)
         ax.set_ylim(self.n_orifices - 0.5, -0.5)
         ax.set_xlabel("t since the opening [tau]")
         title = "flowing (colour) / jammed (grey)"
         if any_closed:
-            title += " / closed by the schedule (hatched)"
+            title += " / closed by the schedule (light grey)"
         ax.set_title(title, fontsize=8, loc="left")
         return ax
 
