@@ -1363,8 +1363,8 @@ class Study:
             cfg["run"]["fill_checkpoint"] = str((self.fdir(p) / "fill.ckpt.npz").resolve())
             if (d / "config.toml").exists():  # refresh [run] (the rule may have
                 old = tomllib.loads((d / "config.toml").read_text())  # changed): physics kept
-                phys_old = {k: old.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
-                phys_new = {k: cfg.get(k) for k in PHYSICS_SECTIONS + ("protocol",)}
+                phys_old = {k: old.get(k) for k in PHYSICS_SECTIONS + ("protocol", "schedule")}
+                phys_new = {k: cfg.get(k) for k in PHYSICS_SECTIONS + ("protocol", "schedule")}
                 if json.dumps(phys_old, sort_keys=True, default=str) != \
                         json.dumps(phys_new, sort_keys=True, default=str) and \
                         (d / RESULTS).exists():
