@@ -287,3 +287,31 @@ def test_the_telegraph_stretches_are_a_function_of_the_seed_only():
     assert a != [g.stretch(0, k, k % 2 == 1) for k in range(2000)]
     assert np.mean(a[0::2]) == pytest.approx(2.0, rel=0.1)
     assert np.mean(a[1::2]) == pytest.approx(1.0, rel=0.1)
+
+
+def test_while_every_orifice_is_closed_the_avalanche_waits(fill_ck, tmp_path):
+    """Both orifices closed at the opening (the first avalanche starts when orifice 0
+    opens, at 2 tau) and again from 6 to 7.5 tau (no exit, jam or avalanche end there:
+    the avalanche waits); the listed closes and opens, and none else."""
+    cfg = BASE.with_overrides(
+        schedule={"kind": "times", "closed": [[[0.0, 2.0], [6.0, 7.5]], [[0.0, 3.0], [6.0, 7.5]]]},
+        run={"fill_checkpoint": str(fill_ck), "max_time": 15.0, "n_avalanches": 100})
+    run = hj.Run.create(tmp_path / "run", cfg)
+    res = run.discharge(progress=False)
+    r = _rows(run.results_path)
+    t0 = res.run.ds.opened_at
+    dt = cfg.protocol.check_every * cfg.contact.dt
+    gate = [(o, kind, round(t - t0, 6)) for _, o, kind, t in r["events"]
+            if kind in ("close", "open")]
+    want = [(0, "close", 0.0), (1, "close", 0.0), (0, "open", 2.0), (1, "open", 3.0),
+            (0, "close", 6.0), (1, "close", 6.0), (0, "open", 7.5), (1, "open", 7.5)]
+    assert [(o, k) for o, k, _ in gate] == [(o, k) for o, k, _ in want]
+    assert all(0.0 <= t - w < dt + 1e-9 for (_, _, t), (_, _, w) in zip(gate, want))
+    first = r["avalanches"][0] if r["avalanches"] else None
+    assert min(e[2] for e in r["exits"]) - t0 > 2.0
+    if first is not None:
+        assert 2.0 <= first[4] - t0 < 2.0 + dt + 1e-9
+    quiet = (t0 + 6.0 + dt, t0 + 7.5)
+    assert not [e for e in r["exits"] if quiet[0] < e[2] <= quiet[1]]
+    assert not [e for e in r["events"] if e[2] == "jam" and quiet[0] < e[3] < quiet[1]]
+    assert not [a for a in r["avalanches"] if quiet[0] < a[5] < quiet[1]]

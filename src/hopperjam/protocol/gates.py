@@ -47,8 +47,11 @@ as one left plugged by ``open_orifices``: no jam is detected there (a closed ori
 not jammed; closing a jammed orifice clears its jam), and an avalanche ends when every
 OPEN orifice is jammed (its end: the latest jam time of the open orifices). An orifice
 that opens during an avalanche joins it (with ``t_quiet`` from its opening before it can
-count as jammed). While every orifice is closed the avalanche waits: it neither ends
-nor restarts, and goes on when an orifice opens (its duration includes the closed time).
+count as jammed; if no grain leaves, its jam is logged at its opening). While every
+orifice is closed the avalanche waits: it neither ends nor restarts, and goes on when an
+orifice opens (its duration includes the closed time); an avalanche that has had every
+orifice closed since its start, with no exit yet, starts when the first one opens (the
+moment its flow can start).
 
 Every close and open is an ``events`` row (kind ``close`` / ``open``, the orifice, the
 time). A schedule that never closes an orifice (periodic with duty 1, no toggle times)
@@ -299,6 +302,7 @@ class Gates(Operation):
     def _move(self, sim, t, close, reopen):
         ds, g, eng = self.ds, self.ds.gates, sim.engine
         st = eng.state
+        all_closed = all(ds.is_closed(o) for o in range(len(ds.edges)))
         if close:
             way, which = self.in_the_way(st, close)
             if way.size:
@@ -313,6 +317,9 @@ class Gates(Operation):
             g["since"][o] = t
             ds.jammed[o] = False  # a closed orifice is not jammed
             ds.rows_events.append((ds.avalanche, o, "close", t))
+        if reopen and all_closed and sum(ds.av_exits) == 0:
+            ds.av_start_time = t  # (closed since its start: it starts when it can flow)
+            ds.av_start_step = st.step
         for o in reopen:
             self._place(st, g["home"][o], parked=True)
             g["shut"][o] = False
