@@ -21,7 +21,9 @@ Definitions used here (times in tau, lengths in d, speeds in d/tau):
 * **unjam**: an exit through an orifice that is jammed; logged at that exit.
   An empty region counts as at rest (an arch standing higher than D).
 * **avalanche end**: every open orifice jammed (orifices left plugged with
-  ``open_orifices`` take no part). Its end time is the latest jam time.
+  ``open_orifices``, or closed by the run's orifice schedule, take no part:
+  :mod:`hopperjam.protocol.gates`, which also says what happens while all are closed).
+  Its end time is the latest jam time (of the open orifices).
   An "avalanche" of size 0 (a restart that did not flow) is not recorded: the
   arches are broken again with ``k_arch`` more grains each.
 
