@@ -131,6 +131,9 @@ def test_a_closed_orifice_passes_no_grain_and_the_plug_goes_where_nothing_overla
         shut = _closed(r["events"], o, t_end)
         assert len(shut) >= 4
         assert not [e for e in r["exits"] if e[1] == o and any(a < e[2] <= b for a, b in shut)]
+        # nor is it jammed: no jam logged there
+        assert not [e for e in r["events"] if e[1] == o and e[2] == "jam"
+                    and any(a < e[3] < b for a, b in shut)]
         assert any(e[1] == o for e in r["exits"])
     for a in r["avalanches"]:  # the avalanches as ever: sizes the sums of their exits
         assert a[1] == sum(a[2]) == sum(1 for e in r["exits"] if e[0] == a[0])
