@@ -465,6 +465,9 @@ def run_profile(cfg, out, threads=None, progress=True, config_path=None) -> Path
     if threads is None:
         threads = cfg.engine.threads or numba.config.NUMBA_NUM_THREADS
     numba.set_num_threads(int(threads))
+    if cfg.schedule is not None:
+        raise UserError("[schedule]: hopperjam profile keeps its orifice open; remove the "
+                        "schedule section for a profile")
     settings = cfg.protocol.discharge_settings()
     rc = cfg.run
     store = Store(out / RESULTS)
