@@ -215,7 +215,8 @@ def test_a_whole_run_folder_passes_verify(run_dir):
     before = snapshot(run_dir)
     checks = hj.runs.verify(run_dir)
     assert [c.check for c in checks] == ["config", "fill", "results database", "run",
-                                         "checkpoint", "avalanches", "exits", "times"]
+                                         "checkpoint", "avalanches", "exits", "arches",
+                                         "times"]
     assert all(c.ok for c in checks), checks
     assert snapshot(run_dir) == before
 

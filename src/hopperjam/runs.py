@@ -676,12 +676,13 @@ def run_checks(store, run_id) -> list:
             f"{sum(open_exits)} exits of the unfinished one): duplicated or lost rows{where}")))
     else:
         out.append(Check("exits", True, f"{have_total} exit rows, each counted once"))
+    out.append(_arch_check(store, run_id, q))
     late = []
     for table, col in (("exits", "time"), ("events", "time"), ("avalanches", "end_time"),
-                       ("surface", "time")):
+                       ("surface", "time"), ("arches", "found")):
         try:
             m = q(f"SELECT MAX({col}) FROM {table} WHERE run_id = ?")[0][0]
-        except sqlite3.OperationalError:  # (a legacy database with no surface table)
+        except sqlite3.OperationalError:  # (a legacy database with no surface or arch table)
             continue
         if m is not None and m > t + 1e-9:
             late.append(f"{table}.{col} = {m:.6g}")
@@ -691,6 +692,46 @@ def run_checks(store, run_id) -> list:
     else:
         out.append(Check("times", True, "no row later than the checkpoint"))
     return out
+
+
+def _arch_check(store, run_id, q) -> Check:
+    """The arches check of :func:`run_checks`: one arch row for each jam event (the same
+    avalanche, orifice and time), each with as many grains as it says and one contact more
+    (none for an arch not found); a database of schema version 1 has no arch table, and
+    says so."""
+    import json
+
+    db = store.path
+    if not store.has_arches:
+        return Check("arches", True, f"none stored: schema version {store.version}, written "
+                                     f"before the arches were (2026-12-24)")
+    jams = sorted((int(a), int(o), float(t)) for a, o, t in q(
+        "SELECT avalanche, orifice, time FROM events WHERE run_id = ? AND kind = 'jam'"))
+    rows = q("SELECT avalanche, orifice, time, found, n, grains, contacts, method FROM arches "
+             "WHERE run_id = ?")
+    arches = sorted((int(a), int(o), float(t)) for a, o, t, *_ in rows)
+    if arches != jams:
+        extra = sorted(set(arches) - set(jams))
+        lost = sorted(set(jams) - set(arches))
+        what = (f"an arch with no jam: avalanche {extra[0][0]}, orifice {extra[0][1]}, "
+                f"t = {extra[0][2]:.6g} tau" if extra else
+                f"a jam with no arch: avalanche {lost[0][0]}, orifice {lost[0][1]}, "
+                f"t = {lost[0][2]:.6g} tau" if lost else "a jam with two arches")
+        return Check("arches", False, f"{db}: {len(arches)} arch rows for {len(jams)} jams "
+                                      f"({what})")
+    for a, o, t, found, n, grains, contacts, method in rows:
+        try:
+            g, c = json.loads(grains), json.loads(contacts)
+        except (TypeError, ValueError):
+            g = c = None
+        if (g is None or len(g) != n or found < t - 1e-9
+                or (method == "boundary" and (n < 1 or len(c) != n + 1))):
+            return Check("arches", False, f"{db}: the arch of avalanche {a}, orifice {o} "
+                                          f"(t = {t:.6g} tau) is not whole: {n} grains said, "
+                                          f"{'unreadable' if g is None else len(g)} stored")
+    none = sum(1 for r in rows if r[7] == "none")
+    return Check("arches", True, f"{len(rows)} arches, one at each jam"
+                                 + (f" ({none} with no spanning chain found)" if none else ""))
 
 
 def verify(path) -> list:

@@ -13,6 +13,14 @@ Tables (times in tau, sizes in grains):
   highest grain there), columns (JSON list: the pile's height from its grains' area in
   the same bins, ``protocol.discharge.column_heights``) -- the pile's free surface every
   ``protocol.surface_every`` tau of a discharge
+* ``arches`` (schema version 2, from 2026-12-24): run_id, avalanche, orifice, time (the
+  jam's, as its ``events`` row), found (when the jam was confirmed and the arch read)
+  [tau], method ('boundary' | 'none': no spanning chain found), n (grains in the arch),
+  span, height [d], grains (JSON list of [pid, x, z, r] [d], left to right), supports
+  (JSON: the frozen particles at its two ends, [pid, x, z, r]), contacts (JSON list:
+  the overlaps [d] along the chain from the left support to the right one) -- one row
+  per confirmed jam (``protocol.arches``). A database of version 1 has no such table and
+  is read as one without arches; a run resumed in it goes on without recording them.
 
 Rows produced between two checkpoints are written in the same transaction as
 the checkpoint, so the database always holds exactly the results up to its
@@ -53,11 +61,14 @@ CREATE TABLE IF NOT EXISTS checkpoints (
 CREATE TABLE IF NOT EXISTS surface (
     run_id INTEGER, time REAL, mean REAL, lowest REAL, highest REAL, x_lowest REAL,
     x_highest REAL, heights TEXT, columns TEXT);
+CREATE TABLE IF NOT EXISTS arches (
+    run_id INTEGER, avalanche INTEGER, orifice INTEGER, time REAL, found REAL, method TEXT,
+    n INTEGER, span REAL, height REAL, grains TEXT, supports TEXT, contacts TEXT);
 CREATE INDEX IF NOT EXISTS exits_run ON exits (run_id, avalanche);
 """
 
 #: the schema version this code writes (``PRAGMA user_version``) and reads
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: the tables of :data:`SCHEMA_VERSION` and their columns
 TABLES = {
@@ -69,12 +80,24 @@ TABLES = {
     "checkpoints": ("run_id", "step", "time", "blob"),
     "surface": ("run_id", "time", "mean", "lowest", "highest", "x_lowest", "x_highest",
                 "heights", "columns"),
+    "arches": ("run_id", "avalanche", "orifice", "time", "found", "method", "n", "span",
+               "height", "grains", "supports", "contacts"),
 }
+
+#: the tables each schema version added: a database of an older version has none of them
+#: (version 2: the arches, 2026-12-24)
+_ADDED_IN = {"arches": 2}
 
 #: what a database of no version (written before 2027-01, by the code of 2026-12) may
 #: lack and still be read: the surface table (before 2026-12-24) or its ``columns``
 #: (before the column heights); a writer adds them, and the version
 _LEGACY_OPTIONAL = {("surface", None), ("surface", "columns")}
+
+
+def _num(v):
+    """A float for the database, None for NaN (SQLite has no NaN)."""
+    v = float(v)
+    return None if v != v else v
 
 
 def _check_error(path, what):
@@ -88,7 +111,8 @@ def check_database(con, path, quick=True):
     (its file ``path``, for the messages), after checking it: SQLite's ``PRAGMA
     quick_check`` (unless not ``quick``), the version (``PRAGMA user_version``: at most
     :data:`SCHEMA_VERSION`; 0, a file written before versions, counts as 1 where it has
-    the tables), and every table and column of :data:`TABLES`. None for a database with
+    the tables), and every table and column of :data:`TABLES` that its version has
+    (``arches`` from version 2). None for a database with
     no tables at all (a new, empty file). Anything else is a
     :class:`~hopperjam.errors.StoredFileError`, one line naming ``path`` and what is
     wrong. Reads only. A database locked by another writer for longer than the
@@ -123,6 +147,8 @@ def check_database(con, path, quick=True):
     if version < 0:
         raise _check_error(path, f"not a results database (schema version {version})")
     for table, want in TABLES.items():
+        if max(version, 1) < _ADDED_IN.get(table, 0):
+            continue  # (an older version's file: it has no such table, or ignores it)
         if table not in cols:
             if version == 0 and (table, None) in _LEGACY_OPTIONAL:
                 continue
@@ -262,24 +288,32 @@ class Store:
         try:
             self.version = check_database(self.db, self.path, quick=quick_check)
             self._init_schema()
+            self.version = int(self.db.execute("PRAGMA user_version").fetchone()[0])
         except BaseException:
             self.db.close()
             raise
-        self.version = SCHEMA_VERSION
+
+    @property
+    def has_arches(self) -> bool:
+        """Whether this database keeps the arches (schema version 2 on; one of version 1
+        is read and written without them)."""
+        return self.version is not None and self.version >= _ADDED_IN["arches"]
 
     @_writes
     def _init_schema(self):
         """A new database (no tables, ``self.version`` None): the schema, in one
         transaction (a kill meanwhile leaves no half schema). An existing one, checked:
         WAL mode and full syncs; one of no version gets what the code of 2026-12 may not
-        have made (the surface table, its ``columns``) and the version."""
+        have made (the surface table, its ``columns``) and version 1. A database of version
+        1 stays version 1: its run's jams before now have no arch, and a table holding
+        some of them would say otherwise (its run goes on without arches)."""
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
         if self.version is None:
             self.db.executescript(f"BEGIN; {SCHEMA} PRAGMA user_version = {SCHEMA_VERSION}; "
                                   f"COMMIT;")
             return
-        if int(self.db.execute("PRAGMA user_version").fetchone()[0]) == SCHEMA_VERSION:
+        if int(self.db.execute("PRAGMA user_version").fetchone()[0]) >= 1:
             return
         with self.db:  # (no version: written before 2027-01, the tables checked)
             tables = {r[0] for r in self.db.execute(
@@ -290,7 +324,7 @@ class Store:
             cols = [r[1] for r in self.db.execute("PRAGMA table_info(surface)")]
             if "columns" not in cols:  # (a surface table of 2026-12-24 before the column)
                 self.db.execute("ALTER TABLE surface ADD COLUMN columns TEXT")
-            self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            self.db.execute("PRAGMA user_version = 1")
 
     def close(self):
         self.db.close()
@@ -338,13 +372,16 @@ class Store:
 
     # ---------------------------------------------------------- results
     @_writes
-    def commit(self, run_id, *, avalanches=(), exits=(), events=(), surface=(), checkpoint=None):
+    def commit(self, run_id, *, avalanches=(), exits=(), events=(), surface=(), arches=(),
+               checkpoint=None):
         """Write result rows and (optionally) the checkpoint in one transaction.
 
         ``avalanches``: dicts with the avalanche columns; ``exits``: tuples
         (avalanche, orifice, time); ``events``: tuples (avalanche, orifice, kind,
         time); ``surface``: tuples (time, mean, lowest, highest, x_lowest, x_highest,
-        heights list); ``checkpoint``: (step, time, bytes).
+        heights list); ``arches``: dicts (avalanche, orifice, time, found, method, grains,
+        supports, contacts, span, height: ``DischargeState.take_arch_rows``), not kept in a
+        database of version 1 (:attr:`has_arches`); ``checkpoint``: (step, time, bytes).
         """
         with self.db:
             self.db.executemany(
@@ -363,6 +400,14 @@ class Store:
                     [(run_id, *r[:6], json.dumps(r[6]),
                       json.dumps(r[7]) if len(r) > 7 and r[7] is not None else None)
                      for r in surface])
+            if arches and self.has_arches:
+                self.db.executemany(
+                    "INSERT INTO arches (run_id, avalanche, orifice, time, found, method, n, "
+                    "span, height, grains, supports, contacts) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+                    [(run_id, int(a["avalanche"]), int(a["orifice"]), float(a["time"]),
+                      float(a["found"]), a["method"], len(a["grains"]), _num(a["span"]),
+                      _num(a["height"]), json.dumps(a["grains"]), json.dumps(a["supports"]),
+                      json.dumps(a["contacts"])) for a in arches])
             if checkpoint is not None:
                 step, t, blob = checkpoint
                 self.db.execute("INSERT OR REPLACE INTO checkpoints VALUES (?,?,?,?)",
@@ -422,6 +467,22 @@ class Store:
         keys = ("time", "mean", "lowest", "highest", "x_lowest", "x_highest")
         return [dict(zip(keys, r[:6]), heights=json.loads(r[6]),
                      columns=json.loads(r[7]) if r[7] else None) for r in rows]
+
+    def arches(self, run_id):
+        """The run's arches, one per confirmed jam in the order they were found: dicts
+        with avalanche, orifice, time, found [tau], method, n, span, height [d] (None
+        where undefined), grains, supports ([pid, x, z, r] lists [d]) and contacts
+        (overlaps [d]). A database written before the table (schema version 1) has
+        none: [] (:attr:`has_arches` says which)."""
+        if not self.has_arches:
+            return []
+        rows = self.db.execute(
+            "SELECT avalanche, orifice, time, found, method, n, span, height, grains, "
+            "supports, contacts FROM arches WHERE run_id = ? ORDER BY rowid",
+            (run_id,)).fetchall()
+        keys = ("avalanche", "orifice", "time", "found", "method", "n", "span", "height")
+        return [dict(zip(keys, r[:8]), grains=json.loads(r[8]), supports=json.loads(r[9]),
+                     contacts=json.loads(r[10])) for r in rows]
 
     def events(self, run_id):
         return self.db.execute("SELECT avalanche, orifice, kind, time FROM events "

@@ -20,6 +20,10 @@ Definitions used here (times in tau, lengths in d, speeds in d/tau):
   if it never flowed), and confirmed ``t_quiet`` or more later.
 * **unjam**: an exit through an orifice that is jammed; logged at that exit.
   An empty region counts as at rest (an arch standing higher than D).
+* **arch**: at each confirmed jam the arch over the orifice is read from the state
+  (:func:`hopperjam.protocol.arches.find_jam_arch`: the lowest chain of touching grains
+  from the opening's left edge to its right; positions only, no random number) and kept
+  for the ``arches`` table with the jam's time.
 * **avalanche end**: every open orifice jammed (orifices left plugged with
   ``open_orifices`` take no part). Its end time is the latest jam time.
   An "avalanche" of size 0 (a restart that did not flow) is not recorded: the
@@ -44,6 +48,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..kernels.placement import first_clear
+from .arches import find_jam_arch
 from ..geometry import disc_area_below
 from ..state import GRAIN, PLUG, WALL
 from .schedule import Operation, Periodic
@@ -112,6 +117,7 @@ class DischargeState:
     rows_events: list = field(default_factory=list)
     rows_avalanches: list = field(default_factory=list)
     rows_surface: list = field(default_factory=list)
+    rows_arches: list = field(default_factory=list)
 
     @classmethod
     def new(cls, edges):
@@ -144,6 +150,14 @@ class DischargeState:
         lowest, highest [d], x of the lowest, x of the highest [d], heights [d] per
         :data:`SURFACE_BIN` bin of x from the left wall)."""
         rows, self.rows_surface = self.rows_surface, []
+        return rows
+
+    def take_arch_rows(self):
+        """The arches found at the confirmed jams not yet stored (then emptied): dicts
+        with avalanche, orifice, time (the jam's, as its event row), found (the time of
+        its confirmation, when the arch was read) [tau] and the arch
+        (:func:`hopperjam.protocol.arches.find_jam_arch`)."""
+        rows, self.rows_arches = self.rows_arches, []
         return rows
 
 
@@ -529,8 +543,9 @@ class Discharge(Operation):
     """Exit counting, reinsertion, per-orifice jam detection and arch breaking."""
 
     def __init__(self, ds: DischargeState, settings: DischargeSettings, width: float, rng,
-                 on_avalanche=None):
+                 on_avalanche=None, record_arches=True):
         self.ds, self.s, self.width, self.rng = ds, settings, float(width), rng
+        self.record_arches = bool(record_arches)  # the arch at each confirmed jam
         self.trigger = Periodic(settings.check_every)
         self.on_avalanche = on_avalanche
         e = np.asarray(ds.edges, float)
@@ -595,6 +610,10 @@ class Discharge(Operation):
             ds.jammed[o] = True
             ds.jam_time[o] = max(ds.last_exit[o], ds.av_start_time)
             ds.rows_events.append((ds.avalanche, o, "jam", ds.jam_time[o]))
+            if self.record_arches:  # (reads the state only: the run is unchanged)
+                arch = find_jam_arch(eng.state, ds.edges[o])
+                ds.rows_arches.append(dict(avalanche=ds.avalanche, orifice=o,
+                                           time=ds.jam_time[o], found=t, **arch))
         # 4. avalanche end
         if all(ds.jammed[o] or o in ds.closed for o in range(len(ds.edges))):
             self._end_avalanche(sim)

@@ -123,7 +123,10 @@ class DischargeRun:
         ops = []
         if not self.ds.opened:
             ops.append(Open(self.ds, settings, engine_step(engine) + 1, width=width))
-        ops.append(Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche))
+        # the arch at each confirmed jam, where the database has their table (one written
+        # before it, schema version 1, goes on without: Store.has_arches)
+        ops.append(Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche,
+                             record_arches=getattr(store, "has_arches", True)))
         if on_check is not None:
             ops.append(_Callback(on_check, settings.check_every))
         ops.append(Stopper(self, settings.check_every))
@@ -142,10 +145,11 @@ class DischargeRun:
         """Write pending rows and a checkpoint in one transaction."""
         av, ex, ev = self.ds.take_rows()
         sf = self.ds.take_surface_rows()
+        ar = self.ds.take_arch_rows()
         blob = engine_to_bytes(self.engine, self.rng, self.checkpoint_extra())
         st = self.engine.state
         self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev, surface=sf,
-                          checkpoint=(st.step, st.time, blob))
+                          arches=ar, checkpoint=(st.step, st.time, blob))
         self.committed_step = st.step
 
     def kept_all(self) -> bool:
