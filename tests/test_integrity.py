@@ -176,6 +176,9 @@ DB_CASES = {
                      "written by a newer hopperjam (results schema version 7"),
     "foreign sqlite": (foreign_db, "it has no table 'runs'"),
     "checkpoint edited": (blob_edited, "do not match its checksum"),
+    "arch deleted": (lambda d: sql(d, "DELETE FROM arches WHERE rowid = 1"),
+                     "a jam with no arch"),
+    "arch table dropped": (lambda d: sql(d, "DROP TABLE arches"), "it has no table 'arches'"),
 }
 
 
@@ -215,8 +218,8 @@ def test_a_whole_run_folder_passes_verify(run_dir):
     before = snapshot(run_dir)
     checks = hj.runs.verify(run_dir)
     assert [c.check for c in checks] == ["config", "fill", "results database", "run",
-                                         "checkpoint", "avalanches", "exits", "arches",
-                                         "times"]
+                                         "checkpoint", "avalanches", "exits", "times",
+                                         "arches"]
     assert all(c.ok for c in checks), checks
     assert snapshot(run_dir) == before
 
@@ -242,6 +245,29 @@ def test_a_database_of_no_version_is_version_1(copy, capsys):
         assert st.surface(1) == [] and len(st.avalanches(1)) == 2
     sql(copy, "PRAGMA user_version = 1")  # version 1 has the table: refused without it
     one_line(capsys, ["show", copy], "it has no table 'surface'")
+
+
+def test_a_database_of_version_1_has_no_arches_and_is_read_and_resumed_without(copy, capsys):
+    """A database written before the arch table (schema version 1) is read: no arches,
+    said so; verify passes; a resume keeps it version 1, without the table."""
+    import hopperjam as hj
+    from hopperjam.store import Store
+
+    sql(copy, "DROP TABLE arches; PRAGMA user_version = 1")
+    checks = {c.check: c for c in hj.runs.verify(copy)}
+    assert all(c.ok for c in checks.values()), checks
+    assert "none stored: schema version 1" in checks["arches"].message
+    run = hj.Run.open(copy)
+    assert run.arches() == [] and not run.has_arches
+    a = hj.analysis.Arches().compute(run)
+    assert a.table() == [] and "schema version 1" in a.notes[0]
+    assert cli.main(["show", str(copy)]) == 0
+    assert "2 avalanches" in capsys.readouterr().out
+    assert cli.main(["run", "--resume", str(copy), "--quiet"]) == 0  # done: nothing to do
+    with Store(copy / "results.sqlite") as st:
+        assert st.version == 1 and not st.has_arches and st.arches(1) == []
+        assert "arches" not in {r[0] for r in st.db.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table'")}
 
 
 def test_a_new_database_is_made_in_one_transaction(tmp_path):
@@ -596,7 +622,7 @@ def test_show_check_reports_each_check_and_fails_a_damaged_folder(copy, capsys, 
 
     assert main(["show", "--check", str(copy)]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert len(out) == 8 and all(ln.startswith("ok ") for ln in out), out
+    assert len(out) == 9 and all(ln.startswith("ok ") for ln in out), out
     damage, needle = DB_CASES[case]
     damage(copy)
     before = snapshot(copy)

@@ -580,8 +580,9 @@ def run_checks(store, run_id) -> list:
     no rows either: a run that has not begun its discharge), the avalanches (numbered 0
     .. n-1 for the checkpoint's n, each size the sum of its orifices'), the exits (each
     avalanche's exit rows as many as its size, per orifice, and the unfinished
-    avalanche's those the checkpoint counts: no duplicated or lost rows) and the times
-    (no row later than the checkpoint). Reads only."""
+    avalanche's those the checkpoint counts: no duplicated or lost rows), the times
+    (no row later than the checkpoint) and the arches (one per jam event, each whole; a
+    database of schema version 1 has none, and passes). Reads only."""
     import sqlite3
 
     from .checkpoint import blob_summary
@@ -676,7 +677,6 @@ def run_checks(store, run_id) -> list:
             f"{sum(open_exits)} exits of the unfinished one): duplicated or lost rows{where}")))
     else:
         out.append(Check("exits", True, f"{have_total} exit rows, each counted once"))
-    out.append(_arch_check(store, run_id, q))
     late = []
     for table, col in (("exits", "time"), ("events", "time"), ("avalanches", "end_time"),
                        ("surface", "time"), ("arches", "found")):
@@ -691,6 +691,7 @@ def run_checks(store, run_id) -> list:
                                          f"tau): {', '.join(late)}"))
     else:
         out.append(Check("times", True, "no row later than the checkpoint"))
+    out.append(_arch_check(store, run_id, q))
     return out
 
 
@@ -1451,6 +1452,21 @@ class Run:
             {"avalanche": "int64", "orifice": "int64", "kind": "object", "time": "float64"})
         df["time_since_open"] = df["time"] - (float("nan") if t0 is None else t0)
         return df
+
+    def arches(self) -> list:
+        """The arch at each confirmed jam, in the order found (plain data: dicts with
+        ``avalanche``, ``orifice``, ``time`` (the jam's), ``found`` [tau, absolute],
+        ``method`` ("boundary" | "none"), ``n``, ``span``, ``height`` [d], ``grains`` and
+        ``supports`` ([pid, x, z, r] [d], left to right), ``contacts`` (overlaps [d]);
+        :mod:`hopperjam.protocol.arches` defines the arch). A run whose database was
+        written before arches were stored (schema version 1) has none: [] (and
+        :attr:`has_arches` is False). ``hj.analysis.Arches`` computes their statistics."""
+        return self._read_run(lambda st, rid: st.arches(rid))
+
+    @property
+    def has_arches(self) -> bool:
+        """Whether the run's database keeps arches (schema version 2 on)."""
+        return self._read_run(lambda st, rid: st.has_arches)
 
     def timeline(self) -> "TimelineRows":
         """The rows the run's timeline is made of (:class:`TimelineRows`: its exits,
