@@ -263,7 +263,9 @@ def test_a_database_of_version_1_has_no_arches_and_is_read_and_resumed_without(c
     assert a.table() == [] and "schema version 1" in a.notes[0]
     assert cli.main(["show", str(copy)]) == 0
     assert "2 avalanches" in capsys.readouterr().out
-    assert cli.main(["run", "--resume", str(copy), "--quiet"]) == 0  # done: nothing to do
+    res = run.discharge(n_avalanches=3, max_time=400.0, progress=False)  # one more
+    assert res.avalanches == 3
+    assert all(c.ok for c in hj.runs.verify(copy))
     with Store(copy / "results.sqlite") as st:
         assert st.version == 1 and not st.has_arches and st.arches(1) == []
         assert "arches" not in {r[0] for r in st.db.execute(
