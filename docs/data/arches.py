@@ -54,6 +54,7 @@ def run_entry(path):
                          aspect=None if not math.isfinite(aspect) else round(aspect, 4),
                          left_end=round(float(g[0, 1] - left), 4),
                          right_end=round(float(g[-1, 1] - right), 4),
+                         convex=bool(np.all(np.diff(ang) < 0.0)),
                          angles=[round(float(v), 2) for v in ang]))
     s = run.summary()
     return dict(D=float(cfg.hopper.D), width=float(cfg.hopper.width),
@@ -65,11 +66,12 @@ def run_entry(path):
                 arches=rows, arches_not_found=missing)
 
 
-def model_entry(Ds):
+def model_entry(Ds, reach=(-1.0, 0.0)):
     from hopperjam.analysis import ArchWalk
 
-    m = ArchWalk(D=sorted(set(MODEL_D) | set(Ds)), n_walks=N_WALKS, seed=0).compute()
-    out = dict(n_walks=N_WALKS, seed=0, rows=[])
+    m = ArchWalk(D=sorted(set(MODEL_D) | set(Ds)), n_walks=N_WALKS, seed=0,
+                 reach=reach).compute()
+    out = dict(n_walks=N_WALKS, seed=0, reach=list(reach), rows=[])
     for r in m.table():
         row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()}
         if r["D"] in Ds:
@@ -98,7 +100,7 @@ def make(paths, wall_time):
                         machine="the development machine: 2 cores (shared with a study), "
                                 "Python 3.11, nice 10, 1 thread",
                         commit=_commit(), date="2026-12-24"),
-        runs=runs, model=model_entry(Ds))
+        runs=runs, model=model_entry(Ds), model_flat=model_entry(Ds, (0.0, 1.0)))
     OUT.write_text(json.dumps(d, indent=1) + "\n")
     print(f"wrote {OUT}")
 
@@ -113,13 +115,15 @@ def summary(run):
             math.nan, math.nan)
     sizes = np.asarray(run["sizes"], float)
     inside = sum(1 for x in a if 0.0 <= x["left_end"] <= 0.5 and -0.5 <= x["right_end"] <= 0.0)
+    flat = sum(1 for x in a if -0.5 <= x["left_end"] <= 0.0 and 0.0 <= x["right_end"] <= 0.5)
     return dict(D=run["D"], n_arches=len(a), n=me("n"), span=me("span"), height=me("height"),
                 aspect=me("aspect"),
                 aspect_median=float(np.median([x["aspect"] for x in a if x["aspect"] is not None]))
                 if a else math.nan,
                 mean_size=float(sizes.mean()) if sizes.size else math.nan,
                 size_err=float(sizes.std(ddof=1) / math.sqrt(sizes.size)) if sizes.size > 1 else math.nan,
-                n_avalanches=int(sizes.size), ends_in_reach=inside)
+                n_avalanches=int(sizes.size), ends_in_reach=inside, ends_beside=flat,
+                convex=sum(1 for x in a if x["convex"]))
 
 
 def plot():

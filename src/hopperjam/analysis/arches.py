@@ -239,17 +239,25 @@ class ArchWalk(_Computed):
     the flow that brings the discs.
 
     ``D``: the orifice widths [d]; ``n_walks`` walkers per D; ``seed``; ``max_steps``
-    (a walk's weight falls as 1/n!, so 40 steps is far beyond any arch that counts)."""
+    (a walk's weight falls as 1/n!, so 40 steps is far beyond any arch that counts);
+    ``reach`` = (a, b): the window of X is [D + a, D + b] [d], (-1, 0) by default (the
+    end discs' centres over the opening, as above); (0, 1) puts them over the bottom
+    within 1/2 d beyond each edge, where the flat-bottomed hopper's arches end (a
+    variant, not the papers')."""
 
     def __init__(self, D=(1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 6.0), n_walks=200_000,
-                 seed=0, max_steps=40):
+                 seed=0, max_steps=40, reach=(-1.0, 0.0)):
         self.D = [float(v) for v in np.atleast_1d(D)]
         self.n_walks = int(n_walks)
         self.seed = int(seed)
         self.max_steps = int(max_steps)
+        self.reach = (float(reach[0]), float(reach[1]))
+        if not self.reach[0] < self.reach[1]:
+            raise AnalysisError(f"ArchWalk: reach = {reach}: the window's start must be "
+                                f"below its end")
 
     @staticmethod
-    def walk(D, n_walks, rng, max_steps=40):
+    def walk(D, n_walks, rng, max_steps=40, reach=(-1.0, 0.0)):
         """The walks of one D: arrays (weight of each walker's arch, 0 where it formed
         none; n discs; span X [d]; summed weights of its step angles, as an (n_walks,
         max_steps) array of angles [degrees], NaN past its end)."""
@@ -261,7 +269,8 @@ class ArchWalk(_Computed):
         weight = np.zeros(n_walks)
         n = np.ones(n_walks, int)
         ang = np.full((n_walks, max_steps), np.nan)
-        if D <= 1.0:  # a single disc spans it
+        lo, hi = D + reach[0], D + reach[1]
+        if lo <= 0.0 <= hi:  # a single disc spans it
             return np.ones(n_walks), n, X, ang
         for k in range(max_steps):
             u = rng.random(n_walks)
@@ -274,10 +283,10 @@ class ArchWalk(_Computed):
             ang[alive, k] = np.degrees(theta[alive])
             X = np.where(alive, X + np.cos(theta), X)
             n = np.where(alive, n + 1, n)
-            reach = alive & (X >= D - 1.0)
-            inside = reach & (X <= D)
+            there = alive & (X >= lo)
+            inside = there & (X <= hi)
             weight[inside] = w[inside]
-            alive &= ~reach
+            alive &= ~there
             if not alive.any():
                 break
         return weight, n, X, ang
@@ -286,7 +295,7 @@ class ArchWalk(_Computed):
         rng = np.random.default_rng(self.seed)
         self._rows, self._arches = [], {}
         for d0 in self.D:
-            wgt, n, X, ang = self.walk(d0, self.n_walks, rng, self.max_steps)
+            wgt, n, X, ang = self.walk(d0, self.n_walks, rng, self.max_steps, self.reach)
             J = float(wgt.mean())
             err = float(wgt.std(ddof=1) / math.sqrt(wgt.size)) if wgt.size > 1 else math.nan
             formed = wgt > 0
@@ -311,7 +320,8 @@ class ArchWalk(_Computed):
         """(bin edges [d], probability density) of the span X of the arches at ``D``."""
         self._need()
         w, _, X, _ = self._arches[float(D)]
-        edges = np.linspace(max(float(D) - 1.0, 0.0), float(D), bins + 1)
+        edges = np.linspace(max(float(D) + self.reach[0], 0.0), float(D) + self.reach[1],
+                            bins + 1)
         if w.size == 0:
             return edges, np.zeros(bins)
         h, _ = np.histogram(X, bins=edges, weights=w, density=True)
