@@ -592,7 +592,7 @@ class Discharge(Operation):
                 ds.av_unjams[o] += 1
                 ds.rows_events.append((ds.avalanche, o, "unjam", t))
         # 2. put back the grains that fell far enough (the only time a check needs the
-        # whole state, with the end of an avalanche)
+        # whole state, with a confirmed jam's arch and the end of an avalanche)
         if sc.n_gone:
             st = eng.state
             gone = np.flatnonzero((st.kind == GRAIN) & (st.z < -s.remove_depth))
