@@ -166,3 +166,19 @@ def test_a_tiny_run_stores_the_arch_at_each_jam_touching_and_spanning(tiny_run):
     assert st.summary()[0]["D"] == 2.5
     checks = {c.check: c for c in hj.runs.verify(run.path)}
     assert checks["arches"].ok and f"{len(arches)} arches, one at each jam" in checks["arches"].message
+
+
+def test_arches_of_a_study_folder_read_each_point(tiny_run, tmp_path):
+    import json
+    import shutil
+
+    study = tmp_path / "study"
+    for k in ("p1", "p2"):
+        shutil.copytree(tiny_run.path, study / "points" / k)
+        (study / "points" / k / "point.json").write_text(json.dumps({"D": 2.5 + (k == "p2")}))
+    a = Arches().compute(study)
+    one = Arches().compute(tiny_run)
+    assert len(a.table()) == 2 * len(one.table())
+    assert [s["D"] for s in a.summary()] == [2.5, 3.5]
+    with pytest.raises(hj.errors.AnalysisError):
+        Arches().compute(tmp_path / "nowhere")
