@@ -407,7 +407,8 @@ def arch_rows():
         s = ar.summary(run)
         m = model[run["D"]]
         if s["n_arches"] < 2:
-            got = f"{s['n_arches']} arches in {run['discharge_time']:g} tau"
+            got = (f"{s['n_arches']} arches: no jam by t = {run['discharge_time']:.0f} tau "
+                   f"({run['exits']} grains left)")
         else:
             got = (f"{s['n_arches']} arches: n = {pm(*s['n'])}, span {pm(*s['span'])} d, "
                    f"aspect ratio {pm(*s['aspect'])}; 1/<s> = {1.0 / s['mean_size']:.2g}")

@@ -62,6 +62,7 @@ def run_entry(path):
                 dt=float(cfg.contact.dt), p=float(cfg.grains.p), mu=float(cfg.contact.mu),
                 fill_seed=int(cfg.fill.seed), run_seed=int(cfg.run.seed),
                 status=s["status"], discharge_time=round(float(s["checkpoint_time"]), 2),
+                exits=int(sum(s["exits"])),
                 n_avalanches=int(len(av)), sizes=[int(v) for v in av["size"]],
                 arches=rows, arches_not_found=missing)
 
