@@ -48,9 +48,9 @@ from typing import NamedTuple
 import numpy as np
 
 from ..kernels.placement import first_clear
-from .arches import find_jam_arch
 from ..geometry import disc_area_below
 from ..state import GRAIN, PLUG, WALL
+from .arches import find_jam_arch
 from .schedule import Operation, Periodic
 
 
