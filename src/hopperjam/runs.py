@@ -608,8 +608,9 @@ def run_checks(store, run_id) -> list:
     no rows either: a run that has not begun its discharge), the avalanches (numbered 0
     .. n-1 for the checkpoint's n, each size the sum of its orifices'), the exits (each
     avalanche's exit rows as many as its size, per orifice, and the unfinished
-    avalanche's those the checkpoint counts: no duplicated or lost rows) and the times
-    (no row later than the checkpoint). Reads only."""
+    avalanche's those the checkpoint counts: no duplicated or lost rows), the times
+    (no row later than the checkpoint) and the arches (one per jam event, each whole; a
+    database of schema version 1 has none, and passes). Reads only."""
     import sqlite3
 
     from .checkpoint import blob_summary
@@ -706,10 +707,10 @@ def run_checks(store, run_id) -> list:
         out.append(Check("exits", True, f"{have_total} exit rows, each counted once"))
     late = []
     for table, col in (("exits", "time"), ("events", "time"), ("avalanches", "end_time"),
-                       ("surface", "time")):
+                       ("surface", "time"), ("arches", "found")):
         try:
             m = q(f"SELECT MAX({col}) FROM {table} WHERE run_id = ?")[0][0]
-        except sqlite3.OperationalError:  # (a legacy database with no surface table)
+        except sqlite3.OperationalError:  # (a legacy database with no surface or arch table)
             continue
         if m is not None and m > t + 1e-9:
             late.append(f"{table}.{col} = {m:.6g}")
@@ -718,7 +719,48 @@ def run_checks(store, run_id) -> list:
                                          f"tau): {', '.join(late)}"))
     else:
         out.append(Check("times", True, "no row later than the checkpoint"))
+    out.append(_arch_check(store, run_id, q))
     return out
+
+
+def _arch_check(store, run_id, q) -> Check:
+    """The arches check of :func:`run_checks`: one arch row for each jam event (the same
+    avalanche, orifice and time), each with as many grains as it says and one contact more
+    (none for an arch not found); a database of schema version 1 has no arch table, and
+    says so."""
+    import json
+
+    db = store.path
+    if not store.has_arches:
+        return Check("arches", True, f"none stored: schema version {store.version}, written "
+                                     f"before the arches were (2026-12-24)")
+    jams = sorted((int(a), int(o), float(t)) for a, o, t in q(
+        "SELECT avalanche, orifice, time FROM events WHERE run_id = ? AND kind = 'jam'"))
+    rows = q("SELECT avalanche, orifice, time, found, n, grains, contacts, method FROM arches "
+             "WHERE run_id = ?")
+    arches = sorted((int(a), int(o), float(t)) for a, o, t, *_ in rows)
+    if arches != jams:
+        extra = sorted(set(arches) - set(jams))
+        lost = sorted(set(jams) - set(arches))
+        what = (f"an arch with no jam: avalanche {extra[0][0]}, orifice {extra[0][1]}, "
+                f"t = {extra[0][2]:.6g} tau" if extra else
+                f"a jam with no arch: avalanche {lost[0][0]}, orifice {lost[0][1]}, "
+                f"t = {lost[0][2]:.6g} tau" if lost else "a jam with two arches")
+        return Check("arches", False, f"{db}: {len(arches)} arch rows for {len(jams)} jams "
+                                      f"({what})")
+    for a, o, t, found, n, grains, contacts, method in rows:
+        try:
+            g, c = json.loads(grains), json.loads(contacts)
+        except (TypeError, ValueError):
+            g = c = None
+        if (g is None or len(g) != n or found < t - 1e-9
+                or (method == "boundary" and (n < 1 or len(c) != n + 1))):
+            return Check("arches", False, f"{db}: the arch of avalanche {a}, orifice {o} "
+                                          f"(t = {t:.6g} tau) is not whole: {n} grains said, "
+                                          f"{'unreadable' if g is None else len(g)} stored")
+    none = sum(1 for r in rows if r[7] == "none")
+    return Check("arches", True, f"{len(rows)} arches, one at each jam"
+                                 + (f" ({none} with no spanning chain found)" if none else ""))
 
 
 def verify(path) -> list:
@@ -1432,6 +1474,21 @@ class Run:
             {"avalanche": "int64", "orifice": "int64", "kind": "object", "time": "float64"})
         df["time_since_open"] = df["time"] - (float("nan") if t0 is None else t0)
         return df
+
+    def arches(self) -> list:
+        """The arch at each confirmed jam, in the order found (plain data: dicts with
+        ``avalanche``, ``orifice``, ``time`` (the jam's), ``found`` [tau, absolute],
+        ``method`` ("boundary" | "none"), ``n``, ``span``, ``height`` [d], ``grains`` and
+        ``supports`` ([pid, x, z, r] [d], left to right), ``contacts`` (overlaps [d]);
+        :mod:`hopperjam.protocol.arches` defines the arch). A run whose database was
+        written before arches were stored (schema version 1) has none: [] (and
+        :attr:`has_arches` is False). ``hj.analysis.Arches`` computes their statistics."""
+        return self._read_run(lambda st, rid: st.arches(rid))
+
+    @property
+    def has_arches(self) -> bool:
+        """Whether the run's database keeps arches (schema version 2 on)."""
+        return self._read_run(lambda st, rid: st.has_arches)
 
     def timeline(self) -> "TimelineRows":
         """The rows the run's timeline is made of (:class:`TimelineRows`: its exits,

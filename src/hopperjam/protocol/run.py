@@ -122,7 +122,10 @@ class DischargeRun:
         self.ds = ds if ds is not None else DischargeState.new(edges)
         self.t_start = _time.monotonic()
         ops = []
-        discharge = Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche)
+        # the arch at each confirmed jam, where the database has their table (one written
+        # before it, schema version 1, goes on without: Store.has_arches)
+        discharge = Discharge(self.ds, settings, width, rng, on_avalanche=on_avalanche,
+                              record_arches=getattr(store, "has_arches", True))
         gates = (None if settings.schedule is None
                  else Gates(self.ds, settings, settings.schedule, discharge))
         if not self.ds.opened:
@@ -149,10 +152,11 @@ class DischargeRun:
         """Write pending rows and a checkpoint in one transaction."""
         av, ex, ev = self.ds.take_rows()
         sf = self.ds.take_surface_rows()
+        ar = self.ds.take_arch_rows()
         blob = engine_to_bytes(self.engine, self.rng, self.checkpoint_extra())
         st = self.engine.state
         self.store.commit(self.run_id, avalanches=av, exits=ex, events=ev, surface=sf,
-                          checkpoint=(st.step, st.time, blob))
+                          arches=ar, checkpoint=(st.step, st.time, blob))
         self.committed_step = st.step
 
     def kept_all(self) -> bool:
