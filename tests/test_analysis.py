@@ -637,3 +637,20 @@ def test_size_tail_is_compared_with_exponential_sizes_of_the_same_counts():
     assert abs(p["lam"] - p["lam_exp"]) < 2 * p["d_lam"]
     big = SizeDistribution().compute({0: rng.exponential(10.0, 4000)}).pooled
     assert big["lam_exp"] == pytest.approx(1.0, abs=0.01)
+
+
+def test_the_report_reads_the_analysis_settings_of_a_copied_spec(tmp_path):
+    """STUDY/study.toml is a copy whose ``base`` names a file beside the original spec
+    (``../quick.toml`` of a preset): the [analysis] table is still the report's (it fell
+    back to the defaults silently: fit_w_min 10 instead of the preset's 4)."""
+    from hopperjam.analysis.report import _settings
+
+    (tmp_path / "study.toml").write_text(
+        'base = "../nowhere.toml"\n\n[[series]]\nname = "s"\nD = [3.0]\n\n'
+        '[analysis]\nfit_w_min = 4.0\ntail_x_min = 0.5\n')
+    st, note = _settings(tmp_path)
+    assert note is None
+    assert st["fit_w_min"] == 4.0 and st["tail_x_min"] == 0.5
+    (tmp_path / "study.toml").write_text('[analysis]\nfit_w_min = -1.0\n')
+    st, note = _settings(tmp_path)
+    assert st["fit_w_min"] == 10.0 and "could not be read" in note and "fit_w_min" in note

@@ -52,15 +52,25 @@ class Results:
     clogging: object = None
 
 
-def _settings(study: Path) -> dict:
-    """The study spec's [analysis] table (defaults when the spec is not readable)."""
-    from ..studies import Analysis, load_study
+def _settings(study: Path) -> tuple[dict, str | None]:
+    """The study spec's [analysis] table, read from STUDY/study.toml alone (its ``base``
+    names a file beside the spec it was copied from, so the whole spec is not loaded
+    here), and None; the defaults and a note saying why when it cannot be read."""
+    import tomllib
 
+    from pydantic import ValidationError
+
+    from ..studies import Analysis
+
+    path = Path(study) / "study.toml"
     try:
-        spec, _ = load_study(study / "study.toml")
-        return spec.analysis.model_dump()
-    except Exception:  # noqa: BLE001 -- analysis of a folder without its spec
-        return Analysis().model_dump()
+        table = tomllib.loads(path.read_text()).get("analysis", {})
+        return Analysis(**table).model_dump(), None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, ValidationError,
+            TypeError) as e:
+        why = " ".join(str(e).split())[:200]
+        return Analysis().model_dump(), (f"{path}: its [analysis] table could not be read "
+                                         f"({why}); the default analysis settings are used")
 
 
 def profile_files(study: Path) -> list[Path]:
@@ -70,7 +80,7 @@ def profile_files(study: Path) -> list[Path]:
 def analyze(study) -> Results:
     """Run every analysis on the study folder and write its tables to STUDY/analysis/."""
     study = Path(study)
-    st = _settings(study)
+    st, st_note = _settings(study)
     pts = load_points(study)
     stats = AvalancheStats(estimator=st.get("estimator", "censored")).compute(pts)
     clogging = None
@@ -81,6 +91,8 @@ def analyze(study) -> Results:
         if not clogging.rates.table():
             raise AnalysisError(f"{study}: no point has avalanches yet")
     res = Results(study, st, stats)
+    if st_note:
+        res.notes.append(st_note)
     cens = [f"{r['D']:g}/{r['w']:g}/{r['n_orifices']} (finished only {r['mean_s_fin']:.0f}, "
             f"censored {r['mean_s_cens']:.0f}, se {r['se_s_fin']:.0f})" for r in stats.rows
             if r["open_matters"]]
