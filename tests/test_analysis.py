@@ -654,3 +654,19 @@ def test_the_report_reads_the_analysis_settings_of_a_copied_spec(tmp_path):
     (tmp_path / "study.toml").write_text('[analysis]\nfit_w_min = -1.0\n')
     st, note = _settings(tmp_path)
     assert st["fit_w_min"] == 10.0 and "could not be read" in note and "fit_w_min" in note
+
+
+def test_log_axes_are_labelled_in_plain_numbers():
+    """plain_log_ticks: 0.6, 20, 300 as written, not 6e-01; big and small decades as
+    powers of ten (fig4's T panel read "1e+07")."""
+    import matplotlib.figure
+
+    from hopperjam.plotting import plain_log_ticks
+
+    ax = matplotlib.figure.Figure().subplots()
+    ax.set_yscale("log")
+    ax.set_ylim(10.0, 3e7)
+    plain_log_ticks(ax)
+    fmt = ax.yaxis.get_major_formatter()
+    assert [fmt(v) for v in (0.6, 20.0, 300.0, 1e7, 1e-4)] == ["0.6", "20", "300",
+                                                               "$10^{7}$", "$10^{-4}$"]

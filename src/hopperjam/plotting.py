@@ -12,13 +12,19 @@ PANEL_SIZE = 11
 
 
 def plain_log_ticks(ax):
-    """Label the log axes of ``ax`` in plain numbers ("0.6", "20", "300": not "6e-01"):
+    """Label the log axes of ``ax`` in plain numbers ("0.6", "20", "300": not "6e-01"; 10^5
+    and more, 10^-4 and less as powers of ten):
     decades always, and 2 and 5 times a decade where an axis spans less than about two
     decades."""
     from matplotlib.ticker import FuncFormatter, NullFormatter
 
     def plain(v, _pos=None):
-        return "" if v <= 0 else f"{v:g}"
+        if v <= 0:
+            return ""
+        e = math.log10(v)
+        if (v >= 1e5 or v < 1e-3) and abs(e - round(e)) < 1e-9:  # not "1e+07": 10^7
+            return f"$10^{{{int(round(e))}}}$"
+        return f"{v:g}"
 
     for axis, scale, lim in ((ax.xaxis, ax.get_xscale(), ax.get_xlim()),
                              (ax.yaxis, ax.get_yscale(), ax.get_ylim())):

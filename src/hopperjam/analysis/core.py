@@ -7,7 +7,7 @@ Units: avalanche sizes s in grains; D, w, x in d; v, u in d/tau; T in mg/d (2D s
 """
 from __future__ import annotations
 
-from ..plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE  # noqa: E402  (the figures' font sizes)
+from ..plotting import LEGEND_SIZE, NOTE_SIZE, PANEL_SIZE, plain_log_ticks  # noqa: E402
 
 import csv
 import json
@@ -773,8 +773,11 @@ class FlowCorrelation(_Computed):
                         label=f"D = {D:g} d")
             f = self._fits.get((which, D))
             if f is not None and not norm:
+                # over the points' own range: a fit through points of nearly one x
+                # (T(w) varies little) runs off by decades towards x = 0
                 xs = np.array([r[which] for r in rr])
-                xx = np.linspace(0.0, xs.max() * 1.05, 50)
+                pad = 0.05 * (xs.max() - xs.min())
+                xx = np.linspace(xs.min() - pad, xs.max() + pad, 50)
                 ax.plot(xx, f["a"] * np.exp(f["b"] * xx), "--", color=f"C{i}", lw=1)
         f = self._fits.get((which, None))
         if f is not None:
@@ -787,6 +790,7 @@ class FlowCorrelation(_Computed):
                        "T_norm": "T(w) / T(0)"}[which])
         ax.set_ylabel(r"$s_m / s_0$" if norm else r"$s_m$ [grains]")
         ax.legend(fontsize=LEGEND_SIZE)
+        plain_log_ticks(ax)
         return ax
 
 
