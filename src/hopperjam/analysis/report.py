@@ -653,7 +653,7 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
                         f"{r['quantity'].replace('_norm', '/' + r['quantity'][0] + '(0)')})"
                         for r in fr)
         rows.append(("s_m/s0 grows exponentially with u(w)/u(0) and T(w)/T(0), intercept ~ 1 "
-                     "(Fig. 4c, d)", txt or "no fit", "see the fits (Fig. 4)"))
+                     "(Fig. 4c, d)", txt or "no fit", _fig4_verdict(fr)))
     else:
         rows.append(("s_m/s0 grows exponentially with u(w)/u(0) and T(w)/T(0), intercept ~ 1 "
                      "(Fig. 4c, d)", _fig4_missing(res),
@@ -663,6 +663,24 @@ def comparison(res: Results) -> list[tuple[str, str, str]]:
 
 
 FIG4_MIN_W = 3
+
+
+def _fig4_verdict(fits) -> str:
+    """The Fig. 4 row's verdict from the collapsed fits s_m/s0 = a exp(b x), x = u(w)/u(0)
+    or T(w)/T(0): "grows" where b > 0 with a one-sided p < SIGNIFICANT_P, and the
+    intercept a against the paper's 1 (:func:`agreement`); each quantity on its own."""
+    out = []
+    for r in fits:
+        q = r["quantity"][0]
+        grows, p = one_sided(r["b"], r["db"], 0.0)
+        a_v, a_d = agreement(r["a"], r["da"], 1.0)
+        if grows == "shown":
+            out.append(f"{q}: grows (one-sided p = {p:.2g}); intercept {r['a']:.2g} +- "
+                       f"{r['da']:.1g}: {a_v} with 1 ({a_d})")
+        else:
+            out.append(f"{q}: growth not shown (b = {r['b']:.2g} +- {r['db']:.1g}, "
+                       f"one-sided p = {p:.2g}): {grows}")
+    return "; ".join(out) or "no fit"
 
 
 def _fig4_ready(res: Results) -> bool:
