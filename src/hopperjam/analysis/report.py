@@ -554,6 +554,13 @@ def _profile_rows(res: Results) -> list[tuple[str, str, str]]:
                               0.0)
             grow = f"grows from {format_ratio(near)} at x = {near['x']:g} d to {format_ratio(far)} " \
                    f"at x = {far['x']:g} d (one-sided p = {pg:.2g})"
+        elif near["resolved"] and math.isfinite(far["lower"]) and far["x"] > near["x"]:
+            # v far away within its noise of 0: u/v is above the bound u / (v + 2 se),
+            # which is what is compared
+            g, pg = one_sided(far["lower"] - near["ratio"], near["err"], 0.0)
+            grow = (f"grows from {format_ratio(near)} at x = {near['x']:g} d to "
+                    f"{format_ratio(far)} at x = {far['x']:g} d (the bound above the near "
+                    f"value: one-sided p = {pg:.2g})")
         else:
             g = "not measured precisely enough"
             grow = f"u/v {format_ratio(far)} at x = {far['x']:g} d"
@@ -561,6 +568,10 @@ def _profile_rows(res: Results) -> list[tuple[str, str, str]]:
             at45 = (f"x = 45 d not in the profile (it reaches {r['x_max']:g} d: a hopper at least "
                     f"96 d wide measures it, e.g. configs/profile.toml)")
             a45 = "not measured"
+        elif not r["v_resolved"] and r["u_over_v_min"] > 150.0:
+            a45 = "disagrees"  # (the bound alone exceeds "about 100", 100 +- 50 %)
+            at45 = (f"at 45 d {_uv(r)}: above the paper's about 100 (v there is 0 within "
+                    f"its errors: the flowing zone is narrower than the paper's)")
         else:
             a45, det = agreement(r["u_over_v"], r["u_over_v_err"], 100.0, tol=0.5)
             at45 = f"at 45 d {_uv(r)}: {a45} with about 100 ({det})"
