@@ -560,7 +560,7 @@ def _profile_rows(res: Results) -> list[tuple[str, str, str]]:
             g, pg = one_sided(far["lower"] - near["ratio"], near["err"], 0.0)
             grow = (f"grows from {format_ratio(near)} at x = {near['x']:g} d to "
                     f"{format_ratio(far)} at x = {far['x']:g} d (the bound above the near "
-                    f"value: one-sided p = {pg:.2g})")
+                    f"value: one-sided p {'< 1e-15' if pg < 1e-15 else f'= {pg:.2g}'})")
         else:
             g = "not measured precisely enough"
             grow = f"u/v {format_ratio(far)} at x = {far['x']:g} d"
