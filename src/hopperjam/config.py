@@ -210,8 +210,8 @@ class ProtocolSection(_Section):
     open_orifices: Optional[list[int]] = Field(None, json_schema_extra=_opt("all orifices"),
                                                description=(
         "Orifices opened, as indices 0 .. n_orifices-1 from the left [-]; unset: all. "
-        "Jam detection and arch breaking still run at every orifice: a closed one counts as "
-        "jammed once the grains over it are at rest."))
+        "The others stay plugged for the whole run and take no part in jam detection or "
+        "in the avalanche's end."))
 
     def discharge_settings(self):
         """The protocol's :class:`~hopperjam.protocol.discharge.DischargeSettings`."""
