@@ -257,7 +257,7 @@ def _readme_commands() -> dict:
     Commands block (a line that starts with a space continues the command above)."""
     import re
 
-    flag = r"--[A-Za-z][A-Za-z0-9-]*"
+    flag = r"--[A-Za-z0-9][A-Za-z0-9-]*"
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     block = text.split("## Commands", 1)[1].split("```", 2)[1]
     cmds, cur = {}, None
