@@ -20,23 +20,14 @@ def cell_grid(xlo, xhi, zlo, zhi, cell):
 
 
 @njit(cache=True)
-def cell_sort(x, z, xlo, zlo, csx, csz, ncx, ncz):
-    """Counting sort of particles by cell. Returns (perm, cell_start) with
-    ``perm[k]`` the old index of the k-th particle in cell order and
-    ``cell_start`` (ncx*ncz + 1,) offsets. Particles outside the grid go to the
-    nearest edge cell."""
-    n = x.shape[0]
-    ncell = ncx * ncz
-    cid = np.empty(n, np.int64)
+def sort_by_cell(cid, ncell):
+    """Counting sort of particles by their cell index ``cid`` (N,) in 0 .. ncell-1 (2D
+    and 3D lists alike). Returns (perm, cell_start): ``perm[k]`` the old index of the
+    k-th particle in cell order, ``cell_start`` (ncell + 1,) offsets."""
+    n = cid.shape[0]
     count = np.zeros(ncell + 1, np.int64)
     for i in range(n):
-        cx = int((x[i] - xlo) / csx)
-        cz = int((z[i] - zlo) / csz)
-        cx = min(max(cx, 0), ncx - 1)
-        cz = min(max(cz, 0), ncz - 1)
-        c = cz * ncx + cx
-        cid[i] = c
-        count[c + 1] += 1
+        count[cid[i] + 1] += 1
     for c in range(ncell):
         count[c + 1] += count[c]
     start = count.copy()
@@ -47,6 +38,49 @@ def cell_sort(x, z, xlo, zlo, csx, csz, ncx, ncz):
         perm[fill[c]] = i
         fill[c] += 1
     return perm, start
+
+
+@njit(cache=True)
+def pair_rows(pi, npairs, n):
+    """Row offsets (n + 1,) of a half list sorted by its first particle: the pairs of
+    particle a are ``row[a] .. row[a + 1] - 1``."""
+    row = np.zeros(n + 1, np.int64)
+    for k in range(npairs):
+        row[pi[k] + 1] += 1
+    for i in range(n):
+        row[i + 1] += row[i]
+    return row
+
+
+@njit(cache=True, inline="always")
+def find_pair(row, pj, a, b):
+    """Where the pair (a, b) sits in a half list with rows ``row`` (:func:`pair_rows`):
+    (index, 1.0) stored as (a, b), (index, -1.0) stored as (b, a) (its shear history
+    is then the negative), (-1, 0.0) when it is not listed."""
+    for q in range(row[a], row[a + 1]):
+        if pj[q] == b:
+            return q, 1.0
+    for q in range(row[b], row[b + 1]):
+        if pj[q] == a:
+            return q, -1.0
+    return -1, 0.0
+
+
+@njit(cache=True)
+def cell_sort(x, z, xlo, zlo, csx, csz, ncx, ncz):
+    """Counting sort of particles by cell. Returns (perm, cell_start) with
+    ``perm[k]`` the old index of the k-th particle in cell order and
+    ``cell_start`` (ncx*ncz + 1,) offsets. Particles outside the grid go to the
+    nearest edge cell."""
+    n = x.shape[0]
+    cid = np.empty(n, np.int64)
+    for i in range(n):
+        cx = int((x[i] - xlo) / csx)
+        cz = int((z[i] - zlo) / csz)
+        cx = min(max(cx, 0), ncx - 1)
+        cz = min(max(cz, 0), ncz - 1)
+        cid[i] = cz * ncx + cx
+    return sort_by_cell(cid, ncx * ncz)
 
 
 @njit(cache=True)
@@ -109,11 +143,7 @@ def transfer_history(old_pi, old_pj, old_sx, old_sz, old_n, inv_perm,
     Pairs that left the list (they are then apart by more than the skin) lose
     their history. Returns the number of contacts carried.
     """
-    row = np.zeros(n + 1, np.int64)
-    for k in range(new_n):
-        row[new_pi[k] + 1] += 1
-    for i in range(n):
-        row[i + 1] += row[i]
+    row = pair_rows(new_pi, new_n, n)
     for k in range(new_n):
         new_sx[k] = 0.0
         new_sz[k] = 0.0
@@ -121,23 +151,10 @@ def transfer_history(old_pi, old_pj, old_sx, old_sz, old_n, inv_perm,
     for k in range(old_n):
         if old_sx[k] == 0.0 and old_sz[k] == 0.0:
             continue
-        a = inv_perm[old_pi[k]]
-        b = inv_perm[old_pj[k]]
-        found = False
-        for q in range(row[a], row[a + 1]):
-            if new_pj[q] == b:
-                new_sx[q] = old_sx[k]
-                new_sz[q] = old_sz[k]
-                found = True
-                break
-        if not found:
-            for q in range(row[b], row[b + 1]):
-                if new_pj[q] == a:
-                    new_sx[q] = -old_sx[k]
-                    new_sz[q] = -old_sz[k]
-                    found = True
-                    break
-        if found:
+        q, sign = find_pair(row, new_pj, inv_perm[old_pi[k]], inv_perm[old_pj[k]])
+        if q >= 0:  # (sign * s is s or -s exactly)
+            new_sx[q] = sign * old_sx[k]
+            new_sz[q] = sign * old_sz[k]
             carried += 1
     return carried
 

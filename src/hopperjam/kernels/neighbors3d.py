@@ -10,6 +10,8 @@ half stencil is the own cell (j > i) and the 13 cells after it in that order.
 import numpy as np
 from numba import njit
 
+from .neighbors import find_pair, pair_rows, sort_by_cell
+
 
 @njit(cache=True)
 def cell_grid_3d(xlo, xhi, ylo, yhi, zlo, zhi, cell):
@@ -30,24 +32,12 @@ def cell_sort_3d(x, y, z, lo, cs, nc):
     [d], cell sizes [d] and counts. Returns (perm, cell_start): ``perm[k]`` the old
     index of the k-th particle in cell order, ``cell_start`` (ncell + 1,) offsets."""
     n = x.shape[0]
-    ncell = nc[0] * nc[1] * nc[2]
     cid = np.empty(n, np.int64)
-    count = np.zeros(ncell + 1, np.int64)
     for i in range(n):
-        c = ((_cell_of(z[i], lo[2], cs[2], nc[2]) * nc[1] + _cell_of(y[i], lo[1], cs[1], nc[1]))
-             * nc[0] + _cell_of(x[i], lo[0], cs[0], nc[0]))
-        cid[i] = c
-        count[c + 1] += 1
-    for c in range(ncell):
-        count[c + 1] += count[c]
-    start = count.copy()
-    fill = count[:ncell].copy()
-    perm = np.empty(n, np.int64)
-    for i in range(n):
-        c = cid[i]
-        perm[fill[c]] = i
-        fill[c] += 1
-    return perm, start
+        cid[i] = ((_cell_of(z[i], lo[2], cs[2], nc[2]) * nc[1]
+                   + _cell_of(y[i], lo[1], cs[1], nc[1])) * nc[0]
+                  + _cell_of(x[i], lo[0], cs[0], nc[0]))
+    return sort_by_cell(cid, nc[0] * nc[1] * nc[2])
 
 
 @njit(cache=True)
@@ -96,11 +86,7 @@ def transfer_history_3d(old_pi, old_pj, old_s, old_n, inv_perm, new_pi, new_pj, 
     ``old_s, new_s`` (3, P): the history (sx, sy, sz); ``inv_perm[old_index] =
     new_index``. A pair stored the other way round gets the negated history. Pairs
     that left the list lose theirs. Returns the number of contacts carried."""
-    row = np.zeros(n + 1, np.int64)
-    for k in range(new_n):
-        row[new_pi[k] + 1] += 1
-    for i in range(n):
-        row[i + 1] += row[i]
+    row = pair_rows(new_pi, new_n, n)
     for k in range(new_n):
         new_s[0, k] = 0.0
         new_s[1, k] = 0.0
@@ -109,19 +95,7 @@ def transfer_history_3d(old_pi, old_pj, old_s, old_n, inv_perm, new_pi, new_pj, 
     for k in range(old_n):
         if old_s[0, k] == 0.0 and old_s[1, k] == 0.0 and old_s[2, k] == 0.0:
             continue
-        a = inv_perm[old_pi[k]]
-        b = inv_perm[old_pj[k]]
-        sign = 0.0
-        dest = -1
-        for q in range(row[a], row[a + 1]):
-            if new_pj[q] == b:
-                dest, sign = q, 1.0
-                break
-        if dest < 0:
-            for q in range(row[b], row[b + 1]):
-                if new_pj[q] == a:
-                    dest, sign = q, -1.0
-                    break
+        dest, sign = find_pair(row, new_pj, inv_perm[old_pi[k]], inv_perm[old_pj[k]])
         if dest >= 0:
             for c in range(3):
                 new_s[c, dest] = sign * old_s[c, k]
