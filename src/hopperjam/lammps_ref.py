@@ -313,14 +313,18 @@ def lammps_run(state: State, params=None, nsteps=1000, threads=1, sample_every=N
            "omega": om[:, 2], "fx": f[:, 0], "fz": f[:, 1], "torque": tq[:, 2],
            "steps": int(nsteps)}
     if sample_every:
-        steps, tx, tz = _read_dump(dump_path, ids)
+        steps, frames = read_dump(dump_path, ids)
+        tx, tz = frames[:, :, 0], frames[:, :, 1]
         out.update(traj_steps=steps, traj_x=tx, traj_z=tz)
     tmp.cleanup()
     return out
 
 
-def _read_dump(path, ids):
-    steps, xs, zs = [], [], []
+def read_dump(path, ids):
+    """The frames of a LAMMPS text dump whose columns are ``id`` and then per-atom values
+    (2D: x y; 3D: x y z), each frame's atoms sorted by id and checked against ``ids``.
+    Returns (steps (F,), values (F, N, columns after id))."""
+    steps, frames = [], []
     with open(path) as fh:
         lines = fh.read().splitlines()
     k = 0
@@ -329,15 +333,13 @@ def _read_dump(path, ids):
             steps.append(int(lines[k + 1]))
             n = int(lines[k + 3])
             rows = np.array([ln.split() for ln in lines[k + 9:k + 9 + n]], dtype=np.float64)
-            rid = rows[:, 0].astype(np.int64)
-            if not np.array_equal(rid, ids):
+            if not np.array_equal(rows[:, 0].astype(np.int64), ids):
                 raise RuntimeError("LAMMPS dump: atom ids differ from the final state's")
-            xs.append(rows[:, 1])
-            zs.append(rows[:, 2])
+            frames.append(rows[:, 1:])
             k += 9 + n
         else:
             k += 1
-    return np.array(steps), np.array(xs), np.array(zs)
+    return np.array(steps), np.array(frames)
 
 
 # ------------------------------------------------------------------ benchmark

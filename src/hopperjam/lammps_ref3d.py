@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from .lammps_ref import new_lammps
+from .lammps_ref import new_lammps, read_dump
 from .state import GRAIN
 from .state3d import State3D
 
@@ -122,25 +122,7 @@ def lammps3d_run(state: State3D, params, nsteps, sample_every=None):
     finally:
         lmp.close()
     if sample_every:
-        out["traj_steps"], out["traj_pos"] = _read_dump(dump, out["pid"] + 1)
+        out["traj_steps"], frames = read_dump(dump, out["pid"] + 1)
+        out["traj_pos"] = frames[:, :, :3].transpose(0, 2, 1)  # (F, 3, N)
     tmp.cleanup()
     return out
-
-
-def _read_dump(path, ids):
-    steps, frames = [], []
-    with open(path) as fh:
-        lines = fh.read().splitlines()
-    k = 0
-    while k < len(lines):
-        if lines[k].startswith("ITEM: TIMESTEP"):
-            steps.append(int(lines[k + 1]))
-            n = int(lines[k + 3])
-            rows = np.array([ln.split() for ln in lines[k + 9:k + 9 + n]], dtype=np.float64)
-            if not np.array_equal(rows[:, 0].astype(np.int64), ids):
-                raise RuntimeError("LAMMPS dump: atom ids differ from the final state's")
-            frames.append(rows[:, 1:4].T)
-            k += 9 + n
-        else:
-            k += 1
-    return np.array(steps), np.array(frames)

@@ -18,6 +18,7 @@ from .kernels.neighbors3d import brute_force_pairs_3d
 from .params import ContactParams
 from .state import GRAIN, WALL
 from .state3d import State3D
+from .validate import crossing_times
 
 #: a direction of no special symmetry: the line of centres of the 3D collisions
 AXIS = np.array([1.0, 2.0, 2.0]) / 3.0
@@ -69,14 +70,6 @@ def collide_3d(st, params, nsteps):
     return e, np.array(ov)
 
 
-def _crossings(ov, dt):
-    t = []
-    for k in range(1, len(ov)):
-        if (ov[k - 1] <= 0) != (ov[k] <= 0):
-            t.append(dt * (k - 1 + ov[k - 1] / (ov[k - 1] - ov[k])))
-    return t
-
-
 def head_on_3d(frozen_partner=False, dt=1e-6, v=1.0):
     """Head-on collision along :data:`AXIS`: returns (restitution, contact time, their
     analytic values e = exp(-pi gamma_n / sqrt(4 kn/m_eff - gamma_n^2)), t_c =
@@ -89,7 +82,7 @@ def head_on_3d(frozen_partner=False, dt=1e-6, v=1.0):
     tc = contact_time(params.kn, params.gamma_n, meff)
     e_exp = restitution(params.kn, params.gamma_n, meff)
     eng, ov = collide_3d(st, params, int((1e-4 / v + 1.3 * tc) / dt))
-    t = _crossings(ov, dt)
+    t = crossing_times(ov, dt)
     s = eng.state
     o = np.argsort(s.pid)
     e_num = float((s.vel[:, o[0]] - s.vel[:, o[1]]) @ n) / v

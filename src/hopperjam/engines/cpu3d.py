@@ -15,30 +15,21 @@ continued from it is bit-identical to the uninterrupted one.
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 
 from ..errors import SimulationError
 from ..kernels import neighbors3d as nb3
 from ..kernels import step3d as ks3
-from ..params import ContactParams, dt_limit
+from ..params import ContactParams
+from .cpu import dt_bound
 from ..state import GRAIN
 from ..state3d import SCALARS_3D, VECTORS_3D, Contacts3D, State3D
 
-__all__ = ["Engine3D", "dt_bound_3d"]
+__all__ = ["Engine3D"]
 
 CHECKPOINT_FORMAT = "hopperjam-checkpoint-3d"
 CHECKPOINT_VERSION = 1
-
-
-def dt_bound_3d(params: ContactParams, state: State3D):
-    """Largest allowed dt [tau]: 1/10 of the shortest binary contact time, m_eff for
-    the two lightest grains (as the 2D engine's :func:`~hopperjam.engines.cpu.dt_bound`)."""
-    g = state.mobile
-    if not np.any(g):
-        return math.inf
-    return dt_limit(params.kn, params.gamma_n, 0.5 * float(state.mass[g].min()))
 
 
 class Engine3D:
@@ -55,7 +46,7 @@ class Engine3D:
                  contacts: Contacts3D | None = None):
         self.state = state
         self.params = params
-        bound = dt_bound_3d(params, state)
+        bound = dt_bound(params, state)  # (the 2D engine's rule: duck-typed state)
         if params.dt > bound:
             raise ValueError(f"dt = {params.dt:g} tau is above the stability bound {bound:.3g} tau")
         if params.kn <= 0 or params.kt_ <= 0:
